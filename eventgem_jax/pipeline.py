@@ -193,6 +193,9 @@ def eventgem_rank(sim: np.ndarray, kp_ref=None, kp_qry=None, depth_ref=None, dep
         if kp_ref is not None else None
     if kp_ref is not None:
         t0 = time.perf_counter()
+        # On the device once: converting the whole reference set per query batch costs
+        # seconds at Brisbane size (13k x 160 x 256 float32 = 2 GiB).
+        kp_ref = RR.KeypointSet(*(jax.device_put(a) for a in kp_ref))
         key = jax.random.key(config.seed)
         new_i, new_d = [], []
         for s in range(0, n_q, config.query_batch):

@@ -498,27 +498,113 @@ def bank_inputs(bank: Bank, size: int) -> dict:
     return out
 
 
+class _Stream:
+    """The localiser's side of its source: reports stalls, and drops (reporting and counting)
+    events whose timestamps go backwards; counts events outside the sensor (the windowing
+    drops those, as for any file). Window state lives downstream and is never touched."""
+
+    def __init__(self, source, emit, *, window_us, report, stall_timeout_s, stall_abort_s, chunk_size, clock):
+        self.source, self.emit, self.window_us, self.report = source, emit, window_us, report
+        self.stall_timeout_s, self.stall_abort_s, self.chunk_size, self.clock = (stall_timeout_s, stall_abort_s,
+                                                                                 chunk_size, clock)
+        self.live = bool(getattr(source, "live", False))
+        self.stalls = self.backwards = self.out_of_sensor = 0
+        self.last_t = None      # the latest timestamp read (the stream's clock)
+        self.arrival = None     # clock() when the latest chunk arrived
+        self.stalled = False
+
+    def _window_at(self, t):
+        start = self.report.start_us
+        return None if start is None or t is None else int((t - start) // self.window_us)
+
+    def on_stall(self, idle_s: float) -> bool:
+        if not self.stalled:
+            self.stalls += 1
+            self.stalled = True
+        abort = self.stall_abort_s is not None and idle_s >= self.stall_abort_s
+        self.emit({"event": "stall", "idle_s": round(idle_s, 3), "last_t_us": self.last_t,
+                   "window": self._window_at(self.last_t), "action": "end" if abort else "waiting"})
+        return not abort
+
+    def chunks(self):
+        if self.live:
+            it = self.source.chunks(self.chunk_size, stall_timeout_s=self.stall_timeout_s, on_stall=self.on_stall)
+        else:
+            it = self.source.chunks(self.chunk_size)
+        for ev in it:
+            self.arrival = self.clock()
+            if self.stalled:
+                self.stalled = False
+                self.emit({"event": "resumed", "last_t_us": self.last_t})
+            yield self._check(ev)
+
+    def _check(self, ev):
+        if not len(ev):
+            return ev
+        t = ev.t
+        prev = np.maximum.accumulate(t)
+        prev = np.concatenate([[t[0] if self.last_t is None else self.last_t], prev[:-1]])
+        if self.last_t is not None:
+            np.maximum(prev, self.last_t, out=prev)
+        back = t < prev
+        nb = int(np.count_nonzero(back))
+        if nb:
+            first = int(np.argmax(back))
+            self.emit({"event": "malformed", "count": nb, "reason": "timestamps go backwards", "dropped": True,
+                       "t_us": int(t[first]), "after_t_us": int(prev[first]), "window": self._window_at(int(prev[first]))})
+            self.backwards += nb
+            ev = ev[~back]
+            if not len(ev):
+                return ev
+        self.last_t = max(int(ev.t[-1]), self.last_t if self.last_t is not None else int(ev.t[-1]))
+        outside = int(len(ev) - np.count_nonzero((ev.x >= 0) & (ev.x < ev.width) & (ev.y >= 0) & (ev.y < ev.height)))
+        if outside:
+            self.emit({"event": "malformed", "count": outside, "dropped": True,
+                       "reason": f"coordinates outside the {ev.width}x{ev.height} sensor",
+                       "window": self._window_at(int(ev.t[0]))})
+            self.out_of_sensor += outside
+        return ev
+
+
 def localize(source, bank: Bank, query, *, capacity: int | None, window_kw: dict, realtime: bool = False,
-             emit=None, bank_size: int | None = None, clock=time.perf_counter, sleep=time.sleep) -> dict:
+             emit=None, bank_size: int | None = None, clock=time.perf_counter, sleep=time.sleep,
+             stall_timeout_s: float | None = 2.0, stall_abort_s: float | None = None,
+             chunk_size: int = 1 << 16) -> dict:
     """Streams ``source`` window by window and emits one place estimate per window.
 
     Args:
-      source: an :class:`~eventgem_jax.readers.EventSource`.
+      source: an :class:`~eventgem_jax.readers.EventSource`, a file or a live
+        :class:`~eventgem_jax.readers.NetworkSource`.
       bank: the reference :class:`Bank` (method ``global`` or ``eventgem``).
       query: ``query(**inputs) -> {"indices", "scores", ...}`` (an :class:`Artefact` or
         :func:`live_query`'s function).
       capacity: the artefact's fixed event capacity; None buckets per window (live model).
       window_kw: ``window_us``, ``offset_us``, ``max_windows``, ``hot_pixels``, ``max_capacity``.
       realtime: pace windows at the recorded rate (window i is processed no earlier than
-        (i + 1) window lengths after the start).
+        (i + 1) window lengths after the start); recordings only.
       emit: called with each result dict (default: a JSON line on stdout, flushed).
       bank_size: pad the bank to this many rows (the artefact's); None: the bank's size.
+      stall_timeout_s: live sources: report a stall (``{"event": "stall", ...}``) when no
+        packet arrived for this long, and again after each further period; None: never.
+      stall_abort_s: live sources: end the stream after this long without a packet; None:
+        keep waiting.
+      chunk_size: most events read at a time.
 
     Returns:
-      the latency summary (:func:`latency_summary`); windows the capacity cannot hold are
-      reported through ``emit`` as ``{"window": i, "error": ...}`` and skipped.
+      the latency summary (:func:`latency_summary`) plus ``end`` ("end of file",
+      "disconnected", "stall abort", "max windows", "error", "interrupted"), ``error`` (the
+      message, or None), ``ended_mid_window``, ``partial_window_events``, ``stalls`` and
+      ``malformed_dropped`` ({"backwards"}; {"out_of_sensor"} counted, dropped by the
+      windowing as for files, also in ``filter``). Windows the capacity cannot hold are
+      reported through ``emit`` as ``{"window": i, "error": ...}`` and skipped; timestamps
+      that go backwards as ``{"event": "malformed", ...}`` and dropped; a reader error as
+      ``{"event": "error", "message"}``, ending the stream; a trailing partial window (not a
+      window, as in Event-LAB) as ``{"event": "ended_mid_window", ...}``. For a live source
+      the read stage runs from the arrival of the packet that completes the window (the wait
+      for the sender excluded).
     """
     from eventgem_jax.windows import (
+        MIN_CAPACITY,
         FilterReport,
         bucket_capacity,
         pad_window,
@@ -532,11 +618,17 @@ def localize(source, bank: Bank, query, *, capacity: int | None, window_kw: dict
     t_ref = bank.arrays["t_start_us"]
     window_us = window_kw["window_us"]
     max_cap = window_kw.get("max_capacity", 1 << 24)
+    max_windows = window_kw.get("max_windows")
+    for name, v in (("stall timeout", stall_timeout_s), ("stall abort", stall_abort_s)):
+        if v is not None and not v > 0:
+            raise EventGemError(f"{name} must be positive seconds, got {v}")
     report = FilterReport()
-    windows = time_windows(source.chunks(), window_us=window_us, offset_us=window_kw.get("offset_us"),
-                           max_windows=window_kw.get("max_windows"), hot_pixels=window_kw.get("hot_pixels"),
-                           report=report)
-    from eventgem_jax.windows import MIN_CAPACITY
+    stream = _Stream(source, emit, window_us=window_us, report=report, stall_timeout_s=stall_timeout_s,
+                     stall_abort_s=stall_abort_s, chunk_size=chunk_size, clock=clock)
+    if realtime and stream.live:
+        raise EventGemError("--realtime paces a recording; a live source is paced by its sender")
+    windows = time_windows(stream.chunks(), window_us=window_us, offset_us=window_kw.get("offset_us"),
+                           max_windows=max_windows, hot_pixels=window_kw.get("hot_pixels"), report=report)
 
     secs = {"read": [], "pad": [], "query": [], "end_to_end": []}
     # Compile before the stream starts, so the first window's latency is a steady-state one.
@@ -548,45 +640,70 @@ def localize(source, bank: Bank, query, *, capacity: int | None, window_kw: dict
     warmup_s = clock() - tw
     start_wall = clock()
     it = iter(windows)
-    i = 0
-    while True:
-        t0 = clock()
-        try:
-            w = next(it)
-        except StopIteration:
-            break
-        read_s = clock() - t0
-        if realtime:
-            due = start_wall + (i + 1) * window_us / 1e6  # the window is complete only at its end
-            if due > clock():
-                sleep(due - clock())
-        t0 = clock() - read_s  # end to end = read + pad + query, the pacing wait excluded
-        t1 = clock()
-        try:
-            cap = capacity if capacity is not None else bucket_capacity(len(w.events), max_capacity=max_cap)
-            ev = pad_window(w, cap)
-        except EventGemError as exc:
-            emit({"window": w.index, "t_start_us": int(w.t_start_us), "error": str(exc)})
+    i, end, error = 0, None, None
+    try:
+        while True:
+            t0 = clock()
+            try:
+                w = next(it)
+            except StopIteration:
+                break
+            except EventGemError as exc:  # a reader failing mid-stream: keep what was emitted
+                end, error = "error", str(exc)
+                emit({"event": "error", "message": error, "windows_done": i})
+                break
+            if stream.live and stream.arrival is not None:
+                t0 = max(t0, stream.arrival)  # the wait for the sender is no part of the latency
+            read_s = clock() - t0
+            if realtime:
+                due = start_wall + (i + 1) * window_us / 1e6  # the window is complete only at its end
+                if due > clock():
+                    sleep(due - clock())
+            t0 = clock() - read_s  # end to end = read + pad + query, the pacing wait excluded
+            t1 = clock()
+            try:
+                cap = capacity if capacity is not None else bucket_capacity(len(w.events), max_capacity=max_cap)
+                ev = pad_window(w, cap)
+            except EventGemError as exc:
+                emit({"window": w.index, "t_start_us": int(w.t_start_us), "error": str(exc)})
+                i += 1
+                continue
+            t2 = clock()
+            out = query(x=ev.x, y=ev.y, t=ev.t, p=ev.p, valid=ev.valid, t_len=np.int32(w.t_end_us - w.t_start_us),
+                        **bank_in)
+            t3 = clock()
+            best = int(out["indices"][0])
+            rec = {"window": w.index, "t_start_us": int(w.t_start_us), "place": best,
+                   "place_t_start_us": int(t_ref[best]), "score": float(out["scores"][0]),
+                   "position": None if positions is None else [float(v) for v in positions[best]],
+                   "latency_ms": (t3 - t0) * 1e3}
+            emit(rec)
+            secs["read"].append(read_s)
+            secs["pad"].append(t2 - t1)
+            secs["query"].append(t3 - t2)
+            secs["end_to_end"].append(t3 - t0)
             i += 1
-            continue
-        t2 = clock()
-        out = query(x=ev.x, y=ev.y, t=ev.t, p=ev.p, valid=ev.valid, t_len=np.int32(w.t_end_us - w.t_start_us),
-                    **bank_in)
-        t3 = clock()
-        best = int(out["indices"][0])
-        rec = {"window": w.index, "t_start_us": int(w.t_start_us), "place": best,
-               "place_t_start_us": int(t_ref[best]), "score": float(out["scores"][0]),
-               "position": None if positions is None else [float(v) for v in positions[best]],
-               "latency_ms": (t3 - t0) * 1e3}
-        emit(rec)
-        secs["read"].append(read_s)
-        secs["pad"].append(t2 - t1)
-        secs["query"].append(t3 - t2)
-        secs["end_to_end"].append(t3 - t0)
-        i += 1
+    except KeyboardInterrupt:
+        end = "interrupted"
+    if end is None:
+        if max_windows is not None and report.windows >= max_windows:
+            end = "max windows"
+        else:
+            end = getattr(source, "end_reason", None) or "end of file"
+    mid = False
+    if end != "max windows" and stream.last_t is not None and report.start_us is not None:
+        part = report.start_us + report.windows * window_us
+        mid = stream.last_t >= part
+        if mid:
+            emit({"event": "ended_mid_window", "window": report.windows, "t_start_us": int(part),
+                  "last_t_us": int(stream.last_t), "events": report.after_last_window, "end": end,
+                  "note": "a partial window is not a window (Event-LAB): not localised"})
     summary = latency_summary(secs, budget_s=window_us / 1e6)
     summary["filter"] = report.summary()
     summary["warmup_ms"] = warmup_s * 1e3
+    summary.update(end=end, error=error, ended_mid_window=mid, partial_window_events=report.after_last_window if mid else 0,
+                   stalls=stream.stalls, malformed_dropped={"backwards": stream.backwards,
+                                                            "out_of_sensor": stream.out_of_sensor})
     return summary
 
 

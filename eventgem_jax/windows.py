@@ -42,6 +42,7 @@ class FilterReport:
     after_last_window: int = 0
     windows: int = 0
     max_window_events: int = 0
+    start_us: int | None = None  # time windows: window 0's start, once known
 
     def summary(self) -> str:
         return (f"{self.windows} windows from {self.events_read:,} events; dropped: "
@@ -152,31 +153,37 @@ def time_windows(
 
 def _time_windows(chunks, window_us, start, hot_pixels, report):
     filt, hw, cur, buf = None, None, 0, []
-    for raw in chunks:
-        if filt is None:
-            filt, hw = _Filter(raw.height, raw.width, hot_pixels, report), (raw.height, raw.width)
-        if not len(raw):
-            continue
-        if start is None:
-            start = int(raw.t[0])  # the first event, before any filtering (Event-LAB)
-        ev = filt(raw)
-        early = ev.t < start
-        if early.any():
-            report.before_start += int(np.count_nonzero(early))
-            ev = ev[~early]
-        while len(ev):  # place the kept events; a gap yields empty windows
-            k = int(np.searchsorted(ev.t, start + (cur + 1) * window_us, side="left"))
-            if k == len(ev):
-                buf.append(ev)
-                break
-            buf.append(ev[:k])
-            yield _emit(cur, start, window_us, buf, hw, report)
-            cur, buf, ev = cur + 1, [], ev[k:]
-        # Every event read (dropped ones too) proves time reached raw.t[-1]: the windows
-        # that end by then are complete.
-        while start + (cur + 1) * window_us <= int(raw.t[-1]):
-            yield _emit(cur, start, window_us, buf, hw, report)
-            cur, buf = cur + 1, []
+    report.start_us = start
+    try:
+        for raw in chunks:
+            if filt is None:
+                filt, hw = _Filter(raw.height, raw.width, hot_pixels, report), (raw.height, raw.width)
+            if not len(raw):
+                continue
+            if start is None:
+                start = report.start_us = int(raw.t[0])  # the first event, before any filtering (Event-LAB)
+            ev = filt(raw)
+            early = ev.t < start
+            if early.any():
+                report.before_start += int(np.count_nonzero(early))
+                ev = ev[~early]
+            while len(ev):  # place the kept events; a gap yields empty windows
+                k = int(np.searchsorted(ev.t, start + (cur + 1) * window_us, side="left"))
+                if k == len(ev):
+                    buf.append(ev)
+                    break
+                buf.append(ev[:k])
+                yield _emit(cur, start, window_us, buf, hw, report)
+                cur, buf, ev = cur + 1, [], ev[k:]
+            # Every event read (dropped ones too) proves time reached raw.t[-1]: the windows
+            # that end by then are complete.
+            while start + (cur + 1) * window_us <= int(raw.t[-1]):
+                yield _emit(cur, start, window_us, buf, hw, report)
+                cur, buf = cur + 1, []
+    except Exception:
+        # A reader that fails mid-stream (truncated file) leaves a partial window too.
+        report.after_last_window += sum(len(b) for b in buf)
+        raise
     report.after_last_window += sum(len(b) for b in buf)
 
 

@@ -128,20 +128,28 @@ def _lines(text):
     return [json.loads(s) for s in text.strip().splitlines()]
 
 
+def _per_window(lines):
+    """The per-window lines (stream events such as ended_mid_window and the summary left out)."""
+    return [r for r in lines if "window" in r and "event" not in r]
+
+
 def test_localize_artefact_and_weights_agree(artefact, bank, weights, traverse, capsys):
     assert main(["localize", "--bank", str(bank), "--artefact", str(artefact), "--source",
                  str(traverse / "a.npz")]) == 0
-    a = _lines(capsys.readouterr().out)
+    lines = _lines(capsys.readouterr().out)
+    summary, a = lines[-1]["summary"], _per_window(lines)
     assert main(["localize", "--bank", str(bank), "--weights", str(weights), "--source",
                  str(traverse / "a.npz"), "--top-k", "3"]) == 0
-    w = _lines(capsys.readouterr().out)
-    summary = a[-1]["summary"]
-    assert [r["place"] for r in a[:-1]] == [0, 1, 2, 3] == [r["place"] for r in w[:-1]]  # itself
-    np.testing.assert_allclose([r["score"] for r in a[:-1]], 1.0, atol=1e-5)
-    np.testing.assert_allclose([r["score"] for r in a[:-1]], [r["score"] for r in w[:-1]], atol=1e-5)
-    np.testing.assert_allclose([r["position"] for r in a[:-1]], [[10, 0], [30, 0], [50, 0], [70, 0]], atol=1e-9)
+    w = _per_window(_lines(capsys.readouterr().out))
+    assert [r["place"] for r in a] == [0, 1, 2, 3] == [r["place"] for r in w]  # itself
+    np.testing.assert_allclose([r["score"] for r in a], 1.0, atol=1e-5)
+    np.testing.assert_allclose([r["score"] for r in a], [r["score"] for r in w], atol=1e-5)
+    np.testing.assert_allclose([r["position"] for r in a], [[10, 0], [30, 0], [50, 0], [70, 0]], atol=1e-9)
     assert summary["windows"] == 4 and set(summary["stages"]) == {"read", "pad", "query", "end_to_end"}
-    e2e = [r["latency_ms"] for r in a[:-1]]
+    # the events after 200 ms are a partial window, said so in a line, not localised
+    assert lines[-2]["event"] == "ended_mid_window" and lines[-2]["window"] == 4 and lines[-2]["t_start_us"] == 200_000
+    assert summary["ended_mid_window"] and summary["end"] == "end of file"
+    e2e = [r["latency_ms"] for r in a]
     s = summary["stages"]["end_to_end"]
     np.testing.assert_allclose([s["mean_ms"], s["median_ms"], s["max_ms"]],
                                [np.mean(e2e), np.median(e2e), np.max(e2e)], rtol=1e-9)
@@ -167,6 +175,7 @@ def test_localize_reports_overfull_windows_and_keeps_going(weights, bank, traver
     out = []
     D.localize(open_events(traverse / "a.npz"), b, live, capacity=cap, window_kw={"window_us": 50_000},
                emit=out.append)
+    out = _per_window(out)
     assert [("error" in r) for r in out] == [c > cap for c in counts]
     assert all("holds" in r["error"] for r in out if "error" in r)
     assert [r["place"] for r in out if "error" not in r] == [i for i, c in enumerate(counts) if c <= cap]
@@ -189,7 +198,7 @@ def test_localize_realtime_paces_at_the_recorded_rate(weights, bank, traverse):
                emit=out.append, realtime=True, clock=clock, sleep=sleep)
     # a frozen clock: window i waits until (i + 1) * 50 ms after the start, once each
     np.testing.assert_allclose(np.cumsum(waits), [0.05, 0.10, 0.15, 0.20], atol=1e-12)
-    assert len(out) == 4
+    assert len(_per_window(out)) == 4
 
 
 def test_latency_summary_against_numpy():

@@ -1,11 +1,36 @@
-"""``eventgem localize``: stream a recording window by window against a reference bank.
+"""``eventgem localize``: stream a recording or a live source window by window against a bank.
 
 One JSON line per window on stdout, flushed as it is written: ``window``, ``t_start_us``,
 ``place`` (bank index), ``place_t_start_us``, ``position`` (null without a pose track),
 ``score`` (cosine similarity), ``latency_ms``; a window the artefact's capacity cannot hold
-gives ``{"window", "t_start_us", "error"}`` instead. The last line is ``{"summary": ...}``: per
-stage (read, pad, query, end_to_end) mean / median / p95 / max in ms, and the windows whose
-end-to-end time exceeded the window length.
+gives ``{"window", "t_start_us", "error"}`` instead. Stream events are lines with an
+``event`` key:
+
+  stall             no packet for --stall-timeout s (live sources; repeated each period while
+                    it lasts; ``action`` "waiting", or "end" once --stall-abort is reached)
+  resumed           packets arrive again after a stall
+  malformed         events dropped because their timestamps go backwards, or counted because
+                    they fall outside the sensor (the windowing drops those, as for files):
+                    ``count``, ``reason``; the window position and latency stats are kept
+  error             the reader failed (truncated or corrupt file): the lines before it stand
+  ended_mid_window  the stream ended inside a window: a partial window is not a window
+                    (Event-LAB), so it is not localised; ``window``, ``t_start_us``, ``events``
+
+The last line is ``{"summary": ...}``: per stage (read, pad, query, end_to_end) mean / median /
+p95 / max in ms, the windows whose end-to-end time exceeded the window length, and ``end``
+("end of file", "disconnected", "stall abort", "max windows", "error", "interrupted"),
+``error``, ``ended_mid_window``, ``partial_window_events``, ``stalls``, ``malformed_dropped``.
+
+A live source is ``--source tcp://HOST:PORT``: a dv-processing NetworkWriter or DV's network
+output (needs the ``live`` extra: pip install 'eventgem-jax[live]'); the sensor size is the
+stream's. For a live source the read stage starts when the packet completing the window
+arrives. dv-processing 2.0.4 aborts the whole process on a packet whose bytes do not parse (its
+reader thread throws); the lines already written stand.
+
+Exit status: 0 when the stream ends (end of file, the sender disconnecting, --max-windows),
+also inside a window; 3 after --stall-abort; 2 with ``eventgem: error: ...`` on stderr when
+the reader fails mid-stream (after the summary) or on bad input; 130 on Ctrl-C (after the
+summary).
 """
 
 from __future__ import annotations
@@ -13,7 +38,7 @@ from __future__ import annotations
 import json
 import sys
 
-from eventgem_jax.commands import add_source_arguments, open_source
+from eventgem_jax.commands import add_source_arguments, open_source, parse_sensor
 from eventgem_jax.errors import EventGemError
 
 NAME = "localize"
@@ -26,8 +51,15 @@ def add_arguments(p) -> None:
     g = p.add_mutually_exclusive_group(required=True)
     g.add_argument("--weights", metavar="DIR", help="run the Python model code (jit) with these weights")
     g.add_argument("--artefact", metavar="ARTEFACT", help="run an artefact from eventgem export (jax only)")
-    p.add_argument("--source", required=True, dest="file", metavar="FILE", help="event recording to stream")
-    p.add_argument("--realtime", action="store_true", help="pace windows at the recorded rate")
+    p.add_argument("--source", required=True, dest="file", metavar="FILE|tcp://HOST:PORT",
+                   help="event recording to stream, or a live dv-processing network stream")
+    p.add_argument("--realtime", action="store_true", help="pace a recording's windows at the recorded rate")
+    p.add_argument("--stall-timeout", type=float, default=2.0, metavar="S",
+                   help="live source: report a stall after S seconds without a packet (default 2)")
+    p.add_argument("--stall-abort", type=float, default=None, metavar="S",
+                   help="live source: end the run (exit 3) after S seconds without a packet (default: keep waiting)")
+    p.add_argument("--connect-timeout", type=float, default=5.0, metavar="S",
+                   help="live source: give up connecting after S seconds (default 5)")
     p.add_argument("--top-k", type=int, default=50,
                    help="--weights: shortlist / ranked places per window (default 50, EventGeM's k)")
     p.add_argument("--max-windows", type=int, default=None, help="stop after N windows")
@@ -40,15 +72,31 @@ def run(args) -> int:
     from eventgem_jax import deploy as D
     from eventgem_jax.windows import load_hot_pixels
 
-    if args.file.startswith("tcp://"):
-        raise EventGemError("live tcp:// sources are not supported yet; replay a recording file")
+    live = args.file.startswith("tcp://")
     if args.max_windows is not None and args.max_windows <= 0:
         raise EventGemError(f"--max-windows must be positive, got {args.max_windows}")
+    for name in ("stall_timeout", "stall_abort", "connect_timeout"):
+        v = getattr(args, name)
+        if v is not None and not v > 0:
+            raise EventGemError(f"--{name.replace('_', '-')} must be positive seconds, got {v}")
+    if live:
+        from eventgem_jax.readers import parse_tcp_url
+
+        parse_tcp_url(args.file)  # a malformed address fails before any model loads
+        if args.realtime:
+            raise EventGemError("--realtime paces a recording; a live source is paced by its sender")
+        if args.format != "auto" or args.time_unit != "auto":
+            raise EventGemError("--format and --time-unit apply to recordings; a live stream declares its own (us)")
     bank = D.load_bank(args.bank)
     if bank.method not in D.EXPORT_METHODS:
         raise EventGemError(f"localize runs methods {', '.join(D.EXPORT_METHODS)} so far; the bank is "
                             f"{bank.method!r} (rebuild it with --method eventgem or global)")
-    source = open_source(args)
+    if live:
+        from eventgem_jax.readers import open_network
+
+        source = open_network(args.file, sensor_hw=parse_sensor(args.sensor), connect_timeout_s=args.connect_timeout)
+    else:
+        source = open_source(args)
     hw = (source.height, source.width)
     if args.artefact:
         art = D.Artefact(args.artefact)
@@ -71,7 +119,7 @@ def run(args) -> int:
                             f"{0 if hot is None else len(hot)}: pass the same --hot-pixels file")
     kw = {"window_us": w["window_us"], "offset_us": None, "max_windows": args.max_windows, "hot_pixels": hot}
     summary = D.localize(source, bank, query, capacity=capacity, window_kw=kw, realtime=args.realtime,
-                         bank_size=bank_size)
+                         bank_size=bank_size, stall_timeout_s=args.stall_timeout, stall_abort_s=args.stall_abort)
     sys.stdout.write(json.dumps({"summary": summary}) + "\n")
     sys.stdout.flush()
     s = summary["stages"].get("end_to_end")
@@ -79,4 +127,10 @@ def run(args) -> int:
         print(f"localize: {summary['windows']} windows, {summary['hz']:.1f} Hz; end to end mean {s['mean_ms']:.1f} "
               f"ms, p95 {s['p95_ms']:.1f} ms, max {s['max_ms']:.1f} ms; {summary['over_budget']} over the "
               f"{summary['window_budget_ms']:.0f} ms budget", file=sys.stderr)
-    return 0
+    drops = summary["malformed_dropped"]
+    print(f"localize: stream ended ({summary['end']}){' inside a window' if summary['ended_mid_window'] else ''}; "
+          f"{summary['stalls']} stalls, {drops['backwards']:,} events dropped going backwards in time, "
+          f"{drops['out_of_sensor']:,} outside the sensor", file=sys.stderr)
+    if summary["end"] == "error":
+        raise EventGemError(f"the stream failed after {summary['windows']} windows: {summary['error']}")
+    return {"stall abort": 3, "interrupted": 130}.get(summary["end"], 0)

@@ -1,0 +1,70 @@
+"""A dv-processing NetworkWriter replaying an AEDAT4 recording, with faults on demand (test helper).
+
+Run as a subprocess: ``python tests/dv_replay.py FILE PORT [--pause-after K --pause-s S]
+[--hold-after K] [--backwards-after K] [--outside-after K]``. It prints ``ready`` once listening, waits until a
+client has been connected for ``--settle-s`` (the localiser probes the port first), writes the
+recording's event packets in file order and exits, which disconnects the client. Faults: after
+packet K, pause S seconds, or (hold) until a line arrives on stdin; re-send the first 100 events of packet 0 (timestamps going backwards);
+send a packet of 7 events outside the sensor at packet K's last timestamp. It exits with
+``os._exit``: dv-processing's writer destructor waits on its connected clients.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+
+import dv_processing as dv
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("file")
+    ap.add_argument("port", type=int)
+    ap.add_argument("--pause-after", type=int, default=None)
+    ap.add_argument("--pause-s", type=float, default=0.0)
+    ap.add_argument("--hold-after", type=int, default=None)
+    ap.add_argument("--backwards-after", type=int, default=None)
+    ap.add_argument("--outside-after", type=int, default=None)
+    ap.add_argument("--settle-s", type=float, default=0.3)
+    a = ap.parse_args()
+    rec = dv.io.MonoCameraRecording(a.file)
+    packets = []
+    while (b := rec.getNextEventBatch()) is not None:
+        packets.append(b)
+    w, h = rec.getEventResolution()
+    writer = dv.io.NetworkWriter("127.0.0.1", a.port, dv.io.Stream.EventStream(0, "events", rec.getCameraName(),
+                                                                               (w, h)))
+    print("ready", flush=True)
+    deadline = time.monotonic() + 20
+    while writer.getClientCount() == 0 and time.monotonic() < deadline:
+        time.sleep(0.005)
+    time.sleep(a.settle_s)
+    for k, b in enumerate(packets):
+        writer.writeEvents(b)
+        if k == a.backwards_after:
+            writer.writeEvents(packets[0].slice(0, 100))
+        if k == a.outside_after:
+            bad = dv.EventStore()
+            t = b.getHighestTime()
+            for j in range(7):
+                bad.push_back(t, w + j, j, True)  # x past the right edge
+            writer.writeEvents(bad)
+        if k in (a.pause_after, a.hold_after):
+            while writer.getQueuedPacketCount():
+                time.sleep(0.005)
+            if k == a.pause_after:
+                time.sleep(a.pause_s)
+            else:
+                sys.stdin.readline()
+    while writer.getQueuedPacketCount():
+        time.sleep(0.005)
+    time.sleep(0.3)
+    sys.stdout.flush()
+    os._exit(0)
+
+
+if __name__ == "__main__":
+    main()

@@ -599,9 +599,10 @@ def localize(source, bank: Bank, query, *, capacity: int | None, window_kw: dict
       reported through ``emit`` as ``{"window": i, "error": ...}`` and skipped; timestamps
       that go backwards as ``{"event": "malformed", ...}`` and dropped; a reader error as
       ``{"event": "error", "message"}``, ending the stream; a trailing partial window (not a
-      window, as in Event-LAB) as ``{"event": "ended_mid_window", ...}``. For a live source
-      the read stage runs from the arrival of the packet that completes the window (the wait
-      for the sender excluded).
+      window, as in Event-LAB) as ``{"event": "ended_mid_window", ...}``; Ctrl-C as
+      ``{"event": "interrupted", "window"}`` (the window in progress, not localised). For a
+      live source the read stage runs from when the localiser takes the packet that completes
+      the window (the wait for the sender excluded).
     """
     from eventgem_jax.windows import (
         MIN_CAPACITY,
@@ -640,12 +641,14 @@ def localize(source, bank: Bank, query, *, capacity: int | None, window_kw: dict
     warmup_s = clock() - tw
     start_wall = clock()
     it = iter(windows)
-    i, end, error = 0, None, None
+    i, end, error, busy = 0, None, None, False
     try:
         while True:
             t0 = clock()
+            busy = False
             try:
                 w = next(it)
+                busy = True  # a window taken and not yet reported
             except StopIteration:
                 break
             except EventGemError as exc:  # a reader failing mid-stream: keep what was emitted
@@ -666,7 +669,7 @@ def localize(source, bank: Bank, query, *, capacity: int | None, window_kw: dict
                 ev = pad_window(w, cap)
             except EventGemError as exc:
                 emit({"window": w.index, "t_start_us": int(w.t_start_us), "error": str(exc)})
-                i += 1
+                i, busy = i + 1, False
                 continue
             t2 = clock()
             out = query(x=ev.x, y=ev.y, t=ev.t, p=ev.p, valid=ev.valid, t_len=np.int32(w.t_end_us - w.t_start_us),
@@ -678,20 +681,22 @@ def localize(source, bank: Bank, query, *, capacity: int | None, window_kw: dict
                    "position": None if positions is None else [float(v) for v in positions[best]],
                    "latency_ms": (t3 - t0) * 1e3}
             emit(rec)
+            busy = False
             secs["read"].append(read_s)
             secs["pad"].append(t2 - t1)
             secs["query"].append(t3 - t2)
             secs["end_to_end"].append(t3 - t0)
             i += 1
-    except KeyboardInterrupt:
+    except KeyboardInterrupt:  # Ctrl-C ends a live run: report the window it was on, then the summary
         end = "interrupted"
+        emit({"event": "interrupted", "window": w.index if busy else report.windows})
     if end is None:
         if max_windows is not None and report.windows >= max_windows:
             end = "max windows"
         else:
             end = getattr(source, "end_reason", None) or "end of file"
     mid = False
-    if end != "max windows" and stream.last_t is not None and report.start_us is not None:
+    if end not in ("max windows", "interrupted") and stream.last_t is not None and report.start_us is not None:
         part = report.start_us + report.windows * window_us
         mid = stream.last_t >= part
         if mid:

@@ -615,7 +615,7 @@ class NetworkSource(EventSource):
                 s.settimeout(timeout)
                 if not s.recv(1):
                     raise _fail(self.path, "the server closed the connection before sending a stream definition")
-        except socket.timeout:
+        except TimeoutError:
             raise _fail(self.path, f"no stream definition within {timeout:g} s of connecting (is this a "
                         f"dv-processing / DV network output?)") from None
         except OSError as exc:

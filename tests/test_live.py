@@ -17,14 +17,13 @@ import sys
 
 import numpy as np
 import pytest
+from conftest import shared_path
 
 from eventgem_jax import deploy as D
 from eventgem_jax.cli import main
 from eventgem_jax.errors import EventGemError
 from eventgem_jax.pipeline import write_random_weights
 from eventgem_jax.readers import open_events, open_network, parse_tcp_url
-
-from conftest import shared_path
 
 pytest.importorskip("dv_processing")
 
@@ -198,6 +197,67 @@ def test_truncated_file_keeps_its_lines_and_fails(tmp_path, recording, bank, wei
     s = lines[-1]["summary"]
     assert s["end"] == "error" and "truncated" in s["error"] and s["windows"] == len(wins)
     assert lines[-2]["event"] == "ended_mid_window" and lines[-2]["window"] == len(wins)
+    # the partial window holds what the reader gave before failing (read here in the same chunks)
+    got = []
+    with pytest.raises(EventGemError, match="truncated"):
+        for c in open_events(cut).chunks(1 << 16):
+            got.append(c.t)
+    t = np.concatenate(got)
+    assert lines[-2]["events"] == int(np.count_nonzero(t >= lines[-2]["t_start_us"])) > 0
+
+
+class FlushRecorder:
+    """Stands in for stdout: records each write and flush, in order."""
+
+    def __init__(self):
+        self.calls = []
+
+    def write(self, text):
+        self.calls.append(("write", text))
+        return len(text)
+
+    def flush(self):
+        self.calls.append(("flush", None))
+
+    def lines(self):
+        """The written lines, asserting each was one whole line flushed before anything else."""
+        writes = [i for i, (k, _) in enumerate(self.calls) if k == "write"]
+        for i in writes:
+            assert self.calls[i][1].endswith("\n") and self.calls[i][1].count("\n") == 1, self.calls[i]
+            assert i + 1 < len(self.calls) and self.calls[i + 1][0] == "flush", f"line {i} not flushed"
+        return [json.loads(self.calls[i][1]) for i in writes]
+
+
+def test_cli_flushes_every_line_and_stall_abort_exits_3(recording, bank, weights, reference, monkeypatch):
+    out = FlushRecorder()
+    with Writer(recording, "--hold-after", "5") as w:
+        monkeypatch.setattr(sys, "stdout", out)
+        rc = main(["localize", "--bank", str(bank), "--weights", str(weights), "--source", w.url,
+                   "--top-k", str(K), "--stall-timeout", "0.3", "--stall-abort", "0.5"])
+        monkeypatch.undo()
+    lines = out.lines()
+    assert rc == 3
+    _assert_same_windows(_windows(lines), _windows(reference[0])[:5])
+    assert [r["action"] for r in lines if r.get("event") == "stall"] == ["waiting", "end"]
+    assert lines[-2]["event"] == "ended_mid_window" and lines[-2]["window"] == 5
+    assert lines[-1]["summary"]["end"] == "stall abort" and lines[-1]["summary"]["stalls"] == 1
+
+
+def test_interrupt_reports_the_window_and_the_summary(recording, bank, query):
+    calls = []
+
+    def stopping(**inputs):
+        calls.append(1)
+        if len(calls) == 4:  # the warm-up call, then windows 0, 1; Ctrl-C during window 2
+            raise KeyboardInterrupt
+        return query(**inputs)
+
+    out = []
+    summary = D.localize(open_events(recording), D.load_bank(bank), stopping, capacity=None,
+                         window_kw={"window_us": WINDOW_US}, emit=out.append)
+    assert [r.get("place") for r in out[:2]] == [0, 1]
+    assert out[2:] == [{"event": "interrupted", "window": 2}]
+    assert summary["end"] == "interrupted" and summary["windows"] == 2 and not summary["ended_mid_window"]
 
 
 def test_bad_addresses_fail_clearly(bank, weights, capsys):

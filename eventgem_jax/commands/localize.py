@@ -13,6 +13,7 @@ gives ``{"window", "t_start_us", "error"}`` instead. Stream events are lines wit
                     they fall outside the sensor (the windowing drops those, as for files):
                     ``count``, ``reason``; the window position and latency stats are kept
   error             the reader failed (truncated or corrupt file): the lines before it stand
+  interrupted       Ctrl-C: the window in progress (not localised); the summary follows
   ended_mid_window  the stream ended inside a window: a partial window is not a window
                     (Event-LAB), so it is not localised; ``window``, ``t_start_us``, ``events``
 

@@ -507,7 +507,7 @@ class _Stream:
         self.source, self.emit, self.window_us, self.report = source, emit, window_us, report
         self.stall_timeout_s, self.stall_abort_s, self.chunk_size, self.clock = (stall_timeout_s, stall_abort_s,
                                                                                  chunk_size, clock)
-        self.live = bool(getattr(source, "live", False))
+        self.live = bool(source.live)
         self.stalls = self.backwards = self.out_of_sensor = 0
         self.last_t = None      # the latest timestamp read (the stream's clock)
         self.arrival = None     # clock() when the latest chunk arrived

@@ -120,6 +120,7 @@ class EventSource:
     """
 
     format = "?"
+    live = False  # a live stream (NetworkSource) is read once, as it arrives
 
     def __init__(self, path, *, sensor_hw=None, time_unit="auto"):
         self.path = os.fspath(path)

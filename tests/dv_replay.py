@@ -1,12 +1,13 @@
-"""A dv-processing NetworkWriter replaying an AEDAT4 recording, with faults on demand (test helper).
+"""A dv-processing NetworkWriter replaying an AEDAT4 recording, faults on demand (test helper).
 
-Run as a subprocess: ``python tests/dv_replay.py FILE PORT [--pause-after K --pause-s S]
-[--hold-after K] [--backwards-after K] [--outside-after K]``. It prints ``ready`` once listening, waits until a
-client has been connected for ``--settle-s`` (the localiser probes the port first), writes the
-recording's event packets in file order and exits, which disconnects the client. Faults: after
-packet K, pause S seconds, or (hold) until a line arrives on stdin; re-send the first 100 events of packet 0 (timestamps going backwards);
-send a packet of 7 events outside the sensor at packet K's last timestamp. It exits with
-``os._exit``: dv-processing's writer destructor waits on its connected clients.
+``python tests/dv_replay.py FILE PORT [--hold-after K] [--backwards-after K] [--outside-after K]``
+
+Prints ``ready`` once listening, waits until a client has been connected for ``--settle-s``
+(the localiser probes the port first), writes the recording's event packets in file order and
+exits, which disconnects the client. Faults, after packet K: hold until a line arrives on
+stdin; re-send the first 100 events of packet 0 (timestamps going backwards); send 7 events
+outside the sensor at packet K's last timestamp. It exits with ``os._exit``:
+dv-processing's writer destructor waits on its connected clients.
 """
 
 from __future__ import annotations
@@ -23,8 +24,6 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("file")
     ap.add_argument("port", type=int)
-    ap.add_argument("--pause-after", type=int, default=None)
-    ap.add_argument("--pause-s", type=float, default=0.0)
     ap.add_argument("--hold-after", type=int, default=None)
     ap.add_argument("--backwards-after", type=int, default=None)
     ap.add_argument("--outside-after", type=int, default=None)
@@ -52,13 +51,10 @@ def main() -> None:
             for j in range(7):
                 bad.push_back(t, w + j, j, True)  # x past the right edge
             writer.writeEvents(bad)
-        if k in (a.pause_after, a.hold_after):
+        if k == a.hold_after:
             while writer.getQueuedPacketCount():
                 time.sleep(0.005)
-            if k == a.pause_after:
-                time.sleep(a.pause_s)
-            else:
-                sys.stdin.readline()
+            sys.stdin.readline()
     while writer.getQueuedPacketCount():
         time.sleep(0.005)
     time.sleep(0.3)

@@ -71,6 +71,19 @@ def test_out_of_sensor_and_hot_pixels_are_dropped_and_counted(tmp_path):
     assert "2 outside the sensor" in rep.summary() and "2 on hot pixels" in rep.summary()
 
 
+def test_a_reader_failing_mid_stream_leaves_a_counted_partial_window():
+    def chunks():
+        yield ev_from([100, 120, 160, 170])
+        raise EventGemError("cut.aedat4: truncated")
+
+    rep, ws = FilterReport(), []
+    with pytest.raises(EventGemError, match="truncated"):
+        for w in time_windows(chunks(), window_us=50, report=rep):
+            ws.append(w)  # noqa: PERF402 - the windows before the failure
+    # [100, 150) was complete; 160 and 170 wait in [150, 200) when the reader fails
+    assert [len(w.events) for w in ws] == [2] and rep.after_last_window == 2 and rep.start_us == 100
+
+
 def test_unsorted_timestamps_are_rejected_with_position():
     with pytest.raises(EventGemError, match="timestamps decrease at event 3"):
         list(time_windows([ev_from([0, 5, 9]), ev_from([8, 12])], window_us=50))

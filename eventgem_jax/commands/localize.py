@@ -24,8 +24,9 @@ p95 / max in ms, the windows whose end-to-end time exceeded the window length, a
 
 A live source is ``--source tcp://HOST:PORT``: a dv-processing NetworkWriter or DV's network
 output (needs the ``live`` extra: pip install 'eventgem-jax[live]'); the sensor size is the
-stream's. For a live source the read stage starts when the packet completing the window
-arrives. dv-processing 2.0.4 aborts the whole process on a packet whose bytes do not parse (its
+stream's; packets are queued from the moment of connecting, so none is lost while the model
+compiles. For a live source the read stage starts when the localiser takes the packet that
+completes the window (the wait for the sender is excluded). dv-processing 2.0.4 aborts the whole process on a packet whose bytes do not parse (its
 reader thread throws); the lines already written stand.
 
 Exit status: 0 when the stream ends (end of file, the sender disconnecting, --max-windows),

@@ -1,9 +1,10 @@
 """A dv-processing NetworkWriter replaying an AEDAT4 recording, faults on demand (test helper).
 
-``python tests/dv_replay.py FILE PORT [--hold-after K] [--backwards-after K] [--outside-after K]``
+``python tests/dv_replay.py FILE PORT [--start-on-stdin] [--hold-after K] [--backwards-after K]
+[--outside-after K]``
 
 Prints ``ready`` once listening, waits until a client has been connected for ``--settle-s``
-(the localiser probes the port first), writes the recording's event packets in file order and
+(the localiser probes the port first) or, with ``--start-on-stdin``, for a line on stdin, writes the recording's event packets in file order and
 exits, which disconnects the client. Faults, after packet K: hold until a line arrives on
 stdin; re-send the first 100 events of packet 0 (timestamps going backwards); send 7 events
 outside the sensor at packet K's last timestamp. It exits with ``os._exit``:
@@ -28,6 +29,7 @@ def main() -> None:
     ap.add_argument("--backwards-after", type=int, default=None)
     ap.add_argument("--outside-after", type=int, default=None)
     ap.add_argument("--settle-s", type=float, default=0.3)
+    ap.add_argument("--start-on-stdin", action="store_true")
     a = ap.parse_args()
     rec = dv.io.MonoCameraRecording(a.file)
     packets = []
@@ -40,7 +42,10 @@ def main() -> None:
     deadline = time.monotonic() + 20
     while writer.getClientCount() == 0 and time.monotonic() < deadline:
         time.sleep(0.005)
-    time.sleep(a.settle_s)
+    if a.start_on_stdin:
+        sys.stdin.readline()
+    else:
+        time.sleep(a.settle_s)
     for k, b in enumerate(packets):
         writer.writeEvents(b)
         if k == a.backwards_after:

@@ -135,30 +135,38 @@ def test_loopback_cli_matches_the_file(recording, bank, weights, reference, caps
 
 def test_stall_is_reported_and_the_run_completes(recording, bank, query, reference):
     out = []
-    with Writer(recording, "--hold-after", "5") as w:
+    with Writer(recording, "--start-on-stdin", "--hold-after", "5") as w:
         src = open_network(w.url)
         assert (src.height, src.width) == (260, 346)
+        released = []
 
         def emit(rec):
             out.append(rec)
-            if rec.get("event") == "stall":
-                w.release()  # the sender resumes only once the localiser has said it stalled
+            if rec.get("event") == "stall" and not released:
+                released.append(w.release())  # the sender resumes only once the localiser has said it stalled
 
+        w.release()  # start sending
         summary = D.localize(src, D.load_bank(bank), query, capacity=None, window_kw={"window_us": WINDOW_US},
-                             emit=emit, stall_timeout_s=0.25)
-    stalls = [r for r in out if r.get("event") == "stall"]
-    assert len(stalls) == 1 and stalls[0]["action"] == "waiting" and stalls[0]["idle_s"] >= 0.25
+                             emit=emit, stall_timeout_s=0.3)
+    ev = [(i, r) for i, r in enumerate(out) if r.get("event") in ("stall", "resumed")]
+    kinds = [r["event"] for _, r in ev]
+    # one stall (a line per 0.3 s while it lasts), then the packets resume
+    assert kinds[-1] == "resumed" and set(kinds[:-1]) == {"stall"}
+    first = ev[0][1]
+    assert first["action"] == "waiting" and first["idle_s"] >= 0.3
     # packets 0-5 (10 ms each) were in: the stall is inside window 5, after windows 0-4
-    assert stalls[0]["window"] == 5 and [r["window"] for r in _windows(out[:out.index(stalls[0])])] == [0, 1, 2, 3, 4]
-    assert out[out.index(stalls[0]) + 1]["event"] == "resumed"
+    assert all(r["window"] == 5 for _, r in ev[:-1])
+    assert [r["window"] for r in _windows(out[:ev[0][0]])] == [0, 1, 2, 3, 4]
     _assert_same_windows(_windows(out), _windows(reference[0]))
     assert summary["stalls"] == 1 and summary["end"] == "disconnected"
 
 
 def test_stall_abort_ends_mid_window(recording, bank, query, reference):
     out = []
-    with Writer(recording, "--hold-after", "7") as w:
-        summary = D.localize(open_network(w.url), D.load_bank(bank), query, capacity=None,
+    with Writer(recording, "--start-on-stdin", "--hold-after", "7") as w:
+        src = open_network(w.url)
+        w.release()  # start sending; no release at packet 7
+        summary = D.localize(src, D.load_bank(bank), query, capacity=None,
                              window_kw={"window_us": WINDOW_US}, emit=out.append, stall_timeout_s=0.3,
                              stall_abort_s=0.5)
     stalls = [r for r in out if r.get("event") == "stall"]
@@ -170,8 +178,10 @@ def test_stall_abort_ends_mid_window(recording, bank, query, reference):
 
 def test_malformed_events_are_reported_dropped_and_counted(recording, bank, query, reference):
     out = []
-    with Writer(recording, "--backwards-after", "3", "--outside-after", "7") as w:
-        summary = D.localize(open_network(w.url), D.load_bank(bank), query, capacity=None,
+    with Writer(recording, "--start-on-stdin", "--backwards-after", "3", "--outside-after", "7") as w:
+        src = open_network(w.url)
+        w.release()
+        summary = D.localize(src, D.load_bank(bank), query, capacity=None,
                              window_kw={"window_us": WINDOW_US}, emit=out.append)
     bad = [r for r in out if r.get("event") == "malformed"]
     assert [(r["count"], r["reason"]) for r in bad] == [(100, "timestamps go backwards"),

@@ -236,6 +236,45 @@ def build_frames(source, spec: RepresentationSpec, **kw) -> FrameBatch:
                       np.concatenate([p.t_end_us for p in parts]))
 
 
+def frames_at(source, spec: RepresentationSpec, indices, *, max_windows: int | None = None, batch_size: int = 8,
+              progress: bool = False, **window_kw) -> FrameBatch:
+    """The frames of the windows ``indices`` of a recording, windowed exactly as :func:`iter_frames`.
+
+    Streams ``source`` once, up to the last requested window (the windows before it are
+    built too, since a carried state, ``spec.history``, depends on them), and keeps only
+    the requested frames.
+
+    Args:
+      source: an :class:`~eventgem_jax.readers.EventSource`.
+      spec: the representation.
+      indices: window indices (0-based, in the order wanted; repeats allowed).
+      max_windows, batch_size, progress, window_kw: as :func:`iter_frames`.
+
+    Returns:
+      :class:`FrameBatch` with the frames in the order of ``indices``.
+    """
+    want = np.asarray(indices, np.int64).reshape(-1)
+    h, w = spec.frame_hw(source.height, source.width)
+    if not len(want):
+        return FrameBatch(np.zeros((0, h, w, spec.channels()), np.float32), np.zeros(0, np.int64), np.zeros(0, np.int64))
+    if want.min() < 0:
+        raise EventGemError(f"window indices must be non-negative, got {int(want.min())}")
+    last = int(want.max())
+    if max_windows is not None and last >= max_windows:
+        raise EventGemError(f"window {last} requested but only {max_windows} windows are built (max_windows)")
+    keep = set(want.tolist())
+    got, n = {}, 0
+    for b in iter_frames(source, spec, max_windows=last + 1, batch_size=batch_size, progress=progress, **window_kw):
+        for i in range(len(b.frames)):
+            if n + i in keep:
+                got[n + i] = (b.frames[i], b.t_start_us[i], b.t_end_us[i])
+        n += len(b.frames)
+    if n <= last:
+        raise EventGemError(f"window {last} requested but the recording gives {n} windows")
+    frames, starts, ends = zip(*(got[int(i)] for i in want))
+    return FrameBatch(np.stack(frames), np.asarray(starts, np.int64), np.asarray(ends, np.int64))
+
+
 # --------------------------------------------------------------------------- files
 
 

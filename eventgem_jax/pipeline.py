@@ -24,10 +24,12 @@ the same format, for demos and tests only.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import os
 import time
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 from eventgem_jax import representations as R
@@ -188,17 +190,14 @@ def eventgem_rank(sim: np.ndarray, kp_ref=None, kp_qry=None, depth_ref=None, dep
     dist = 1.0 - sim.T  # (Q, R)
     idx, d = RR.shortlist(dist, k)
     idx, d = np.asarray(idx), np.asarray(d)
-    cfg = RR.KeypointRerankConfig(ratio=config.ratio, num_hypotheses=config.hypotheses,
-                                  threshold=config.threshold_px, alpha=config.alpha, top_k=k) \
-        if kp_ref is not None else None
     if kp_ref is not None:
+        cfg = _keypoint_config(config, k)
         t0 = time.perf_counter()
-        key = jax.random.key(config.seed)
         new_i, new_d = [], []
         for s in range(0, n_q, config.query_batch):
             e = min(s + config.query_batch, n_q)
             q = RR.KeypointSet(*(a[s:e] for a in kp_qry))
-            i2, d2 = RR.rerank_keypoints(jax.random.fold_in(key, s), idx[s:e], d[s:e], q, kp_ref, config=cfg)
+            i2, d2 = RR.rerank_keypoints(_batch_key(config, s), idx[s:e], d[s:e], q, kp_ref, config=cfg)
             new_i.append(np.asarray(i2))
             new_d.append(np.asarray(d2))
         idx, d = np.concatenate(new_i), np.concatenate(new_d)
@@ -217,6 +216,68 @@ def eventgem_rank(sim: np.ndarray, kp_ref=None, kp_qry=None, depth_ref=None, dep
         timer.add("depth_rerank", time.perf_counter() - t0)
         out["depth"] = _write_back(out.get("keypoints", sim), idx, d)
     return out
+
+
+def _keypoint_config(config: RankConfig, k: int):
+    from eventgem_jax import rerank as RR
+
+    return RR.KeypointRerankConfig(ratio=config.ratio, num_hypotheses=config.hypotheses,
+                                   threshold=config.threshold_px, alpha=config.alpha, top_k=k)
+
+
+def _batch_key(config: RankConfig, start: int) -> jax.Array:
+    """The key of the query batch starting at query ``start`` in :func:`eventgem_rank`."""
+    return jax.random.fold_in(jax.random.key(config.seed), start)
+
+
+@functools.cache
+def _pair_matches_jit():
+    from eventgem_jax.rerank import keypoint_matches
+
+    return jax.jit(keypoint_matches, static_argnames=("ratio", "threshold", "num_hypotheses", "refine_iters",
+                                                      "mutual", "min_keypoints", "min_matches"))
+
+
+def _pair_matches(*args, **kw):
+    return _pair_matches_jit()(*args, **kw)
+
+
+def keypoint_pair(sim: np.ndarray, kp_ref, kp_qry, query: int, ref: int, *, config: RankConfig = RankConfig()):
+    """The keypoint evidence :func:`eventgem_rank` scored for one (query, reference) pair.
+
+    Recomputes the pair with the key the re-rank gave it, so the inlier count equals the
+    one fused into the re-ranked similarity.
+
+    Args:
+      sim: the (R, Q) similarity passed to :func:`eventgem_rank`.
+      kp_ref, kp_qry: the :class:`~eventgem_jax.rerank.KeypointSet` of references / queries.
+      query, ref: the pair.
+      config: the :class:`RankConfig` of that call.
+
+    Returns:
+      :class:`~eventgem_jax.rerank.KeypointMatches` (numpy arrays), or None when ``ref`` is
+      not in the query's top-k shortlist (the re-rank never scored the pair).
+    """
+    from eventgem_jax import rerank as RR
+
+    n_ref, n_q = np.shape(sim)
+    if not (0 <= query < n_q and 0 <= ref < n_ref):
+        raise EventGemError(f"pair (query {query}, reference {ref}) lies outside the {n_ref} x {n_q} similarity")
+    k = min(config.top_k, n_ref)
+    # One row of the shortlist eventgem_rank builds (top_k is row by row).
+    idx, _ = RR.shortlist(1.0 - np.asarray(sim)[:, query][None, :], k)
+    where = np.flatnonzero(np.asarray(idx)[0] == ref)
+    if not len(where):
+        return None
+    start = query - query % config.query_batch
+    batch = min(start + config.query_batch, n_q) - start
+    key = RR.shortlist_pair_key(_batch_key(config, start), batch, k, query - start, int(where[0]))
+    c = _keypoint_config(config, k)
+    out = _pair_matches(key, *(jnp.asarray(a[query]) for a in kp_qry), *(jnp.asarray(a[ref]) for a in kp_ref),
+                        ratio=c.ratio, threshold=c.threshold, num_hypotheses=c.num_hypotheses,
+                        refine_iters=c.refine_iters, mutual=c.mutual, min_keypoints=c.min_keypoints,
+                        min_matches=c.min_matches)
+    return RR.KeypointMatches(*(np.asarray(a) for a in out))
 
 
 # --------------------------------------------------------------------------- random weights

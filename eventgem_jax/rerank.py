@@ -33,6 +33,7 @@ __all__ = [
     "AUTHORS_BUDGET",
     "DepthRerankConfig",
     "KeypointRerankConfig",
+    "KeypointMatches",
     "KeypointSet",
     "area_resize",
     "area_weights",
@@ -42,11 +43,13 @@ __all__ = [
     "fuse_depth",
     "fuse_inliers",
     "keypoint_inliers",
+    "keypoint_matches",
     "masked_percentile",
     "masked_percentiles",
     "rerank_depth",
     "rerank_keypoints",
     "shortlist",
+    "shortlist_pair_key",
     "ssim_map",
 ]
 
@@ -91,7 +94,25 @@ class KeypointRerankConfig:
 AUTHORS_BUDGET = KeypointRerankConfig(num_hypotheses=100)
 
 
-def keypoint_inliers(
+class KeypointMatches(NamedTuple):
+    """One (query, reference) pair as the keypoint re-rank sees it (:func:`keypoint_matches`).
+
+    nn: (nq,) int32 nearest valid reference keypoint of each query keypoint.
+    good: (nq,) bool ratio-test matches (query keypoint i -> reference keypoint nn[i]).
+    inliers: (nq,) bool the good matches that are inliers of the best homography.
+    count: () int32 the inlier count the re-rank scores (0 when the pair has too few
+      keypoints or matches; ``inliers`` is then all False).
+    homography: (3, 3) float32 query -> reference (identity when none was found).
+    """
+
+    nn: jax.Array
+    good: jax.Array
+    inliers: jax.Array
+    count: jax.Array
+    homography: jax.Array
+
+
+def keypoint_matches(
     key: jax.Array,
     kp_q: jax.Array,
     desc_q: jax.Array,
@@ -107,14 +128,16 @@ def keypoint_inliers(
     mutual: bool = False,
     min_keypoints: int = 4,
     min_matches: int = 4,
-) -> jax.Array:
-    """Homography inlier count for one (query, reference) pair, as EventGeM scores it.
+) -> KeypointMatches:
+    """The matches and homography inliers of one (query, reference) pair, as EventGeM scores it.
 
     Ratio-test matches query -> reference, then RANSAC on (query xy, matched reference xy).
     A keypoint with a non-finite coordinate or descriptor counts as invalid.
+    :func:`keypoint_inliers` (what the re-rank uses) is this function's ``count``.
 
     Args:
-      key: PRNG key for the RANSAC samples.
+      key: PRNG key for the RANSAC samples (for a shortlist entry of the re-rank:
+        :func:`shortlist_pair_key`).
       kp_q, desc_q, valid_q: query keypoints (nq, 2) xy, descriptors (nq, d), validity (nq,).
       kp_r, desc_r, valid_r: reference keypoints (nr, 2), descriptors (nr, d), validity (nr,).
       ratio, mutual: matching options (:func:`eventgem_jax.matching.ratio_test_matches`).
@@ -124,19 +147,55 @@ def keypoint_inliers(
         give 0 inliers.
 
     Returns:
-      () int32 inlier count.
+      :class:`KeypointMatches`.
     """
-    if kp_q.shape[0] == 0 or kp_r.shape[0] == 0:  # an empty set (static shape): nothing to match
-        return jnp.int32(0)
+    nq = kp_q.shape[0]
+    if nq == 0 or kp_r.shape[0] == 0:  # an empty set (static shape): nothing to match
+        none = jnp.zeros((nq,), bool)
+        return KeypointMatches(jnp.zeros((nq,), jnp.int32), none, none, jnp.int32(0), jnp.eye(3, dtype=jnp.float32))
     vq = clean_valid(desc_q, valid_q) & jnp.all(jnp.isfinite(kp_q), -1)
     vr = clean_valid(desc_r, valid_r) & jnp.all(jnp.isfinite(kp_r), -1)
     nn, good = ratio_test_matches(desc_q, vq, desc_r, vr, ratio=ratio, mutual=mutual)
     dst = kp_r[nn]
     enough = (jnp.sum(vq) >= min_keypoints) & (jnp.sum(vr) >= min_keypoints)
     enough = enough & (jnp.sum(good) >= min_matches)
-    _, _, count = ransac_homography(key, kp_q, dst, good & enough, threshold=threshold,
-                                    num_hypotheses=num_hypotheses, refine_iters=refine_iters)
-    return jnp.where(enough, count, 0).astype(jnp.int32)
+    h, inl, count = ransac_homography(key, kp_q, dst, good & enough, threshold=threshold,
+                                      num_hypotheses=num_hypotheses, refine_iters=refine_iters)
+    return KeypointMatches(nn, good, inl & enough, jnp.where(enough, count, 0).astype(jnp.int32), h)
+
+
+def keypoint_inliers(key: jax.Array, kp_q: jax.Array, desc_q: jax.Array, valid_q: jax.Array, kp_r: jax.Array,
+                     desc_r: jax.Array, valid_r: jax.Array, **options) -> jax.Array:
+    """Homography inlier count for one (query, reference) pair, as EventGeM scores it.
+
+    The ``count`` of :func:`keypoint_matches` (same arguments and options).
+
+    Returns:
+      () int32 inlier count.
+    """
+    return keypoint_matches(key, kp_q, desc_q, valid_q, kp_r, desc_r, valid_r, **options).count
+
+
+def shortlist_pair_key(key: jax.Array, num_queries: int, k: int, query: int, position: int) -> jax.Array:
+    """The RANSAC key :func:`rerank_keypoints` gives one pair of its batch.
+
+    Args:
+      key: the key passed to :func:`rerank_keypoints`.
+      num_queries, k: the batch's (queries, shortlist length).
+      query: the query's row in the batch; position: the candidate's column in the input
+        shortlist.
+
+    Returns:
+      the key for :func:`keypoint_matches` that reproduces the pair's scored inlier count.
+    """
+    if not (0 <= query < num_queries and 0 <= position < k):
+        raise EventGemError(f"pair ({query}, {position}) lies outside a {num_queries} x {k} shortlist batch")
+    return _pair_keys(key, num_queries, k)[query, position]
+
+
+def _pair_keys(key, num_queries: int, k: int) -> jax.Array:
+    """(num_queries, k) keys: split per query, then per candidate (the re-rank's derivation)."""
+    return jax.vmap(lambda qk: jax.random.split(qk, k))(jax.random.split(key, num_queries))
 
 
 def fuse_inliers(distances: jax.Array, inliers: jax.Array, *, alpha: float = 0.05) -> jax.Array:
@@ -199,14 +258,12 @@ def _rerank_keypoints(key, indices, distances, query: KeypointSet, refs: Keypoin
                 refine_iters=config.refine_iters, mutual=config.mutual,
                 min_keypoints=config.min_keypoints, min_matches=config.min_matches)
 
-    def one_query(qkey, idx, kq, dq, vq):
-        keys = jax.random.split(qkey, idx.shape[0])
+    def one_query(keys, idx, kq, dq, vq):
         pair = functools.partial(keypoint_inliers, **opts)
         return jax.vmap(pair, in_axes=(0, None, None, None, 0, 0, 0))(
             keys, kq, dq, vq, refs.keypoints[idx], refs.descriptors[idx], refs.valid[idx])
 
-    qkeys = jax.random.split(key, indices.shape[0])
-    inliers = jax.vmap(one_query)(qkeys, indices, *query)
+    inliers = jax.vmap(one_query)(_pair_keys(key, *indices.shape), indices, *query)
     new = fuse_inliers(distances, inliers, alpha=config.alpha)
     idx, dist = _sort_shortlist(indices, new)
     return idx, dist, inliers

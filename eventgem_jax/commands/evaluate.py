@@ -7,7 +7,9 @@ the two weight-free baselines, ``sad`` and ``sparse-event-vpr``.
 
 Everything is written into a temporary folder next to ``--out`` and renamed into place at the
 end, so an interrupted or failed run leaves nothing half-written; an existing ``--out`` is
-refused unless ``--overwrite``.
+refused unless ``--overwrite``. The files are listed in :data:`OUTPUTS` (the --help epilog)
+and, for each run, in results.json's ``outputs``; the figures are drawn by
+:mod:`eventgem_jax.plots`.
 """
 
 from __future__ import annotations
@@ -26,6 +28,8 @@ import numpy as np
 
 from eventgem_jax import __version__
 from eventgem_jax.errors import EventGemError
+from eventgem_jax.plots import (plot_distance_matrix, plot_recall_curves, plot_runtime_vs_recall,
+                                write_example_figures)
 
 NAME = "evaluate"
 HELP = "evaluate place recognition: reference vs query traverse, Recall@1/5/10, runtime, plots"
@@ -40,6 +44,23 @@ datasets (--dataset):
   frames     ROOT/NAME/*.png sorted by name; ground truth ROOT/GT.npy (refs x queries) or --gt
 
 methods (--method, repeatable): """
+
+OUTPUTS = """\
+outputs (in --out; results.json's "outputs" lists the files of the run with what each shows):
+  results.json                 configuration, versions, ground truth, per-method Recall@K, Hz, stage times
+  results.md                   the R@1/5/10 and Hz table
+  gt.npy                       (R, Q) bool ground truth, refs x queries
+  similarity_METHOD.npy        (R, Q) float32 similarity, higher = more similar
+  similarity_METHOD_STAGE.npy  eventgem / eventgem-d: the similarity before_rerank, after_keypoint_rerank
+  distance_matrix_METHOD.png   distance image, ground truth in white, top-1 matches green / red
+  recall_at_k.png              Recall@K against K, every method
+  runtime_vs_recall.png        queries per second (log) against R@1, every method with a rate
+  matches_METHOD.png           superevent / eventgem: example queries (the first 2 with a correct and the
+                               first 2 with a wrong top-1) beside their top-1 reference, the MCTS images the
+                               keypoints were found on, ratio-test matches: RANSAC inliers green, outliers red
+  depth_METHOD.png             eventgem-d: the same example queries' depth maps beside their top-1
+                               reference's, and the 28x28 thumbnails the depth re-rank's SSIM compares
+"""
 
 
 @dataclasses.dataclass
@@ -110,6 +131,8 @@ class MethodResult:
     query_stages: the stages whose time scales with the queries (used for Hz); default all.
     matrices: extra (R, Q) matrices to save, e.g. {"before_rerank": ...}.
     info: JSON-serialisable details recorded in results.json.
+    examples: what the example figures need, not saved (``keypoints`` / ``depth``, see
+      :func:`eventgem_jax.plots.write_example_figures`); empty: no example figures.
     """
 
     similarity: np.ndarray
@@ -117,6 +140,7 @@ class MethodResult:
     query_stages: tuple | None = None
     matrices: dict = dataclasses.field(default_factory=dict)
     info: dict = dataclasses.field(default_factory=dict)
+    examples: dict = dataclasses.field(default_factory=dict)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -308,11 +332,13 @@ def _model_method(name):
             from eventgem_jax.pipeline import Timed
 
             timer = Timed()
-            out = eventgem_rank(sim0, kr, kq, config=dataclasses.replace(cfg, top_k=len(kr.valid)), timer=timer)
+            cfg = dataclasses.replace(cfg, top_k=len(kr.valid))
+            out = eventgem_rank(sim0, kr, kq, config=cfg, timer=timer)
             add(timer.seconds)
             return MethodResult(out["keypoints"], stages,
                                 info={"similarity": "0.05 * homography inliers (all pairs)",
-                                      "ransac_hypotheses": cfg.hypotheses})
+                                      "ransac_hypotheses": cfg.hypotheses},
+                                examples={"keypoints": dict(sim=sim0, kp_ref=kr, kp_qry=kq, config=cfg)})
         ref, _ = _global(ctx, "reference")
         qry, qsecs = _global(ctx, "query")
         add(qsecs)
@@ -346,7 +372,9 @@ def _model_method(name):
                 "stages_are": "query side only (the reference bank is built once, offline)"}
         if name == "eventgem-d":
             info["tencode"] = ctx.args.tencode
-        return MethodResult(final, stages, matrices=extra, info=info)
+        examples = {"depth": dp} if name == "eventgem-d" else \
+            {"keypoints": dict(sim=sim, kp_ref=kr, kp_qry=kq, config=cfg)} if name == "eventgem" else {}
+        return MethodResult(final, stages, matrices=extra, info=info, examples=examples)
 
     return run
 
@@ -369,6 +397,7 @@ METHOD_MODELS = {"global": ("ecdpt",), "superevent": ("superevent",), "eventgem"
 
 def add_arguments(p) -> None:
     p.description = DESCRIPTION + ", ".join(METHODS)
+    p.epilog = OUTPUTS
     p.add_argument("--dataset", required=True, choices=("brisbane", "nsavp", "fast-slow", "generic", "frames"))
     p.add_argument("--data-root", default=None, help="dataset folder (not for generic)")
     p.add_argument("--reference", required=True, help="reference traverse name (generic: event file)")
@@ -407,7 +436,7 @@ def add_arguments(p) -> None:
     p.add_argument("--batch-size", type=int, default=64, help="windows per compiled call (default 64)")
     p.add_argument("--out", required=True, help="output folder (refused if it exists, unless --overwrite)")
     p.add_argument("--overwrite", action="store_true", help="replace an existing --out folder")
-    p.add_argument("--quiet", action="store_true", help="no summary on stderr")
+    p.add_argument("--quiet", action="store_true", help="no summary or progress bars on stderr")
 
 
 def _traverses(args):
@@ -496,6 +525,7 @@ def run(args) -> int:
 
     results = {}
     matrices = {}
+    examples = {}
     gt = gt_info = None
     for name in dict.fromkeys(args.method):
         method = METHODS[name]
@@ -531,6 +561,7 @@ def run(args) -> int:
             "info": res.info,
         }
         matrices[name] = (sim, res.matrices)
+        examples[name] = (sim, res.examples)
     config = {k: v for k, v in vars(args).items() if k != "func" and not k.startswith("_")}
     doc = {
         "eventgem_jax_version": __version__,
@@ -548,7 +579,9 @@ def run(args) -> int:
         "similarity_convention": "refs x queries, higher = more similar",
         "methods": results,
     }
-    _write_outputs(out, doc, gt, matrices, overwrite=args.overwrite)
+    sources = {s: (t.open_events, _window_kw(side(t), hot_pixels=False)) for s, t in (("reference", ref), ("query", qry))}
+    _write_outputs(out, doc, gt, matrices, overwrite=args.overwrite, examples=examples, sources=sources,
+                   progress=not args.quiet)
     if not args.quiet:
         print(results_markdown(doc), file=sys.stderr)
         print(f"wrote {out}", file=sys.stderr)
@@ -582,60 +615,14 @@ def results_markdown(doc) -> str:
     return "\n".join(lines) + "\n"
 
 
-def plot_distance_matrix(path, sim, gt, title, max_side: int = 1500) -> None:
-    """Distance (-similarity) image with the ground truth outlined and top-1 matches marked."""
-    import matplotlib
+def _write_outputs(out: pathlib.Path, doc, gt, matrices, *, overwrite: bool, examples=None, sources=None,
+                   progress: bool = False) -> None:
+    """Writes every output file into a temporary folder, then renames it to ``out``.
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    R, Q = sim.shape
-    sr, sq = max(1, -(-R // max_side)), max(1, -(-Q // max_side))
-    d = -sim[::sr, ::sq]
-    g = gt[::sr, ::sq]
-    fig, ax = plt.subplots(figsize=(7, 7 * min(2.0, max(0.5, d.shape[0] / max(d.shape[1], 1)))))
-    ax.imshow(d, cmap="viridis", aspect="auto", interpolation="nearest")
-    overlay = np.zeros((*g.shape, 4))
-    overlay[g] = (1.0, 1.0, 1.0, 0.35)
-    ax.imshow(overlay, aspect="auto", interpolation="nearest")
-    best = np.argmax(sim, axis=0)
-    ok = gt[best, np.arange(Q)]
-    cols = np.arange(Q)
-    ax.scatter(cols[ok] / sq, best[ok] / sr, s=4, c="lime", label="top-1 correct")
-    ax.scatter(cols[~ok] / sq, best[~ok] / sr, s=4, c="red", label="top-1 wrong")
-    ax.set_xlabel("query")
-    ax.set_ylabel("reference")
-    ax.set_title(f"{title}: distance (-similarity), ground truth in white")
-    ax.legend(loc="upper right", fontsize=7, markerscale=3)
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-
-
-def plot_recall_curves(path, doc) -> None:
-    """Recall@K against K for every method run."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(5, 3.5))
-    for name, r in doc["methods"].items():
-        ks = [int(k) for k in r["recall_curve"]]
-        ax.plot(ks, [r["recall_curve"][str(k)] for k in ks], marker="o", label=name)
-    ax.set_xscale("log")
-    ax.set_xticks(list(CURVE_KS), [str(k) for k in CURVE_KS])
-    ax.set_ylim(0, 1.02)
-    ax.set_xlabel("K")
-    ax.set_ylabel("Recall@K")
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-
-
-def _write_outputs(out: pathlib.Path, doc, gt, matrices, *, overwrite: bool) -> None:
+    ``examples``: ``{method: (similarity, MethodResult.examples)}`` and ``sources`` the two
+    traverses' (event source factory, keypoint-stage window keywords), for the example
+    figures. ``doc["outputs"]`` lists every file written with what it shows.
+    """
     parent = out.resolve().parent
     parent.mkdir(parents=True, exist_ok=True)
     tmp = parent / f".{out.name}.tmp-{os.getpid()}"
@@ -643,13 +630,27 @@ def _write_outputs(out: pathlib.Path, doc, gt, matrices, *, overwrite: bool) -> 
         shutil.rmtree(tmp)
     tmp.mkdir()
     try:
+        outputs = {"results.json": "everything below: configuration, versions, ground truth, per-method recall, "
+                                   "Hz and stage times, and this list",
+                   "results.md": "the R@1/5/10 and Hz table",
+                   "gt.npy": "(R, Q) bool ground truth, refs x queries"}
         np.save(tmp / "gt.npy", gt)
         for name, (sim, extra) in matrices.items():
             np.save(tmp / f"similarity_{name}.npy", sim)
+            outputs[f"similarity_{name}.npy"] = f"{name}: (R, Q) float32 similarity, higher = more similar"
             for k, m in extra.items():
                 np.save(tmp / f"similarity_{name}_{k}.npy", np.asarray(m, np.float32))
+                outputs[f"similarity_{name}_{k}.npy"] = f"{name}: the (R, Q) similarity {k.replace('_', ' ')}"
             plot_distance_matrix(tmp / f"distance_matrix_{name}.png", sim, gt, name)
+            outputs[f"distance_matrix_{name}.png"] = (f"{name}: distance (-similarity) image, ground truth in white, "
+                                                      f"top-1 matches green (correct) / red (wrong)")
         plot_recall_curves(tmp / "recall_at_k.png", doc)
+        outputs["recall_at_k.png"] = "Recall@K against K for every method"
+        plot_runtime_vs_recall(tmp / "runtime_vs_recall.png", doc)
+        outputs["runtime_vs_recall.png"] = "queries per second (log) against R@1, one point per method"
+        if examples and any(ex for _, ex in examples.values()):
+            outputs.update(write_example_figures(tmp, gt, examples, sources, progress=progress))
+        doc["outputs"] = outputs
         (tmp / "results.json").write_text(json.dumps(doc, indent=2, default=_json_default))
         (tmp / "results.md").write_text(results_markdown(doc))
         if out.exists():

@@ -98,11 +98,11 @@ def plot_recall_curves(path, doc) -> None:
     _save(fig, path)
 
 
-def plot_runtime_vs_recall(path, doc) -> None:
+def plot_runtime_vs_recall(path, doc) -> list[str]:
     """Queries per second (log x) against R@1, one labelled point per method.
 
     Methods without a rate (``hz`` None: no query-side time was measured) cannot be placed
-    and are named in a note on the plot instead.
+    and are named in a note on the plot instead; returns their names.
     """
     plt = _pyplot()
     fig, ax = plt.subplots(figsize=(5.5, 4))
@@ -113,14 +113,16 @@ def plot_runtime_vs_recall(path, doc) -> None:
             missing.append(name)
             continue
         placed.append((name, float(hz), float(r["recall_at"]["1"])))
-    for name, hz, r1 in placed:
+    # Labels stagger above / below in rate order, so methods of similar speed stay readable.
+    steps = ((5, 5), (5, -12), (5, 16), (5, -23))
+    for i, (name, hz, r1) in enumerate(sorted(placed, key=lambda p: p[1])):
         ax.scatter([hz], [r1], s=30, zorder=3)
-        ax.annotate(name, (hz, r1), textcoords="offset points", xytext=(5, 4), fontsize=8)
+        ax.annotate(name, (hz, r1), textcoords="offset points", xytext=steps[i % len(steps)], fontsize=8)
     ax.set_xscale("log")
     if placed:
         lo, hi = min(p[1] for p in placed), max(p[1] for p in placed)
         ax.set_xlim(lo / 3, hi * 3)
-    ax.set_ylim(0, 1.05)
+    ax.set_ylim(0, 1.1)
     ax.set_xlabel("queries per second (Hz, log scale)")
     ax.set_ylabel("Recall@1")
     ax.grid(alpha=0.3, which="both")
@@ -130,6 +132,7 @@ def plot_runtime_vs_recall(path, doc) -> None:
                 fontsize=7, color="0.3", va="bottom")
     fig.tight_layout()
     _save(fig, path)
+    return missing
 
 
 # --------------------------------------------------------------------------- examples
@@ -203,6 +206,8 @@ def plot_keypoint_matches(path, examples: list[dict], title: str) -> None:
                 j = np.asarray(m.nn)[i]
                 ax.plot(np.stack([pq[i, 0], pr[j, 0]]), np.stack([pq[i, 1], pr[j, 1]]), color=colour, lw=0.7)
             ax.set_title(f"{_pair_label(ex)}: {int(m.count)} inliers of {int(good.sum())} matches", fontsize=9)
+        ax.set_xlim(-0.5, canvas.shape[1] - 0.5)
+        ax.set_ylim(h - 0.5, -0.5)
         ax.set_axis_off()
     fig.suptitle(f"{title}: ratio-test matches, RANSAC inliers green, outliers red (keypoints gold)", fontsize=10)
     fig.tight_layout()
@@ -219,26 +224,26 @@ def plot_depth_examples(path, examples: list[dict], title: str) -> None:
     plt = _pyplot()
     if not examples:
         raise EventGemError("plot_depth_examples needs at least one example")
-    fig, axes = plt.subplots(len(examples), 4, figsize=(12, 2.6 * len(examples)), squeeze=False,
-                             gridspec_kw={"width_ratios": [1.4, 1.4, 1, 1]})
-    cmap = plt.get_cmap("magma_r").copy()
-    cmap.set_bad("0.6")
-    for row, ex in zip(axes, examples):
+    fig = plt.figure(figsize=(12, 2.9 * len(examples)), layout="constrained")
+    rows = fig.subfigures(len(examples), 1, squeeze=False)[:, 0]
+    cmap = plt.get_cmap("magma_r").with_extremes(bad="0.6")
+    for sub, ex in zip(rows, examples):
+        axes = sub.subplots(1, 4, width_ratios=[1.4, 1.4, 1, 1])
         maps = [ex["depth_q"], ex["depth_r"], ex["thumb_q"], ex["thumb_r"]]
         valid = np.concatenate([np.asarray(a, np.float32)[np.asarray(a) > 0].ravel() for a in maps[:2]])
         vmax = float(np.percentile(valid, 99)) if valid.size else 1.0
-        names = [f"query {ex['query']} depth", f"reference {ex['ref']} depth", f"query {ex['thumb_q'].shape[0]}px",
-                 f"reference {ex['thumb_r'].shape[0]}px"]
-        for ax, a, name in zip(row, maps, names):
+        s = ex["thumb_q"].shape
+        names = [f"query {ex['query']}", f"reference {ex['ref']}", f"query {s[0]}x{s[1]}",
+                 f"reference {s[0]}x{s[1]}"]
+        for ax, a, name in zip(axes, maps, names):
             a = np.asarray(a, np.float32)
             im = ax.imshow(np.ma.masked_less_equal(a, 0.0), cmap=cmap, vmin=0.0, vmax=max(vmax, 1e-6),
                            interpolation="nearest")
             ax.set_title(name, fontsize=8)
             ax.set_axis_off()
-        row[0].text(0.0, 1.18, f"{_pair_label(ex)}: SSIM {ex['ssim']:.3f} (err {ex['err']:.3f})",
-                    transform=row[0].transAxes, fontsize=9)
-        fig.colorbar(im, ax=row.tolist(), fraction=0.02, pad=0.01, label="m")
-    fig.suptitle(f"{title}: depth maps and the thumbnails compared by SSIM", fontsize=10)
+        sub.colorbar(im, ax=axes.tolist(), fraction=0.02, pad=0.01, label="depth (m)")
+        sub.suptitle(f"{_pair_label(ex)}: SSIM {ex['ssim']:.3f} (err {ex['err']:.3f})", fontsize=9)
+    fig.suptitle(f"{title}: depth maps (invalid grey) and the thumbnails compared by SSIM", fontsize=10)
     _save(fig, path)
 
 
@@ -288,7 +293,9 @@ def write_example_figures(out_dir, gt, methods: dict, sources: dict, *, progress
         one pass per traverse for all methods together.
 
     Returns:
-      ``{file name: what it shows}`` for the files written.
+      ``{"outputs": {file name: what it shows}, "examples": {method: [pair, ...]}}``, each
+      pair ``{query, reference, correct}`` plus ``inliers`` and ``matches`` (ratio-test
+      matches) as drawn, or ``ssim`` and ``err``, for results.json.
     """
     import os
 
@@ -312,18 +319,29 @@ def write_example_figures(out_dir, gt, methods: dict, sources: dict, *, progress
         idx = sorted(wanted)
         b = frames_at(src, KEYPOINT_SPEC, idx, progress=progress, **window_kw)
         frames[side] = dict(zip(idx, b.frames))
-    written = {}
+    written, record = {}, {}
     for name, (_, ex) in methods.items():
+        if plans.get(name):
+            record[name] = [dict(query=q, reference=r, correct=ok) for q, r, ok in plans[name]]
         if "keypoints" in ex and plans[name]:
             f = f"matches_{name}.png"
-            plot_keypoint_matches(os.path.join(out_dir, f), _keypoint_examples(plans[name], ex["keypoints"], frames,
-                                                                               offset), name)
-            written[f] = (f"{name}: example queries ({EXAMPLES_PER_KIND} correct, {EXAMPLES_PER_KIND} wrong top-1, "
-                          f"the first in query order) beside their top-1 reference, MCTS images (maximum over "
-                          f"channels) with the ratio-test keypoint matches, RANSAC inliers green, outliers red")
+            drawn = _keypoint_examples(plans[name], ex["keypoints"], frames, offset)
+            plot_keypoint_matches(os.path.join(out_dir, f), drawn, name)
+            for rec, d in zip(record[name], drawn):
+                m = d["matches"]
+                rec.update(inliers=None if m is None else int(m.count),
+                           matches=None if m is None else int(np.sum(m.good)))
+            written[f] = (f"{name}: example queries (the first {EXAMPLES_PER_KIND} with a correct and the first "
+                          f"{EXAMPLES_PER_KIND} with a wrong top-1) beside their top-1 reference: the MCTS images "
+                          f"the keypoints were found on (maximum over channels), ratio-test keypoint matches, "
+                          f"RANSAC inliers green, outliers red")
         if "depth" in ex and plans[name]:
             f = f"depth_{name}.png"
-            plot_depth_examples(os.path.join(out_dir, f), _depth_examples(plans[name], ex["depth"]), name)
-            written[f] = (f"{name}: the same example queries' depth maps beside their top-1 reference's, and the "
-                          f"28x28 thumbnails whose masked SSIM the depth re-rank uses")
-    return written
+            drawn = _depth_examples(plans[name], ex["depth"])
+            plot_depth_examples(os.path.join(out_dir, f), drawn, name)
+            for rec, d in zip(record[name], drawn):
+                rec.update(ssim=d["ssim"], err=d["err"])
+            written[f] = (f"{name}: example queries (the first {EXAMPLES_PER_KIND} with a correct and the first "
+                          f"{EXAMPLES_PER_KIND} with a wrong top-1): depth maps beside their top-1 reference's, and "
+                          f"the 28x28 thumbnails whose masked SSIM the depth re-rank uses")
+    return {"outputs": written, "examples": record}

@@ -32,8 +32,8 @@ from eventgem_jax.matching import clean_valid, ratio_test_matches
 __all__ = [
     "AUTHORS_BUDGET",
     "DepthRerankConfig",
-    "KeypointRerankConfig",
     "KeypointMatches",
+    "KeypointRerankConfig",
     "KeypointSet",
     "area_resize",
     "area_weights",

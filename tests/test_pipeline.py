@@ -40,10 +40,11 @@ def test_eventgem_methods_end_to_end(tmp_path, weights, traverse):
     args = ["evaluate", "--dataset", "generic", "--reference", str(traverse / "a.npz"), "--query",
             str(traverse / "a.npz"), "--reference-pose", str(traverse / "a.csv"), "--query-pose",
             str(traverse / "a.csv"), "--tolerance-m", "5", "--method", "global", "--method", "eventgem",
-            "--method", "eventgem-d", "--weights", root, "--quiet"]
+            "--method", "eventgem-d", "--method", "superevent", "--weights", root, "--quiet"]
     assert main(args + ["--out", str(tmp_path / "o")]) == 0
     doc = json.loads((tmp_path / "o" / "results.json").read_text())
     assert doc["reference"]["windows"] == 4  # floor(0.25 s / 50 ms) - the partial last window
+    _check_figures(tmp_path / "o", doc)
     for m in ("global", "eventgem", "eventgem-d"):
         assert doc["methods"][m]["recall_at"]["1"] == 1.0  # a traverse against itself
         assert doc["methods"][m]["hz"] > 0
@@ -57,6 +58,32 @@ def test_eventgem_methods_end_to_end(tmp_path, weights, traverse):
     assert main(args + ["--out", str(tmp_path / "o2")]) == 0
     for f in ("similarity_eventgem.npy", "similarity_eventgem-d.npy"):
         np.testing.assert_array_equal(np.load(tmp_path / "o" / f), np.load(tmp_path / "o2" / f))
+
+
+def _check_figures(out, doc):
+    """The outputs list is the folder; the example figures are PNGs; the inliers and SSIM drawn
+    are the ones the re-ranks fused into the saved similarities."""
+    from test_plots import check_png
+
+    assert set(doc["outputs"]) == {p.name for p in out.iterdir()}
+    for f in ("matches_eventgem.png", "matches_superevent.png", "depth_eventgem-d.png", "runtime_vs_recall.png"):
+        check_png(out / f, min_hw=(300, 400))
+    assert not (out / "matches_global.png").exists() and not (out / "depth_eventgem.png").exists()
+    ex = doc["examples"]
+    # a traverse against itself: every top-1 is correct, so the examples are queries 0 and 1 (the rule)
+    assert [(e["query"], e["reference"], e["correct"]) for e in ex["eventgem"]] == [(0, 0, True), (1, 1, True)]
+    sim = {m: np.load(out / f"similarity_{m}.npy") for m in ("eventgem", "superevent", "eventgem-d")}
+    before = np.load(out / "similarity_eventgem_before_rerank.npy")
+    kp_d = np.load(out / "similarity_eventgem-d_after_keypoint_rerank.npy")
+    for e in ex["eventgem"]:
+        q, r = e["query"], e["reference"]
+        assert e["inliers"] > 0 and e["inliers"] == round((sim["eventgem"][r, q] - before[r, q]) / 0.05)
+    for e in ex["superevent"]:
+        assert e["inliers"] == round(sim["superevent"][e["reference"], e["query"]] / 0.05)
+    for e in ex["eventgem-d"]:
+        q, r = e["query"], e["reference"]
+        bonus = 0.15 * np.exp(-e["err"] / 0.3) if e["err"] < 0.7 else 0.0  # EventGeM-D's fusion
+        assert sim["eventgem-d"][r, q] - kp_d[r, q] == pytest.approx(bonus, abs=1e-5)
 
 
 def test_rerank_changes_only_the_shortlist():

@@ -47,7 +47,8 @@ methods (--method, repeatable): """
 
 OUTPUTS = """\
 outputs (in --out; results.json's "outputs" lists the files of the run with what each shows):
-  results.json                 configuration, versions, ground truth, per-method Recall@K, Hz, stage times
+  results.json                 configuration, versions, ground truth, per-method Recall@K, Hz, stage times,
+                               the example pairs drawn (inlier counts, SSIM) and the list of outputs
   results.md                   the R@1/5/10 and Hz table
   gt.npy                       (R, Q) bool ground truth, refs x queries
   similarity_METHOD.npy        (R, Q) float32 similarity, higher = more similar
@@ -58,8 +59,8 @@ outputs (in --out; results.json's "outputs" lists the files of the run with what
   matches_METHOD.png           superevent / eventgem: example queries (the first 2 with a correct and the
                                first 2 with a wrong top-1) beside their top-1 reference, the MCTS images the
                                keypoints were found on, ratio-test matches: RANSAC inliers green, outliers red
-  depth_METHOD.png             eventgem-d: the same example queries' depth maps beside their top-1
-                               reference's, and the 28x28 thumbnails the depth re-rank's SSIM compares
+  depth_METHOD.png             eventgem-d: example queries (the same rule) with their depth maps beside their
+                               top-1 reference's, and the 28x28 thumbnails the depth re-rank's SSIM compares
 """
 
 
@@ -621,7 +622,8 @@ def _write_outputs(out: pathlib.Path, doc, gt, matrices, *, overwrite: bool, exa
 
     ``examples``: ``{method: (similarity, MethodResult.examples)}`` and ``sources`` the two
     traverses' (event source factory, keypoint-stage window keywords), for the example
-    figures. ``doc["outputs"]`` lists every file written with what it shows.
+    figures. ``doc["outputs"]`` lists every file written with what it shows, ``doc["examples"]``
+    the example pairs drawn (with their inlier counts / SSIM).
     """
     parent = out.resolve().parent
     parent.mkdir(parents=True, exist_ok=True)
@@ -649,7 +651,9 @@ def _write_outputs(out: pathlib.Path, doc, gt, matrices, *, overwrite: bool, exa
         plot_runtime_vs_recall(tmp / "runtime_vs_recall.png", doc)
         outputs["runtime_vs_recall.png"] = "queries per second (log) against R@1, one point per method"
         if examples and any(ex for _, ex in examples.values()):
-            outputs.update(write_example_figures(tmp, gt, examples, sources, progress=progress))
+            figs = write_example_figures(tmp, gt, examples, sources, progress=progress)
+            outputs.update(figs["outputs"])
+            doc["examples"] = figs["examples"]
         doc["outputs"] = outputs
         (tmp / "results.json").write_text(json.dumps(doc, indent=2, default=_json_default))
         (tmp / "results.md").write_text(results_markdown(doc))

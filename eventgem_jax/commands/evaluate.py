@@ -632,8 +632,8 @@ def _write_outputs(out: pathlib.Path, doc, gt, matrices, *, overwrite: bool, exa
         shutil.rmtree(tmp)
     tmp.mkdir()
     try:
-        outputs = {"results.json": "everything below: configuration, versions, ground truth, per-method recall, "
-                                   "Hz and stage times, and this list",
+        outputs = {"results.json": "configuration, versions, ground truth, per-method recall, Hz and stage times, "
+                                   "the example pairs drawn (examples) and this list of outputs",
                    "results.md": "the R@1/5/10 and Hz table",
                    "gt.npy": "(R, Q) bool ground truth, refs x queries"}
         np.save(tmp / "gt.npy", gt)
@@ -649,7 +649,8 @@ def _write_outputs(out: pathlib.Path, doc, gt, matrices, *, overwrite: bool, exa
         plot_recall_curves(tmp / "recall_at_k.png", doc)
         outputs["recall_at_k.png"] = "Recall@K against K for every method"
         plot_runtime_vs_recall(tmp / "runtime_vs_recall.png", doc)
-        outputs["runtime_vs_recall.png"] = "queries per second (log) against R@1, one point per method"
+        outputs["runtime_vs_recall.png"] = ("queries per second (log) against R@1, one point per method with a "
+                                           "rate, the others named in a note")
         if examples and any(ex for _, ex in examples.values()):
             figs = write_example_figures(tmp, gt, examples, sources, progress=progress)
             outputs.update(figs["outputs"])

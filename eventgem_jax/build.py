@@ -128,16 +128,26 @@ def iter_frames(source, spec: RepresentationSpec, *, window_us: int | None = 50_
                 events_per_window: int | None = None, max_windows: int | None = None, hot_pixels=None,
                 batch_size: int = 8, max_capacity: int = DEFAULT_MAX_CAPACITY,
                 report: FilterReport | None = None, chunk_size: int = 1_000_000,
-                progress: bool = False) -> Iterator[FrameBatch]:
+                progress: bool = False, skip_windows: int = 0) -> Iterator[FrameBatch]:
     """Streams ``source`` (an :class:`~eventgem_jax.readers.EventSource`) into frame batches.
 
     Windows are time windows of ``window_us`` (Event-LAB convention) or, with
     ``events_per_window``, fixed event counts. Each batch of ``batch_size`` windows is
     padded to one bucketed capacity (the last batch with empty windows, whose frames are
     dropped) and computed by one compiled call.
+
+    ``skip_windows``: the first N windows are cut from the stream exactly as before (same
+    starts, same filtering, ``max_windows`` still counts them) but no representation is built
+    for them and they are not yielded: the first batch starts at window N (resuming a cache).
+    Refused for the ``history`` MCTS, whose frames depend on every earlier window.
     """
     if batch_size <= 0:
         raise EventGemError(f"batch_size must be positive, got {batch_size}")
+    if skip_windows < 0:
+        raise EventGemError(f"skip_windows must be >= 0, got {skip_windows}")
+    if skip_windows and spec.history:
+        raise EventGemError("skip_windows cannot be used with the history MCTS: each frame carries the "
+                            "stamps of every earlier window")
     report = report if report is not None else FilterReport()
     height, width = source.height, source.width
     first_t = []
@@ -162,10 +172,14 @@ def iter_frames(source, spec: RepresentationSpec, *, window_us: int | None = 50_
 
         bar = tqdm(total=expected_windows(source, window_us=window_us, offset_us=offset_us,
                                           events_per_window=events_per_window, max_windows=max_windows),
-                   unit="win", desc=f"{spec.kind}", leave=False, dynamic_ncols=True)
+                   initial=skip_windows, unit="win", desc=f"{spec.kind}", leave=False, dynamic_ncols=True)
     try:
         batch: list[Window] = []
+        skipped = 0
         for w in windows:
+            if skipped < skip_windows:  # windowed as always, but not built
+                skipped += 1
+                continue
             batch.append(w)
             if len(batch) == batch_size:
                 out, stamps = _run(fn, batch, batch_size, first_t[0], spec, stamps, max_capacity)

@@ -82,6 +82,24 @@ def save_weights(directory, params: dict, *, model: str, config: dict, source: s
         raise
 
 
+def sha256_tree(root) -> str:
+    """SHA-256 over every file under ``root`` (relative names and contents, in sorted order),
+    so two trees hash alike only when they hold the same files with the same bytes."""
+    import hashlib
+
+    h = hashlib.sha256()
+    root = os.fspath(root)
+    for base, subdirs, files in os.walk(root):
+        subdirs.sort()
+        for f in sorted(files):
+            p = os.path.join(base, f)
+            h.update(os.path.relpath(p, root).encode() + b"\0")
+            with open(p, "rb") as fh:
+                for block in iter(lambda: fh.read(1 << 20), b""):
+                    h.update(block)
+    return h.hexdigest()
+
+
 def read_meta(directory) -> dict:
     directory = os.fspath(directory)
     path = os.path.join(directory, META_FILE)

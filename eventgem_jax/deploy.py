@@ -31,7 +31,6 @@ Both directories are written to a sibling temporary directory and renamed into p
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import json
 import os
 import shutil
@@ -67,22 +66,13 @@ def weights_fingerprint(dirs: dict) -> dict:
     """``{model: {"source_sha256", "params_sha256"}}``: the converter's record of the source
     checkpoint (None for random-init weights) and a SHA-256 over the parameter files, so two
     different conversions never pass for the same weights."""
-    from eventgem_jax.checkpoint import read_meta
+    from eventgem_jax.checkpoint import read_meta, sha256_tree
 
     out = {}
     for model, d in sorted(dirs.items()):
         meta = read_meta(d)
-        h = hashlib.sha256()
-        root = os.path.join(os.fspath(d), "params")
-        for base, subdirs, files in os.walk(root):
-            subdirs.sort()
-            for f in sorted(files):
-                p = os.path.join(base, f)
-                h.update(os.path.relpath(p, root).encode() + b"\0")
-                with open(p, "rb") as fh:
-                    for block in iter(lambda: fh.read(1 << 20), b""):
-                        h.update(block)
-        out[model] = {"source_sha256": meta.get("source_sha256"), "params_sha256": h.hexdigest()}
+        out[model] = {"source_sha256": meta.get("source_sha256"),
+                      "params_sha256": sha256_tree(os.path.join(os.fspath(d), "params"))}
     return out
 
 

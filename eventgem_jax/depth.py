@@ -126,12 +126,28 @@ def _predict(graphdef, state, frames, net_hw):
     return postprocess(depth, frames.shape[1:3])
 
 
-def predict_depth(model: DepthAnyEvent, frames, *, net_hw: tuple[int, int] | None = None) -> jax.Array:
+@functools.lru_cache(maxsize=8)
+def _predict_sharded(graphdef, net_hw, mesh):
+    """:func:`_predict` with each device running it on its share of the batch."""
+    from jax.sharding import PartitionSpec as P
+
+    from eventgem_jax.retrieval import AXIS
+
+    def run(state, frames):
+        model = nnx.merge(graphdef, state)
+        depth, _ = model(preprocess(frames, net_hw))
+        return postprocess(depth, frames.shape[1:3])
+
+    return jax.jit(jax.shard_map(run, mesh=mesh, in_specs=(P(), P(AXIS)), out_specs=P(AXIS)))
+
+
+def predict_depth(model: DepthAnyEvent, frames, *, net_hw: tuple[int, int] | None = None, mesh=None) -> jax.Array:
     """Feed-forward depth for a batch of independent frames.
 
     Args:
         frames: (B, H, W, 3) Tencode in [0, 1].
         net_hw: network input size; default :func:`network_size` of the config's target.
+        mesh: shard the batch over this 1-D mesh (padded to a multiple of its devices).
 
     Returns:
         (B, H, W) float32 metres in [0, 80].
@@ -141,7 +157,12 @@ def predict_depth(model: DepthAnyEvent, frames, *, net_hw: tuple[int, int] | Non
     check_frames(frames)
     net_hw = net_hw or network_size(frames.shape[1], frames.shape[2], target_hw=_target(model.cfg))
     graphdef, state = nnx.split(model)
-    return _predict(graphdef, state, jnp.asarray(frames, jnp.float32), tuple(net_hw))
+    if mesh is None:
+        return _predict(graphdef, state, jnp.asarray(frames, jnp.float32), tuple(net_hw))
+    from eventgem_jax.retrieval import pad_to_devices
+
+    x, n = pad_to_devices(np.asarray(frames, np.float32), mesh)
+    return _predict_sharded(graphdef, tuple(net_hw), mesh)(state, x)[:n]
 
 
 @functools.partial(jax.jit, static_argnames=("net_hw",))

@@ -145,10 +145,11 @@ def extract_batch(prob: jax.Array, desc_raw: jax.Array, *, k: int, offset: tuple
 
 
 @functools.lru_cache(maxsize=16)
-def _forward_extract(graphdef, *, k, offset, grid, eps, chunk):
+def _forward_extract(graphdef, *, k, offset, grid, eps, chunk, mesh=None):
     """The compiled network + extraction for one model structure and setting (cached, so
     every extractor of the same model shares compilations; the graph is closed over rather
-    than a static argument, so a call does not hash it)."""
+    than a static argument, so a call does not hash it). ``mesh``: each device runs the same
+    per-window program on its share of the batch (``shard_map`` over the batch axis)."""
     from flax import nnx
 
     def one(state, x):  # (H, W, C) -> per-window outputs
@@ -157,8 +158,16 @@ def _forward_extract(graphdef, *, k, offset, grid, eps, chunk):
 
     # Windows go through the network ``chunk`` at a time (lax.map): on CPU a whole batch of
     # 240x320 activations overflows the caches and runs slower per window than batch 1.
-    return jax.jit(lambda state, frames: jax.lax.map(lambda x: one(state, x), frames,
-                                                     batch_size=chunk if chunk > 1 else None))
+    def run(state, frames):
+        return jax.lax.map(lambda x: one(state, x), frames, batch_size=chunk if chunk > 1 else None)
+
+    if mesh is None:
+        return jax.jit(run)
+    from jax.sharding import PartitionSpec as P
+
+    from eventgem_jax.retrieval import AXIS
+
+    return jax.jit(jax.shard_map(run, mesh=mesh, in_specs=(P(), P(AXIS)), out_specs=P(AXIS)))
 
 
 class KeypointExtractor:
@@ -169,11 +178,15 @@ class KeypointExtractor:
       k: keypoints per window (default EventGeM's max(H, W) // 2 of the network input).
       offset: (top, left) crop offset of the network input inside the full frame.
       chunk: windows per network call inside the compiled batch (1 is fastest on CPU).
+      mesh: shard each batch's windows over this 1-D mesh (``eventgem_jax.retrieval.make_mesh``);
+        a batch is padded with empty frames to a multiple of the devices, the padding dropped.
     """
 
-    def __init__(self, model, *, k: int | None = None, offset: tuple[int, int] = (0, 0), chunk: int = 1):
+    def __init__(self, model, *, k: int | None = None, offset: tuple[int, int] = (0, 0), chunk: int = 1,
+                 mesh=None):
         from flax import nnx
 
+        self.mesh = mesh
         self.chunk = int(chunk)
         self.cfg = model.cfg
         self.k = k
@@ -196,5 +209,10 @@ class KeypointExtractor:
         k = self.k if self.k is not None else default_top_k(*frames.shape[1:3])
         if k not in self._fns:
             self._fns[k] = _forward_extract(self._graphdef, k=k, offset=self.offset, grid=self.cfg.grid_size,
-                                            eps=self.cfg.descriptor_eps, chunk=self.chunk)
-        return jax.tree.map(np.asarray, self._fns[k](self._state, jnp.asarray(frames)))
+                                            eps=self.cfg.descriptor_eps, chunk=self.chunk, mesh=self.mesh)
+        if self.mesh is None:
+            return jax.tree.map(np.asarray, self._fns[k](self._state, jnp.asarray(frames)))
+        from eventgem_jax.retrieval import pad_to_devices
+
+        x, n = pad_to_devices(frames, self.mesh)
+        return jax.tree.map(lambda a: np.asarray(a)[:n], self._fns[k](self._state, x))

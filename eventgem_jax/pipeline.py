@@ -64,94 +64,219 @@ def weights_dirs(root, needed) -> dict[str, str]:
 
 @dataclasses.dataclass
 class Timed:
-    """Seconds spent per stage, accumulated."""
+    """Seconds spent per stage, accumulated, and per-window samples where the caller says
+    which windows a measurement covered.
+
+    ``seconds[stage]``: total seconds. ``per_window[stage]``: a list, entry i = the seconds
+    charged to window i: each timed call's duration divided evenly among the windows it
+    computed (a compiled batch: batch seconds / windows in the batch). Stages timed for
+    several representations of the same window (global, keypoints and depth each build one)
+    add up per window.
+    """
 
     seconds: dict = dataclasses.field(default_factory=dict)
+    per_window: dict = dataclasses.field(default_factory=dict)
 
-    def add(self, stage: str, dt: float) -> None:
+    def add(self, stage: str, dt: float, windows: tuple[int, int] | None = None) -> None:
         self.seconds[stage] = self.seconds.get(stage, 0.0) + dt
+        if windows is not None and windows[1] > windows[0]:
+            s, e = windows
+            self._charge(stage, s, np.full(e - s, dt / (e - s)))
+
+    def add_per_window(self, stage: str, start: int, seconds) -> None:
+        """Adds per-window seconds (e.g. from the feature cache) for windows start, start+1, ..."""
+        seconds = np.asarray(seconds, np.float64)
+        self.seconds[stage] = self.seconds.get(stage, 0.0) + float(seconds.sum())
+        self._charge(stage, start, seconds)
+
+    def _charge(self, stage, start, seconds):
+        row = self.per_window.setdefault(stage, [])
+        if len(row) < start + len(seconds):
+            row.extend([0.0] * (start + len(seconds) - len(row)))
+        for i, v in enumerate(seconds.tolist()):
+            row[start + i] += v
+
+    def merge(self, other: "Timed") -> None:
+        for k, v in other.seconds.items():
+            self.seconds[k] = self.seconds.get(k, 0.0) + v
+        for k, row in other.per_window.items():
+            self._charge(k, 0, np.asarray(row, np.float64))
+
+    def stats(self, stage: str) -> dict:
+        return stage_stats(self.seconds.get(stage, 0.0), self.per_window.get(stage))
 
 
-def _frames(source_factory, spec, window_kw, timer, batch_size):
-    """Yields frame batches, timing the representation stage."""
-    it = iter_frames(source_factory(), spec, batch_size=batch_size, **window_kw)
-    while True:
-        t0 = time.perf_counter()
-        try:
-            b = next(it)
-        except StopIteration:
-            timer.add("representations", time.perf_counter() - t0)
-            return
-        timer.add("representations", time.perf_counter() - t0)
-        yield b
+def stage_stats(total_s: float, per_window=None) -> dict:
+    """total_s, and mean / median / p95 (ms) over per-window samples (None without samples)."""
+    row = np.asarray([] if per_window is None else per_window, np.float64)
+    if not len(row):
+        return {"total_s": total_s, "samples": 0, "mean_ms": None, "median_ms": None, "p95_ms": None}
+    return {"total_s": total_s, "samples": int(len(row)), "mean_ms": 1000 * float(row.mean()),
+            "median_ms": 1000 * float(np.median(row)), "p95_ms": 1000 * float(np.percentile(row, 95))}
+
+
+def _progress_bar(source, window_kw, desc, initial, enabled):
+    from tqdm import tqdm
+
+    from eventgem_jax.build import expected_windows
+
+    total = expected_windows(source, window_us=window_kw.get("window_us"), offset_us=window_kw.get("offset_us"),
+                             max_windows=window_kw.get("max_windows")) if enabled else None
+    return tqdm(total=total, initial=initial, unit="win", desc=desc, leave=False, dynamic_ncols=True,
+                disable=not enabled)
+
+
+def _run_stage(stage, source_factory, spec, window_kw, timer, batch_size, make_compute, *, cache=None,
+               progress: str | None = None) -> dict:
+    """Streams a traverse's windows through ``compute`` batch by batch; returns the
+    concatenated arrays (with ``t_start_us``).
+
+    ``make_compute()`` -> (compute(frames, state) -> (dict of (n, ...) arrays, state),
+    restore(state leaves) -> state); it is only called when something must be computed, so
+    a cache hit never loads a model. ``cache``: a
+    :class:`~eventgem_jax.feature_cache.StageCache`; a hit returns the stored features and
+    charges ``timer`` the seconds measured when they were computed; a partial cache resumes
+    at its first missing window without building the finished windows' representations
+    (``iter_frames(skip_windows=...)``). ``progress``: a progress-bar label (None: silent).
+    """
+    parts, done, state, got = [], 0, None, None
+    if cache is not None:
+        got = cache.load()
+        done = got.windows
+        if done:
+            parts.append(got.arrays)
+            for k, v in got.seconds.items():
+                timer.add_per_window(k, 0, v)
+        if got.complete:
+            for k, v in got.tail.items():
+                timer.add(k, float(v["seconds"]), tuple(v["windows"]))
+            cache.status = "hit"
+            return _concat(parts)
+        cache.begin()
+    compute, restore = make_compute()
+    if got is not None and got.state is not None:
+        state = restore(got.state)
+    source = source_factory()
+    it = iter_frames(source, spec, batch_size=batch_size, skip_windows=done, **window_kw)
+    start, last = done, (max(done - 1, 0), done)
+    with _progress_bar(source, window_kw, progress, done, progress is not None) as bar:
+        while True:
+            t0 = time.perf_counter()
+            try:
+                b = next(it)
+            except StopIteration:
+                tail = time.perf_counter() - t0  # the windowing after the last batch
+                break
+            t_rep = time.perf_counter() - t0
+            t1 = time.perf_counter()
+            arrays, state = compute(b.frames, state)
+            t_feat = time.perf_counter() - t1
+            n = len(b.frames)
+            arrays = {**arrays, "t_start_us": b.t_start_us}
+            last = (start, start + n)
+            timer.add("representations", t_rep, last)
+            timer.add(stage, t_feat, last)
+            if cache is not None:
+                leaves = None if state is None else [np.asarray(x) for x in jax.tree.leaves(state)]
+                cache.write_chunk(start, arrays, {"representations": np.full(n, t_rep / n),
+                                                  stage: np.full(n, t_feat / n)}, leaves)
+            parts.append(arrays)
+            start += n
+            bar.update(n)
+    if start == 0:
+        raise EventGemError("the traverse has no windows")
+    timer.add("representations", tail, last)
+    if cache is not None:
+        cache.finish(start, {"representations": {"seconds": tail, "windows": list(last)}})
+        cache.status = "computed" if done == 0 else f"resumed at window {done}"
+    return _concat(parts)
+
+
+def _concat(parts: list) -> dict:
+    return {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
 
 
 def global_descriptors(source_factory, weights_dir, *, window_kw: dict, timer: Timed, batch_size: int = 32,
-                       mesh=None, gem_dir=None) -> tuple[np.ndarray, np.ndarray]:
+                       mesh=None, gem_dir=None, cache=None, progress: str | None = None
+                       ) -> tuple[np.ndarray, np.ndarray]:
     """(descriptors (n, 384), t_start_us (n,)) for every window of a traverse; ``gem_dir``: a
-    ``train-gem`` run whose p (and whitening) replace the weights' GeM."""
-    from eventgem_jax.models.ecdpt import load_model
-    from eventgem_jax.retrieval import DescriptorExtractor
+    ``train-gem`` run whose p (and whitening) replace the weights' GeM. ``cache`` /
+    ``progress``: see :func:`_run_stage`."""
 
-    model, _ = load_model(weights_dir)
-    if gem_dir is not None:
-        from eventgem_jax.gem_training import apply_gem
+    def make():
+        from eventgem_jax.models.ecdpt import load_model
+        from eventgem_jax.retrieval import DescriptorExtractor
 
-        model = apply_gem(model, gem_dir)
-    ex = DescriptorExtractor(model, batch_size=batch_size, mesh=mesh)
-    out, starts = [], []
-    for b in _frames(source_factory, GLOBAL_SPEC, window_kw, timer, batch_size):
-        t0 = time.perf_counter()
-        out.extend(ex.stream([b.frames]))
-        timer.add("global", time.perf_counter() - t0)
-        starts.append(b.t_start_us)
-    if not out:
-        raise EventGemError("the traverse has no windows")
-    return np.concatenate(out), np.concatenate(starts)
+        model, _ = load_model(weights_dir)
+        if gem_dir is not None:
+            from eventgem_jax.gem_training import apply_gem
+
+            model = apply_gem(model, gem_dir)
+        ex = DescriptorExtractor(model, batch_size=batch_size, mesh=mesh)
+        return (lambda frames, state: ({"descriptors": np.concatenate(list(ex.stream([frames])))}, None)), None
+
+    out = _run_stage("global", source_factory, GLOBAL_SPEC, window_kw, timer, batch_size, make, cache=cache,
+                     progress=progress)
+    return out["descriptors"], out["t_start_us"]
 
 
 def keypoint_sets(source_factory, weights_dir, *, height: int, width: int, window_kw: dict, timer: Timed,
-                  batch_size: int = 16):
-    """(:class:`~eventgem_jax.rerank.KeypointSet` of (n, k, ...) arrays, t_start_us (n,))."""
-    from eventgem_jax.keypoints import KeypointExtractor
-    from eventgem_jax.models.superevent import load
+                  batch_size: int = 16, mesh=None, cache=None, progress: str | None = None):
+    """(:class:`~eventgem_jax.rerank.KeypointSet` of (n, k, ...) arrays, t_start_us (n,)).
+    ``mesh``: shard each batch's windows over it."""
     from eventgem_jax.rerank import KeypointSet
 
-    rows = R.mcts_rows(height, KEYPOINT_SPEC.mcts)
-    top, left, _, _ = R.crop_offsets(rows, width, KEYPOINT_SPEC.mcts.crop_multiple)
-    ex = KeypointExtractor(load(weights_dir), offset=(top, left))
-    parts, starts = [], []
-    for b in _frames(source_factory, KEYPOINT_SPEC, window_kw, timer, batch_size):
-        t0 = time.perf_counter()
-        parts.append(ex(b.frames))
-        starts.append(b.t_start_us)
-        timer.add("keypoints", time.perf_counter() - t0)
-    if not parts:
-        raise EventGemError("the traverse has no windows")
-    cat = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
-    return (KeypointSet(keypoints=cat["keypoints"], descriptors=cat["descriptors"], valid=cat["valid"]),
-            np.concatenate(starts))
+    def make():
+        from eventgem_jax.keypoints import KeypointExtractor
+        from eventgem_jax.models.superevent import load
+
+        rows = R.mcts_rows(height, KEYPOINT_SPEC.mcts)
+        top, left, _, _ = R.crop_offsets(rows, width, KEYPOINT_SPEC.mcts.crop_multiple)
+        ex = KeypointExtractor(load(weights_dir), offset=(top, left), mesh=mesh)
+
+        def compute(frames, state):
+            r = ex(frames)
+            return {k: r[k] for k in ("keypoints", "descriptors", "valid")}, None
+        return compute, None
+
+    out = _run_stage("keypoints", source_factory, KEYPOINT_SPEC, window_kw, timer, batch_size, make, cache=cache,
+                     progress=progress)
+    return (KeypointSet(keypoints=out["keypoints"], descriptors=out["descriptors"], valid=out["valid"]),
+            out["t_start_us"])
 
 
 def depth_maps(source_factory, weights_dir, *, window_kw: dict, timer: Timed, compat: str | None = "eventgem-0.1.0",
-               batch_size: int = 8) -> np.ndarray:
-    """(n, H, W) metric depth for every window (recurrent models carry state across the traverse)."""
-    from eventgem_jax.depth import load_model, predict_depth, predict_depth_sequence
+               batch_size: int = 8, mesh=None, cache=None, progress: str | None = None) -> np.ndarray:
+    """(n, H, W) metric depth for every window. Recurrent models carry their state across the
+    traverse (one stream, so they run on one device; the cache stores the state after each
+    chunk, so a resume continues exactly); feed-forward models shard each batch over ``mesh``."""
 
-    model = load_model(weights_dir)
-    state, out = None, []
-    for b in _frames(source_factory, depth_spec(compat), window_kw, timer, batch_size):
-        t0 = time.perf_counter()
-        x = R.tencode_depth_input(b.frames)  # EventGeM's 8-bit PNG round trip
-        if model.cfg.recurrent:
-            d, state = predict_depth_sequence(model, x, state)
-        else:
-            d = predict_depth(model, x)
-        out.append(np.asarray(d))
-        timer.add("depth", time.perf_counter() - t0)
-    if not out:
-        raise EventGemError("the traverse has no windows")
-    return np.concatenate(out)
+    def make():
+        from eventgem_jax.depth import load_model, network_size, predict_depth, predict_depth_sequence
+
+        model = load_model(weights_dir)
+
+        def compute(frames, state):
+            x = R.tencode_depth_input(frames)  # EventGeM's 8-bit PNG round trip
+            if model.cfg.recurrent:
+                d, state = predict_depth_sequence(model, x, state)
+            else:
+                d = predict_depth(model, x, mesh=mesh)
+            return {"depth": np.asarray(d)}, state
+
+        def restore(leaves):
+            src = source_factory()
+            h, w = depth_spec(compat).frame_hw(src.height, src.width)
+            like = model.init_state(1, network_size(h, w, target_hw=(model.cfg.input_size_height,
+                                                                     model.cfg.input_size_width)))
+            treedef = jax.tree.structure(like)
+            if treedef.num_leaves != len(leaves):
+                raise EventGemError(f"the cached depth state has {len(leaves)} arrays, the model's {treedef.num_leaves}")
+            return jax.tree.unflatten(treedef, [jax.numpy.asarray(x) for x in leaves])
+        return compute, restore
+
+    return _run_stage("depth", source_factory, depth_spec(compat), window_kw, timer, batch_size, make, cache=cache,
+                      progress=progress)["depth"]
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
@@ -191,30 +316,34 @@ def eventgem_rank(sim: np.ndarray, kp_ref=None, kp_qry=None, depth_ref=None, dep
     cfg = RR.KeypointRerankConfig(ratio=config.ratio, num_hypotheses=config.hypotheses,
                                   threshold=config.threshold_px, alpha=config.alpha, top_k=k) \
         if kp_ref is not None else None
+    # Each query batch's seconds are charged to its queries; one-off set-up (the reference
+    # thumbnails) is spread over all queries.
     if kp_ref is not None:
-        t0 = time.perf_counter()
         key = jax.random.key(config.seed)
         new_i, new_d = [], []
         for s in range(0, n_q, config.query_batch):
+            t0 = time.perf_counter()
             e = min(s + config.query_batch, n_q)
             q = RR.KeypointSet(*(a[s:e] for a in kp_qry))
             i2, d2 = RR.rerank_keypoints(jax.random.fold_in(key, s), idx[s:e], d[s:e], q, kp_ref, config=cfg)
             new_i.append(np.asarray(i2))
             new_d.append(np.asarray(d2))
+            timer.add("rerank", time.perf_counter() - t0, (s, e))
         idx, d = np.concatenate(new_i), np.concatenate(new_d)
-        timer.add("rerank", time.perf_counter() - t0)
         out["keypoints"] = _write_back(sim, idx, d)
     if depth_ref is not None:
         t0 = time.perf_counter()
         thumbs_r = RR.depth_thumbnails(depth_ref)
+        timer.add("depth_rerank", time.perf_counter() - t0, (0, n_q))
         new_i, new_d = [], []
         for s in range(0, n_q, config.query_batch):
+            t0 = time.perf_counter()
             e = min(s + config.query_batch, n_q)
             i2, d2 = RR.rerank_depth(idx[s:e], d[s:e], RR.depth_thumbnails(depth_qry[s:e]), thumbs_r)
             new_i.append(np.asarray(i2))
             new_d.append(np.asarray(d2))
+            timer.add("depth_rerank", time.perf_counter() - t0, (s, e))
         idx, d = np.concatenate(new_i), np.concatenate(new_d)
-        timer.add("depth_rerank", time.perf_counter() - t0)
         out["depth"] = _write_back(out.get("keypoints", sim), idx, d)
     return out
 

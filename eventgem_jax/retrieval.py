@@ -257,6 +257,17 @@ def similarity_matrix(references, queries, *, max_elements: int = 1 << 26) -> np
     return np.asarray(jnp.einsum("rd,qd->rq", references, queries, precision=jax.lax.Precision.HIGHEST))
 
 
+def pad_to_devices(frames: np.ndarray, mesh: Mesh) -> tuple[jax.Array, int]:
+    """(frames padded with zeros to a multiple of the mesh's devices and placed split over
+    its batch axis, the original count): for the ``shard_map`` extractors, which drop the
+    padded rows again."""
+    n = frames.shape[0]
+    m = _round_up(max(n, 1), _mesh_size(mesh))
+    if m > n:
+        frames = np.concatenate([frames, np.zeros((m - n,) + frames.shape[1:], frames.dtype)])
+    return jax.device_put(frames, NamedSharding(mesh, P(AXIS))), n
+
+
 def mesh_for(devices: int) -> Mesh | None:
     """The CLI's ``--devices N``: None for 1 (the default device), a mesh over the first N
     devices otherwise (0: all of them)."""
@@ -271,5 +282,5 @@ def mesh_for(devices: int) -> Mesh | None:
     return make_mesh(avail[:n])
 
 
-__all__ = ["AXIS", "DescriptorExtractor", "extract_descriptors", "make_mesh", "mesh_for", "similarity_matrix",
-           "top_k"]
+__all__ = ["AXIS", "DescriptorExtractor", "extract_descriptors", "make_mesh", "mesh_for", "pad_to_devices",
+           "similarity_matrix", "top_k"]

@@ -24,6 +24,19 @@ SHARED = pathlib.Path(os.environ.get("EVENTGEM_SHARED", REPO.parent / "shared"))
 stub_torchvision_ops()  # before any test imports timm
 
 
+@pytest.fixture(autouse=True, scope="session")
+def _feature_cache_in_tmp(tmp_path_factory):
+    """Evaluations in tests write their feature cache under pytest's temporary folder, never
+    into the user's ~/.cache (tests that exercise the cache pass --cache explicitly)."""
+    old = os.environ.get("EVENTGEM_CACHE")
+    os.environ["EVENTGEM_CACHE"] = str(tmp_path_factory.mktemp("feature-cache"))
+    yield
+    if old is None:
+        os.environ.pop("EVENTGEM_CACHE", None)
+    else:
+        os.environ["EVENTGEM_CACHE"] = old
+
+
 def shared_path(*parts) -> pathlib.Path:
     """A path under ../shared, or a skip (a failure under EVENTGEM_REQUIRE_SHARED=1)."""
     p = SHARED.joinpath(*parts)

@@ -8,6 +8,14 @@ the two weight-free baselines, ``sad`` and ``sparse-event-vpr``.
 Everything is written into a temporary folder next to ``--out`` and renamed into place at the
 end, so an interrupted or failed run leaves nothing half-written; an existing ``--out`` is
 refused unless ``--overwrite``.
+
+The EventGeM methods' per-traverse features (global descriptors, keypoints, depth) are also
+cached on disk (``--cache``, :mod:`eventgem_jax.feature_cache`): chunk by chunk as they are
+computed, under a key of everything they depend on, so a rerun reuses them and an interrupted
+run resumes at its first missing window. Timings of cached features are the ones measured
+when they were computed (stored with them), so Hz never counts a cache read as the method's
+cost; results.json says, per traverse and stage, whether features were a cache hit, resumed,
+or computed.
 """
 
 from __future__ import annotations
@@ -38,6 +46,21 @@ datasets (--dataset):
   fast-slow  QCR Fast-and-Slow (ROOT/NAME/NAME.hdf5 in us + NAME_ground_truth.parquet), 3 m tolerance
   generic    --reference / --query are event files; --reference-pose / --query-pose CSVs
   frames     ROOT/NAME/*.png sorted by name; ground truth ROOT/GT.npy (refs x queries) or --gt
+
+feature cache (global / eventgem / eventgem-d / superevent):
+  features are stored per traverse and stage under --cache (default $EVENTGEM_CACHE, else
+  ~/.cache/eventgem-jax/features), one file per compiled batch, keyed by the SHA-256 of: the
+  stage, the code (package version + a hash of its sources, jax version), the weights' SHA-256,
+  the --gem run, the representation settings, window length / offset / --max-windows, the
+  hot-pixel list and the events file's path, size and mtime (its content is not hashed: that
+  would cost a full read of the recording). Any change recomputes; a rerun of an interrupted
+  evaluation resumes at the first missing window; a damaged chunk is recomputed. --batch-size
+  and --devices are not in the key (features do not depend on them).
+
+runtime (results.json methods.NAME.stages): per stage total_s and mean / median / p95 ms over
+  per-window samples (each window's share of the compiled batch or query batch that computed
+  it); Hz = query windows / seconds of the query-side stages, as the paper measures it (raw
+  events of a window to the final ranking; the reference bank is built offline).
 
 methods (--method, repeatable): """
 
@@ -110,6 +133,9 @@ class MethodResult:
     query_stages: the stages whose time scales with the queries (used for Hz); default all.
     matrices: extra (R, Q) matrices to save, e.g. {"before_rerank": ...}.
     info: JSON-serialisable details recorded in results.json.
+    per_window: optional ``{stage: per-query-window seconds}`` samples for the stage
+      statistics (:class:`eventgem_jax.pipeline.Timed`); stages without them report totals only.
+    features: where each traverse's features came from (the feature cache's report).
     """
 
     similarity: np.ndarray
@@ -117,6 +143,8 @@ class MethodResult:
     query_stages: tuple | None = None
     matrices: dict = dataclasses.field(default_factory=dict)
     info: dict = dataclasses.field(default_factory=dict)
+    per_window: dict = dataclasses.field(default_factory=dict)
+    features: dict = dataclasses.field(default_factory=dict)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -227,17 +255,54 @@ def _needs_events(ctx, name):
                             f"not the events its representations are built from")
 
 
-def _cached(ctx, side, stage, fn):
+_TIMING_NOTE = {
+    "hit": "seconds measured when the features were computed (stored in the cache), not the cache read",
+    "computed": "seconds measured in this run",
+    "disabled": "seconds measured in this run (--no-cache)",
+}
+
+
+def _cached(ctx, side, stage, inputs, fn):
     """Features of one traverse and stage, computed once per evaluate run and shared by the
-    methods that need them (global descriptors serve global, eventgem and eventgem-d)."""
-    cache = ctx.args._feature_cache
+    methods that need them (global descriptors serve global, eventgem and eventgem-d), and
+    kept in the on-disk feature cache under a key of ``inputs``. ``fn(timer, cache, progress)``
+    computes them. Returns (features, :class:`~eventgem_jax.pipeline.Timed`)."""
+    memo = ctx.args._feature_cache
     key = (side, stage)
-    if key not in cache:
+    if key not in memo:
+        from eventgem_jax.feature_cache import StageCache
         from eventgem_jax.pipeline import Timed
 
         timer = Timed()
-        cache[key] = (fn(timer), timer.seconds)
-    return cache[key]
+        sc = None if ctx.args._cache_root is None else StageCache(ctx.args._cache_root, stage, inputs)
+        td = getattr(ctx, side)
+        progress = None if ctx.args.quiet else f"{side} {td.traverse.name}: {stage}"
+        memo[key] = (fn(timer, sc, progress), timer)
+        rep = {"cache": "disabled"} if sc is None else sc.report()
+        status = rep["cache"]
+        rep["timing"] = _TIMING_NOTE.get(status) or (
+            f"windows before {status.split()[-1]}: seconds measured when they were computed (stored in the "
+            f"cache); the rest: measured in this run")
+        ctx.args._feature_report[f"{side}/{stage}"] = rep
+    return memo[key]
+
+
+def _stage_inputs(ctx, side, models, spec, *, hot_pixels: bool, **extra) -> dict:
+    """What a stage's features depend on: the feature cache key's inputs."""
+    from eventgem_jax.deploy import weights_fingerprint
+    from eventgem_jax.feature_cache import array_sha256, file_identity
+
+    td = getattr(ctx, side)
+    t = td.traverse
+    fps = ctx.args._fingerprints
+    for m in models:
+        if m not in fps:
+            fps.update(weights_fingerprint({m: ctx.args._weights[m]}))
+    return {"weights": {m: fps[m] for m in models}, "representation": spec.describe(), "window_us": td.window_us,
+            "offset_us": t.offset_us, "max_windows": td.max_windows,
+            "hot_pixels_sha256": array_sha256(td.hot_pixels) if hot_pixels else None,
+            "events": file_identity(t.events_path), "time_unit": t.time_unit,
+            "sensor_hw": None if t.sensor_hw is None else list(t.sensor_hw), **extra}
 
 
 def _window_kw(td, *, hot_pixels: bool):
@@ -247,38 +312,47 @@ def _window_kw(td, *, hot_pixels: bool):
 
 
 def _global(ctx, side):
-    from eventgem_jax.pipeline import global_descriptors
+    from eventgem_jax.checkpoint import sha256_tree
+    from eventgem_jax.pipeline import GLOBAL_SPEC, global_descriptors
 
     td = getattr(ctx, side)
     w = ctx.args._weights["ecdpt"]
-    (desc, starts), secs = _cached(ctx, side, "global", lambda timer: global_descriptors(
+    gem = getattr(ctx.args, "gem", None)
+    inputs = _stage_inputs(ctx, side, ("ecdpt",), GLOBAL_SPEC, hot_pixels=True,
+                           gem_run_sha256=None if gem is None else sha256_tree(gem))
+    (desc, starts), timer = _cached(ctx, side, "global", inputs, lambda timer, cache, progress: global_descriptors(
         td.traverse.open_events, w, window_kw=_window_kw(td, hot_pixels=True), timer=timer,
-        batch_size=ctx.args.batch_size, gem_dir=getattr(ctx.args, "gem", None)))
+        batch_size=ctx.args.batch_size, gem_dir=gem, mesh=ctx.args._mesh, cache=cache, progress=progress))
     td.n, td.t_start_us = len(desc), starts
-    return desc, secs
+    return desc, timer
 
 
 def _keypoints(ctx, side):
-    from eventgem_jax.pipeline import keypoint_sets
+    from eventgem_jax.pipeline import KEYPOINT_SPEC, keypoint_sets
 
     td = getattr(ctx, side)
     w = ctx.args._weights["superevent"]
     src = td.traverse.open_events()
-    (kps, starts), secs = _cached(ctx, side, "keypoints", lambda timer: keypoint_sets(
+    inputs = _stage_inputs(ctx, side, ("superevent",), KEYPOINT_SPEC, hot_pixels=False,
+                           source_hw=[src.height, src.width])
+    (kps, starts), timer = _cached(ctx, side, "keypoints", inputs, lambda timer, cache, progress: keypoint_sets(
         td.traverse.open_events, w, height=src.height, width=src.width,
-        window_kw=_window_kw(td, hot_pixels=False), timer=timer))
+        window_kw=_window_kw(td, hot_pixels=False), timer=timer, mesh=ctx.args._mesh, cache=cache,
+        progress=progress))
     td.n, td.t_start_us = len(kps.valid), starts
-    return kps, secs
+    return kps, timer
 
 
 def _depth(ctx, side):
-    from eventgem_jax.pipeline import depth_maps
+    from eventgem_jax.pipeline import depth_maps, depth_spec
 
     td = getattr(ctx, side)
     w = ctx.args._weights["depthanyevent"]
     compat = None if ctx.args.tencode == "paper" else "eventgem-0.1.0"
-    return _cached(ctx, side, "depth", lambda timer: depth_maps(
-        td.traverse.open_events, w, window_kw=_window_kw(td, hot_pixels=False), timer=timer, compat=compat))
+    inputs = _stage_inputs(ctx, side, ("depthanyevent",), depth_spec(compat), hot_pixels=False)
+    return _cached(ctx, side, "depth", inputs, lambda timer, cache, progress: depth_maps(
+        td.traverse.open_events, w, window_kw=_window_kw(td, hot_pixels=False), timer=timer, compat=compat,
+        mesh=ctx.args._mesh, cache=cache, progress=progress))
 
 
 def _check_same_count(name, a, b, what):
@@ -289,55 +363,52 @@ def _check_same_count(name, a, b, what):
 
 def _model_method(name):
     def run(ctx: EvalContext) -> MethodResult:
-        from eventgem_jax.pipeline import RankConfig, eventgem_rank
+        from eventgem_jax.pipeline import RankConfig, Timed, eventgem_rank
 
         _needs_events(ctx, name)
-        stages = {}
+        query = Timed()  # the query side: what Hz and the stage statistics measure
+        used = []
 
-        def add(secs):
-            for k, v in secs.items():
-                stages[k] = stages.get(k, 0.0) + v
+        def add(timer, stage):
+            query.merge(timer)
+            used.append(stage)
+
+        def result(sim, **kw):
+            feats = {k: ctx.args._feature_report[k] for s in dict.fromkeys(used)
+                     for k in (f"reference/{s}", f"query/{s}")}
+            return MethodResult(sim, dict(query.seconds), per_window=dict(query.per_window), features=feats, **kw)
 
         cfg = RankConfig(top_k=ctx.args.top_k, hypotheses=ctx.args.ransac_hypotheses, seed=ctx.args.seed)
         if name == "superevent":
             # The paper's SuperEvent baseline: every query matched against every reference.
             kr, _ = _keypoints(ctx, "reference")
-            kq, qsecs = _keypoints(ctx, "query")
-            add(qsecs)
+            kq, qt = _keypoints(ctx, "query")
+            add(qt, "keypoints")
             sim0 = np.zeros((len(kr.valid), len(kq.valid)), np.float32)
-            from eventgem_jax.pipeline import Timed
-
-            timer = Timed()
-            out = eventgem_rank(sim0, kr, kq, config=dataclasses.replace(cfg, top_k=len(kr.valid)), timer=timer)
-            add(timer.seconds)
-            return MethodResult(out["keypoints"], stages,
-                                info={"similarity": "0.05 * homography inliers (all pairs)",
-                                      "ransac_hypotheses": cfg.hypotheses})
+            out = eventgem_rank(sim0, kr, kq, config=dataclasses.replace(cfg, top_k=len(kr.valid)), timer=query)
+            return result(out["keypoints"], info={"similarity": "0.05 * homography inliers (all pairs)",
+                                                  "ransac_hypotheses": cfg.hypotheses})
         ref, _ = _global(ctx, "reference")
-        qry, qsecs = _global(ctx, "query")
-        add(qsecs)
+        qry, qt = _global(ctx, "query")
+        add(qt, "global")
         sim = (ref @ qry.T).astype(np.float32)
         kp = dict(kp_ref=None, kp_qry=None)
         if name in ("eventgem", "eventgem-d"):
             kr, _ = _keypoints(ctx, "reference")
-            kq, qsecs = _keypoints(ctx, "query")
+            kq, qt = _keypoints(ctx, "query")
             _check_same_count(name, kr.valid, ref, "keypoint")
             _check_same_count(name, kq.valid, qry, "keypoint")
-            add(qsecs)
+            add(qt, "keypoints")
             kp = dict(kp_ref=kr, kp_qry=kq)
         dp = dict(depth_ref=None, depth_qry=None)
         if name == "eventgem-d":
             dr, _ = _depth(ctx, "reference")
-            dq, qsecs = _depth(ctx, "query")
+            dq, qt = _depth(ctx, "query")
             _check_same_count(name, dr, ref, "depth")
             _check_same_count(name, dq, qry, "depth")
-            add(qsecs)
+            add(qt, "depth")
             dp = dict(depth_ref=dr, depth_qry=dq)
-        from eventgem_jax.pipeline import Timed
-
-        timer = Timed()
-        out = eventgem_rank(sim, **kp, **dp, config=cfg, timer=timer)
-        add(timer.seconds)
+        out = eventgem_rank(sim, **kp, **dp, config=cfg, timer=query)
         final = out.get("depth", out.get("keypoints", out["global"]))
         extra = {k: v for k, v in (("before_rerank", out["global"]),
                                    ("after_keypoint_rerank", out.get("keypoints"))) if v is not None and v is not final}
@@ -346,7 +417,7 @@ def _model_method(name):
                 "stages_are": "query side only (the reference bank is built once, offline)"}
         if name == "eventgem-d":
             info["tencode"] = ctx.args.tencode
-        return MethodResult(final, stages, matrices=extra, info=info)
+        return result(final, matrices=extra, info=info)
 
     return run
 
@@ -404,10 +475,17 @@ def add_arguments(p) -> None:
     p.add_argument("--sad-size", default="32x32", help="SAD: size after downsampling, WxH (default 32x32)")
     p.add_argument("--sparse-pixels", type=int, default=100, help="sparse-event-vpr: pixels (default 100)")
     p.add_argument("--seed", type=int, default=0, help="sparse-event-vpr pixel draw seed (default 0)")
-    p.add_argument("--batch-size", type=int, default=64, help="windows per compiled call (default 64)")
+    p.add_argument("--batch-size", type=int, default=64,
+                   help="windows per compiled call of the global stage (default 64; keypoints use 16, depth 8)")
+    p.add_argument("--devices", default="all", metavar="all|N",
+                   help="shard each batch's windows over all (default) or the first N devices (a 1-D mesh); "
+                        "a recurrent depth model runs on one device")
+    p.add_argument("--cache", default=None, metavar="DIR",
+                   help="feature cache folder (default $EVENTGEM_CACHE, else ~/.cache/eventgem-jax/features)")
+    p.add_argument("--no-cache", action="store_true", help="neither read nor write the feature cache")
     p.add_argument("--out", required=True, help="output folder (refused if it exists, unless --overwrite)")
     p.add_argument("--overwrite", action="store_true", help="replace an existing --out folder")
-    p.add_argument("--quiet", action="store_true", help="no summary on stderr")
+    p.add_argument("--quiet", action="store_true", help="no progress bars and no summary on stderr")
 
 
 def _traverses(args):
@@ -466,6 +544,7 @@ def _ground_truth(args, ref, qry, n_ref, n_qry, window_s, ref_start_us, qry_star
 
 def run(args) -> int:
     from eventgem_jax.metrics import recall_at_k
+    from eventgem_jax.pipeline import stage_stats
 
     out = _check_out(args)
     if not args.window_ms > 0:
@@ -478,12 +557,26 @@ def run(args) -> int:
         raise EventGemError(f"--top-k must be positive, got {args.top_k}")
     if args.ransac_hypotheses <= 0:
         raise EventGemError(f"--ransac-hypotheses must be positive, got {args.ransac_hypotheses}")
+    if args.batch_size <= 0:
+        raise EventGemError(f"--batch-size must be positive, got {args.batch_size}")
+    devices = getattr(args, "devices", "all")
+    if str(devices) != "all" and not (str(devices).isdigit() and int(devices) > 0):
+        raise EventGemError(f"--devices must be 'all' or a positive count, got {devices!r}")
     needed = [m for name in dict.fromkeys(args.method) for m in METHOD_MODELS.get(name, ())]
     if needed:
         from eventgem_jax.pipeline import weights_dirs
 
         args._weights = weights_dirs(args.weights, list(dict.fromkeys(needed)))
-    args._feature_cache = {}
+    args._feature_cache, args._feature_report, args._fingerprints = {}, {}, {}
+    if needed:
+        from eventgem_jax.feature_cache import default_root
+        from eventgem_jax.retrieval import mesh_for
+
+        args._mesh = mesh_for(0 if str(devices) == "all" else int(devices))
+        args._cache_root = None if getattr(args, "no_cache", False) else pathlib.Path(
+            getattr(args, "cache", None) or default_root())
+    else:
+        args._mesh = args._cache_root = None
     got = _traverses(args)
     frames_gt = got[2] if len(got) == 3 else None
     ref, qry = got[0], got[1]
@@ -526,10 +619,13 @@ def run(args) -> int:
             "num_queries": rec["num_queries"], "num_evaluated": rec["num_evaluated"],
             "num_dropped": rec["num_dropped"],
             "hz": (n_qry / q_seconds) if q_seconds > 0 else None,
-            "stages": {k: {"total_s": v, "per_query_ms": 1000 * v / n_qry} for k, v in res.stages.items()},
+            "stages": {k: {**stage_stats(v, res.per_window.get(k)), "per_query_ms": 1000 * v / n_qry}
+                       for k, v in res.stages.items()},
             "wall_s": wall,
             "info": res.info,
         }
+        if res.features:
+            results[name]["features"] = res.features
         matrices[name] = (sim, res.matrices)
     config = {k: v for k, v in vars(args).items() if k != "func" and not k.startswith("_")}
     doc = {
@@ -546,6 +642,14 @@ def run(args) -> int:
         "ground_truth": gt_info,
         "recall_tie_rule": "stable descending sort: among equal similarities the lower reference index ranks first",
         "similarity_convention": "refs x queries, higher = more similar",
+        "stage_statistics": "methods.NAME.stages.STAGE: total_s = seconds of the stage over the run's "
+                            "windows; mean_ms / median_ms / p95_ms over per-window samples, each window's "
+                            "share of the compiled batch (or re-rank query batch) that computed it (batch "
+                            "seconds / windows in the batch; representations: summed over the representations "
+                            "a window needs); samples = how many (0: the stage is timed as a whole, totals "
+                            "only); per_query_ms = total_s / queries. EventGeM methods: query side only.",
+        "feature_cache": {"dir": None if args._cache_root is None else str(args._cache_root),
+                          "sharded_over_devices": 1 if args._mesh is None else int(args._mesh.devices.size)},
         "methods": results,
     }
     _write_outputs(out, doc, gt, matrices, overwrite=args.overwrite)

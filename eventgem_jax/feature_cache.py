@@ -1,0 +1,248 @@
+"""On-disk cache of per-traverse features (global descriptors, keypoints, depth), with resume.
+
+Layout: ``ROOT/STAGE/KEY/`` per stage and key, holding
+
+* ``meta.json``: the key's inputs, human readable (what was computed, from what);
+* ``chunk-START-STOP.npz``: windows [START, STOP) of the stage, one file per compiled batch,
+  written atomically (temporary name, then rename) as soon as the batch is done: feature
+  arrays (``a/NAME``), per-window seconds of each timed stage (``t/STAGE``) and, for a
+  recurrent model, the state after window STOP-1 (``s/I``, the state's leaves in order);
+* ``complete.json``: the completion marker (window count, chunk names, the last
+  representation call's time).
+
+The key is the SHA-256 of a canonical JSON (sorted keys) of :meth:`StageCache` inputs: the
+stage, the code (eventgem_jax version, a SHA-256 over the package's ``.py`` files, jax's
+version, :data:`FORMAT`), the weights' SHA-256 (:func:`eventgem_jax.deploy.weights_fingerprint`),
+a ``train-gem`` run's SHA-256, the representation (``RepresentationSpec.describe()``), the
+window length / offset / max windows, the hot-pixel list's SHA-256 and the events file's
+identity: resolved path, size and modification time (ns). The events' *content* is not
+hashed: that would mean reading a multi-GB recording at every run, which costs about as
+much as windowing it; a file rewritten in place keeps its key only if its size and mtime
+are unchanged (``touch`` it, or pass ``--no-cache``, after editing a file with a tool that
+preserves mtimes). The batch size and the device count are not in the key: features do
+not depend on them (tested; see tests/test_feature_cache.py for the tolerance).
+
+Loading (:meth:`StageCache.load`) walks the chunks from window 0; the first one that is
+missing, unreadable, truncated (zip CRC / central directory), or whose arrays disagree with
+its window range ends the usable prefix, and it and every later chunk are deleted, never
+loaded. A stage resumes from the end of that prefix.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import hashlib
+import json
+import os
+import pathlib
+import re
+import zipfile
+
+import numpy as np
+
+from eventgem_jax.errors import EventGemError
+
+FORMAT = 1
+ENV = "EVENTGEM_CACHE"
+META_FILE = "meta.json"
+COMPLETE_FILE = "complete.json"
+_CHUNK = re.compile(r"^chunk-(\d{9})-(\d{9})\.npz$")
+
+
+def default_root() -> pathlib.Path:
+    """``$EVENTGEM_CACHE``, else ``~/.cache/eventgem-jax/features``."""
+    env = os.environ.get(ENV)
+    return pathlib.Path(env) if env else pathlib.Path.home() / ".cache" / "eventgem-jax" / "features"
+
+
+@functools.lru_cache(maxsize=1)
+def code_version() -> dict:
+    """The code the features come from: any edit to the package's sources changes the key."""
+    import jax
+
+    from eventgem_jax import __version__
+
+    pkg = pathlib.Path(__file__).resolve().parent
+    h = hashlib.sha256()
+    for p in sorted(pkg.rglob("*.py")):
+        h.update(p.relative_to(pkg).as_posix().encode() + b"\0" + p.read_bytes())
+    return {"eventgem_jax": __version__, "source_sha256": h.hexdigest(), "jax": jax.__version__, "format": FORMAT}
+
+
+def file_identity(path) -> dict:
+    """Resolved path, size and mtime (ns) of a file: its identity in the key (content is not hashed)."""
+    p = pathlib.Path(path).resolve()
+    try:
+        st = p.stat()
+    except OSError as exc:
+        raise EventGemError(f"{p}: cannot stat the events file ({exc.strerror})") from None
+    return {"path": str(p), "size": int(st.st_size), "mtime_ns": int(st.st_mtime_ns)}
+
+
+def array_sha256(a) -> str | None:
+    """SHA-256 of an array's dtype, shape and bytes (None for None)."""
+    if a is None:
+        return None
+    a = np.ascontiguousarray(a)
+    return hashlib.sha256(f"{a.dtype.str}{a.shape}".encode() + a.tobytes()).hexdigest()
+
+
+def cache_key(inputs: dict) -> str:
+    return hashlib.sha256(json.dumps(inputs, sort_keys=True, separators=(",", ":")).encode()).hexdigest()
+
+
+def _write_json_atomic(path: pathlib.Path, doc) -> None:
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    try:
+        tmp.write_text(json.dumps(doc, indent=2, sort_keys=True))
+        os.replace(tmp, path)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+
+
+@dataclasses.dataclass
+class Loaded:
+    """What :meth:`StageCache.load` found.
+
+    windows: windows in the usable prefix [0, windows). arrays: their feature arrays.
+    seconds: ``{stage: (windows,) per-window seconds}`` as measured when they were computed.
+    state: the recurrent state's leaves after the last loaded window (None if none stored).
+    complete: the stage finished (a cache hit). tail: ``complete.json``'s extra timing.
+    dropped: names of the chunks found corrupt or out of order and deleted.
+    """
+
+    windows: int = 0
+    arrays: dict = dataclasses.field(default_factory=dict)
+    seconds: dict = dataclasses.field(default_factory=dict)
+    state: list | None = None
+    complete: bool = False
+    tail: dict = dataclasses.field(default_factory=dict)
+    dropped: list = dataclasses.field(default_factory=list)
+
+
+class StageCache:
+    """The cache folder of one stage of one traverse under one key.
+
+    Args:
+      root: the cache root (``--cache``).
+      stage: "global", "keypoints" or "depth".
+      inputs: everything the features depend on (JSON-serialisable); the code version is
+        added here.
+    """
+
+    def __init__(self, root, stage: str, inputs: dict):
+        self.inputs = {"stage": stage, "code": code_version(), **inputs}
+        self.key = cache_key(self.inputs)
+        self.stage = stage
+        self.dir = pathlib.Path(root) / stage / self.key
+        self.status = None  # set by the pipeline: "hit", "resumed at window N" or "computed"
+
+    # ------------------------------------------------------------------ reading
+
+    def _chunks(self) -> list[tuple[int, int, pathlib.Path]]:
+        if not self.dir.is_dir():
+            return []
+        out = []
+        for p in self.dir.iterdir():
+            m = _CHUNK.match(p.name)
+            if m:
+                out.append((int(m.group(1)), int(m.group(2)), p))
+        return sorted(out)
+
+    @staticmethod
+    def _read_chunk(path: pathlib.Path, start: int, stop: int):
+        try:
+            with np.load(path, allow_pickle=False) as d:
+                got = {k: d[k] for k in d.files}  # reads every member: the zip CRCs are checked
+        except (OSError, ValueError, EOFError, KeyError, zipfile.BadZipFile):
+            return None
+        n = stop - start
+        arrays = {k[2:]: v for k, v in got.items() if k.startswith("a/")}
+        seconds = {k[2:]: v for k, v in got.items() if k.startswith("t/")}
+        if not arrays or any(v.ndim == 0 or len(v) != n for v in (*arrays.values(), *seconds.values())):
+            return None
+        idx = sorted(int(k[2:]) for k in got if k.startswith("s/"))
+        if idx != list(range(len(idx))):
+            return None
+        state = [got[f"s/{i}"] for i in idx] if idx else None
+        return arrays, seconds, state
+
+    def load(self) -> Loaded:
+        """The usable prefix of the cache (see the module docstring); deletes bad chunks."""
+        res = Loaded()
+        parts, secs = [], []
+        chunks = self._chunks()
+        bad_from = None
+        for i, (start, stop, path) in enumerate(chunks):
+            got = None if start != res.windows or stop <= start else self._read_chunk(path, start, stop)
+            if got is not None and parts and (set(got[0]) != set(parts[0]) or set(got[1]) != set(secs[0])):
+                got = None
+            if got is None:
+                bad_from = i
+                break
+            parts.append(got[0])
+            secs.append(got[1])
+            res.state = got[2]
+            res.windows = stop
+        if bad_from is not None:
+            for _, _, path in chunks[bad_from:]:
+                res.dropped.append(path.name)
+                path.unlink(missing_ok=True)
+        marker = self.dir / COMPLETE_FILE
+        if marker.is_file():
+            try:
+                done = json.loads(marker.read_text())
+            except (OSError, json.JSONDecodeError):
+                done = None
+            if done is not None and done.get("windows") == res.windows and res.windows > 0 and not res.dropped:
+                res.complete = True
+                res.tail = done.get("tail", {})
+            else:
+                marker.unlink(missing_ok=True)
+        if parts:
+            res.arrays = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
+            res.seconds = {k: np.concatenate([s[k] for s in secs]) for k in secs[0]}
+        return res
+
+    # ------------------------------------------------------------------ writing
+
+    def begin(self) -> None:
+        """Creates the folder and its ``meta.json`` (before the first chunk)."""
+        try:
+            self.dir.mkdir(parents=True, exist_ok=True)
+            if not (self.dir / META_FILE).is_file():
+                _write_json_atomic(self.dir / META_FILE, self.inputs)
+        except OSError as exc:
+            raise EventGemError(f"{self.dir}: cannot write the feature cache ({exc.strerror}); "
+                                f"choose another --cache or pass --no-cache") from None
+
+    def write_chunk(self, start: int, arrays: dict, seconds: dict, state=None) -> None:
+        """Windows [start, start + n) atomically: arrays (n, ...), per-window seconds, state leaves."""
+        n = len(next(iter(arrays.values())))
+        path = self.dir / f"chunk-{start:09d}-{start + n:09d}.npz"
+        tmp = self.dir / f".{path.name}.{os.getpid()}.tmp.npz"
+        payload = {f"a/{k}": np.asarray(v) for k, v in arrays.items()}
+        payload.update({f"t/{k}": np.asarray(v, np.float64) for k, v in seconds.items()})
+        if state is not None:
+            payload.update({f"s/{i}": np.asarray(v) for i, v in enumerate(state)})
+        try:
+            np.savez(tmp, **payload)
+            os.replace(tmp, path)
+        except OSError as exc:
+            raise EventGemError(f"{path}: cannot write the feature cache ({exc.strerror}); "
+                                f"choose another --cache or pass --no-cache") from None
+        finally:
+            if tmp.exists():
+                tmp.unlink()
+
+    def finish(self, windows: int, tail: dict) -> None:
+        """Writes the completion marker."""
+        _write_json_atomic(self.dir / COMPLETE_FILE,
+                           {"windows": int(windows), "tail": tail,
+                            "chunks": [p.name for _, _, p in self._chunks()]})
+
+    def report(self) -> dict:
+        """What results.json records for this stage."""
+        return {"cache": self.status, "key": self.key, "dir": str(self.dir)}

@@ -15,6 +15,15 @@ depth      Tencode (240x346), 8-bit PNG round trip      Depth AnyEvent -> metres
 = 1 - cosine similarity; top-k shortlist; ``distance - alpha * inliers``; then (EventGeM-D)
 the depth SSIM rule. Entries outside the shortlist never change.
 
+Each stage function takes an optional ``cache``
+(:class:`eventgem_jax.feature_cache.StageCache`): features are written chunk by chunk (one
+compiled batch per chunk) as they are computed; a complete cache is returned without loading
+a model, a partial one resumes at its first missing window (the finished windows are windowed
+but their representations are not rebuilt). Recurrent depth models store their ConvLSTM state
+with every chunk, so a resumed traverse continues exactly where it stopped. ``mesh`` shards
+each batch's windows over devices (recurrent depth: one stream, one device). Timings go to a
+:class:`Timed`, per stage and per window.
+
 Weights are the directories ``python -m weights_convert MODEL SRC DIR`` writes;
 :func:`weights_dirs` finds them under one root (``ROOT/ecdpt``, ``ROOT/superevent``,
 ``ROOT/depthanyevent``). :func:`write_random_weights` writes random-init directories in
@@ -102,8 +111,14 @@ class Timed:
         for k, row in other.per_window.items():
             self._charge(k, 0, np.asarray(row, np.float64))
 
+    def totals(self) -> dict:
+        """Seconds per stage; for a stage with per-window samples, their sum (equal to the
+        measured total up to float rounding), so features served from the cache report the
+        very same totals as the run that computed them."""
+        return {k: float(np.sum(self.per_window[k])) if self.per_window.get(k) else v for k, v in self.seconds.items()}
+
     def stats(self, stage: str) -> dict:
-        return stage_stats(self.seconds.get(stage, 0.0), self.per_window.get(stage))
+        return stage_stats(self.totals().get(stage, 0.0), self.per_window.get(stage))
 
 
 def stage_stats(total_s: float, per_window=None) -> dict:
@@ -351,10 +366,13 @@ def eventgem_rank(sim: np.ndarray, kp_ref=None, kp_qry=None, depth_ref=None, dep
 # --------------------------------------------------------------------------- random weights
 
 
-def write_random_weights(root, *, seed: int = 0, models=MODELS, small: bool = False, overwrite: bool = False) -> dict:
+def write_random_weights(root, *, seed: int = 0, models=MODELS, small: bool = False, overwrite: bool = False,
+                         depth_config=None) -> dict:
     """Random-init weight directories in the converted format (for demos and tests only:
     they carry no knowledge of places). ``small`` shrinks the ECDPT ViT to 2 blocks so
-    tests compile quickly. Returns ``{model: dir}``."""
+    tests compile quickly; ``depth_config``: a
+    :class:`~eventgem_jax.models.depthanyevent.DepthAnyEventConfig` instead of the default
+    (e.g. recurrent, or a small input size for tests). Returns ``{model: dir}``."""
     from flax import nnx
 
     from eventgem_jax.checkpoint import save_weights
@@ -384,7 +402,7 @@ def write_random_weights(root, *, seed: int = 0, models=MODELS, small: bool = Fa
             from eventgem_jax.depth import MODEL_NAME
             from eventgem_jax.models.depthanyevent import DepthAnyEvent, DepthAnyEventConfig
 
-            cfg = DepthAnyEventConfig()
+            cfg = DepthAnyEventConfig() if depth_config is None else depth_config
             params, conf = pure(lambda: DepthAnyEvent(cfg, rngs=nnx.Rngs(seed))), cfg.to_json()
         else:
             raise EventGemError(f"unknown model {m!r}; expected one of {MODELS}")

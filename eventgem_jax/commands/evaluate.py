@@ -376,7 +376,7 @@ def _model_method(name):
         def result(sim, **kw):
             feats = {k: ctx.args._feature_report[k] for s in dict.fromkeys(used)
                      for k in (f"reference/{s}", f"query/{s}")}
-            return MethodResult(sim, dict(query.seconds), per_window=dict(query.per_window), features=feats, **kw)
+            return MethodResult(sim, query.totals(), per_window=dict(query.per_window), features=feats, **kw)
 
         cfg = RankConfig(top_k=ctx.args.top_k, hypotheses=ctx.args.ransac_hypotheses, seed=ctx.args.seed)
         if name == "superevent":

@@ -1,0 +1,316 @@
+"""The on-disk feature cache of ``eventgem evaluate``: hits, invalidation, resume, damaged chunks,
+batch-size and device-count independence, per-stage statistics.
+
+Data: a 2 s synthetic traverse pair (:func:`eventgem_jax.synthetic.generate_dataset`, Brisbane
+layout, with hot pixels), 100 ms windows. Weights: random-init (small ECDPT; SuperEvent; Depth
+AnyEvent with a 28x28 (feed-forward) or 70x70 (recurrent: its coarsest ConvLSTM map needs 3x3)
+network input, so the depth stages run in seconds).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import pathlib
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from eventgem_jax import build as B
+from eventgem_jax import representations as R
+from eventgem_jax.cli import main
+from eventgem_jax.errors import EventGemError
+from eventgem_jax.feature_cache import StageCache
+from eventgem_jax.pipeline import Timed, depth_maps, global_descriptors, keypoint_sets, write_random_weights
+from eventgem_jax.retrieval import DescriptorExtractor
+
+REPO = pathlib.Path(__file__).resolve().parents[1]
+REF, QRY = "synthetic_reference", "synthetic_query"
+WINDOW_US = 100_000
+
+
+@pytest.fixture(scope="module")
+def data(tmp_path_factory):
+    from eventgem_jax.synthetic import generate_dataset
+
+    root = tmp_path_factory.mktemp("synthetic")
+    generate_dataset(root, route_seconds=2.0, fps=60.0)
+    return root
+
+
+@pytest.fixture(scope="module")
+def weights(tmp_path_factory):
+    from eventgem_jax.models.depthanyevent import DepthAnyEventConfig
+
+    root = tmp_path_factory.mktemp("weights")
+    out = write_random_weights(root, small=True, models=("ecdpt", "superevent"))
+    out["depth-ff"] = write_random_weights(root / "ff", models=("depthanyevent",),
+                                           depth_config=DepthAnyEventConfig(input_size_height=28,
+                                                                            input_size_width=28))["depthanyevent"]
+    out["depth-rec"] = write_random_weights(root / "rec", models=("depthanyevent",),
+                                            depth_config=DepthAnyEventConfig(recurrent=True, input_size_height=70,
+                                                                             input_size_width=70))["depthanyevent"]
+    out["root"] = root
+    return out
+
+
+def _traverse(data, name=REF):
+    from eventgem_jax.datasets import open_traverse
+
+    return open_traverse("brisbane", data, name)
+
+
+def _kw(tr, max_windows=8):
+    return dict(window_us=WINDOW_US, offset_us=tr.offset_us, max_windows=max_windows, hot_pixels=None)
+
+
+class Counter:
+    """Counts calls of a function attribute (and raises on call number ``fail_at``)."""
+
+    def __init__(self, monkeypatch, owner, name, fail_at=None):
+        self.n, self.fail_at = 0, fail_at
+        orig = getattr(owner, name)
+
+        def wrapped(*a, **k):
+            self.n += 1
+            if self.fail_at is not None and self.n == self.fail_at:
+                raise KeyboardInterrupt("simulated interrupt")
+            return orig(*a, **k)
+
+        monkeypatch.setattr(owner, name, wrapped)
+
+
+# --------------------------------------------------------------------------- building blocks
+
+
+def test_skip_windows_windows_identically(data):
+    tr = _traverse(data)
+    spec = B.RepresentationSpec(kind="histogram")
+    full = B.build_frames(tr.open_events(), spec, batch_size=3, **_kw(tr, None))
+    part = B.build_frames(tr.open_events(), spec, batch_size=3, skip_windows=5, **_kw(tr, None))
+    assert len(full.frames) == 20 and len(part.frames) == 15
+    np.testing.assert_array_equal(part.frames, full.frames[5:])
+    np.testing.assert_array_equal(part.t_start_us, full.t_start_us[5:])
+    # max_windows counts the skipped windows too
+    capped = B.build_frames(tr.open_events(), spec, batch_size=3, skip_windows=5, **_kw(tr, 8))
+    np.testing.assert_array_equal(capped.t_start_us, full.t_start_us[5:8])
+    hist = B.RepresentationSpec(kind="mcts", mcts=R.MCTS_PRESETS["superevent"], history=True)
+    with pytest.raises(EventGemError, match="history"):
+        next(B.iter_frames(tr.open_events(), hist, skip_windows=1, **_kw(tr)))
+
+
+def test_timed_per_window_samples():
+    t = Timed()
+    t.add("global", 0.4, (0, 4))   # a batch of 4 windows
+    t.add("global", 0.3, (4, 6))   # the last batch of 2
+    t.add("representations", 0.2, (0, 2))
+    t.add("representations", 0.1, (0, 2))  # a second representation of the same windows
+    other = Timed()
+    other.add_per_window("global", 0, [0.0] * 6)
+    t.merge(other)
+    np.testing.assert_allclose(t.per_window["global"], [0.1] * 4 + [0.15] * 2)
+    np.testing.assert_allclose(t.per_window["representations"], [0.15, 0.15])
+    s = t.stats("global")
+    assert s["samples"] == 6 and s["mean_ms"] * 6 / 1000 == pytest.approx(s["total_s"], rel=1e-12)
+    assert s["median_ms"] == pytest.approx(100.0) and s["p95_ms"] == pytest.approx(150.0)
+    assert Timed().stats("x")["mean_ms"] is None
+
+
+# --------------------------------------------------------------------------- pipeline level
+
+
+def _global(tr, weights, timer=None, cache=None, batch_size=2, max_windows=8):
+    return global_descriptors(tr.open_events, weights["ecdpt"], window_kw=_kw(tr, max_windows),
+                              timer=timer or Timed(), batch_size=batch_size, cache=cache)
+
+
+def test_resume_after_interrupt_and_damaged_chunks(tmp_path, monkeypatch, data, weights):
+    tr = _traverse(data)
+    plain, starts = _global(tr, weights)  # no cache: the reference
+    cache = StageCache(tmp_path, "global", {"test": "resume"})
+    with monkeypatch.context() as m:
+        Counter(m, DescriptorExtractor, "_one", fail_at=3)  # interrupted in the third of 4 batches
+        with pytest.raises(KeyboardInterrupt):
+            _global(tr, weights, cache=cache)
+    assert sorted(p.name for p in cache.dir.glob("chunk-*")) == ["chunk-000000000-000000002.npz",
+                                                                 "chunk-000000002-000000004.npz"]
+    assert not (cache.dir / "complete.json").exists()
+    assert json.loads((cache.dir / "meta.json").read_text())["test"] == "resume"
+    stored = cache.load().seconds["global"]
+    # Rerun: only the two missing batches are built and computed; the result is exact.
+    calls, builds = Counter(monkeypatch, DescriptorExtractor, "_one"), Counter(monkeypatch, B, "_run")
+    timer = Timed()
+    cache = StageCache(tmp_path, "global", {"test": "resume"})
+    got, got_starts = _global(tr, weights, timer=timer, cache=cache)
+    assert (calls.n, builds.n) == (2, 2) and cache.status == "resumed at window 4"
+    np.testing.assert_array_equal(got, plain)
+    np.testing.assert_array_equal(got_starts, starts)
+    assert len(timer.per_window["global"]) == 8
+    np.testing.assert_array_equal(timer.per_window["global"][:4], stored)  # the recorded timings, not zero
+    assert min(timer.per_window["global"]) > 0
+    # A hit computes nothing.
+    cache = StageCache(tmp_path, "global", {"test": "resume"})
+    np.testing.assert_array_equal(_global(tr, weights, cache=cache)[0], plain)
+    assert cache.status == "hit" and (calls.n, builds.n) == (2, 2)
+    # A truncated chunk and a chunk with a flipped data byte (zip CRC) are found and recomputed.
+    for damage, first_bad in (("truncate", 4), ("flip", 2)):
+        name = f"chunk-{first_bad:09d}-{first_bad + 2:09d}.npz"
+        raw = bytearray((cache.dir / name).read_bytes())
+        if damage == "truncate":
+            raw = raw[:len(raw) // 2]
+        else:
+            raw[len(raw) // 2] ^= 0xFF
+        (cache.dir / name).write_bytes(bytes(raw))
+        cache = StageCache(tmp_path, "global", {"test": "resume"})
+        before = calls.n
+        np.testing.assert_array_equal(_global(tr, weights, cache=cache)[0], plain)
+        assert cache.status == f"resumed at window {first_bad}", damage
+        assert calls.n - before == (8 - first_bad) // 2
+
+
+def test_recurrent_depth_resumes_exactly(tmp_path, monkeypatch, data, weights):
+    import eventgem_jax.depth as D
+
+    tr = _traverse(data)
+
+    def run(cache=None):
+        return depth_maps(tr.open_events, weights["depth-rec"], window_kw=_kw(tr, 6), timer=Timed(), batch_size=2,
+                          cache=cache)
+
+    plain = run()
+    with monkeypatch.context() as m:
+        Counter(m, D, "predict_depth_sequence", fail_at=3)
+        with pytest.raises(KeyboardInterrupt):
+            run(StageCache(tmp_path, "depth", {"test": "rec"}))
+    cache = StageCache(tmp_path, "depth", {"test": "rec"})
+    state = cache.load().state
+    assert state is not None and any(np.abs(s).max() > 0 for s in state)  # the carried ConvLSTM state
+    np.testing.assert_array_equal(run(cache), plain)
+    assert cache.status == "resumed at window 4"
+    # Starting windows 4-5 from a zero state instead gives other depths: the stored state matters.
+    from eventgem_jax.representations import tencode_depth_input
+
+    frames = B.build_frames(tr.open_events(), B.RepresentationSpec(kind="tencode", compat="eventgem-0.1.0"),
+                            skip_windows=4, **_kw(tr, 6)).frames
+    zero_start, _ = D.predict_depth_sequence(D.load_model(weights["depth-rec"]), tencode_depth_input(frames))
+    assert not np.array_equal(np.asarray(zero_start), plain[4:])
+
+
+def test_features_do_not_depend_on_batch_size(data, weights):
+    tr = _traverse(data)
+    a, _ = _global(tr, weights, batch_size=2, max_windows=6)
+    b, _ = _global(tr, weights, batch_size=3, max_windows=6)
+    # ECDPT: batch 2 and 3 run the same per-window program; within 1e-6 (float32 matmul blocking).
+    np.testing.assert_allclose(a, b, rtol=0, atol=1e-6)
+    src = tr.open_events()
+    kw = dict(height=src.height, width=src.width, window_kw=_kw(tr, 6), timer=Timed())
+    k2, _ = keypoint_sets(tr.open_events, weights["superevent"], batch_size=2, **kw)
+    k3, _ = keypoint_sets(tr.open_events, weights["superevent"], batch_size=3, **kw)
+    for x, y in zip(k2, k3):  # SuperEvent runs window by window (lax.map): exact
+        np.testing.assert_array_equal(x, y)
+
+
+SHARDED_SCRIPT = r"""
+import json, sys
+import jax, numpy as np
+from eventgem_jax.datasets import open_traverse
+from eventgem_jax.pipeline import Timed, depth_maps, global_descriptors, keypoint_sets
+from eventgem_jax.retrieval import make_mesh
+assert len(jax.devices()) == 2, jax.devices()
+data, w_ecdpt, w_se, w_depth = sys.argv[1:5]
+tr = open_traverse("brisbane", data, "synthetic_reference")
+kw = dict(window_us=100_000, offset_us=tr.offset_us, max_windows=5, hot_pixels=None)
+src = tr.open_events()
+out = {}
+for mesh in (None, make_mesh()):
+    g, _ = global_descriptors(tr.open_events, w_ecdpt, window_kw=kw, timer=Timed(), batch_size=4, mesh=mesh)
+    k, _ = keypoint_sets(tr.open_events, w_se, height=src.height, width=src.width, window_kw=kw, timer=Timed(),
+                         batch_size=3, mesh=mesh)
+    d = depth_maps(tr.open_events, w_depth, window_kw=kw, timer=Timed(), batch_size=3, mesh=mesh)
+    out["sharded" if mesh else "single"] = (g, k, d)
+(g1, k1, d1), (g2, k2, d2) = out["single"], out["sharded"]
+print(json.dumps({"global": float(np.abs(g1 - g2).max()), "depth": float(np.abs(d1 - d2).max()),
+                  "kp_equal": all(np.array_equal(a, b) for a, b in zip(k1, k2)), "n": len(g1)}))
+"""
+
+
+def test_sharded_equals_single_device(data, weights):
+    env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=2", "JAX_PLATFORMS": "cpu",
+           "PYTHONPATH": os.pathsep.join([str(REPO), os.environ.get("PYTHONPATH", "")])}
+    r = subprocess.run([sys.executable, "-c", SHARDED_SCRIPT, str(data), weights["ecdpt"], weights["superevent"],
+                        weights["depth-ff"]], env=env, capture_output=True, text=True, timeout=900)
+    assert r.returncode == 0, r.stderr[-3000:]
+    got = json.loads(r.stdout.strip().splitlines()[-1])
+    assert got["n"] == 5  # 5 windows: batches padded to a multiple of the 2 devices
+    assert got["kp_equal"]  # keypoints: the same per-window program on each device, exact
+    assert got["global"] <= 1e-6 and got["depth"] <= 1e-4  # float32 reassociation across batch shapes
+
+
+# --------------------------------------------------------------------------- evaluate
+
+
+def _evaluate(data, weights_root, out, cache, *extra):
+    return main(["evaluate", "--dataset", "brisbane", "--data-root", str(data), "--reference", REF, "--query", QRY,
+                 "--method", "global", "--window-ms", "100", "--max-windows", "6", "--batch-size", "3",
+                 "--weights", str(weights_root), "--cache", str(cache), "--out", str(out), "--quiet", *extra])
+
+
+def test_evaluate_cache_hits_invalidation_and_stage_stats(tmp_path, monkeypatch, data, weights):
+    cache = tmp_path / "cache"
+    assert _evaluate(data, weights["root"], tmp_path / "o1", cache) == 0
+    doc1 = json.loads((tmp_path / "o1" / "results.json").read_text())
+    r1 = doc1["methods"]["global"]
+    assert {k: v["cache"] for k, v in r1["features"].items()} == {"reference/global": "computed",
+                                                                  "query/global": "computed"}
+    for stage, st in r1["stages"].items():  # per-window samples, consistent with the totals
+        assert st["samples"] == 6, stage
+        assert st["mean_ms"] * st["samples"] / 1000 == pytest.approx(st["total_s"], rel=1e-9)
+        assert st["median_ms"] <= st["p95_ms"] and st["per_query_ms"] == pytest.approx(st["mean_ms"], rel=1e-9)
+    assert r1["hz"] == pytest.approx(6 / (r1["stages"]["representations"]["total_s"] + r1["stages"]["global"]["total_s"]))
+    key = r1["features"]["query/global"]["key"]
+    meta = json.loads((cache / "global" / key / "meta.json").read_text())
+    assert meta["window_us"] == WINDOW_US and meta["events"]["path"].endswith(f"{QRY}.hdf5")
+    assert meta["hot_pixels_sha256"] and "batch_size" not in json.dumps(meta)
+
+    # A second run computes nothing, and reports the timings stored when the features were made.
+    calls, builds = Counter(monkeypatch, DescriptorExtractor, "_one"), Counter(monkeypatch, B, "_run")
+    assert _evaluate(data, weights["root"], tmp_path / "o2", cache, "--batch-size", "2") == 0  # batch: not in the key
+    r2 = json.loads((tmp_path / "o2" / "results.json").read_text())["methods"]["global"]
+    assert (calls.n, builds.n) == (0, 0)
+    assert {v["cache"] for v in r2["features"].values()} == {"hit"} and "stored in the cache" in \
+        r2["features"]["query/global"]["timing"]
+    assert r2["stages"] == r1["stages"] and r2["hz"] == r1["hz"]
+    np.testing.assert_array_equal(np.load(tmp_path / "o2" / "similarity_global.npy"),
+                                  np.load(tmp_path / "o1" / "similarity_global.npy"))
+
+    def statuses(out, *extra):
+        assert _evaluate(data, weights["root"], out, cache, *extra) == 0
+        r = json.loads((out / "results.json").read_text())["methods"]["global"]
+        return {k: v["cache"] for k, v in r["features"].items()}
+
+    # Invalidation: the window length, the hot pixels (off; or another list), the weights.
+    assert set(statuses(tmp_path / "o3", "--window-ms", "120").values()) == {"computed"}
+    assert set(statuses(tmp_path / "o4", "--hot-pixels", "none").values()) == {"computed"}
+    hp = data / QRY / f"{QRY}_hot_pixels.txt"
+    original = hp.read_text()
+    try:
+        hp.write_text(original + "3, 4\n")
+        assert statuses(tmp_path / "o5") == {"reference/global": "hit", "query/global": "computed"}
+    finally:
+        hp.write_text(original)
+    other = tmp_path / "w2"
+    write_random_weights(other, small=True, models=("ecdpt",), seed=1)
+    before = calls.n
+    assert _evaluate(data, other, tmp_path / "o6", cache) == 0
+    r6 = json.loads((tmp_path / "o6" / "results.json").read_text())["methods"]["global"]
+    assert {v["cache"] for v in r6["features"].values()} == {"computed"} and calls.n > before
+    # --no-cache: nothing read or written.
+    n_dirs = len(list((cache / "global").iterdir()))
+    assert _evaluate(data, weights["root"], tmp_path / "o7", cache, "--no-cache") == 0
+    r7 = json.loads((tmp_path / "o7" / "results.json").read_text())["methods"]["global"]
+    assert {v["cache"] for v in r7["features"].values()} == {"disabled"}
+    assert len(list((cache / "global").iterdir())) == n_dirs
+    # --devices: a clear error for a bad value.
+    assert _evaluate(data, weights["root"], tmp_path / "o8", cache, "--devices", "0") == 2

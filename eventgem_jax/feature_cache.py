@@ -20,7 +20,9 @@ hashed: that would mean reading a multi-GB recording at every run, which costs a
 much as windowing it; a file rewritten in place keeps its key only if its size and mtime
 are unchanged (``touch`` it, or pass ``--no-cache``, after editing a file with a tool that
 preserves mtimes). The batch size and the device count are not in the key: features do
-not depend on them (tested; see tests/test_feature_cache.py for the tolerance).
+not depend on them (tests/test_feature_cache.py, on CPU: global descriptors and keypoints
+bit for bit across batch sizes and 1 vs 2 devices; feed-forward depth sharded over 2
+devices within 5e-7 m, tested at 1e-5 m).
 
 Loading (:meth:`StageCache.load`) walks the chunks from window 0; the first one that is
 missing, unreadable, truncated (zip CRC / central directory), or whose arrays disagree with

@@ -202,8 +202,8 @@ def test_features_do_not_depend_on_batch_size(data, weights):
     tr = _traverse(data)
     a, _ = _global(tr, weights, batch_size=2, max_windows=6)
     b, _ = _global(tr, weights, batch_size=3, max_windows=6)
-    # ECDPT: batch 2 and 3 run the same per-window program; within 1e-6 (float32 matmul blocking).
-    np.testing.assert_allclose(a, b, rtol=0, atol=1e-6)
+    # ECDPT on CPU: exact (measured: batches 1, 2, 3 and the micro-batched 16 all agree bit for bit).
+    np.testing.assert_array_equal(a, b)
     src = tr.open_events()
     kw = dict(height=src.height, width=src.width, window_kw=_kw(tr, 6), timer=Timed())
     k2, _ = keypoint_sets(tr.open_events, weights["superevent"], batch_size=2, **kw)
@@ -245,7 +245,9 @@ def test_sharded_equals_single_device(data, weights):
     got = json.loads(r.stdout.strip().splitlines()[-1])
     assert got["n"] == 5  # 5 windows: batches padded to a multiple of the 2 devices
     assert got["kp_equal"]  # keypoints: the same per-window program on each device, exact
-    assert got["global"] <= 1e-6 and got["depth"] <= 1e-4  # float32 reassociation across batch shapes
+    # Global: exact (measured 0.0). Depth: measured 4.8e-7 m (float32 convolutions at batch 2 vs 1
+    # per device); the tolerance is 1e-5 m on depths up to 80 m.
+    assert got["global"] == 0.0 and got["depth"] <= 1e-5
 
 
 # --------------------------------------------------------------------------- evaluate

@@ -55,7 +55,8 @@ feature cache (global / eventgem / eventgem-d / superevent):
   hot-pixel list and the events file's path, size and mtime (its content is not hashed: that
   would cost a full read of the recording). Any change recomputes; a rerun of an interrupted
   evaluation resumes at the first missing window; a damaged chunk is recomputed. --batch-size
-  and --devices are not in the key (features do not depend on them).
+  and --devices are not in the key: features do not depend on them (measured on CPU: bit for
+  bit, except feed-forward depth sharded over devices, within 5e-7 m).
 
 runtime (results.json methods.NAME.stages): per stage total_s and mean / median / p95 ms over
   per-window samples (each window's share of the compiled batch or query batch that computed

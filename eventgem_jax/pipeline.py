@@ -105,7 +105,7 @@ class Timed:
         for i, v in enumerate(seconds.tolist()):
             row[start + i] += v
 
-    def merge(self, other: "Timed") -> None:
+    def merge(self, other: Timed) -> None:
         for k, v in other.seconds.items():
             self.seconds[k] = self.seconds.get(k, 0.0) + v
         for k, row in other.per_window.items():
@@ -126,7 +126,7 @@ def stage_stats(total_s: float, per_window=None) -> dict:
     row = np.asarray([] if per_window is None else per_window, np.float64)
     if not len(row):
         return {"total_s": total_s, "samples": 0, "mean_ms": None, "median_ms": None, "p95_ms": None}
-    return {"total_s": total_s, "samples": int(len(row)), "mean_ms": 1000 * float(row.mean()),
+    return {"total_s": total_s, "samples": len(row), "mean_ms": 1000 * float(row.mean()),
             "median_ms": 1000 * float(np.median(row)), "p95_ms": 1000 * float(np.percentile(row, 95))}
 
 

@@ -240,7 +240,7 @@ def test_sharded_equals_single_device(data, weights):
     env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=2", "JAX_PLATFORMS": "cpu",
            "PYTHONPATH": os.pathsep.join([str(REPO), os.environ.get("PYTHONPATH", "")])}
     r = subprocess.run([sys.executable, "-c", SHARDED_SCRIPT, str(data), weights["ecdpt"], weights["superevent"],
-                        weights["depth-ff"]], env=env, capture_output=True, text=True, timeout=900)
+                        weights["depth-ff"]], check=False, env=env, capture_output=True, text=True, timeout=900)
     assert r.returncode == 0, r.stderr[-3000:]
     got = json.loads(r.stdout.strip().splitlines()[-1])
     assert got["n"] == 5  # 5 windows: batches padded to a multiple of the 2 devices

@@ -9,21 +9,52 @@ A **bank** (``eventgem build-bank``) is a directory::
     BANK/manifest.json   format, method, sensor (h, w), window settings, per model the weights
                          fingerprint, eventgem_jax and jax versions
 
-An **artefact** (``eventgem export``) is a directory::
+An **artefact** (``eventgem export``, format 2) is a directory::
 
-    ART/query.jaxexport  ``jax.export`` serialization of the per-window query function, with the
-                         weights folded in as constants
-    ART/manifest.json    format, method, sensor, capacity, bank size, top-k, platforms, the input
-                         and output signature, the weights fingerprint
+    ART/representations.jaxexport   one ``jax.export`` serialization per stage of the query
+    ART/global.jaxexport            chain, the stage's weights folded in as constants:
+    ART/keypoints.jaxexport         representations -> global [-> keypoints [-> depth]] -> rank
+    ART/depth.jaxexport             (keypoints: eventgem, eventgem-d; depth: eventgem-d)
+    ART/rank.jaxexport
+    ART/query.jaxexport             with ``--fused`` only: the whole chain as one function
+    ART/manifest.json               format, method, sensor, capacity, bank size, top-k, Tencode
+                                    compat, platforms, the query's input signature and order,
+                                    its outputs, the recurrent state's names, per stage its file,
+                                    input order and input / output signature, the weights
+                                    fingerprint, versions
 
-The query function maps one padded event window (``x, y`` int16, ``t`` int32 us since the
-window start, ``p`` uint8, ``valid`` bool, each ``(capacity,)``; ``t_len`` int32 the window length
-in us) and a bank (``bank`` (N, 384) float32, ``bank_valid`` (N,) bool, rows past the real bank
-are padding; method ``eventgem`` also ``bank_keypoints`` (N, k, 2), ``bank_kp_descriptors``
-(N, k, 256), ``bank_kp_valid`` (N, k)) to ``descriptor`` (384,), ``indices`` (top_k,) int32 and
-``scores`` (top_k,) float32, best first: cosine similarity (``global``, ties to the lowest index
-as ``lax.top_k``) or 1 - the keypoint-fused distance (``eventgem``). Running an artefact needs jax
-(and flatbuffers, which ``jax.export`` serialization imports) only.
+The **query** maps one padded event window and a bank to the window's place ranking:
+
+* window: ``x, y`` int16, ``t`` int32 us since the window start, ``p`` uint8, ``valid`` bool,
+  each ``(capacity,)``; ``t_len`` int32 the window length in us; method eventgem-d with
+  Tencode compat ``eventgem-0.1.0`` (the default) also ``t_norm`` (capacity,) float32, the
+  events' absolute epoch nanoseconds cast to float32 on the host
+  (:func:`eventgem_jax.representations.tencode_compat_times`; 64-bit integers do not fit on
+  every device).
+* recurrent state (eventgem-d with a recurrent Depth AnyEvent, RecDAv2): ``depth_state_{i}_h``
+  and ``depth_state_{i}_c``, i = 0..3 (level 4, the coarsest, first), each (1, h', w', 64)
+  float32; zeros before the first window; the query returns the next state under the same
+  names, and the localiser feeds it back window by window (manifest ``state`` lists them).
+* bank: ``bank`` (N, 384) float32, ``bank_valid`` (N,) bool (rows past the real bank are
+  padding and never win); eventgem and eventgem-d also ``bank_keypoints`` (N, k, 2),
+  ``bank_kp_descriptors`` (N, k, 256), ``bank_kp_valid`` (N, k); eventgem-d also
+  ``bank_depth_thumbs`` (N, 28, 28), the bank's depth maps INTER_AREA-resized
+  (:func:`eventgem_jax.rerank.depth_thumbnails`), computed once by :func:`bank_inputs`.
+* outputs: ``descriptor`` (384,), ``indices`` (top_k,) int32 and ``scores`` (top_k,)
+  float32, best first: cosine similarity (``global``, ties to the lowest index as
+  ``lax.top_k``) or 1 - the re-ranked distance (``eventgem``: keypoint inliers;
+  ``eventgem-d``: then depth SSIM), as :func:`eventgem_jax.pipeline.eventgem_rank` ranks one
+  query; plus the next recurrent state.
+
+The stages pass named arrays: ``representations`` (window -> ``ecdpt_input`` (1, 224, 224, 2),
+``mcts`` (1, 240, 320, 10), ``depth_input`` (1, 240, 346, 3), the Tencode after EventGeM's
+8-bit PNG round trip), ``global`` (-> ``descriptor``), ``keypoints`` (-> ``q_keypoints``,
+``q_kp_descriptors``, ``q_kp_valid``), ``depth`` (-> ``depth`` (240, 346) metres, the next
+state), ``rank`` (-> ``indices``, ``scores``). Each stage's outputs stay on the device as the
+next stage's inputs; the localiser waits for and times each stage, and the ``--weights`` path
+(:func:`live_query`) runs the same stage functions jit-compiled from the model code, so both
+report the same stage names. Running an artefact needs jax (and flatbuffers, which
+``jax.export`` serialization imports) only.
 
 Both directories are written to a sibling temporary directory and renamed into place.
 """
@@ -45,13 +76,12 @@ import numpy as np
 from eventgem_jax.errors import EventGemError
 
 BANK_FORMAT = 1
-ARTEFACT_FORMAT = 1
+ARTEFACT_FORMAT = 2  # 1: one query.jaxexport (global, eventgem); 2: a chain of stage functions
 BANK_FILE = "bank.npz"
 MANIFEST = "manifest.json"
-FUNCTION_FILE = "query.jaxexport"
+FUSED_FILE = "query.jaxexport"
 METHOD_MODELS = {"global": ("ecdpt",), "eventgem": ("ecdpt", "superevent"),
                  "eventgem-d": ("ecdpt", "superevent", "depthanyevent")}
-EXPORT_METHODS = ("global", "eventgem")  # the methods `eventgem export` lowers so far
 PLATFORMS = ("cpu", "cuda", "tpu", "rocm")
 
 
@@ -232,90 +262,232 @@ def load_bank(directory) -> Bank:
 
 # --------------------------------------------------------------------------- the query function
 
+WINDOW_INPUTS = ("x", "y", "t", "p", "valid", "t_len")
+BANK_INPUTS = {"global": ("bank", "bank_valid"),
+               "eventgem": ("bank", "bank_valid", "bank_keypoints", "bank_kp_descriptors", "bank_kp_valid"),
+               "eventgem-d": ("bank", "bank_valid", "bank_keypoints", "bank_kp_descriptors", "bank_kp_valid",
+                              "bank_depth_thumbs")}
+STAGES = {"global": ("representations", "global", "rank"),
+          "eventgem": ("representations", "global", "keypoints", "rank"),
+          "eventgem-d": ("representations", "global", "keypoints", "depth", "rank")}
+QUERY_OUTPUTS = ("descriptor", "indices", "scores")
+TIMINGS = ("stages", "fused")
 
-def global_query_fn(model, *, height: int, width: int, top_k: int):
-    """The pure per-window function of method ``global`` (see the module docstring), weights
-    closed over. Shapes are those of its arguments; ``top_k`` <= the bank rows."""
+
+def state_names(n_levels: int = 4) -> tuple[str, ...]:
+    """The recurrent depth state's input (and output) names, level 4 (coarsest) first as
+    :class:`~eventgem_jax.models.depthanyevent.DepthAnyEvent` orders it: ConvLSTM hidden
+    ``h`` and cell ``c`` maps, each (1, h', w', features) float32."""
+    return tuple(f"depth_state_{i}_{hc}" for i in range(n_levels) for hc in ("h", "c"))
+
+
+@dataclasses.dataclass(frozen=True)
+class Stage:
+    """One stage of the query chain: ``fn(*inputs) -> {output: array}``, pure, weights closed over."""
+
+    name: str
+    fn: object
+    inputs: tuple[str, ...]
+
+
+@dataclasses.dataclass(frozen=True)
+class QuerySpec:
+    """The per-window query of one method as a chain of :class:`Stage`\\ s, with the names of
+    the chain's inputs (window, then recurrent state, then bank) and of its outputs."""
+
+    method: str
+    stages: tuple[Stage, ...]
+    window_inputs: tuple[str, ...]
+    state_inputs: tuple[str, ...]
+    bank_inputs: tuple[str, ...]
+    kp: tuple[int, int]  # keypoints per window, descriptor width (eventgem, eventgem-d)
+    dim: int
+    depth_compat: str | None
+    state_shapes: tuple = ()
+
+    @property
+    def input_names(self) -> tuple[str, ...]:
+        return self.window_inputs + self.state_inputs + self.bank_inputs
+
+    @property
+    def output_names(self) -> tuple[str, ...]:
+        return QUERY_OUTPUTS + self.state_inputs
+
+    def fused(self):
+        """All stages composed into one function of :attr:`input_names` -> :attr:`output_names`."""
+        stages, names, outs = self.stages, self.input_names, self.output_names
+
+        def fn(*args):
+            env = dict(zip(names, args))
+            for st in stages:
+                env.update(st.fn(*(env[k] for k in st.inputs)))
+            return {k: env[k] for k in outs}
+
+        return fn
+
+    def signature(self, *, capacity: int, bank_size: int) -> dict:
+        """``{name: (shape, dtype)}`` of the chain's inputs."""
+        sig = {"x": ((capacity,), "int16"), "y": ((capacity,), "int16"), "t": ((capacity,), "int32"),
+               "p": ((capacity,), "uint8"), "valid": ((capacity,), "bool"), "t_len": ((), "int32")}
+        if "t_norm" in self.window_inputs:
+            sig["t_norm"] = ((capacity,), "float32")
+        for name, shape in zip(self.state_inputs, (s for s in self.state_shapes for _ in "hc")):
+            sig[name] = (tuple(shape), "float32")
+        sig.update(bank=((bank_size, self.dim), "float32"), bank_valid=((bank_size,), "bool"))
+        if self.method in ("eventgem", "eventgem-d"):
+            k, d = self.kp
+            sig.update(bank_keypoints=((bank_size, k, 2), "float32"),
+                       bank_kp_descriptors=((bank_size, k, d), "float32"), bank_kp_valid=((bank_size, k), "bool"))
+        if self.method == "eventgem-d":
+            s = DEPTH_THUMB
+            sig["bank_depth_thumbs"] = ((bank_size, s, s), "float32")
+        return sig
+
+    def stage_signatures(self, signature: dict) -> list[tuple[dict, dict]]:
+        """Per stage (input signature, output signature), traced abstractly from ``signature``."""
+        import jax
+
+        env = {k: jax.ShapeDtypeStruct(s, np.dtype(d)) for k, (s, d) in signature.items()}
+        out = []
+        for st in self.stages:
+            res = jax.eval_shape(st.fn, *(env[k] for k in st.inputs))
+            out.append(({k: (tuple(env[k].shape), str(env[k].dtype)) for k in st.inputs},
+                        {k: (tuple(v.shape), str(v.dtype)) for k, v in res.items()}))
+            env.update(res)
+        return out
+
+
+DEPTH_THUMB = 28  # rerank.DepthRerankConfig().size
+
+
+def query_spec(dirs, *, method: str, sensor_hw: tuple[int, int], top_k: int,
+               compat: str | None = "eventgem-0.1.0", rank=None) -> QuerySpec:
+    """The query chain of ``method`` with the weights in ``dirs`` (see the module docstring).
+
+    Every stage does what the offline pipeline (:mod:`eventgem_jax.pipeline`) does for one
+    window in a batch of one: histogram -> ECDPT input -> ECDPT + GeM; the ``eventgem`` MCTS
+    -> SuperEvent -> keypoints; Tencode (``compat``; the 8-bit PNG round trip) -> Depth
+    AnyEvent (the state carried in and out for a recurrent model) -> metres in [0, 80]; then
+    :func:`~eventgem_jax.pipeline.eventgem_rank`'s re-ranks of the global top ``top_k``
+    (keypoint PRNG key ``fold_in(key(seed), 0)``, as a query batch of one starting at 0).
+    """
     import jax
     import jax.numpy as jnp
     from flax import nnx
 
     from eventgem_jax import representations as R
-
-    graphdef, state = nnx.split(model)
-
-    def fn(x, y, t, p, valid, t_len, bank, bank_valid):
-        del t, t_len  # the histogram ignores time; kept so every method shares one window signature
-        h = R.histogram(x[None], y[None], p[None], valid[None], height=height, width=width)  # as iter_frames
-        d = nnx.merge(graphdef, state)(jax.vmap(R.ecdpt_input)(h))[0]
-        sim = jnp.einsum("rd,d->r", bank, d, precision=jax.lax.Precision.HIGHEST)
-        sim = jnp.where(bank_valid, sim, -jnp.inf)  # padded bank rows never win
-        scores, idx = jax.lax.top_k(sim, top_k)
-        return {"descriptor": d, "indices": idx.astype(jnp.int32), "scores": scores}
-
-    return fn
-
-
-WINDOW_INPUTS = ("x", "y", "t", "p", "valid", "t_len")
-BANK_INPUTS = {"global": ("bank", "bank_valid"),
-               "eventgem": ("bank", "bank_valid", "bank_keypoints", "bank_kp_descriptors", "bank_kp_valid")}
-
-
-def input_names(method: str) -> tuple[str, ...]:
-    return WINDOW_INPUTS + BANK_INPUTS[method]
-
-
-def input_signature(*, method: str = "global", capacity: int, bank_size: int, dim: int = 384,
-                    kp: tuple[int, int] = (0, 0)) -> dict:
-    """``{name: (shape, dtype)}`` of the query function's inputs (``kp``: keypoints per
-    window and descriptor width, method eventgem)."""
-    sig = {"x": ((capacity,), "int16"), "y": ((capacity,), "int16"), "t": ((capacity,), "int32"),
-           "p": ((capacity,), "uint8"), "valid": ((capacity,), "bool"), "t_len": ((), "int32"),
-           "bank": ((bank_size, dim), "float32"), "bank_valid": ((bank_size,), "bool")}
-    if method == "eventgem":
-        k, d = kp
-        sig.update(bank_keypoints=((bank_size, k, 2), "float32"), bank_kp_descriptors=((bank_size, k, d), "float32"),
-                   bank_kp_valid=((bank_size, k), "bool"))
-    return sig
-
-
-def eventgem_query_fn(ecdpt, superevent, *, height: int, width: int, top_k: int, rank=None):
-    """Method ``eventgem``'s per-window function: the global shortlist of ``top_k`` re-ranked by
-    SuperEvent keypoint inliers (``distance - alpha * inliers``), as
-    :func:`eventgem_jax.pipeline.eventgem_rank` does for one query in a batch of one (same
-    PRNG key). ``scores`` are 1 - fused distance, best first."""
-    import jax
-    from flax import nnx
-
-    from eventgem_jax import keypoints as KP
-    from eventgem_jax import representations as R
     from eventgem_jax import rerank as RR
-    from eventgem_jax.pipeline import KEYPOINT_SPEC, RankConfig
+    from eventgem_jax.models.ecdpt import load_model
+    from eventgem_jax.pipeline import KEYPOINT_SPEC, RankConfig, depth_spec
 
+    _check_method(method)
     rank = rank or RankConfig()
+    h, w = sensor_hw
+    ecdpt, _ = load_model(dirs["ecdpt"])
+    dim = int(ecdpt.cfg.embed_dim)
+    e_def, e_state = nnx.split(ecdpt)
+    window = WINDOW_INPUTS
+    needs_kp = method in ("eventgem", "eventgem-d")
+    needs_depth = method == "eventgem-d"
+    dspec = depth_spec(compat) if needs_depth else None
+    if needs_depth and compat is not None:
+        window = window + ("t_norm",)
     cfg = KEYPOINT_SPEC.mcts
-    top, left, _, _ = R.crop_offsets(R.mcts_rows(height, cfg), width, cfg.crop_multiple)
-    k_kp = KP.default_top_k(*R.mcts_output_hw(height, width, cfg))
+
+    def representations(x, y, t, p, valid, t_len, t_norm=None):
+        out = {}
+        hist = R.histogram(x[None], y[None], p[None], valid[None], height=h, width=w)  # as iter_frames
+        out["ecdpt_input"] = jax.vmap(R.ecdpt_input)(hist)
+        if needs_kp:
+            out["mcts"] = R.mcts(x, y, t, p, valid, t_end=t_len, height=h, width=w, cfg=cfg)[None]
+        if needs_depth:
+            frame = R.tencode(x, y, t, p, valid, height=h, width=w, max_rows=dspec.tencode_max_rows,
+                              t_norm=t_norm, time_ordered=True)
+            # EventGeM's 8-bit PNG round trip (representations.tencode_depth_input), on device
+            png = jnp.clip(frame * jnp.float32(255), 0, 255).astype(jnp.uint8).astype(jnp.float32)
+            out["depth_input"] = R.exact_div(png, jnp.float32(255))[None]
+        return out
+
+    def global_stage(ecdpt_input):
+        return {"descriptor": nnx.merge(e_def, e_state)(ecdpt_input)[0]}
+
+    stages = [Stage("representations", representations, window), Stage("global", global_stage, ("ecdpt_input",))]
+    kp = (0, 0)
+    if needs_kp:
+        from eventgem_jax import keypoints as KP
+        from eventgem_jax.models.superevent import load
+
+        se = load(dirs["superevent"])
+        se_def, se_state = nnx.split(se)
+        se_cfg = se.cfg
+        top, left, _, _ = R.crop_offsets(R.mcts_rows(h, cfg), w, cfg.crop_multiple)
+        k_kp = KP.default_top_k(*R.mcts_output_hw(h, w, cfg))
+        kp = (k_kp, int(se_cfg.descriptor_size))
+
+        def keypoints(mcts):
+            out = nnx.merge(se_def, se_state)(mcts)
+            q = KP.extract(out["prob"][0], out["descriptors_raw"][0], k=k_kp, offset=(top, left),
+                           grid=se_cfg.grid_size, eps=se_cfg.descriptor_eps)
+            return {"q_keypoints": q["keypoints"], "q_kp_descriptors": q["descriptors"], "q_kp_valid": q["valid"]}
+
+        stages.append(Stage("keypoints", keypoints, ("mcts",)))
+    states, shapes = (), ()
+    if needs_depth:
+        from eventgem_jax import depth as DE
+
+        dmodel = DE.load_model(dirs["depthanyevent"])
+        d_def, d_state = nnx.split(dmodel)
+        frame_hw = dspec.frame_hw(h, w)
+        net_hw = DE.network_size(*frame_hw, target_hw=(dmodel.cfg.input_size_height, dmodel.cfg.input_size_width))
+        recurrent = dmodel.cfg.recurrent
+        if recurrent:
+            shapes = tuple(dmodel.state_shapes(1, net_hw))
+            states = state_names(len(shapes))
+
+        def depth(depth_input, *state):
+            x = DE.preprocess(depth_input, net_hw)
+            pairs = tuple((state[2 * i], state[2 * i + 1]) for i in range(len(state) // 2)) if recurrent else None
+            d, new = nnx.merge(d_def, d_state)(x, pairs)
+            out = {"depth": DE.postprocess(d, frame_hw)[0]}
+            if recurrent:
+                out.update(zip(states, (a for pair in new for a in pair)))
+            return out
+
+        stages.append(Stage("depth", depth, ("depth_input",) + states))
+
     rcfg = RR.KeypointRerankConfig(ratio=rank.ratio, num_hypotheses=rank.hypotheses, threshold=rank.threshold_px,
                                    alpha=rank.alpha, top_k=top_k)
-    g = global_query_fn(ecdpt, height=height, width=width, top_k=top_k)
-    se_def, se_state = nnx.split(superevent)
-    se_cfg = superevent.cfg
+    dcfg = RR.DepthRerankConfig()
+    if dcfg.size != DEPTH_THUMB:
+        raise EventGemError(f"depth thumbnails are {dcfg.size} px, the artefact layout expects {DEPTH_THUMB}")
 
-    def fn(x, y, t, p, valid, t_len, bank, bank_valid, bank_keypoints, bank_kp_descriptors, bank_kp_valid):
-        glob = g(x, y, t, p, valid, t_len, bank, bank_valid)
-        frame = R.mcts(x, y, t, p, valid, t_end=t_len, height=height, width=width, cfg=cfg)  # as iter_frames
-        out = nnx.merge(se_def, se_state)(frame[None])
-        q = KP.extract(out["prob"][0], out["descriptors_raw"][0], k=k_kp, offset=(top, left),
-                       grid=se_cfg.grid_size, eps=se_cfg.descriptor_eps)
-        dist = 1.0 - glob["scores"]  # the shortlist: top_k of the global similarity
+    def rank_stage(descriptor, bank, bank_valid, *rest):
+        sim = jnp.einsum("rd,d->r", bank, descriptor, precision=jax.lax.Precision.HIGHEST)
+        sim = jnp.where(bank_valid, sim, -jnp.inf)  # padded bank rows never win
+        scores, idx = jax.lax.top_k(sim, top_k)  # the shortlist; ties to the lowest index
+        idx = idx.astype(jnp.int32)
+        if not needs_kp:
+            return {"indices": idx, "scores": scores}
+        qk, qd, qv, bk, bd, bv = rest[:6]
         key = jax.random.fold_in(jax.random.key(rank.seed), 0)
-        qset = RR.KeypointSet(q["keypoints"][None], q["descriptors"][None], q["valid"][None])
-        refs = RR.KeypointSet(bank_keypoints, bank_kp_descriptors, bank_kp_valid)
-        idx, d, _ = RR._rerank_keypoints(key, glob["indices"][None], dist[None], qset, refs, rcfg)
-        return {"descriptor": glob["descriptor"], "indices": idx[0], "scores": 1.0 - d[0]}
+        i2, d2, _ = RR._rerank_keypoints(key, idx[None], (1.0 - scores)[None], RR.KeypointSet(qk[None], qd[None], qv[None]),
+                                         RR.KeypointSet(bk, bd, bv), rcfg)
+        if needs_depth:
+            dq, thumbs = rest[6:]
+            i2, d2, _ = RR._rerank_depth(i2, d2, RR.depth_thumbnails(dq[None], config=dcfg), thumbs, dcfg)
+        return {"indices": i2[0], "scores": 1.0 - d2[0]}
 
-    return fn, k_kp
+    rank_in = ("descriptor", "bank", "bank_valid")
+    if needs_kp:
+        rank_in += ("q_keypoints", "q_kp_descriptors", "q_kp_valid", "bank_keypoints", "bank_kp_descriptors",
+                    "bank_kp_valid")
+    if needs_depth:
+        rank_in += ("depth", "bank_depth_thumbs")
+    stages.append(Stage("rank", rank_stage, rank_in))
+    assert tuple(s.name for s in stages) == STAGES[method]
+    return QuerySpec(method=method, stages=tuple(stages), window_inputs=window, state_inputs=states,
+                     bank_inputs=BANK_INPUTS[method], kp=kp, dim=dim, depth_compat=compat if needs_depth else None,
+                     state_shapes=shapes)
 
 
 def check_inputs(inputs: dict, signature: dict, *, what: str = "artefact") -> None:
@@ -323,6 +495,9 @@ def check_inputs(inputs: dict, signature: dict, *, what: str = "artefact") -> No
     missing = [k for k in signature if k not in inputs]
     if missing:
         raise EventGemError(f"{what}: missing inputs {', '.join(missing)}")
+    unknown = [k for k in inputs if k not in signature]
+    if unknown:
+        raise EventGemError(f"{what}: unknown inputs {', '.join(unknown)} (it takes {', '.join(signature)})")
     bad = []
     for k, (shape, dtype) in signature.items():
         a = inputs[k]
@@ -333,33 +508,8 @@ def check_inputs(inputs: dict, signature: dict, *, what: str = "artefact") -> No
                             f"(re-export with --capacity / --bank-size to match)")
 
 
-def _query_fn(dirs, *, method, sensor_hw, top_k, capacity, bank_size):
-    """(pure query function, input signature) for ``method`` with the weights in ``dirs``."""
-    from eventgem_jax.models.ecdpt import load_model
-
-    h, w = sensor_hw
-    ecdpt, _ = load_model(dirs["ecdpt"])
-    dim = int(ecdpt.cfg.embed_dim)
-    if method == "global":
-        return (global_query_fn(ecdpt, height=h, width=w, top_k=top_k),
-                input_signature(capacity=capacity, bank_size=bank_size, dim=dim))
-    from eventgem_jax.models.superevent import load
-
-    se = load(dirs["superevent"])
-    fn, k_kp = eventgem_query_fn(ecdpt, se, height=h, width=w, top_k=top_k)
-    return fn, input_signature(method=method, capacity=capacity, bank_size=bank_size, dim=dim,
-                               kp=(k_kp, int(se.cfg.descriptor_size)))
-
-
-def export_query(weights_root, *, method: str = "global", sensor_hw: tuple[int, int], capacity: int,
-                 bank_size: int, top_k: int = 50, platforms=("cpu",)) -> tuple[bytes, dict]:
-    """``jax.export`` of the per-window query function; returns (serialized bytes, manifest)."""
-    import jax
-
-    from eventgem_jax import pipeline as PL
-
-    _check_method(method, EXPORT_METHODS)
-    platforms = tuple(platforms)
+def _check_export_settings(method, platforms, capacity, bank_size, top_k, sensor_hw):
+    _check_method(method)
     unknown = [p for p in platforms if p not in PLATFORMS]
     if not platforms or unknown:
         raise EventGemError(f"--platforms: unknown {', '.join(unknown) or '(none given)'}; "
@@ -372,88 +522,205 @@ def export_query(weights_root, *, method: str = "global", sensor_hw: tuple[int, 
     h, w = sensor_hw
     if max(h, w) >= 2**15:
         raise EventGemError(f"sensor {w}x{h} exceeds the int16 event coordinates")
-    dirs = PL.weights_dirs(weights_root, METHOD_MODELS[method])
-    fn, sig = _query_fn(dirs, method=method, sensor_hw=(h, w), top_k=top_k, capacity=capacity, bank_size=bank_size)
-    args = [jax.ShapeDtypeStruct(s, np.dtype(d)) for s, d in sig.values()]
+
+
+def _export(fn, args, platforms, what):
+    import jax
+
     try:
         exp = jax.export.export(jax.jit(fn), platforms=platforms)(*args)
     except Exception as exc:  # noqa: BLE001 - lowering errors come in many types
-        raise EventGemError(f"cannot lower the {method} query for {', '.join(platforms)}: {exc}") from None
-    dim = sig["bank"][0][1]
-    outs = {k: [list(v.shape), str(v.dtype)] for k, v in
-            zip(("descriptor", "indices", "scores"), jax.tree.leaves(exp.out_avals))}
-    manifest = {
-        "kind": "artefact", "format": ARTEFACT_FORMAT, "method": method, "sensor_hw": [int(h), int(w)],
-        "capacity": int(capacity), "bank_size": int(bank_size), "top_k": int(top_k), "descriptor_dim": dim,
-        "platforms": list(exp.platforms), "inputs": {k: [list(s), d] for k, (s, d) in sig.items()},
-        "input_order": list(input_names(method)), "outputs": outs, "weights": weights_fingerprint(dirs), **_versions(),
-    }
-    return bytes(_flatbuffers(exp.serialize)), manifest
+        raise EventGemError(f"cannot lower {what} for {', '.join(platforms)}: {exc}") from None
+    return exp, bytes(_flatbuffers(exp.serialize))
 
 
-def save_artefact(out, blob: bytes, manifest: dict, *, overwrite: bool = False) -> None:
-    _write_dir_atomic(out, {FUNCTION_FILE: blob, MANIFEST: json.dumps(manifest, indent=2, sort_keys=True).encode()},
-                      overwrite=overwrite)
+def _sig_json(sig: dict) -> dict:
+    return {k: [list(s), str(d)] for k, (s, d) in sig.items()}
 
 
-class Artefact:
-    """A loaded artefact: ``artefact(**inputs)`` checks every shape and dtype against the
-    manifest, then runs the deserialized function. Needs jax only."""
-
-    def __init__(self, directory):
-        import jax
-
-        self.manifest = _read_manifest(directory, "artefact", ARTEFACT_FORMAT)
-        self.directory = os.fspath(directory)
-        path = os.path.join(self.directory, FUNCTION_FILE)
-        try:
-            with open(path, "rb") as f:
-                self.exported = _flatbuffers(jax.export.deserialize, bytearray(f.read()))
-        except EventGemError:
-            raise
-        except Exception as exc:  # noqa: BLE001 - a damaged blob fails deep inside jax
-            raise EventGemError(f"{path}: unreadable exported function ({exc})") from None
-        backend = jax.default_backend()
-        if backend not in self.exported.platforms:
-            raise EventGemError(f"{self.directory}: exported for {', '.join(self.exported.platforms)}, "
-                                f"not this {backend} backend (re-export with --platforms {backend})")
-        self.signature = {k: (tuple(s), d) for k, (s, d) in self.manifest["inputs"].items()}
-        self._call = jax.jit(self.exported.call)
-
-    def __call__(self, **inputs) -> dict:
-        check_inputs(inputs, self.signature, what=self.directory)
-        out = self._call(*(inputs[k] for k in self.manifest["input_order"]))
-        return {k: np.asarray(v) for k, v in out.items()}
-
-
-def live_query(weights_root, *, sensor_hw: tuple[int, int], top_k: int, method: str = "global"):
-    """The same query function, jit-compiled from the Python model code (``--weights``);
-    recompiles per event-capacity bucket. Returns (call, weights fingerprint)."""
+def export_query(weights_root, *, method: str = "global", sensor_hw: tuple[int, int], capacity: int,
+                 bank_size: int, top_k: int = 50, platforms=("cpu",), fused: bool = False,
+                 compat: str | None = "eventgem-0.1.0") -> tuple[dict, dict]:
+    """``jax.export`` of the per-window query as a chain of stage functions (and, with
+    ``fused``, also as one function); returns ({file name: serialized bytes}, manifest)."""
     import jax
 
     from eventgem_jax import pipeline as PL
 
-    _check_method(method, EXPORT_METHODS)
+    platforms = tuple(platforms)
+    _check_export_settings(method, platforms, capacity, bank_size, top_k, sensor_hw)
+    h, w = sensor_hw
     dirs = PL.weights_dirs(weights_root, METHOD_MODELS[method])
-    fn, _ = _query_fn(dirs, method=method, sensor_hw=sensor_hw, top_k=top_k, capacity=1, bank_size=top_k)
-    fn = jax.jit(fn)
-    names = input_names(method)
+    spec = query_spec(dirs, method=method, sensor_hw=(h, w), top_k=top_k, compat=compat)
+    sig = spec.signature(capacity=capacity, bank_size=bank_size)
+    files, stages, exported = {}, [], []
+    for st, (ins, outs) in zip(spec.stages, spec.stage_signatures(sig)):
+        exp, blob = _export(st.fn, [jax.ShapeDtypeStruct(s, np.dtype(d)) for s, d in ins.values()], platforms,
+                            f"the {method} {st.name} stage")
+        name = f"{st.name}.jaxexport"
+        files[name] = blob
+        exported.append(exp)
+        stages.append({"name": st.name, "file": name, "input_order": list(st.inputs), "inputs": _sig_json(ins),
+                       "outputs": _sig_json(outs)})
+    out_sig = {}
+    for s in stages:
+        out_sig.update(s["outputs"])
+    fused_file = None
+    if fused:
+        exp, blob = _export(spec.fused(), [jax.ShapeDtypeStruct(s, np.dtype(d)) for s, d in sig.values()],
+                            platforms, f"the fused {method} query")
+        fused_file = FUSED_FILE
+        files[FUSED_FILE] = blob
+    manifest = {
+        "kind": "artefact", "format": ARTEFACT_FORMAT, "method": method, "sensor_hw": [int(h), int(w)],
+        "capacity": int(capacity), "bank_size": int(bank_size), "top_k": int(top_k), "descriptor_dim": spec.dim,
+        "depth_compat": spec.depth_compat, "platforms": list(exported[0].platforms),
+        "inputs": _sig_json(sig), "input_order": list(spec.input_names),
+        "outputs": {k: out_sig[k] for k in spec.output_names}, "state": list(spec.state_inputs),
+        "stages": stages, "fused": fused_file, "weights": weights_fingerprint(dirs), **_versions(),
+    }
+    return files, manifest
 
-    def call(**inputs):
-        out = fn(*(inputs[k] for k in names))
-        return {k: np.asarray(v) for k, v in out.items()}
 
-    return call, weights_fingerprint(dirs)
+def save_artefact(out, files: dict, manifest: dict, *, overwrite: bool = False) -> None:
+    _write_dir_atomic(out, {**files, MANIFEST: json.dumps(manifest, indent=2, sort_keys=True).encode()},
+                      overwrite=overwrite)
+
+
+class QueryChain:
+    """A runnable query: ``chain(**inputs)`` runs the stages in order, each stage's outputs
+    staying on the device as the next stage's inputs, and returns :attr:`output_names` (the
+    recurrent state as device arrays, to feed back; the rest as numpy). With ``timings``
+    (``{stage: [seconds]}``) each stage is waited for (``block_until_ready``) and timed.
+
+    ``stages``: ``(name, call, input names)``, ``call(*arrays) -> {name: array}``.
+    ``signature``: checked on every call when given (artefacts: fixed shapes).
+    """
+
+    def __init__(self, stages, *, method: str, output_names, state_signature: dict, signature: dict | None = None,
+                 what: str = "query", depth_compat: str | None = None):
+        self.stages = tuple(stages)
+        self.method = method
+        self.output_names = tuple(output_names)
+        self.state_signature = dict(state_signature)
+        self.signature = signature
+        self.what = what
+        self.depth_compat = depth_compat
+
+    @property
+    def stage_names(self) -> tuple[str, ...]:
+        return tuple(s[0] for s in self.stages)
+
+    @property
+    def needs_t_norm(self) -> bool:
+        return self.depth_compat is not None
+
+    def initial_state(self) -> dict:
+        """The recurrent depth state before the first window: zeros, as the reference starts
+        (on the device, as every later state is, so the first window compiles nothing new)."""
+        import jax
+
+        return {k: jax.device_put(np.zeros(s, d)) for k, (s, d) in self.state_signature.items()}
+
+    def __call__(self, *, timings: dict | None = None, clock=time.perf_counter, **inputs) -> dict:
+        import jax
+
+        if self.signature is not None:
+            check_inputs(inputs, self.signature, what=self.what)
+        env = dict(inputs)
+        for name, call, names in self.stages:
+            t0 = clock()
+            out = call(*(env[k] for k in names))
+            if timings is not None:
+                jax.block_until_ready(out)
+                timings.setdefault(name, []).append(clock() - t0)
+            env.update(out)
+        return {k: (env[k] if k in self.state_signature else np.asarray(env[k])) for k in self.output_names}
+
+
+class Artefact(QueryChain):
+    """A loaded artefact (see the module docstring); ``timing``: ``"stages"`` runs the chain
+    of stage functions, ``"fused"`` the one fused function (exported with ``--fused``).
+    Every call checks each input's shape and dtype against the manifest. Needs jax only."""
+
+    def __init__(self, directory, *, timing: str = "stages"):
+        import jax
+
+        if timing not in TIMINGS:
+            raise EventGemError(f"unknown timing {timing!r}; expected one of {', '.join(TIMINGS)}")
+        man = _read_manifest(directory, "artefact", ARTEFACT_FORMAT)
+        self.manifest = man
+        self.directory = os.fspath(directory)
+        backend = jax.default_backend()
+        if backend not in man["platforms"]:
+            raise EventGemError(f"{self.directory}: exported for {', '.join(man['platforms'])}, "
+                                f"not this {backend} backend (re-export with --platforms {backend})")
+        if timing == "fused":
+            if not man.get("fused"):
+                raise EventGemError(f"{self.directory}: holds no fused function (export it with --fused), "
+                                    f"or use --timing stages")
+            parts = [("query", man["fused"], man["input_order"])]
+        else:
+            parts = [(s["name"], s["file"], s["input_order"]) for s in man["stages"]]
+        stages = []
+        for name, file, ins in parts:
+            exp = self._load(file)
+            stages.append((name, jax.jit(exp.call), tuple(ins)))
+        sig = {k: (tuple(s), d) for k, (s, d) in man["inputs"].items()}
+        super().__init__(stages, method=man["method"], output_names=list(man["outputs"]),
+                         state_signature={k: sig[k] for k in man["state"]}, signature=sig, what=self.directory,
+                         depth_compat=man["depth_compat"])
+
+    def _load(self, file):
+        import jax
+
+        path = os.path.join(self.directory, file)
+        try:
+            with open(path, "rb") as f:
+                return _flatbuffers(jax.export.deserialize, bytearray(f.read()))
+        except EventGemError:
+            raise
+        except Exception as exc:  # noqa: BLE001 - a missing or damaged blob fails deep inside jax
+            raise EventGemError(f"{path}: unreadable exported function ({exc})") from None
+
+
+def live_query(weights_root, *, sensor_hw: tuple[int, int], top_k: int, method: str = "global",
+               timing: str = "stages", compat: str | None = "eventgem-0.1.0"):
+    """The same query chain, jit-compiled from the Python model code (``--weights``), stage
+    by stage (``timing="stages"``) or fused; the representation stage recompiles per
+    event-capacity bucket. Returns (:class:`QueryChain`, weights fingerprint)."""
+    import jax
+
+    from eventgem_jax import pipeline as PL
+
+    _check_method(method)
+    if timing not in TIMINGS:
+        raise EventGemError(f"unknown timing {timing!r}; expected one of {', '.join(TIMINGS)}")
+    dirs = PL.weights_dirs(weights_root, METHOD_MODELS[method])
+    spec = query_spec(dirs, method=method, sensor_hw=sensor_hw, top_k=top_k, compat=compat)
+    if timing == "fused":
+        stages = [("query", jax.jit(spec.fused()), spec.input_names)]
+    else:
+        stages = [(s.name, jax.jit(s.fn), s.inputs) for s in spec.stages]
+    state = {k: (tuple(s), "float32") for k, s in zip(spec.state_inputs, (s for s in spec.state_shapes for _ in "hc"))}
+    chain = QueryChain(stages, method=method, output_names=spec.output_names, state_signature=state,
+                       what="--weights", depth_compat=spec.depth_compat)
+    return chain, weights_fingerprint(dirs)
 
 
 # --------------------------------------------------------------------------- the localiser
 
 
-def check_compatible(bank: Bank, *, weights: dict, method: str, sensor_hw, what: str) -> None:
-    """Refuses a bank built with other weights, another method or another sensor size."""
+def check_compatible(bank: Bank, *, weights: dict, method: str, sensor_hw, what: str,
+                     depth_compat: str | None = None) -> None:
+    """Refuses a bank built with other weights, another method, another sensor size or (method
+    eventgem-d) another Tencode convention."""
     m = bank.manifest
     if m["method"] != method:
         raise EventGemError(f"the bank was built for method {m['method']!r} but {what} runs {method!r}")
+    if method == "eventgem-d" and m.get("depth_compat") != depth_compat:
+        raise EventGemError(f"the bank's depth maps use Tencode compat {m.get('depth_compat')!r} but {what} uses "
+                            f"{depth_compat!r}; build both with the same --tencode setting")
     if list(m["sensor_hw"]) != list(sensor_hw):
         raise EventGemError(f"the bank's sensor is {m['sensor_hw'][1]}x{m['sensor_hw'][0]} but {what} expects "
                             f"{sensor_hw[1]}x{sensor_hw[0]}")
@@ -495,6 +762,10 @@ def bank_inputs(bank: Bank, size: int) -> dict:
     if bank.method in ("eventgem", "eventgem-d"):
         out.update(bank_keypoints=pad(a["keypoints"], np.float32), bank_kp_descriptors=pad(a["kp_descriptors"], np.float32),
                    bank_kp_valid=pad(a["kp_valid"], bool))
+    if bank.method == "eventgem-d":  # the depth re-rank's reference thumbnails, computed once
+        from eventgem_jax.rerank import depth_thumbnails
+
+        out["bank_depth_thumbs"] = pad(np.asarray(depth_thumbnails(a["depth"])), np.float32)
     return out
 
 
@@ -504,9 +775,9 @@ def localize(source, bank: Bank, query, *, capacity: int | None, window_kw: dict
 
     Args:
       source: an :class:`~eventgem_jax.readers.EventSource`.
-      bank: the reference :class:`Bank` (method ``global`` or ``eventgem``).
-      query: ``query(**inputs) -> {"indices", "scores", ...}`` (an :class:`Artefact` or
-        :func:`live_query`'s function).
+      bank: the reference :class:`Bank` (any method; the query's).
+      query: a :class:`QueryChain` (an :class:`Artefact` or :func:`live_query`'s chain): each
+        of its stages is timed; a recurrent depth state is threaded from window to window.
       capacity: the artefact's fixed event capacity; None buckets per window (live model).
       window_kw: ``window_us``, ``offset_us``, ``max_windows``, ``hot_pixels``, ``max_capacity``.
       realtime: pace windows at the recorded rate (window i is processed no earlier than
@@ -515,9 +786,15 @@ def localize(source, bank: Bank, query, *, capacity: int | None, window_kw: dict
       bank_size: pad the bank to this many rows (the artefact's); None: the bank's size.
 
     Returns:
-      the latency summary (:func:`latency_summary`); windows the capacity cannot hold are
-      reported through ``emit`` as ``{"window": i, "error": ...}`` and skipped.
+      the latency summary (:func:`latency_summary`): stages ``read``, ``pad``, then the
+      query's own stages (``representations``, ``global``, [``keypoints``, [``depth``,]]
+      ``rank``; ``query`` alone for a fused function), ``query`` (all of them) and
+      ``end_to_end``. Windows the capacity cannot hold are reported through ``emit`` as
+      ``{"window": i, "error": ...}`` and skipped (the depth state skips them too).
     """
+    import jax
+
+    from eventgem_jax.representations import tencode_compat_times
     from eventgem_jax.windows import (
         FilterReport,
         bucket_capacity,
@@ -527,7 +804,8 @@ def localize(source, bank: Bank, query, *, capacity: int | None, window_kw: dict
 
     emit = emit or _print_json
     size = bank.size if bank_size is None else bank_size
-    bank_in = bank_inputs(bank, size)
+    bank_in = {k: jax.device_put(v) for k, v in bank_inputs(bank, size).items()}  # on the device once
+    state = query.initial_state()
     positions = bank.arrays.get("positions")
     t_ref = bank.arrays["t_start_us"]
     window_us = window_kw["window_us"]
@@ -538,13 +816,16 @@ def localize(source, bank: Bank, query, *, capacity: int | None, window_kw: dict
                            report=report)
     from eventgem_jax.windows import MIN_CAPACITY
 
-    secs = {"read": [], "pad": [], "query": [], "end_to_end": []}
+    stage_names = [s for s in query.stage_names if s != "query"]
+    secs = {"read": [], "pad": [], **{s: [] for s in stage_names}, "query": [], "end_to_end": []}
     # Compile before the stream starts, so the first window's latency is a steady-state one.
     tw = clock()
     c = capacity if capacity is not None else MIN_CAPACITY
     empty = {"x": np.zeros(c, np.int16), "y": np.zeros(c, np.int16), "t": np.zeros(c, np.int32), "p": np.zeros(c, np.uint8),
-                 "valid": np.zeros(c, bool), "t_len": np.int32(window_us)}
-    query(**empty, **bank_in)
+             "valid": np.zeros(c, bool), "t_len": np.int32(window_us)}
+    if query.needs_t_norm:
+        empty["t_norm"] = np.zeros(c, np.float32)
+    query(**empty, **state, **bank_in)  # its state output is discarded: the stream starts from zeros
     warmup_s = clock() - tw
     start_wall = clock()
     it = iter(windows)
@@ -569,9 +850,15 @@ def localize(source, bank: Bank, query, *, capacity: int | None, window_kw: dict
             emit({"window": w.index, "t_start_us": int(w.t_start_us), "error": str(exc)})
             i += 1
             continue
+        win = {"x": ev.x, "y": ev.y, "t": ev.t, "p": ev.p, "valid": ev.valid,
+               "t_len": np.int32(w.t_end_us - w.t_start_us)}
+        if query.needs_t_norm:  # Tencode compat eventgem-0.1.0: float32 epoch ns, formed on the host
+            win["t_norm"] = np.zeros(cap, np.float32)
+            win["t_norm"][:len(w.events)] = tencode_compat_times(w.events.t)
         t2 = clock()
-        out = query(x=ev.x, y=ev.y, t=ev.t, p=ev.p, valid=ev.valid, t_len=np.int32(w.t_end_us - w.t_start_us),
-                    **bank_in)
+        timings = {}
+        out = query(**win, **state, **bank_in, timings=timings, clock=clock)
+        state = {k: out[k] for k in state}
         t3 = clock()
         best = int(out["indices"][0])
         rec = {"window": w.index, "t_start_us": int(w.t_start_us), "place": best,
@@ -581,6 +868,8 @@ def localize(source, bank: Bank, query, *, capacity: int | None, window_kw: dict
         emit(rec)
         secs["read"].append(read_s)
         secs["pad"].append(t2 - t1)
+        for s in stage_names:
+            secs[s].extend(timings[s])
         secs["query"].append(t3 - t2)
         secs["end_to_end"].append(t3 - t0)
         i += 1
@@ -606,19 +895,21 @@ def _print_json(rec: dict) -> None:
 __all__ = [
     "Artefact",
     "Bank",
+    "QueryChain",
+    "QuerySpec",
+    "Stage",
     "bank_inputs",
     "build_bank",
     "check_compatible",
     "check_inputs",
-    "eventgem_query_fn",
     "export_query",
-    "global_query_fn",
-    "input_signature",
     "latency_summary",
     "live_query",
     "load_bank",
     "localize",
+    "query_spec",
     "save_artefact",
     "save_bank",
+    "state_names",
     "weights_fingerprint",
 ]

@@ -222,10 +222,14 @@ def eventgem_rank(sim: np.ndarray, kp_ref=None, kp_qry=None, depth_ref=None, dep
 # --------------------------------------------------------------------------- random weights
 
 
-def write_random_weights(root, *, seed: int = 0, models=MODELS, small: bool = False, overwrite: bool = False) -> dict:
+def write_random_weights(root, *, seed: int = 0, models=MODELS, small: bool = False, overwrite: bool = False,
+                         depth_config: dict | None = None) -> dict:
     """Random-init weight directories in the converted format (for demos and tests only:
     they carry no knowledge of places). ``small`` shrinks the ECDPT ViT to 2 blocks so
-    tests compile quickly. Returns ``{model: dir}``."""
+    tests compile quickly. ``depth_config``: fields of
+    :class:`~eventgem_jax.models.depthanyevent.DepthAnyEventConfig` to override (e.g.
+    ``{"recurrent": True}`` for a RecDAv2, or a small ``input_size_height`` /
+    ``input_size_width`` so the depth network runs on few tokens). Returns ``{model: dir}``."""
     from flax import nnx
 
     from eventgem_jax.checkpoint import save_weights
@@ -255,7 +259,7 @@ def write_random_weights(root, *, seed: int = 0, models=MODELS, small: bool = Fa
             from eventgem_jax.depth import MODEL_NAME
             from eventgem_jax.models.depthanyevent import DepthAnyEvent, DepthAnyEventConfig
 
-            cfg = DepthAnyEventConfig()
+            cfg = DepthAnyEventConfig(**(depth_config or {}))
             params, conf = pure(lambda: DepthAnyEvent(cfg, rngs=nnx.Rngs(seed))), cfg.to_json()
         else:
             raise EventGemError(f"unknown model {m!r}; expected one of {MODELS}")

@@ -55,9 +55,21 @@ def bank(tmp_path_factory, weights, traverse):
 def artefact(tmp_path_factory, weights):
     out = tmp_path_factory.mktemp("a") / "art"
     assert main(["export", "--weights", str(weights), "--method", "global", "--sensor", "346x260", "--platforms",
-                 "cpu,cuda,tpu", "--capacity", str(CAP), "--bank-size", str(BANK), "--top-k", str(K),
+                 "cpu,cuda,tpu", "--capacity", str(CAP), "--bank-size", str(BANK), "--top-k", str(K), "--fused",
                  "--out", str(out)]) == 0
     return out
+
+
+DEPTH_CFG = {"recurrent": True, "input_size_height": 84, "input_size_width": 112}  # a RecDAv2 on 6x9 tokens
+
+
+@pytest.fixture(scope="module")
+def weights_all(tmp_path_factory, weights):
+    """ecdpt (the 2-block one above), SuperEvent and a recurrent Depth AnyEvent."""
+    root = tmp_path_factory.mktemp("wall")
+    write_random_weights(root, small=True, models=("superevent", "depthanyevent"), depth_config=DEPTH_CFG)
+    (root / "ecdpt").symlink_to(weights / "ecdpt")
+    return root
 
 
 def _windows(path, window_us=50_000):
@@ -92,6 +104,9 @@ def test_bank_refuses_existing_and_leaves_nothing_on_failure(tmp_path, bank, tra
 def test_artefact_matches_live_pipeline(artefact, bank, traverse):
     art = D.Artefact(artefact)
     assert art.manifest["platforms"] == ["cpu", "cuda", "tpu"]  # lowered for all three; only cpu runs here
+    assert art.stage_names == ("representations", "global", "rank") and art.manifest["format"] == 2
+    fused = D.Artefact(artefact, timing="fused")
+    assert fused.stage_names == ("query",)
     b = D.load_bank(bank)
     ref = b.arrays["descriptors"]
     bank_arr = np.zeros((BANK, ref.shape[1]), np.float32)
@@ -110,6 +125,25 @@ def test_artefact_matches_live_pipeline(artefact, bank, traverse):
         np.testing.assert_array_equal(out["indices"], order)
         np.testing.assert_allclose(out["scores"], sim[order], atol=1e-5)
         assert out["indices"][0] == w.index
+        f = fused(x=ev.x, y=ev.y, t=ev.t, p=ev.p, valid=ev.valid, t_len=np.int32(50_000), bank=bank_arr,
+                  bank_valid=valid)
+        # the chain equals the one fused function (XLA may fuse across the stage boundaries: float32 rounding)
+        np.testing.assert_array_equal(f["indices"], out["indices"])
+        np.testing.assert_allclose(f["descriptor"], out["descriptor"], atol=1e-6)
+        np.testing.assert_allclose(f["scores"], out["scores"], atol=1e-6)
+
+
+def test_artefact_refuses_other_formats(artefact, tmp_path):
+    import shutil
+
+    shutil.copytree(artefact, tmp_path / "old")
+    man = json.loads((tmp_path / "old" / "manifest.json").read_text())
+    (tmp_path / "old" / "manifest.json").write_text(json.dumps(dict(man, format=1)))
+    with pytest.raises(EventGemError, match="artefact format 1, this version reads 2"):
+        D.Artefact(tmp_path / "old")
+    (tmp_path / "old" / "manifest.json").write_text(json.dumps(dict(man, fused=None)))
+    with pytest.raises(EventGemError, match="holds no fused function"):
+        D.Artefact(tmp_path / "old", timing="fused")
 
 
 def test_artefact_refuses_other_shapes(artefact):
@@ -135,12 +169,20 @@ def test_localize_artefact_and_weights_agree(artefact, bank, weights, traverse, 
     assert main(["localize", "--bank", str(bank), "--weights", str(weights), "--source",
                  str(traverse / "a.npz"), "--top-k", "3"]) == 0
     w = _lines(capsys.readouterr().out)
+    assert main(["localize", "--bank", str(bank), "--artefact", str(artefact), "--source",
+                 str(traverse / "a.npz"), "--timing", "fused"]) == 0
+    f = _lines(capsys.readouterr().out)
+    assert [r["place"] for r in f[:-1]] == [0, 1, 2, 3]
+    assert set(f[-1]["summary"]["stages"]) == {"read", "pad", "query", "end_to_end"}
     summary = a[-1]["summary"]
     assert [r["place"] for r in a[:-1]] == [0, 1, 2, 3] == [r["place"] for r in w[:-1]]  # itself
     np.testing.assert_allclose([r["score"] for r in a[:-1]], 1.0, atol=1e-5)
     np.testing.assert_allclose([r["score"] for r in a[:-1]], [r["score"] for r in w[:-1]], atol=1e-5)
     np.testing.assert_allclose([r["position"] for r in a[:-1]], [[10, 0], [30, 0], [50, 0], [70, 0]], atol=1e-9)
-    assert summary["windows"] == 4 and set(summary["stages"]) == {"read", "pad", "query", "end_to_end"}
+    names = {"read", "pad", "representations", "global", "rank", "query", "end_to_end"}
+    assert summary["windows"] == 4 and set(summary["stages"]) == names == set(w[-1]["summary"]["stages"])
+    st = summary["stages"]  # the stages are timed one after another inside the query
+    assert sum(st[s]["mean_ms"] for s in ("representations", "global", "rank")) <= st["query"]["mean_ms"]
     e2e = [r["latency_ms"] for r in a[:-1]]
     s = summary["stages"]["end_to_end"]
     np.testing.assert_allclose([s["mean_ms"], s["median_ms"], s["max_ms"]],
@@ -211,20 +253,18 @@ def test_export_refuses_bad_settings(weights, tmp_path, capsys):
     assert not (tmp_path / "a").exists()
 
 
-def test_eventgem_artefact_matches_pipeline_rerank(tmp_path, weights, traverse):
+def test_eventgem_artefact_matches_pipeline_rerank(tmp_path, weights_all, traverse):
     from eventgem_jax.pipeline import RankConfig, eventgem_rank
     from eventgem_jax.rerank import KeypointSet
     from eventgem_jax.windows import pad_window
 
-    root = tmp_path / "w"
-    write_random_weights(root, small=True, models=("superevent",))
-    (root / "ecdpt").symlink_to(weights / "ecdpt")
+    root = weights_all
     arrays, man = D.build_bank(lambda: open_events(traverse / "a.npz"), root, method="eventgem",
                                window_kw={"window_us": 50_000}, batch_size=4)
     D.save_bank(tmp_path / "bank", arrays, man)
-    blob, aman = D.export_query(root, method="eventgem", sensor_hw=(260, 346), capacity=CAP, bank_size=4, top_k=K,
-                                platforms=("cpu",))  # cpu, cuda and tpu lowering: test_artefact_matches_live_pipeline
-    D.save_artefact(tmp_path / "art", blob, aman)
+    files, aman = D.export_query(root, method="eventgem", sensor_hw=(260, 346), capacity=CAP, bank_size=4, top_k=K,
+                                 platforms=("cpu",))  # cpu, cuda and tpu lowering: test_artefact_matches_live_pipeline
+    D.save_artefact(tmp_path / "art", files, aman)
     art = D.Artefact(tmp_path / "art")
     b = D.load_bank(tmp_path / "bank")
     bank_in = D.bank_inputs(b, 4)
@@ -241,3 +281,51 @@ def test_eventgem_artefact_matches_pipeline_rerank(tmp_path, weights, traverse):
         np.testing.assert_allclose(out["scores"], np.sort(col)[::-1][:K], atol=1e-4)
         np.testing.assert_allclose(col[out["indices"]], out["scores"], atol=1e-4)
         assert out["indices"][0] == i and out["scores"][0] > 1.0  # itself, with inliers added
+
+
+def test_eventgem_d_artefact_matches_live_and_offline_pipeline(tmp_path, weights_all, traverse):
+    """eventgem-d with a recurrent depth model: the artefact's stage chain, its fused function and
+    the live (--weights) chain agree, the localiser threading the depth state; and each window's
+    ranking equals the offline pipeline's (eventgem_rank on depth_maps of the same windows)."""
+    from eventgem_jax.pipeline import RankConfig, Timed, depth_maps, eventgem_rank
+    from eventgem_jax.rerank import KeypointSet
+
+    src = lambda: open_events(traverse / "a.npz")
+    arrays, man = D.build_bank(src, weights_all, method="eventgem-d", window_kw={"window_us": 50_000}, batch_size=4)
+    D.save_bank(tmp_path / "bank", arrays, man)
+    b = D.load_bank(tmp_path / "bank")
+    files, aman = D.export_query(weights_all, method="eventgem-d", sensor_hw=(260, 346), capacity=CAP, bank_size=4,
+                                 top_k=K, platforms=("cpu", "cuda", "tpu"), fused=True)
+    assert aman["platforms"] == ["cpu", "cuda", "tpu"]
+    assert [s["name"] for s in aman["stages"]] == ["representations", "global", "keypoints", "depth", "rank"]
+    assert aman["state"] == list(D.state_names()) and aman["depth_compat"] == "eventgem-0.1.0"
+    depth_stage = aman["stages"][3]
+    assert depth_stage["input_order"] == ["depth_input", *D.state_names()]
+    for name in D.state_names():  # the state goes in and comes out with the same signature
+        assert aman["inputs"][name] == aman["outputs"][name] == depth_stage["outputs"][name]
+    D.save_artefact(tmp_path / "art", files, aman)
+    runs = {}
+    for name, q, cap, size in (("stages", D.Artefact(tmp_path / "art"), CAP, 4),
+                               ("fused", D.Artefact(tmp_path / "art", timing="fused"), CAP, 4),
+                               ("live", D.live_query(weights_all, sensor_hw=(260, 346), top_k=K,
+                                                     method="eventgem-d")[0], None, None)):
+        out = []
+        s = D.localize(src(), b, q, capacity=cap, window_kw={"window_us": 50_000}, emit=out.append, bank_size=size)
+        runs[name] = out
+        if name != "fused":
+            assert {"representations", "global", "keypoints", "depth", "rank"} <= set(s["stages"])
+    # the offline pipeline: a fresh depth pass over the same windows (state from zeros, as the localiser)
+    dq = depth_maps(src, str(weights_all / "depthanyevent"), window_kw={"window_us": 50_000}, timer=Timed())
+    np.testing.assert_allclose(dq, b.arrays["depth"], atol=1e-4)
+    ref = KeypointSet(b.arrays["keypoints"], b.arrays["kp_descriptors"], b.arrays["kp_valid"])
+    desc = b.arrays["descriptors"]
+    for i, rec in enumerate(runs["stages"]):
+        qry = KeypointSet(*(a[i:i + 1] for a in ref))
+        col = eventgem_rank(desc @ desc[i:i + 1].T, ref, qry, b.arrays["depth"], dq[i:i + 1],
+                            config=RankConfig(top_k=K, query_batch=1))["depth"][:, 0]
+        assert rec["place"] == int(np.argmax(col)) == i
+        np.testing.assert_allclose(rec["score"], col.max(), atol=1e-4)
+        for other in ("fused", "live"):
+            assert runs[other][i]["place"] == rec["place"]
+            np.testing.assert_allclose(runs[other][i]["score"], rec["score"], atol=1e-5)
+    assert len(runs["stages"]) == 4

@@ -2,10 +2,17 @@
 
 One JSON line per window on stdout, flushed as it is written: ``window``, ``t_start_us``,
 ``place`` (bank index), ``place_t_start_us``, ``position`` (null without a pose track),
-``score`` (cosine similarity), ``latency_ms``; a window the artefact's capacity cannot hold
-gives ``{"window", "t_start_us", "error"}`` instead. The last line is ``{"summary": ...}``: per
-stage (read, pad, query, end_to_end) mean / median / p95 / max in ms, and the windows whose
-end-to-end time exceeded the window length.
+``score`` (cosine similarity for global, 1 - the re-ranked distance for eventgem and
+eventgem-d), ``latency_ms``; a window the artefact's capacity cannot hold gives
+``{"window", "t_start_us", "error"}`` instead. The last line is ``{"summary": ...}``: per
+stage mean / median / p95 / max in ms, and the windows whose end-to-end time exceeded the
+window length. The stages are read, pad, then with ``--timing stages`` (default) the query's
+own: representations, global, keypoints (eventgem, eventgem-d), depth (eventgem-d), rank, each
+waited for and timed on its own; then query (their sum) and end_to_end. ``--timing fused``
+runs the query as one function (an artefact exported with ``--fused``, or one jit of the whole
+chain with ``--weights``) and reports query only. --weights and --artefact give the same stage
+names. eventgem-d with a recurrent depth model carries its state from window to window,
+starting from zeros.
 """
 
 from __future__ import annotations
@@ -28,6 +35,9 @@ def add_arguments(p) -> None:
     g.add_argument("--artefact", metavar="ARTEFACT", help="run an artefact from eventgem export (jax only)")
     p.add_argument("--source", required=True, dest="file", metavar="FILE", help="event recording to stream")
     p.add_argument("--realtime", action="store_true", help="pace windows at the recorded rate")
+    p.add_argument("--timing", choices=("stages", "fused"), default="stages",
+                   help="stages: run and time the query stage by stage (default); fused: as one function "
+                        "(an artefact needs export --fused)")
     p.add_argument("--top-k", type=int, default=50,
                    help="--weights: shortlist / ranked places per window (default 50, EventGeM's k)")
     p.add_argument("--max-windows", type=int, default=None, help="stop after N windows")
@@ -45,24 +55,24 @@ def run(args) -> int:
     if args.max_windows is not None and args.max_windows <= 0:
         raise EventGemError(f"--max-windows must be positive, got {args.max_windows}")
     bank = D.load_bank(args.bank)
-    if bank.method not in D.EXPORT_METHODS:
-        raise EventGemError(f"localize runs methods {', '.join(D.EXPORT_METHODS)} so far; the bank is "
-                            f"{bank.method!r} (rebuild it with --method eventgem or global)")
     source = open_source(args)
     hw = (source.height, source.width)
     if args.artefact:
-        art = D.Artefact(args.artefact)
+        art = D.Artefact(args.artefact, timing=args.timing)
         man = art.manifest
         if list(man["sensor_hw"]) != list(hw):
             raise EventGemError(f"the artefact is for a {man['sensor_hw'][1]}x{man['sensor_hw'][0]} sensor, the "
                                 f"source is {hw[1]}x{hw[0]}")
-        D.check_compatible(bank, weights=man["weights"], method=man["method"], sensor_hw=hw, what="the artefact")
+        D.check_compatible(bank, weights=man["weights"], method=man["method"], sensor_hw=hw, what="the artefact",
+                           depth_compat=man["depth_compat"])
         query, capacity, bank_size = art, man["capacity"], man["bank_size"]
     else:
         if args.top_k <= 0:
             raise EventGemError(f"--top-k must be positive, got {args.top_k}")
-        query, fp = D.live_query(args.weights, sensor_hw=hw, top_k=min(args.top_k, bank.size), method=bank.method)
-        D.check_compatible(bank, weights=fp, method=bank.method, sensor_hw=hw, what="--weights")
+        compat = bank.manifest.get("depth_compat")
+        query, fp = D.live_query(args.weights, sensor_hw=hw, top_k=min(args.top_k, bank.size), method=bank.method,
+                                 timing=args.timing, compat=compat)
+        D.check_compatible(bank, weights=fp, method=bank.method, sensor_hw=hw, what="--weights", depth_compat=compat)
         capacity, bank_size = None, None
     w = bank.manifest["window"]
     hot = None if args.hot_pixels is None else load_hot_pixels(args.hot_pixels)

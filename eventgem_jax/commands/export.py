@@ -1,4 +1,4 @@
-"""``eventgem export``: the per-window query as ``jax.export`` artefact.
+"""``eventgem export``: the per-window query as a ``jax.export`` artefact.
 
 The artefact (a directory, format 2; see :mod:`eventgem_jax.deploy` for every input and output)
 holds one serialized function per stage of the query, representations -> global [-> keypoints

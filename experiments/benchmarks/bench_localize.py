@@ -14,7 +14,9 @@
   model code); ``jit_fused``: the whole chain as one jit.
 * ``pipeline``: the offline :mod:`eventgem_jax.pipeline` functions at batch 1, one window at a
   time (``global_descriptors`` / ``keypoint_sets`` / ``depth_maps`` with ``batch_size=1``, then
-  ``eventgem_rank`` with ``query_batch=1``), its per-stage seconds from ``pipeline.Timed``.
+  ``eventgem_rank`` with ``query_batch=1``), its per-stage seconds from ``pipeline.Timed``
+  (``rerank`` and ``depth_rerank`` are parts of ``rank``); its Hz counts those stages' seconds
+  only, not the weight loading each of these functions does first.
 * Every variant first runs once untimed (compiles), then ``--rounds`` rounds run every variant in
   turn (alternating, so the shared machine's load hits all alike); Hz = windows / summed
   end-to-end seconds of each round, and the ratios compare variants within the same round.
@@ -45,7 +47,6 @@ def _pipeline(method, src, wdir, kw, bank, k):
     from eventgem_jax.rerank import KeypointSet
 
     timer = Timed()
-    t0 = time.perf_counter()
     q, _ = global_descriptors(src, f"{wdir}/ecdpt", window_kw=kw, timer=timer, batch_size=1)
     a = bank.arrays
     sim = a["descriptors"] @ q.T  # (R, Q)
@@ -60,7 +61,8 @@ def _pipeline(method, src, wdir, kw, bank, k):
     t1 = time.perf_counter()
     eventgem_rank(sim, kp_ref, kp_q, d_ref, d_q, config=RankConfig(top_k=k, query_batch=1), timer=timer)
     timer.add("rank", time.perf_counter() - t1)  # all of eventgem_rank: its rerank / depth_rerank are parts of it
-    dt = time.perf_counter() - t0
+    # the per-window work only: model loading (each pipeline function loads its weights) is excluded
+    dt = sum(timer.seconds.get(k, 0.0) for k in ("representations", "global", "keypoints", "depth", "rank"))
     n = len(q)
     return n / dt, {s: v / n * 1e3 for s, v in timer.seconds.items()}
 

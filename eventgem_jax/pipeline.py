@@ -437,9 +437,10 @@ def write_random_weights(root, *, seed: int = 0, models=MODELS, small: bool = Fa
                          depth_config=None) -> dict:
     """Random-init weight directories in the converted format (for demos and tests only:
     they carry no knowledge of places). ``small`` shrinks the ECDPT ViT to 2 blocks so
-    tests compile quickly; ``depth_config``: a
-    :class:`~eventgem_jax.models.depthanyevent.DepthAnyEventConfig` instead of the default
-    (e.g. recurrent, or a small input size for tests). Returns ``{model: dir}``."""
+    tests compile quickly. ``depth_config``: a
+    :class:`~eventgem_jax.models.depthanyevent.DepthAnyEventConfig`, or a dict of its fields to
+    override (e.g. ``{"recurrent": True}`` for a RecDAv2, or a small ``input_size_height`` /
+    ``input_size_width`` so the depth network runs on few tokens). Returns ``{model: dir}``."""
     from flax import nnx
 
     from eventgem_jax.checkpoint import save_weights
@@ -469,7 +470,8 @@ def write_random_weights(root, *, seed: int = 0, models=MODELS, small: bool = Fa
             from eventgem_jax.depth import MODEL_NAME
             from eventgem_jax.models.depthanyevent import DepthAnyEvent, DepthAnyEventConfig
 
-            cfg = DepthAnyEventConfig() if depth_config is None else depth_config
+            cfg = depth_config if isinstance(depth_config, DepthAnyEventConfig) \
+                else DepthAnyEventConfig(**(depth_config or {}))
             params, conf = pure(lambda: DepthAnyEvent(cfg, rngs=nnx.Rngs(seed))), cfg.to_json()
         else:
             raise EventGemError(f"unknown model {m!r}; expected one of {MODELS}")

@@ -2,9 +2,19 @@
 
 One JSON line per window on stdout, flushed as it is written: ``window``, ``t_start_us``,
 ``place`` (bank index), ``place_t_start_us``, ``position`` (null without a pose track),
-``score`` (cosine similarity), ``latency_ms``; a window the artefact's capacity cannot hold
-gives ``{"window", "t_start_us", "error"}`` instead. Stream events are lines with an
-``event`` key:
+``score`` (cosine similarity for global, 1 - the re-ranked distance for eventgem and
+eventgem-d), ``latency_ms``; a window the artefact's capacity cannot hold gives
+``{"window", "t_start_us", "error"}`` instead. The last line is ``{"summary": ...}``: per
+stage mean / median / p95 / max in ms, and the windows whose end-to-end time exceeded the
+window length. The stages are read, pad, then with ``--timing stages`` (default) the query's
+own: representations, global, keypoints (eventgem, eventgem-d), depth (eventgem-d), rank, each
+waited for and timed on its own; then query (their sum) and end_to_end. ``--timing fused``
+runs the query as one function (an artefact exported with ``--fused``, or one jit of the whole
+chain with ``--weights``) and reports query only. --weights and --artefact give the same stage
+names. eventgem-d with a recurrent depth model carries its state from window to window,
+starting from zeros.
+
+Stream events are lines with an ``event`` key:
 
   stall             no packet for --stall-timeout s (live sources; repeated each period while
                     it lasts; ``action`` "waiting", or "end" once --stall-abort is reached)
@@ -17,17 +27,17 @@ gives ``{"window", "t_start_us", "error"}`` instead. Stream events are lines wit
   ended_mid_window  the stream ended inside a window: a partial window is not a window
                     (Event-LAB), so it is not localised; ``window``, ``t_start_us``, ``events``
 
-The last line is ``{"summary": ...}``: per stage (read, pad, query, end_to_end) mean / median /
-p95 / max in ms, the windows whose end-to-end time exceeded the window length, and ``end``
-("end of file", "disconnected", "stall abort", "max windows", "error", "interrupted"),
-``error``, ``ended_mid_window``, ``partial_window_events``, ``stalls``, ``malformed_dropped``.
+The summary also holds ``end`` ("end of file", "disconnected", "stall abort", "max windows",
+"error", "interrupted"), ``error``, ``ended_mid_window``, ``partial_window_events``, ``stalls``,
+``malformed_dropped``.
 
 A live source is ``--source tcp://HOST:PORT``: a dv-processing NetworkWriter or DV's network
 output (needs the ``live`` extra: pip install 'eventgem-jax[live]'); the sensor size is the
 stream's; packets are queued from the moment of connecting, so none is lost while the model
 compiles. For a live source the read stage starts when the localiser takes the packet that
-completes the window (the wait for the sender is excluded). dv-processing 2.0.4 aborts the whole process on a packet whose bytes do not parse (its
-reader thread throws); the lines already written stand.
+completes the window (the wait for the sender is excluded). dv-processing 2.0.4 aborts the
+whole process on a packet whose bytes do not parse (its reader thread throws); the lines
+already written stand.
 
 Exit status: 0 when the stream ends (end of file, the sender disconnecting, --max-windows),
 also inside a window; 3 after --stall-abort; 2 with ``eventgem: error: ...`` on stderr when
@@ -62,6 +72,9 @@ def add_arguments(p) -> None:
                    help="live source: end the run (exit 3) after S seconds without a packet (default: keep waiting)")
     p.add_argument("--connect-timeout", type=float, default=5.0, metavar="S",
                    help="live source: give up connecting after S seconds (default 5)")
+    p.add_argument("--timing", choices=("stages", "fused"), default="stages",
+                   help="stages: run and time the query stage by stage (default); fused: as one function "
+                        "(an artefact needs export --fused)")
     p.add_argument("--top-k", type=int, default=50,
                    help="--weights: shortlist / ranked places per window (default 50, EventGeM's k)")
     p.add_argument("--max-windows", type=int, default=None, help="stop after N windows")
@@ -90,9 +103,6 @@ def run(args) -> int:
         if args.format != "auto" or args.time_unit != "auto":
             raise EventGemError("--format and --time-unit apply to recordings; a live stream declares its own (us)")
     bank = D.load_bank(args.bank)
-    if bank.method not in D.EXPORT_METHODS:
-        raise EventGemError(f"localize runs methods {', '.join(D.EXPORT_METHODS)} so far; the bank is "
-                            f"{bank.method!r} (rebuild it with --method eventgem or global)")
     if live:
         from eventgem_jax.readers import open_network
 
@@ -101,18 +111,21 @@ def run(args) -> int:
         source = open_source(args)
     hw = (source.height, source.width)
     if args.artefact:
-        art = D.Artefact(args.artefact)
+        art = D.Artefact(args.artefact, timing=args.timing)
         man = art.manifest
         if list(man["sensor_hw"]) != list(hw):
             raise EventGemError(f"the artefact is for a {man['sensor_hw'][1]}x{man['sensor_hw'][0]} sensor, the "
                                 f"source is {hw[1]}x{hw[0]}")
-        D.check_compatible(bank, weights=man["weights"], method=man["method"], sensor_hw=hw, what="the artefact")
+        D.check_compatible(bank, weights=man["weights"], method=man["method"], sensor_hw=hw, what="the artefact",
+                           depth_compat=man["depth_compat"])
         query, capacity, bank_size = art, man["capacity"], man["bank_size"]
     else:
         if args.top_k <= 0:
             raise EventGemError(f"--top-k must be positive, got {args.top_k}")
-        query, fp = D.live_query(args.weights, sensor_hw=hw, top_k=min(args.top_k, bank.size), method=bank.method)
-        D.check_compatible(bank, weights=fp, method=bank.method, sensor_hw=hw, what="--weights")
+        compat = bank.manifest.get("depth_compat")
+        query, fp = D.live_query(args.weights, sensor_hw=hw, top_k=min(args.top_k, bank.size), method=bank.method,
+                                 timing=args.timing, compat=compat)
+        D.check_compatible(bank, weights=fp, method=bank.method, sensor_hw=hw, what="--weights", depth_compat=compat)
         capacity, bank_size = None, None
     w = bank.manifest["window"]
     hot = None if args.hot_pixels is None else load_hot_pixels(args.hot_pixels)

@@ -256,14 +256,18 @@ def test_cli_flushes_every_line_and_stall_abort_exits_3(recording, bank, weights
 def test_interrupt_reports_the_window_and_the_summary(recording, bank, query):
     calls = []
 
-    def stopping(**inputs):
-        calls.append(1)
-        if len(calls) == 4:  # the warm-up call, then windows 0, 1; Ctrl-C during window 2
-            raise KeyboardInterrupt
-        return query(**inputs)
+    class Stopping:  # the query chain, with Ctrl-C arriving during its fourth call
+        def __getattr__(self, name):
+            return getattr(query, name)
+
+        def __call__(self, **inputs):
+            calls.append(1)
+            if len(calls) == 4:  # the warm-up call, then windows 0, 1; Ctrl-C during window 2
+                raise KeyboardInterrupt
+            return query(**inputs)
 
     out = []
-    summary = D.localize(open_events(recording), D.load_bank(bank), stopping, capacity=None,
+    summary = D.localize(open_events(recording), D.load_bank(bank), Stopping(), capacity=None,
                          window_kw={"window_us": WINDOW_US}, emit=out.append)
     assert [r.get("place") for r in out[:2]] == [0, 1]
     assert out[2:] == [{"event": "interrupted", "window": 2}]

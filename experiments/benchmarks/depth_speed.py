@@ -1,11 +1,15 @@
 """Windows per second of Depth AnyEvent (DAv2, ViT-S) in JAX vs transformers' DepthAnything in PyTorch.
 
 Network only (the 266x378 network input of a 240x346 Tencode window), random weights,
-float32, CPU. Both run in the same process with the same thread budget
-(XLA_FLAGS / torch.set_num_threads). transformers' DepthAnythingForDepthEstimation is
-configured as the V2 ViT-S model (taps 3/6/9/12 of its 1-based stage list = blocks 2/5/8/11).
+float32, CPU. Both run in the same process with the same thread budget: torch
+``set_num_threads(T)``; XLA's CPU thread pool follows the process's CPU affinity, which is
+narrowed to T cores before jax starts (T = all cores by default). The two sides alternate
+call by call (the order flipping every round), so load from other processes on a shared
+machine hits both alike; each figure is the best of ``--reps`` calls.
+transformers' DepthAnythingForDepthEstimation is configured as the V2 ViT-S model (taps
+3/6/9/12 of its 1-based stage list = blocks 2/5/8/11).
 
-Usage: python experiments/benchmarks/depth_speed.py [--threads 2] [--reps 3] [--batches 1,8]
+Usage: python experiments/benchmarks/depth_speed.py [--threads T] [--reps 5] [--batches 1,8] [--no-torch]
 """
 
 from __future__ import annotations
@@ -19,21 +23,22 @@ import time
 
 def main(argv=None):
     ap = argparse.ArgumentParser()
-    ap.add_argument("--threads", type=int, default=2)
-    ap.add_argument("--reps", type=int, default=3)
+    ap.add_argument("--threads", type=int, default=len(os.sched_getaffinity(0)))
+    ap.add_argument("--reps", type=int, default=5)
     ap.add_argument("--batches", default="1,8")
     ap.add_argument("--no-torch", action="store_true")
     args = ap.parse_args(argv)
-    os.environ.setdefault("XLA_FLAGS", f"--xla_cpu_multi_thread_eigen=true intra_op_parallelism_threads={args.threads}")
+    if args.threads < len(os.sched_getaffinity(0)):
+        os.sched_setaffinity(0, sorted(os.sched_getaffinity(0))[: args.threads])
 
     import jax
-    import jax.numpy as jnp
     import numpy as np
     from flax import nnx
 
     from eventgem_jax.models.depthanyevent import DepthAnyEvent, DepthAnyEventConfig
 
     h, w = 266, 378
+    batches = [int(v) for v in args.batches.split(",")]
     model = DepthAnyEvent(DepthAnyEventConfig.named("vits"), rngs=nnx.Rngs(0))
     graphdef, state = nnx.split(model)
 
@@ -41,19 +46,11 @@ def main(argv=None):
     def fwd(state, x):
         return nnx.merge(graphdef, state)(x)[0]
 
-    results = []
-    for b in [int(v) for v in args.batches.split(",")]:
-        x = jnp.asarray(np.random.default_rng(0).standard_normal((b, h, w, 3)).astype(np.float32))
-        t = time.perf_counter()
-        fwd(state, x).block_until_ready()
-        compile_s = time.perf_counter() - t
-        times = []
-        for _ in range(args.reps):
-            t = time.perf_counter()
-            fwd(state, x).block_until_ready()
-            times.append(time.perf_counter() - t)
-        results.append({"impl": "eventgem-jax", "batch": b, "windows_per_s": b / min(times), "first_call_s": compile_s})
-        print(json.dumps(results[-1]), flush=True)
+    inputs = {b: np.random.default_rng(0).standard_normal((b, h, w, 3)).astype(np.float32) for b in batches}
+    sides = {}
+    for b in batches:
+        x = jax.device_put(inputs[b])
+        sides["eventgem-jax", b] = lambda x=x: fwd(state, x).block_until_ready()
 
     if not args.no_torch:
         import torch
@@ -70,17 +67,32 @@ def main(argv=None):
             reassemble_hidden_size=384, neck_hidden_sizes=[48, 96, 192, 384], fusion_hidden_size=64,
             head_hidden_size=32, depth_estimation_type="relative")
         ref = DepthAnythingForDepthEstimation(cfg).eval()
-        for b in [int(v) for v in args.batches.split(",")]:
-            x = torch.randn(b, 3, h, w)
+
+        def torch_call(x):
             with torch.inference_mode():
                 ref(pixel_values=x)
-                times = []
-                for _ in range(args.reps):
-                    t = time.perf_counter()
-                    ref(pixel_values=x)
-                    times.append(time.perf_counter() - t)
-            results.append({"impl": "transformers-torch", "batch": b, "windows_per_s": b / min(times)})
-            print(json.dumps(results[-1]), flush=True)
+
+        for b in batches:
+            x = torch.from_numpy(inputs[b].transpose(0, 3, 1, 2).copy())
+            sides["transformers-torch", b] = lambda x=x: torch_call(x)
+
+    first = {}
+    for key, f in sides.items():  # compilation / warm-up
+        t = time.perf_counter()
+        f()
+        first[key] = time.perf_counter() - t
+    best = {key: float("inf") for key in sides}
+    order = list(sides)
+    for r in range(args.reps):
+        for key in order if r % 2 == 0 else order[::-1]:
+            t = time.perf_counter()
+            sides[key]()
+            best[key] = min(best[key], time.perf_counter() - t)
+    results = []
+    for (impl, b), t in best.items():
+        results.append({"impl": impl, "batch": b, "windows_per_s": b / t, "first_call_s": first[impl, b],
+                        "threads": args.threads})
+        print(json.dumps(results[-1]), flush=True)
     return results
 
 

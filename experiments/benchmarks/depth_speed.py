@@ -9,7 +9,11 @@ machine hits both alike; each figure is the best of ``--reps`` calls.
 transformers' DepthAnythingForDepthEstimation is configured as the V2 ViT-S model (taps
 3/6/9/12 of its 1-based stage list = blocks 2/5/8/11).
 
+``--batched-graph`` also times, for batches > 1, the whole batch as one graph (the model's
+per-window body called on the batch: what ``DepthAnyEvent`` ran before it looped over windows).
+
 Usage: python experiments/benchmarks/depth_speed.py [--threads T] [--reps 5] [--batches 1,8] [--no-torch]
+       [--batched-graph]
 """
 
 from __future__ import annotations
@@ -27,6 +31,7 @@ def main(argv=None):
     ap.add_argument("--reps", type=int, default=5)
     ap.add_argument("--batches", default="1,8")
     ap.add_argument("--no-torch", action="store_true")
+    ap.add_argument("--batched-graph", action="store_true")
     args = ap.parse_args(argv)
     if args.threads < len(os.sched_getaffinity(0)):
         os.sched_setaffinity(0, sorted(os.sched_getaffinity(0))[: args.threads])
@@ -46,11 +51,17 @@ def main(argv=None):
     def fwd(state, x):
         return nnx.merge(graphdef, state)(x)[0]
 
+    @jax.jit
+    def fwd_batched(state, x):
+        return nnx.merge(graphdef, state)._window(x, None, None)[0]
+
     inputs = {b: np.random.default_rng(0).standard_normal((b, h, w, 3)).astype(np.float32) for b in batches}
     sides = {}
     for b in batches:
         x = jax.device_put(inputs[b])
         sides["eventgem-jax", b] = lambda x=x: fwd(state, x).block_until_ready()
+        if args.batched_graph and b > 1:
+            sides["eventgem-jax-batched-graph", b] = lambda x=x: fwd_batched(state, x).block_until_ready()
 
     if not args.no_torch:
         import torch

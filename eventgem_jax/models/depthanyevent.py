@@ -344,14 +344,15 @@ class DepthAnyEvent(nnx.Module):
             raise EventGemError(f"DepthAnyEvent expects (B, H, W, 3), got shape {x.shape}")
         if self.cfg.recurrent and state is None:
             state = self.init_state(x.shape[0], x.shape[1:3])
-        if x.shape[0] == 1:
+        if x.shape[0] == 1 or jax.default_backend() != "cpu":
             return self._window(x, state, trace)
 
-        # A batch runs window by window (jax.lax.map): on XLA:CPU the batched graph cost
-        # 1.3-1.9x as much per window at batch 8 as at batch 1 (its activations outgrow
+        # On CPU a batch runs window by window (jax.lax.map): on XLA:CPU the batched graph
+        # cost 1.3-1.9x as much per window at batch 8 as at batch 1 (its activations outgrow
         # the caches: 6.3 MB of attention scores and 3.2 MB of MLP activations a window,
         # 8 MB head maps), while each step here is the batch-1 graph, so per-window cost
-        # and results do not depend on the batch size.
+        # and results do not depend on the batch size. Accelerators keep the batched graph,
+        # which is what their parallelism needs.
         def one(args):
             xi, si = args
             tr = None if trace is None else {}

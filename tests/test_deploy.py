@@ -321,7 +321,7 @@ def test_eventgem_d_artefact_matches_live_and_offline_pipeline(tmp_path, weights
                                                      method="eventgem-d")[0], None, None)):
         out = []
         s = D.localize(src(), b, q, capacity=cap, window_kw={"window_us": 50_000}, emit=out.append, bank_size=size)
-        runs[name] = out
+        runs[name] = _per_window(out)
         if name != "fused":
             assert {"representations", "global", "keypoints", "depth", "rank"} <= set(s["stages"])
     # the offline pipeline: a fresh depth pass over the same windows (state from zeros, as the localiser)

@@ -100,22 +100,34 @@ def sha256_tree(root) -> str:
     return h.hexdigest()
 
 
+def read_json_record(directory, name: str, *, label: str, fmt: int, kind: str | None = None,
+                     record: str = "manifest") -> dict:
+    """Reads the versioned JSON record ``directory/name`` (weights metadata, bank and artefact
+    manifests): clear errors when it is missing, unreadable, of another ``kind`` (checked
+    first, so a wrong folder is named as such) or of another format. ``label`` names the
+    folder's kind in messages ("weights", "bank", ...)."""
+    path = os.path.join(os.fspath(directory), name)
+    if not os.path.isfile(path):
+        what = "an eventgem weights directory" if label == "weights" else f"an eventgem {label}"
+        raise EventGemError(f"{directory}: not {what} (no {name})")
+    try:
+        with open(path, encoding="utf-8") as f:
+            doc = json.load(f)
+    except (OSError, json.JSONDecodeError) as exc:
+        raise EventGemError(f"{path}: unreadable {record} ({exc})") from None
+    if kind is not None and doc.get("kind") != kind:
+        raise EventGemError(f"{directory}: holds an eventgem {doc.get('kind')!r}, not a {kind}")
+    if doc.get("format") != fmt:
+        raise EventGemError(f"{directory}: {label} format {doc.get('format')!r}, this version reads {fmt}")
+    return doc
+
+
 def read_meta(directory) -> dict:
     directory = os.fspath(directory)
-    path = os.path.join(directory, META_FILE)
     if not os.path.isdir(directory):
         raise EventGemError(f"{directory}: no such weights directory (convert a checkpoint with "
                             f"'python -m weights_convert MODEL SRC DIR' first)")
-    if not os.path.isfile(path):
-        raise EventGemError(f"{directory}: not an eventgem weights directory (no {META_FILE})")
-    try:
-        with open(path, encoding="utf-8") as f:
-            meta = json.load(f)
-    except (OSError, json.JSONDecodeError) as exc:
-        raise EventGemError(f"{path}: unreadable weights metadata ({exc})") from None
-    if meta.get("format") != FORMAT_VERSION:
-        raise EventGemError(f"{directory}: weights format {meta.get('format')!r}, this version reads {FORMAT_VERSION}")
-    return meta
+    return read_json_record(directory, META_FILE, label="weights", fmt=FORMAT_VERSION, record="weights metadata")
 
 
 def load_weights(directory, *, model: str, expected=None) -> tuple[dict, dict]:

@@ -144,19 +144,9 @@ def _write_dir_atomic(out, files: dict, *, overwrite: bool) -> None:
 
 
 def _read_manifest(directory, kind: str, fmt: int) -> dict:
-    path = os.path.join(os.fspath(directory), MANIFEST)
-    if not os.path.isfile(path):
-        raise EventGemError(f"{directory}: not an eventgem {kind} (no {MANIFEST})")
-    try:
-        with open(path, encoding="utf-8") as f:
-            man = json.load(f)
-    except (OSError, json.JSONDecodeError) as exc:
-        raise EventGemError(f"{path}: unreadable manifest ({exc})") from None
-    if man.get("kind") != kind:
-        raise EventGemError(f"{directory}: holds an eventgem {man.get('kind')!r}, not a {kind}")
-    if man.get("format") != fmt:
-        raise EventGemError(f"{directory}: {kind} format {man.get('format')!r}, this version reads {fmt}")
-    return man
+    from eventgem_jax.checkpoint import read_json_record
+
+    return read_json_record(directory, MANIFEST, label=kind, fmt=fmt, kind=kind)
 
 
 # --------------------------------------------------------------------------- bank

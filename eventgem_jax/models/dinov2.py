@@ -22,7 +22,7 @@ import jax.numpy as jnp
 from flax import nnx
 
 from eventgem_jax.errors import EventGemError
-from eventgem_jax.models.layers import attention
+from eventgem_jax.models.layers import Attention
 from eventgem_jax.resize import resize_bicubic
 
 # name -> (embed_dim, depth, num_heads): Depth-Anything-V2's DINOv2 sizes.
@@ -102,22 +102,6 @@ class LayerScale(nnx.Module):
         return x * self.gamma[...]
 
 
-class Attention(nnx.Module):
-    def __init__(self, cfg: DINOv2Config, *, rngs: nnx.Rngs):
-        d = cfg.embed_dim
-        self.num_heads = cfg.num_heads
-        self.qkv = nnx.Linear(d, 3 * d, use_bias=cfg.qkv_bias, rngs=rngs)
-        self.proj = nnx.Linear(d, d, rngs=rngs)
-
-    def __call__(self, x):
-        b, n, d = x.shape
-        h = self.num_heads
-        qkv = self.qkv(x).reshape(b, n, 3, h, d // h)
-        q, k, v = jnp.transpose(qkv, (2, 0, 3, 1, 4))  # (3, B, H, N, Dh)
-        y = attention(q, k, v)  # the reference's (q * scale) @ k^T, softmax, @ v
-        return self.proj(jnp.swapaxes(y, 1, 2).reshape(b, n, d))
-
-
 class Mlp(nnx.Module):
     def __init__(self, cfg: DINOv2Config, *, rngs: nnx.Rngs):
         hidden = int(cfg.embed_dim * cfg.mlp_ratio)
@@ -132,7 +116,7 @@ class Block(nnx.Module):
     def __init__(self, cfg: DINOv2Config, *, rngs: nnx.Rngs):
         d, eps = cfg.embed_dim, cfg.layer_norm_eps
         self.norm1 = nnx.LayerNorm(d, epsilon=eps, rngs=rngs)
-        self.attn = Attention(cfg, rngs=rngs)
+        self.attn = Attention(cfg.embed_dim, cfg.num_heads, qkv_bias=cfg.qkv_bias, rngs=rngs)
         self.ls1 = LayerScale(d)
         self.norm2 = nnx.LayerNorm(d, epsilon=eps, rngs=rngs)
         self.mlp = Mlp(cfg, rngs=rngs)

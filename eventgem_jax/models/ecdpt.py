@@ -30,7 +30,7 @@ import jax.numpy as jnp
 from flax import nnx
 
 from eventgem_jax.errors import EventGemError
-from eventgem_jax.models.layers import attention
+from eventgem_jax.models.layers import Attention
 
 MODEL_NAME = "ecdpt"
 
@@ -132,22 +132,6 @@ class PatchEmbed(nnx.Module):
         return y.reshape(y.shape[0], -1, y.shape[-1])  # row-major, as torch flatten(2)
 
 
-class Attention(nnx.Module):
-    def __init__(self, cfg: EcdptConfig, *, rngs: nnx.Rngs):
-        d = cfg.embed_dim
-        self.num_heads = cfg.num_heads
-        self.qkv = nnx.Linear(d, 3 * d, use_bias=cfg.qkv_bias, rngs=rngs)
-        self.proj = nnx.Linear(d, d, rngs=rngs)
-
-    def __call__(self, x):
-        b, n, d = x.shape
-        # torch: reshape(B, N, 3, heads, head_dim): [q | k | v], 32 consecutive rows a head.
-        qkv = self.qkv(x).reshape(b, n, 3, self.num_heads, d // self.num_heads)
-        q, k, v = jnp.transpose(qkv, (2, 0, 3, 1, 4))  # (3, B, H, N, Dh)
-        o = attention(q, k, v)
-        return self.proj(jnp.swapaxes(o, 1, 2).reshape(b, n, d))
-
-
 class Mlp(nnx.Module):
     def __init__(self, cfg: EcdptConfig, *, rngs: nnx.Rngs):
         self.fc1 = nnx.Linear(cfg.embed_dim, cfg.mlp_dim, rngs=rngs)
@@ -161,7 +145,7 @@ class Mlp(nnx.Module):
 class Block(nnx.Module):
     def __init__(self, cfg: EcdptConfig, *, rngs: nnx.Rngs):
         self.norm1 = _layer_norm(cfg.embed_dim, cfg, rngs)
-        self.attn = Attention(cfg, rngs=rngs)
+        self.attn = Attention(cfg.embed_dim, cfg.num_heads, qkv_bias=cfg.qkv_bias, rngs=rngs)
         self.norm2 = _layer_norm(cfg.embed_dim, cfg, rngs)
         self.mlp = Mlp(cfg, rngs=rngs)
 

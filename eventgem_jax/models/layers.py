@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import jax.numpy as jnp
+from flax import nnx
 
 
 def attention(q, k, v):
@@ -16,3 +17,19 @@ def attention(q, k, v):
     s = (q * q.shape[-1] ** -0.5) @ jnp.swapaxes(k, -1, -2)
     e = jnp.exp(s - jnp.max(s, axis=-1, keepdims=True))
     return (e @ v) / jnp.sum(e, axis=-1, keepdims=True)
+
+
+class Attention(nnx.Module):
+    """timm / DINOv2 multi-head self-attention: one qkv Linear, :func:`attention`, proj."""
+
+    def __init__(self, dim: int, num_heads: int, *, qkv_bias: bool = True, rngs: nnx.Rngs):
+        self.num_heads = num_heads
+        self.qkv = nnx.Linear(dim, 3 * dim, use_bias=qkv_bias, rngs=rngs)
+        self.proj = nnx.Linear(dim, dim, rngs=rngs)
+
+    def __call__(self, x):
+        b, n, d = x.shape
+        # torch: reshape(B, N, 3, heads, head_dim): [q | k | v], head_dim consecutive rows a head.
+        qkv = self.qkv(x).reshape(b, n, 3, self.num_heads, d // self.num_heads)
+        q, k, v = jnp.transpose(qkv, (2, 0, 3, 1, 4))  # (3, B, H, N, Dh)
+        return self.proj(jnp.swapaxes(attention(q, k, v), 1, 2).reshape(b, n, d))

@@ -74,7 +74,32 @@ def keypoint_bench(batch, repeats):
         out[f"ours_{h}_compile_s"] = time.perf_counter() - t
         out[f"ours_{h}_ms_per_query"] = best_of(run, repeats) / batch * 1e3
         out[f"speedup_{h}"] = out["opencv_loop_ms_per_query"] / out[f"ours_{h}_ms_per_query"]
+    out.update(gemm_floor(query, refs, idx, repeats))
     return out
+
+
+def gemm_floor(query, refs, idx, repeats):
+    """The floor of the keypoint re-rank on this CPU: its descriptor matmuls alone.
+
+    Brute-force matching needs every (query, candidate) descriptor product, 50 x 160 x 160
+    x 256 multiply-adds per query, in OpenCV's BFMatcher as here. Timed as the re-rank
+    runs them (one small GEMM per pair, candidates already gathered), next to the rate of
+    one large sgemm, which is about the most this CPU gives float32 matmuls.
+    """
+    hp = jax.lax.Precision.HIGHEST
+    dr = jax.block_until_ready(refs.descriptors[jnp.asarray(idx)])  # (q, k, nr, d)
+    pairs = jax.jit(lambda dq, dr: jnp.einsum("qnd,qkmd->qknm", dq, dr, precision=hp))
+    jax.block_until_ready(pairs(query.descriptors, dr))
+    q, k, nr, d = dr.shape
+    flops = 2.0 * q * k * query.descriptors.shape[1] * nr * d
+    t = best_of(lambda: pairs(query.descriptors, dr), repeats)
+    n = 2048
+    a = jnp.asarray(np.random.default_rng(0).normal(size=(n, n)).astype(np.float32))
+    mm = jax.jit(lambda a: jnp.matmul(a, a, precision=hp))
+    jax.block_until_ready(mm(a))
+    rate = 2.0 * n ** 3 / best_of(lambda: mm(a), repeats)
+    return dict(pair_gemms_ms_per_query=t / q * 1e3, pair_gemms_gflops=flops / t / 1e9, sgemm_2048_gflops=rate / 1e9,
+                sgemm_rate_floor_ms_per_query=flops / q / rate * 1e3)
 
 
 def depth_bench(batch, repeats):

@@ -180,28 +180,6 @@ def _errors_batch(h: jax.Array, src: jax.Array, dst: jax.Array) -> jax.Array:
     return jnp.where(ok & jnp.isfinite(e2), e2, jnp.inf)
 
 
-def _count_inliers(h: jax.Array, src: jax.Array, dst: jax.Array, mask: jax.Array, thr2) -> jax.Array:
-    """Inlier counts of (3, 3, B) batch-last homographies on (n, 2) masked points, (B,) int32.
-
-    The count of ``mask & (_errors_batch(h, src, dst) <= thr2)`` (the same per-element
-    arithmetic; the where to inf is folded into the test, since inf never passes it), written
-    as a sum of n per-point (B,) terms: XLA fuses that into one loop vectorised over the
-    hypotheses, where the reduction over the point axis ran as a scalar loop on XLA:CPU
-    (~1.5x slower at 1000 hypotheses x 160 points per pair).
-    """
-    c = [[h[i, j] for j in range(3)] for i in range(3)]
-    total = jnp.zeros(h.shape[2:], jnp.int32)
-    for k in range(src.shape[0]):
-        x, y = src[k, 0], src[k, 1]
-        z = c[2][0] * x + c[2][1] * y + c[2][2]
-        ok = jnp.abs(z) > _TINY
-        zs = jnp.where(ok, z, 1.0)
-        du = (c[0][0] * x + c[0][1] * y + c[0][2]) / zs - dst[k, 0]
-        dv = (c[1][0] * x + c[1][1] * y + c[1][2]) / zs - dst[k, 1]
-        total = total + (mask[k] & ok & (du * du + dv * dv <= thr2)).astype(jnp.int32)
-    return total
-
-
 def _cross(a, b, c):
     return (b[0] - a[0]) * (c[1] - a[1]) - (b[1] - a[1]) * (c[0] - a[0])
 
@@ -305,10 +283,9 @@ def ransac_homography(
     idx, drawn = sample_indices(key, mask, num_hypotheses, 4)
     s4, d4 = src[idx], dst[idx]
     s4t, d4t = jnp.moveaxis(s4, 0, -1), jnp.moveaxis(d4, 0, -1)  # (4, 2, H): batch-last
-    hs_t = _homography_4pt_batch(s4t, d4t)  # (3, 3, H), kept batch-last for the counts
-    hs = jnp.moveaxis(hs_t, -1, 0)
+    hs = jnp.moveaxis(_homography_4pt_batch(s4t, d4t), -1, 0)
     ok = (drawn & _good_batch(s4t, d4t, min_area)
-          & jnp.all(jnp.isfinite(hs_t), (0, 1)))
+          & jnp.all(jnp.isfinite(hs), (1, 2)))
 
     def inliers_of(h):  # the same arithmetic as the batched counts, so they agree exactly
         return mask & (_errors_batch(h[None], src, dst)[0] <= thr2)
@@ -316,7 +293,7 @@ def ransac_homography(
     # Only the counts leave this fusion: the (hypotheses, n) inlier masks are never stored
     # (vmapped over a batch they would be the largest array of the whole re-rank); the
     # winner's mask is recomputed from its model.
-    counts = _count_inliers(hs_t, src, dst, mask, thr2)
+    counts = jnp.sum(mask[None, :] & (_errors_batch(hs, src, dst) <= thr2), -1)
     counts = jnp.where(ok, counts, -1)
     best = jnp.argmax(counts)
     h_best = hs[best]

@@ -8,7 +8,8 @@ Keypoints: 50 candidates x 160 keypoints x 256-d per query, built from the real 
 sets exactly as ``experiments/rerank_agreement.py`` builds its shortlists (so RANSAC sees
 real match statistics). Reference loop = per candidate ``BFMatcher(NORM_L2).knnMatch(k=2)``,
 Lowe 0.8, ``findHomography(USAC_FAST, 5.0, maxIters=100)`` (EventGeM). Ours =
-``rerank_keypoints`` on a batch of queries, hypothesis budgets 100 and 1000.
+``rerank_keypoints`` on a batch of queries, hypothesis budgets 100 and 1000. Also the floor:
+the re-rank's descriptor GEMMs alone, and the rate of one 2048^3 sgemm (``gemm_floor``).
 
 Depth: 50 candidates of 240x346 depth maps per query. Reference loop = per candidate
 ``cv2.resize(INTER_AREA)`` of both maps, ``np.percentile`` normalisation, skimage SSIM

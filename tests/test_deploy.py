@@ -8,6 +8,10 @@ live pipeline's descriptors, and window event counts from np.histogram.
 from __future__ import annotations
 
 import json
+import os
+import pathlib
+import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -339,3 +343,45 @@ def test_eventgem_d_artefact_matches_live_and_offline_pipeline(tmp_path, weights
             assert runs[other][i]["place"] == rec["place"]
             np.testing.assert_allclose(runs[other][i]["score"], rec["score"], atol=1e-5)
     assert len(runs["stages"]) == 4
+
+
+_JAX_ONLY = """
+import sys
+for mod in ("flax", "optax", "orbax", "torch", "cv2", "h5py", "eventgem_jax.models", "eventgem_jax.pipeline"):
+    sys.modules[mod] = None  # any import of these now fails
+import numpy as np
+from eventgem_jax.deploy import Artefact
+art = Artefact(sys.argv[1])
+inp = dict(np.load(sys.argv[2]))
+out = art(**inp)
+np.savez(sys.argv[3], **{k: np.asarray(v) for k, v in out.items()})
+print(sorted(m for m, v in sys.modules.items() if v is not None and m.split(".")[0] in ("flax", "optax", "orbax", "torch")))
+"""
+
+
+def test_artefact_runs_with_jax_only(tmp_path, artefact, bank):
+    """Loading and running an artefact needs jax (and numpy) only: in a fresh interpreter where
+    flax, optax, orbax, torch, OpenCV, h5py and the model code cannot be imported, it gives the
+    outputs this process gets."""
+    art = D.Artefact(artefact)
+    rng = np.random.default_rng(3)
+    inp = D.bank_inputs(D.load_bank(bank), BANK)
+    n = 5000
+    inp.update(x=np.zeros(CAP, np.int16), y=np.zeros(CAP, np.int16), t=np.zeros(CAP, np.int32),
+               p=np.zeros(CAP, np.uint8), valid=np.zeros(CAP, bool), t_len=np.int32(50_000))
+    inp["x"][:n] = rng.integers(0, 346, n)
+    inp["y"][:n] = rng.integers(0, 260, n)
+    inp["t"][:n] = np.sort(rng.integers(0, 50_000, n))
+    inp["p"][:n] = rng.integers(0, 2, n)
+    inp["valid"][:n] = True
+    np.savez(tmp_path / "in.npz", **inp)
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(pathlib.Path(__file__).parents[1]),
+                                                        os.environ.get("PYTHONPATH", "")]))
+    r = subprocess.run([sys.executable, "-c", _JAX_ONLY, str(artefact), str(tmp_path / "in.npz"),
+                        str(tmp_path / "out.npz")], capture_output=True, text=True, env=env, timeout=300)
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert r.stdout.strip().splitlines()[-1] == "[]"  # none of them was loaded
+    got, want = np.load(tmp_path / "out.npz"), art(**inp)
+    assert set(got.files) == set(want)
+    for k in want:
+        np.testing.assert_array_equal(got[k], np.asarray(want[k]), err_msg=k)

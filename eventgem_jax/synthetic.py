@@ -604,3 +604,13 @@ def generate_dataset(root, *, route_seconds: float = 60.0, seed: int = 0, camera
     scene_cfg = SceneConfig(route_m=route_seconds * ref.speed_mps, fps=fps, seed=seed)
     scene = build_scene(scene_cfg, sensor_hw=camera.sensor_hw)
     return [write_traverse(root, scene, t, camera, progress=progress) for t in (ref, qry)]
+
+
+def write_uniform_events(path, n: int, *, duration_us: int, sensor_hw=SENSOR_HW, seed: int = 0) -> None:
+    """An .npz recording of ``n`` events uniform over the sensor and ``[0, duration_us)``, sorted
+    in time (speed tests and shape tests only: no scene, no motion)."""
+    h, w = sensor_hw
+    rng = np.random.default_rng(seed)
+    np.savez(path, x=rng.integers(0, w, n).astype(np.uint16), y=rng.integers(0, h, n).astype(np.uint16),
+             t=np.sort(rng.integers(0, duration_us, n)).astype(np.int64), p=rng.integers(0, 2, n).astype(np.uint8),
+             sensor_hw=np.array([h, w]))

@@ -14,6 +14,7 @@ import pytest
 
 from eventgem_jax.cli import main
 from eventgem_jax.pipeline import RankConfig, eventgem_rank, write_random_weights
+from eventgem_jax.synthetic import write_uniform_events
 
 
 @pytest.fixture(scope="module")
@@ -26,11 +27,7 @@ def weights(tmp_path_factory):
 @pytest.fixture(scope="module")
 def traverse(tmp_path_factory):
     d = tmp_path_factory.mktemp("trav")
-    rng = np.random.default_rng(0)
-    n = 60_000
-    np.savez(d / "a.npz", x=rng.integers(0, 346, n).astype(np.uint16), y=rng.integers(0, 260, n).astype(np.uint16),
-             t=np.sort(rng.integers(0, 250_000, n)).astype(np.int64), p=rng.integers(0, 2, n).astype(np.uint8),
-             sensor_hw=np.array([260, 346]))
+    write_uniform_events(d / "a.npz", 60_000, duration_us=250_000, seed=0)
     (d / "a.csv").write_text("t,x,y\n0,0,0\n0.125,50,0\n0.25,100,0\n")
     return d
 

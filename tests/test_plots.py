@@ -11,6 +11,7 @@ import pytest
 from eventgem_jax import plots as P
 from eventgem_jax import representations as R
 from eventgem_jax.build import RepresentationSpec, build_frames, frames_at
+from eventgem_jax.synthetic import write_uniform_events
 from eventgem_jax.errors import EventGemError
 from eventgem_jax.pipeline import KEYPOINT_SPEC, RankConfig, eventgem_rank, keypoint_pair
 from eventgem_jax.readers import open_events
@@ -34,11 +35,7 @@ def check_png(path, min_hw=(150, 200)):
 @pytest.fixture(scope="module")
 def events_file(tmp_path_factory):
     d = tmp_path_factory.mktemp("ev")
-    rng = np.random.default_rng(3)
-    n = 30_000
-    np.savez(d / "e.npz", x=rng.integers(0, 128, n).astype(np.uint16), y=rng.integers(0, 90, n).astype(np.uint16),
-             t=np.sort(rng.integers(0, 600_000, n)).astype(np.int64), p=rng.integers(0, 2, n).astype(np.uint8),
-             sensor_hw=np.array([90, 128]))
+    write_uniform_events(d / "e.npz", 30_000, duration_us=600_000, sensor_hw=(90, 128), seed=3)
     return d / "e.npz"
 
 

@@ -135,6 +135,7 @@ def main() -> None:
 
     from eventgem_jax import deploy as D
     from eventgem_jax.pipeline import write_random_weights
+    from eventgem_jax.synthetic import write_uniform_events
 
     methods = [m.strip() for m in args.methods.split(",") if m.strip()]
     for m in methods:
@@ -145,11 +146,8 @@ def main() -> None:
     t0 = time.perf_counter()
     write_random_weights(f"{tmp}/w", small=args.small, models=models, depth_config={"recurrent": True})
     print(f"weights: {time.perf_counter() - t0:.0f} s", flush=True)
-    rng = np.random.default_rng(0)
-    n = args.windows * args.events + args.events // 2
-    np.savez(f"{tmp}/a.npz", x=rng.integers(0, 346, n).astype(np.uint16), y=rng.integers(0, 260, n).astype(np.uint16),
-             t=np.sort(rng.integers(0, (args.windows + 1) * 50_000, n)).astype(np.int64),
-             p=rng.integers(0, 2, n).astype(np.uint8), sensor_hw=np.array([260, 346]))
+    write_uniform_events(f"{tmp}/a.npz", args.windows * args.events + args.events // 2,
+                         duration_us=(args.windows + 1) * 50_000, seed=0)
     res = {"events_per_window": args.events, "small": args.small, "rounds": args.rounds, "cpu_count": os.cpu_count(),
            "load_average_start": os.getloadavg(), "methods": {}}
     for m in methods:

@@ -44,15 +44,12 @@ def _peak_rss_gib() -> float:
 def phase_extract(args) -> dict:
     from eventgem_jax.pipeline import Timed, global_descriptors, keypoint_sets, write_random_weights
     from eventgem_jax.readers import open_events
+    from eventgem_jax.synthetic import write_uniform_events
 
     tmp = tempfile.mkdtemp(prefix="bench-scale-")
     dirs = write_random_weights(f"{tmp}/w", models=("ecdpt", "superevent"))
-    rng = np.random.default_rng(0)
     nw = args.sample_windows
-    n = nw * args.events + args.events // 2
-    np.savez(f"{tmp}/a.npz", x=rng.integers(0, 346, n).astype(np.uint16), y=rng.integers(0, 260, n).astype(np.uint16),
-             t=np.sort(rng.integers(0, (nw + 1) * 50_000, n)).astype(np.int64),
-             p=rng.integers(0, 2, n).astype(np.uint8), sensor_hw=np.array([260, 346]))
+    write_uniform_events(f"{tmp}/a.npz", nw * args.events + args.events // 2, duration_us=(nw + 1) * 50_000, seed=0)
     src = lambda: open_events(f"{tmp}/a.npz")  # noqa: E731
     kw = {"window_us": 50_000, "offset_us": None, "max_windows": nw, "hot_pixels": None}
     out = {}

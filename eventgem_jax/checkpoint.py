@@ -101,15 +101,15 @@ def sha256_tree(root) -> str:
 
 
 def read_json_record(directory, name: str, *, label: str, fmt: int, kind: str | None = None,
-                     record: str = "manifest") -> dict:
+                     record: str = "manifest", missing: str | None = None) -> dict:
     """Reads the versioned JSON record ``directory/name`` (weights metadata, bank and artefact
-    manifests): clear errors when it is missing, unreadable, of another ``kind`` (checked
-    first, so a wrong folder is named as such) or of another format. ``label`` names the
-    folder's kind in messages ("weights", "bank", ...)."""
+    manifests, train-gem results): clear errors when it is missing, unreadable, of another
+    ``kind`` (checked first, so a wrong folder is named as such) or of another format.
+    ``label`` names the folder's kind in messages ("weights", "bank", ...); ``missing`` what
+    the folder is not when the record is absent (default "an eventgem LABEL")."""
     path = os.path.join(os.fspath(directory), name)
     if not os.path.isfile(path):
-        what = "an eventgem weights directory" if label == "weights" else f"an eventgem {label}"
-        raise EventGemError(f"{directory}: not {what} (no {name})")
+        raise EventGemError(f"{os.fspath(directory)}: not {missing or f'an eventgem {label}'} (no {name})")
     try:
         with open(path, encoding="utf-8") as f:
             doc = json.load(f)
@@ -127,7 +127,8 @@ def read_meta(directory) -> dict:
     if not os.path.isdir(directory):
         raise EventGemError(f"{directory}: no such weights directory (convert a checkpoint with "
                             f"'python -m weights_convert MODEL SRC DIR' first)")
-    return read_json_record(directory, META_FILE, label="weights", fmt=FORMAT_VERSION, record="weights metadata")
+    return read_json_record(directory, META_FILE, label="weights", fmt=FORMAT_VERSION, record="weights metadata",
+                            missing="an eventgem weights directory")
 
 
 def load_weights(directory, *, model: str, expected=None) -> tuple[dict, dict]:

@@ -518,18 +518,10 @@ def save_result(run_dir, result: TrainResult, *, cfg: TrainConfig) -> None:
 
 def load_gem(run_dir) -> tuple[float, dict | None]:
     """(p, whitening {"w", "b"} or None) from a ``train-gem`` run directory."""
-    from eventgem_jax.checkpoint import restore_tree
+    from eventgem_jax.checkpoint import read_json_record, restore_tree
 
-    path = os.path.join(os.fspath(run_dir), "gem.json")
-    if not os.path.isfile(path):
-        raise EventGemError(f"{os.fspath(run_dir)}: not a train-gem run directory (no gem.json)")
-    try:
-        with open(path, encoding="utf-8") as f:
-            meta = json.load(f)
-    except (OSError, json.JSONDecodeError) as exc:
-        raise EventGemError(f"{path}: unreadable ({exc})") from None
-    if meta.get("kind") != RUN_KIND or meta.get("format") != RUN_FORMAT:
-        raise EventGemError(f"{path}: not a train-gem result of format {RUN_FORMAT}")
+    meta = read_json_record(run_dir, "gem.json", label="train-gem result", fmt=RUN_FORMAT, kind=RUN_KIND,
+                            record="train-gem result", missing="a train-gem run directory")
     if not meta.get("whiten"):
         return float(meta["p"]), None
     try:

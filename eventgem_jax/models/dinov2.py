@@ -22,7 +22,7 @@ import jax.numpy as jnp
 from flax import nnx
 
 from eventgem_jax.errors import EventGemError
-from eventgem_jax.models.layers import Attention
+from eventgem_jax.models.layers import Attention, gelu
 from eventgem_jax.resize import resize_bicubic
 
 # name -> (embed_dim, depth, num_heads): Depth-Anything-V2's DINOv2 sizes.
@@ -109,7 +109,7 @@ class Mlp(nnx.Module):
         self.fc2 = nnx.Linear(hidden, cfg.embed_dim, rngs=rngs)
 
     def __call__(self, x):
-        return self.fc2(jax.nn.gelu(self.fc1(x), approximate=False))  # nn.GELU() is exact
+        return self.fc2(gelu(self.fc1(x)))  # nn.GELU() is exact
 
 
 class Block(nnx.Module):

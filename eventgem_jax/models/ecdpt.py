@@ -30,7 +30,7 @@ import jax.numpy as jnp
 from flax import nnx
 
 from eventgem_jax.errors import EventGemError
-from eventgem_jax.models.layers import Attention
+from eventgem_jax.models.layers import Attention, gelu
 
 MODEL_NAME = "ecdpt"
 
@@ -139,7 +139,7 @@ class Mlp(nnx.Module):
         self.approximate = cfg.gelu_approximate
 
     def __call__(self, x):
-        return self.fc2(jax.nn.gelu(self.fc1(x), approximate=self.approximate))
+        return self.fc2(gelu(self.fc1(x), approximate=self.approximate))
 
 
 class Block(nnx.Module):

@@ -1,9 +1,24 @@
-"""Layers the ViTs share (ECDPT, DINOv2)."""
+"""Layers the networks share: attention (ECDPT, DINOv2) and GELU (those two and SuperEvent)."""
 
 from __future__ import annotations
 
+import jax
 import jax.numpy as jnp
+import numpy as np
 from flax import nnx
+
+
+def gelu(x, approximate: bool = False):
+    """torch's ``nn.GELU``: exact ``x/2 (1 + erf(x/sqrt 2))``, or its tanh form when ``approximate``.
+
+    The exact form is written as torch writes it, with ``erf``: ``jax.nn.gelu`` goes through
+    ``erfc`` of ``-x/sqrt 2`` instead, whose two-branch rational approximation costs twice
+    as much on XLA:CPU (0.73 vs 0.36 ms on a 514x1536 ViT-S MLP activation, where a bare
+    multiply is 0.28 ms) for no gain in agreement with torch (both within 1.2e-6 of it).
+    """
+    if approximate:
+        return jax.nn.gelu(x, approximate=True)
+    return 0.5 * x * (1.0 + jax.lax.erf(x * np.float32(0.7071067811865476)))
 
 
 def attention(q, k, v):

@@ -26,6 +26,7 @@ import jax.numpy as jnp
 from flax import nnx
 
 from eventgem_jax.errors import EventGemError
+from eventgem_jax.models.layers import gelu
 
 __all__ = ["MODEL_NAME", "SuperEvent", "SuperEventConfig", "check_input_shape", "count_params", "forward",
            "from_params", "load", "param_shapes"]
@@ -91,10 +92,6 @@ def check_input_shape(shape, cfg: SuperEventConfig) -> None:
 
 
 # --------------------------------------------------------------------------- pure helpers
-
-
-def gelu(x):
-    return jax.nn.gelu(x, approximate=False)  # nn.GELU() default: exact erf
 
 
 def silu(x):

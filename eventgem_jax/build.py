@@ -18,6 +18,7 @@ import numpy as np
 
 from eventgem_jax import representations as R
 from eventgem_jax.errors import EventGemError
+from eventgem_jax.fsutil import atomic_write_file
 from eventgem_jax.windows import (DEFAULT_MAX_CAPACITY, FilterReport, Window, bucket_capacity,
                                   count_windows, pad_window, time_windows)
 
@@ -302,13 +303,7 @@ def save_npz_atomic(path, **arrays) -> None:
         os.makedirs(parent, exist_ok=True)
     except OSError as exc:
         raise EventGemError(f"{path}: cannot create the output folder ({exc.strerror})") from None
-    tmp = os.path.join(parent, f".{os.path.basename(path)}.{os.getpid()}.tmp.npz")
-    try:
-        np.savez(tmp, **arrays)
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.remove(tmp)
+    atomic_write_file(path, lambda tmp: np.savez(tmp, **arrays), suffix=".npz")
 
 
 def frame_offset(spec: RepresentationSpec, height: int, width: int) -> tuple[int, int] | None:

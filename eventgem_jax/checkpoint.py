@@ -14,13 +14,12 @@ from __future__ import annotations
 
 import json
 import os
-import shutil
-import tempfile
 
 import jax
 import numpy as np
 
 from eventgem_jax.errors import EventGemError
+from eventgem_jax.fsutil import atomic_dir
 
 META_FILE = "eventgem_weights.json"
 FORMAT_VERSION = 1
@@ -59,10 +58,7 @@ def save_weights(directory, params: dict, *, model: str, config: dict, source: s
     directory = os.path.abspath(os.fspath(directory))
     if os.path.exists(directory) and not overwrite:
         raise EventGemError(f"{directory}: already exists; choose a new directory or pass --overwrite")
-    parent = os.path.dirname(directory) or "."
-    os.makedirs(parent, exist_ok=True)
-    tmp = tempfile.mkdtemp(prefix=".eventgem-weights-", dir=parent)
-    try:
+    with atomic_dir(directory) as tmp:
         save_tree(os.path.join(tmp, "params"), jax.tree.map(np.asarray, params))
         meta = {
             "format": FORMAT_VERSION,
@@ -74,12 +70,6 @@ def save_weights(directory, params: dict, *, model: str, config: dict, source: s
         }
         with open(os.path.join(tmp, META_FILE), "w", encoding="utf-8") as f:
             json.dump(meta, f, indent=2, sort_keys=True)
-        if os.path.exists(directory):
-            shutil.rmtree(directory)
-        os.replace(tmp, directory)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
 
 
 def sha256_tree(root) -> str:

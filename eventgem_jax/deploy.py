@@ -64,15 +64,14 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
-import shutil
 import statistics
 import sys
-import tempfile
 import time
 
 import numpy as np
 
 from eventgem_jax.errors import EventGemError
+from eventgem_jax.fsutil import atomic_dir
 
 BANK_FORMAT = 1
 ARTEFACT_FORMAT = 2  # 1: one query.jaxexport (global, eventgem); 2: a chain of stage functions
@@ -126,8 +125,7 @@ def _write_dir_atomic(out, files: dict, *, overwrite: bool) -> None:
         os.makedirs(parent, exist_ok=True)
     except OSError as exc:
         raise EventGemError(f"{out}: cannot create the output folder ({exc.strerror})") from None
-    tmp = tempfile.mkdtemp(prefix=f".{os.path.basename(out)}.", dir=parent)
-    try:
+    with atomic_dir(out) as tmp:
         for name, content in files.items():
             path = os.path.join(tmp, name)
             if callable(content):
@@ -135,12 +133,6 @@ def _write_dir_atomic(out, files: dict, *, overwrite: bool) -> None:
             else:
                 with open(path, "wb") as f:
                     f.write(content)
-        if os.path.exists(out):
-            shutil.rmtree(out)
-        os.replace(tmp, out)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
 
 
 def _read_manifest(directory, kind: str, fmt: int) -> dict:

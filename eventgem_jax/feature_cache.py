@@ -44,6 +44,7 @@ import zipfile
 import numpy as np
 
 from eventgem_jax.errors import EventGemError
+from eventgem_jax.fsutil import atomic_write_file
 
 FORMAT = 1
 ENV = "EVENTGEM_CACHE"
@@ -95,13 +96,8 @@ def cache_key(inputs: dict) -> str:
 
 
 def _write_json_atomic(path: pathlib.Path, doc) -> None:
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    try:
-        tmp.write_text(json.dumps(doc, indent=2, sort_keys=True))
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
+    text = json.dumps(doc, indent=2, sort_keys=True)
+    atomic_write_file(path, lambda tmp: pathlib.Path(tmp).write_text(text))
 
 
 @dataclasses.dataclass
@@ -224,20 +220,15 @@ class StageCache:
         """Windows [start, start + n) atomically: arrays (n, ...), per-window seconds, state leaves."""
         n = len(next(iter(arrays.values())))
         path = self.dir / f"chunk-{start:09d}-{start + n:09d}.npz"
-        tmp = self.dir / f".{path.name}.{os.getpid()}.tmp.npz"
         payload = {f"a/{k}": np.asarray(v) for k, v in arrays.items()}
         payload.update({f"t/{k}": np.asarray(v, np.float64) for k, v in seconds.items()})
         if state is not None:
             payload.update({f"s/{i}": np.asarray(v) for i, v in enumerate(state)})
         try:
-            np.savez(tmp, **payload)
-            os.replace(tmp, path)
+            atomic_write_file(path, lambda tmp: np.savez(tmp, **payload), suffix=".npz")
         except OSError as exc:
             raise EventGemError(f"{path}: cannot write the feature cache ({exc.strerror}); "
                                 f"choose another --cache or pass --no-cache") from None
-        finally:
-            if tmp.exists():
-                tmp.unlink()
 
     def finish(self, windows: int, tail: dict) -> None:
         """Writes the completion marker."""

@@ -499,16 +499,11 @@ def token_grids(source_factory, weights_dir, *, window_kw: dict, cache_path=None
 def save_result(run_dir, result: TrainResult, *, cfg: TrainConfig) -> None:
     """Writes ``run_dir/gem.json`` (p, whitening flag, recall) and ``run_dir/gem_params`` (orbax)."""
     from eventgem_jax.checkpoint import save_tree
+    from eventgem_jax.fsutil import atomic_dir
 
     run_dir = os.fspath(run_dir)
-    target = os.path.join(run_dir, "gem_params")
-    tmp = target + f".tmp{os.getpid()}"
-    save_tree(tmp, {k: np.asarray(v) for k, v in result.params.items()})
-    if os.path.exists(target):
-        import shutil
-
-        shutil.rmtree(target)
-    os.replace(tmp, target)
+    with atomic_dir(os.path.join(run_dir, "gem_params"), create=False) as tmp:
+        save_tree(tmp, {k: np.asarray(v) for k, v in result.params.items()})
     _write_json_atomic(os.path.join(run_dir, "gem.json"),
                        {"kind": RUN_KIND, "format": RUN_FORMAT, "p": result.p, "whiten": cfg.whiten,
                         "best_epoch": result.best_epoch, "best_val_recall": {str(k): v for k, v in

@@ -44,13 +44,12 @@ import dataclasses
 import datetime as _dt
 import json
 import math
-import os
 import pathlib
-import shutil
 
 import numpy as np
 
 from eventgem_jax.errors import EventGemError
+from eventgem_jax.fsutil import atomic_dir
 from eventgem_jax.groundtruth import EARTH_RADIUS_M
 
 SENSOR_HW = (260, 346)
@@ -540,13 +539,9 @@ def write_traverse(root, scene: Scene, traverse: TraverseConfig, camera: CameraC
     times = [start + _dt.timedelta(seconds=float(tf)) for tf in t_fix]
     sentences = nmea_sentences(times, ll, v_fix, course)
 
-    root.mkdir(parents=True, exist_ok=True)
     final = root / name
-    tmp = root / f".{name}.tmp-{os.getpid()}"
-    if tmp.exists():
-        shutil.rmtree(tmp)
-    tmp.mkdir()
-    try:
+    with atomic_dir(final) as staging:
+        tmp = pathlib.Path(staging)
         with h5py.File(tmp / f"{name}.hdf5", "w", track_order=False) as h5:
             g = h5.create_group("events")
             g.attrs["height"], g.attrs["width"] = camera.sensor_hw
@@ -571,12 +566,6 @@ def write_traverse(root, scene: Scene, traverse: TraverseConfig, camera: CameraC
                      "lateral_m": drive.lateral[::max(int(cfg.fps // 10), 1)].round(4).tolist()},
         }
         (tmp / f"{name}_meta.json").write_text(json.dumps(summary, indent=1))
-        if final.exists():
-            shutil.rmtree(final)
-        tmp.rename(final)
-    finally:
-        if tmp.exists():
-            shutil.rmtree(tmp, ignore_errors=True)
     summary["folder"] = str(final)
     return summary
 

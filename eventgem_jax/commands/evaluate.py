@@ -24,10 +24,8 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import os
 import pathlib
 import platform
-import shutil
 import sys
 import time
 from typing import Callable, Iterator
@@ -36,6 +34,7 @@ import numpy as np
 
 from eventgem_jax import __version__
 from eventgem_jax.errors import EventGemError
+from eventgem_jax.fsutil import atomic_dir
 from eventgem_jax.plots import (plot_distance_matrix, plot_recall_curves, plot_runtime_vs_recall,
                                 write_example_figures)
 
@@ -730,13 +729,8 @@ def _write_outputs(out: pathlib.Path, doc, gt, matrices, *, overwrite: bool, exa
     figures. ``doc["outputs"]`` lists every file written with what it shows, ``doc["examples"]``
     the example pairs drawn (with their inlier counts / SSIM).
     """
-    parent = out.resolve().parent
-    parent.mkdir(parents=True, exist_ok=True)
-    tmp = parent / f".{out.name}.tmp-{os.getpid()}"
-    if tmp.exists():
-        shutil.rmtree(tmp)
-    tmp.mkdir()
-    try:
+    with atomic_dir(out) as staging:
+        tmp = pathlib.Path(staging)
         outputs = {"results.json": "configuration, versions, ground truth, per-method recall, Hz and stage times, "
                                    "the example pairs drawn (examples) and this list of outputs",
                    "results.md": "the R@1/5/10 and Hz table",
@@ -763,18 +757,8 @@ def _write_outputs(out: pathlib.Path, doc, gt, matrices, *, overwrite: bool, exa
         doc["outputs"] = outputs
         (tmp / "results.json").write_text(json.dumps(doc, indent=2, default=_json_default))
         (tmp / "results.md").write_text(results_markdown(doc))
-        if out.exists():
-            if not overwrite:
-                raise EventGemError(f"output folder {out} appeared while running (pass --overwrite)")
-            old = parent / f".{out.name}.old-{os.getpid()}"
-            out.rename(old)
-            tmp.rename(out)
-            shutil.rmtree(old, ignore_errors=True)
-        else:
-            tmp.rename(out)
-    finally:
-        if tmp.exists():
-            shutil.rmtree(tmp, ignore_errors=True)
+        if out.exists() and not overwrite:
+            raise EventGemError(f"output folder {out} appeared while running (pass --overwrite)")
 
 
 def _json_default(o):

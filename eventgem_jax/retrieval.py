@@ -55,6 +55,27 @@ def _mesh_size(mesh: Mesh | None) -> int:
 # --------------------------------------------------------------------------- extraction
 
 
+@functools.lru_cache(maxsize=16)
+def _compiled_forward(graphdef, bs: int, mb: int | None, mesh: Mesh | None):
+    """The jitted ``forward(state, frames)`` of one model structure, batch size, micro-batch
+    and mesh, shared by every :class:`DescriptorExtractor` built for them, so a new extractor
+    of an already-seen model (e.g. the same weights loaded again) neither retraces nor
+    recompiles. Keyed on the NNX graphdef (static structure and configuration, no arrays,
+    compared by value): the parameters are an argument, so this cache keeps none alive."""
+
+    def forward(state, x):
+        net = nnx.merge(graphdef, state)
+        if mb is None:
+            return net(x)
+        y = jax.lax.map(net, x.reshape(bs // mb, mb, *x.shape[1:]))
+        return y.reshape(bs, *y.shape[2:])
+
+    if mesh is None:
+        return jax.jit(forward)
+    rep, x_sharding = NamedSharding(mesh, P()), NamedSharding(mesh, P(AXIS))
+    return jax.jit(forward, in_shardings=(rep, x_sharding), out_shardings=x_sharding)
+
+
 class DescriptorExtractor:
     """Runs a model over window batches of a fixed size under one jit.
 
@@ -79,22 +100,13 @@ class DescriptorExtractor:
         bs = self.batch_size
         mb = micro_batch if (mesh is None and micro_batch and bs > micro_batch and bs % micro_batch == 0) else None
         self.micro_batch = mb
-
-        def forward(state, x):
-            net = nnx.merge(graphdef, state)
-            if mb is None:
-                return net(x)
-            y = jax.lax.map(net, x.reshape(bs // mb, mb, *x.shape[1:]))
-            return y.reshape(bs, *y.shape[2:])
-
+        self._fn = _compiled_forward(graphdef, bs, mb, mesh)
         if mesh is None:
             self._state = state
-            self._fn = jax.jit(forward)
             self._x_sharding = None
         else:
             rep, self._x_sharding = NamedSharding(mesh, P()), NamedSharding(mesh, P(AXIS))
             self._state = jax.device_put(state, rep)
-            self._fn = jax.jit(forward, in_shardings=(rep, self._x_sharding), out_shardings=self._x_sharding)
 
     def _one(self, frames: np.ndarray) -> np.ndarray:
         n = frames.shape[0]

@@ -57,6 +57,36 @@ def test_eventgem_methods_end_to_end(tmp_path, weights, traverse):
         np.testing.assert_array_equal(np.load(tmp_path / "o" / f), np.load(tmp_path / "o2" / f))
 
 
+def test_global_descriptors_compile_once_per_model(monkeypatch, weights, traverse):
+    """A second call with the same weights (loaded again) reuses the compiled forward."""
+    from eventgem_jax import retrieval
+    from eventgem_jax.models.ecdpt import EcdptGeM
+    from eventgem_jax.pipeline import Timed, global_descriptors
+    from eventgem_jax.readers import open_events
+
+    traces = []
+    real = EcdptGeM.__call__
+
+    def counting(self, x):
+        traces.append(x.shape)  # Python runs here only while jax traces the forward
+        return real(self, x)
+
+    monkeypatch.setattr(EcdptGeM, "__call__", counting)
+    retrieval._compiled_forward.cache_clear()
+
+    def run():
+        return global_descriptors(lambda: open_events(traverse / "a.npz"), str(weights / "ecdpt"),
+                                  window_kw={"window_us": 50_000}, timer=Timed(), batch_size=4)
+
+    d1, t1 = run()
+    n = len(traces)
+    assert n >= 1
+    d2, t2 = run()
+    assert len(traces) == n  # no retrace (so no recompilation) on the second call
+    np.testing.assert_array_equal(d2, d1)
+    np.testing.assert_array_equal(t2, t1)
+
+
 def _check_figures(out, doc):
     """The outputs list is the folder; the example figures are PNGs; the inliers and SSIM drawn
     are the ones the re-ranks fused into the saved similarities."""

@@ -115,6 +115,47 @@ def test_extraction_rejects_wrong_shapes():
         DescriptorExtractor(EcdptGeM(TINY), batch_size=0)
 
 
+def test_extractors_of_one_structure_share_the_compiled_forward(monkeypatch):
+    """A new extractor of an already-seen model structure and batch size neither retraces nor
+    recompiles, still uses its own weights, and the shared cache keeps no weights alive."""
+    import gc
+    import weakref
+
+    from eventgem_jax import retrieval
+
+    traces = []
+    real = EcdptGeM.__call__
+
+    def counting(self, x):
+        traces.append(x.shape)  # Python runs here only while jax traces the forward
+        return real(self, x)
+
+    monkeypatch.setattr(EcdptGeM, "__call__", counting)
+    retrieval._compiled_forward.cache_clear()
+    frames = _frames(5)
+    a = DescriptorExtractor(EcdptGeM(TINY, rngs=nnx.Rngs(0)), batch_size=4)(frames)
+    n = len(traces)
+    assert n >= 1
+    again = DescriptorExtractor(EcdptGeM(TINY, rngs=nnx.Rngs(0)), batch_size=4)(frames)
+    assert len(traces) == n  # same structure and batch size: no retrace
+    np.testing.assert_array_equal(again, a)
+    model_b = EcdptGeM(TINY, rngs=nnx.Rngs(1))
+    b = DescriptorExtractor(model_b, batch_size=4)(frames)
+    assert len(traces) == n and retrieval._compiled_forward.cache_info().currsize == 1
+    assert not np.allclose(b, a)  # the weights are an argument, not baked into the shared jit
+    np.testing.assert_allclose(b, np.asarray(model_b(jnp.asarray(frames))), atol=1e-5)
+    DescriptorExtractor(EcdptGeM(TINY, rngs=nnx.Rngs(0)), batch_size=2)(frames)
+    assert len(traces) > n  # another batch size is another program
+
+    model = EcdptGeM(TINY, rngs=nnx.Rngs(2))
+    ex = DescriptorExtractor(model, batch_size=4)
+    ex(frames)
+    param = weakref.ref(model.backbone.patch_embed.proj.kernel[...])
+    del model, ex
+    gc.collect()
+    assert param() is None  # the cached forward holds no parameters
+
+
 # --------------------------------------------------------------------------- multi-device
 
 _SHARDED = textwrap.dedent("""

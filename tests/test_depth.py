@@ -150,6 +150,30 @@ def test_recdav2_parity_two_windows_carried_state(converted):
     assert np.abs(np.asarray(cold[0]) - g["pred_w2"][0, 0]).max() > 0.01
 
 
+@pytest.mark.parametrize("name", ["depthanyevent", "depthanyevent_recurrent"])
+def test_batch_equals_windows_one_by_one(converted, name):
+    """A CPU batch runs its windows in pairs of batch-1 graphs plus an odd one out: a batch of
+    3 must give each window exactly what it gives alone (output, recurrent state, trace)."""
+    g = golden(name)
+    model = D.load_model(converted[name][1])
+    w1, w2 = nhwc(g["tencode_w1"]), nhwc(g["tencode_w2"])
+    frames = np.concatenate([w1, w2, w1[:, ::-1]])  # 3 windows: one pair, one odd
+    state = None
+    if model.cfg.recurrent:  # three streams, each with its own (non-zero) state
+        _, _, state, _ = traced(model)(frames, model.init_state(3, NET_HW))
+    _, pred, new, tr = traced(model)(frames, state)
+    for i in range(3):
+        si = None if state is None else jax.tree.map(lambda a: a[i:i + 1], state)
+        _, pi, ni, ti = traced(model)(frames[i:i + 1], si)
+        np.testing.assert_array_equal(np.asarray(pred[i:i + 1]), np.asarray(pi), err_msg=f"window {i}")
+        np.testing.assert_array_equal(np.asarray(tr["logits"][i:i + 1]), np.asarray(ti["logits"]))
+        np.testing.assert_array_equal(np.asarray(tr["taps"][3][0][i:i + 1]), np.asarray(ti["taps"][3][0]))
+        if new is not None:
+            for a, b in zip(jax.tree.leaves(new), jax.tree.leaves(ni)):
+                np.testing.assert_array_equal(np.asarray(a[i:i + 1]), np.asarray(b))
+    assert np.abs(np.asarray(pred[0]) - np.asarray(pred[2])).max() > 0.01  # the windows differ
+
+
 def test_encoder_matches_timm_dinov2_random_weights():
     timm = pytest.importorskip("timm")
     from weights_convert.core import convert

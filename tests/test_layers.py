@@ -35,3 +35,14 @@ def test_attention_matches_torch_sdpa():
     assert 0 < torch_err < 1e-4
     assert our_err <= 2 * torch_err, (our_err, torch_err)
     np.testing.assert_allclose(ours, ref, rtol=0, atol=3 * torch_err)
+
+
+@pytest.mark.parametrize("chunks", [2, 3])
+def test_attention_query_chunks_are_bit_identical(chunks):
+    # Chunking is a speed setting: every query row is computed exactly as unchunked (514 rows:
+    # 2 x 257, and 172 + 172 + 170 for thirds).
+    rng = np.random.default_rng(1)
+    q, k, v = (rng.standard_normal((2, 6, 514, 64)).astype(np.float32) for _ in range(3))
+    whole = np.asarray(jax.jit(attention)(q, k, v))
+    chunked = np.asarray(jax.jit(lambda *a: attention(*a, query_chunks=chunks))(q, k, v))
+    np.testing.assert_array_equal(chunked, whole)

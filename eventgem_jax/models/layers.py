@@ -1,4 +1,4 @@
-"""Layers the networks share: attention (ECDPT, DINOv2) and GELU (those two and SuperEvent)."""
+"""Layers the networks share: attention (ECDPT, DINOv2), GELU (those two and SuperEvent), 1x1 convs."""
 
 from __future__ import annotations
 
@@ -21,14 +21,25 @@ def gelu(x, approximate: bool = False):
     return 0.5 * x * (1.0 + jax.lax.erf(x * np.float32(0.7071067811865476)))
 
 
-def attention(q, k, v):
+def attention(q, k, v, *, query_chunks: int = 1):
     """Softmax attention over heads-major (B, H, N, Dh) arrays, scale Dh**-0.5 (as torch SDPA).
 
     Written as plain batched matmuls on (B, H, N, Dh) with the softmax normalisation
     applied after the value product (N x Dh divides instead of N x N): on XLA:CPU this
     runs about 3x faster than the equivalent einsum over (B, N, H, Dh); the results agree
     to float32 rounding (~4e-7).
+
+    ``query_chunks > 1`` (XLA:CPU only; elsewhere ignored) splits the queries into that many
+    consecutive runs, each attending to all keys as its own graph. Every query row is
+    computed exactly as before (bit-identical), but XLA's runtime overlaps the chunks, and
+    each chunk's score matrix is a fraction of the whole: DINOv2 at EventGeM-D's 266x378
+    input (514 tokens, 6.3 MB of scores a window) runs 3-5% faster a window in halves, 2.5%
+    slower in quarters or thirds; ECDPT's 197 tokens (0.9 MB) gain nothing.
     """
+    if query_chunks > 1 and jax.default_backend() == "cpu":
+        n = q.shape[-2]
+        step = -(-n // query_chunks)
+        return jnp.concatenate([attention(q[..., i:i + step, :], k, v) for i in range(0, n, step)], axis=-2)
     s = (q * q.shape[-1] ** -0.5) @ jnp.swapaxes(k, -1, -2)
     e = jnp.exp(s - jnp.max(s, axis=-1, keepdims=True))
     return (e @ v) / jnp.sum(e, axis=-1, keepdims=True)
@@ -37,8 +48,10 @@ def attention(q, k, v):
 class Attention(nnx.Module):
     """timm / DINOv2 multi-head self-attention: one qkv Linear, :func:`attention`, proj."""
 
-    def __init__(self, dim: int, num_heads: int, *, qkv_bias: bool = True, rngs: nnx.Rngs):
+    def __init__(self, dim: int, num_heads: int, *, qkv_bias: bool = True, query_chunks: int = 1,
+                 rngs: nnx.Rngs):
         self.num_heads = num_heads
+        self.query_chunks = query_chunks  # see attention(); a speed setting, never a result
         self.qkv = nnx.Linear(dim, 3 * dim, use_bias=qkv_bias, rngs=rngs)
         self.proj = nnx.Linear(dim, dim, rngs=rngs)
 
@@ -47,4 +60,22 @@ class Attention(nnx.Module):
         # torch: reshape(B, N, 3, heads, head_dim): [q | k | v], head_dim consecutive rows a head.
         qkv = self.qkv(x).reshape(b, n, 3, self.num_heads, d // self.num_heads)
         q, k, v = jnp.transpose(qkv, (2, 0, 3, 1, 4))  # (3, B, H, N, Dh)
-        return self.proj(jnp.swapaxes(attention(q, k, v), 1, 2).reshape(b, n, d))
+        return self.proj(jnp.swapaxes(attention(q, k, v, query_chunks=self.query_chunks), 1, 2).reshape(b, n, d))
+
+
+class PointwiseConv(nnx.Conv):
+    """``nn.Conv2d(i, o, 1)``: an ``nnx.Conv`` with a 1x1 kernel (same parameters, ``kernel``
+    (1, 1, i, o) and ``bias``), computed as a matmul over the channel axis.
+
+    XLA:CPU runs a 1x1 convolution through its convolution kernel at about half its matmul
+    speed (DPT head shapes: 152x216x64 -> 64 channels 3.5 vs 1.7 ms, 266x378x32 -> 1 channel
+    2.4 vs 0.7 ms). Same result bit for bit at 64 -> 64 channels; at 32 -> 1 within 2.4e-7
+    (another summation order).
+    """
+
+    def __init__(self, i: int, o: int, *, use_bias: bool = True, rngs: nnx.Rngs):
+        super().__init__(i, o, (1, 1), padding="VALID", use_bias=use_bias, rngs=rngs)
+
+    def __call__(self, x):
+        y = x @ self.kernel[...][0, 0]
+        return y if self.bias is None else y + self.bias[...]

@@ -29,10 +29,12 @@ def attention(q, k, v, *, query_chunks: int = 1):
     runs about 3x faster than the equivalent einsum over (B, N, H, Dh); the results agree
     to float32 rounding (~4e-7).
 
-    ``query_chunks > 1`` (XLA:CPU only; elsewhere ignored) splits the queries into that many
-    consecutive runs, each attending to all keys as its own graph. Every query row is
-    computed exactly as before (bit-identical), but XLA's runtime overlaps the chunks, and
-    each chunk's score matrix is a fraction of the whole: DINOv2 at EventGeM-D's 266x378
+    ``query_chunks > 1`` splits the queries into that many consecutive runs, each attending
+    to all keys as its own graph, when tracing with the CPU as JAX's default backend (on an
+    accelerator it is ignored; a CPU host exporting for an accelerator keeps the split, which
+    changes no result). Every query row is computed exactly as before (bit-identical), but
+    XLA's runtime overlaps the chunks, and each chunk's score matrix is a fraction of the
+    whole: DINOv2 at EventGeM-D's 266x378
     input (514 tokens, 6.3 MB of scores a window) runs 3-5% faster a window in halves, 2.5%
     slower in quarters or thirds; ECDPT's 197 tokens (0.9 MB) gain nothing.
     """

@@ -13,7 +13,10 @@ transformers' DepthAnythingForDepthEstimation is configured as the V2 ViT-S mode
 per-window body called on the batch: what ``DepthAnyEvent`` ran before it looped over windows).
 
 Usage: python experiments/benchmarks/depth_speed.py [--threads T] [--reps 5] [--batches 1,8] [--no-torch]
-       [--batched-graph]
+       [--batched-graph] [--out FILE.json]
+
+``--out`` appends this run (its results, the ratios to transformers, the load average, the
+commit) to a JSON list, so that several runs on one machine can be recorded side by side.
 """
 
 from __future__ import annotations
@@ -32,6 +35,7 @@ def main(argv=None):
     ap.add_argument("--batches", default="1,8")
     ap.add_argument("--no-torch", action="store_true")
     ap.add_argument("--batched-graph", action="store_true")
+    ap.add_argument("--out", default=None)
     args = ap.parse_args(argv)
     if args.threads < len(os.sched_getaffinity(0)):
         os.sched_setaffinity(0, sorted(os.sched_getaffinity(0))[: args.threads])
@@ -104,7 +108,29 @@ def main(argv=None):
         results.append({"impl": impl, "batch": b, "windows_per_s": b / t, "first_call_s": first[impl, b],
                         "threads": args.threads})
         print(json.dumps(results[-1]), flush=True)
+    if args.out:
+        _append_run(args.out, results)
     return results
+
+
+def _append_run(path, results):
+    import subprocess
+
+    rate = {(r["impl"], r["batch"]): r["windows_per_s"] for r in results}
+    ratios = {f"batch {b}": rate["eventgem-jax", b] / rate["transformers-torch", b]
+              for (impl, b) in rate if impl == "eventgem-jax" and ("transformers-torch", b) in rate}
+    commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
+                            cwd=os.path.dirname(os.path.abspath(__file__))).stdout.strip()
+    run = {"time_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "commit": commit,
+           "load_average_1min": os.getloadavg()[0], "results": results, "ratio_to_transformers": ratios}
+    runs = []
+    if os.path.exists(path):
+        with open(path) as f:
+            runs = json.load(f)
+    runs.append(run)
+    with open(path, "w") as f:
+        json.dump(runs, f, indent=1)
+    print(json.dumps({"ratio_to_transformers": ratios}), flush=True)
 
 
 if __name__ == "__main__":

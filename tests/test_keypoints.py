@@ -173,6 +173,22 @@ def test_cli_frames_file(tmp_path, weights_dir, model):  # noqa: F811
     assert sorted(p.name for p in (tmp_path / "png").iterdir()) == [f"keypoints_{i:06d}.png" for i in range(3)]
 
 
+def test_batch_equals_windows_one_by_one(model):  # noqa: F811
+    """A batch runs its windows two a step as independent graphs (batching.map_pairs) plus an
+    odd one out: a batch of 3 gives each window exactly what it gives alone."""
+    from eventgem_jax.keypoints import KeypointExtractor
+
+    rng = np.random.default_rng(1)
+    frames = (rng.random((3, 40, 80, 10)) < 0.1).astype(np.float32) * rng.random((3, 40, 80, 10)).astype(np.float32)
+    ex = KeypointExtractor(model, offset=(10, 13))
+    batch = ex(frames)
+    for i in range(3):
+        alone = ex(frames[i:i + 1])
+        for key in batch:
+            np.testing.assert_array_equal(batch[key][i:i + 1], alone[key], err_msg=f"window {i} {key}")
+    assert not np.array_equal(batch["keypoints"][0], batch["keypoints"][1])  # the windows differ
+
+
 @pytest.mark.parametrize("shape,match", [((2, 40, 80, 8), "needs 10 input channels"),
                                          ((2, 50, 80, 10), "not a multiple of 40")])
 def test_cli_bad_frames(tmp_path, weights_dir, shape, match, capsys):  # noqa: F811

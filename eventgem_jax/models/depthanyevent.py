@@ -22,6 +22,7 @@ import jax
 import jax.numpy as jnp
 from flax import nnx
 
+from eventgem_jax.batching import map_pairs
 from eventgem_jax.errors import EventGemError
 from eventgem_jax.models.dinov2 import DINOv2Config, DinoVisionTransformer
 from eventgem_jax.models.layers import PointwiseConv
@@ -350,34 +351,19 @@ class DepthAnyEvent(nnx.Module):
         if x.shape[0] == 1 or jax.default_backend() != "cpu":
             return self._window(x, state, trace)
 
-        # On CPU a batch runs window by window: on XLA:CPU the batched graph cost 1.3-1.9x as
-        # much per window at batch 8 as at batch 1 (its activations outgrow the caches: 6.3 MB
-        # of attention scores and 3.2 MB of MLP activations a window, 8 MB head maps). Each
-        # step of the jax.lax.map below holds two windows as two independent batch-1 graphs,
-        # which XLA's thunk executor overlaps: the small ops (LayerNorm, residuals, reductions)
-        # that leave one of the two cores idle in a batch-1 graph then fill it with the other
-        # window's work (1-8% less wall time a window than one window a step, A/B on 2 cores; with
-        # DINOv2's query halves, 12-14% at batch 8). Every window
-        # is still the batch-1 graph, so results do not depend on the batch size (bit for bit).
-        # Accelerators keep the batched graph, which is what their parallelism needs.
-        def one(xi, si):
+        # On CPU a batch runs window by window, two windows a step as independent batch-1
+        # graphs (eventgem_jax.batching.map_pairs): on XLA:CPU the batched graph cost 1.3-1.9x
+        # as much per window at batch 8 as at batch 1 (its activations outgrow the caches:
+        # 6.3 MB of attention scores and 3.2 MB of MLP activations a window, 8 MB head maps).
+        # Results therefore do not depend on the batch size (bit for bit). Accelerators keep
+        # the batched graph, which is what their parallelism needs.
+        def one(args):
+            xi, si = args
             tr = None if trace is None else {}
             y, new = self._window(xi[None], jax.tree.map(lambda a: a[None], si), tr)
             return jax.tree.map(lambda a: a[0], (y, new, tr))
 
-        def step(args):  # (windows, ...) -> the same windows' outputs, each its own graph
-            xs, ss = args
-            outs = [one(xs[j], jax.tree.map(lambda a: a[j], ss)) for j in range(xs.shape[0])]
-            return jax.tree.map(lambda *a: jnp.stack(a), *outs)
-
-        b, paired = x.shape[0], x.shape[0] // 2 * 2
-        parts = []
-        if paired:
-            pairs = jax.tree.map(lambda a: a[:paired].reshape(paired // 2, 2, *a.shape[1:]), (x, state))
-            parts.append(jax.tree.map(lambda a: a.reshape(paired, *a.shape[2:]), jax.lax.map(step, pairs)))
-        if b % 2:  # the odd window out: one more batch-1 graph
-            parts.append(step(jax.tree.map(lambda a: a[paired:], (x, state))))
-        y, new, tr = jax.tree.map(lambda *a: jnp.concatenate(a), *parts)
+        y, new, tr = map_pairs(one, (x, state))
         if trace is not None:
             trace.update(tr)
         return y, new

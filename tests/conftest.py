@@ -37,6 +37,25 @@ def _feature_cache_in_tmp(tmp_path_factory):
         os.environ["EVENTGEM_CACHE"] = old
 
 
+@pytest.fixture
+def ecdpt_traces(monkeypatch):
+    """Shapes ``EcdptGeM.__call__`` was traced with, from a cleared compiled-forward cache on:
+    Python runs the patched call only while jax traces, so the list's length counts traces."""
+    from eventgem_jax import retrieval
+    from eventgem_jax.models.ecdpt import EcdptGeM
+
+    traces = []
+    real = EcdptGeM.__call__
+
+    def counting(self, x):
+        traces.append(x.shape)
+        return real(self, x)
+
+    monkeypatch.setattr(EcdptGeM, "__call__", counting)
+    retrieval._compiled_forward.cache_clear()
+    return traces
+
+
 def shared_path(*parts) -> pathlib.Path:
     """A path under ../shared, or a skip (a failure under EVENTGEM_REQUIRE_SHARED=1)."""
     p = SHARED.joinpath(*parts)

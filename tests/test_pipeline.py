@@ -57,27 +57,16 @@ def test_eventgem_methods_end_to_end(tmp_path, weights, traverse):
         np.testing.assert_array_equal(np.load(tmp_path / "o" / f), np.load(tmp_path / "o2" / f))
 
 
-def test_global_descriptors_compile_once_per_model(monkeypatch, weights, traverse):
+def test_global_descriptors_compile_once_per_model(ecdpt_traces, weights, traverse):
     """A second call with the same weights (loaded again) reuses the compiled forward."""
-    from eventgem_jax import retrieval
-    from eventgem_jax.models.ecdpt import EcdptGeM
     from eventgem_jax.pipeline import Timed, global_descriptors
     from eventgem_jax.readers import open_events
-
-    traces = []
-    real = EcdptGeM.__call__
-
-    def counting(self, x):
-        traces.append(x.shape)  # Python runs here only while jax traces the forward
-        return real(self, x)
-
-    monkeypatch.setattr(EcdptGeM, "__call__", counting)
-    retrieval._compiled_forward.cache_clear()
 
     def run():
         return global_descriptors(lambda: open_events(traverse / "a.npz"), str(weights / "ecdpt"),
                                   window_kw={"window_us": 50_000}, timer=Timed(), batch_size=4)
 
+    traces = ecdpt_traces
     d1, t1 = run()
     n = len(traces)
     assert n >= 1

@@ -115,7 +115,7 @@ def test_extraction_rejects_wrong_shapes():
         DescriptorExtractor(EcdptGeM(TINY), batch_size=0)
 
 
-def test_extractors_of_one_structure_share_the_compiled_forward(monkeypatch):
+def test_extractors_of_one_structure_share_the_compiled_forward(ecdpt_traces):
     """A new extractor of an already-seen model structure and batch size neither retraces nor
     recompiles, still uses its own weights, and the shared cache keeps no weights alive."""
     import gc
@@ -123,15 +123,7 @@ def test_extractors_of_one_structure_share_the_compiled_forward(monkeypatch):
 
     from eventgem_jax import retrieval
 
-    traces = []
-    real = EcdptGeM.__call__
-
-    def counting(self, x):
-        traces.append(x.shape)  # Python runs here only while jax traces the forward
-        return real(self, x)
-
-    monkeypatch.setattr(EcdptGeM, "__call__", counting)
-    retrieval._compiled_forward.cache_clear()
+    traces = ecdpt_traces
     frames = _frames(5)
     a = DescriptorExtractor(EcdptGeM(TINY, rngs=nnx.Rngs(0)), batch_size=4)(frames)
     n = len(traces)

@@ -34,9 +34,9 @@ def attention(q, k, v, *, query_chunks: int = 1):
     accelerator it is ignored; a CPU host exporting for an accelerator keeps the split, which
     changes no result). Every query row is computed exactly as before (bit-identical), but
     XLA's runtime overlaps the chunks, and each chunk's score matrix is a fraction of the
-    whole: DINOv2 at EventGeM-D's 266x378
-    input (514 tokens, 6.3 MB of scores a window) runs 3-5% faster a window in halves, 2.5%
-    slower in quarters or thirds; ECDPT's 197 tokens (0.9 MB) gain nothing.
+    whole: DINOv2 at EventGeM-D's 266x378 input (514 tokens, 6.3 MB of scores a window) runs
+    3-5% faster a window in halves, 2.5% slower in quarters or thirds; ECDPT's 197 tokens
+    (0.9 MB) gain nothing.
     """
     if query_chunks > 1 and jax.default_backend() == "cpu":
         n = q.shape[-2]

@@ -1,7 +1,7 @@
 """eventgem-jax: a JAX reimplementation of EventGeM (Hines et al.) for event-based VPR."""
 
 from eventgem_jax.errors import EventGemError
-from eventgem_jax.events import Events
+from eventgem_jax.events.container import Events
 
 __version__ = "0.1.0"
 

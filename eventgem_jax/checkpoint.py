@@ -12,12 +12,17 @@ conversion never leaves a half-written directory behind.
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 
 import jax
+import jax.numpy as jnp
 import numpy as np
+import orbax.checkpoint as ocp
+from flax import nnx
 
+from eventgem_jax import __version__
 from eventgem_jax.errors import EventGemError
 from eventgem_jax.fsutil import atomic_dir
 
@@ -26,7 +31,6 @@ FORMAT_VERSION = 1
 
 
 def _checkpointer():
-    import orbax.checkpoint as ocp
 
     return ocp.StandardCheckpointer()
 
@@ -53,7 +57,6 @@ def restore_tree(directory, like=None):
 def save_weights(directory, params: dict, *, model: str, config: dict, source: str | None = None,
                  source_sha256: str | None = None, overwrite: bool = False) -> None:
     """Writes converted weights (a nested dict of numpy arrays) and their metadata."""
-    from eventgem_jax import __version__
 
     directory = os.path.abspath(os.fspath(directory))
     if os.path.exists(directory) and not overwrite:
@@ -75,7 +78,6 @@ def save_weights(directory, params: dict, *, model: str, config: dict, source: s
 def sha256_tree(root) -> str:
     """SHA-256 over every file under ``root`` (relative names and contents, in sorted order),
     so two trees hash alike only when they hold the same files with the same bytes."""
-    import hashlib
 
     h = hashlib.sha256()
     root = os.fspath(root)
@@ -164,6 +166,59 @@ def check_tree(params, expected, *, what="weights") -> None:
         raise EventGemError(f"{what}: parameters do not fit the model: " + "; ".join(parts))
 
 
+# --------------------------------------------------------------------------- models <-> weight trees
+#
+# orbax stores nested dicts with string keys; an NNX state's pure dict has int keys for
+# nnx.List slots. These three helpers are the one conversion between the two, for every model.
+
+
+def str_keys(tree):
+    """A nested dict with every key a string (as orbax stores it)."""
+    if isinstance(tree, dict):
+        return {str(k): str_keys(v) for k, v in tree.items()}
+    return tree
+
+
+def model_tree(model) -> dict:
+    """``model``'s state as a string-keyed nested dict of its leaves (arrays, or
+    ShapeDtypeStructs for an abstract model): the layout a weights directory holds."""
+    return str_keys(nnx.to_pure_dict(nnx.state(model)))
+
+
+def fill_model(abstract, params: dict):
+    """A copy of ``abstract`` (an ``nnx.eval_shape``-built model) holding ``params`` (a tree in
+    :func:`model_tree`'s layout); no random initialiser runs."""
+    graphdef, state = nnx.split(abstract)
+    state = jax.tree.map(lambda a: a, state)  # a copy: the abstract model stays abstract
+    pure = nnx.to_pure_dict(state)
+
+    def rekey(tree, like):
+        if isinstance(like, dict):
+            return {k: rekey(tree[str(k)], v) for k, v in like.items()}
+        return jnp.asarray(tree, like.dtype)
+
+    nnx.replace_by_pure_dict(state, rekey(params, pure))
+    return nnx.merge(graphdef, state)
+
+
+def load_model(directory, *, model: str, build, convert: str):
+    """The shared body of every model module's ``load(dir) -> (model, meta)``.
+
+    Args:
+      directory: a folder written by ``python -m weights_convert``.
+      model: the model tag it must carry.
+      build: ``config dict -> abstract model`` (``nnx.eval_shape`` of the module).
+      convert: the converter command to name when the folder holds another model.
+    """
+    meta = read_meta(directory)
+    if meta.get("model") != model:
+        raise EventGemError(f"{os.fspath(directory)}: holds weights for model {meta.get('model')!r}, not {model!r} "
+                            f"(convert with '{convert}')")
+    abstract = build(meta.get("config") or {})
+    params, meta = load_weights(directory, model=model, expected=model_tree(abstract))
+    return fill_model(abstract, params), meta
+
+
 # --------------------------------------------------------------------------- training runs
 
 RUN_META_FILE = "eventgem_run.json"
@@ -185,7 +240,6 @@ class TrainCheckpoints:
     """
 
     def __init__(self, directory, *, keep: int, meta: dict):
-        import orbax.checkpoint as ocp
 
         self.directory = os.path.abspath(os.fspath(directory))
         marker = os.path.join(self.directory, RUN_META_FILE)
@@ -251,3 +305,15 @@ class TrainCheckpoints:
 
     def close(self) -> None:
         self._mgr.close()
+
+
+def weights_fingerprint(dirs: dict) -> dict:
+    """``{model: {"source_sha256", "params_sha256"}}``: the converter's record of the source
+    checkpoint (None for random-init weights) and a SHA-256 over the parameter files, so two
+    different conversions never pass for the same weights."""
+    out = {}
+    for model, d in sorted(dirs.items()):
+        meta = read_meta(d)
+        out[model] = {"source_sha256": meta.get("source_sha256"),
+                      "params_sha256": sha256_tree(os.path.join(os.fspath(d), "params"))}
+    return out

@@ -20,8 +20,8 @@ import sys
 import jax.numpy as jnp
 import numpy as np
 
-from eventgem_jax.gem_training import GemHead, load_gem
-from eventgem_jax.metrics import recall_at_k
+from eventgem_jax.evaluation.metrics import recall_at_k
+from eventgem_jax.models.gem import GemHead, load_gem
 
 
 def describe(head, tokens, batch=256):

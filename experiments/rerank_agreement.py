@@ -38,7 +38,7 @@ import jax.numpy as jnp
 import numpy as np
 from scipy.stats import spearmanr
 
-from eventgem_jax.rerank import fuse_inliers, keypoint_inliers
+from eventgem_jax.rerank.fusion import fuse_inliers, keypoint_inliers
 
 SHARED = os.environ.get("EVENTGEM_SHARED", os.path.join(os.path.dirname(__file__), "..", "..", "shared"))
 CAP = 160
@@ -157,7 +157,7 @@ def synthetic_case(rng, ratio, n=CAP, noise=1.0):
 
 
 def synthetic_study(budgets, ratios=(0.1, 0.15, 0.2, 0.3, 0.5, 0.8), per=60, seed=0):
-    from eventgem_jax.homography import ransac_homography
+    from eventgem_jax.rerank.homography import ransac_homography
 
     rng = np.random.default_rng(seed)
     rows = []

@@ -41,8 +41,8 @@ def _feature_cache_in_tmp(tmp_path_factory):
 def ecdpt_traces(monkeypatch):
     """Shapes ``EcdptGeM.__call__`` was traced with, from a cleared compiled-forward cache on:
     Python runs the patched call only while jax traces, so the list's length counts traces."""
-    from eventgem_jax import retrieval
     from eventgem_jax.models.ecdpt import EcdptGeM
+    from eventgem_jax.stages import retrieval
 
     traces = []
     real = EcdptGeM.__call__
@@ -83,6 +83,6 @@ def golden_representations():
 
 @pytest.fixture(scope="session")
 def davis_events():
-    from eventgem_jax.readers import open_events
+    from eventgem_jax.events.readers import open_events
 
     return open_events(shared_path("data", "events", "davis346_events.npz")).read_all()

@@ -5,12 +5,17 @@ import pathlib
 import cv2
 import numpy as np
 import pytest
-
 from conftest import shared_path
-from eventgem_jax.baselines import (area_matrix, sad_similarity, saliency_probabilities,
-                                    select_sparse_pixels, sparse_event_vpr_similarity)
+
 from eventgem_jax.errors import EventGemError
-from eventgem_jax.metrics import recall_at_k
+from eventgem_jax.evaluation.baselines import (
+    area_matrix,
+    sad_similarity,
+    saliency_probabilities,
+    select_sparse_pixels,
+    sparse_event_vpr_similarity,
+)
+from eventgem_jax.evaluation.metrics import recall_at_k
 
 
 @pytest.mark.parametrize("hw,out", [((80, 80), (32, 32)), ((260, 346), (30, 40)), ((7, 9), (7, 9))])
@@ -95,7 +100,7 @@ def test_lens_speck_sad_recall_matches_independent_numpy():
     qry = _read_pngs(root / "example-query")
     gt = np.load(root / "GT.npy")
     assert ref.shape == qry.shape == (100, 80, 80) and gt.shape == (100, 100)
-    from eventgem_jax.datasets import load_frames_traverse_pair
+    from eventgem_jax.evaluation.datasets import load_frames_traverse_pair
     pair = load_frames_traverse_pair(root, reference="example-reference", query="example-query")
     sim = sad_similarity(pair.reference.frames, pair.query.frames, size=(32, 32))
     got = recall_at_k(sim, pair.gt)

@@ -7,7 +7,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from eventgem_jax.batching import map_pairs
+from eventgem_jax.backend import map_pairs
 
 
 def _fn(item):  # a pytree in, a pytree out; matmul + reduction + softmax, so XLA has work to fuse

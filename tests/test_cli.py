@@ -8,8 +8,8 @@ import sys
 
 import numpy as np
 import pytest
-
 from conftest import shared_path
+
 from eventgem_jax.cli import main
 
 

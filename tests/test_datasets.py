@@ -6,11 +6,19 @@ import cv2
 import h5py
 import numpy as np
 import pytest
-
 from conftest import shared_path
-from eventgem_jax.datasets import (BRISBANE_OFFSETS_S, generic_traverse, ground_truth, load_frames_traverse_pair,
-                                   open_traverse, read_pose_csv, read_pose_parquet, seconds_from)
+
 from eventgem_jax.errors import EventGemError
+from eventgem_jax.evaluation.datasets import (
+    BRISBANE_OFFSETS_S,
+    generic_traverse,
+    ground_truth,
+    load_frames_traverse_pair,
+    open_traverse,
+    read_pose_csv,
+    read_pose_parquet,
+    seconds_from,
+)
 
 
 def _events(n, t0, scale, hw, seed=0):
@@ -71,7 +79,7 @@ def test_nsavp_layout(tmp_path):
     assert tr.open_events().read_all().t.shape == (3000,)
     assert tr.pose.kind == "xyz" and tr.pose.absolute
     assert tr.pose.duration_s == pytest.approx(4.9)
-    from eventgem_jax.groundtruth import route_length_m
+    from eventgem_jax.evaluation.groundtruth import route_length_m
     assert route_length_m(tr.pose) == pytest.approx(49 * np.sqrt(5.0))
 
 

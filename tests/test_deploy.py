@@ -16,11 +16,11 @@ import sys
 import numpy as np
 import pytest
 
-from eventgem_jax import deploy as D
 from eventgem_jax.cli import main
+from eventgem_jax.deploy import export as D
 from eventgem_jax.errors import EventGemError
-from eventgem_jax.pipeline import Timed, global_descriptors, write_random_weights
-from eventgem_jax.readers import open_events
+from eventgem_jax.evaluation.pipeline import Timed, global_descriptors, write_random_weights
+from eventgem_jax.events.readers import open_events
 
 CAP, BANK, K = 16384, 8, 3
 
@@ -77,7 +77,7 @@ def weights_all(tmp_path_factory, weights):
 
 
 def _windows(path, window_us=50_000):
-    from eventgem_jax.windows import time_windows
+    from eventgem_jax.frames.windows import time_windows
 
     return list(time_windows(open_events(path).chunks(), window_us=window_us))
 
@@ -116,7 +116,7 @@ def test_artefact_matches_live_pipeline(artefact, bank, traverse):
     bank_arr = np.zeros((BANK, ref.shape[1]), np.float32)
     bank_arr[:len(ref)] = ref
     valid = np.arange(BANK) < len(ref)
-    from eventgem_jax.windows import pad_window
+    from eventgem_jax.frames.windows import pad_window
 
     for w in _windows(traverse / "a.npz")[:4]:
         ev = pad_window(w, CAP)
@@ -268,9 +268,9 @@ def test_export_refuses_bad_settings(weights, tmp_path, capsys):
 
 
 def test_eventgem_artefact_matches_pipeline_rerank(tmp_path, weights_all, traverse):
-    from eventgem_jax.pipeline import RankConfig, eventgem_rank
-    from eventgem_jax.rerank import KeypointSet
-    from eventgem_jax.windows import pad_window
+    from eventgem_jax.evaluation.pipeline import RankConfig, eventgem_rank
+    from eventgem_jax.frames.windows import pad_window
+    from eventgem_jax.rerank.fusion import KeypointSet
 
     root = weights_all
     arrays, man = D.build_bank(lambda: open_events(traverse / "a.npz"), root, method="eventgem",
@@ -301,8 +301,8 @@ def test_eventgem_d_artefact_matches_live_and_offline_pipeline(tmp_path, weights
     """eventgem-d with a recurrent depth model: the artefact's stage chain, its fused function and
     the live (--weights) chain agree, the localiser threading the depth state; and each window's
     ranking equals the offline pipeline's (eventgem_rank on depth_maps of the same windows)."""
-    from eventgem_jax.pipeline import RankConfig, Timed, depth_maps, eventgem_rank
-    from eventgem_jax.rerank import KeypointSet
+    from eventgem_jax.evaluation.pipeline import RankConfig, Timed, depth_maps, eventgem_rank
+    from eventgem_jax.rerank.fusion import KeypointSet
 
     src = lambda: open_events(traverse / "a.npz")
     arrays, man = D.build_bank(src, weights_all, method="eventgem-d", window_kw={"window_us": 50_000}, batch_size=4)
@@ -347,10 +347,10 @@ def test_eventgem_d_artefact_matches_live_and_offline_pipeline(tmp_path, weights
 
 _JAX_ONLY = """
 import sys
-for mod in ("flax", "optax", "orbax", "torch", "cv2", "h5py", "eventgem_jax.models", "eventgem_jax.pipeline"):
+for mod in ("flax", "optax", "orbax", "torch", "cv2", "h5py", "eventgem_jax.models", "eventgem_jax.evaluation.pipeline"):
     sys.modules[mod] = None  # any import of these now fails
 import numpy as np
-from eventgem_jax.deploy import Artefact
+from eventgem_jax.deploy.export import Artefact
 art = Artefact(sys.argv[1])
 inp = dict(np.load(sys.argv[2]))
 out = art(**inp)

@@ -19,14 +19,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from conftest import shared_path
 from flax import nnx
 
-from conftest import shared_path
-
-from eventgem_jax import depth as D
 from eventgem_jax.errors import EventGemError
 from eventgem_jax.models.depthanyevent import DepthAnyEventConfig, state_shapes
 from eventgem_jax.models.dinov2 import DINOv2Config, DinoVisionTransformer
+from eventgem_jax.stages import depth as D
 
 torch = pytest.importorskip("torch")
 
@@ -229,12 +228,14 @@ def test_dpt_neck_and_head_against_transformers():
     """
     pytest.importorskip("transformers", reason="transformers is not installed in this environment")
     from transformers import DepthAnythingConfig, Dinov2Config
-    from transformers.models.depth_anything.modeling_depth_anything import (DepthAnythingDepthEstimationHead,
-                                                                           DepthAnythingNeck)
+    from transformers.models.depth_anything.modeling_depth_anything import (
+        DepthAnythingDepthEstimationHead,
+        DepthAnythingNeck,
+    )
 
+    from eventgem_jax.models.depthanyevent import DPTHead
     from weights_convert.core import convert
     from weights_convert.depthanyevent import table_for
-    from eventgem_jax.models.depthanyevent import DPTHead
 
     hf_cfg = DepthAnythingConfig(backbone_config=Dinov2Config(hidden_size=384, num_attention_heads=6),
                                  reassemble_hidden_size=384, neck_hidden_sizes=[48, 96, 192, 384],

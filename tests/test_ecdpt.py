@@ -28,12 +28,11 @@ from eventgem_jax.models.ecdpt import (
     EcdptConfig,
     EcdptGeM,
     Fixed,
-    gem,
-    l2_normalize,
-    load_model,
     model_from_params,
     model_params,
 )
+from eventgem_jax.models.ecdpt import load as load_model
+from eventgem_jax.models.gem import gem, l2_normalize
 from weights_convert import __main__ as wc_main
 from weights_convert.core import sha256_file
 from weights_convert.ecdpt import convert_state_dict

@@ -6,10 +6,10 @@ import shutil
 import h5py
 import numpy as np
 import pytest
-
 from conftest import shared_path
+
 from eventgem_jax.cli import main
-from eventgem_jax.commands.evaluate import METHODS, MethodResult, register_method
+from eventgem_jax.evaluation.methods import METHODS, MethodResult, register_method
 
 
 def test_frames_lens_end_to_end(tmp_path, capsys):
@@ -51,8 +51,9 @@ def test_registered_method_is_used(tmp_path):
 
     register_method("oracle-test", oracle, help="test only")
     try:
-        from eventgem_jax.commands import evaluate as E
         import argparse
+
+        from eventgem_jax.commands import evaluate as E
         p = argparse.ArgumentParser()
         E.add_arguments(p)
         args = p.parse_args(["--dataset", "frames", "--data-root", str(root), "--reference", "example-reference",
@@ -82,7 +83,7 @@ def _brisbane_traverse(root, name, t0_s, seed):
 
 
 def test_brisbane_events_end_to_end_and_bad_input(tmp_path, capsys):
-    from eventgem_jax.datasets import BRISBANE_OFFSETS_S
+    from eventgem_jax.evaluation.datasets import BRISBANE_OFFSETS_S
 
     for i, name in enumerate(("sunset1", "sunset2")):
         _brisbane_traverse(tmp_path, name, BRISBANE_OFFSETS_S[name], i)

@@ -1,7 +1,7 @@
 """The on-disk feature cache of ``eventgem evaluate``: hits, invalidation, resume, damaged chunks,
 batch-size and device-count independence, per-stage statistics.
 
-Data: a 2 s synthetic traverse pair (:func:`eventgem_jax.synthetic.generate_dataset`, Brisbane
+Data: a 2 s synthetic traverse pair (:func:`eventgem_jax.events.synthetic.generate_dataset`, Brisbane
 layout, with hot pixels), 100 ms windows. Weights: random-init (small ECDPT; SuperEvent; Depth
 AnyEvent with a 28x28 (feed-forward) or 70x70 (recurrent: its coarsest ConvLSTM map needs 3x3)
 network input, so the depth stages run in seconds).
@@ -18,13 +18,13 @@ import sys
 import numpy as np
 import pytest
 
-from eventgem_jax import build as B
-from eventgem_jax import representations as R
 from eventgem_jax.cli import main
 from eventgem_jax.errors import EventGemError
-from eventgem_jax.feature_cache import StageCache
-from eventgem_jax.pipeline import Timed, depth_maps, global_descriptors, keypoint_sets, write_random_weights
-from eventgem_jax.retrieval import DescriptorExtractor
+from eventgem_jax.evaluation.feature_cache import StageCache
+from eventgem_jax.evaluation.pipeline import Timed, depth_maps, global_descriptors, keypoint_sets, write_random_weights
+from eventgem_jax.frames import build as B
+from eventgem_jax.frames import representations as R
+from eventgem_jax.stages.retrieval import DescriptorExtractor
 
 REPO = pathlib.Path(__file__).resolve().parents[1]
 REF, QRY = "synthetic_reference", "synthetic_query"
@@ -33,7 +33,7 @@ WINDOW_US = 100_000
 
 @pytest.fixture(scope="module")
 def data(tmp_path_factory):
-    from eventgem_jax.synthetic import generate_dataset
+    from eventgem_jax.events.synthetic import generate_dataset
 
     root = tmp_path_factory.mktemp("synthetic")
     generate_dataset(root, route_seconds=2.0, fps=60.0)
@@ -57,7 +57,7 @@ def weights(tmp_path_factory):
 
 
 def _traverse(data, name=REF):
-    from eventgem_jax.datasets import open_traverse
+    from eventgem_jax.evaluation.datasets import open_traverse
 
     return open_traverse("brisbane", data, name)
 
@@ -171,7 +171,7 @@ def test_resume_after_interrupt_and_damaged_chunks(tmp_path, monkeypatch, data, 
 
 
 def test_recurrent_depth_resumes_exactly(tmp_path, monkeypatch, data, weights):
-    import eventgem_jax.depth as D
+    import eventgem_jax.stages.depth as D
 
     tr = _traverse(data)
 
@@ -190,7 +190,7 @@ def test_recurrent_depth_resumes_exactly(tmp_path, monkeypatch, data, weights):
     np.testing.assert_array_equal(run(cache), plain)
     assert cache.status == "resumed at window 4"
     # Starting windows 4-5 from a zero state instead gives other depths: the stored state matters.
-    from eventgem_jax.representations import tencode_depth_input
+    from eventgem_jax.frames.representations import tencode_depth_input
 
     frames = B.build_frames(tr.open_events(), B.RepresentationSpec(kind="tencode", compat="eventgem-0.1.0"),
                             skip_windows=4, **_kw(tr, 6)).frames
@@ -215,9 +215,9 @@ def test_features_do_not_depend_on_batch_size(data, weights):
 SHARDED_SCRIPT = r"""
 import json, sys
 import jax, numpy as np
-from eventgem_jax.datasets import open_traverse
-from eventgem_jax.pipeline import Timed, depth_maps, global_descriptors, keypoint_sets
-from eventgem_jax.retrieval import make_mesh
+from eventgem_jax.evaluation.datasets import open_traverse
+from eventgem_jax.evaluation.pipeline import Timed, depth_maps, global_descriptors, keypoint_sets
+from eventgem_jax.stages.retrieval import make_mesh
 assert len(jax.devices()) == 2, jax.devices()
 data, w_ecdpt, w_se, w_depth = sys.argv[1:5]
 tr = open_traverse("brisbane", data, "synthetic_reference")

@@ -11,9 +11,9 @@ import numpy as np
 import pytest
 
 from eventgem_jax.errors import EventGemError
-from eventgem_jax.gem_training import TrainConfig, ap_loss, epoch_plan, mine, train
-from eventgem_jax.metrics import recall_at_k
-from eventgem_jax.models.ecdpt import gem
+from eventgem_jax.evaluation.metrics import recall_at_k
+from eventgem_jax.models.gem import gem
+from eventgem_jax.training.gem import TrainConfig, ap_loss, epoch_plan, mine, train
 
 N, H, W, C = 40, 7, 7, 32
 EYE = np.eye(N, dtype=bool)
@@ -222,8 +222,8 @@ def _generic(d, name, seed, n_windows=12):
 
 def test_train_gem_command_end_to_end(tmp_path, capsys):
     from eventgem_jax.cli import main
-    from eventgem_jax.gem_training import load_gem
-    from eventgem_jax.pipeline import write_random_weights
+    from eventgem_jax.evaluation.pipeline import write_random_weights
+    from eventgem_jax.models.gem import load_gem
 
     write_random_weights(tmp_path / "w", small=True, models=("ecdpt",))
     for i, name in enumerate("abc"):
@@ -248,17 +248,16 @@ def test_train_gem_command_end_to_end(tmp_path, capsys):
     best = max(lines, key=lambda r: r["val_recall"]["1"])
     assert p == pytest.approx(best["p"], abs=1e-6) and wh["w"].shape == (tok.shape[-1], tok.shape[-1])
     # the cached grids equal the backbone's features of the same windows recomputed directly
-    from eventgem_jax.build import iter_frames
-    from eventgem_jax.datasets import generic_traverse
-    from eventgem_jax.models.ecdpt import load_model
-    from eventgem_jax.pipeline import GLOBAL_SPEC
+    from eventgem_jax.evaluation.datasets import generic_traverse
+    from eventgem_jax.frames.build import GLOBAL_SPEC, iter_frames
+    from eventgem_jax.models.ecdpt import load as load_model
 
     model, _ = load_model(tmp_path / "w" / "ecdpt")
     t = generic_traverse(tmp_path / "a.npz", tmp_path / "a.csv")
     b = next(iter_frames(t.open_events(), GLOBAL_SPEC, window_us=50_000, offset_us=t.offset_us, batch_size=4))
     np.testing.assert_allclose(tok[:4].astype(np.float32), np.asarray(model.backbone(b.frames)), rtol=2e-3, atol=2e-3)
     # describe --gem RUN_DIR: the trained head on the backbone, equal to GemHead on the cached grids
-    from eventgem_jax.gem_training import GemHead
+    from eventgem_jax.models.gem import GemHead
 
     assert main(["describe", str(tmp_path / "a.npz"), "--weights", str(tmp_path / "w" / "ecdpt"), "--gem", str(run),
                  "--batch-size", "4", "--quiet", "--out", str(tmp_path / "d.npz")]) == 0
@@ -286,7 +285,7 @@ def test_early_stopping_keeps_the_best_epoch():
 
 
 def test_pair_losses_equal_their_numpy_formulas():
-    from eventgem_jax.gem_training import contrastive_loss, triplet_loss
+    from eventgem_jax.training.gem import contrastive_loss, triplet_loss
 
     rng = np.random.default_rng(3)
     sp, sn = rng.uniform(-1, 1, 6), rng.uniform(-1, 1, (6, 4))

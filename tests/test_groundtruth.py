@@ -2,11 +2,18 @@
 
 import numpy as np
 import pytest
-
 from conftest import shared_path
+
 from eventgem_jax.errors import EventGemError
-from eventgem_jax.groundtruth import (Pose, eventlab_ground_truth, haversine_m, radius_ground_truth, read_nmea,
-                                      route_length_m, route_percentage)
+from eventgem_jax.evaluation.groundtruth import (
+    Pose,
+    eventlab_ground_truth,
+    haversine_m,
+    radius_ground_truth,
+    read_nmea,
+    route_length_m,
+    route_percentage,
+)
 
 
 def _line_pose(n=101, speed=1.0, t0=0.0):
@@ -62,7 +69,7 @@ def test_real_brisbane_nmea_tracks():
     assert (np.diff(best) >= 0).all() and best[0] == 0 and best[-1] == 629
     # Independent check: the matched reference is near the query in space for most queries
     # (route percentage is only a proxy for position: allow 3x the tolerance, 95 % of queries).
-    from eventgem_jax.groundtruth import frame_times, positions_at
+    from eventgem_jax.evaluation.groundtruth import frame_times, positions_at
     pr = positions_at(s2, frame_times(s2, 630, 1.0))[best]
     pq = positions_at(s1, frame_times(s1, 714, 1.0))
     d = haversine_m(pr[:, 0], pr[:, 1], pq[:, 0], pq[:, 1])
@@ -90,7 +97,7 @@ def test_bad_input(tmp_path):
 
 
 def test_eventgem_compat_virtual_frames_and_resize():
-    from eventgem_jax.groundtruth import eventgem_compat_ground_truth, resize_nearest
+    from eventgem_jax.evaluation.groundtruth import eventgem_compat_ground_truth, resize_nearest
 
     ref = _line_pose(101)  # 100 s
     gt, info = eventgem_compat_ground_truth(ref, ref, n_ref=80, n_qry=90, window_s=1.0, tol_m=2.0)

@@ -10,7 +10,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from eventgem_jax.homography import (
+from eventgem_jax.rerank.homography import (
     homography_4pt,
     homography_lsq,
     ransac_homography,

@@ -43,7 +43,7 @@ def random_prob(seed, h=40, w=56, levels=None):
 
 @pytest.mark.parametrize("seed,levels", [(0, None), (1, None), (2, 8), (3, 3)])
 def test_top_k_matches_numpy_reference(seed, levels):
-    from eventgem_jax.keypoints import top_k_keypoints
+    from eventgem_jax.stages.keypoints import top_k_keypoints
 
     prob = random_prob(seed, levels=levels)
     k = 60
@@ -56,7 +56,7 @@ def test_top_k_matches_numpy_reference(seed, levels):
 
 
 def test_plateaus_survive_nms():
-    from eventgem_jax.keypoints import nms_mask, top_k_keypoints
+    from eventgem_jax.stages.keypoints import nms_mask, top_k_keypoints
 
     prob = np.zeros((20, 20), np.float32)
     prob[5:7, 5:8] = 0.5  # a 2x3 plateau: every pixel equals its 5x5 max
@@ -73,7 +73,7 @@ def test_plateaus_survive_nms():
 
 
 def test_threshold_is_strict():
-    from eventgem_jax.keypoints import top_k_keypoints
+    from eventgem_jax.stages.keypoints import top_k_keypoints
 
     prob = np.zeros((10, 10), np.float32)
     prob[2, 2], prob[7, 7] = 1e-6, 2e-6
@@ -87,7 +87,7 @@ def test_descriptor_sampling_equals_torch_upsample_then_lookup():
     import torch
     import torch.nn.functional as F
 
-    from eventgem_jax.keypoints import dense_descriptors, sample_descriptors
+    from eventgem_jax.stages.keypoints import dense_descriptors, sample_descriptors
 
     rng = np.random.default_rng(0)
     raw = rng.standard_normal((5, 7, 16)).astype(np.float32)
@@ -103,7 +103,7 @@ def test_descriptor_sampling_equals_torch_upsample_then_lookup():
 
 
 def test_extract_offsets_jit_eager_and_vmap():
-    from eventgem_jax.keypoints import extract, extract_batch
+    from eventgem_jax.stages.keypoints import extract, extract_batch
 
     rng = np.random.default_rng(4)
     prob = np.stack([random_prob(s) for s in range(3)])
@@ -124,7 +124,7 @@ def test_extract_offsets_jit_eager_and_vmap():
 
 def test_top_k_larger_than_map():
     from eventgem_jax.errors import EventGemError
-    from eventgem_jax.keypoints import top_k_keypoints
+    from eventgem_jax.stages.keypoints import top_k_keypoints
 
     with pytest.raises(EventGemError, match="exceeds"):
         top_k_keypoints(jnp.zeros((4, 4)), k=17)
@@ -147,7 +147,7 @@ def _frames_file(path, frames, kind="mcts decay=exp taus_ms=10,20,30,40,50 t_ref
 
 def test_cli_frames_file(tmp_path, weights_dir, model):  # noqa: F811
     from eventgem_jax.cli import main
-    from eventgem_jax.keypoints import KeypointExtractor
+    from eventgem_jax.stages.keypoints import KeypointExtractor
 
     rng = np.random.default_rng(0)
     frames = (rng.random((3, 40, 80, 10)) < 0.1).astype(np.float32) * rng.random((3, 40, 80, 10)).astype(np.float32)
@@ -176,7 +176,7 @@ def test_cli_frames_file(tmp_path, weights_dir, model):  # noqa: F811
 def test_batch_equals_windows_one_by_one(model):  # noqa: F811
     """A batch runs its windows two a step as independent graphs (batching.map_pairs) plus an
     odd one out: a batch of 3 gives each window exactly what it gives alone."""
-    from eventgem_jax.keypoints import KeypointExtractor
+    from eventgem_jax.stages.keypoints import KeypointExtractor
 
     rng = np.random.default_rng(1)
     frames = (rng.random((3, 40, 80, 10)) < 0.1).astype(np.float32) * rng.random((3, 40, 80, 10)).astype(np.float32)

@@ -19,11 +19,12 @@ import numpy as np
 import pytest
 from conftest import shared_path
 
-from eventgem_jax import deploy as D
 from eventgem_jax.cli import main
+from eventgem_jax.deploy import export as D
 from eventgem_jax.errors import EventGemError
-from eventgem_jax.pipeline import write_random_weights
-from eventgem_jax.readers import open_events, open_network, parse_tcp_url
+from eventgem_jax.evaluation.pipeline import write_random_weights
+from eventgem_jax.events.live import open_network, parse_tcp_url
+from eventgem_jax.events.readers import open_events
 
 pytest.importorskip("dv_processing")
 

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 from conftest import shared_path
 
-from eventgem_jax.matching import l2_distances, ratio_test_matches
+from eventgem_jax.rerank.matching import l2_distances, ratio_test_matches
 
 
 def _real_sets():

@@ -13,8 +13,8 @@ import numpy as np
 import pytest
 
 from eventgem_jax.cli import main
-from eventgem_jax.pipeline import RankConfig, eventgem_rank, write_random_weights
-from eventgem_jax.synthetic import write_uniform_events
+from eventgem_jax.evaluation.pipeline import RankConfig, eventgem_rank, write_random_weights
+from eventgem_jax.events.synthetic import write_uniform_events
 
 
 @pytest.fixture(scope="module")
@@ -59,8 +59,8 @@ def test_eventgem_methods_end_to_end(tmp_path, weights, traverse):
 
 def test_global_descriptors_compile_once_per_model(ecdpt_traces, weights, traverse):
     """A second call with the same weights (loaded again) reuses the compiled forward."""
-    from eventgem_jax.pipeline import Timed, global_descriptors
-    from eventgem_jax.readers import open_events
+    from eventgem_jax.evaluation.pipeline import Timed, global_descriptors
+    from eventgem_jax.events.readers import open_events
 
     def run():
         return global_descriptors(lambda: open_events(traverse / "a.npz"), str(weights / "ecdpt"),

@@ -8,14 +8,14 @@ import dataclasses
 import numpy as np
 import pytest
 
-from eventgem_jax import plots as P
-from eventgem_jax import representations as R
-from eventgem_jax.build import RepresentationSpec, build_frames, frames_at
-from eventgem_jax.synthetic import write_uniform_events
 from eventgem_jax.errors import EventGemError
-from eventgem_jax.pipeline import KEYPOINT_SPEC, RankConfig, eventgem_rank, keypoint_pair
-from eventgem_jax.readers import open_events
-from eventgem_jax.rerank import KeypointMatches, KeypointSet
+from eventgem_jax.evaluation import plots as P
+from eventgem_jax.evaluation.pipeline import RankConfig, eventgem_rank, keypoint_pair
+from eventgem_jax.events.readers import open_events
+from eventgem_jax.events.synthetic import write_uniform_events
+from eventgem_jax.frames import representations as R
+from eventgem_jax.frames.build import KEYPOINT_SPEC, RepresentationSpec, build_frames, frames_at
+from eventgem_jax.rerank.fusion import KeypointMatches, KeypointSet
 
 
 def check_png(path, min_hw=(150, 200)):

@@ -8,11 +8,11 @@ import tracemalloc
 import h5py
 import numpy as np
 import pytest
-
 from conftest import shared_path
+
 from eventgem_jax.errors import EventGemError
-from eventgem_jax.readers import open_events
-from eventgem_jax.windows import FilterReport, time_windows
+from eventgem_jax.events.readers import open_events
+from eventgem_jax.frames.windows import FilterReport, time_windows
 
 
 def synthetic(n=1000, seed=0, t0=1_587_452_582_350_000):
@@ -144,7 +144,7 @@ def test_npz_aliases_float_seconds_and_npy(tmp_path):
     src = open_events(tmp_path / "b.npy", sensor_hw=(260, 346))
     assert_same(src.read_all(), d)
     assert src.time_range() == (int(d["t"][0]), int(d["t"][-1]))
-    from eventgem_jax.build import expected_windows
+    from eventgem_jax.frames.build import expected_windows
 
     assert expected_windows(src, window_us=50_000) == (d["t"][-1] - d["t"][0]) // 50_000
 

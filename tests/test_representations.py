@@ -16,9 +16,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from eventgem_jax import representations as R
 from eventgem_jax.errors import EventGemError
-from eventgem_jax.windows import Window, pad_window
+from eventgem_jax.frames import representations as R
+from eventgem_jax.frames.windows import Window, pad_window
 
 
 def golden_window(g, ev, i, capacity=1 << 16):

@@ -16,7 +16,7 @@ from conftest import shared_path
 from scipy.stats import spearmanr
 
 from eventgem_jax.errors import EventGemError
-from eventgem_jax.rerank import (
+from eventgem_jax.rerank.fusion import (
     DepthRerankConfig,
     KeypointRerankConfig,
     KeypointSet,
@@ -355,7 +355,7 @@ def test_rerank_depth_fuses_and_sorts():
         np.testing.assert_array_equal(np.asarray(new_idx)[a], idx[a, order])
         np.testing.assert_allclose(np.asarray(new_dist)[a], exp[a, order], rtol=1e-5)
     # Thumbnails give the same result as full maps.
-    from eventgem_jax.rerank import depth_thumbnails
+    from eventgem_jax.rerank.fusion import depth_thumbnails
 
     t = rerank_depth(idx, dist, depth_thumbnails(q), depth_thumbnails(maps))
     np.testing.assert_array_equal(np.asarray(t[0]), np.asarray(new_idx))

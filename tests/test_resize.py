@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from eventgem_jax.errors import EventGemError
-from eventgem_jax.resize import bicubic_taps, resize_bicubic, resize_bilinear
+from eventgem_jax.frames.resize import bicubic_taps, resize_bicubic, resize_bilinear
 
 torch = pytest.importorskip("torch")
 F = torch.nn.functional

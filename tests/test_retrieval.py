@@ -14,12 +14,12 @@ import numpy as np
 import pytest
 from flax import nnx
 
-from eventgem_jax.build import save_npz_atomic
 from eventgem_jax.checkpoint import save_weights
 from eventgem_jax.cli import main
 from eventgem_jax.errors import EventGemError
+from eventgem_jax.frames.build import save_npz_atomic
 from eventgem_jax.models.ecdpt import EcdptConfig, EcdptGeM, model_params
-from eventgem_jax.retrieval import DescriptorExtractor, similarity_matrix, top_k
+from eventgem_jax.stages.retrieval import DescriptorExtractor, similarity_matrix, top_k
 
 REPO = pathlib.Path(__file__).resolve().parents[1]
 TINY = EcdptConfig(img_size=32, embed_dim=32, depth=1, num_heads=4, mlp_dim=64)
@@ -121,7 +121,7 @@ def test_extractors_of_one_structure_share_the_compiled_forward(ecdpt_traces):
     import gc
     import weakref
 
-    from eventgem_jax import retrieval
+    from eventgem_jax.stages import retrieval
 
     traces = ecdpt_traces
     frames = _frames(5)
@@ -154,7 +154,7 @@ _SHARDED = textwrap.dedent("""
     import sys, numpy as np, jax
     from flax import nnx
     from eventgem_jax.models.ecdpt import EcdptConfig, EcdptGeM
-    from eventgem_jax.retrieval import DescriptorExtractor, make_mesh, top_k
+    from eventgem_jax.stages.retrieval import DescriptorExtractor, make_mesh, top_k
     assert len(jax.devices()) == 4, jax.devices()
     cfg = EcdptConfig(img_size=32, embed_dim=32, depth=1, num_heads=4, mlp_dim=64)
     model = EcdptGeM(cfg, rngs=nnx.Rngs(0))
@@ -214,8 +214,8 @@ def _fails(argv, capsys, match, out):
 
 
 def test_describe_and_retrieve_cli(tmp_path, tiny_weights, capsys):
-    from eventgem_jax import representations as R
-    from eventgem_jax.models.ecdpt import load_model
+    from eventgem_jax.frames import representations as R
+    from eventgem_jax.models.ecdpt import load as load_model
 
     rng = np.random.default_rng(5)
     hist = rng.poisson(0.3, (5, 60, 80, 2)).astype(np.float32)
@@ -278,7 +278,7 @@ def test_retrieve_bad_input(tmp_path, capsys):
 def test_runtime_loads_weights_without_torch(tiny_weights):
     """The runtime path (load converted weights, run) never imports torch."""
     code = ("import sys, numpy as np\n"
-            "from eventgem_jax.models.ecdpt import load_model\n"
+            "from eventgem_jax.models.ecdpt import load as load_model\n"
             "m, meta = load_model(sys.argv[1])\n"
             "assert m(np.zeros((1, 224, 224, 2), np.float32)).shape == (1, 32)\n"
             "assert 'torch' not in sys.modules, 'torch was imported'\n")

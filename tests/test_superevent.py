@@ -186,7 +186,7 @@ def test_detector_logits_and_prob(outputs, golden, i):
 
 
 def test_descriptors_raw_and_dense(outputs, golden):
-    from eventgem_jax.keypoints import dense_descriptors
+    from eventgem_jax.stages.keypoints import dense_descriptors
 
     raw = outputs["descriptors_raw"]
     np.testing.assert_allclose(nchw(raw)[:1], golden["case0_descriptors_raw"], rtol=0, atol=TOL["descriptors_raw"])
@@ -199,7 +199,7 @@ def test_descriptors_raw_and_dense(outputs, golden):
 
 @pytest.fixture(scope="session")
 def golden_keypoints(model, golden):
-    from eventgem_jax.keypoints import KeypointExtractor
+    from eventgem_jax.stages.keypoints import KeypointExtractor
 
     x = np.concatenate([golden[f"case{i}_input"] for i in range(3)]).transpose(0, 2, 3, 1)
     return KeypointExtractor(model, offset=OFFSET)(x)
@@ -235,7 +235,7 @@ def _ts_files():
 
 
 def test_time_surface_loader_matches_golden_inputs(golden):
-    from eventgem_jax.superevent_ts import load_time_surface
+    from eventgem_jax.frames.superevent_ts import load_time_surface
 
     root = shared_path("data", "superevent_examples")
     for i, rel in [(0, "ddd20/rec1499023756/time_surfaces/00000867.npz"),
@@ -265,7 +265,7 @@ class _Boom:
 @pytest.mark.parametrize("payload", [_Boom(), {"a": 1}, "text"])
 def test_time_surface_loader_refuses_non_arrays(tmp_path, payload, capsys):
     from eventgem_jax.errors import EventGemError
-    from eventgem_jax.superevent_ts import load_time_surface
+    from eventgem_jax.frames.superevent_ts import load_time_surface
 
     p = _npz_with_object(tmp_path, payload)
     with pytest.raises(EventGemError) as exc:
@@ -279,9 +279,9 @@ def test_real_time_surfaces_through_the_port(model):
     """All real SuperEvent time surfaces: shapes, finiteness, determinism, jit == eager."""
     import jax.numpy as jnp
 
-    from eventgem_jax.keypoints import KeypointExtractor
+    from eventgem_jax.frames.superevent_ts import load_time_surface
     from eventgem_jax.models import superevent as S
-    from eventgem_jax.superevent_ts import load_time_surface
+    from eventgem_jax.stages.keypoints import KeypointExtractor
 
     files = _ts_files()
     assert len(files) == 8
@@ -321,7 +321,7 @@ def test_real_time_surfaces_through_the_port(model):
                                          ((240, 320, 10), r"must be \(n, H, W, 10\)")])
 def test_bad_input_shapes(model, shape, match):
     from eventgem_jax.errors import EventGemError
-    from eventgem_jax.keypoints import KeypointExtractor
+    from eventgem_jax.stages.keypoints import KeypointExtractor
 
     with pytest.raises(EventGemError, match=match):
         KeypointExtractor(model)(np.zeros(shape, np.float32))
@@ -329,7 +329,7 @@ def test_bad_input_shapes(model, shape, match):
 
 def test_nan_input(model):
     from eventgem_jax.errors import EventGemError
-    from eventgem_jax.keypoints import KeypointExtractor
+    from eventgem_jax.stages.keypoints import KeypointExtractor
 
     x = np.zeros((2, 40, 40, 10), np.float32)
     x[1, 3, 4, 5] = np.nan

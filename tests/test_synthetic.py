@@ -7,9 +7,9 @@ import json
 import numpy as np
 import pytest
 
-from eventgem_jax import synthetic as S
-from eventgem_jax.datasets import ground_truth, open_traverse
-from eventgem_jax.groundtruth import haversine_m, route_length_m
+from eventgem_jax.evaluation.datasets import ground_truth, open_traverse
+from eventgem_jax.evaluation.groundtruth import haversine_m, route_length_m
+from eventgem_jax.events import synthetic as S
 
 
 @pytest.fixture(scope="module")

@@ -6,9 +6,16 @@ import numpy as np
 import pytest
 
 from eventgem_jax.errors import EventGemError
-from eventgem_jax.events import Events, make_events
-from eventgem_jax.windows import (MIN_CAPACITY, FilterReport, bucket_capacity, count_windows, load_hot_pixels,
-                                  pad_windows, time_windows)
+from eventgem_jax.events.container import Events, make_events
+from eventgem_jax.frames.windows import (
+    MIN_CAPACITY,
+    FilterReport,
+    bucket_capacity,
+    count_windows,
+    load_hot_pixels,
+    pad_windows,
+    time_windows,
+)
 
 
 def ev_from(t, x=None, y=None, p=None, h=10, w=10):

@@ -3,9 +3,9 @@
 from __future__ import annotations
 
 from eventgem_jax.errors import EventGemError
-from eventgem_jax.readers import FORMATS, open_events
-from eventgem_jax.events import TIME_UNITS
-from eventgem_jax.windows import DEFAULT_MAX_CAPACITY
+from eventgem_jax.events.container import TIME_UNITS
+from eventgem_jax.events.readers import FORMATS, open_events
+from eventgem_jax.frames.windows import DEFAULT_MAX_CAPACITY, load_hot_pixels, parse_size
 
 
 def add_source_arguments(p) -> None:
@@ -17,15 +17,7 @@ def add_source_arguments(p) -> None:
 
 
 def parse_sensor(text):
-    if text is None:
-        return None
-    try:
-        w, h = (int(v) for v in text.lower().split("x"))
-    except ValueError:
-        raise EventGemError(f"--sensor must look like 346x260 (width x height), got {text!r}") from None
-    if w <= 0 or h <= 0:
-        raise EventGemError(f"--sensor must be positive, got {text!r}")
-    return (h, w)
+    return parse_size(text, what="--sensor")
 
 
 def open_source(args):
@@ -49,7 +41,6 @@ def add_window_arguments(p) -> None:
 
 
 def window_kwargs(args) -> dict:
-    from eventgem_jax.windows import load_hot_pixels
 
     if args.window_ms is not None and not args.window_ms > 0:
         raise EventGemError(f"--window-ms must be positive, got {args.window_ms}")

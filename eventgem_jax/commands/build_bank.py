@@ -10,19 +10,21 @@ from eventgem_jax.commands import (
     open_source,
     window_kwargs,
 )
+from eventgem_jax.deploy import export as D
+from eventgem_jax.deploy.export import METHODS
 from eventgem_jax.errors import EventGemError
+from eventgem_jax.evaluation.datasets import read_pose_csv
 
 NAME = "build-bank"
 HELP = "build a reference bank (descriptors, keypoints, depth, times, positions) for eventgem localize"
 
 
 def add_arguments(p) -> None:
-    from eventgem_jax.deploy import METHOD_MODELS
 
     p.add_argument("file", metavar="REF_FILE", help="the reference traverse's event file")
     p.add_argument("--weights", required=True, metavar="DIR",
                    help="converted weights root (DIR/ecdpt, DIR/superevent, DIR/depthanyevent as the method needs)")
-    p.add_argument("--method", choices=tuple(METHOD_MODELS), default="global", help="what to store (default global)")
+    p.add_argument("--method", choices=METHODS, default="global", help="what to store (default global)")
     p.add_argument("--pose", metavar="CSV", default=None, help="pose track CSV (time + x,y or lat,lon): store "
                    "each window's position, interpolated at its centre")
     p.add_argument("--align", choices=("pose-start", "absolute"), default="pose-start",
@@ -37,7 +39,6 @@ def add_arguments(p) -> None:
 
 
 def run(args) -> int:
-    from eventgem_jax import deploy as D
 
     D.check_new_output(args.out, overwrite=args.overwrite)
     kw = window_kwargs(args)
@@ -49,7 +50,6 @@ def run(args) -> int:
     open_source(args)  # a bad file fails here, before any model loads
     pose = None
     if args.pose:
-        from eventgem_jax.datasets import read_pose_csv
 
         pose = read_pose_csv(args.pose)
     arrays, manifest = D.build_bank(lambda: open_source(args), args.weights, method=args.method, window_kw=kw,

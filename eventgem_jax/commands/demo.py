@@ -1,7 +1,7 @@
 """``eventgem demo``: the whole pipeline on a generated two-traverse dataset, no downloads.
 
 Steps: generate a reference and a query traverse of one synthetic route
-(:mod:`eventgem_jax.synthetic`, Brisbane-Event-VPR layout) into ``OUT/data``; write random-init
+(:mod:`eventgem_jax.events.synthetic`, Brisbane-Event-VPR layout) into ``OUT/data``; write random-init
 weights into ``OUT/weights`` unless ``--weights`` names converted ones; run ``eventgem evaluate
 --dataset brisbane`` on them with ``sad``, ``global``, ``eventgem`` and ``eventgem-d`` into
 ``OUT/results``; print the table and where everything is.
@@ -23,6 +23,11 @@ import sys
 import time
 
 from eventgem_jax.errors import EventGemError
+from eventgem_jax.evaluation.context import EvalConfig
+from eventgem_jax.evaluation.methods import method_models
+from eventgem_jax.evaluation.pipeline import write_random_weights
+from eventgem_jax.evaluation.run import evaluate
+from eventgem_jax.events import synthetic as S
 
 NAME = "demo"
 HELP = "generate a synthetic two-traverse event dataset and evaluate sad/global/eventgem/eventgem-d on it"
@@ -67,7 +72,6 @@ def add_arguments(p) -> None:
 
 
 def _data(args, out: pathlib.Path):
-    from eventgem_jax import synthetic as S
 
     data = out / "data"
     settings = {"route_seconds": args.route_seconds, "seed": args.seed, "fps": args.fps,
@@ -93,14 +97,12 @@ def _data(args, out: pathlib.Path):
 
 
 def _weights(args, out: pathlib.Path, methods) -> tuple[str | None, bool]:
-    from eventgem_jax.commands.evaluate import METHOD_MODELS
 
-    needed = list(dict.fromkeys(m for name in methods for m in METHOD_MODELS.get(name, ())))
+    needed = list(dict.fromkeys(m for name in methods for m in method_models(name)))
     if not needed:
         return None, False
     if args.weights is not None:
         return args.weights, False
-    from eventgem_jax.pipeline import write_random_weights
 
     root = out / ("weights-small" if args.small_weights else "weights")
     missing = [m for m in needed if not (root / m).is_dir()]
@@ -113,9 +115,6 @@ def _weights(args, out: pathlib.Path, methods) -> tuple[str | None, bool]:
 
 
 def run(args) -> int:
-    from eventgem_jax.cli import build_parser
-    from eventgem_jax.commands import evaluate as E
-
     if not args.route_seconds > 0:
         raise EventGemError(f"--route-seconds must be positive, got {args.route_seconds}")
     if not args.window_ms > 0:
@@ -134,19 +133,13 @@ def run(args) -> int:
     if random_init:
         print(NOTICE, file=sys.stderr)
     results = out / "results"
-    argv = ["evaluate", "--dataset", "brisbane", "--data-root", str(data), "--reference", ref, "--query", qry,
-            "--window-ms", str(args.window_ms), "--tolerance-m", str(args.tolerance_m),
-            "--ransac-hypotheses", str(args.ransac_hypotheses), "--top-k", str(args.top_k), "--batch-size", "16",
-            "--out", str(results), "--overwrite", "--quiet"]
-    for m in methods:
-        argv += ["--method", m]
-    if weights is not None:
-        argv += ["--weights", weights]
-    if args.max_windows is not None:
-        argv += ["--max-windows", str(args.max_windows)]
-    print(f"evaluating {', '.join(methods)} ({args.window_ms:g} ms windows)...", file=sys.stderr)
-    eargs = build_parser().parse_args(argv)
-    E.run(eargs)
+    cfg = EvalConfig(dataset="brisbane", data_root=str(data), reference=ref, query=qry, method=tuple(methods),
+                     window_ms=args.window_ms, tolerance_m=args.tolerance_m,
+                     ransac_hypotheses=args.ransac_hypotheses, top_k=args.top_k, batch_size=16, out=str(results),
+                     overwrite=True, weights=weights, max_windows=args.max_windows)
+    print(f"evaluating {', '.join(methods)} ({args.window_ms:g} ms windows); a progress bar per traverse "
+          f"and stage...", file=sys.stderr)
+    evaluate(cfg)
     table = (results / "results.md").read_text()
     print(table)
     if random_init:

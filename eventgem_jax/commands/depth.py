@@ -5,10 +5,15 @@ from __future__ import annotations
 import os
 import sys
 
+import cv2
 import numpy as np
 
 from eventgem_jax.commands import add_source_arguments, add_window_arguments, open_source, window_kwargs
 from eventgem_jax.errors import EventGemError
+from eventgem_jax.frames.build import RepresentationSpec, build_frames, load_frames, save_npz_atomic
+from eventgem_jax.frames.representations import tencode_depth_input
+from eventgem_jax.models import depthanyevent
+from eventgem_jax.stages import depth as D
 
 NAME = "depth"
 HELP = "Depth AnyEvent depth maps (metres) for every Tencode window of a recording"
@@ -49,8 +54,6 @@ def _is_frames_file(path) -> bool:
 
 def load_tencode(args):
     """(frames (n, H, W, 3) as the depth model sees them, t_start_us, t_end_us)."""
-    from eventgem_jax.build import RepresentationSpec, build_frames, load_frames
-    from eventgem_jax.representations import tencode_depth_input
 
     if _is_frames_file(args.file):
         if args.compat:
@@ -59,13 +62,12 @@ def load_tencode(args):
     else:
         spec = RepresentationSpec(kind="tencode", compat=args.compat)
         batch = build_frames(open_source(args), spec, **window_kwargs(args), batch_size=args.batch_size)
-    frames = np.stack([tencode_depth_input(f) for f in batch.frames]) if len(batch.frames) else batch.frames
+    frames = np.asarray(tencode_depth_input(batch.frames))
     return frames.astype(np.float32), batch.t_start_us, batch.t_end_us
 
 
 def run_model(model, frames: np.ndarray, batch_size: int) -> np.ndarray:
     """Depth for all frames in fixed-size chunks (one compiled shape; the last chunk padded)."""
-    from eventgem_jax import depth as D
 
     n = len(frames)
     out = []
@@ -85,7 +87,6 @@ def run_model(model, frames: np.ndarray, batch_size: int) -> np.ndarray:
 
 def depth_to_png(depth: np.ndarray) -> np.ndarray:
     """An 8-bit BGR picture (magma, near = bright) of one depth map."""
-    import cv2
 
     valid = depth > 0
     if valid.any():
@@ -99,21 +100,18 @@ def depth_to_png(depth: np.ndarray) -> np.ndarray:
 
 
 def run(args) -> int:
-    from eventgem_jax import depth as D
-    from eventgem_jax.build import save_npz_atomic
 
     if not args.out.endswith(".npz"):
         raise EventGemError(f"--out must end in .npz, got {args.out!r}")
     if args.batch_size <= 0:
         raise EventGemError(f"--batch-size must be positive, got {args.batch_size}")
-    model = D.load_model(args.weights)
+    model, _ = depthanyevent.load(args.weights)
     frames, t0, t1 = load_tencode(args)
     if len(frames):
         D.check_frames(frames)
     depth = run_model(model, frames, args.batch_size)
     save_npz_atomic(args.out, depth=depth.astype(np.float32), t_start_us=t0, t_end_us=t1)
     if args.png:
-        import cv2
 
         os.makedirs(args.png, exist_ok=True)
         for i, d in enumerate(depth):

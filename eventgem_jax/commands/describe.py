@@ -7,10 +7,16 @@ import os
 import sys
 import zipfile
 
+import jax
 import numpy as np
 
 from eventgem_jax.commands import add_source_arguments, add_window_arguments, open_source, window_kwargs
 from eventgem_jax.errors import EventGemError
+from eventgem_jax.frames import representations as R
+from eventgem_jax.frames.build import RepresentationSpec, iter_frames, load_frames, save_npz_atomic
+from eventgem_jax.models import ecdpt
+from eventgem_jax.models.gem import apply_gem
+from eventgem_jax.stages.retrieval import DescriptorExtractor, mesh_for
 
 NAME = "describe"
 HELP = "ECDPT ViT + GeM descriptor (384-d, L2-normalised) for every window of a recording"
@@ -56,10 +62,7 @@ def is_frames_file(path) -> bool:
 
 def frames_from_file(path):
     """(ecdpt-input frames (n, 224, 224, 2), t_start_us, t_end_us) from a frames file."""
-    import jax
 
-    from eventgem_jax import representations as R
-    from eventgem_jax.build import load_frames
 
     batch, kind = load_frames(path, kinds=("histogram", "ecdpt-input"))
     frames = batch.frames.astype(np.float32)
@@ -72,9 +75,6 @@ def frames_from_file(path):
 
 
 def run(args) -> int:
-    from eventgem_jax.build import RepresentationSpec, iter_frames, save_npz_atomic
-    from eventgem_jax.models.ecdpt import load_model
-    from eventgem_jax.retrieval import DescriptorExtractor, mesh_for
 
     if not args.out.endswith(".npz"):
         raise EventGemError(f"--out must end in .npz, got {args.out!r}")
@@ -83,9 +83,8 @@ def run(args) -> int:
         raise EventGemError(f"{args.out}: the output folder {parent} does not exist")
     if args.batch_size <= 0:
         raise EventGemError(f"--batch-size must be positive, got {args.batch_size}")
-    model, meta = load_model(args.weights)
+    model, meta = ecdpt.load(args.weights)
     if getattr(args, "gem", None):
-        from eventgem_jax.gem_training import apply_gem
 
         model = apply_gem(model, args.gem)
     extractor = DescriptorExtractor(model, batch_size=args.batch_size, mesh=mesh_for(args.devices))

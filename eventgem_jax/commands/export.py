@@ -1,6 +1,6 @@
 """``eventgem export``: the per-window query as a ``jax.export`` artefact.
 
-The artefact (a directory, format 2; see :mod:`eventgem_jax.deploy` for every input and output)
+The artefact (a directory, format 2; see :mod:`eventgem_jax.deploy.export` for every input and output)
 holds one serialized function per stage of the query, representations -> global [-> keypoints
 [-> depth]] -> rank, each with its weights folded in as constants, and a manifest with the
 settings and every signature; ``--fused`` adds the whole chain as one more function
@@ -15,6 +15,8 @@ from __future__ import annotations
 import sys
 
 from eventgem_jax.commands import parse_sensor
+from eventgem_jax.deploy import export as D
+from eventgem_jax.deploy.export import METHODS
 from eventgem_jax.errors import EventGemError
 
 NAME = "export"
@@ -23,11 +25,10 @@ DESCRIPTION = __doc__
 
 
 def add_arguments(p) -> None:
-    from eventgem_jax.deploy import METHOD_MODELS
 
     p.add_argument("--weights", required=True, metavar="DIR",
                    help="converted weights root (DIR/ecdpt, DIR/superevent, DIR/depthanyevent as the method needs)")
-    p.add_argument("--method", choices=tuple(METHOD_MODELS), default="global",
+    p.add_argument("--method", choices=METHODS, default="global",
                    help="query to export: global (descriptor top-k), eventgem (+ keypoint re-rank), "
                         "eventgem-d (+ depth re-rank) (default global)")
     p.add_argument("--sensor", required=True, metavar="WxH", help="sensor size, e.g. 346x260")
@@ -47,7 +48,6 @@ def add_arguments(p) -> None:
 
 
 def run(args) -> int:
-    from eventgem_jax import deploy as D
 
     D.check_new_output(args.out, overwrite=args.overwrite)
     hw = parse_sensor(args.sensor)

@@ -7,11 +7,16 @@ import os
 import sys
 import zipfile
 
+import cv2
 import numpy as np
 
-from eventgem_jax import representations as R
 from eventgem_jax.commands import add_source_arguments, add_window_arguments, open_source, parse_sensor, window_kwargs
 from eventgem_jax.errors import EventGemError
+from eventgem_jax.frames import representations as R
+from eventgem_jax.frames.build import RepresentationSpec, iter_frames, load_frames, save_npz_atomic
+from eventgem_jax.frames.superevent_ts import is_time_surface_file, load_time_surface
+from eventgem_jax.models import superevent as S
+from eventgem_jax.stages.keypoints import KeypointExtractor
 
 NAME = "keypoints"
 HELP = "SuperEvent keypoints and 256-d descriptors for every MCTS window (EventGeM 0.1.0 extraction)"
@@ -74,8 +79,6 @@ def _center_crop(frames, multiple):
 
 def frame_batches(args, multiple: int):
     """Yields (frames (b, H, W, C), t_start_us, t_end_us, (top, left)) in file order."""
-    from eventgem_jax.build import RepresentationSpec, iter_frames, load_frames
-    from eventgem_jax.superevent_ts import is_time_surface_file, load_time_surface
 
     path = args.file
     if os.path.isdir(path):
@@ -139,7 +142,6 @@ def mcts_image(frame: np.ndarray) -> np.ndarray:
 
 
 def write_png(path, frame, keypoints, valid, offset) -> None:
-    import cv2
 
     img = np.ascontiguousarray(mcts_image(frame))
     top, left = offset
@@ -150,9 +152,6 @@ def write_png(path, frame, keypoints, valid, offset) -> None:
 
 
 def run(args) -> int:
-    from eventgem_jax.build import save_npz_atomic
-    from eventgem_jax.keypoints import KeypointExtractor
-    from eventgem_jax.models import superevent as S
 
     if not args.out.endswith(".npz"):
         raise EventGemError(f"--out must end in .npz, got {args.out!r}")
@@ -160,7 +159,7 @@ def run(args) -> int:
         raise EventGemError(f"--batch-size must be positive, got {args.batch_size}")
     if args.top_k is not None and args.top_k <= 0:
         raise EventGemError(f"--top-k must be positive, got {args.top_k}")
-    model = S.load(args.weights)
+    model, _ = S.load(args.weights)
     multiple = model.cfg.input_multiple
     if args.png:
         os.makedirs(args.png, exist_ok=True)

@@ -51,7 +51,10 @@ import json
 import sys
 
 from eventgem_jax.commands import add_source_arguments, open_source, parse_sensor
+from eventgem_jax.deploy import export as D
 from eventgem_jax.errors import EventGemError
+from eventgem_jax.events.live import open_network, parse_tcp_url
+from eventgem_jax.frames.windows import load_hot_pixels
 
 NAME = "localize"
 HELP = "online localiser: per-window best place of a recording against a bank (JSON lines)"
@@ -84,8 +87,6 @@ def add_arguments(p) -> None:
 
 
 def run(args) -> int:
-    from eventgem_jax import deploy as D
-    from eventgem_jax.windows import load_hot_pixels
 
     live = args.file.startswith("tcp://")
     if args.max_windows is not None and args.max_windows <= 0:
@@ -95,7 +96,6 @@ def run(args) -> int:
         if v is not None and not v > 0:
             raise EventGemError(f"--{name.replace('_', '-')} must be positive seconds, got {v}")
     if live:
-        from eventgem_jax.readers import parse_tcp_url
 
         parse_tcp_url(args.file)  # a malformed address fails before any model loads
         if args.realtime:
@@ -104,7 +104,6 @@ def run(args) -> int:
             raise EventGemError("--format and --time-unit apply to recordings; a live stream declares its own (us)")
     bank = D.load_bank(args.bank)
     if live:
-        from eventgem_jax.readers import open_network
 
         source = open_network(args.file, sensor_hw=parse_sensor(args.sensor), connect_timeout_s=args.connect_timeout)
     else:

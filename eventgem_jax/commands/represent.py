@@ -5,13 +5,14 @@ from __future__ import annotations
 import os
 import sys
 
+import cv2
 import numpy as np
 
-from eventgem_jax import representations as R
-from eventgem_jax.build import KINDS, RepresentationSpec, build_frames, save_frames
 from eventgem_jax.commands import add_source_arguments, add_window_arguments, open_source, window_kwargs
 from eventgem_jax.errors import EventGemError
-from eventgem_jax.windows import FilterReport
+from eventgem_jax.frames import representations as R
+from eventgem_jax.frames.build import KINDS, RepresentationSpec, build_frames, save_frames
+from eventgem_jax.frames.windows import FilterReport
 
 NAME = "represent"
 HELP = "build histogram / ECDPT input / MCTS / Tencode frames for every window of a recording"
@@ -100,7 +101,7 @@ def to_image(frame: np.ndarray, spec: RepresentationSpec) -> np.ndarray:
     """An 8-bit RGB picture of one frame for a person to look at."""
     f = np.asarray(frame, np.float32)
     if spec.kind == "tencode":
-        return R.tencode_to_uint8(f)
+        return np.asarray(R.tencode_to_uint8(f))
     if spec.kind in ("histogram", "ecdpt-input"):
         v = (f + 1) / 2 if spec.kind == "ecdpt-input" else f / max(float(np.percentile(f, 99.5)), 1.0)
         pos, neg = (0, 1) if spec.order == "pos_neg" else (1, 0)
@@ -115,7 +116,6 @@ def to_image(frame: np.ndarray, spec: RepresentationSpec) -> np.ndarray:
 
 
 def write_png(path, frame, spec) -> None:
-    import cv2
 
     if not cv2.imwrite(path, to_image(frame, spec)[..., ::-1]):
         raise EventGemError(f"{path}: could not write PNG")

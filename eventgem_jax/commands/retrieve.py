@@ -8,6 +8,8 @@ import sys
 import numpy as np
 
 from eventgem_jax.errors import EventGemError
+from eventgem_jax.frames.build import save_npz_atomic
+from eventgem_jax.stages.retrieval import mesh_for, top_k
 
 NAME = "retrieve"
 HELP = "top-k most similar reference windows for every query window (dot product of descriptors)"
@@ -54,8 +56,6 @@ def normalise(x: np.ndarray) -> np.ndarray:
 
 
 def run(args) -> int:
-    from eventgem_jax.build import save_npz_atomic
-    from eventgem_jax.retrieval import mesh_for, top_k
 
     if not args.out.endswith(".npz"):
         raise EventGemError(f"--out must end in .npz, got {args.out!r}")

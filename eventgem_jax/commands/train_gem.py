@@ -15,6 +15,10 @@ import os
 import numpy as np
 
 from eventgem_jax.errors import EventGemError
+from eventgem_jax.evaluation.datasets import generic_traverse, ground_truth, open_traverse
+from eventgem_jax.evaluation.pipeline import weights_dirs
+from eventgem_jax.frames.build import save_npz_atomic
+from eventgem_jax.training import gem as G
 
 NAME = "train-gem"
 RUN_FILES = {"tokens", "checkpoints", "log.jsonl", "history.json", "gem.json", "gem_params", "p_recall.png"}
@@ -59,7 +63,6 @@ def add_arguments(p) -> None:
 
 
 def _open(args, name, pose):
-    from eventgem_jax.datasets import generic_traverse, open_traverse
 
     if args.dataset == "generic":
         if pose is None:
@@ -72,9 +75,6 @@ def _open(args, name, pose):
 
 
 def run(args) -> int:
-    from eventgem_jax import gem_training as G
-    from eventgem_jax.datasets import ground_truth
-    from eventgem_jax.pipeline import weights_dirs
 
     if args.max_windows is not None and args.max_windows <= 0:
         raise EventGemError(f"--max-windows must be positive, got {args.max_windows}")
@@ -113,7 +113,6 @@ def run(args) -> int:
     pos, near = gt("query", tol), gt("query", tol * args.neg_margin)
     near = near | pos
     val_gt = gt("val", tol)
-    from eventgem_jax.build import save_npz_atomic
 
     # the pairs beside the cached grids, so experiments (the p ablation) reuse this run's data
     save_npz_atomic(os.path.join(out, "tokens", "ground_truth.npz"), positives=pos, near=near, val=val_gt,

@@ -22,11 +22,12 @@ import jax
 import jax.numpy as jnp
 from flax import nnx
 
-from eventgem_jax.batching import map_pairs
+from eventgem_jax.backend import map_pairs, policy
+from eventgem_jax.checkpoint import load_model
 from eventgem_jax.errors import EventGemError
+from eventgem_jax.frames.resize import resize_bilinear
 from eventgem_jax.models.dinov2 import DINOv2Config, DinoVisionTransformer
 from eventgem_jax.models.layers import PointwiseConv
-from eventgem_jax.resize import resize_bilinear
 
 # encoder -> (DPT features, DPT out_channels, encoder taps), Depth-Anything-V2's model_configs.
 HEAD_CONFIGS = {
@@ -41,6 +42,9 @@ ACTIVATIONS = ("relu", "sigmoid", "softplus")
 REFERENCE_KEYS = {"model_type", "encoder", "activation", "scale_factor", "inv_prediction", "input_size_width",
                   "input_size_height", "freeze_encoder", "input_channels", "recurrent_block_type", "features",
                   "out_channels", "use_bn", "use_clstoken"}
+
+
+MODEL_NAME = "depthanyevent"  # the weights directory's model tag (weights_convert/depthanyevent.py)
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
@@ -348,15 +352,13 @@ class DepthAnyEvent(nnx.Module):
             raise EventGemError(f"DepthAnyEvent expects (B, H, W, 3), got shape {x.shape}")
         if self.cfg.recurrent and state is None:
             state = self.init_state(x.shape[0], x.shape[1:3])
-        if x.shape[0] == 1 or jax.default_backend() != "cpu":
+        if x.shape[0] == 1 or not policy().pair_windows:
             return self._window(x, state, trace)
 
-        # On CPU a batch runs window by window, two windows a step as independent batch-1
-        # graphs (eventgem_jax.batching.map_pairs): on XLA:CPU the batched graph cost 1.3-1.9x
-        # as much per window at batch 8 as at batch 1 (its activations outgrow the caches:
-        # 6.3 MB of attention scores and 3.2 MB of MLP activations a window, 8 MB head maps).
-        # Results therefore do not depend on the batch size (bit for bit). Accelerators keep
-        # the batched graph, which is what their parallelism needs.
+        # Under the CPU policy (eventgem_jax.backend) a batch runs two windows a step as
+        # independent batch-1 graphs: on XLA:CPU the batched graph's activations (attention
+        # scores, MLP activations, head maps) outgrow the caches. Results therefore do not
+        # depend on the batch size (bit for bit). Accelerators keep the batched graph.
         def one(args):
             xi, si = args
             tr = None if trace is None else {}
@@ -411,3 +413,14 @@ def scan_windows(model: DepthAnyEvent, frames: jax.Array, state: State) -> tuple
 
     final, ys = jax.lax.scan(step, state, frames)
     return ys, final
+
+
+def abstract_model(cfg: DepthAnyEventConfig) -> DepthAnyEvent:
+    """The model with ShapeDtypeStructs in place of arrays (no initialiser runs)."""
+    return nnx.eval_shape(lambda: DepthAnyEvent(cfg, rngs=nnx.Rngs(0)))
+
+
+def load(directory) -> tuple[DepthAnyEvent, dict]:
+    """Loads weights converted by ``python -m weights_convert depthanyevent``; returns (model, metadata)."""
+    return load_model(directory, model=MODEL_NAME, build=lambda c: abstract_model(DepthAnyEventConfig.from_json(c)),
+                      convert="python -m weights_convert depthanyevent SRC DIR")

@@ -22,8 +22,8 @@ import jax.numpy as jnp
 from flax import nnx
 
 from eventgem_jax.errors import EventGemError
+from eventgem_jax.frames.resize import resize_bicubic
 from eventgem_jax.models.layers import Attention, gelu
-from eventgem_jax.resize import resize_bicubic
 
 # name -> (embed_dim, depth, num_heads): Depth-Anything-V2's DINOv2 sizes.
 ENCODERS = {
@@ -117,7 +117,7 @@ class Block(nnx.Module):
         d, eps = cfg.embed_dim, cfg.layer_norm_eps
         self.norm1 = nnx.LayerNorm(d, epsilon=eps, rngs=rngs)
         # Query halves: 3-5% faster a window on XLA:CPU at 514 tokens (layers.attention).
-        self.attn = Attention(cfg.embed_dim, cfg.num_heads, qkv_bias=cfg.qkv_bias, query_chunks=2, rngs=rngs)
+        self.attn = Attention(cfg.embed_dim, cfg.num_heads, qkv_bias=cfg.qkv_bias, split_queries=True, rngs=rngs)
         self.ls1 = LayerScale(d)
         self.norm2 = nnx.LayerNorm(d, epsilon=eps, rngs=rngs)
         self.mlp = Mlp(cfg, rngs=rngs)

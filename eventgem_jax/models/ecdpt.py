@@ -27,9 +27,12 @@ import dataclasses
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from flax import nnx
 
+from eventgem_jax.checkpoint import fill_model, load_model, model_tree
 from eventgem_jax.errors import EventGemError
+from eventgem_jax.models.gem import GeM, l2_normalize
 from eventgem_jax.models.layers import Attention, gelu
 
 MODEL_NAME = "ecdpt"
@@ -97,21 +100,6 @@ class Fixed(nnx.Variable):
 
 
 # --------------------------------------------------------------------------- pure maths
-
-
-def gem(x: jax.Array, p, eps: float = 1e-6) -> jax.Array:
-    """Generalised mean pooling over the spatial axes: ``mean(clamp(x, eps) ** p) ** (1/p)``.
-
-    Equals EventGeM's ``avg_pool2d(x.clamp(min=eps).pow(p), (h, w)).pow(1/p)``. ``p`` may
-    be a traced scalar (it is learnable); channels negative everywhere give exactly eps.
-    """
-    p = jnp.asarray(p, x.dtype)
-    return jnp.mean(jnp.maximum(x, eps) ** p, axis=(-3, -2)) ** (1.0 / p)
-
-
-def l2_normalize(x: jax.Array, eps: float = 1e-12) -> jax.Array:
-    """``F.normalize(x, p=2, dim=-1, eps)``: ``x / max(||x||, eps)``."""
-    return x / jnp.maximum(jnp.linalg.norm(x, axis=-1, keepdims=True), eps)
 
 
 # --------------------------------------------------------------------------- modules
@@ -203,17 +191,6 @@ class EcdptViT(nnx.Module):
         return feats, inter
 
 
-class GeM(nnx.Module):
-    """GeM pooling whose exponent ``p`` is a learnable ``nnx.Param`` (init ``cfg.gem_p``)."""
-
-    def __init__(self, p: float = 5.0, eps: float = 1e-6):
-        self.p = nnx.Param(jnp.asarray(p, jnp.float32))
-        self.eps = eps
-
-    def __call__(self, x: jax.Array) -> jax.Array:
-        return gem(x, self.p[...], self.eps)
-
-
 class EcdptGeM(nnx.Module):
     """The global stage: ECDPT backbone -> GeM -> L2; ``__call__`` gives (B, D) descriptors."""
 
@@ -237,23 +214,14 @@ class EcdptGeM(nnx.Module):
 # --------------------------------------------------------------------------- weights
 
 
-def _str_keys(tree):
-    if isinstance(tree, dict):
-        return {str(k): _str_keys(v) for k, v in tree.items()}
-    return tree
-
-
-def _restore_keys(tree, like):
-    """Maps the string keys of an orbax tree back onto ``like``'s (int list indices)."""
-    if isinstance(like, dict):
-        return {k: _restore_keys(tree[str(k)], v) for k, v in like.items()}
-    return tree
+def abstract_model(cfg: EcdptConfig) -> EcdptGeM:
+    """The model with ShapeDtypeStructs in place of arrays (no initialiser runs)."""
+    return nnx.eval_shape(lambda: EcdptGeM(cfg, rngs=nnx.Rngs(0)))
 
 
 def abstract_params(cfg: EcdptConfig) -> dict:
     """The weight tree (string keys, ShapeDtypeStructs) a converted directory must hold."""
-    model = nnx.eval_shape(lambda: EcdptGeM(cfg, rngs=nnx.Rngs(0)))
-    return _str_keys(nnx.to_pure_dict(nnx.state(model)))
+    return model_tree(abstract_model(cfg))
 
 
 def param_paths(cfg: EcdptConfig) -> dict[tuple, tuple]:
@@ -266,35 +234,22 @@ def param_paths(cfg: EcdptConfig) -> dict[tuple, tuple]:
 
 def model_from_params(cfg: EcdptConfig, params: dict) -> EcdptGeM:
     """Builds the model with ``params`` (a string-keyed tree from :func:`abstract_params`'s layout)."""
-    model = nnx.eval_shape(lambda: EcdptGeM(cfg, rngs=nnx.Rngs(0)))
-    graphdef, state = nnx.split(model)
-    pure = nnx.to_pure_dict(state)
-    nnx.replace_by_pure_dict(state, jax.tree.map(jnp.asarray, _restore_keys(params, pure)))
-    return nnx.merge(graphdef, state)
+    return fill_model(abstract_model(cfg), params)
 
 
 def model_params(model: EcdptGeM) -> dict:
     """The model's weights as a string-keyed nested dict of numpy arrays (for saving)."""
-    import numpy as np
-
-    return jax.tree.map(np.asarray, _str_keys(nnx.to_pure_dict(nnx.state(model))))
+    return jax.tree.map(np.asarray, model_tree(model))
 
 
-def load_model(directory) -> tuple[EcdptGeM, dict]:
+def load(directory) -> tuple[EcdptGeM, dict]:
     """Loads a directory written by ``python -m weights_convert ecdpt`` (no torch needed).
 
     Refuses a directory converted for another model and any tree that does not fit the
     recorded config. Returns (model, metadata).
     """
-    from eventgem_jax.checkpoint import load_weights, read_meta
-
-    meta = read_meta(directory)
-    if meta.get("model") != MODEL_NAME:
-        raise EventGemError(f"{directory}: holds weights for model {meta.get('model')!r}, not {MODEL_NAME!r} "
-                            f"(convert the ECDPT checkpoint with 'python -m weights_convert ecdpt')")
-    cfg = EcdptConfig.from_dict(meta.get("config") or {})
-    params, meta = load_weights(directory, model=MODEL_NAME, expected=abstract_params(cfg))
-    return model_from_params(cfg, params), meta
+    return load_model(directory, model=MODEL_NAME, build=lambda c: abstract_model(EcdptConfig.from_dict(c)),
+                      convert="python -m weights_convert ecdpt SRC DIR")
 
 
 def flops_per_window(cfg: EcdptConfig) -> float:
@@ -311,13 +266,10 @@ __all__ = [
     "EcdptConfig",
     "EcdptGeM",
     "EcdptViT",
-    "GeM",
     "abstract_params",
-    "attention",
     "flops_per_window",
-    "gem",
-    "l2_normalize",
-    "load_model",
+    "abstract_model",
+    "load",
     "model_from_params",
     "model_params",
     "param_paths",

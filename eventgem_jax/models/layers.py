@@ -7,6 +7,8 @@ import jax.numpy as jnp
 import numpy as np
 from flax import nnx
 
+from eventgem_jax.backend import policy
+
 
 def gelu(x, approximate: bool = False):
     """torch's ``nn.GELU``: exact ``x/2 (1 + erf(x/sqrt 2))``, or its tanh form when ``approximate``.
@@ -30,15 +32,12 @@ def attention(q, k, v, *, query_chunks: int = 1):
     to float32 rounding (~4e-7).
 
     ``query_chunks > 1`` splits the queries into that many consecutive runs, each attending
-    to all keys as its own graph, when tracing with the CPU as JAX's default backend (on an
-    accelerator it is ignored; a CPU host exporting for an accelerator keeps the split, which
-    changes no result). Every query row is computed exactly as before (bit-identical), but
-    XLA's runtime overlaps the chunks, and each chunk's score matrix is a fraction of the
-    whole: DINOv2 at EventGeM-D's 266x378 input (514 tokens, 6.3 MB of scores a window) runs
-    3-5% faster a window in halves, 2.5% slower in quarters or thirds; ECDPT's 197 tokens
-    (0.9 MB) gain nothing.
+    to all keys as its own graph. Every query row is computed exactly as before
+    (bit-identical), but XLA's runtime overlaps the chunks, and each chunk's score matrix is a
+    fraction of the whole, which helps XLA:CPU's caches (:class:`Attention` asks the backend
+    policy, :mod:`eventgem_jax.backend`, whether to split).
     """
-    if query_chunks > 1 and jax.default_backend() == "cpu":
+    if query_chunks > 1:
         n = q.shape[-2]
         step = -(-n // query_chunks)
         return jnp.concatenate([attention(q[..., i:i + step, :], k, v) for i in range(0, n, step)], axis=-2)
@@ -50,10 +49,12 @@ def attention(q, k, v, *, query_chunks: int = 1):
 class Attention(nnx.Module):
     """timm / DINOv2 multi-head self-attention: one qkv Linear, :func:`attention`, proj."""
 
-    def __init__(self, dim: int, num_heads: int, *, qkv_bias: bool = True, query_chunks: int = 1,
+    def __init__(self, dim: int, num_heads: int, *, qkv_bias: bool = True, split_queries: bool = False,
                  rngs: nnx.Rngs):
         self.num_heads = num_heads
-        self.query_chunks = query_chunks  # see attention(); a speed setting, never a result
+        # split_queries: run attention() in the backend policy's query chunks (a speed setting,
+        # never a result; DINOv2's 514-token score matrices gain from it on CPU, ECDPT's do not).
+        self.split_queries = split_queries
         self.qkv = nnx.Linear(dim, 3 * dim, use_bias=qkv_bias, rngs=rngs)
         self.proj = nnx.Linear(dim, dim, rngs=rngs)
 
@@ -62,7 +63,8 @@ class Attention(nnx.Module):
         # torch: reshape(B, N, 3, heads, head_dim): [q | k | v], head_dim consecutive rows a head.
         qkv = self.qkv(x).reshape(b, n, 3, self.num_heads, d // self.num_heads)
         q, k, v = jnp.transpose(qkv, (2, 0, 3, 1, 4))  # (3, B, H, N, Dh)
-        return self.proj(jnp.swapaxes(attention(q, k, v, query_chunks=self.query_chunks), 1, 2).reshape(b, n, d))
+        chunks = policy().attention_query_chunks if self.split_queries else 1
+        return self.proj(jnp.swapaxes(attention(q, k, v, query_chunks=chunks), 1, 2).reshape(b, n, d))
 
 
 class PointwiseConv(nnx.Conv):

@@ -8,7 +8,7 @@ Conventions: NHWC everywhere. Input (B, H, W, 10) in [0, 1] with H and W multipl
 :meth:`SuperEventConfig.input_multiple` (40). Outputs at stride 8 (``grid_size``):
 ``logits`` (B, H/8, W/8, 65), ``descriptors_raw`` (B, H/8, W/8, 256) and the full-resolution
 ``prob`` (B, H, W) (softmax, dustbin dropped, pixel shuffle). The dense x8 descriptor map is
-never built here: :mod:`eventgem_jax.keypoints` samples the coarse grid at the keypoints.
+never built here: :mod:`eventgem_jax.stages.keypoints` samples the coarse grid at the keypoints.
 
 Attribute names mirror the torch module tree (``backbone.stages[i].att_blocks[j].att_window
 .self_attn.qkv``, ``fpn.C3_p[i].m[j].conv2.bn``, ``detector.layers[i].layers[0]``), so the
@@ -25,6 +25,7 @@ import jax
 import jax.numpy as jnp
 from flax import nnx
 
+from eventgem_jax.checkpoint import check_tree, fill_model, load_model, model_tree
 from eventgem_jax.errors import EventGemError
 from eventgem_jax.models.layers import gelu
 
@@ -411,21 +412,9 @@ def abstract_model(cfg: SuperEventConfig = SuperEventConfig()) -> SuperEvent:
     return nnx.merge(graphdef, jax.tree.map(lambda a: a, state))
 
 
-def _str_keys(tree):
-    if isinstance(tree, dict):
-        return {str(k): _str_keys(v) for k, v in tree.items()}
-    return tree
-
-
-def _int_keys(tree):
-    if isinstance(tree, dict):
-        return {(int(k) if isinstance(k, str) and k.isdigit() else k): _int_keys(v) for k, v in tree.items()}
-    return tree
-
-
 def param_shapes(cfg: SuperEventConfig = SuperEventConfig()) -> dict:
     """Every array the model holds as a nested dict (string keys, as saved) of ShapeDtypeStructs."""
-    return _str_keys(nnx.to_pure_dict(nnx.state(abstract_model(cfg))))
+    return model_tree(abstract_model(cfg))
 
 
 def count_params(cfg: SuperEventConfig = SuperEventConfig()) -> int:
@@ -436,24 +425,15 @@ def count_params(cfg: SuperEventConfig = SuperEventConfig()) -> int:
 
 def from_params(params: dict, cfg: SuperEventConfig = SuperEventConfig()) -> SuperEvent:
     """A model holding ``params`` (the nested dict the converter writes)."""
-    from eventgem_jax.checkpoint import check_tree
 
     check_tree(params, param_shapes(cfg), what="SuperEvent weights")
-    # Fill an abstract model: no random initialisation runs (op by op it costs ~20 s on CPU).
-    graphdef, state = _abstract_split(cfg)
-    state = jax.tree.map(lambda a: a, state)  # a copy: the cached abstract state stays abstract
-    nnx.replace_by_pure_dict(state, jax.tree.map(lambda a: jnp.asarray(a, jnp.float32), _int_keys(params)))
-    return nnx.merge(graphdef, state)
+    return fill_model(abstract_model(cfg), params)
 
 
-def load(directory) -> SuperEvent:
-    """Loads weights converted by ``python -m weights_convert superevent``."""
-    from eventgem_jax.checkpoint import load_weights, read_meta
-
-    meta = read_meta(directory)
-    cfg = SuperEventConfig.from_dict(meta.get("config") or {}) if meta.get("model") == MODEL_NAME else SuperEventConfig()
-    params, _ = load_weights(directory, model=MODEL_NAME, expected=param_shapes(cfg))
-    return from_params(params, cfg)
+def load(directory) -> tuple[SuperEvent, dict]:
+    """Loads weights converted by ``python -m weights_convert superevent``; returns (model, metadata)."""
+    return load_model(directory, model=MODEL_NAME, build=lambda c: abstract_model(SuperEventConfig.from_dict(c)),
+                      convert="python -m weights_convert superevent SRC DIR")
 
 
 @functools.lru_cache(maxsize=8)

@@ -24,7 +24,6 @@ import sys
 import time
 
 
-
 def _timeit_pair(fa, fb, seconds: float, min_iters: int = 3) -> tuple[float, float]:
     """Median seconds per call of ``fa`` and ``fb``, run alternately so that load from
     other processes on a shared machine hits both alike."""
@@ -49,7 +48,7 @@ def model_bench(args) -> dict:
     import torch
 
     from eventgem_jax.models.ecdpt import flops_per_window, model_from_params
-    from eventgem_jax.retrieval import DescriptorExtractor
+    from eventgem_jax.stages.retrieval import DescriptorExtractor
     from weights_convert.ecdpt import convert_state_dict
 
     torch.set_num_threads(args.threads)
@@ -115,7 +114,7 @@ def _peak_rss_mib() -> float:
 def retrieval_bench(args) -> dict:
     import numpy as np
 
-    from eventgem_jax.retrieval import top_k
+    from eventgem_jax.stages.retrieval import top_k
 
     rss0 = _peak_rss_mib()
     rng = np.random.default_rng(0)

@@ -30,8 +30,8 @@ import numpy as np
 import optax
 from flax import nnx
 
-from eventgem_jax.gem_training import (
-    GemHead,
+from eventgem_jax.models.gem import GemHead
+from eventgem_jax.training.gem import (
     TrainConfig,
     _gather,
     epoch_plan,

@@ -12,7 +12,7 @@
   ``artefact_fused``: the same artefact's ``--fused`` function (``--timing fused``).
 * ``jit``: ``eventgem localize --weights`` (the same stage functions jit-compiled from the Python
   model code); ``jit_fused``: the whole chain as one jit.
-* ``pipeline``: the offline :mod:`eventgem_jax.pipeline` functions at batch 1, one window at a
+* ``pipeline``: the offline :mod:`eventgem_jax.evaluation.pipeline` functions at batch 1, one window at a
   time (``global_descriptors`` / ``keypoint_sets`` / ``depth_maps`` with ``batch_size=1``, then
   ``eventgem_rank`` with ``query_batch=1``), its per-stage seconds from ``pipeline.Timed``
   (``rerank`` and ``depth_rerank`` are parts of ``rank``); its Hz counts those stages' seconds
@@ -31,12 +31,10 @@ import statistics
 import tempfile
 import time
 
-import numpy as np
-
 
 def _pipeline(method, src, wdir, kw, bank, k):
     """One pass of the offline pipeline at batch 1; returns (Hz, per-stage ms per window)."""
-    from eventgem_jax.pipeline import (
+    from eventgem_jax.evaluation.pipeline import (
         RankConfig,
         Timed,
         depth_maps,
@@ -44,7 +42,7 @@ def _pipeline(method, src, wdir, kw, bank, k):
         global_descriptors,
         keypoint_sets,
     )
-    from eventgem_jax.rerank import KeypointSet
+    from eventgem_jax.rerank.fusion import KeypointSet
 
     timer = Timed()
     q, _ = global_descriptors(src, f"{wdir}/ecdpt", window_kw=kw, timer=timer, batch_size=1)
@@ -68,8 +66,8 @@ def _pipeline(method, src, wdir, kw, bank, k):
 
 
 def bench(method, tmp, wdir, args):
-    from eventgem_jax import deploy as D
-    from eventgem_jax.readers import open_events
+    from eventgem_jax.deploy import export as D
+    from eventgem_jax.events.readers import open_events
 
     src = lambda: open_events(f"{tmp}/a.npz")
     kw = {"window_us": 50_000, "max_windows": args.windows}
@@ -78,7 +76,7 @@ def bench(method, tmp, wdir, args):
     D.save_bank(f"{tmp}/bank-{method}", arrays, man)
     bank = D.load_bank(f"{tmp}/bank-{method}")
     t_bank = time.perf_counter() - t0
-    from eventgem_jax.windows import bucket_capacity
+    from eventgem_jax.frames.windows import bucket_capacity
 
     cap = bucket_capacity(int(args.events * 1.3))
     k = min(50, bank.size)
@@ -133,16 +131,17 @@ def main() -> None:
     ap.add_argument("--out", default=None, help="also write the JSON here")
     args = ap.parse_args()
 
-    from eventgem_jax import deploy as D
-    from eventgem_jax.pipeline import write_random_weights
-    from eventgem_jax.synthetic import write_uniform_events
+    from eventgem_jax.deploy import export as D
+    from eventgem_jax.evaluation.methods import method_models
+    from eventgem_jax.evaluation.pipeline import write_random_weights
+    from eventgem_jax.events.synthetic import write_uniform_events
 
     methods = [m.strip() for m in args.methods.split(",") if m.strip()]
     for m in methods:
-        if m not in D.METHOD_MODELS:
+        if m not in D.METHODS:
             raise SystemExit(f"unknown method {m!r}")
     tmp = tempfile.mkdtemp(prefix="bench-localize-")
-    models = sorted({x for m in methods for x in D.METHOD_MODELS[m]})
+    models = sorted({x for m in methods for x in method_models(m)})
     t0 = time.perf_counter()
     write_random_weights(f"{tmp}/w", small=args.small, models=models, depth_config={"recurrent": True})
     print(f"weights: {time.perf_counter() - t0:.0f} s", flush=True)

@@ -11,18 +11,16 @@ histogram >= 1x, MCTS and Tencode >= 2x on a 2-core CPU.
 from __future__ import annotations
 
 import argparse
-import functools
 import os
 import pathlib
 import time
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
-from eventgem_jax import representations as R
-from eventgem_jax.readers import open_events
-from eventgem_jax.windows import pad_windows, time_windows
+from eventgem_jax.events.readers import open_events
+from eventgem_jax.frames import representations as R
+from eventgem_jax.frames.windows import pad_windows, time_windows
 
 H, W = 260, 346
 SHARED = pathlib.Path(os.environ.get("EVENTGEM_SHARED", pathlib.Path(__file__).resolve().parents[2].parent / "shared"))
@@ -132,7 +130,7 @@ def main():
     n = args.events
     dur = max(n // 2, 50_000 * args.batch + 1)  # 2 Mev/s (us): a busy DAVIS346 driving scene
     t = np.sort(rng.integers(0, dur, n)).astype(np.int64)
-    from eventgem_jax.events import Events
+    from eventgem_jax.events.container import Events
     ev = Events(rng.integers(0, W, n).astype(np.int32), rng.integers(0, H, n).astype(np.int32), t,
                 rng.integers(0, 2, n).astype(np.uint8), H, W)
     rows += bench(f"synthetic {n / 1e6:g}M", ev, args.batch, args.repeats)

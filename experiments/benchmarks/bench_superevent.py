@@ -28,8 +28,8 @@ import jax.numpy as jnp
 import numpy as np
 from flax import nnx
 
-from eventgem_jax import keypoints as K
 from eventgem_jax.models import superevent as S
+from eventgem_jax.stages import keypoints as K
 
 H, W = 240, 320
 

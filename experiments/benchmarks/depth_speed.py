@@ -71,8 +71,9 @@ def main(argv=None):
         import torch
 
         sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", ".."))
-        import tests.conftest  # noqa: F401 - torchvision stub ops, as in the tests
         from transformers import DepthAnythingConfig, DepthAnythingForDepthEstimation, Dinov2Config
+
+        import tests.conftest  # noqa: F401 - torchvision stub ops, as in the tests
 
         torch.set_num_threads(args.threads)
         cfg = DepthAnythingConfig(

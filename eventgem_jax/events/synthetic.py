@@ -1,7 +1,7 @@
 """Synthetic two-traverse event dataset: a camera driving a route past a generated street scene.
 
 Everything is generated from a seed; nothing is downloaded. The output is the
-Brisbane-Event-VPR layout that :func:`eventgem_jax.datasets.open_traverse` reads
+Brisbane-Event-VPR layout that :func:`eventgem_jax.evaluation.datasets.open_traverse` reads
 (``open_traverse("brisbane", root, name)``), so the real dataset path is what a demo runs::
 
     ROOT/NAME/NAME.hdf5                 events/{x,y,t,p}: uint16, uint16, uint64 epoch ns, uint8 (1 = ON)
@@ -9,7 +9,7 @@ Brisbane-Event-VPR layout that :func:`eventgem_jax.datasets.open_traverse` reads
     ROOT/NAME/NAME_hot_pixels.txt       "x, y" per line: the simulated hot pixels
     ROOT/NAME/NAME_meta.json            the generator's settings and the true path (for tests)
 
-Traverse names are not in :data:`eventgem_jax.datasets.BRISBANE_OFFSETS_S`, so the adapter gives
+Traverse names are not in :data:`eventgem_jax.evaluation.datasets.BRISBANE_OFFSETS_S`, so the adapter gives
 no offset and windows start at the first event; the NMEA track starts at the same second, so
 Event-LAB's ``pose-start`` ground truth lines up with the windows.
 
@@ -46,11 +46,14 @@ import json
 import math
 import pathlib
 
+import cv2
+import h5py
 import numpy as np
+from tqdm import tqdm
 
 from eventgem_jax.errors import EventGemError
+from eventgem_jax.evaluation.groundtruth import EARTH_RADIUS_M
 from eventgem_jax.fsutil import atomic_dir
-from eventgem_jax.groundtruth import EARTH_RADIUS_M
 
 SENSOR_HW = (260, 346)
 GENERATOR_VERSION = 1  # bump when the output for a given seed changes
@@ -116,7 +119,6 @@ def default_traverses(seed: int = 0) -> tuple[TraverseConfig, TraverseConfig]:
 
 def value_noise(rng: np.random.Generator, shape: tuple[int, int], *, cell: float, octaves: int = 4) -> np.ndarray:
     """Multi-octave value noise in [0, 1], (H, W) float32: random grids upsampled bicubically."""
-    import cv2
 
     h, w = shape
     out = np.zeros(shape, np.float32)
@@ -136,7 +138,6 @@ def value_noise(rng: np.random.Generator, shape: tuple[int, int], *, cell: float
 
 def _far_layer(rng, h, w):
     """Sky gradient with clouds, and a distant skyline silhouette. Opaque."""
-    import cv2
 
     ys = np.linspace(0, 1, h, dtype=np.float32)[:, None]
     img = 0.85 - 0.25 * ys + 0.12 * (value_noise(rng, (h, w), cell=60, octaves=3) - 0.5)
@@ -153,7 +154,6 @@ def _far_layer(rng, h, w):
 def _mid_layer(rng, h, w):
     """Building facades: varied widths, heights and shades, window grids, doors, signs; gaps and
     trees between some of them (transparent above the roofline)."""
-    import cv2
 
     img = np.zeros((h, w), np.float32)
     alpha = np.zeros((h, w), np.float32)
@@ -193,7 +193,6 @@ def _mid_layer(rng, h, w):
 
 def _near_layer(rng, h, w):
     """Poles, tree trunks, parked cars and a hedge along the bottom."""
-    import cv2
 
     img = np.zeros((h, w), np.float32)
     alpha = np.zeros((h, w), np.float32)
@@ -366,7 +365,6 @@ def nmea_sentences(times_utc: list, latlon: np.ndarray, speed_mps: np.ndarray, c
 def _render(scene: Scene, x0: np.ndarray, lateral: float, bump: float, out_hw, gain, contrast, dark):
     """Log intensity (H, W) float32 of the view whose left edge is at strip columns ``x0``
     (one per layer), the camera ``lateral`` m towards the scene and shaken ``bump`` px."""
-    import cv2
 
     h, w = out_hw
     comp = None
@@ -432,7 +430,6 @@ def simulate_events(scene: Scene, drive: Drive, traverse: TraverseConfig, camera
     hot_pol = rng.integers(0, 2, len(hot_lin)).astype(np.uint8)
     bar = None
     if progress:
-        from tqdm import tqdm
 
         bar = tqdm(total=len(drive.t) - 1, unit="frame", desc=traverse.name, leave=False, dynamic_ncols=True)
     for k in range(1, len(drive.t)):
@@ -511,7 +508,6 @@ def write_traverse(root, scene: Scene, traverse: TraverseConfig, camera: CameraC
                    *, progress: bool = False) -> dict:
     """Simulates one traverse and writes it under ``ROOT/NAME/`` (temp folder, then rename).
     Returns a summary (events, duration, rate, ON fraction, paths)."""
-    import h5py
 
     root = pathlib.Path(root)
     name = traverse.name

@@ -1,6 +1,6 @@
 """Event representations EventGeM feeds its three networks, as pure jit-able functions.
 
-Each function is written for one window of :class:`~eventgem_jax.windows.PaddedEvents`
+Each function is written for one window of :class:`~eventgem_jax.frames.windows.PaddedEvents`
 (1-D arrays of a static capacity with a validity mask, t in int32 us since the window
 start) and returns NHWC float32; ``jax.vmap`` maps it over windows. Scatters are
 ``jax.ops.segment_sum`` / ``segment_max`` with a static segment count plus one overflow
@@ -28,7 +28,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from eventgem_jax.errors import EventGemError
-from eventgem_jax.resize import resize_bilinear
+from eventgem_jax.frames.resize import resize_bilinear
 
 _INT_MIN = np.iinfo(np.int32).min
 # Every segment id is clamped into [0, num_segments) by construction (the last segment is
@@ -316,7 +316,7 @@ def tencode(x, y, t, p, valid, *, height: int, width: int, max_rows: int | None 
         64-bit integers to form and so is computed on the host: see
         :func:`tencode_compat_times`.
       time_ordered: promise that valid events are in non-decreasing time order (what
-        :mod:`eventgem_jax.windows` guarantees); then one scatter finds the winners.
+        :mod:`eventgem_jax.frames.windows` guarantees); then one scatter finds the winners.
     """
     rows = height if max_rows is None else min(height, max_rows)
     x, y, t, p = _as_int32(x, y, t, p)
@@ -351,11 +351,13 @@ def tencode_compat_times(t_abs_us: np.ndarray) -> np.ndarray:
     return (np.asarray(t_abs_us, np.int64) * 1000).astype(np.float32)
 
 
-def tencode_to_uint8(frame) -> np.ndarray:
-    """EventGeM's PNG: ``clip(x * 255, 0, 255).astype(uint8)`` (truncating)."""
-    return np.clip(np.asarray(frame, np.float32) * np.float32(255), 0, 255).astype(np.uint8)
+def tencode_to_uint8(frame) -> jax.Array:
+    """EventGeM's PNG: ``clip(x * 255, 0, 255).astype(uint8)`` (truncating), on the device."""
+    return jnp.clip(jnp.asarray(frame, jnp.float32) * jnp.float32(255), 0, 255).astype(jnp.uint8)
 
 
-def tencode_depth_input(frame) -> np.ndarray:
-    """What EventGeM-D's depth model receives: the truncated PNG reloaded as /255."""
-    return tencode_to_uint8(frame).astype(np.float32) / np.float32(255.0)
+def tencode_depth_input(frame) -> jax.Array:
+    """What EventGeM-D's depth model receives: the truncated PNG reloaded as /255, on the
+    device (the one implementation of the round trip: the offline pipeline and the exported
+    query both call it; :func:`exact_div` keeps numpy's true division)."""
+    return exact_div(tencode_to_uint8(frame).astype(jnp.float32), jnp.float32(255))

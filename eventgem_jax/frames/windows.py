@@ -25,7 +25,7 @@ from typing import NamedTuple
 import numpy as np
 
 from eventgem_jax.errors import EventGemError
-from eventgem_jax.events import Events
+from eventgem_jax.events.container import Events
 
 MIN_CAPACITY = 1 << 14
 DEFAULT_MAX_CAPACITY = 1 << 24
@@ -294,3 +294,17 @@ def pad_windows(windows: list[Window], *, capacity: int | None = None,
     cap = capacity if capacity is not None else bucket_capacity(need, max_capacity=max_capacity)
     parts = [pad_window(w, cap) for w in windows]
     return PaddedEvents(*(np.stack(f) for f in zip(*parts)))
+
+
+def parse_size(text, *, what: str = "--sensor") -> tuple[int, int] | None:
+    """``"WxH"`` (e.g. ``346x260``) -> ``(height, width)``; None stays None. ``what`` names the
+    option in the error."""
+    if text is None:
+        return None
+    try:
+        w, h = (int(v) for v in str(text).lower().split("x"))
+    except ValueError:
+        raise EventGemError(f"{what} must look like WxH (width x height, e.g. 346x260), got {text!r}") from None
+    if w <= 0 or h <= 0:
+        raise EventGemError(f"{what} must be positive, got {text!r}")
+    return (h, w)

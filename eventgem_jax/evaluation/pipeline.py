@@ -1,6 +1,6 @@
 """The EventGeM pipeline over whole traverses: global descriptors, keypoints, depth, re-ranking.
 
-Each stage streams a traverse's windows through :func:`eventgem_jax.build.iter_frames` with
+Each stage streams a traverse's windows through :func:`eventgem_jax.frames.build.iter_frames` with
 the representation EventGeM 0.1.0 uses for it, batched under jit:
 
 =========  ===========================================  ==================================
@@ -16,7 +16,7 @@ depth      Tencode (240x346), 8-bit PNG round trip      Depth AnyEvent -> metres
 the depth SSIM rule. Entries outside the shortlist never change.
 
 Each stage function takes an optional ``cache``
-(:class:`eventgem_jax.feature_cache.StageCache`): features are written chunk by chunk (one
+(:class:`eventgem_jax.evaluation.feature_cache.StageCache`): features are written chunk by chunk (one
 compiled batch per chunk) as they are computed; a complete cache is returned without loading
 a model, a partial one resumes at its first missing window (the finished windows are windowed
 but their representations are not rebuilt). Recurrent depth models store their ConvLSTM state
@@ -40,20 +40,27 @@ import time
 import jax
 import jax.numpy as jnp
 import numpy as np
+from flax import nnx
+from tqdm import tqdm
 
-from eventgem_jax import representations as R
-from eventgem_jax.build import RepresentationSpec, iter_frames
+from eventgem_jax.checkpoint import save_weights, str_keys
 from eventgem_jax.errors import EventGemError
+from eventgem_jax.frames import representations as R
+from eventgem_jax.frames.build import GLOBAL_SPEC, KEYPOINT_SPEC, depth_spec, expected_windows, iter_frames
+from eventgem_jax.models import depthanyevent, ecdpt, superevent
+from eventgem_jax.models.depthanyevent import DepthAnyEvent, DepthAnyEventConfig
+from eventgem_jax.models.ecdpt import EcdptConfig, EcdptGeM
+from eventgem_jax.models.gem import apply_gem
+from eventgem_jax.models.superevent import SuperEvent, SuperEventConfig
+from eventgem_jax.rerank import fusion as RR
+from eventgem_jax.rerank.fusion import KeypointSet, keypoint_matches
+from eventgem_jax.stages.depth import DepthPredictor, network_size
+from eventgem_jax.stages.keypoints import KeypointExtractor
+from eventgem_jax.stages.retrieval import DescriptorExtractor
 
 MODELS = ("ecdpt", "superevent", "depthanyevent")
 CONVERT_HINT = "python -m weights_convert {model} SRC {dir}"
 
-GLOBAL_SPEC = RepresentationSpec(kind="ecdpt-input")
-KEYPOINT_SPEC = RepresentationSpec(kind="mcts", mcts=R.MCTS_PRESETS["eventgem"])
-
-
-def depth_spec(compat: str | None) -> RepresentationSpec:
-    return RepresentationSpec(kind="tencode", compat=compat)
 
 
 def weights_dirs(root, needed) -> dict[str, str]:
@@ -133,9 +140,7 @@ def stage_stats(total_s: float, per_window=None) -> dict:
 
 
 def _progress_bar(source, window_kw, desc, initial, enabled):
-    from tqdm import tqdm
 
-    from eventgem_jax.build import expected_windows
 
     total = expected_windows(source, window_us=window_kw.get("window_us"), offset_us=window_kw.get("offset_us"),
                              max_windows=window_kw.get("max_windows")) if enabled else None
@@ -151,7 +156,7 @@ def _run_stage(stage, source_factory, spec, window_kw, timer, batch_size, make_c
     ``make_compute()`` -> (compute(frames, state) -> (dict of (n, ...) arrays, state),
     restore(state leaves) -> state); it is only called when something must be computed, so
     a cache hit never loads a model. ``cache``: a
-    :class:`~eventgem_jax.feature_cache.StageCache`; a hit returns the stored features and
+    :class:`~eventgem_jax.evaluation.feature_cache.StageCache`; a hit returns the stored features and
     charges ``timer`` the seconds measured when they were computed; a partial cache resumes
     at its first missing window without building the finished windows' representations
     (``iter_frames(skip_windows=...)``). ``progress``: a progress-bar label (None: silent).
@@ -174,7 +179,7 @@ def _run_stage(stage, source_factory, spec, window_kw, timer, batch_size, make_c
     if got is not None and got.state is not None:
         state = restore(got.state)
     source = source_factory()
-    it = iter_frames(source, spec, batch_size=batch_size, skip_windows=done, **window_kw)
+    it = iter_frames(source, spec, batch_size=batch_size, skip_windows=done, device=True, **window_kw)
     start, last = done, (max(done - 1, 0), done)
     with _progress_bar(source, window_kw, progress, done, progress is not None) as bar:
         while True:
@@ -221,12 +226,9 @@ def global_descriptors(source_factory, weights_dir, *, window_kw: dict, timer: T
     ``progress``: see :func:`_run_stage`."""
 
     def make():
-        from eventgem_jax.models.ecdpt import load_model
-        from eventgem_jax.retrieval import DescriptorExtractor
 
-        model, _ = load_model(weights_dir)
+        model, _ = ecdpt.load(weights_dir)
         if gem_dir is not None:
-            from eventgem_jax.gem_training import apply_gem
 
             model = apply_gem(model, gem_dir)
         ex = DescriptorExtractor(model, batch_size=batch_size, mesh=mesh)
@@ -239,17 +241,14 @@ def global_descriptors(source_factory, weights_dir, *, window_kw: dict, timer: T
 
 def keypoint_sets(source_factory, weights_dir, *, height: int, width: int, window_kw: dict, timer: Timed,
                   batch_size: int = 16, mesh=None, cache=None, progress: str | None = None):
-    """(:class:`~eventgem_jax.rerank.KeypointSet` of (n, k, ...) arrays, t_start_us (n,)).
+    """(:class:`~eventgem_jax.rerank.fusion.KeypointSet` of (n, k, ...) arrays, t_start_us (n,)).
     ``mesh``: shard each batch's windows over it."""
-    from eventgem_jax.rerank import KeypointSet
 
     def make():
-        from eventgem_jax.keypoints import KeypointExtractor
-        from eventgem_jax.models.superevent import load
 
         rows = R.mcts_rows(height, KEYPOINT_SPEC.mcts)
         top, left, _, _ = R.crop_offsets(rows, width, KEYPOINT_SPEC.mcts.crop_multiple)
-        ex = KeypointExtractor(load(weights_dir), offset=(top, left), mesh=mesh)
+        ex = KeypointExtractor(superevent.load(weights_dir)[0], offset=(top, left), mesh=mesh)
 
         def compute(frames, state):
             r = ex(frames)
@@ -269,16 +268,15 @@ def depth_maps(source_factory, weights_dir, *, window_kw: dict, timer: Timed, co
     chunk, so a resume continues exactly); feed-forward models shard each batch over ``mesh``."""
 
     def make():
-        from eventgem_jax.depth import load_model, network_size, predict_depth, predict_depth_sequence
-
-        model = load_model(weights_dir)
+        model, _ = depthanyevent.load(weights_dir)
+        predictor = DepthPredictor(model, mesh=None if model.cfg.recurrent else mesh)
 
         def compute(frames, state):
-            x = R.tencode_depth_input(frames)  # EventGeM's 8-bit PNG round trip
+            x = R.tencode_depth_input(frames)  # EventGeM's 8-bit PNG round trip, on the device
             if model.cfg.recurrent:
-                d, state = predict_depth_sequence(model, x, state)
+                d, state = predictor.sequence(x, state)
             else:
-                d = predict_depth(model, x, mesh=mesh)
+                d = predictor(x)
             return {"depth": np.asarray(d)}, state
 
         def restore(leaves):
@@ -321,7 +319,6 @@ def eventgem_rank(sim: np.ndarray, kp_ref=None, kp_qry=None, depth_ref=None, dep
                   config: RankConfig = RankConfig(), timer: Timed | None = None) -> dict:
     """Applies EventGeM's re-ranks to a (R, Q) similarity. Returns a dict of (R, Q) matrices:
     ``global``, and ``keypoints`` / ``depth`` after each re-rank that ran."""
-    from eventgem_jax import rerank as RR
 
     timer = timer or Timed()
     n_ref, n_q = sim.shape
@@ -369,7 +366,6 @@ def eventgem_rank(sim: np.ndarray, kp_ref=None, kp_qry=None, depth_ref=None, dep
 
 
 def _keypoint_config(config: RankConfig, k: int):
-    from eventgem_jax import rerank as RR
 
     return RR.KeypointRerankConfig(ratio=config.ratio, num_hypotheses=config.hypotheses,
                                    threshold=config.threshold_px, alpha=config.alpha, top_k=k)
@@ -382,7 +378,6 @@ def _batch_key(config: RankConfig, start: int) -> jax.Array:
 
 @functools.cache
 def _pair_matches_jit():
-    from eventgem_jax.rerank import keypoint_matches
 
     return jax.jit(keypoint_matches, static_argnames=("ratio", "threshold", "num_hypotheses", "refine_iters",
                                                       "mutual", "min_keypoints", "min_matches"))
@@ -400,15 +395,14 @@ def keypoint_pair(sim: np.ndarray, kp_ref, kp_qry, query: int, ref: int, *, conf
 
     Args:
       sim: the (R, Q) similarity passed to :func:`eventgem_rank`.
-      kp_ref, kp_qry: the :class:`~eventgem_jax.rerank.KeypointSet` of references / queries.
+      kp_ref, kp_qry: the :class:`~eventgem_jax.rerank.fusion.KeypointSet` of references / queries.
       query, ref: the pair.
       config: the :class:`RankConfig` of that call.
 
     Returns:
-      :class:`~eventgem_jax.rerank.KeypointMatches` (numpy arrays), or None when ``ref`` is
+      :class:`~eventgem_jax.rerank.fusion.KeypointMatches` (numpy arrays), or None when ``ref`` is
       not in the query's top-k shortlist (the re-rank never scored the pair).
     """
-    from eventgem_jax import rerank as RR
 
     n_ref, n_q = np.shape(sim)
     if not (0 <= query < n_q and 0 <= ref < n_ref):
@@ -441,41 +435,28 @@ def write_random_weights(root, *, seed: int = 0, models=MODELS, small: bool = Fa
     :class:`~eventgem_jax.models.depthanyevent.DepthAnyEventConfig`, or a dict of its fields to
     override (e.g. ``{"recurrent": True}`` for a RecDAv2, or a small ``input_size_height`` /
     ``input_size_width`` so the depth network runs on few tokens). Returns ``{model: dir}``."""
-    from flax import nnx
 
-    from eventgem_jax.checkpoint import save_weights
 
     def pure(make):
         # Initialise under jit: op-by-op random init of these models takes tens of seconds on CPU.
-        tree = jax.jit(lambda: nnx.to_pure_dict(nnx.state(make())))()
-
-        def s(t):
-            return {str(k): s(v) for k, v in t.items()} if isinstance(t, dict) else np.asarray(t)
-        return s(tree)
+        return jax.tree.map(np.asarray, str_keys(jax.jit(lambda: nnx.to_pure_dict(nnx.state(make())))()))
 
     out = {}
     for m in models:
         d = os.path.join(os.fspath(root), m)
         if m == "ecdpt":
-            from eventgem_jax.models.ecdpt import MODEL_NAME, EcdptConfig, EcdptGeM
-
             cfg = EcdptConfig(depth=2) if small else EcdptConfig()
             params, conf = pure(lambda: EcdptGeM(cfg, rngs=nnx.Rngs(seed))), cfg.to_dict()
         elif m == "superevent":
-            from eventgem_jax.models.superevent import MODEL_NAME, SuperEvent, SuperEventConfig
-
             cfg = SuperEventConfig()
             params, conf = pure(lambda: SuperEvent(cfg, rngs=nnx.Rngs(seed))), cfg.to_dict()
         elif m == "depthanyevent":
-            from eventgem_jax.depth import MODEL_NAME
-            from eventgem_jax.models.depthanyevent import DepthAnyEvent, DepthAnyEventConfig
-
             cfg = depth_config if isinstance(depth_config, DepthAnyEventConfig) \
                 else DepthAnyEventConfig(**(depth_config or {}))
             params, conf = pure(lambda: DepthAnyEvent(cfg, rngs=nnx.Rngs(seed))), cfg.to_json()
         else:
             raise EventGemError(f"unknown model {m!r}; expected one of {MODELS}")
-        save_weights(d, params, model=MODEL_NAME, config=conf, source="random-init (no trained weights)",
+        save_weights(d, params, model=m, config=conf, source="random-init (no trained weights)",
                      overwrite=overwrite)
         out[m] = d
     return out

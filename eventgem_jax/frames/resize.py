@@ -10,6 +10,7 @@ numpy float32 with torch's exact operation order, and applied as two separable g
 from __future__ import annotations
 
 import functools
+import math
 
 import jax.numpy as jnp
 import numpy as np
@@ -83,7 +84,6 @@ CUBIC_A = -0.75  # torch's (and OpenCV's) cubic convolution constant
 
 def interpolate_output_size(in_size: int, scale_factor: float) -> int:
     """The output length torch's ``interpolate(scale_factor=...)`` picks: floor(in * s) in float64."""
-    import math
 
     return int(math.floor(float(in_size) * float(scale_factor)))
 

@@ -15,12 +15,20 @@ from collections.abc import Iterator
 import jax
 import jax.numpy as jnp
 import numpy as np
+from tqdm import tqdm
 
-from eventgem_jax import representations as R
 from eventgem_jax.errors import EventGemError
+from eventgem_jax.frames import representations as R
+from eventgem_jax.frames.windows import (
+    DEFAULT_MAX_CAPACITY,
+    FilterReport,
+    Window,
+    bucket_capacity,
+    count_windows,
+    pad_window,
+    time_windows,
+)
 from eventgem_jax.fsutil import atomic_write_file
-from eventgem_jax.windows import (DEFAULT_MAX_CAPACITY, FilterReport, Window, bucket_capacity,
-                                  count_windows, pad_window, time_windows)
 
 KINDS = ("histogram", "ecdpt-input", "mcts", "tencode")
 COMPAT = ("eventgem-0.1.0",)
@@ -120,7 +128,7 @@ def _compiled(spec: RepresentationSpec, height: int, width: int):
 
 @dataclasses.dataclass
 class FrameBatch:
-    frames: np.ndarray  # (n, H, W, C) float32
+    frames: np.ndarray | jax.Array  # (n, H, W, C) float32 (a jax.Array from iter_frames(device=True))
     t_start_us: np.ndarray  # (n,) int64
     t_end_us: np.ndarray
 
@@ -129,8 +137,8 @@ def iter_frames(source, spec: RepresentationSpec, *, window_us: int | None = 50_
                 events_per_window: int | None = None, max_windows: int | None = None, hot_pixels=None,
                 batch_size: int = 8, max_capacity: int = DEFAULT_MAX_CAPACITY,
                 report: FilterReport | None = None, chunk_size: int = 1_000_000,
-                progress: bool = False, skip_windows: int = 0) -> Iterator[FrameBatch]:
-    """Streams ``source`` (an :class:`~eventgem_jax.readers.EventSource`) into frame batches.
+                progress: bool = False, skip_windows: int = 0, device: bool = False) -> Iterator[FrameBatch]:
+    """Streams ``source`` (an :class:`~eventgem_jax.events.readers.EventSource`) into frame batches.
 
     Windows are time windows of ``window_us`` (Event-LAB convention) or, with
     ``events_per_window``, fixed event counts. Each batch of ``batch_size`` windows is
@@ -141,6 +149,9 @@ def iter_frames(source, spec: RepresentationSpec, *, window_us: int | None = 50_
     starts, same filtering, ``max_windows`` still counts them) but no representation is built
     for them and they are not yielded: the first batch starts at window N (resuming a cache).
     Refused for the ``history`` MCTS, whose frames depend on every earlier window.
+
+    ``device``: keep each batch's frames on the device as a ``jax.Array`` (computed, not
+    copied to the host), for a network stage that consumes them there; default numpy.
     """
     if batch_size <= 0:
         raise EventGemError(f"batch_size must be positive, got {batch_size}")
@@ -169,7 +180,6 @@ def iter_frames(source, spec: RepresentationSpec, *, window_us: int | None = 50_
     stamps = jnp.zeros((R.mcts_rows(height, spec.mcts), width, 2), jnp.float32)
     bar = None
     if progress:
-        from tqdm import tqdm
 
         bar = tqdm(total=expected_windows(source, window_us=window_us, offset_us=offset_us,
                                           events_per_window=events_per_window, max_windows=max_windows),
@@ -183,13 +193,13 @@ def iter_frames(source, spec: RepresentationSpec, *, window_us: int | None = 50_
                 continue
             batch.append(w)
             if len(batch) == batch_size:
-                out, stamps = _run(fn, batch, batch_size, first_t[0], spec, stamps, max_capacity)
+                out, stamps = _run(fn, batch, batch_size, first_t[0], spec, stamps, max_capacity, device)
                 if bar is not None:
                     bar.update(len(batch))
                 yield out
                 batch = []
         if batch:
-            out, stamps = _run(fn, batch, batch_size, first_t[0], spec, stamps, max_capacity)
+            out, stamps = _run(fn, batch, batch_size, first_t[0], spec, stamps, max_capacity, device)
             if bar is not None:
                 bar.update(len(batch))
             yield out
@@ -214,7 +224,7 @@ def expected_windows(source, *, window_us, offset_us=None, events_per_window=Non
     return total
 
 
-def _run(fn, batch, batch_size, t_first, spec, stamps, max_capacity):
+def _run(fn, batch, batch_size, t_first, spec, stamps, max_capacity, device=False):
     n = len(batch)
     cap = bucket_capacity(max(len(w.events) for w in batch), max_capacity=max_capacity)
     padded = [pad_window(w, cap) for w in batch]
@@ -236,7 +246,8 @@ def _run(fn, batch, batch_size, t_first, spec, stamps, max_capacity):
     if spec.kind in ("histogram", "ecdpt-input"):  # counts need no timestamps: do not transfer them
         ev = (ev[0], ev[1], np.zeros((len(ev[0]), 1), np.int32), ev[3], ev[4])
     frames, stamps = fn(ev, t_len, t_origin, t_norm if spec.compat else t_norm[:, :1], stamps)
-    frames = np.asarray(frames)[:n]
+    # On the device: computed (so its time is the representation's) but not copied back.
+    frames = frames[:n].block_until_ready() if device else np.asarray(frames)[:n]
     return FrameBatch(frames, np.array([w.t_start_us for w in batch], np.int64),
                       np.array([w.t_end_us for w in batch], np.int64)), stamps
 
@@ -260,7 +271,7 @@ def frames_at(source, spec: RepresentationSpec, indices, *, max_windows: int | N
     the requested frames.
 
     Args:
-      source: an :class:`~eventgem_jax.readers.EventSource`.
+      source: an :class:`~eventgem_jax.events.readers.EventSource`.
       spec: the representation.
       indices: window indices (0-based, in the order wanted; repeats allowed).
       max_windows, batch_size, progress, window_kw: as :func:`iter_frames`.
@@ -351,3 +362,13 @@ def load_frames(path, *, kinds: tuple[str, ...] | None = None) -> tuple[FrameBat
     if kinds is not None and kind.split()[0] not in kinds:
         raise EventGemError(f"{path}: holds {kind.split()[0]!r} frames; this needs {' or '.join(kinds)}")
     return batch, kind
+
+
+# The representation each EventGeM stage uses, as EventGeM 0.1.0 builds it.
+GLOBAL_SPEC = RepresentationSpec(kind="ecdpt-input")
+KEYPOINT_SPEC = RepresentationSpec(kind="mcts", mcts=R.MCTS_PRESETS["eventgem"])
+
+
+def depth_spec(compat: str | None) -> RepresentationSpec:
+    """The depth stage's Tencode (``compat``: ``"eventgem-0.1.0"`` or None for the paper's equation)."""
+    return RepresentationSpec(kind="tencode", compat=compat)

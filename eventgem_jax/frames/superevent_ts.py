@@ -14,6 +14,7 @@ last, then float32: (H, W, 10) NHWC, channels [neg x5, pos x5] at tau = 1, 3, 10
 
 from __future__ import annotations
 
+import importlib
 import os
 import pickle
 import zipfile
@@ -38,7 +39,6 @@ class _ArrayOnlyUnpickler(pickle.Unpickler):
     def find_class(self, module, name):
         if (module, name) not in _ALLOWED:
             raise pickle.UnpicklingError(f"refusing to load {module}.{name}")
-        import importlib
 
         return getattr(importlib.import_module(module), name)
 

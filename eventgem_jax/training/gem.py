@@ -6,7 +6,7 @@ Conventions (stated once):
   (14 x 14 x 384 for the real model). They are computed once per traverse and cached on
   disk as **float16** (halves the cache; GeM is computed from them in float32, so p and the
   descriptors see float16-rounded features, relative error <= 2^-11).
-* Ground truth matrices are refs x queries (R, Q) booleans, as in :mod:`eventgem_jax.metrics`.
+* Ground truth matrices are refs x queries (R, Q) booleans, as in :mod:`eventgem_jax.evaluation.metrics`.
   ``positives`` = references within the tolerance; ``near`` = references within the negative
   margin (default 3x the tolerance); negatives are the references outside ``near``.
 * Descriptor: ``l2(gem(tokens, p))``; with whitening ``l2(l2(gem) @ W + b)`` (W init identity,
@@ -30,17 +30,23 @@ import time
 
 import jax
 import jax.numpy as jnp
+import matplotlib
+import matplotlib.pyplot as plt
 import numpy as np
 import optax
 from flax import nnx
+from tqdm import tqdm
 
+from eventgem_jax import checkpoint as ck
+from eventgem_jax.checkpoint import save_tree
 from eventgem_jax.errors import EventGemError
-from eventgem_jax.metrics import recall_at_k
-from eventgem_jax.models.ecdpt import gem, l2_normalize
+from eventgem_jax.evaluation.metrics import recall_at_k
+from eventgem_jax.frames.build import GLOBAL_SPEC, iter_frames
+from eventgem_jax.fsutil import atomic_dir
+from eventgem_jax.models import ecdpt
+from eventgem_jax.models.gem import RUN_FORMAT, RUN_KIND, GemHead
 
 LOSSES = ("triplet", "contrastive", "ap")
-RUN_FORMAT = 1
-RUN_KIND = "eventgem-gem-training"
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
@@ -78,25 +84,6 @@ class TrainConfig:
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
-
-
-class GemHead(nnx.Module):
-    """The trainable part: GeM exponent ``p`` and, optionally, a whitening ``W``, ``b``."""
-
-    def __init__(self, dim: int, *, p: float = 5.0, whiten: bool = False, eps: float = 1e-6):
-        self.p = nnx.Param(jnp.asarray(p, jnp.float32))
-        self.eps = eps
-        self.whiten = whiten
-        if whiten:
-            self.w = nnx.Param(jnp.eye(dim, dtype=jnp.float32))
-            self.b = nnx.Param(jnp.zeros((dim,), jnp.float32))
-
-    def __call__(self, tokens: jax.Array) -> jax.Array:
-        """(B, h, w, c) token grids (any float dtype) -> (B, c) unit descriptors."""
-        d = l2_normalize(gem(tokens.astype(jnp.float32), self.p[...], self.eps))
-        if self.whiten:
-            d = l2_normalize(d @ self.w[...] + self.b[...])
-        return d
 
 
 # --------------------------------------------------------------------------- losses (pure)
@@ -288,7 +275,6 @@ def train(ref_tokens, qry_tokens, positives, near, *, val_tokens, val_gt, cfg: T
     Returns:
       :class:`TrainResult`.
     """
-    from eventgem_jax import checkpoint as ck
 
     positives, near = check_ground_truth(positives, near)
     R, Q = positives.shape
@@ -349,7 +335,6 @@ def train(ref_tokens, qry_tokens, positives, near, *, val_tokens, val_gt, cfg: T
 
     bar = None
     if progress:
-        from tqdm import tqdm
 
         bar = tqdm(total=None, unit="step", desc="train-gem", initial=int(state["step"]))
     stopped = int(state["bad_epochs"]) >= cfg.patience  # a resumed run that had already stopped early
@@ -455,9 +440,6 @@ def token_grids(source_factory, weights_dir, *, window_kw: dict, cache_path=None
     ``.json`` key of weights and window options beside it) and memory-mapped on later calls;
     a key mismatch recomputes.
     """
-    from eventgem_jax.build import iter_frames
-    from eventgem_jax.models.ecdpt import load_model
-    from eventgem_jax.pipeline import GLOBAL_SPEC
 
     key = {"weights": os.path.abspath(os.fspath(weights_dir)), "window": {k: (v.tolist() if isinstance(v, np.ndarray)
                                                                               else v) for k, v in window_kw.items()},
@@ -470,7 +452,7 @@ def token_grids(source_factory, weights_dir, *, window_kw: dict, cache_path=None
             with open(key_path, encoding="utf-8") as f:
                 if json.load(f) == key:
                     return np.load(cache_path, mmap_mode="r")
-    model, _ = load_model(weights_dir)
+    model, _ = ecdpt.load(weights_dir)
     graphdef, state = nnx.split(model.backbone)
 
     @jax.jit
@@ -498,8 +480,6 @@ def token_grids(source_factory, weights_dir, *, window_kw: dict, cache_path=None
 
 def save_result(run_dir, result: TrainResult, *, cfg: TrainConfig) -> None:
     """Writes ``run_dir/gem.json`` (p, whitening flag, recall) and ``run_dir/gem_params`` (orbax)."""
-    from eventgem_jax.checkpoint import save_tree
-    from eventgem_jax.fsutil import atomic_dir
 
     run_dir = os.fspath(run_dir)
     with atomic_dir(os.path.join(run_dir, "gem_params"), create=False) as tmp:
@@ -511,27 +491,10 @@ def save_result(run_dir, result: TrainResult, *, cfg: TrainConfig) -> None:
                         "steps": result.steps, "config": cfg.to_dict()})
 
 
-def load_gem(run_dir) -> tuple[float, dict | None]:
-    """(p, whitening {"w", "b"} or None) from a ``train-gem`` run directory."""
-    from eventgem_jax.checkpoint import read_json_record, restore_tree
-
-    meta = read_json_record(run_dir, "gem.json", label="train-gem result", fmt=RUN_FORMAT, kind=RUN_KIND,
-                            record="train-gem result", missing="a train-gem run directory")
-    if not meta.get("whiten"):
-        return float(meta["p"]), None
-    try:
-        params = restore_tree(os.path.join(os.fspath(run_dir), "gem_params"))
-    except Exception as exc:  # noqa: BLE001
-        raise EventGemError(f"{os.fspath(run_dir)}: cannot read gem_params ({exc})") from None
-    return float(meta["p"]), {"w": np.asarray(params["w"]), "b": np.asarray(params["b"])}
-
-
 def plot_history(history: list, path) -> None:
     """p and validation R@1 over epochs, two axes, saved to ``path`` (PNG)."""
-    import matplotlib
 
     matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
 
     ep = [h["epoch"] for h in history]
     fig, ax = plt.subplots(figsize=(6, 3.5))
@@ -547,31 +510,3 @@ def plot_history(history: list, path) -> None:
     fig.savefig(tmp, dpi=100)
     plt.close(fig)
     os.replace(tmp, path)
-
-
-class WhitenedGeM(nnx.Module):
-    """An ``EcdptGeM`` followed by a learned whitening: ``l2(model(x) @ w + b)``."""
-
-    def __init__(self, model, w, b):
-        self.model = model
-        self.backbone = model.backbone  # DescriptorExtractor checks its input through it
-        self.w = nnx.Param(jnp.asarray(w, jnp.float32))
-        self.b = nnx.Param(jnp.asarray(b, jnp.float32))
-
-    def __call__(self, x):
-        return l2_normalize(self.model(x) @ self.w[...] + self.b[...])
-
-
-def apply_gem(model, run_dir):
-    """``model`` (an ``EcdptGeM``) with the trained p of ``run_dir`` (and its whitening, if any).
-
-    The descriptor equals :class:`GemHead` applied to the backbone's token grids."""
-    p, wh = load_gem(run_dir)
-    model.gem.p[...] = jnp.asarray(p, jnp.float32)
-    if wh is None:
-        return model
-    dim = model.cfg.embed_dim
-    if wh["w"].shape != (dim, dim):
-        raise EventGemError(f"{os.fspath(run_dir)}: whitening {wh['w'].shape} does not fit the model's {dim}-d "
-                            f"descriptor")
-    return WhitenedGeM(model, wh["w"], wh["b"])

@@ -30,7 +30,9 @@ import numpy as np
 from flax import nnx
 from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
+from tqdm import tqdm
 
+from eventgem_jax.backend import policy
 from eventgem_jax.errors import EventGemError
 
 AXIS = "batch"
@@ -85,12 +87,12 @@ class DescriptorExtractor:
       batch_size: windows per compiled call (rounded up to a multiple of the devices).
       mesh: shard windows over this mesh's ``"batch"`` axis; None: the default device.
       micro_batch: on one device, run the batch through the network this many windows
-        at a time inside the same compiled call (``lax.map``), when it divides the batch:
-        the activations of 8 windows stay in cache where 32 do not (measured ~1.2x
-        faster on one CPU thread, no change on two). None: the whole batch at once.
+        at a time inside the same compiled call (``lax.map``), when it divides the batch;
+        None: the whole batch at once; ``"auto"`` (default): the backend policy's
+        (:mod:`eventgem_jax.backend`: 8 on CPU, where their activations stay in cache).
     """
 
-    def __init__(self, model, *, batch_size: int = 32, mesh: Mesh | None = None, micro_batch: int | None = 8):
+    def __init__(self, model, *, batch_size: int = 32, mesh: Mesh | None = None, micro_batch: int | None | str = "auto"):
         if batch_size <= 0:
             raise EventGemError(f"batch size must be positive, got {batch_size}")
         self.mesh = mesh
@@ -98,6 +100,8 @@ class DescriptorExtractor:
         self._check = getattr(getattr(model, "backbone", model), "check_input", None)
         graphdef, state = nnx.split(model)
         bs = self.batch_size
+        if micro_batch == "auto":
+            micro_batch = policy().ecdpt_micro_batch
         mb = micro_batch if (mesh is None and micro_batch and bs > micro_batch and bs % micro_batch == 0) else None
         self.micro_batch = mb
         self._fn = _compiled_forward(graphdef, bs, mb, mesh)
@@ -108,12 +112,15 @@ class DescriptorExtractor:
             rep, self._x_sharding = NamedSharding(mesh, P()), NamedSharding(mesh, P(AXIS))
             self._state = jax.device_put(state, rep)
 
-    def _one(self, frames: np.ndarray) -> np.ndarray:
+    def _one(self, frames) -> np.ndarray:
+        # frames: numpy, or a jax.Array already on the device (iter_frames(device=True)),
+        # which is padded and fed there, never copied through the host.
         n = frames.shape[0]
+        x = jnp.asarray(frames, jnp.float32)
         if n < self.batch_size:
-            pad = np.zeros((self.batch_size - n,) + frames.shape[1:], np.float32)
-            frames = np.concatenate([frames, pad])
-        x = jnp.asarray(frames) if self._x_sharding is None else jax.device_put(frames, self._x_sharding)
+            x = jnp.concatenate([x, jnp.zeros((self.batch_size - n,) + x.shape[1:], x.dtype)])
+        if self._x_sharding is not None:
+            x = jax.device_put(x, self._x_sharding)
         return np.asarray(self._fn(self._state, x))[:n]
 
     def __call__(self, frames, *, progress: bool = False) -> np.ndarray:
@@ -132,7 +139,6 @@ class DescriptorExtractor:
         n = frames.shape[0]
         starts = range(0, n, self.batch_size)
         if progress:
-            from tqdm import tqdm
 
             starts = tqdm(starts, total=math.ceil(n / self.batch_size), unit="batch", desc="describe", leave=False)
         for s in starts:
@@ -141,18 +147,13 @@ class DescriptorExtractor:
     def stream(self, batches: Iterable[np.ndarray]) -> Iterator[np.ndarray]:
         """Descriptors for each array of frames from ``batches`` (any sizes), in order."""
         for frames in batches:
-            frames = np.asarray(frames, np.float32)
+            if not isinstance(frames, jax.Array):
+                frames = np.asarray(frames, np.float32)
             if frames.ndim != 4:
                 raise EventGemError(f"window batches must be (n, H, W, C), got shape {frames.shape}")
             if self._check is not None:
                 self._check(frames)
             yield from self.iter_batches(frames)
-
-
-def extract_descriptors(model, frames, *, batch_size: int = 32, mesh: Mesh | None = None,
-                        progress: bool = False) -> np.ndarray:
-    """Descriptors (n, D) of frames (n, H, W, C); see :class:`DescriptorExtractor`."""
-    return DescriptorExtractor(model, batch_size=batch_size, mesh=mesh)(frames, progress=progress)
 
 
 # --------------------------------------------------------------------------- retrieval
@@ -241,7 +242,6 @@ def top_k(references, queries, k: int = 50, *, ref_chunk: int = 4096, query_chun
     sim_out = np.empty((n_q, k), np.float32)
     starts = range(0, n_q, qc)
     if progress:
-        from tqdm import tqdm
 
         starts = tqdm(starts, total=math.ceil(n_q / qc), unit="chunk", desc="retrieve", leave=False)
     for s in starts:
@@ -269,14 +269,15 @@ def similarity_matrix(references, queries, *, max_elements: int = 1 << 26) -> np
     return np.asarray(jnp.einsum("rd,qd->rq", references, queries, precision=jax.lax.Precision.HIGHEST))
 
 
-def pad_to_devices(frames: np.ndarray, mesh: Mesh) -> tuple[jax.Array, int]:
+def pad_to_devices(frames, mesh: Mesh) -> tuple[jax.Array, int]:
     """(frames padded with zeros to a multiple of the mesh's devices and placed split over
     its batch axis, the original count): for the ``shard_map`` extractors, which drop the
-    padded rows again."""
+    padded rows again. ``frames``: numpy or a jax.Array (padded where it lives)."""
     n = frames.shape[0]
     m = _round_up(max(n, 1), _mesh_size(mesh))
     if m > n:
-        frames = np.concatenate([frames, np.zeros((m - n,) + frames.shape[1:], frames.dtype)])
+        xp = jnp if isinstance(frames, jax.Array) else np
+        frames = xp.concatenate([frames, xp.zeros((m - n,) + frames.shape[1:], frames.dtype)])
     return jax.device_put(frames, NamedSharding(mesh, P(AXIS))), n
 
 
@@ -294,5 +295,5 @@ def mesh_for(devices: int) -> Mesh | None:
     return make_mesh(avail[:n])
 
 
-__all__ = ["AXIS", "DescriptorExtractor", "extract_descriptors", "make_mesh", "mesh_for", "pad_to_devices",
+__all__ = ["AXIS", "DescriptorExtractor", "make_mesh", "mesh_for", "pad_to_devices",
            "similarity_matrix", "top_k"]

@@ -12,7 +12,7 @@ Layout: ``ROOT/STAGE/KEY/`` per stage and key, holding
 
 The key is the SHA-256 of a canonical JSON (sorted keys) of :meth:`StageCache` inputs: the
 stage, the code (eventgem_jax version, a SHA-256 over the package's ``.py`` files, jax's
-version, :data:`FORMAT`), the weights' SHA-256 (:func:`eventgem_jax.deploy.weights_fingerprint`),
+version, :data:`FORMAT`), the weights' SHA-256 (:func:`eventgem_jax.checkpoint.weights_fingerprint`),
 a ``train-gem`` run's SHA-256, the representation (``RepresentationSpec.describe()``), the
 window length / offset / max windows, the hot-pixel list's SHA-256 and the events file's
 identity: resolved path, size and modification time (ns). The events' *content* is not
@@ -41,8 +41,10 @@ import pathlib
 import re
 import zipfile
 
+import jax
 import numpy as np
 
+from eventgem_jax import __version__
 from eventgem_jax.errors import EventGemError
 from eventgem_jax.fsutil import atomic_write_file
 
@@ -62,9 +64,7 @@ def default_root() -> pathlib.Path:
 @functools.lru_cache(maxsize=1)
 def code_version() -> dict:
     """The code the features come from: any edit to the package's sources changes the key."""
-    import jax
 
-    from eventgem_jax import __version__
 
     pkg = pathlib.Path(__file__).resolve().parent
     h = hashlib.sha256()

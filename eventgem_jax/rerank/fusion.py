@@ -26,8 +26,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from eventgem_jax.errors import EventGemError
-from eventgem_jax.homography import ransac_homography
-from eventgem_jax.matching import clean_valid, ratio_test_matches
+from eventgem_jax.rerank.homography import ransac_homography
+from eventgem_jax.rerank.matching import clean_valid, ratio_test_matches
 
 __all__ = [
     "AUTHORS_BUDGET",
@@ -140,9 +140,9 @@ def keypoint_matches(
         :func:`shortlist_pair_key`).
       kp_q, desc_q, valid_q: query keypoints (nq, 2) xy, descriptors (nq, d), validity (nq,).
       kp_r, desc_r, valid_r: reference keypoints (nr, 2), descriptors (nr, d), validity (nr,).
-      ratio, mutual: matching options (:func:`eventgem_jax.matching.ratio_test_matches`).
+      ratio, mutual: matching options (:func:`eventgem_jax.rerank.matching.ratio_test_matches`).
       threshold, num_hypotheses, refine_iters: RANSAC options
-        (:func:`eventgem_jax.homography.ransac_homography`).
+        (:func:`eventgem_jax.rerank.homography.ransac_homography`).
       min_keypoints, min_matches: fewer valid keypoints on a side, or fewer good matches,
         give 0 inliers.
 
@@ -430,6 +430,9 @@ def ssim_map(x: jax.Array, y: jax.Array, *, win_size: int = 7, k1: float = 0.01,
     covariance (divided by N - 1), C1 = (k1 R)^2, C2 = (k2 R)^2. skimage works in float64
     from E[x^2] - E[x]^2; here the (co)variances are two-pass sums over the window
     (centred first), which keeps float32 within ~1e-6 of skimage's float64 map.
+
+    Written here rather than with ``dm_pix.ssim``: dm-pix uses the population covariance
+    and one-pass E[x^2] - E[x]^2 moments, so it cannot reproduce the authors' skimage map.
     """
     r = win_size // 2
     n = win_size * win_size

@@ -29,7 +29,7 @@ The **query** maps one padded event window and a bank to the window's place rank
   each ``(capacity,)``; ``t_len`` int32 the window length in us; method eventgem-d with
   Tencode compat ``eventgem-0.1.0`` (the default) also ``t_norm`` (capacity,) float32, the
   events' absolute epoch nanoseconds cast to float32 on the host
-  (:func:`eventgem_jax.representations.tencode_compat_times`; 64-bit integers do not fit on
+  (:func:`eventgem_jax.frames.representations.tencode_compat_times`; 64-bit integers do not fit on
   every device).
 * recurrent state (eventgem-d with a recurrent Depth AnyEvent, RecDAv2): ``depth_state_{i}_h``
   and ``depth_state_{i}_c``, i = 0..3 (level 4, the coarsest, first), each (1, h', w', 64)
@@ -39,11 +39,11 @@ The **query** maps one padded event window and a bank to the window's place rank
   padding and never win); eventgem and eventgem-d also ``bank_keypoints`` (N, k, 2),
   ``bank_kp_descriptors`` (N, k, 256), ``bank_kp_valid`` (N, k); eventgem-d also
   ``bank_depth_thumbs`` (N, 28, 28), the bank's depth maps INTER_AREA-resized
-  (:func:`eventgem_jax.rerank.depth_thumbnails`), computed once by :func:`bank_inputs`.
+  (:func:`eventgem_jax.rerank.fusion.depth_thumbnails`), computed once by :func:`bank_inputs`.
 * outputs: ``descriptor`` (384,), ``indices`` (top_k,) int32 and ``scores`` (top_k,)
   float32, best first: cosine similarity (``global``, ties to the lowest index as
   ``lax.top_k``) or 1 - the re-ranked distance (``eventgem``: keypoint inliers;
-  ``eventgem-d``: then depth SSIM), as :func:`eventgem_jax.pipeline.eventgem_rank` ranks one
+  ``eventgem-d``: then depth SSIM), as :func:`eventgem_jax.evaluation.pipeline.eventgem_rank` ranks one
   query; plus the next recurrent state.
 
 The stages pass named arrays: ``representations`` (window -> ``ecdpt_input`` (1, 224, 224, 2),
@@ -68,44 +68,39 @@ import statistics
 import sys
 import time
 
+import jax
+import jax.numpy as jnp
 import numpy as np
+from flax import nnx
 
+from eventgem_jax.checkpoint import read_json_record, weights_fingerprint
 from eventgem_jax.errors import EventGemError
+from eventgem_jax.evaluation import pipeline as PL
+from eventgem_jax.evaluation.groundtruth import frame_times, positions_at
+from eventgem_jax.evaluation.methods import method_models
+from eventgem_jax.evaluation.pipeline import RankConfig
+from eventgem_jax.frames import representations as R
+from eventgem_jax.frames.build import KEYPOINT_SPEC, depth_spec
+from eventgem_jax.frames.representations import tencode_compat_times
+from eventgem_jax.frames.windows import MIN_CAPACITY, FilterReport, bucket_capacity, pad_window, time_windows
 from eventgem_jax.fsutil import atomic_dir
+from eventgem_jax.models import depthanyevent, ecdpt, superevent
+from eventgem_jax.provenance import versions
+from eventgem_jax.rerank import fusion as RR
+from eventgem_jax.rerank.fusion import depth_thumbnails
+from eventgem_jax.stages import depth as DE
+from eventgem_jax.stages import keypoints as KP
 
 BANK_FORMAT = 1
 ARTEFACT_FORMAT = 2  # 1: one query.jaxexport (global, eventgem); 2: a chain of stage functions
 BANK_FILE = "bank.npz"
 MANIFEST = "manifest.json"
 FUSED_FILE = "query.jaxexport"
-METHOD_MODELS = {"global": ("ecdpt",), "eventgem": ("ecdpt", "superevent"),
-                 "eventgem-d": ("ecdpt", "superevent", "depthanyevent")}
+METHODS = ("global", "eventgem", "eventgem-d")  # the methods a bank and an artefact can serve
 PLATFORMS = ("cpu", "cuda", "tpu", "rocm")
 
 
-def _versions() -> dict:
-    import jax
-
-    from eventgem_jax import __version__
-
-    return {"eventgem_jax": __version__, "jax": jax.__version__}
-
-
-def weights_fingerprint(dirs: dict) -> dict:
-    """``{model: {"source_sha256", "params_sha256"}}``: the converter's record of the source
-    checkpoint (None for random-init weights) and a SHA-256 over the parameter files, so two
-    different conversions never pass for the same weights."""
-    from eventgem_jax.checkpoint import read_meta, sha256_tree
-
-    out = {}
-    for model, d in sorted(dirs.items()):
-        meta = read_meta(d)
-        out[model] = {"source_sha256": meta.get("source_sha256"),
-                      "params_sha256": sha256_tree(os.path.join(os.fspath(d), "params"))}
-    return out
-
-
-def _check_method(method: str, allowed=tuple(METHOD_MODELS)) -> None:
+def _check_method(method: str, allowed=METHODS) -> None:
     if method not in allowed:
         raise EventGemError(f"unknown or unsupported method {method!r}; expected one of {', '.join(allowed)}")
 
@@ -136,7 +131,6 @@ def _write_dir_atomic(out, files: dict, *, overwrite: bool) -> None:
 
 
 def _read_manifest(directory, kind: str, fmt: int) -> dict:
-    from eventgem_jax.checkpoint import read_json_record
 
     return read_json_record(directory, MANIFEST, label=kind, fmt=fmt, kind=kind)
 
@@ -165,15 +159,14 @@ def build_bank(source_factory, weights_root, *, method: str = "global", window_k
                compat: str | None = "eventgem-0.1.0") -> tuple[dict, dict]:
     """The reference traverse's features for ``method``; returns (arrays, manifest).
 
-    ``window_kw``: :func:`eventgem_jax.build.iter_frames` windowing options (``window_us``,
+    ``window_kw``: :func:`eventgem_jax.frames.build.iter_frames` windowing options (``window_us``,
     ``offset_us``, ``max_windows``, ``hot_pixels``, ``max_capacity``); hot pixels apply to the
     global stage only, as in ``eventgem evaluate``. ``pose``: a
-    :class:`~eventgem_jax.groundtruth.Pose` to place every window (centre time) on.
+    :class:`~eventgem_jax.evaluation.groundtruth.Pose` to place every window (centre time) on.
     """
-    from eventgem_jax import pipeline as PL
 
     _check_method(method)
-    dirs = PL.weights_dirs(weights_root, METHOD_MODELS[method])
+    dirs = PL.weights_dirs(weights_root, method_models(method))
     timer = PL.Timed()
     src = source_factory()
     desc, starts = PL.global_descriptors(source_factory, dirs["ecdpt"], window_kw=window_kw, timer=timer,
@@ -195,7 +188,6 @@ def build_bank(source_factory, weights_root, *, method: str = "global", window_k
             raise EventGemError(f"{len(depth)} depth windows but {len(starts)} global windows")
         arrays["depth"] = depth.astype(np.float32)
     if pose is not None:
-        from eventgem_jax.groundtruth import frame_times, positions_at
 
         centres = frame_times(pose, len(starts), window_us / 1e6, align=align, origin_s=origin_s)
         arrays["positions"] = positions_at(pose, centres)
@@ -209,7 +201,7 @@ def build_bank(source_factory, weights_root, *, method: str = "global", window_k
                    "hot_pixels": 0 if hp is None else len(hp)},
         "depth_compat": compat if method == "eventgem-d" else None,
         "positions": None if pose is None else {"kind": pose.kind, "align": align, "source": pose.source},
-        "weights": weights_fingerprint(dirs), "stage_seconds": timer.seconds, **_versions(),
+        "weights": weights_fingerprint(dirs), "stage_seconds": timer.seconds, **versions(),
     }
     return arrays, manifest
 
@@ -317,7 +309,6 @@ class QuerySpec:
 
     def stage_signatures(self, signature: dict) -> list[tuple[dict, dict]]:
         """Per stage (input signature, output signature), traced abstractly from ``signature``."""
-        import jax
 
         env = {k: jax.ShapeDtypeStruct(s, np.dtype(d)) for k, (s, d) in signature.items()}
         out = []
@@ -336,28 +327,21 @@ def query_spec(dirs, *, method: str, sensor_hw: tuple[int, int], top_k: int,
                compat: str | None = "eventgem-0.1.0", rank=None) -> QuerySpec:
     """The query chain of ``method`` with the weights in ``dirs`` (see the module docstring).
 
-    Every stage does what the offline pipeline (:mod:`eventgem_jax.pipeline`) does for one
+    Every stage does what the offline pipeline (:mod:`eventgem_jax.evaluation.pipeline`) does for one
     window in a batch of one: histogram -> ECDPT input -> ECDPT + GeM; the ``eventgem`` MCTS
     -> SuperEvent -> keypoints; Tencode (``compat``; the 8-bit PNG round trip) -> Depth
     AnyEvent (the state carried in and out for a recurrent model) -> metres in [0, 80]; then
-    :func:`~eventgem_jax.pipeline.eventgem_rank`'s re-ranks of the global top ``top_k``
+    :func:`~eventgem_jax.evaluation.pipeline.eventgem_rank`'s re-ranks of the global top ``top_k``
     (keypoint PRNG key ``fold_in(key(seed), 0)``, as a query batch of one starting at 0).
     """
-    import jax
-    import jax.numpy as jnp
-    from flax import nnx
 
-    from eventgem_jax import representations as R
-    from eventgem_jax import rerank as RR
-    from eventgem_jax.models.ecdpt import load_model
-    from eventgem_jax.pipeline import KEYPOINT_SPEC, RankConfig, depth_spec
 
     _check_method(method)
     rank = rank or RankConfig()
     h, w = sensor_hw
-    ecdpt, _ = load_model(dirs["ecdpt"])
-    dim = int(ecdpt.cfg.embed_dim)
-    e_def, e_state = nnx.split(ecdpt)
+    e_model, _ = ecdpt.load(dirs["ecdpt"])
+    dim = int(e_model.cfg.embed_dim)
+    e_def, e_state = nnx.split(e_model)
     window = WINDOW_INPUTS
     needs_kp = method in ("eventgem", "eventgem-d")
     needs_depth = method == "eventgem-d"
@@ -375,9 +359,7 @@ def query_spec(dirs, *, method: str, sensor_hw: tuple[int, int], top_k: int,
         if needs_depth:
             frame = R.tencode(x, y, t, p, valid, height=h, width=w, max_rows=dspec.tencode_max_rows,
                               t_norm=t_norm, time_ordered=True)
-            # EventGeM's 8-bit PNG round trip (representations.tencode_depth_input), on device
-            png = jnp.clip(frame * jnp.float32(255), 0, 255).astype(jnp.uint8).astype(jnp.float32)
-            out["depth_input"] = R.exact_div(png, jnp.float32(255))[None]
+            out["depth_input"] = R.tencode_depth_input(frame)[None]  # EventGeM's 8-bit PNG round trip
         return out
 
     def global_stage(ecdpt_input):
@@ -386,10 +368,8 @@ def query_spec(dirs, *, method: str, sensor_hw: tuple[int, int], top_k: int,
     stages = [Stage("representations", representations, window), Stage("global", global_stage, ("ecdpt_input",))]
     kp = (0, 0)
     if needs_kp:
-        from eventgem_jax import keypoints as KP
-        from eventgem_jax.models.superevent import load
 
-        se = load(dirs["superevent"])
+        se, _ = superevent.load(dirs["superevent"])
         se_def, se_state = nnx.split(se)
         se_cfg = se.cfg
         top, left, _, _ = R.crop_offsets(R.mcts_rows(h, cfg), w, cfg.crop_multiple)
@@ -405,9 +385,8 @@ def query_spec(dirs, *, method: str, sensor_hw: tuple[int, int], top_k: int,
         stages.append(Stage("keypoints", keypoints, ("mcts",)))
     states, shapes = (), ()
     if needs_depth:
-        from eventgem_jax import depth as DE
 
-        dmodel = DE.load_model(dirs["depthanyevent"])
+        dmodel, _ = depthanyevent.load(dirs["depthanyevent"])
         d_def, d_state = nnx.split(dmodel)
         frame_hw = dspec.frame_hw(h, w)
         net_hw = DE.network_size(*frame_hw, target_hw=(dmodel.cfg.input_size_height, dmodel.cfg.input_size_width))
@@ -497,7 +476,6 @@ def _check_export_settings(method, platforms, capacity, bank_size, top_k, sensor
 
 
 def _export(fn, args, platforms, what):
-    import jax
 
     try:
         exp = jax.export.export(jax.jit(fn), platforms=platforms)(*args)
@@ -515,14 +493,12 @@ def export_query(weights_root, *, method: str = "global", sensor_hw: tuple[int, 
                  compat: str | None = "eventgem-0.1.0") -> tuple[dict, dict]:
     """``jax.export`` of the per-window query as a chain of stage functions (and, with
     ``fused``, also as one function); returns ({file name: serialized bytes}, manifest)."""
-    import jax
 
-    from eventgem_jax import pipeline as PL
 
     platforms = tuple(platforms)
     _check_export_settings(method, platforms, capacity, bank_size, top_k, sensor_hw)
     h, w = sensor_hw
-    dirs = PL.weights_dirs(weights_root, METHOD_MODELS[method])
+    dirs = PL.weights_dirs(weights_root, method_models(method))
     spec = query_spec(dirs, method=method, sensor_hw=(h, w), top_k=top_k, compat=compat)
     sig = spec.signature(capacity=capacity, bank_size=bank_size)
     files, stages, exported = {}, [], []
@@ -549,7 +525,7 @@ def export_query(weights_root, *, method: str = "global", sensor_hw: tuple[int, 
         "depth_compat": spec.depth_compat, "platforms": list(exported[0].platforms),
         "inputs": _sig_json(sig), "input_order": list(spec.input_names),
         "outputs": {k: out_sig[k] for k in spec.output_names}, "state": list(spec.state_inputs),
-        "stages": stages, "fused": fused_file, "weights": weights_fingerprint(dirs), **_versions(),
+        "stages": stages, "fused": fused_file, "weights": weights_fingerprint(dirs), **versions(),
     }
     return files, manifest
 
@@ -590,12 +566,10 @@ class QueryChain:
     def initial_state(self) -> dict:
         """The recurrent depth state before the first window: zeros, as the reference starts
         (on the device, as every later state is, so the first window compiles nothing new)."""
-        import jax
 
         return {k: jax.device_put(np.zeros(s, d)) for k, (s, d) in self.state_signature.items()}
 
     def __call__(self, *, timings: dict | None = None, clock=time.perf_counter, **inputs) -> dict:
-        import jax
 
         if self.signature is not None:
             check_inputs(inputs, self.signature, what=self.what)
@@ -616,7 +590,6 @@ class Artefact(QueryChain):
     Every call checks each input's shape and dtype against the manifest. Needs jax only."""
 
     def __init__(self, directory, *, timing: str = "stages"):
-        import jax
 
         if timing not in TIMINGS:
             raise EventGemError(f"unknown timing {timing!r}; expected one of {', '.join(TIMINGS)}")
@@ -644,7 +617,6 @@ class Artefact(QueryChain):
                          depth_compat=man["depth_compat"])
 
     def _load(self, file):
-        import jax
 
         path = os.path.join(self.directory, file)
         try:
@@ -661,14 +633,12 @@ def live_query(weights_root, *, sensor_hw: tuple[int, int], top_k: int, method: 
     """The same query chain, jit-compiled from the Python model code (``--weights``), stage
     by stage (``timing="stages"``) or fused; the representation stage recompiles per
     event-capacity bucket. Returns (:class:`QueryChain`, weights fingerprint)."""
-    import jax
 
-    from eventgem_jax import pipeline as PL
 
     _check_method(method)
     if timing not in TIMINGS:
         raise EventGemError(f"unknown timing {timing!r}; expected one of {', '.join(TIMINGS)}")
-    dirs = PL.weights_dirs(weights_root, METHOD_MODELS[method])
+    dirs = PL.weights_dirs(weights_root, method_models(method))
     spec = query_spec(dirs, method=method, sensor_hw=sensor_hw, top_k=top_k, compat=compat)
     if timing == "fused":
         stages = [("query", jax.jit(spec.fused()), spec.input_names)]
@@ -735,7 +705,6 @@ def bank_inputs(bank: Bank, size: int) -> dict:
         out.update(bank_keypoints=pad(a["keypoints"], np.float32), bank_kp_descriptors=pad(a["kp_descriptors"], np.float32),
                    bank_kp_valid=pad(a["kp_valid"], bool))
     if bank.method == "eventgem-d":  # the depth re-rank's reference thumbnails, computed once
-        from eventgem_jax.rerank import depth_thumbnails
 
         out["bank_depth_thumbs"] = pad(np.asarray(depth_thumbnails(a["depth"])), np.float32)
     return out
@@ -816,8 +785,8 @@ def localize(source, bank: Bank, query, *, capacity: int | None, window_kw: dict
     """Streams ``source`` window by window and emits one place estimate per window.
 
     Args:
-      source: an :class:`~eventgem_jax.readers.EventSource`, a file or a live
-        :class:`~eventgem_jax.readers.NetworkSource`.
+      source: an :class:`~eventgem_jax.events.readers.EventSource`, a file or a live
+        :class:`~eventgem_jax.events.live.NetworkSource`.
       bank: the reference :class:`Bank` (any method; the query's).
       query: a :class:`QueryChain` (an :class:`Artefact` or :func:`live_query`'s chain): each
         of its stages is timed; a recurrent depth state is threaded from window to window.
@@ -850,16 +819,7 @@ def localize(source, bank: Bank, query, *, capacity: int | None, window_kw: dict
       live source the read stage runs from when the localiser takes the packet that completes
       the window (the wait for the sender excluded).
     """
-    import jax
 
-    from eventgem_jax.representations import tencode_compat_times
-    from eventgem_jax.windows import (
-        MIN_CAPACITY,
-        FilterReport,
-        bucket_capacity,
-        pad_window,
-        time_windows,
-    )
 
     emit = emit or _print_json
     size = bank.size if bank_size is None else bank_size
@@ -1005,5 +965,4 @@ __all__ = [
     "save_artefact",
     "save_bank",
     "state_names",
-    "weights_fingerprint",
 ]

@@ -1,7 +1,7 @@
 """EventGeM-D's depth stage: Tencode frames -> Depth AnyEvent -> metric depth maps.
 
 Conventions: frames NHWC float32 in [0, 1] (RGB Tencode as EventGeM reloads it from its
-8-bit PNG, :func:`eventgem_jax.representations.tencode_depth_input`); depth (B, H, W)
+8-bit PNG, :func:`eventgem_jax.frames.representations.tencode_depth_input`); depth (B, H, W)
 float32 metres at the frame size, clipped to [0, 80] as EventGeM's ``convert_pred_for_vis``
 does. Pre/post-processing follow the reference's ``infer_image`` / ``image2tensor``:
 aspect-preserving size to multiples of 14 ('lower_bound' against the config's
@@ -17,13 +17,14 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from flax import nnx
+from jax.sharding import PartitionSpec as P
 
 from eventgem_jax.errors import EventGemError
+from eventgem_jax.frames.representations import exact_div
+from eventgem_jax.frames.resize import resize_bicubic, resize_bilinear
 from eventgem_jax.models.depthanyevent import DepthAnyEvent, DepthAnyEventConfig, scan_windows
-from eventgem_jax.representations import exact_div
-from eventgem_jax.resize import resize_bicubic, resize_bilinear
+from eventgem_jax.stages.retrieval import AXIS, pad_to_devices
 
-MODEL_NAME = "depthanyevent"  # the weights directory's model tag (weights_convert/depthanyevent.py)
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
 MAX_DEPTH_M = 80.0
@@ -77,45 +78,6 @@ def check_frames(frames) -> None:
         raise EventGemError(f"frames {shape[1]}x{shape[2]} are smaller than one 14x14 patch")
 
 
-# --------------------------------------------------------------------------- weights
-
-
-def _pure(tree):
-    """nnx pure dict -> str-keyed nested dict (orbax stores list indices as strings)."""
-    if isinstance(tree, dict):
-        return {str(k): _pure(v) for k, v in tree.items()}
-    return tree
-
-
-def _rekey(params, like):
-    """str-keyed params back onto the key types of ``like`` (ints for nnx.List slots)."""
-    if isinstance(like, dict):
-        return {k: _rekey(params[str(k)], v) for k, v in like.items()}
-    return jnp.asarray(params)
-
-
-def abstract_model(cfg: DepthAnyEventConfig) -> DepthAnyEvent:
-    return nnx.eval_shape(lambda: DepthAnyEvent(cfg, rngs=nnx.Rngs(0)))
-
-
-def load_model(directory) -> DepthAnyEvent:
-    """A DepthAnyEvent with the converted weights in ``directory`` (weights_convert output)."""
-    from eventgem_jax.checkpoint import load_weights, read_meta
-
-    meta = read_meta(directory)
-    if meta.get("model") != MODEL_NAME:
-        raise EventGemError(f"{directory}: holds weights for model {meta.get('model')!r}, not {MODEL_NAME!r} "
-                            f"(convert with 'python -m weights_convert depthanyevent SRC DIR')")
-    cfg = DepthAnyEventConfig.from_json(meta.get("config") or {})
-    model = abstract_model(cfg)
-    graphdef, state = nnx.split(model)
-    like = nnx.to_pure_dict(state)
-    expected = jax.tree.map(lambda a: jax.ShapeDtypeStruct(a.shape, a.dtype), _pure(like))
-    params, _ = load_weights(directory, model=MODEL_NAME, expected=expected)
-    nnx.replace_by_pure_dict(state, _rekey(params, like))
-    return nnx.merge(graphdef, state)
-
-
 # --------------------------------------------------------------------------- entry points
 
 
@@ -129,9 +91,7 @@ def _predict(graphdef, state, frames, net_hw):
 @functools.lru_cache(maxsize=8)
 def _predict_sharded(graphdef, net_hw, mesh):
     """:func:`_predict` with each device running it on its share of the batch."""
-    from jax.sharding import PartitionSpec as P
 
-    from eventgem_jax.retrieval import AXIS
 
     def run(state, frames):
         model = nnx.merge(graphdef, state)
@@ -139,30 +99,6 @@ def _predict_sharded(graphdef, net_hw, mesh):
         return postprocess(depth, frames.shape[1:3])
 
     return jax.jit(jax.shard_map(run, mesh=mesh, in_specs=(P(), P(AXIS)), out_specs=P(AXIS)))
-
-
-def predict_depth(model: DepthAnyEvent, frames, *, net_hw: tuple[int, int] | None = None, mesh=None) -> jax.Array:
-    """Feed-forward depth for a batch of independent frames.
-
-    Args:
-        frames: (B, H, W, 3) Tencode in [0, 1].
-        net_hw: network input size; default :func:`network_size` of the config's target.
-        mesh: shard the batch over this 1-D mesh (padded to a multiple of its devices).
-
-    Returns:
-        (B, H, W) float32 metres in [0, 80].
-    """
-    if model.cfg.recurrent:
-        raise EventGemError("this is a recurrent (RecDAv2) model: use predict_depth_sequence")
-    check_frames(frames)
-    net_hw = net_hw or network_size(frames.shape[1], frames.shape[2], target_hw=_target(model.cfg))
-    graphdef, state = nnx.split(model)
-    if mesh is None:
-        return _predict(graphdef, state, jnp.asarray(frames, jnp.float32), tuple(net_hw))
-    from eventgem_jax.retrieval import pad_to_devices
-
-    x, n = pad_to_devices(np.asarray(frames, np.float32), mesh)
-    return _predict_sharded(graphdef, tuple(net_hw), mesh)(state, x)[:n]
 
 
 @functools.partial(jax.jit, static_argnames=("net_hw",))
@@ -173,33 +109,75 @@ def _predict_seq(graphdef, state, frames, carry, net_hw):
     return jax.vmap(lambda d: postprocess(d, frames.shape[2:4]))(depth), carry
 
 
-def predict_depth_sequence(model: DepthAnyEvent, frames, state=None, *, net_hw: tuple[int, int] | None = None):
-    """Recurrent depth over consecutive windows, the ConvLSTM state carried by ``lax.scan``.
+class DepthPredictor:
+    """A Depth AnyEvent model split once into graph and parameters, for repeated calls
+    (:func:`predict_depth` / :func:`predict_depth_sequence` split on every call).
 
     Args:
-        frames: (T, H, W, 3) Tencode windows in time order (one stream), or (T, B, H, W, 3)
-            for B independent streams.
-        state: the state before the first window; None starts from zeros, as the reference
-            does for ``prev_states=None``. Pass the returned state to continue a traverse.
-
-    Returns:
-        (depth (T, H, W) or (T, B, H, W) metres in [0, 80], state after the last window).
+        model: a :class:`~eventgem_jax.models.depthanyevent.DepthAnyEvent`.
+        mesh: feed-forward models only: shard each batch over this 1-D mesh (padded to a
+            multiple of its devices).
+        net_hw: network input size; default :func:`network_size` of the frames and the
+            config's target.
     """
-    if not model.cfg.recurrent:
-        raise EventGemError("this is a feed-forward (DAv2) model: use predict_depth")
-    frames = jnp.asarray(frames, jnp.float32)
-    single = frames.ndim == 4
-    if single:
-        frames = frames[:, None]
-    if frames.ndim != 5:
-        raise EventGemError(f"predict_depth_sequence expects (T, H, W, 3) or (T, B, H, W, 3), got {frames.shape}")
-    check_frames(frames[0])
-    net_hw = net_hw or network_size(frames.shape[2], frames.shape[3], target_hw=_target(model.cfg))
-    if state is None:
-        state = model.init_state(frames.shape[1], net_hw)
-    graphdef, params = nnx.split(model)
-    depth, state = _predict_seq(graphdef, params, frames, state, tuple(net_hw))
-    return (depth[:, 0] if single else depth), state
+
+    def __init__(self, model: DepthAnyEvent, *, mesh=None, net_hw: tuple[int, int] | None = None):
+        self.cfg = model.cfg
+        self.mesh = mesh
+        self.net_hw = None if net_hw is None else tuple(net_hw)
+        self._graphdef, self._state = nnx.split(model)
+
+    def _net_hw(self, h: int, w: int) -> tuple[int, int]:
+        return self.net_hw or tuple(network_size(h, w, target_hw=_target(self.cfg)))
+
+    def __call__(self, frames) -> jax.Array:
+        """Feed-forward depth: frames (B, H, W, 3) Tencode in [0, 1] -> (B, H, W) float32
+        metres in [0, 80]."""
+        if self.cfg.recurrent:
+            raise EventGemError("this is a recurrent (RecDAv2) model: use predict_depth_sequence")
+        check_frames(frames)
+        net_hw = self._net_hw(frames.shape[1], frames.shape[2])
+        if self.mesh is None:
+            return _predict(self._graphdef, self._state, jnp.asarray(frames, jnp.float32), net_hw)
+        x, n = pad_to_devices(jnp.asarray(frames, jnp.float32), self.mesh)
+        return _predict_sharded(self._graphdef, net_hw, self.mesh)(self._state, x)[:n]
+
+    def sequence(self, frames, state=None):
+        """Recurrent depth over consecutive windows, the ConvLSTM state carried by ``lax.scan``.
+
+        Args:
+            frames: (T, H, W, 3) Tencode windows in time order (one stream), or (T, B, H, W, 3)
+                for B independent streams.
+            state: the state before the first window; None starts from zeros, as the reference
+                does for ``prev_states=None``. Pass the returned state to continue a traverse.
+
+        Returns:
+            (depth (T, H, W) or (T, B, H, W) metres in [0, 80], state after the last window).
+        """
+        if not self.cfg.recurrent:
+            raise EventGemError("this is a feed-forward (DAv2) model: use predict_depth")
+        frames = jnp.asarray(frames, jnp.float32)
+        single = frames.ndim == 4
+        if single:
+            frames = frames[:, None]
+        if frames.ndim != 5:
+            raise EventGemError(f"predict_depth_sequence expects (T, H, W, 3) or (T, B, H, W, 3), got {frames.shape}")
+        check_frames(frames[0])
+        net_hw = self._net_hw(frames.shape[2], frames.shape[3])
+        if state is None:
+            state = nnx.merge(self._graphdef, self._state).init_state(frames.shape[1], net_hw)
+        depth, state = _predict_seq(self._graphdef, self._state, frames, state, net_hw)
+        return (depth[:, 0] if single else depth), state
+
+
+def predict_depth(model: DepthAnyEvent, frames, *, net_hw: tuple[int, int] | None = None, mesh=None) -> jax.Array:
+    """Feed-forward depth for a batch of independent frames (see :meth:`DepthPredictor.__call__`)."""
+    return DepthPredictor(model, mesh=mesh, net_hw=net_hw)(frames)
+
+
+def predict_depth_sequence(model: DepthAnyEvent, frames, state=None, *, net_hw: tuple[int, int] | None = None):
+    """Recurrent depth over consecutive windows (see :meth:`DepthPredictor.sequence`)."""
+    return DepthPredictor(model, net_hw=net_hw).sequence(frames, state)
 
 
 def _target(cfg: DepthAnyEventConfig) -> tuple[int, int]:

@@ -3,7 +3,7 @@
 Every reader produces :class:`Events`: x, y as int32 pixel coordinates, t as int64
 microseconds (whatever the source unit), p as uint8 with 0 = negative and 1 = positive,
 plus the sensor size. It is plain numpy: events are streamed from disk in chunks and only
-become JAX arrays as fixed-capacity padded windows (see :mod:`eventgem_jax.windows`).
+become JAX arrays as fixed-capacity padded windows (see :mod:`eventgem_jax.frames.windows`).
 """
 
 from __future__ import annotations

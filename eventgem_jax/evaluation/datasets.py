@@ -1,8 +1,8 @@
 """Dataset adapters: find a traverse's events, pose track, hot pixels and window offset on disk.
 
 Every adapter returns a :class:`Traverse`; :func:`open_traverse` dispatches on the dataset name
-(:data:`DATASETS`). Event files are opened with :func:`eventgem_jax.readers.open_events`; pose
-tracks become :class:`eventgem_jax.groundtruth.Pose`. Layouts (facts from the dataset docs and
+(:data:`DATASETS`). Event files are opened with :func:`eventgem_jax.events.readers.open_events`; pose
+tracks become :class:`eventgem_jax.evaluation.groundtruth.Pose`. Layouts (facts from the dataset docs and
 Event-LAB, ``datasets/*.yaml``, ``datasets/dataloader.py``, ``datasets/groundtruths.py``):
 
 ``brisbane`` (Brisbane-Event-VPR, DAVIS346 346x260, events in epoch ns)
@@ -36,11 +36,21 @@ import dataclasses
 import glob
 import pathlib
 
+import cv2
+import h5py
 import numpy as np
 
 from eventgem_jax.errors import EventGemError
-from eventgem_jax.groundtruth import (TOLERANCE_M, Pose, eventgem_compat_ground_truth, eventlab_ground_truth,
-                                      radius_ground_truth, read_nmea)
+from eventgem_jax.evaluation.groundtruth import (
+    TOLERANCE_M,
+    Pose,
+    eventgem_compat_ground_truth,
+    eventlab_ground_truth,
+    radius_ground_truth,
+    read_nmea,
+)
+from eventgem_jax.events.readers import open_events
+from eventgem_jax.frames.windows import load_hot_pixels
 
 BRISBANE_OFFSETS_S = {
     "sunset1": 1587452582.35, "sunset2": 1587540271.65, "daytime": 1587705130.80,
@@ -100,15 +110,13 @@ class Traverse:
         return TOLERANCE_M[self.environment]
 
     def open_events(self):
-        """A streaming :class:`eventgem_jax.readers.EventSource` over the traverse's events."""
-        from eventgem_jax.readers import open_events
+        """A streaming :class:`eventgem_jax.events.readers.EventSource` over the traverse's events."""
 
         if self.events_path is None:
             raise EventGemError(f"traverse {self.name!r} ({self.dataset}) has no event file")
         return open_events(self.events_path, sensor_hw=self.sensor_hw, time_unit=self.time_unit)
 
     def hot_pixels(self) -> np.ndarray | None:
-        from eventgem_jax.windows import load_hot_pixels
 
         return None if self.hot_pixels_path is None else load_hot_pixels(self.hot_pixels_path)
 
@@ -223,7 +231,6 @@ def read_pose_parquet(path, *, time_unit: str = "auto") -> Pose:
 
 def read_nsavp_pose(path) -> Pose:
     """NSAVP ``*_applanix.h5``: ``pose_base_link/positions`` (N, 3) ECEF m, ``timestamps`` ns."""
-    import h5py
 
     try:
         with h5py.File(path, "r") as h5:
@@ -292,7 +299,6 @@ def generic_traverse(events, pose_csv, *, name: str | None = None, time_unit: st
 
 
 def _read_frame(path: pathlib.Path) -> np.ndarray:
-    import cv2
 
     im = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
     if im is None:

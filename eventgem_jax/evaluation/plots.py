@@ -10,7 +10,7 @@
 :func:`example_queries` is the one rule choosing the example pairs, and
 :func:`write_example_figures` assembles the example figures from what the methods computed:
 the keypoint sets and depth maps are reused, never recomputed; only the MCTS images the
-keypoints were found on are rebuilt from the events (:func:`eventgem_jax.build.frames_at`).
+keypoints were found on are rebuilt from the events (:func:`eventgem_jax.frames.build.frames_at`).
 
 Conventions: similarity matrices are (R, Q) refs x queries, higher = more similar; the
 top-1 of a query is its highest-similarity reference, the lowest index among equals (the
@@ -19,9 +19,17 @@ rule Recall@K uses); keypoints are (x, y) pixels in the full sensor frame.
 
 from __future__ import annotations
 
+import os
+
+import jax.numpy as jnp
+import matplotlib
+import matplotlib.pyplot as plt
 import numpy as np
 
 from eventgem_jax.errors import EventGemError
+from eventgem_jax.evaluation.pipeline import keypoint_pair
+from eventgem_jax.frames.build import KEYPOINT_SPEC, frame_offset, frames_at
+from eventgem_jax.rerank import fusion as RR
 
 __all__ = [
     "EXAMPLES_PER_KIND",
@@ -39,10 +47,8 @@ INLIER_COLOUR, OUTLIER_COLOUR = "lime", "red"
 
 
 def _pyplot():
-    import matplotlib
 
     matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
 
     return plt
 
@@ -176,7 +182,7 @@ def plot_keypoint_matches(path, examples: list[dict], title: str) -> None:
     images the keypoints were found on, whose pixel (0, 0) is sensor pixel ``offset``
     (top, left); ``kp_q`` (nq, 2) / ``kp_r`` (nr, 2) keypoints in sensor (x, y) and
     ``valid_q`` / ``valid_r``; ``matches`` the pair's
-    :class:`~eventgem_jax.rerank.KeypointMatches`, or None when the pair was not scored.
+    :class:`~eventgem_jax.rerank.fusion.KeypointMatches`, or None when the pair was not scored.
     Ratio-test matches are lines, green if a RANSAC inlier of the best homography, red if not.
     """
     plt = _pyplot()
@@ -248,7 +254,6 @@ def plot_depth_examples(path, examples: list[dict], title: str) -> None:
 
 
 def _keypoint_examples(pairs, data, frames, offset):
-    from eventgem_jax.pipeline import keypoint_pair
 
     kr, kq = data["kp_ref"], data["kp_qry"]
     out = []
@@ -262,9 +267,7 @@ def _keypoint_examples(pairs, data, frames, offset):
 
 
 def _depth_examples(pairs, data):
-    import jax.numpy as jnp
 
-    from eventgem_jax import rerank as RR
 
     cfg = RR.DepthRerankConfig()  # what eventgem_rank's depth re-rank uses
     out = []
@@ -285,8 +288,8 @@ def write_example_figures(out_dir, gt, methods: dict, sources: dict, *, progress
       gt: (R, Q) bool ground truth.
       methods: ``{name: (similarity (R, Q) after all re-ranks, examples)}``; ``examples`` may
         hold ``keypoints``: {``sim`` (the similarity the keypoint re-rank started from),
-        ``kp_ref``, ``kp_qry`` (:class:`~eventgem_jax.rerank.KeypointSet`), ``config``
-        (:class:`~eventgem_jax.pipeline.RankConfig`)} and ``depth``: {``depth_ref``,
+        ``kp_ref``, ``kp_qry`` (:class:`~eventgem_jax.rerank.fusion.KeypointSet`), ``config``
+        (:class:`~eventgem_jax.evaluation.pipeline.RankConfig`)} and ``depth``: {``depth_ref``,
         ``depth_qry`` (n, H, W) metres}.
       sources: ``{"reference" | "query": (event source factory, window keywords)}``, the
         keypoint stage's windowing; the example windows' MCTS images are rebuilt from them,
@@ -297,10 +300,7 @@ def write_example_figures(out_dir, gt, methods: dict, sources: dict, *, progress
       pair ``{query, reference, correct}`` plus ``inliers`` and ``matches`` (ratio-test
       matches) as drawn, or ``ssim`` and ``err``, for results.json.
     """
-    import os
 
-    from eventgem_jax.build import frame_offset, frames_at
-    from eventgem_jax.pipeline import KEYPOINT_SPEC
 
     plans = {name: example_queries(sim, gt) for name, (sim, ex) in methods.items() if ex}
     need = {"query": set(), "reference": set()}

@@ -13,7 +13,7 @@ Per window (EventGeM ``extract_superevent_features_for_dir`` + SuperEvent ``fast
    same four-tap bilinear weights are applied at the k keypoints only, so the dense
    256 x H x W map is never built. Then L2 normalised (eps 1e-12, ``F.normalize``).
 5. Coordinates: (x, y) = (col + left, row + top) in the full frame, the crop offsets of
-   :func:`eventgem_jax.representations.crop_offsets` added back.
+   :func:`eventgem_jax.frames.representations.crop_offsets` added back.
 
 All functions take one window; ``extract_batch`` vmaps over a leading batch axis.
 """
@@ -25,9 +25,13 @@ import functools
 import jax
 import jax.numpy as jnp
 import numpy as np
+from flax import nnx
+from jax.sharding import PartitionSpec as P
 
-from eventgem_jax.batching import map_pairs
+from eventgem_jax.backend import map_pairs, policy
 from eventgem_jax.errors import EventGemError
+from eventgem_jax.models.superevent import check_input_shape
+from eventgem_jax.stages.retrieval import AXIS, pad_to_devices
 
 __all__ = ["KeypointExtractor", "default_top_k", "dense_descriptors", "extract", "extract_batch", "nms_mask",
            "sample_descriptors", "top_k_keypoints"]
@@ -151,25 +155,24 @@ def _forward_extract(graphdef, *, k, offset, grid, eps, chunk, mesh=None):
     every extractor of the same model shares compilations; the graph is closed over rather
     than a static argument, so a call does not hash it). ``mesh``: each device runs the same
     per-window program on its share of the batch (``shard_map`` over the batch axis)."""
-    from flax import nnx
 
     def one(state, x):  # (H, W, C) -> per-window outputs
         out = nnx.merge(graphdef, state)(x[None])
         return extract(out["prob"][0], out["descriptors_raw"][0], k=k, offset=offset, grid=grid, eps=eps)
 
-    # Windows go through the network ``chunk`` at a time (lax.map): on CPU a whole batch of
-    # 240x320 activations overflows the caches and runs slower per window than batch 1. At
-    # chunk 1, two windows a step as independent graphs (batching.map_pairs: 5-7% faster).
+    # ``chunk`` windows a network call (lax.map); at chunk None the backend policy decides: two
+    # windows a step as independent graphs on CPU (a whole batch of 240x320 activations
+    # overflows its caches), the batched graph on accelerators.
     def run(state, frames):
-        if chunk > 1:
+        if chunk is not None:
             return jax.lax.map(lambda x: one(state, x), frames, batch_size=chunk)
-        return map_pairs(lambda x: one(state, x), frames)
+        if policy().pair_windows:
+            return map_pairs(lambda x: one(state, x), frames)
+        return jax.vmap(lambda x: one(state, x))(frames)
 
     if mesh is None:
         return jax.jit(run)
-    from jax.sharding import PartitionSpec as P
 
-    from eventgem_jax.retrieval import AXIS
 
     return jax.jit(jax.shard_map(run, mesh=mesh, in_specs=(P(), P(AXIS)), out_specs=P(AXIS)))
 
@@ -181,17 +184,16 @@ class KeypointExtractor:
       model: a :class:`~eventgem_jax.models.superevent.SuperEvent`.
       k: keypoints per window (default EventGeM's max(H, W) // 2 of the network input).
       offset: (top, left) crop offset of the network input inside the full frame.
-      chunk: windows per network call inside the compiled batch (1 is fastest on CPU).
-      mesh: shard each batch's windows over this 1-D mesh (``eventgem_jax.retrieval.make_mesh``);
+      chunk: windows per network call inside the compiled batch; None (default): as the
+        backend policy (:mod:`eventgem_jax.backend`) says.
+      mesh: shard each batch's windows over this 1-D mesh (``eventgem_jax.stages.retrieval.make_mesh``);
         a batch is padded with empty frames to a multiple of the devices, the padding dropped.
     """
 
-    def __init__(self, model, *, k: int | None = None, offset: tuple[int, int] = (0, 0), chunk: int = 1,
+    def __init__(self, model, *, k: int | None = None, offset: tuple[int, int] = (0, 0), chunk: int | None = None,
                  mesh=None):
-        from flax import nnx
-
         self.mesh = mesh
-        self.chunk = int(chunk)
+        self.chunk = None if chunk is None else int(chunk)
         self.cfg = model.cfg
         self.k = k
         self.offset = (int(offset[0]), int(offset[1]))
@@ -200,13 +202,13 @@ class KeypointExtractor:
 
     def __call__(self, frames) -> dict:
         """frames (B, H, W, C) NHWC float32 -> dict of numpy arrays (see :func:`extract`)."""
-        from eventgem_jax.models.superevent import check_input_shape
 
-        frames = np.asarray(frames, np.float32)
+        # numpy, or a jax.Array already on the device (iter_frames(device=True)): kept there.
+        frames = frames if isinstance(frames, jax.Array) else np.asarray(frames, np.float32)
         if frames.ndim != 4:
             raise EventGemError(f"frames must be (n, H, W, {self.cfg.input_channels}) NHWC, got shape {frames.shape}")
         check_input_shape(frames.shape, self.cfg)
-        finite = np.isfinite(frames).reshape(len(frames), -1).all(axis=1)
+        finite = np.asarray(jnp.isfinite(frames).reshape(len(frames), -1).all(axis=1))
         if not finite.all():
             raise EventGemError(f"frame {int(np.argmin(finite))} holds NaN or infinite values; "
                                 f"SuperEvent needs finite input in [0, 1]")
@@ -215,8 +217,7 @@ class KeypointExtractor:
             self._fns[k] = _forward_extract(self._graphdef, k=k, offset=self.offset, grid=self.cfg.grid_size,
                                             eps=self.cfg.descriptor_eps, chunk=self.chunk, mesh=self.mesh)
         if self.mesh is None:
-            return jax.tree.map(np.asarray, self._fns[k](self._state, jnp.asarray(frames)))
-        from eventgem_jax.retrieval import pad_to_devices
+            return jax.tree.map(np.asarray, self._fns[k](self._state, jnp.asarray(frames, jnp.float32)))
 
-        x, n = pad_to_devices(frames, self.mesh)
+        x, n = pad_to_devices(jnp.asarray(frames, jnp.float32), self.mesh)
         return jax.tree.map(lambda a: np.asarray(a)[:n], self._fns[k](self._state, x))

@@ -1,0 +1,187 @@
+"""What a method sees during ``eventgem evaluate``: the options, the two traverses, and the
+run's shared state (weights, device mesh, feature cache).
+
+:class:`EvalConfig` holds every option of an evaluation (the command line builds one;
+library users may too). :class:`RunContext` is the state one run shares between its methods:
+the weights folders, the device mesh, the feature cache's root, and the features computed so
+far, so that global descriptors computed for ``global`` serve ``eventgem`` too.
+:func:`cached_features` computes one traverse's features for one stage at most once per run and
+keeps them in the on-disk feature cache (:mod:`eventgem_jax.evaluation.feature_cache`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import pathlib
+import time
+from typing import Iterator
+
+import numpy as np
+
+from eventgem_jax.checkpoint import weights_fingerprint
+from eventgem_jax.evaluation.feature_cache import StageCache, array_sha256, file_identity
+from eventgem_jax.evaluation.pipeline import Timed
+from eventgem_jax.frames.build import RepresentationSpec, iter_frames
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class EvalConfig:
+    """Every option of an evaluation (``eventgem evaluate --help`` documents each)."""
+
+    dataset: str
+    reference: str
+    query: str
+    method: tuple[str, ...]
+    out: str
+    data_root: str | None = None
+    reference_pose: str | None = None
+    query_pose: str | None = None
+    window_ms: float = 50.0
+    max_windows: int | None = None
+    gt: str | None = None
+    gt_rule: str = "eventlab"
+    tolerance_m: float | None = None
+    align: str = "pose-start"
+    hot_pixels: str = "dataset"
+    weights: str | None = None
+    gem: str | None = None
+    top_k: int = 50
+    ransac_hypotheses: int = 1000
+    tencode: str = "eventgem-0.1.0"
+    sad_size: str = "32x32"
+    sparse_pixels: int = 100
+    seed: int = 0
+    batch_size: int = 64
+    devices: str = "all"
+    cache: str | None = None
+    no_cache: bool = False
+    overwrite: bool = False
+    quiet: bool = False
+
+    @classmethod
+    def from_namespace(cls, ns) -> "EvalConfig":
+        """The config of an argparse namespace (fields it lacks keep their defaults)."""
+        kw = {f.name: getattr(ns, f.name) for f in dataclasses.fields(cls) if hasattr(ns, f.name)}
+        kw["method"] = tuple(kw["method"])
+        return cls(**kw)
+
+
+@dataclasses.dataclass
+class RunContext:
+    """State shared by the methods of one evaluation run."""
+
+    weights: dict = dataclasses.field(default_factory=dict)  # model -> converted weights folder
+    mesh: object = None  # the device mesh of the network stages (None: no network stage)
+    cache_root: pathlib.Path | None = None  # the feature cache (None: --no-cache)
+    features: dict = dataclasses.field(default_factory=dict)  # (side, stage) -> (features, Timed)
+    feature_report: dict = dataclasses.field(default_factory=dict)  # "side/stage" -> cache report
+    fingerprints: dict = dataclasses.field(default_factory=dict)  # model -> weights fingerprint
+
+    def fingerprint(self, models) -> dict:
+        for m in models:
+            if m not in self.fingerprints:
+                self.fingerprints.update(weights_fingerprint({m: self.weights[m]}))
+        return {m: self.fingerprints[m] for m in models}
+
+
+@dataclasses.dataclass
+class TraverseData:
+    """One side of the evaluation as a method sees it.
+
+    ``count_batches()`` yields (n, H, W) float32 event-count frames (both polarities summed) in
+    window order, re-reading the events each call (frames datasets: slices of the array); it
+    adds the time it spends to ``stage_seconds["representations"]``.
+    """
+
+    traverse: object
+    window_us: int
+    max_windows: int | None
+    hot_pixels: np.ndarray | None
+    batch_size: int = 64
+    n: int | None = None
+    t_start_us: np.ndarray | None = None
+    stage_seconds: dict = dataclasses.field(default_factory=dict)
+
+    def count_batches(self) -> Iterator[np.ndarray]:
+        t0 = time.perf_counter()
+        frames = self.traverse.frames
+        if frames is not None:
+            stop = len(frames) if self.max_windows is None else min(len(frames), self.max_windows)
+            self.n = stop
+            for i in range(0, stop, self.batch_size):
+                self._add(time.perf_counter() - t0)
+                yield frames[i:min(i + self.batch_size, stop)]
+                t0 = time.perf_counter()
+            return
+        spec = RepresentationSpec(kind="histogram")
+        n, starts = 0, []
+        for b in iter_frames(self.traverse.open_events(), spec, window_us=self.window_us,
+                             offset_us=self.traverse.offset_us, max_windows=self.max_windows,
+                             hot_pixels=self.hot_pixels, batch_size=self.batch_size):
+            counts = b.frames.sum(axis=-1)
+            n += len(counts)
+            starts.append(b.t_start_us)
+            self._add(time.perf_counter() - t0)
+            yield counts
+            t0 = time.perf_counter()
+        self.n = n
+        self.t_start_us = np.concatenate(starts) if starts else np.zeros(0, np.int64)
+        self._add(time.perf_counter() - t0)
+
+    def window_kw(self, *, hot_pixels: bool) -> dict:
+        """:func:`~eventgem_jax.frames.build.iter_frames` windowing options of this side. Hot
+        pixels are removed on the histogram path only, as Event-LAB / EventGeM do."""
+        return dict(window_us=self.window_us, offset_us=self.traverse.offset_us, max_windows=self.max_windows,
+                    hot_pixels=self.hot_pixels if hot_pixels else None)
+
+    def _add(self, dt):
+        self.stage_seconds["representations"] = self.stage_seconds.get("representations", 0.0) + dt
+
+
+@dataclasses.dataclass
+class EvalContext:
+    """What a method receives: both traverses, the options and the run's shared state."""
+
+    reference: TraverseData
+    query: TraverseData
+    config: EvalConfig
+    run: RunContext
+
+
+_TIMING_NOTE = {
+    "hit": "seconds measured when the features were computed (stored in the cache), not the cache read",
+    "computed": "seconds measured in this run",
+    "disabled": "seconds measured in this run (--no-cache)",
+}
+
+
+def stage_inputs(ctx: EvalContext, side: str, models, spec, *, hot_pixels: bool, **extra) -> dict:
+    """What a stage's features depend on: the feature cache key's inputs."""
+    td = getattr(ctx, side)
+    t = td.traverse
+    return {"weights": ctx.run.fingerprint(models), "representation": spec.describe(), "window_us": td.window_us,
+            "offset_us": t.offset_us, "max_windows": td.max_windows,
+            "hot_pixels_sha256": array_sha256(td.hot_pixels) if hot_pixels else None,
+            "events": file_identity(t.events_path), "time_unit": t.time_unit,
+            "sensor_hw": None if t.sensor_hw is None else list(t.sensor_hw), **extra}
+
+
+def cached_features(ctx: EvalContext, side: str, stage: str, inputs: dict, fn):
+    """Features of one traverse and stage, computed once per run and shared by the methods that
+    need them, and kept in the on-disk feature cache under a key of ``inputs``.
+    ``fn(timer, cache, progress)`` computes them. Returns (features, :class:`Timed`)."""
+    memo = ctx.run.features
+    key = (side, stage)
+    if key not in memo:
+        timer = Timed()
+        sc = None if ctx.run.cache_root is None else StageCache(ctx.run.cache_root, stage, inputs)
+        td = getattr(ctx, side)
+        progress = None if ctx.config.quiet else f"{side} {td.traverse.name}: {stage}"
+        memo[key] = (fn(timer, sc, progress), timer)
+        rep = {"cache": "disabled"} if sc is None else sc.report()
+        status = rep["cache"]
+        rep["timing"] = _TIMING_NOTE.get(status) or (
+            f"windows before {status.split()[-1]}: seconds measured when they were computed (stored in the "
+            f"cache); the rest: measured in this run")
+        ctx.run.feature_report[f"{side}/{stage}"] = rep
+    return memo[key]

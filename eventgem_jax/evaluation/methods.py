@@ -1,0 +1,287 @@
+"""The method registry of ``eventgem evaluate``.
+
+A method is a callable ``fn(ctx: EvalContext) -> MethodResult`` returning a refs x queries
+**similarity** (higher = more similar) and per-stage seconds, registered with
+:func:`register_method` under a name together with the converted models it needs.
+
+Shipped: the weight-free baselines ``sad`` (this project's definition: neither EventGeM's code
+nor Event-LAB defines one) and ``sparse-event-vpr``, and the network methods ``global``,
+``superevent``, ``eventgem`` and ``eventgem-d``, whose per-traverse features go through
+:func:`~eventgem_jax.evaluation.context.cached_features`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from typing import Callable
+
+import numpy as np
+
+from eventgem_jax.checkpoint import sha256_tree
+from eventgem_jax.errors import EventGemError
+from eventgem_jax.evaluation import baselines as B
+from eventgem_jax.evaluation.context import EvalContext, TraverseData, cached_features, stage_inputs
+from eventgem_jax.evaluation.pipeline import (
+    RankConfig,
+    Timed,
+    depth_maps,
+    eventgem_rank,
+    global_descriptors,
+    keypoint_sets,
+)
+from eventgem_jax.frames.build import GLOBAL_SPEC, KEYPOINT_SPEC, depth_spec
+from eventgem_jax.frames.windows import parse_size
+
+
+@dataclasses.dataclass
+class MethodResult:
+    """A method's output.
+
+    similarity: (R, Q) float32 refs x queries, higher = more similar.
+    stages: seconds per stage (e.g. {"representations": ..., "features": ..., "matching": ...}).
+    query_stages: the stages whose time scales with the queries (used for Hz); default all.
+    matrices: extra (R, Q) matrices to save, e.g. {"before_rerank": ...}.
+    info: JSON-serialisable details recorded in results.json.
+    examples: what the example figures need, not saved (``keypoints`` / ``depth``, see
+      :func:`eventgem_jax.evaluation.plots.write_example_figures`); empty: no example figures.
+    per_window: optional ``{stage: per-query-window seconds}`` samples for the stage
+      statistics (:class:`~eventgem_jax.evaluation.pipeline.Timed`); stages without them report totals only.
+    features: where each traverse's features came from (the feature cache's report).
+    """
+
+    similarity: np.ndarray
+    stages: dict
+    query_stages: tuple | None = None
+    matrices: dict = dataclasses.field(default_factory=dict)
+    info: dict = dataclasses.field(default_factory=dict)
+    examples: dict = dataclasses.field(default_factory=dict)
+    per_window: dict = dataclasses.field(default_factory=dict)
+    features: dict = dataclasses.field(default_factory=dict)
+
+
+@dataclasses.dataclass(frozen=True)
+class Method:
+    """A registered method: its function, ``--help`` line and the converted models it needs."""
+
+    name: str
+    fn: Callable[[EvalContext], MethodResult]
+    help: str
+    models: tuple[str, ...] = ()
+
+
+METHODS: dict[str, Method] = {}
+
+
+def register_method(name: str, fn, *, help: str = "", models: tuple[str, ...] = ()) -> None:
+    """Adds (or replaces) a method in :data:`METHODS`."""
+    METHODS[name] = Method(name=name, fn=fn, help=help, models=tuple(models))
+
+
+def method_models(name: str) -> tuple[str, ...]:
+    """The converted models method ``name`` needs (the folders under ``--weights``)."""
+    if name not in METHODS:
+        raise EventGemError(f"unknown method {name!r}; expected one of {', '.join(METHODS)}")
+    return METHODS[name].models
+
+
+# --------------------------------------------------------------------------- the baselines
+
+
+def _timed_features(td: TraverseData, fn):
+    """Applies ``fn`` to every count batch; returns (concatenated output, feature seconds)."""
+    out, feat = [], 0.0
+    for batch in td.count_batches():
+        t0 = time.perf_counter()
+        out.append(fn(batch))
+        feat += time.perf_counter() - t0
+    if not out:
+        raise EventGemError(f"traverse {td.traverse.name!r} has no windows: the traverse is empty")
+    return np.concatenate(out), feat
+
+
+def _representation_seconds(ctx: EvalContext) -> float:
+    return (ctx.reference.stage_seconds.get("representations", 0.0)
+            + ctx.query.stage_seconds.get("representations", 0.0))
+
+
+def method_sad(ctx: EvalContext) -> MethodResult:
+    size = parse_size(ctx.config.sad_size, what="--sad-size")
+    rf, t_rf = _timed_features(ctx.reference, lambda b: B.sad_features(b, size=size))
+    qf, t_qf = _timed_features(ctx.query, lambda b: B.sad_features(b, size=size))
+    t0 = time.perf_counter()
+    sim = B.pairwise_neg_l1(rf, qf, mean=True)
+    stages = {"representations": _representation_seconds(ctx), "features": t_rf + t_qf,
+              "matching": time.perf_counter() - t0}
+    return MethodResult(sim, stages, info={"size_hw": list(size), "similarity": "-mean |a-b| (SAD / pixels)"})
+
+
+def method_sparse(ctx: EvalContext) -> MethodResult:
+    clip = B.SPARSE_BURST_CLIP
+    # Pass 1: the reference's mean clipped count per pixel (saliency), streamed.
+    t_feat = 0.0
+    total, n = None, 0
+    for batch in ctx.reference.count_batches():
+        t0 = time.perf_counter()
+        c = np.minimum(batch, clip).astype(np.float64)
+        total = c.sum(0) if total is None else total + c.sum(0)
+        n += len(c)
+        t_feat += time.perf_counter() - t0
+    if not n:
+        raise EventGemError(f"traverse {ctx.reference.traverse.name!r} has no windows: the traverse is empty")
+    t0 = time.perf_counter()
+    prob = B.saliency_probabilities((total / n)[None])
+    pix = B.select_sparse_pixels(prob, shape=prob.shape, num_pixels=ctx.config.sparse_pixels,
+                                 radius=B.SPARSE_SUPPRESSION_RADIUS, seed=ctx.config.seed)
+    t_feat += time.perf_counter() - t0
+    # Pass 2: read the chosen pixels in both traverses.
+    ctx.reference.stage_seconds.pop("representations", None)  # Hz counts one reference pass
+
+    def gather(b):
+        return np.minimum(b, clip)[:, pix[:, 0], pix[:, 1]]
+
+    rv, t_r = _timed_features(ctx.reference, gather)
+    qv, t_q = _timed_features(ctx.query, gather)
+    t0 = time.perf_counter()
+    sim = B.pairwise_neg_l1(rv, qv)
+    stages = {"representations": _representation_seconds(ctx), "features": t_feat + t_r + t_q,
+              "matching": time.perf_counter() - t0}
+    return MethodResult(sim, stages, info={"num_pixels": ctx.config.sparse_pixels, "seed": ctx.config.seed,
+                                           "radius": B.SPARSE_SUPPRESSION_RADIUS, "clip": clip,
+                                           "pixels_yx": pix.tolist(), "similarity": "-sum |a-b| over the pixels"})
+
+
+register_method("sad", method_sad,
+                help="sum of absolute differences of normalised, downsampled frames (this project's definition: "
+                     "neither EventGeM's code nor Event-LAB defines SAD)")
+register_method("sparse-event-vpr", method_sparse,
+                help="Fischer & Milford 2022: SAD over ~100 informative pixels chosen on the reference")
+
+
+# --------------------------------------------------------------------------- the network methods
+
+
+def _needs_events(ctx, name):
+    if ctx.reference.traverse.frames is not None or ctx.query.traverse.frames is not None:
+        raise EventGemError(f"--method {name} needs event traverses: a frames dataset holds ready count frames, "
+                            f"not the events its representations are built from")
+
+
+def global_features(ctx: EvalContext, side: str):
+    """ECDPT + GeM descriptors of one side: ((n, 384), window starts), :class:`Timed`."""
+    td = getattr(ctx, side)
+    w = ctx.run.weights["ecdpt"]
+    gem = ctx.config.gem
+    inputs = stage_inputs(ctx, side, ("ecdpt",), GLOBAL_SPEC, hot_pixels=True,
+                          gem_run_sha256=None if gem is None else sha256_tree(gem))
+    (desc, starts), timer = cached_features(ctx, side, "global", inputs, lambda timer, cache, progress: global_descriptors(
+        td.traverse.open_events, w, window_kw=td.window_kw(hot_pixels=True), timer=timer,
+        batch_size=ctx.config.batch_size, gem_dir=gem, mesh=ctx.run.mesh, cache=cache, progress=progress))
+    td.n, td.t_start_us = len(desc), starts
+    return desc, timer
+
+
+def keypoint_features(ctx: EvalContext, side: str):
+    """SuperEvent keypoint sets of one side: :class:`~eventgem_jax.rerank.fusion.KeypointSet`, :class:`Timed`."""
+    td = getattr(ctx, side)
+    w = ctx.run.weights["superevent"]
+    src = td.traverse.open_events()
+    inputs = stage_inputs(ctx, side, ("superevent",), KEYPOINT_SPEC, hot_pixels=False,
+                          source_hw=[src.height, src.width])
+    (kps, starts), timer = cached_features(ctx, side, "keypoints", inputs, lambda timer, cache, progress: keypoint_sets(
+        td.traverse.open_events, w, height=src.height, width=src.width,
+        window_kw=td.window_kw(hot_pixels=False), timer=timer, mesh=ctx.run.mesh, cache=cache,
+        progress=progress))
+    td.n, td.t_start_us = len(kps.valid), starts
+    return kps, timer
+
+
+def depth_features(ctx: EvalContext, side: str):
+    """Depth AnyEvent depth maps of one side: (n, H, W) metres, :class:`Timed`."""
+    td = getattr(ctx, side)
+    w = ctx.run.weights["depthanyevent"]
+    compat = None if ctx.config.tencode == "paper" else "eventgem-0.1.0"
+    inputs = stage_inputs(ctx, side, ("depthanyevent",), depth_spec(compat), hot_pixels=False)
+    return cached_features(ctx, side, "depth", inputs, lambda timer, cache, progress: depth_maps(
+        td.traverse.open_events, w, window_kw=td.window_kw(hot_pixels=False), timer=timer, compat=compat,
+        mesh=ctx.run.mesh, cache=cache, progress=progress))
+
+
+def _check_same_count(name, a, b, what):
+    if len(a) != len(b):
+        raise EventGemError(f"--method {name}: {len(a)} {what} windows but {len(b)} global windows; "
+                            f"the representations disagree on the window count")
+
+
+def _model_method(name):
+    def run(ctx: EvalContext) -> MethodResult:
+        _needs_events(ctx, name)
+        query = Timed()  # the query side: what Hz and the stage statistics measure
+        used = []
+
+        def add(timer, stage):
+            query.merge(timer)
+            used.append(stage)
+
+        def result(sim, **kw):
+            feats = {k: ctx.run.feature_report[k] for s in dict.fromkeys(used)
+                     for k in (f"reference/{s}", f"query/{s}")}
+            return MethodResult(sim, query.totals(), per_window=dict(query.per_window), features=feats, **kw)
+
+        cfg = RankConfig(top_k=ctx.config.top_k, hypotheses=ctx.config.ransac_hypotheses, seed=ctx.config.seed)
+        if name == "superevent":
+            # The paper's SuperEvent baseline: every query matched against every reference.
+            kr, _ = keypoint_features(ctx, "reference")
+            kq, qt = keypoint_features(ctx, "query")
+            add(qt, "keypoints")
+            sim0 = np.zeros((len(kr.valid), len(kq.valid)), np.float32)
+            cfg = dataclasses.replace(cfg, top_k=len(kr.valid))
+            out = eventgem_rank(sim0, kr, kq, config=cfg, timer=query)
+            return result(out["keypoints"], info={"similarity": "0.05 * homography inliers (all pairs)",
+                                                  "ransac_hypotheses": cfg.hypotheses},
+                          examples={"keypoints": dict(sim=sim0, kp_ref=kr, kp_qry=kq, config=cfg)})
+        ref, _ = global_features(ctx, "reference")
+        qry, qt = global_features(ctx, "query")
+        add(qt, "global")
+        sim = (ref @ qry.T).astype(np.float32)
+        kp = dict(kp_ref=None, kp_qry=None)
+        if name in ("eventgem", "eventgem-d"):
+            kr, _ = keypoint_features(ctx, "reference")
+            kq, qt = keypoint_features(ctx, "query")
+            _check_same_count(name, kr.valid, ref, "keypoint")
+            _check_same_count(name, kq.valid, qry, "keypoint")
+            add(qt, "keypoints")
+            kp = dict(kp_ref=kr, kp_qry=kq)
+        dp = dict(depth_ref=None, depth_qry=None)
+        if name == "eventgem-d":
+            dr, _ = depth_features(ctx, "reference")
+            dq, qt = depth_features(ctx, "query")
+            _check_same_count(name, dr, ref, "depth")
+            _check_same_count(name, dq, qry, "depth")
+            add(qt, "depth")
+            dp = dict(depth_ref=dr, depth_qry=dq)
+        out = eventgem_rank(sim, **kp, **dp, config=cfg, timer=query)
+        final = out.get("depth", out.get("keypoints", out["global"]))
+        extra = {k: v for k, v in (("before_rerank", out["global"]),
+                                   ("after_keypoint_rerank", out.get("keypoints"))) if v is not None and v is not final}
+        info = {"top_k": cfg.top_k, "alpha": cfg.alpha, "ransac_hypotheses": cfg.hypotheses,
+                "similarity": "cosine of GeM descriptors; shortlist entries 1 - fused distance",
+                "stages_are": "query side only (the reference bank is built once, offline)"}
+        if name == "eventgem-d":
+            info["tencode"] = ctx.config.tencode
+        examples = {"depth": dp} if name == "eventgem-d" else \
+            {"keypoints": dict(sim=sim, kp_ref=kr, kp_qry=kq, config=cfg)} if name == "eventgem" else {}
+        return result(final, matrices=extra, info=info, examples=examples)
+
+    return run
+
+
+register_method("global", _model_method("global"), help="ECDPT ViT-S/16 + GeM, cosine similarity",
+                models=("ecdpt",))
+register_method("superevent", _model_method("superevent"),
+                help="SuperEvent keypoints matched query x every reference (homography inliers)",
+                models=("superevent",))
+register_method("eventgem", _model_method("eventgem"), help="global + keypoint re-rank of the top-k",
+                models=("ecdpt", "superevent"))
+register_method("eventgem-d", _model_method("eventgem-d"), help="eventgem + depth SSIM re-rank",
+                models=("ecdpt", "superevent", "depthanyevent"))

@@ -1,0 +1,203 @@
+"""One evaluation run: an :class:`~eventgem_jax.evaluation.context.EvalConfig` in, a results folder out.
+
+:func:`evaluate` opens the two traverses, runs every requested method of the registry
+(:mod:`eventgem_jax.evaluation.methods`) on them with one shared
+:class:`~eventgem_jax.evaluation.context.RunContext`, builds the ground truth, computes
+Recall@K and Hz, and writes the results folder (:func:`eventgem_jax.evaluation.reports.write_outputs`):
+into a temporary folder next to ``out``, renamed into place at the end, so an interrupted or
+failed run leaves nothing half-written.
+"""
+
+from __future__ import annotations
+
+import pathlib
+import platform
+import sys
+import time
+
+import numpy as np
+
+from eventgem_jax import __version__
+from eventgem_jax.errors import EventGemError
+from eventgem_jax.evaluation import datasets as D
+from eventgem_jax.evaluation.context import EvalConfig, EvalContext, RunContext, TraverseData
+from eventgem_jax.evaluation.feature_cache import default_root
+from eventgem_jax.evaluation.groundtruth import check_overlap
+from eventgem_jax.evaluation.methods import METHODS, method_models
+from eventgem_jax.evaluation.metrics import recall_at_k
+from eventgem_jax.evaluation.pipeline import stage_stats, weights_dirs
+from eventgem_jax.evaluation.reports import write_outputs
+from eventgem_jax.provenance import EVALUATION_LIBRARIES, versions
+from eventgem_jax.stages.retrieval import mesh_for
+
+CURVE_KS = (1, 2, 5, 10, 20, 50)  # Recall@K curve; 1, 5, 10 are the reported figures
+
+
+def check_config(cfg: EvalConfig) -> None:
+    """Refuses bad options before any work is done."""
+    for name, v in (("--window-ms", cfg.window_ms), ("--sparse-pixels", cfg.sparse_pixels), ("--top-k", cfg.top_k),
+                    ("--ransac-hypotheses", cfg.ransac_hypotheses), ("--batch-size", cfg.batch_size)):
+        if not v > 0:
+            raise EventGemError(f"{name} must be positive, got {v}")
+    if cfg.max_windows is not None and cfg.max_windows <= 0:
+        raise EventGemError(f"--max-windows must be positive, got {cfg.max_windows}")
+    if str(cfg.devices) != "all" and not (str(cfg.devices).isdigit() and int(cfg.devices) > 0):
+        raise EventGemError(f"--devices must be 'all' or a positive count, got {cfg.devices!r}")
+    unknown = [m for m in cfg.method if m not in METHODS]
+    if unknown or not cfg.method:
+        raise EventGemError(f"unknown method {', '.join(unknown) or '(none given)'}; expected one of "
+                            f"{', '.join(METHODS)}")
+
+
+def check_out(cfg: EvalConfig) -> pathlib.Path:
+    out = pathlib.Path(cfg.out)
+    if out.exists() and not cfg.overwrite:
+        raise EventGemError(f"output folder {out} exists (pass --overwrite to replace it)")
+    if out.exists() and not out.is_dir():
+        raise EventGemError(f"--out {out} exists and is not a folder")
+    return out
+
+
+def open_traverses(cfg: EvalConfig):
+    """(reference, query) traverses, plus the frames dataset's ground truth when it has one."""
+    if cfg.dataset == "generic":
+        if cfg.reference_pose and cfg.query_pose:
+            return D.generic_traverse(cfg.reference, cfg.reference_pose), D.generic_traverse(cfg.query, cfg.query_pose)
+        if cfg.gt is None:
+            raise EventGemError("--dataset generic needs --reference-pose and --query-pose CSVs (or --gt)")
+        return tuple(D.Traverse(dataset="generic", name=pathlib.Path(f).stem, events_path=pathlib.Path(f))
+                     for f in (cfg.reference, cfg.query))
+    if cfg.data_root is None:
+        raise EventGemError(f"--dataset {cfg.dataset} needs --data-root")
+    if cfg.dataset == "frames":
+        pair = D.load_frames_traverse_pair(cfg.data_root, reference=cfg.reference, query=cfg.query, gt=cfg.gt)
+        return pair.reference, pair.query, pair.gt
+    return D.open_traverse(cfg.dataset, cfg.data_root, cfg.reference), D.open_traverse(cfg.dataset, cfg.data_root,
+                                                                                        cfg.query)
+
+
+def ground_truth(cfg: EvalConfig, ref, qry, n_ref, n_qry, ref_start_us, qry_start_us, frames_gt):
+    """(R, Q) bool ground truth and its description, from ``--gt``, the frames dataset's file
+    or the traverses' poses under ``--gt-rule``."""
+    if frames_gt is not None:
+        g, info = frames_gt[:n_ref, :n_qry], {"rule": "file", "path": cfg.gt or "GT.npy"}
+    elif cfg.gt is not None:
+        try:
+            g = np.load(cfg.gt, allow_pickle=False).astype(bool)
+        except (OSError, ValueError) as exc:
+            raise EventGemError(f"--gt {cfg.gt}: not a readable .npy array ({exc})") from None
+        if g.shape[0] < n_ref or g.shape[1] < n_qry:
+            raise EventGemError(f"--gt {cfg.gt} is {g.shape} but {n_ref} x {n_qry} windows were evaluated")
+        g, info = g[:n_ref, :n_qry], {"rule": "file", "path": cfg.gt}
+    else:
+        kw = {}
+        if cfg.align == "absolute":
+            kw = dict(ref_origin_s=ref.offset_s if ref.offset_s is not None else ref_start_us / 1e6,
+                      qry_origin_s=qry.offset_s if qry.offset_s is not None else qry_start_us / 1e6)
+        tol = {"radius_m": cfg.tolerance_m} if cfg.gt_rule == "radius" else {"tol_m": cfg.tolerance_m}
+        g, info = D.ground_truth(ref, qry, n_ref=n_ref, n_qry=n_qry, window_s=cfg.window_ms / 1000,
+                                 rule=cfg.gt_rule, align=cfg.align, **tol, **kw)
+        info = {k: (v.tolist() if isinstance(v, np.ndarray) else v) for k, v in info.items() if k != "nearest_reference"}
+    check_overlap(g)
+    return g, info
+
+
+def run_context(cfg: EvalConfig) -> RunContext:
+    """The run's shared state: the weights folders of every model the methods need, the device
+    mesh and the feature cache's root (none of them when no method needs a network)."""
+    needed = list(dict.fromkeys(m for name in cfg.method for m in method_models(name)))
+    if not needed:
+        return RunContext()
+    root = None if cfg.no_cache else pathlib.Path(cfg.cache or default_root())
+    return RunContext(weights=weights_dirs(cfg.weights, needed),
+                      mesh=mesh_for(0 if str(cfg.devices) == "all" else int(cfg.devices)), cache_root=root)
+
+
+def _method_record(res, rec, n_qry: int, wall: float) -> dict:
+    qstages = res.query_stages or tuple(res.stages)
+    q_seconds = sum(res.stages[s] for s in qstages if s in res.stages)
+    # Hz: queries per second of the stages that scale with the queries (for the baselines:
+    # both traverses' representations + features + matching, i.e. an upper bound on cost).
+    out = {
+        "recall_at": {str(k): rec["recall_at"][k] for k in (1, 5, 10)},
+        "recall_curve": {str(k): v for k, v in rec["recall_at"].items()},
+        "hits": {str(k): rec["hits"][k] for k in (1, 5, 10)},
+        "ties_at_k": {str(k): rec["ties_at_k"][k] for k in (1, 5, 10)},
+        "num_queries": rec["num_queries"], "num_evaluated": rec["num_evaluated"],
+        "num_dropped": rec["num_dropped"],
+        "hz": (n_qry / q_seconds) if q_seconds > 0 else None,
+        "stages": {k: {**stage_stats(v, res.per_window.get(k)), "per_query_ms": 1000 * v / n_qry}
+                   for k, v in res.stages.items()},
+        "wall_s": wall,
+        "info": res.info,
+    }
+    if res.features:
+        out["features"] = res.features
+    return out
+
+
+def _traverse_record(t, cfg: EvalConfig, windows: int) -> dict:
+    return {"name": t.name, "dataset": t.dataset, "windows": windows,
+            "events": str(t.events_path) if t.events_path else None, "offset_s": t.offset_s,
+            "hot_pixels": str(t.hot_pixels_path) if (t.hot_pixels_path and cfg.hot_pixels == "dataset") else None}
+
+
+def evaluate(cfg: EvalConfig) -> dict:
+    """Runs the evaluation ``cfg`` describes and writes its results folder; returns results.json's document."""
+    check_config(cfg)
+    out = check_out(cfg)
+    run = run_context(cfg)
+    got = open_traverses(cfg)
+    frames_gt = got[2] if len(got) == 3 else None
+    ref, qry = got[0], got[1]
+    window_us = int(round(cfg.window_ms * 1000))
+
+    def side(t):
+        hp = t.hot_pixels() if cfg.hot_pixels == "dataset" and t.hot_pixels_path is not None else None
+        return TraverseData(traverse=t, window_us=window_us, max_windows=cfg.max_windows, hot_pixels=hp,
+                            batch_size=cfg.batch_size)
+
+    results, matrices, examples = {}, {}, {}
+    gt = gt_info = None
+    for name in dict.fromkeys(cfg.method):
+        ctx = EvalContext(reference=side(ref), query=side(qry), config=cfg, run=run)
+        t0 = time.perf_counter()
+        res = METHODS[name].fn(ctx)
+        wall = time.perf_counter() - t0
+        sim = np.asarray(res.similarity, np.float32)
+        n_ref, n_qry = ctx.reference.n, ctx.query.n
+        if sim.shape != (n_ref, n_qry):
+            raise EventGemError(f"method {name} returned a {sim.shape} matrix for {n_ref} x {n_qry} windows")
+        if gt is None:
+            r0 = int(ctx.reference.t_start_us[0]) if ctx.reference.t_start_us is not None and n_ref else 0
+            q0 = int(ctx.query.t_start_us[0]) if ctx.query.t_start_us is not None and n_qry else 0
+            gt, gt_info = ground_truth(cfg, ref, qry, n_ref, n_qry, r0, q0, frames_gt)
+        elif gt.shape != sim.shape:
+            raise EventGemError(f"method {name} evaluated {sim.shape} windows but an earlier method {gt.shape}")
+        results[name] = _method_record(res, recall_at_k(sim, gt, ks=CURVE_KS), n_qry, wall)
+        matrices[name] = (sim, res.matrices)
+        examples[name] = (sim, res.examples)
+    doc = {
+        "eventgem_jax_version": __version__,
+        "python": sys.version.split()[0], "platform": platform.platform(),
+        "versions": versions(*EVALUATION_LIBRARIES),
+        "config": {k: (list(v) if isinstance(v, tuple) else v) for k, v in vars(cfg).items()},
+        "reference": _traverse_record(ref, cfg, int(gt.shape[0])),
+        "query": _traverse_record(qry, cfg, int(gt.shape[1])),
+        "ground_truth": gt_info,
+        "recall_tie_rule": "stable descending sort: among equal similarities the lower reference index ranks first",
+        "similarity_convention": "refs x queries, higher = more similar",
+        "stage_statistics": "methods.NAME.stages.STAGE: total_s = seconds of the stage over the run's "
+                            "windows; mean_ms / median_ms / p95_ms over per-window samples, each window's "
+                            "share of the compiled batch (or re-rank query batch) that computed it (batch "
+                            "seconds / windows in the batch; representations: summed over the representations "
+                            "a window needs); samples = how many (0: the stage is timed as a whole, totals "
+                            "only); per_query_ms = total_s / queries. EventGeM methods: query side only.",
+        "feature_cache": {"dir": None if run.cache_root is None else str(run.cache_root),
+                          "sharded_over_devices": 1 if run.mesh is None else int(run.mesh.devices.size)},
+        "methods": results,
+    }
+    sources = {s: (t.open_events, side(t).window_kw(hot_pixels=False)) for s, t in (("reference", ref), ("query", qry))}
+    write_outputs(out, doc, gt, matrices, overwrite=cfg.overwrite, examples=examples, sources=sources,
+                  progress=not cfg.quiet)
+    return doc

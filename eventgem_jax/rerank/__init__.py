@@ -1,0 +1,7 @@
+"""Re-ranking a shortlist: one query's k candidates in, a re-ordered shortlist out.
+
+``matching``: L2 ratio-test (and mutual) nearest-neighbour matching of keypoint descriptors;
+``homography``: the fixed-budget homography RANSAC; ``fusion``: the keypoint-inlier and
+depth-SSIM re-ranks that fuse those scores into the global distance, ``vmap``-ped over a
+batch of queries.
+"""

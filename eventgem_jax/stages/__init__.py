@@ -1,0 +1,6 @@
+"""The stages around the networks: frames in, per-window features out.
+
+``retrieval``: ECDPT + GeM global descriptors, blockwise cosine top-k, device meshes;
+``keypoints``: SuperEvent keypoints and descriptors (NMS, top-k, bilinear sampling);
+``depth``: Depth AnyEvent depth maps (pre- and post-processing, recurrent scans).
+"""

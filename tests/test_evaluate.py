@@ -97,13 +97,15 @@ def test_brisbane_events_end_to_end_and_bad_input(tmp_path, capsys):
     doc = json.loads((out / "results.json").read_text())
     # 1 s of events at 100 ms: the windows the windowing emits (the last, incomplete one is not).
     assert doc["reference"]["windows"] == 9 and doc["query"]["windows"] == 9
-    assert doc["ground_truth"]["rule"] == "eventlab-route-percentage" and doc["ground_truth"]["tolerance_m"] == 70.0
+    # The default: EventGeM 0.1.0's ground truth, Event-LAB virtual frames over the whole GPS track, resized.
+    gi = doc["ground_truth"]
+    assert gi["rule"] == "eventgem-0.1.0" and gi["tolerance_m"] == 70.0 and gi["virtual_shape"] == [6300, 7140]
     assert doc["reference"]["hot_pixels"].endswith("sunset2_hot_pixels.txt")
     assert np.load(out / "gt.npy").shape == (9, 9)
-    # EventGeM 0.1.0's ground truth: Event-LAB virtual frames over the whole GPS track, resized.
-    assert main(cli(out=tmp_path / "compat", extra=("--gt-rule", "eventgem-0.1.0"))) == 0
-    gi = json.loads((tmp_path / "compat" / "results.json").read_text())["ground_truth"]
-    assert gi["rule"] == "eventgem-0.1.0-virtual-frames" and gi["virtual_shape"] == [6300, 7140]
+    # The per-window rule: 9 windows from the first NMEA sentence, inside the track (none clamped).
+    assert main(cli(out=tmp_path / "pw", extra=("--gt-rule", "per-window"))) == 0
+    gi = json.loads((tmp_path / "pw" / "results.json").read_text())["ground_truth"]
+    assert gi["rule"] == "per-window" and gi["clamped"]["query"] == {"before_track": 0, "after_track": 0}
     # Bad input: a missing traverse, and --gt with the wrong shape: clear one-line errors, no output.
     assert main(cli(ref="night", out=tmp_path / "x")) == 2
     assert "not found" in capsys.readouterr().err and not (tmp_path / "x").exists()

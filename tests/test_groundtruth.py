@@ -11,6 +11,7 @@ from eventgem_jax.evaluation.groundtruth import (
     haversine_m,
     radius_ground_truth,
     read_nmea,
+    resize_nearest,
     route_length_m,
     route_percentage,
 )
@@ -82,8 +83,8 @@ def test_real_brisbane_nmea_tracks():
 
 def test_bad_input(tmp_path):
     ref = _line_pose(11)
-    with pytest.raises(EventGemError, match="shorter than the events"):
-        eventlab_ground_truth(ref, ref, n_ref=100, n_qry=10, window_s=1.0)
+    with pytest.raises(EventGemError, match="exactly one"):
+        eventlab_ground_truth(ref, ref, n_ref=5, n_qry=5, window_s=1.0, tol_m=None)
     with pytest.raises(EventGemError, match="nothing to evaluate"):
         eventlab_ground_truth(ref, ref, n_ref=0, n_qry=10, window_s=1.0)
     with pytest.raises(EventGemError, match="at least 2"):
@@ -96,14 +97,21 @@ def test_bad_input(tmp_path):
         read_nmea(tmp_path / "missing.nmea")
 
 
-def test_eventgem_compat_virtual_frames_and_resize():
-    from eventgem_jax.evaluation.groundtruth import eventgem_compat_ground_truth, resize_nearest
-
-    ref = _line_pose(101)  # 100 s
-    gt, info = eventgem_compat_ground_truth(ref, ref, n_ref=80, n_qry=90, window_s=1.0, tol_m=2.0)
-    assert info["virtual_shape"] == [100, 100] and gt.shape == (80, 90)
-    g = np.random.default_rng(0).random((37, 53)) < 0.3
+def test_nearest_resize_matches_skimage():
     skimage = pytest.importorskip("skimage.transform")
-    for shape in ((20, 30), (37, 53), (50, 71)):
+    for g, shape in [(g, s) for g in (np.random.default_rng(0).random((37, 53)) < 0.3,)
+                     for s in ((20, 30), (37, 53), (50, 71), (36, 106))] + [
+            (np.random.default_rng(1).random((40, 60)) < 0.5, (20, 30))]:  # exact halves: 2 -> 1
         want = skimage.resize(g.astype(np.uint8), shape, order=0, preserve_range=True, anti_aliasing=False)
         np.testing.assert_array_equal(resize_nearest(g, shape), want.astype(bool))
+
+
+def test_per_window_rule_clamps_windows_past_the_track():
+    # 10 s track, 15 windows of 1 s: the last 5 centres (10.5 .. 14.5 s) lie past the last sample.
+    ref = _line_pose(11)
+    gt, info = eventlab_ground_truth(ref, ref, n_ref=15, n_qry=15, window_s=1.0, tol_m=0.0)
+    assert info["clamped"]["query"] == {"before_track": 0, "after_track": 5}
+    # Clamped windows sit at the track's end (100 %): the left binary search finds the first
+    # reference at 100 %, the first clamped one (tol 0: no dilation).
+    np.testing.assert_array_equal(info["nearest_reference"], [*range(10), 10, 10, 10, 10, 10])
+    assert gt[10, 10:].all() and gt.sum() == 15

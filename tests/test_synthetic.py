@@ -59,7 +59,7 @@ def test_ground_truth_consistent_with_path(dataset):
     ref, qry = (open_traverse("brisbane", root, s["name"]) for s in summaries)
     window_s = 0.5
     n_ref, n_qry = int(summaries[0]["duration_s"] / window_s), int(summaries[1]["duration_s"] / window_s)
-    gt, info = ground_truth(ref, qry, n_ref=n_ref, n_qry=n_qry, window_s=window_s, tol_m=5.0)
+    gt, info = ground_truth(ref, qry, n_ref=n_ref, n_qry=n_qry, window_s=window_s, tol_m=5.0, rule="per-window")
     # Independent: the true route distance at each window centre; the nearest reference the
     # ground truth picks is within one reference window's travel of the query's true position.
     pr, pq = (_meta(root, s["name"])["path"] for s in summaries)

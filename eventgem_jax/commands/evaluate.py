@@ -54,14 +54,17 @@ def add_arguments(p) -> None:
     p.add_argument("--window-ms", type=float, default=50.0, help="window length in ms (default 50)")
     p.add_argument("--max-windows", type=int, default=None, help="evaluate only the first N windows of each traverse")
     p.add_argument("--gt", default=None, help="ground-truth .npy (refs x queries) instead of the dataset's")
-    p.add_argument("--gt-rule", choices=("eventlab", "radius", "eventgem-0.1.0"), default="eventlab",
-                   help="eventlab: route percentage + tolerance along the reference route (default); "
-                        "radius: within --tolerance-m of the query position; eventgem-0.1.0: Event-LAB's "
-                        "virtual frames resized nearest-neighbour to the windows, as EventGeM 0.1.0 does")
+    p.add_argument("--gt-rule", choices=("eventgem-0.1.0", "per-window", "eventlab", "radius"), default="eventgem-0.1.0",
+                   help="eventgem-0.1.0 (default, the rule behind the paper's numbers): Event-LAB's pose-only ground "
+                        "truth on virtual 50 ms frames timed from each track's first NMEA sentence, +-tolerance "
+                        "along the reference route, resized nearest-neighbour to the windows, as EventGeM 0.1.0 "
+                        "does; per-window (alias eventlab): the same route-percentage rule at each evaluated "
+                        "window's centre (windows past the track clamped to its ends and counted in "
+                        "results.json); radius: within --tolerance-m of the query position")
     p.add_argument("--tolerance-m", type=float, default=None, help="default 70 outdoor, 3 indoor")
     p.add_argument("--align", choices=("pose-start", "absolute"), default="pose-start",
-                   help="place windows on the pose clock from its first sample (Event-LAB, default) "
-                        "or at their absolute times")
+                   help="per-window / radius rules: place windows on the pose clock from its time origin (the "
+                        "first NMEA sentence, as Event-LAB; default) or at their absolute times")
     p.add_argument("--hot-pixels", choices=("dataset", "none"), default="dataset",
                    help="remove the dataset's hot-pixel list (default) or nothing; recorded in results.json")
     p.add_argument("--weights", default=None, metavar="DIR",

@@ -39,7 +39,7 @@ class EvalConfig:
     window_ms: float = 50.0
     max_windows: int | None = None
     gt: str | None = None
-    gt_rule: str = "eventlab"
+    gt_rule: str = "eventgem-0.1.0"
     tolerance_m: float | None = None
     align: str = "pose-start"
     hot_pixels: str = "dataset"

@@ -44,7 +44,8 @@ from eventgem_jax.errors import EventGemError
 from eventgem_jax.evaluation.groundtruth import (
     TOLERANCE_M,
     Pose,
-    eventgem_compat_ground_truth,
+    canonical_rule,
+    eventgem_ground_truth,
     eventlab_ground_truth,
     radius_ground_truth,
     read_nmea,
@@ -363,31 +364,36 @@ def open_traverse(dataset: str, root, name: str, **kw) -> Traverse:
 
 
 def ground_truth(ref: Traverse, qry: Traverse, *, n_ref: int, n_qry: int, window_s: float,
-                 rule: str = "eventlab", tol_m: float | None = None, radius_m: float | None = None,
+                 rule: str = "eventgem-0.1.0", tol_m: float | None = None, radius_m: float | None = None,
                  align: str = "pose-start", ref_origin_s: float | None = None,
                  qry_origin_s: float | None = None) -> tuple[np.ndarray, dict]:
     """Ground truth (refs x queries) for two event traverses from their pose tracks.
 
     Args:
-      rule: ``"eventlab"`` (route percentage + +-tol along the reference route), ``"radius"``, or
-        ``"eventgem-0.1.0"`` (Event-LAB's virtual frames resized nearest-neighbour to the windows).
+      rule: ``"eventgem-0.1.0"`` (Event-LAB's virtual frames resized nearest-neighbour to the
+        windows, the paper's rule; default), ``"per-window"`` (alias ``"eventlab"``: route
+        percentage at each window + +-tol along the reference route) or ``"radius"``.
       tol_m / radius_m: default the traverse's environment tolerance (70 m outdoor, 3 m indoor).
-      align: ``"pose-start"`` (Event-LAB) or ``"absolute"``: windows on the pose clock from
-        ``*_origin_s`` (default: the traverse's dataset offset).
+      align: per-window / radius: ``"pose-start"`` (Event-LAB: from the track's time origin, the
+        first NMEA sentence) or ``"absolute"``: windows on the pose clock from ``*_origin_s``
+        (default: the traverse's dataset offset). The eventgem-0.1.0 rule places no window in time.
     """
     if ref.pose is None or qry.pose is None:
         raise EventGemError("both traverses need a pose track to build the ground truth")
+    rule = canonical_rule(rule)
     tol = ref.default_tolerance_m
+    if rule == "eventgem-0.1.0":
+        if align != "pose-start":
+            raise EventGemError("--align applies to the per-window and radius rules; the eventgem-0.1.0 rule "
+                                "places virtual frames from each track's first NMEA sentence (pass --gt-rule "
+                                "per-window to align windows on the absolute clock)")
+        return eventgem_ground_truth(ref.pose, qry.pose, n_ref=n_ref, n_qry=n_qry, window_s=window_s,
+                                     tol_m=tol if tol_m is None else tol_m)
     if align == "absolute":
         ref_origin_s = ref.offset_s if ref_origin_s is None else ref_origin_s
         qry_origin_s = qry.offset_s if qry_origin_s is None else qry_origin_s
     kw = dict(n_ref=n_ref, n_qry=n_qry, window_s=window_s, align=align, ref_origin_s=ref_origin_s,
               qry_origin_s=qry_origin_s)
-    if rule == "eventlab":
+    if rule == "per-window":
         return eventlab_ground_truth(ref.pose, qry.pose, tol_m=tol if tol_m is None else tol_m, **kw)
-    if rule == "eventgem-0.1.0":
-        return eventgem_compat_ground_truth(ref.pose, qry.pose, n_ref=n_ref, n_qry=n_qry, window_s=window_s,
-                                            tol_m=tol if tol_m is None else tol_m)
-    if rule == "radius":
-        return radius_ground_truth(ref.pose, qry.pose, radius_m=tol if radius_m is None else radius_m, **kw)
-    raise EventGemError(f"ground-truth rule must be eventlab, radius or eventgem-0.1.0, got {rule!r}")
+    return radius_ground_truth(ref.pose, qry.pose, radius_m=tol if radius_m is None else radius_m, **kw)

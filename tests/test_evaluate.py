@@ -20,24 +20,28 @@ def test_frames_lens_end_to_end(tmp_path, capsys):
             "--out", str(out), "--quiet"]
     assert main(argv) == 0
     doc = json.loads((out / "results.json").read_text())
-    assert [doc["methods"]["sad"]["recall_at"][k] for k in "1 5 10".split()] == pytest.approx([0.09, 0.62, 0.70])
+    q = doc["queries"]["example-query"]
+    assert [q["methods"]["sad"]["recall_at"][k] for k in "1 5 10".split()] == pytest.approx([0.09, 0.62, 0.70])
     for name in ("sad", "sparse-event-vpr"):
-        r = doc["methods"][name]
-        assert r["num_evaluated"] == 100 and r["hz"] > 0 and set(r["stages"]) >= {"features", "matching"}
-        assert np.load(out / f"similarity_{name}.npy").shape == (100, 100)
-        assert (out / f"distance_matrix_{name}.png").stat().st_size > 1000
-    assert "| sad | 0.090 | 0.620 | 0.700 |" in (out / "results.md").read_text()
-    curve = doc["methods"]["sad"]["recall_curve"]
+        r = q["methods"][name]
+        assert r["num_evaluated"] == 100 and r["hz_batched"] > 0 and set(r["stages"]) >= {"features", "matching"}
+        assert np.load(out / "example-query" / f"similarity_{name}.npy").shape == (100, 100)
+        assert (out / "example-query" / f"distance_matrix_{name}.png").stat().st_size > 1000
+        # Frames are the windows: the batch-1 path is features + distances + best, on 10 frames.
+        assert doc["latency"][name]["windows"] == 10 and doc["summary"][name]["hz_latency"] > 0
+    # The paper's layout: R@1 0.10 for sparse-event-vpr beats sad's 0.09 (second: underlined).
+    assert "| sad | <u>0.090</u> | **0.620** | **0.700** |" in (out / "results.md").read_text()
+    curve = q["methods"]["sad"]["recall_curve"]
     assert list(curve) == ["1", "2", "5", "10", "20", "50"] and curve["10"] == pytest.approx(0.70)
     assert all(a <= b for a, b in zip(list(curve.values()), list(curve.values())[1:]))
     assert (out / "recall_at_k.png").stat().st_size > 1000
-    np.testing.assert_array_equal(np.load(out / "gt.npy"), np.load(root / "GT.npy").astype(bool))
+    np.testing.assert_array_equal(np.load(out / "example-query" / "gt.npy"), np.load(root / "GT.npy").astype(bool))
     # Deterministic: a second run gives the same matrices (into a refused, then overwritten, folder).
     assert main(argv) == 2
     assert "exists" in capsys.readouterr().err
-    first = np.load(out / "similarity_sparse-event-vpr.npy")
+    first = np.load(out / "example-query" / "similarity_sparse-event-vpr.npy")
     assert main(argv + ["--overwrite"]) == 0
-    np.testing.assert_array_equal(np.load(out / "similarity_sparse-event-vpr.npy"), first)
+    np.testing.assert_array_equal(np.load(out / "example-query" / "similarity_sparse-event-vpr.npy"), first)
     assert not list(tmp_path.glob(".res.*"))  # no temporary folders left behind
 
 
@@ -61,8 +65,9 @@ def test_registered_method_is_used(tmp_path):
                              "--quiet"])
         assert E.run(args) == 0
         doc = json.loads((tmp_path / "o" / "results.json").read_text())
-        assert doc["methods"]["oracle-test"]["recall_at"]["1"] == 1.0
-        assert doc["methods"]["oracle-test"]["hz"] == pytest.approx(100 / 0.01)
+        r = doc["queries"]["example-query"]["methods"]["oracle-test"]
+        assert r["recall_at"]["1"] == 1.0 and r["hz_batched"] == pytest.approx(100 / 0.01)
+        assert doc["latency"]["oracle-test"] == {"hz": None, "reason": "no batch-1 path for this method yet"}
     finally:
         METHODS.pop("oracle-test")
 
@@ -96,15 +101,15 @@ def test_brisbane_events_end_to_end_and_bad_input(tmp_path, capsys):
     assert main(cli()) == 0, capsys.readouterr().err
     doc = json.loads((out / "results.json").read_text())
     # 1 s of events at 100 ms: the windows the windowing emits (the last, incomplete one is not).
-    assert doc["reference"]["windows"] == 9 and doc["query"]["windows"] == 9
+    assert doc["reference"]["windows"] == 9 and doc["queries"]["sunset1"]["traverse"]["windows"] == 9
     # The default: EventGeM 0.1.0's ground truth, Event-LAB virtual frames over the whole GPS track, resized.
-    gi = doc["ground_truth"]
+    gi = doc["queries"]["sunset1"]["ground_truth"]
     assert gi["rule"] == "eventgem-0.1.0" and gi["tolerance_m"] == 70.0 and gi["virtual_shape"] == [6300, 7140]
     assert doc["reference"]["hot_pixels"].endswith("sunset2_hot_pixels.txt")
-    assert np.load(out / "gt.npy").shape == (9, 9)
+    assert np.load(out / "sunset1" / "gt.npy").shape == (9, 9)
     # The per-window rule: 9 windows from the first NMEA sentence, inside the track (none clamped).
     assert main(cli(out=tmp_path / "pw", extra=("--gt-rule", "per-window"))) == 0
-    gi = json.loads((tmp_path / "pw" / "results.json").read_text())["ground_truth"]
+    gi = json.loads((tmp_path / "pw" / "results.json").read_text())["queries"]["sunset1"]["ground_truth"]
     assert gi["rule"] == "per-window" and gi["clamped"]["query"] == {"before_track": 0, "after_track": 0}
     # Bad input: a missing traverse, and --gt with the wrong shape: clear one-line errors, no output.
     assert main(cli(ref="night", out=tmp_path / "x")) == 2
@@ -129,7 +134,8 @@ def test_generic_and_no_overlap(tmp_path, capsys):
     assert main(base + ["--reference-pose", str(tmp_path / "a.csv"), "--query-pose", str(tmp_path / "b.csv"),
                         "--tolerance-m", "1.0", "--out", str(tmp_path / "o")]) == 0, capsys.readouterr().err
     doc = json.loads((tmp_path / "o" / "results.json").read_text())
-    assert doc["ground_truth"]["tolerance_m"] == 1.0 and np.load(tmp_path / "o" / "gt.npy").diagonal().all()
+    assert doc["queries"]["b"]["ground_truth"]["tolerance_m"] == 1.0
+    assert np.load(tmp_path / "o" / "b" / "gt.npy").diagonal().all()
     assert main(base + ["--out", str(tmp_path / "p")]) == 2
     assert "--reference-pose" in capsys.readouterr().err
     # Frames whose ground truth has no match at all: a clear error, nothing written.

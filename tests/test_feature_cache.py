@@ -256,21 +256,22 @@ def test_sharded_equals_single_device(data, weights):
 def _evaluate(data, weights_root, out, cache, *extra):
     return main(["evaluate", "--dataset", "brisbane", "--data-root", str(data), "--reference", REF, "--query", QRY,
                  "--method", "global", "--window-ms", "100", "--max-windows", "6", "--batch-size", "3",
-                 "--weights", str(weights_root), "--cache", str(cache), "--out", str(out), "--quiet", *extra])
+                 "--weights", str(weights_root), "--cache", str(cache), "--out", str(out), "--quiet",
+                 "--latency-windows", "0", *extra])
 
 
 def test_evaluate_cache_hits_invalidation_and_stage_stats(tmp_path, monkeypatch, data, weights):
     cache = tmp_path / "cache"
     assert _evaluate(data, weights["root"], tmp_path / "o1", cache) == 0
     doc1 = json.loads((tmp_path / "o1" / "results.json").read_text())
-    r1 = doc1["methods"]["global"]
+    r1 = doc1["queries"][QRY]["methods"]["global"]
     assert {k: v["cache"] for k, v in r1["features"].items()} == {"reference/global": "computed",
                                                                   "query/global": "computed"}
     for stage, st in r1["stages"].items():  # per-window samples, consistent with the totals
         assert st["samples"] == 6, stage
         assert st["mean_ms"] * st["samples"] / 1000 == pytest.approx(st["total_s"], rel=1e-9)
         assert st["median_ms"] <= st["p95_ms"] and st["per_query_ms"] == pytest.approx(st["mean_ms"], rel=1e-9)
-    assert r1["hz"] == pytest.approx(6 / (r1["stages"]["representations"]["total_s"] + r1["stages"]["global"]["total_s"]))
+    assert r1["hz_batched"] == pytest.approx(6 / (r1["stages"]["representations"]["total_s"] + r1["stages"]["global"]["total_s"]))
     key = r1["features"]["query/global"]["key"]
     meta = json.loads((cache / "global" / key / "meta.json").read_text())
     assert meta["window_us"] == WINDOW_US and meta["events"]["path"].endswith(f"{QRY}.hdf5")
@@ -279,17 +280,17 @@ def test_evaluate_cache_hits_invalidation_and_stage_stats(tmp_path, monkeypatch,
     # A second run computes nothing, and reports the timings stored when the features were made.
     calls, builds = Counter(monkeypatch, DescriptorExtractor, "_one"), Counter(monkeypatch, B, "_run")
     assert _evaluate(data, weights["root"], tmp_path / "o2", cache, "--batch-size", "2") == 0  # batch: not in the key
-    r2 = json.loads((tmp_path / "o2" / "results.json").read_text())["methods"]["global"]
+    r2 = json.loads((tmp_path / "o2" / "results.json").read_text())["queries"][QRY]["methods"]["global"]
     assert (calls.n, builds.n) == (0, 0)
     assert {v["cache"] for v in r2["features"].values()} == {"hit"} and "stored in the cache" in \
         r2["features"]["query/global"]["timing"]
-    assert r2["stages"] == r1["stages"] and r2["hz"] == r1["hz"]
-    np.testing.assert_array_equal(np.load(tmp_path / "o2" / "similarity_global.npy"),
-                                  np.load(tmp_path / "o1" / "similarity_global.npy"))
+    assert r2["stages"] == r1["stages"] and r2["hz_batched"] == r1["hz_batched"]
+    np.testing.assert_array_equal(np.load(tmp_path / "o2" / QRY / "similarity_global.npy"),
+                                  np.load(tmp_path / "o1" / QRY / "similarity_global.npy"))
 
     def statuses(out, *extra):
         assert _evaluate(data, weights["root"], out, cache, *extra) == 0
-        r = json.loads((out / "results.json").read_text())["methods"]["global"]
+        r = json.loads((out / "results.json").read_text())["queries"][QRY]["methods"]["global"]
         return {k: v["cache"] for k, v in r["features"].items()}
 
     # Invalidation: the window length, the hot pixels (off; or another list), the weights.
@@ -306,12 +307,12 @@ def test_evaluate_cache_hits_invalidation_and_stage_stats(tmp_path, monkeypatch,
     write_random_weights(other, small=True, models=("ecdpt",), seed=1)
     before = calls.n
     assert _evaluate(data, other, tmp_path / "o6", cache) == 0
-    r6 = json.loads((tmp_path / "o6" / "results.json").read_text())["methods"]["global"]
+    r6 = json.loads((tmp_path / "o6" / "results.json").read_text())["queries"][QRY]["methods"]["global"]
     assert {v["cache"] for v in r6["features"].values()} == {"computed"} and calls.n > before
     # --no-cache: nothing read or written.
     n_dirs = len(list((cache / "global").iterdir()))
     assert _evaluate(data, weights["root"], tmp_path / "o7", cache, "--no-cache") == 0
-    r7 = json.loads((tmp_path / "o7" / "results.json").read_text())["methods"]["global"]
+    r7 = json.loads((tmp_path / "o7" / "results.json").read_text())["queries"][QRY]["methods"]["global"]
     assert {v["cache"] for v in r7["features"].values()} == {"disabled"}
     assert len(list((cache / "global").iterdir())) == n_dirs
     # --devices: a clear error for a bad value.

@@ -37,24 +37,29 @@ def test_eventgem_methods_end_to_end(tmp_path, weights, traverse):
     args = ["evaluate", "--dataset", "generic", "--reference", str(traverse / "a.npz"), "--query",
             str(traverse / "a.npz"), "--reference-pose", str(traverse / "a.csv"), "--query-pose",
             str(traverse / "a.csv"), "--tolerance-m", "5", "--method", "global", "--method", "eventgem",
-            "--method", "eventgem-d", "--method", "superevent", "--weights", root, "--quiet"]
+            "--method", "eventgem-d", "--method", "superevent", "--weights", root, "--quiet",
+            "--latency-windows", "2"]
     assert main(args + ["--out", str(tmp_path / "o")]) == 0
     doc = json.loads((tmp_path / "o" / "results.json").read_text())
     assert doc["reference"]["windows"] == 4  # floor(0.25 s / 50 ms) - the partial last window
     _check_figures(tmp_path / "o", doc)
+    q = doc["queries"]["a"]
     for m in ("global", "eventgem", "eventgem-d"):
-        assert doc["methods"][m]["recall_at"]["1"] == 1.0  # a traverse against itself
-        assert doc["methods"][m]["hz"] > 0
-    assert set(doc["methods"]["eventgem-d"]["stages"]) >= {"representations", "global", "keypoints", "depth",
+        assert q["methods"][m]["recall_at"]["1"] == 1.0  # a traverse against itself
+        assert q["methods"][m]["hz_batched"] > 0
+        # the batch-1 deploy chain against this run's reference bank, on 2 windows
+        assert doc["latency"][m]["windows"] == 2 and doc["summary"][m]["hz_latency"] > 0
+    assert doc["latency"]["superevent"]["hz"] is None
+    assert set(q["methods"]["eventgem-d"]["stages"]) >= {"representations", "global", "keypoints", "depth",
                                                           "rerank", "depth_rerank"}
-    g = np.load(tmp_path / "o" / "similarity_global.npy")
+    g = np.load(tmp_path / "o" / "a" / "similarity_global.npy")
     # the global descriptors are computed once and shared by the methods that need them
-    np.testing.assert_array_equal(np.load(tmp_path / "o" / "similarity_eventgem_before_rerank.npy"), g)
+    np.testing.assert_array_equal(np.load(tmp_path / "o" / "a" / "similarity_eventgem_before_rerank.npy"), g)
     np.testing.assert_allclose(np.diag(g), 1.0, atol=1e-5)  # L2-normalised descriptors
     # deterministic: the same run again gives the same matrices
     assert main(args + ["--out", str(tmp_path / "o2")]) == 0
     for f in ("similarity_eventgem.npy", "similarity_eventgem-d.npy"):
-        np.testing.assert_array_equal(np.load(tmp_path / "o" / f), np.load(tmp_path / "o2" / f))
+        np.testing.assert_array_equal(np.load(tmp_path / "o" / "a" / f), np.load(tmp_path / "o2" / "a" / f))
 
 
 def test_global_descriptors_compile_once_per_model(ecdpt_traces, weights, traverse):
@@ -81,11 +86,13 @@ def _check_figures(out, doc):
     are the ones the re-ranks fused into the saved similarities."""
     from test_plots import check_png
 
-    assert set(doc["outputs"]) == {p.name for p in out.iterdir()}
-    for f in ("matches_eventgem.png", "matches_superevent.png", "depth_eventgem-d.png", "runtime_vs_recall.png"):
+    assert set(doc["outputs"]) == {str(p.relative_to(out)) for p in out.rglob("*") if p.is_file()}
+    check_png(out / "runtime_vs_recall.png", min_hw=(300, 400))
+    out = out / "a"
+    for f in ("matches_eventgem.png", "matches_superevent.png", "depth_eventgem-d.png"):
         check_png(out / f, min_hw=(300, 400))
     assert not (out / "matches_global.png").exists() and not (out / "depth_eventgem.png").exists()
-    ex = doc["examples"]
+    ex = doc["queries"]["a"]["examples"]
     # a traverse against itself: every top-1 is correct, so the examples are queries 0 and 1 (the rule)
     assert [(e["query"], e["reference"], e["correct"]) for e in ex["eventgem"]] == [(0, 0, True), (1, 1, True)]
     sim = {m: np.load(out / f"similarity_{m}.npy") for m in ("eventgem", "superevent", "eventgem-d")}

@@ -117,13 +117,27 @@ def test_keypoint_pair_count_equals_the_score():
 # --------------------------------------------------------------------------- figures
 
 
-def _doc(hz_missing=("sad",)):
-    methods = {}
+def _doc(hz_missing=("sad",), latency=("eventgem",)):
+    queries, summary = {}, {}
+    for qi, q in enumerate(("q1", "q2")):
+        methods = {}
+        for i, name in enumerate(("sad", "global", "eventgem")):
+            curve = {str(k): min(1.0, 0.2 + 0.1 * i + 0.01 * k + 0.2 * qi) for k in (1, 2, 5, 10, 20, 50)}
+            methods[name] = {"recall_at": {k: curve[k] for k in ("1", "5", "10")}, "recall_curve": curve}
+        queries[q] = {"methods": methods}
     for i, name in enumerate(("sad", "global", "eventgem")):
-        curve = {str(k): min(1.0, 0.2 + 0.1 * i + 0.01 * k) for k in (1, 2, 5, 10, 20, 50)}
-        methods[name] = {"recall_at": {k: curve[k] for k in ("1", "5", "10")}, "recall_curve": curve,
-                         "hz": None if name in hz_missing else 10.0 ** (2 - i)}
-    return {"methods": methods}
+        r1 = [queries[q]["methods"][name]["recall_at"]["1"] for q in queries]
+        summary[name] = {"recall_at_mean": {"1": float(np.mean(r1))},
+                         "hz_batched_mean": None if name in hz_missing else 10.0 ** (2 - i),
+                         "hz_latency": 5.0 if name in latency and name not in hz_missing else None}
+    return {"queries": queries, "summary": summary}
+
+
+def test_runtime_points_mean_recall_and_latency_first():
+    placed, missing = P.runtime_points(_doc())
+    assert missing == ["sad"]
+    # global: batched Hz (no latency), eventgem: latency Hz; R@1 the mean over the two queries.
+    assert placed == [("global", 10.0, pytest.approx(0.41), False), ("eventgem", 5.0, pytest.approx(0.51), True)]
 
 
 def test_runtime_vs_recall_skips_methods_without_hz(tmp_path):

@@ -136,7 +136,7 @@ def run(args) -> int:
     cfg = EvalConfig(dataset="brisbane", data_root=str(data), reference=ref, query=qry, method=tuple(methods),
                      window_ms=args.window_ms, tolerance_m=args.tolerance_m,
                      ransac_hypotheses=args.ransac_hypotheses, top_k=args.top_k, batch_size=16, out=str(results),
-                     overwrite=True, weights=weights, max_windows=args.max_windows)
+                     overwrite=True, weights=weights, max_windows=args.max_windows, latency_windows=3)
     print(f"evaluating {', '.join(methods)} ({args.window_ms:g} ms windows); a progress bar per traverse "
           f"and stage...", file=sys.stderr)
     evaluate(cfg)

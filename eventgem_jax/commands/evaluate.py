@@ -10,7 +10,7 @@ from eventgem_jax.evaluation.reports import OUTPUTS, results_markdown
 from eventgem_jax.evaluation.run import evaluate
 
 NAME = "evaluate"
-HELP = "evaluate place recognition: reference vs query traverse, Recall@1/5/10, runtime, plots"
+HELP = "evaluate place recognition: a reference vs one or more query traverses, Recall@1/5/10, Hz, plots"
 DESCRIPTION = HELP + """
 
 datasets (--dataset):
@@ -32,10 +32,16 @@ feature cache (global / eventgem / eventgem-d / superevent):
   and --devices are not in the key: features do not depend on them (measured on CPU: bit for
   bit, except feed-forward depth sharded over devices, within 5e-7 m).
 
-runtime (results.json methods.NAME.stages): per stage total_s and mean / median / p95 ms over
-  per-window samples (each window's share of the compiled batch or query batch that computed
-  it); Hz = query windows / seconds of the query-side stages (raw events of a window to the
-  final ranking, batched; the reference bank is built offline).
+runtime: two rates per method, each named as such.
+  Hz (latency, batch 1), results.json latency.NAME: the paper's measure -- one query window at a
+    time, its events in memory read once and shared by the stages, timed end to end to the
+    final ranking (the file read excluded), compiled once, on --latency-windows windows per query
+    (evenly spaced; the sample is stated); global / eventgem / eventgem-d run the deploy query
+    chain against the reference bank, sad / sparse-event-vpr their own one-window path.
+  Hz (batched), queries.QUERY.methods.NAME.hz_batched: offline throughput, query windows / seconds
+    of the query-side stages computed in compiled batches (the reference bank is built offline);
+    per stage total_s and mean / median / p95 ms over per-window samples (each window's share of
+    the compiled batch or query batch that computed it).
 
 methods (--method, repeatable): """
 
@@ -46,9 +52,12 @@ def add_arguments(p) -> None:
     p.add_argument("--dataset", required=True, choices=("brisbane", "nsavp", "fast-slow", "generic", "frames"))
     p.add_argument("--data-root", default=None, help="dataset folder (not for generic)")
     p.add_argument("--reference", required=True, help="reference traverse name (generic: event file)")
-    p.add_argument("--query", required=True, help="query traverse name (generic: event file)")
+    p.add_argument("--query", action="append", required=True,
+                   help="query traverse name (generic: event file); repeatable: every method runs on every query "
+                        "against the one reference, whose features are computed once")
     p.add_argument("--reference-pose", default=None, help="generic: reference pose CSV")
-    p.add_argument("--query-pose", default=None, help="generic: query pose CSV")
+    p.add_argument("--query-pose", action="append", default=None,
+                   help="generic: query pose CSV (repeatable, one per --query, in the same order)")
     p.add_argument("--method", action="append", choices=tuple(METHODS), required=True,
                    help="method to run (repeatable)")
     p.add_argument("--window-ms", type=float, default=50.0, help="window length in ms (default 50)")
@@ -83,6 +92,9 @@ def add_arguments(p) -> None:
     p.add_argument("--seed", type=int, default=0, help="sparse-event-vpr pixel draw seed (default 0)")
     p.add_argument("--batch-size", type=int, default=64,
                    help="windows per compiled call of the global stage (default 64; keypoints use 16, depth 8)")
+    p.add_argument("--latency-windows", type=int, default=10, metavar="N",
+                   help="windows per query, evenly spaced, on which the batch-1 latency Hz is measured "
+                        "(default 10; 0: not measured)")
     p.add_argument("--devices", default="all", metavar="all|N",
                    help="shard each batch's windows over all (default) or the first N devices (a 1-D mesh); "
                         "a recurrent depth model runs on one device")

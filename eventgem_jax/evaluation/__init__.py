@@ -4,5 +4,7 @@
 ``metrics`` computes Recall@K; ``baselines`` the weight-free baselines' features; ``pipeline``
 runs whole traverses through the stages in compiled batches; ``feature_cache`` stores their
 features on disk (resume); ``methods`` is the method registry; ``run`` evaluates a set of
-methods and writes the results folder; ``reports`` and ``plots`` its tables and figures.
+methods on one reference and any number of queries and writes the results folder; ``latency``
+times each method one window at a time (the paper's Hz); ``reports`` and ``plots`` its tables
+and figures.
 """

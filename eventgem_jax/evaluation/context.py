@@ -4,9 +4,10 @@ run's shared state (weights, device mesh, feature cache).
 :class:`EvalConfig` holds every option of an evaluation (the command line builds one;
 library users may too). :class:`RunContext` is the state one run shares between its methods:
 the weights folders, the device mesh, the feature cache's root, and the features computed so
-far, so that global descriptors computed for ``global`` serve ``eventgem`` too.
-:func:`cached_features` computes one traverse's features for one stage at most once per run and
-keeps them in the on-disk feature cache (:mod:`eventgem_jax.evaluation.feature_cache`).
+far, so that global descriptors computed for ``global`` serve ``eventgem`` too, and the reference's
+serve every query. :func:`cached_features` computes one traverse's features for one stage at
+most once per run (the memo is keyed by what the features depend on, not by the side they are
+on) and keeps them in the on-disk feature cache (:mod:`eventgem_jax.evaluation.feature_cache`).
 """
 
 from __future__ import annotations
@@ -19,7 +20,7 @@ from typing import Iterator
 import numpy as np
 
 from eventgem_jax.checkpoint import weights_fingerprint
-from eventgem_jax.evaluation.feature_cache import StageCache, array_sha256, file_identity
+from eventgem_jax.evaluation.feature_cache import StageCache, array_sha256, cache_key, file_identity
 from eventgem_jax.evaluation.pipeline import Timed
 from eventgem_jax.frames.build import RepresentationSpec, iter_frames
 
@@ -30,12 +31,12 @@ class EvalConfig:
 
     dataset: str
     reference: str
-    query: str
+    query: tuple[str, ...]
     method: tuple[str, ...]
     out: str
     data_root: str | None = None
     reference_pose: str | None = None
-    query_pose: str | None = None
+    query_pose: tuple[str, ...] = ()
     window_ms: float = 50.0
     max_windows: int | None = None
     gt: str | None = None
@@ -52,6 +53,7 @@ class EvalConfig:
     sparse_pixels: int = 100
     seed: int = 0
     batch_size: int = 64
+    latency_windows: int = 10
     devices: str = "all"
     cache: str | None = None
     no_cache: bool = False
@@ -62,8 +64,12 @@ class EvalConfig:
     def from_namespace(cls, ns) -> "EvalConfig":
         """The config of an argparse namespace (fields it lacks keep their defaults)."""
         kw = {f.name: getattr(ns, f.name) for f in dataclasses.fields(cls) if hasattr(ns, f.name)}
-        kw["method"] = tuple(kw["method"])
         return cls(**kw)
+
+    def __post_init__(self):
+        for name in ("query", "method", "query_pose"):
+            v = getattr(self, name)
+            object.__setattr__(self, name, (v,) if isinstance(v, str) else tuple(v or ()))
 
 
 @dataclasses.dataclass
@@ -73,7 +79,7 @@ class RunContext:
     weights: dict = dataclasses.field(default_factory=dict)  # model -> converted weights folder
     mesh: object = None  # the device mesh of the network stages (None: no network stage)
     cache_root: pathlib.Path | None = None  # the feature cache (None: --no-cache)
-    features: dict = dataclasses.field(default_factory=dict)  # (side, stage) -> (features, Timed)
+    features: dict = dataclasses.field(default_factory=dict)  # (stage, inputs key) -> (features, Timed, report)
     feature_report: dict = dataclasses.field(default_factory=dict)  # "side/stage" -> cache report
     fingerprints: dict = dataclasses.field(default_factory=dict)  # model -> weights fingerprint
 
@@ -167,21 +173,26 @@ def stage_inputs(ctx: EvalContext, side: str, models, spec, *, hot_pixels: bool,
 
 
 def cached_features(ctx: EvalContext, side: str, stage: str, inputs: dict, fn):
-    """Features of one traverse and stage, computed once per run and shared by the methods that
-    need them, and kept in the on-disk feature cache under a key of ``inputs``.
-    ``fn(timer, cache, progress)`` computes them. Returns (features, :class:`Timed`)."""
+    """Features of one traverse and stage, computed once per run and shared by the methods and
+    the queries that need them (the memo's key is the stage and ``inputs``, so a reference's
+    features serve every query, and a traverse evaluated against itself is computed once),
+    and kept in the on-disk feature cache under a key of ``inputs``. ``fn(timer, cache,
+    progress)`` computes them. Returns (features, :class:`Timed`); the cache report lands in
+    ``ctx.run.feature_report["SIDE/STAGE"]``."""
     memo = ctx.run.features
-    key = (side, stage)
+    key = (stage, cache_key({"stage": stage, **inputs}))
     if key not in memo:
         timer = Timed()
         sc = None if ctx.run.cache_root is None else StageCache(ctx.run.cache_root, stage, inputs)
         td = getattr(ctx, side)
         progress = None if ctx.config.quiet else f"{side} {td.traverse.name}: {stage}"
-        memo[key] = (fn(timer, sc, progress), timer)
+        feats = fn(timer, sc, progress)
         rep = {"cache": "disabled"} if sc is None else sc.report()
         status = rep["cache"]
         rep["timing"] = _TIMING_NOTE.get(status) or (
             f"windows before {status.split()[-1]}: seconds measured when they were computed (stored in the "
             f"cache); the rest: measured in this run")
-        ctx.run.feature_report[f"{side}/{stage}"] = rep
-    return memo[key]
+        memo[key] = (feats, timer, rep)
+    feats, timer, rep = memo[key]
+    ctx.run.feature_report[f"{side}/{stage}"] = rep
+    return feats, timer

@@ -1,8 +1,9 @@
 """The figures ``eventgem evaluate`` writes (matplotlib, Agg backend: no display needed).
 
 * :func:`plot_distance_matrix`: one method's refs x queries distance with the ground truth.
-* :func:`plot_recall_curves`: Recall@K against K for every method.
-* :func:`plot_runtime_vs_recall`: queries per second (log) against R@1 (the paper's runtime figure).
+* :func:`plot_recall_curves`: Recall@K against K for every method, one panel per query.
+* :func:`plot_runtime_vs_recall`: per-query Hz (log) against R@1 averaged over the queries (the
+  paper's runtime figure).
 * :func:`plot_keypoint_matches`: example query / top-1 reference pairs with the keypoint re-rank's
   ratio-test matches drawn, RANSAC inliers green, outliers red.
 * :func:`plot_depth_examples`: example pairs' depth maps and the 28x28 thumbnails SSIM compares.
@@ -39,6 +40,7 @@ __all__ = [
     "plot_keypoint_matches",
     "plot_recall_curves",
     "plot_runtime_vs_recall",
+    "runtime_points",
     "write_example_figures",
 ]
 
@@ -85,52 +87,65 @@ def plot_distance_matrix(path, sim, gt, title, max_side: int = 1500) -> None:
 
 
 def plot_recall_curves(path, doc) -> None:
-    """Recall@K against K for every method in ``doc["methods"]`` (evaluate's results.json)."""
+    """Recall@K against K, one panel per query of ``doc["queries"]`` (evaluate's results.json),
+    every method a line."""
     plt = _pyplot()
-    fig, ax = plt.subplots(figsize=(5, 3.5))
-    ticks = set()
-    for name, r in doc["methods"].items():
-        ks = [int(k) for k in r["recall_curve"]]
-        ticks.update(ks)
-        ax.plot(ks, [r["recall_curve"][str(k)] for k in ks], marker="o", label=name)
-    ax.set_xscale("log")
-    ax.set_xticks(sorted(ticks), [str(k) for k in sorted(ticks)])
-    ax.set_ylim(0, 1.02)
-    ax.set_xlabel("K")
-    ax.set_ylabel("Recall@K")
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=8)
+    queries = doc["queries"]
+    fig, axes = plt.subplots(1, len(queries), figsize=(4.6 * len(queries), 3.5), squeeze=False)
+    for ax, (q, d) in zip(axes[0], queries.items()):
+        ticks = set()
+        for name, r in d["methods"].items():
+            ks = [int(k) for k in r["recall_curve"]]
+            ticks.update(ks)
+            ax.plot(ks, [r["recall_curve"][str(k)] for k in ks], marker="o", label=name)
+        ax.set_xscale("log")
+        ax.set_xticks(sorted(ticks), [str(k) for k in sorted(ticks)])
+        ax.set_ylim(0, 1.02)
+        ax.set_xlabel("K")
+        ax.set_ylabel("Recall@K")
+        ax.set_title(f"query {q}", fontsize=9)
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8)
     fig.tight_layout()
     _save(fig, path)
 
 
-def plot_runtime_vs_recall(path, doc) -> list[str]:
-    """Queries per second (log x) against R@1, one labelled point per method.
-
-    Methods without a rate (``hz`` None: no query-side time was measured) cannot be placed
-    and are named in a note on the plot instead; returns their names.
-    """
-    plt = _pyplot()
-    fig, ax = plt.subplots(figsize=(5.5, 4))
+def runtime_points(doc) -> tuple[list[tuple[str, float, float, bool]], list[str]]:
+    """The runtime figure's points: ``(method, Hz, mean R@1 over the queries, latency?)`` and the
+    methods without any rate. Hz is the latency Hz (batch 1, the paper's measure) where it was
+    measured, else the mean batched Hz (``latency?`` False)."""
     placed, missing = [], []
-    for name, r in doc["methods"].items():
-        hz = r.get("hz")
+    for name, r in doc["summary"].items():
+        lat, bat = r.get("hz_latency"), r.get("hz_batched_mean")
+        hz, is_lat = (lat, True) if lat else (bat, False)
         if hz is None or not np.isfinite(hz) or hz <= 0:
             missing.append(name)
             continue
-        placed.append((name, float(hz), float(r["recall_at"]["1"])))
+        placed.append((name, float(hz), float(r["recall_at_mean"]["1"]), is_lat))
+    return placed, missing
+
+
+def plot_runtime_vs_recall(path, doc) -> list[str]:
+    """The paper's runtime figure: per-query Hz (log x) against Recall@1 averaged over the
+    queries, one labelled point per method (:func:`runtime_points`; hollow: batched Hz, no
+    latency measured). Methods without a rate are named in a note; returns their names."""
+    plt = _pyplot()
+    fig, ax = plt.subplots(figsize=(5.5, 4))
+    placed, missing = runtime_points(doc)
     # Labels stagger above / below in rate order, so methods of similar speed stay readable.
     steps = ((5, 5), (5, -12), (5, 16), (5, -23))
-    for i, (name, hz, r1) in enumerate(sorted(placed, key=lambda p: p[1])):
-        ax.scatter([hz], [r1], s=30, zorder=3)
-        ax.annotate(name, (hz, r1), textcoords="offset points", xytext=steps[i % len(steps)], fontsize=8)
+    for i, (name, hz, r1, is_lat) in enumerate(sorted(placed, key=lambda p: p[1])):
+        ax.scatter([hz], [r1], s=30, zorder=3, facecolors=None if is_lat else "none",
+                   edgecolors=None if is_lat else f"C{i % 10}", c=f"C{i % 10}" if is_lat else None)
+        ax.annotate(name if is_lat else f"{name} (batched)", (hz, r1), textcoords="offset points",
+                    xytext=steps[i % len(steps)], fontsize=8)
     ax.set_xscale("log")
     if placed:
         lo, hi = min(p[1] for p in placed), max(p[1] for p in placed)
         ax.set_xlim(lo / 3, hi * 3)
     ax.set_ylim(0, 1.1)
-    ax.set_xlabel("queries per second (Hz, log scale)")
-    ax.set_ylabel("Recall@1")
+    ax.set_xlabel("per-query Hz (latency, batch 1; log scale)")
+    ax.set_ylabel(f"Recall@1, mean over {len(doc['queries'])} queries")
     ax.grid(alpha=0.3, which="both")
     ax.set_title("runtime against Recall@1")
     if missing:

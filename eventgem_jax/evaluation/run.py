@@ -1,9 +1,10 @@
 """One evaluation run: an :class:`~eventgem_jax.evaluation.context.EvalConfig` in, a results folder out.
 
-:func:`evaluate` opens the two traverses, runs every requested method of the registry
-(:mod:`eventgem_jax.evaluation.methods`) on them with one shared
-:class:`~eventgem_jax.evaluation.context.RunContext`, builds the ground truth, computes
-Recall@K and Hz, and writes the results folder (:func:`eventgem_jax.evaluation.reports.write_outputs`):
+:func:`evaluate` opens the reference and every query, runs every requested method of the
+registry (:mod:`eventgem_jax.evaluation.methods`) on every query with one shared
+:class:`~eventgem_jax.evaluation.context.RunContext` (the reference's features are computed
+once), builds each query's ground truth, computes Recall@K, the batched throughput and the
+batch-1 latency Hz (:mod:`eventgem_jax.evaluation.latency`), and writes the results folder (:func:`eventgem_jax.evaluation.reports.write_outputs`):
 into a temporary folder next to ``out``, renamed into place at the end, so an interrupted or
 failed run leaves nothing half-written.
 """
@@ -22,7 +23,8 @@ from eventgem_jax.errors import EventGemError
 from eventgem_jax.evaluation import datasets as D
 from eventgem_jax.evaluation.context import EvalConfig, EvalContext, RunContext, TraverseData
 from eventgem_jax.evaluation.feature_cache import default_root
-from eventgem_jax.evaluation.groundtruth import check_overlap
+from eventgem_jax.evaluation.groundtruth import canonical_rule, check_overlap
+from eventgem_jax.evaluation.latency import measure_latency
 from eventgem_jax.evaluation.methods import METHODS, method_models
 from eventgem_jax.evaluation.metrics import recall_at_k
 from eventgem_jax.evaluation.pipeline import stage_stats, weights_dirs
@@ -41,12 +43,17 @@ def check_config(cfg: EvalConfig) -> None:
             raise EventGemError(f"{name} must be positive, got {v}")
     if cfg.max_windows is not None and cfg.max_windows <= 0:
         raise EventGemError(f"--max-windows must be positive, got {cfg.max_windows}")
+    if cfg.latency_windows < 0:
+        raise EventGemError(f"--latency-windows must be >= 0, got {cfg.latency_windows}")
     if str(cfg.devices) != "all" and not (str(cfg.devices).isdigit() and int(cfg.devices) > 0):
         raise EventGemError(f"--devices must be 'all' or a positive count, got {cfg.devices!r}")
     unknown = [m for m in cfg.method if m not in METHODS]
     if unknown or not cfg.method:
         raise EventGemError(f"unknown method {', '.join(unknown) or '(none given)'}; expected one of "
                             f"{', '.join(METHODS)}")
+    if not cfg.query:
+        raise EventGemError("give at least one --query")
+    canonical_rule(cfg.gt_rule)
 
 
 def check_out(cfg: EvalConfig) -> pathlib.Path:
@@ -59,21 +66,32 @@ def check_out(cfg: EvalConfig) -> pathlib.Path:
 
 
 def open_traverses(cfg: EvalConfig):
-    """(reference, query) traverses, plus the frames dataset's ground truth when it has one."""
+    """(reference, [queries], frames ground truth or None): the traverses of the run, plus the
+    frames dataset's ground truth when it has one (one query only)."""
+    queries = list(dict.fromkeys(cfg.query))
     if cfg.dataset == "generic":
         if cfg.reference_pose and cfg.query_pose:
-            return D.generic_traverse(cfg.reference, cfg.reference_pose), D.generic_traverse(cfg.query, cfg.query_pose)
+            if len(cfg.query_pose) != len(queries):
+                raise EventGemError(f"{len(queries)} --query files but {len(cfg.query_pose)} --query-pose CSVs: "
+                                    f"give one pose CSV per query, in the same order")
+            return (D.generic_traverse(cfg.reference, cfg.reference_pose),
+                    [D.generic_traverse(q, p) for q, p in zip(queries, cfg.query_pose)], None)
         if cfg.gt is None:
             raise EventGemError("--dataset generic needs --reference-pose and --query-pose CSVs (or --gt)")
-        return tuple(D.Traverse(dataset="generic", name=pathlib.Path(f).stem, events_path=pathlib.Path(f))
-                     for f in (cfg.reference, cfg.query))
+        ref, *qry = (D.Traverse(dataset="generic", name=pathlib.Path(f).stem, events_path=pathlib.Path(f))
+                     for f in (cfg.reference, *queries))
+        return ref, qry, None
     if cfg.data_root is None:
         raise EventGemError(f"--dataset {cfg.dataset} needs --data-root")
+    if cfg.gt is not None and len(queries) > 1:
+        raise EventGemError(f"--gt is one pair's ground truth but {len(queries)} queries were given")
     if cfg.dataset == "frames":
-        pair = D.load_frames_traverse_pair(cfg.data_root, reference=cfg.reference, query=cfg.query, gt=cfg.gt)
-        return pair.reference, pair.query, pair.gt
-    return D.open_traverse(cfg.dataset, cfg.data_root, cfg.reference), D.open_traverse(cfg.dataset, cfg.data_root,
-                                                                                        cfg.query)
+        if len(queries) > 1:
+            raise EventGemError("--dataset frames takes one --query (its ground truth ROOT/GT.npy is one pair's)")
+        pair = D.load_frames_traverse_pair(cfg.data_root, reference=cfg.reference, query=queries[0], gt=cfg.gt)
+        return pair.reference, [pair.query], pair.gt
+    return (D.open_traverse(cfg.dataset, cfg.data_root, cfg.reference),
+            [D.open_traverse(cfg.dataset, cfg.data_root, q) for q in queries], None)
 
 
 def ground_truth(cfg: EvalConfig, ref, qry, n_ref, n_qry, ref_start_us, qry_start_us, frames_gt):
@@ -116,8 +134,9 @@ def run_context(cfg: EvalConfig) -> RunContext:
 def _method_record(res, rec, n_qry: int, wall: float) -> dict:
     qstages = res.query_stages or tuple(res.stages)
     q_seconds = sum(res.stages[s] for s in qstages if s in res.stages)
-    # Hz: queries per second of the stages that scale with the queries (for the baselines:
-    # both traverses' representations + features + matching, i.e. an upper bound on cost).
+    # hz_batched: offline throughput, query windows per second of the stages that scale with the
+    # queries, computed in compiled batches (for the baselines: both traverses' representations +
+    # features + matching, an upper bound on cost). Not the paper's Hz: that is "latency".
     out = {
         "recall_at": {str(k): rec["recall_at"][k] for k in (1, 5, 10)},
         "recall_curve": {str(k): v for k, v in rec["recall_at"].items()},
@@ -125,7 +144,7 @@ def _method_record(res, rec, n_qry: int, wall: float) -> dict:
         "ties_at_k": {str(k): rec["ties_at_k"][k] for k in (1, 5, 10)},
         "num_queries": rec["num_queries"], "num_evaluated": rec["num_evaluated"],
         "num_dropped": rec["num_dropped"],
-        "hz": (n_qry / q_seconds) if q_seconds > 0 else None,
+        "hz_batched": (n_qry / q_seconds) if q_seconds > 0 else None,
         "stages": {k: {**stage_stats(v, res.per_window.get(k)), "per_query_ms": 1000 * v / n_qry}
                    for k, v in res.stages.items()},
         "wall_s": wall,
@@ -142,25 +161,18 @@ def _traverse_record(t, cfg: EvalConfig, windows: int) -> dict:
             "hot_pixels": str(t.hot_pixels_path) if (t.hot_pixels_path and cfg.hot_pixels == "dataset") else None}
 
 
-def evaluate(cfg: EvalConfig) -> dict:
-    """Runs the evaluation ``cfg`` describes and writes its results folder; returns results.json's document."""
-    check_config(cfg)
-    out = check_out(cfg)
-    run = run_context(cfg)
-    got = open_traverses(cfg)
-    frames_gt = got[2] if len(got) == 3 else None
-    ref, qry = got[0], got[1]
-    window_us = int(round(cfg.window_ms * 1000))
+def _side(cfg: EvalConfig, t, window_us: int) -> TraverseData:
+    hp = t.hot_pixels() if cfg.hot_pixels == "dataset" and t.hot_pixels_path is not None else None
+    return TraverseData(traverse=t, window_us=window_us, max_windows=cfg.max_windows, hot_pixels=hp,
+                        batch_size=cfg.batch_size)
 
-    def side(t):
-        hp = t.hot_pixels() if cfg.hot_pixels == "dataset" and t.hot_pixels_path is not None else None
-        return TraverseData(traverse=t, window_us=window_us, max_windows=cfg.max_windows, hot_pixels=hp,
-                            batch_size=cfg.batch_size)
 
-    results, matrices, examples = {}, {}, {}
+def _run_query(cfg: EvalConfig, run: RunContext, ref, qry, window_us: int, frames_gt) -> dict:
+    """Every method on one query: its records, matrices, examples, ground truth and contexts."""
+    records, matrices, examples, contexts = {}, {}, {}, {}
     gt = gt_info = None
     for name in dict.fromkeys(cfg.method):
-        ctx = EvalContext(reference=side(ref), query=side(qry), config=cfg, run=run)
+        ctx = EvalContext(reference=_side(cfg, ref, window_us), query=_side(cfg, qry, window_us), config=cfg, run=run)
         t0 = time.perf_counter()
         res = METHODS[name].fn(ctx)
         wall = time.perf_counter() - t0
@@ -174,20 +186,55 @@ def evaluate(cfg: EvalConfig) -> dict:
             gt, gt_info = ground_truth(cfg, ref, qry, n_ref, n_qry, r0, q0, frames_gt)
         elif gt.shape != sim.shape:
             raise EventGemError(f"method {name} evaluated {sim.shape} windows but an earlier method {gt.shape}")
-        results[name] = _method_record(res, recall_at_k(sim, gt, ks=CURVE_KS), n_qry, wall)
+        records[name] = _method_record(res, recall_at_k(sim, gt, ks=CURVE_KS), n_qry, wall)
         matrices[name] = (sim, res.matrices)
         examples[name] = (sim, res.examples)
+        contexts[name] = (ctx, res)
+    return dict(records=records, matrices=matrices, examples=examples, gt=gt, gt_info=gt_info, contexts=contexts)
+
+
+def summarise(doc: dict) -> dict:
+    """Per method over the queries: mean Recall@1/5/10, mean batched Hz and the latency Hz."""
+    out = {}
+    for name in doc["config"]["method"]:
+        recs = [q["methods"][name] for q in doc["queries"].values() if name in q["methods"]]
+        hz = [r["hz_batched"] for r in recs if r["hz_batched"]]
+        lat = doc["latency"].get(name) or {}
+        out[name] = {"recall_at_mean": {k: float(np.mean([r["recall_at"][k] for r in recs])) for k in ("1", "5", "10")},
+                     "hz_batched_mean": float(np.mean(hz)) if hz else None, "hz_latency": lat.get("hz")}
+    return out
+
+
+def evaluate(cfg: EvalConfig) -> dict:
+    """Runs the evaluation ``cfg`` describes and writes its results folder; returns results.json's document
+    (``queries.QUERY.methods.METHOD``: one query's records; ``summary.METHOD``: over the queries)."""
+    check_config(cfg)
+    out = check_out(cfg)
+    run = run_context(cfg)
+    ref, queries, frames_gt = open_traverses(cfg)
+    window_us = int(round(cfg.window_ms * 1000))
+    per_query = {q.name: _run_query(cfg, run, ref, q, window_us, frames_gt) for q in queries}
+    latency = measure_latency(cfg, {name: [r["contexts"][name] for r in per_query.values()]
+                                    for name in dict.fromkeys(cfg.method)})
     doc = {
         "eventgem_jax_version": __version__,
         "python": sys.version.split()[0], "platform": platform.platform(),
         "versions": versions(*EVALUATION_LIBRARIES),
         "config": {k: (list(v) if isinstance(v, tuple) else v) for k, v in vars(cfg).items()},
-        "reference": _traverse_record(ref, cfg, int(gt.shape[0])),
-        "query": _traverse_record(qry, cfg, int(gt.shape[1])),
-        "ground_truth": gt_info,
+        "reference": _traverse_record(ref, cfg, int(next(iter(per_query.values()))["gt"].shape[0])),
+        "queries": {q.name: {"traverse": _traverse_record(q, cfg, int(per_query[q.name]["gt"].shape[1])),
+                             "ground_truth": per_query[q.name]["gt_info"], "methods": per_query[q.name]["records"]}
+                    for q in queries},
+        "ground_truth_rule": next(iter(per_query.values()))["gt_info"].get("rule"),
         "recall_tie_rule": "stable descending sort: among equal similarities the lower reference index ranks first",
         "similarity_convention": "refs x queries, higher = more similar",
-        "stage_statistics": "methods.NAME.stages.STAGE: total_s = seconds of the stage over the run's "
+        "hz": {"latency": "the paper's Hz: one query window at a time (batch 1, compiled once), its events in "
+                          "memory read once and shared by the stages, timed end to end to the final ranking "
+                          "(the file read excluded), on a sample of query windows (latency.METHOD)",
+               "hz_batched": "offline throughput: query windows / seconds of the query-side stages computed in "
+                             "compiled batches (methods.METHOD.hz_batched); not the paper's measure"},
+        "latency": latency,
+        "stage_statistics": "queries.QUERY.methods.NAME.stages.STAGE: total_s = seconds of the stage over the run's "
                             "windows; mean_ms / median_ms / p95_ms over per-window samples, each window's "
                             "share of the compiled batch (or re-rank query batch) that computed it (batch "
                             "seconds / windows in the batch; representations: summed over the representations "
@@ -195,9 +242,11 @@ def evaluate(cfg: EvalConfig) -> dict:
                             "only); per_query_ms = total_s / queries. EventGeM methods: query side only.",
         "feature_cache": {"dir": None if run.cache_root is None else str(run.cache_root),
                           "sharded_over_devices": 1 if run.mesh is None else int(run.mesh.devices.size)},
-        "methods": results,
     }
-    sources = {s: (t.open_events, side(t).window_kw(hot_pixels=False)) for s, t in (("reference", ref), ("query", qry))}
-    write_outputs(out, doc, gt, matrices, overwrite=cfg.overwrite, examples=examples, sources=sources,
-                  progress=not cfg.quiet)
+    doc["summary"] = summarise(doc)
+    sources = {"reference": (ref.open_events, _side(cfg, ref, window_us).window_kw(hot_pixels=False)),
+               **{f"query:{q.name}": (q.open_events, _side(cfg, q, window_us).window_kw(hot_pixels=False))
+                  for q in queries}}
+    write_outputs(out, doc, {name: {k: r[k] for k in ("gt", "matrices", "examples")} for name, r in per_query.items()},
+                  overwrite=cfg.overwrite, sources=sources, progress=not cfg.quiet)
     return doc

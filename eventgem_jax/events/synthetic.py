@@ -567,28 +567,32 @@ def write_traverse(root, scene: Scene, traverse: TraverseConfig, camera: CameraC
 
 
 def generate_dataset(root, *, route_seconds: float = 60.0, seed: int = 0, camera: CameraConfig = CameraConfig(),
-                     traverses: tuple[TraverseConfig, TraverseConfig] | None = None, fps: float = 120.0,
+                     traverses: tuple[TraverseConfig, ...] | None = None, fps: float = 120.0,
                      progress: bool = False) -> list[dict]:
-    """A reference and a query traverse of one route under ``root`` (Brisbane-Event-VPR layout).
+    """A reference and one or more query traverses of one route under ``root`` (Brisbane-Event-VPR
+    layout).
 
     Args:
       route_seconds: length of the route in seconds of the reference's drive (route metres =
         seconds x the reference's mean speed).
       seed: seeds the scene, both drives, the event noise and the GPS noise.
-      traverses: (reference, query) configs; default :func:`default_traverses`.
+      traverses: (reference, query, ...) configs, the reference first; default
+        :func:`default_traverses`.
       fps: rendering rate.
 
     Returns:
-      the two traverse summaries (see :func:`write_traverse`).
+      the traverse summaries, in order (see :func:`write_traverse`).
     """
     if not route_seconds > 0:
         raise EventGemError(f"route_seconds must be positive, got {route_seconds}")
     if not fps > 0:
         raise EventGemError(f"fps must be positive, got {fps}")
-    ref, qry = traverses or default_traverses(seed)
-    scene_cfg = SceneConfig(route_m=route_seconds * ref.speed_mps, fps=fps, seed=seed)
+    traverses = tuple(traverses or default_traverses(seed))
+    if len(traverses) < 2 or len({t.name for t in traverses}) != len(traverses):
+        raise EventGemError("traverses: a reference and at least one query, with distinct names")
+    scene_cfg = SceneConfig(route_m=route_seconds * traverses[0].speed_mps, fps=fps, seed=seed)
     scene = build_scene(scene_cfg, sensor_hw=camera.sensor_hw)
-    return [write_traverse(root, scene, t, camera, progress=progress) for t in (ref, qry)]
+    return [write_traverse(root, scene, t, camera, progress=progress) for t in traverses]
 
 
 def write_uniform_events(path, n: int, *, duration_us: int, sensor_hw=SENSOR_HW, seed: int = 0) -> None:

@@ -1,0 +1,89 @@
+"""``eventgem evaluate`` with one reference and two queries on generated data: the reference's
+features computed once, the paper-layout table and figure, the latency Hz beside the batched Hz."""
+
+import json
+
+import numpy as np
+import pytest
+
+from eventgem_jax.cli import main
+from eventgem_jax.evaluation import reports
+from eventgem_jax.evaluation.pipeline import write_random_weights
+from eventgem_jax.events import synthetic as S
+
+
+@pytest.fixture(scope="module")
+def three_traverses(tmp_path_factory):
+    root = tmp_path_factory.mktemp("three")
+    ref, qry = S.default_traverses(0)
+    q2 = S.TraverseConfig(name="synthetic_query2", start_utc="2024-05-03T12:00:00", speed_mps=5.0, gain=0.8,
+                          noise_scale=1.5, lateral_m=0.2, seed=7)
+    S.generate_dataset(root / "data", route_seconds=3.0, traverses=(ref, qry, q2), fps=60.0)
+    write_random_weights(root / "weights", models=("ecdpt",), small=True)
+    return root, ref.name, (qry.name, q2.name)
+
+
+@pytest.mark.slow
+def test_two_queries_one_reference(three_traverses, tmp_path, monkeypatch):
+    root, ref, (q1, q2) = three_traverses
+    from eventgem_jax.evaluation import methods
+
+    calls = []
+    real = methods.global_descriptors
+
+    def counting(*a, **kw):
+        calls.append(1)
+        return real(*a, **kw)
+
+    monkeypatch.setattr(methods, "global_descriptors", counting)
+    out = tmp_path / "res"
+    argv = ["evaluate", "--dataset", "brisbane", "--data-root", str(root / "data"), "--reference", ref,
+            "--query", q1, "--query", q2, "--method", "sad", "--method", "global", "--window-ms", "500",
+            "--tolerance-m", "6",
+            "--latency-windows", "2", "--weights", str(root / "weights"), "--no-cache", "--out", str(out), "--quiet"]
+    assert main(argv) == 0
+    # The reference's global descriptors once for both queries, each query's once.
+    assert len(calls) == 3
+    doc = json.loads((out / "results.json").read_text())
+    assert list(doc["queries"]) == [q1, q2] and doc["ground_truth_rule"] == "eventgem-0.1.0"
+    for q in (q1, q2):
+        d = doc["queries"][q]
+        assert list(d["methods"]) == ["sad", "global"]
+        n_q = d["traverse"]["windows"]
+        assert np.load(out / q / "gt.npy").shape == (doc["reference"]["windows"], n_q)
+        for m in d["methods"]:
+            sim = np.load(out / q / f"similarity_{m}.npy")
+            assert sim.shape == (doc["reference"]["windows"], n_q)
+            assert (out / q / f"distance_matrix_{m}.png").stat().st_size > 1000
+            assert d["methods"][m]["hz_batched"] > 0
+    # Summary: R@1 averaged over the two queries; the latency Hz measured on 2 windows per query.
+    for m in ("sad", "global"):
+        s = doc["summary"][m]
+        want = np.mean([doc["queries"][q]["methods"][m]["recall_at"]["1"] for q in (q1, q2)])
+        assert s["recall_at_mean"]["1"] == pytest.approx(want)
+        lat = doc["latency"][m]
+        assert lat["windows"] == 4 and s["hz_latency"] == lat["hz"] > 0
+        assert lat["hz"] == pytest.approx(1e3 / lat["end_to_end"]["mean_ms"])
+    md = (out / "results.md").read_text()
+    assert f"| Method | {q1} R@1 | {q1} R@5 | {q1} R@10 | {q2} R@1 |" in md
+    assert "Hz (latency, batch 1) | Hz (batched) |" in md
+    assert (out / "runtime_vs_recall.png").stat().st_size > 1000 and (out / "recall_at_k.png").stat().st_size > 1000
+
+
+def _doc(values):
+    """A results.json holding R@1 = values[m] on one query (R@5, R@10 = 1)."""
+    methods = {m: {"recall_at": {"1": v, "5": 1.0, "10": 1.0}, "ties_at_k": {"1": 0, "5": 0, "10": 0}}
+               for m, v in values.items()}
+    return {"reference": {"name": "r", "windows": 5}, "recall_tie_rule": "stable",
+            "queries": {"q": {"traverse": {"windows": 5}, "ground_truth": {"rule": "eventgem-0.1.0", "tolerance_m": 70.0},
+                              "methods": methods}},
+            "summary": {m: {"hz_latency": 10.0 * (i + 1), "hz_batched_mean": None} for i, m in enumerate(values)},
+            "latency": {}}
+
+
+def test_table_marks_best_bold_and_second_underlined():
+    md = reports.results_markdown(_doc({"a": 0.5, "b": 0.9, "c": 0.7, "d": 0.9}))
+    rows = {line.split(" | ")[0][2:]: line.split(" | ")[1:] for line in md.splitlines() if line.startswith("| ")}
+    assert rows["b"][0] == rows["d"][0] == "**0.900**" and rows["c"][0] == "<u>0.700</u>" and rows["a"][0] == "0.500"
+    assert rows["a"][1] == "**1.000**"  # all equal: all best
+    assert rows["d"][3] == "**40.00**" and rows["c"][3] == "<u>30.00</u>" and rows["a"][4].startswith("-")

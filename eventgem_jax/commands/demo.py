@@ -6,13 +6,11 @@ weights into ``OUT/weights`` unless ``--weights`` names converted ones; run ``ev
 --dataset brisbane`` on them with ``sad``, ``global``, ``eventgem`` and ``eventgem-d`` into
 ``OUT/results``; print the table and where everything is.
 
-Default budget (under 5 minutes on a 2-core CPU): the full EventGeM-D stack on CPU costs about
-2.5 s per window (Depth AnyEvent's ViT-S about 1.8 s of it), plus about 50 s to generate the
-data and 80 s to initialise the random weights, so the demo evaluates 2000 ms windows (the paper
-uses 50 ms): a one-minute route gives 29 reference and 24 query windows. Measured on this
-project's 2-core machine: see the README. The re-rank shortlist is 10 (the paper's 50 would be
-nearly every reference) and the ground-truth tolerance 20 m (the real benchmark's 70 m would
-cover two fifths of this 360 m route).
+Default budget (a few minutes on a 2-core CPU, figures in the README): the full EventGeM-D
+stack is the costly part on CPU, so the demo evaluates 2000 ms windows (the paper uses 50 ms):
+a one-minute route gives 29 reference and 24 query windows. The re-rank shortlist is 10 (the
+paper's 50 would be nearly every reference) and the ground-truth tolerance 20 m (the real
+benchmark's 70 m would cover two fifths of this 360 m route).
 """
 
 from __future__ import annotations

@@ -74,7 +74,7 @@ def _neg_l1_chunk(refs, qry):
     """-(sum |r - q|) for refs (R, D) x queries (c, D) -> (R, c).
 
     Loops over reference rows, 16 at a time (``lax.map``), so each step is a small
-    (16, c, D) fused reduction: about 10x faster on CPU than one (R, c, D) broadcast.
+    (16, c, D) fused reduction instead of one (R, c, D) broadcast that outgrows the caches.
     """
     return -jax.lax.map(lambda rr: jnp.sum(jnp.abs(rr[None, :] - qry), axis=-1), refs,
                         batch_size=REF_ROWS_PER_STEP)

@@ -74,8 +74,9 @@ def histogram(x, y, p, valid, *, height: int, width: int, order: str = "pos_neg"
     paper's pipeline uses; ``"neg_pos"`` is EventGeM's stream-mode order.
 
     Leading (window) axes are handled natively: all windows go through one flat scatter
-    with per-window segment offsets, which on XLA:CPU is ~1.6x faster than ``vmap``'s
-    batched scatter (``vmap`` still works: it is the same function of one window).
+    with per-window segment offsets, which XLA:CPU runs faster than ``vmap``'s batched
+    scatter (``vmap`` still works: it is the same function of one window; figures in
+    ``experiments/results/design_measurements.md``).
     """
     if order not in POLARITY_ORDERS:
         raise EventGemError(f"unknown polarity order {order!r}; expected one of {POLARITY_ORDERS}")

@@ -116,7 +116,7 @@ class Block(nnx.Module):
     def __init__(self, cfg: DINOv2Config, *, rngs: nnx.Rngs):
         d, eps = cfg.embed_dim, cfg.layer_norm_eps
         self.norm1 = nnx.LayerNorm(d, epsilon=eps, rngs=rngs)
-        # Query halves: 3-5% faster a window on XLA:CPU at 514 tokens (layers.attention).
+        # Query halves where the backend policy asks for them (layers.attention).
         self.attn = Attention(cfg.embed_dim, cfg.num_heads, qkv_bias=cfg.qkv_bias, split_queries=True, rngs=rngs)
         self.ls1 = LayerScale(d)
         self.norm2 = nnx.LayerNorm(d, epsilon=eps, rngs=rngs)

@@ -14,9 +14,9 @@ def gelu(x, approximate: bool = False):
     """torch's ``nn.GELU``: exact ``x/2 (1 + erf(x/sqrt 2))``, or its tanh form when ``approximate``.
 
     The exact form is written as torch writes it, with ``erf``: ``jax.nn.gelu`` goes through
-    ``erfc`` of ``-x/sqrt 2`` instead, whose two-branch rational approximation costs twice
-    as much on XLA:CPU (0.73 vs 0.36 ms on a 514x1536 ViT-S MLP activation, where a bare
-    multiply is 0.28 ms) for no gain in agreement with torch (both within 1.2e-6 of it).
+    ``erfc`` of ``-x/sqrt 2`` instead, whose two-branch rational approximation costs more
+    on XLA:CPU for no gain in agreement with torch (both within 1.2e-6 of it; figures in
+    ``experiments/results/design_measurements.md``).
     """
     if approximate:
         return jax.nn.gelu(x, approximate=True)
@@ -27,9 +27,9 @@ def attention(q, k, v, *, query_chunks: int = 1):
     """Softmax attention over heads-major (B, H, N, Dh) arrays, scale Dh**-0.5 (as torch SDPA).
 
     Written as plain batched matmuls on (B, H, N, Dh) with the softmax normalisation
-    applied after the value product (N x Dh divides instead of N x N): on XLA:CPU this
-    runs about 3x faster than the equivalent einsum over (B, N, H, Dh); the results agree
-    to float32 rounding (~4e-7).
+    applied after the value product (N x Dh divides instead of N x N), which XLA:CPU runs
+    faster than the equivalent einsum over (B, N, H, Dh); the results agree to float32
+    rounding (~4e-7).
 
     ``query_chunks > 1`` splits the queries into that many consecutive runs, each attending
     to all keys as its own graph. Every query row is computed exactly as before
@@ -71,10 +71,9 @@ class PointwiseConv(nnx.Conv):
     """``nn.Conv2d(i, o, 1)``: an ``nnx.Conv`` with a 1x1 kernel (same parameters, ``kernel``
     (1, 1, i, o) and ``bias``), computed as a matmul over the channel axis.
 
-    XLA:CPU runs a 1x1 convolution through its convolution kernel at about half its matmul
-    speed (DPT head shapes: 152x216x64 -> 64 channels 3.5 vs 1.7 ms, 266x378x32 -> 1 channel
-    2.4 vs 0.7 ms). Same result bit for bit at 64 -> 64 channels; at 32 -> 1 within 2.4e-7
-    (another summation order).
+    XLA:CPU runs a 1x1 convolution through its convolution kernel well below its matmul
+    speed (figures in ``experiments/results/design_measurements.md``). Same result bit for
+    bit at 64 -> 64 channels; at 32 -> 1 within 2.4e-7 (another summation order).
     """
 
     def __init__(self, i: int, o: int, *, use_bias: bool = True, rngs: nnx.Rngs):

@@ -9,7 +9,7 @@ import pytest
 from conftest import shared_path
 
 from eventgem_jax.cli import main
-from eventgem_jax.evaluation.methods import METHODS, MethodResult, register_method
+from eventgem_jax.evaluation.methods import MethodResult, register_method, unregister_method
 
 
 def test_frames_lens_end_to_end(tmp_path, capsys):
@@ -64,7 +64,7 @@ def test_registered_method_is_used(tmp_path):
         assert doc["methods"]["oracle-test"]["recall_at"]["1"] == 1.0
         assert doc["methods"]["oracle-test"]["hz"] == pytest.approx(100 / 0.01)
     finally:
-        METHODS.pop("oracle-test")
+        unregister_method("oracle-test")
 
 
 def _brisbane_traverse(root, name, t0_s, seed):

@@ -41,7 +41,7 @@ methods (--method, repeatable): """
 
 
 def add_arguments(p) -> None:
-    p.description = DESCRIPTION + "\n" + "\n".join(f"  {m.name:<17} {m.help}" for m in METHODS.values())
+    p.description = DESCRIPTION + "\n" + "\n".join(f"  {m.name:<24} {m.help}" for m in METHODS.values())
     p.epilog = OUTPUTS
     p.add_argument("--dataset", required=True, choices=("brisbane", "nsavp", "fast-slow", "generic", "frames"))
     p.add_argument("--data-root", default=None, help="dataset folder (not for generic)")
@@ -72,6 +72,9 @@ def add_arguments(p) -> None:
     p.add_argument("--top-k", type=int, default=50, help="shortlist length for the re-ranks (default 50)")
     p.add_argument("--ransac-hypotheses", type=int, default=1000,
                    help="homography RANSAC samples per pair (default 1000; the authors' OpenCV call uses 100)")
+    p.add_argument("--rerank-alpha", type=float, default=0.05,
+                   help="keypoint re-rank weight: distance -= alpha * inliers (default 0.05, EventGeM's; the "
+                        "authors' baseline re-rank script eventgem/rerank.py defaults to 0.5 with --top-k 100)")
     p.add_argument("--tencode", choices=("eventgem-0.1.0", "paper"), default="eventgem-0.1.0",
                    help="eventgem-d: the Tencode EventGeM 0.1.0 feeds its depth model (default; G is constant) "
                         "or the paper's equation")

@@ -47,6 +47,7 @@ class EvalConfig:
     gem: str | None = None
     top_k: int = 50
     ransac_hypotheses: int = 1000
+    rerank_alpha: float = 0.05
     tencode: str = "eventgem-0.1.0"
     sad_size: str = "32x32"
     sparse_pixels: int = 100

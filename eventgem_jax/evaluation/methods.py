@@ -8,6 +8,20 @@ Shipped: the weight-free baselines ``sad`` (this project's definition: neither E
 nor Event-LAB defines one) and ``sparse-event-vpr``, and the network methods ``global``,
 ``superevent``, ``eventgem`` and ``eventgem-d``, whose per-traverse features go through
 :func:`~eventgem_jax.evaluation.context.cached_features`.
+
+**"+rerank" rows.** The paper re-ranks every baseline's top-k with SuperEvent keypoints and
+RANSAC, as EventGeM re-ranks its global shortlist. ``register_method(NAME, fn, ...)`` also
+registers ``NAME+rerank`` (unless ``rerank=False``): it runs NAME (once per run: a method's
+result is kept in the run's memo, ``RunContext.features[("method", NAME)]``, so ``NAME`` and
+``NAME+rerank`` in one run share it), takes distance = 1 - similarity, and applies
+:func:`~eventgem_jax.evaluation.pipeline.eventgem_rank`'s keypoint re-rank to each query's
+``--top-k`` shortlist (``distance - --rerank-alpha * inliers``; the SuperEvent keypoint sets
+are the ones ``eventgem`` uses, shared through the same memo). Its stages are NAME's plus the
+query side's keypoints and re-rank; it saves NAME's similarity as ``before_rerank``. A new
+method needs nothing else for its +rerank row, only event traverses (keypoints are built
+from events) and a similarity of the traverses' window counts. The network methods that
+already re-rank (``eventgem``, ``eventgem-d``, ``superevent*``) and ``global`` (whose
+re-rank is ``eventgem``) are registered with ``rerank=False``.
 """
 
 from __future__ import annotations
@@ -68,14 +82,49 @@ class Method:
     fn: Callable[[EvalContext], MethodResult]
     help: str
     models: tuple[str, ...] = ()
+    base: str | None = None  # NAME+rerank rows: NAME
 
 
 METHODS: dict[str, Method] = {}
+RERANK_SUFFIX = "+rerank"
 
 
-def register_method(name: str, fn, *, help: str = "", models: tuple[str, ...] = ()) -> None:
-    """Adds (or replaces) a method in :data:`METHODS`."""
-    METHODS[name] = Method(name=name, fn=fn, help=help, models=tuple(models))
+def register_method(name: str, fn, *, help: str = "", models: tuple[str, ...] = (), rerank: bool = True) -> None:
+    """Adds (or replaces) a method in :data:`METHODS`; with ``rerank``, also ``NAME+rerank``
+    (module docstring). ``fn``'s result is computed at most once per run and shared."""
+    if name.endswith(RERANK_SUFFIX):
+        raise EventGemError(f"method names may not end in {RERANK_SUFFIX!r} (that row is made by register_method)")
+    METHODS[name] = Method(name=name, fn=_shared(name, fn), help=help, models=tuple(models))
+    row = name + RERANK_SUFFIX
+    METHODS.pop(row, None)
+    if rerank:
+        METHODS[row] = Method(name=row, fn=rerank_row(name),
+                              help=f"{name}, its top --top-k re-ranked with SuperEvent keypoint inliers",
+                              models=tuple(dict.fromkeys((*models, "superevent"))), base=name)
+
+
+def unregister_method(name: str) -> None:
+    """Removes a method and its +rerank row."""
+    METHODS.pop(name, None)
+    METHODS.pop(name + RERANK_SUFFIX, None)
+
+
+def _shared(name, fn):
+    """``fn`` computed at most once per run: its result (and the window counts it set) kept
+    in the run's memo, so ``NAME`` and ``NAME+rerank`` share it."""
+
+    def run(ctx: EvalContext) -> MethodResult:
+        key = ("method", name)
+        sides = (ctx.reference, ctx.query)
+        if key not in ctx.run.features:
+            res = fn(ctx)
+            ctx.run.features[key] = (res, tuple((td.n, td.t_start_us) for td in sides))
+        res, counts = ctx.run.features[key]
+        for td, (n, starts) in zip(sides, counts):
+            td.n, td.t_start_us = n, starts
+        return res
+
+    return run
 
 
 def method_models(name: str) -> tuple[str, ...]:
@@ -151,13 +200,6 @@ def method_sparse(ctx: EvalContext) -> MethodResult:
                                            "pixels_yx": pix.tolist(), "similarity": "-sum |a-b| over the pixels"})
 
 
-register_method("sad", method_sad,
-                help="sum of absolute differences of normalised, downsampled frames (this project's definition: "
-                     "neither EventGeM's code nor Event-LAB defines SAD)")
-register_method("sparse-event-vpr", method_sparse,
-                help="Fischer & Milford 2022: SAD over ~100 informative pixels chosen on the reference")
-
-
 # --------------------------------------------------------------------------- the network methods
 
 
@@ -207,6 +249,12 @@ def depth_features(ctx: EvalContext, side: str):
         mesh=ctx.run.mesh, cache=cache, progress=progress))
 
 
+def rank_config(ctx: EvalContext) -> RankConfig:
+    """The keypoint / depth re-rank settings of the run's options."""
+    c = ctx.config
+    return RankConfig(top_k=c.top_k, hypotheses=c.ransac_hypotheses, seed=c.seed, alpha=c.rerank_alpha)
+
+
 def _check_same_count(name, a, b, what):
     if len(a) != len(b):
         raise EventGemError(f"--method {name}: {len(a)} {what} windows but {len(b)} global windows; "
@@ -228,7 +276,7 @@ def _model_method(name):
                      for k in (f"reference/{s}", f"query/{s}")}
             return MethodResult(sim, query.totals(), per_window=dict(query.per_window), features=feats, **kw)
 
-        cfg = RankConfig(top_k=ctx.config.top_k, hypotheses=ctx.config.ransac_hypotheses, seed=ctx.config.seed)
+        cfg = rank_config(ctx)
         if name == "superevent":
             # The paper's SuperEvent baseline: every query matched against every reference.
             kr, _ = keypoint_features(ctx, "reference")
@@ -276,12 +324,71 @@ def _model_method(name):
     return run
 
 
+
+
+# --------------------------------------------------------------------------- NAME+rerank rows
+
+
+def _add_stages(res: MethodResult, timer: Timed) -> tuple[dict, dict]:
+    """``res``'s stages plus ``timer``'s (summed per stage), and the per-window samples of
+    both; a stage that ``res`` times as a whole keeps totals only (no partial samples)."""
+    stages = dict(res.stages)
+    for k, v in timer.totals().items():
+        stages[k] = stages.get(k, 0.0) + v
+    per_window = {k: list(v) for k, v in res.per_window.items()}
+    for k, row in timer.per_window.items():
+        if k in res.stages and k not in res.per_window:
+            continue
+        old = per_window.get(k, [])
+        n = max(len(old), len(row))
+        per_window[k] = [(old[i] if i < len(old) else 0.0) + (row[i] if i < len(row) else 0.0) for i in range(n)]
+    return stages, per_window
+
+
+def rerank_row(base: str):
+    """The ``BASE+rerank`` method: BASE's similarity, each query's top-k re-ranked by SuperEvent
+    keypoint inliers exactly as ``eventgem`` re-ranks ``global`` (module docstring)."""
+    name = base + RERANK_SUFFIX
+
+    def run(ctx: EvalContext) -> MethodResult:
+        _needs_events(ctx, name)
+        res = METHODS[base].fn(ctx)
+        sim = np.asarray(res.similarity, np.float32)
+        kr, _ = keypoint_features(ctx, "reference")
+        kq, qt = keypoint_features(ctx, "query")
+        if sim.shape != (len(kr.valid), len(kq.valid)):
+            raise EventGemError(f"--method {name}: {base} gave a {sim.shape} similarity but the traverses have "
+                                f"{len(kr.valid)} x {len(kq.valid)} keypoint windows")
+        cfg = rank_config(ctx)
+        timer = Timed()
+        timer.merge(qt)
+        out = eventgem_rank(sim, kr, kq, config=cfg, timer=timer)
+        stages, per_window = _add_stages(res, timer)
+        feats = {**res.features, **{k: ctx.run.feature_report[k] for k in ("reference/keypoints", "query/keypoints")}}
+        query_stages = None if res.query_stages is None else tuple(dict.fromkeys((*res.query_stages, *timer.seconds)))
+        info = {"base": base, "base_info": res.info, "top_k": cfg.top_k, "alpha": cfg.alpha,
+                "ransac_hypotheses": cfg.hypotheses,
+                "similarity": f"{base}'s similarity; shortlist entries 1 - (1 - similarity - alpha * inliers)"}
+        return MethodResult(out["keypoints"], stages, query_stages=query_stages, matrices={"before_rerank": sim},
+                            info=info, per_window=per_window, features=feats,
+                            examples={"keypoints": dict(sim=sim, kp_ref=kr, kp_qry=kq, config=cfg)})
+
+    return run
+
+
+# --------------------------------------------------------------------------- the registry's contents
+
+register_method("sad", method_sad,
+                help="sum of absolute differences of normalised, downsampled frames (this project's definition: "
+                     "neither EventGeM's code nor Event-LAB defines SAD)")
+register_method("sparse-event-vpr", method_sparse,
+                help="Fischer & Milford 2022: SAD over ~100 informative pixels chosen on the reference")
 register_method("global", _model_method("global"), help="ECDPT ViT-S/16 + GeM, cosine similarity",
-                models=("ecdpt",))
+                models=("ecdpt",), rerank=False)
 register_method("superevent", _model_method("superevent"),
                 help="SuperEvent keypoints matched query x every reference (homography inliers)",
-                models=("superevent",))
+                models=("superevent",), rerank=False)
 register_method("eventgem", _model_method("eventgem"), help="global + keypoint re-rank of the top-k",
-                models=("ecdpt", "superevent"))
+                models=("ecdpt", "superevent"), rerank=False)
 register_method("eventgem-d", _model_method("eventgem-d"), help="eventgem + depth SSIM re-rank",
-                models=("ecdpt", "superevent", "depthanyevent"))
+                models=("ecdpt", "superevent", "depthanyevent"), rerank=False)

@@ -36,7 +36,8 @@ CURVE_KS = (1, 2, 5, 10, 20, 50)  # Recall@K curve; 1, 5, 10 are the reported fi
 def check_config(cfg: EvalConfig) -> None:
     """Refuses bad options before any work is done."""
     for name, v in (("--window-ms", cfg.window_ms), ("--sparse-pixels", cfg.sparse_pixels), ("--top-k", cfg.top_k),
-                    ("--ransac-hypotheses", cfg.ransac_hypotheses), ("--batch-size", cfg.batch_size)):
+                    ("--ransac-hypotheses", cfg.ransac_hypotheses), ("--batch-size", cfg.batch_size),
+                    ("--rerank-alpha", cfg.rerank_alpha)):
         if not v > 0:
             raise EventGemError(f"{name} must be positive, got {v}")
     if cfg.max_windows is not None and cfg.max_windows <= 0:

@@ -10,14 +10,24 @@ EventGeM (``feature_extraction.py``, keypoint re-rank) matches with
 ``m.distance < ratio * n.distance`` (Lowe's test, ratio 0.8). :func:`ratio_test_matches`
 is that rule; ``mutual=True`` additionally requires the match to be the reference
 keypoint's own nearest query keypoint.
+
+The paper's "SuperEvent alone" baseline matches "keypoint descriptors using the Brute-Force
+matcher from OpenCV": EventGeM's only implementation (``streamutils/stream.py``,
+``bruteforce``) is ``cv2.BFMatcher(cv2.NORM_L2, crossCheck=True).match(query, ref)`` with the
+pair's distance = the mean L2 distance of the cross-checked matches (1.0 without any), no
+ratio test and no RANSAC: :func:`crosscheck_matches`, :func:`crosscheck_distance` and, for one
+query against a whole reference set, :func:`crosscheck_distances`.
 """
 
 from __future__ import annotations
 
+import functools
+
 import jax
 import jax.numpy as jnp
 
-__all__ = ["clean_valid", "l2_distances", "ratio_test_matches"]
+__all__ = ["clean_valid", "crosscheck_distance", "crosscheck_distances", "crosscheck_matches", "l2_distances",
+           "ratio_test_matches"]
 
 
 def clean_valid(desc: jax.Array, valid: jax.Array) -> jax.Array:
@@ -77,3 +87,67 @@ def ratio_test_matches(
         back = jnp.argmin(dq, axis=0)
         good = good & (back[nn] == jnp.arange(d.shape[0]))
     return nn, good
+
+
+def crosscheck_matches(
+    desc_q: jax.Array,
+    valid_q: jax.Array,
+    desc_r: jax.Array,
+    valid_r: jax.Array,
+) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """Cross-checked nearest neighbours, as ``cv2.BFMatcher(cv2.NORM_L2, crossCheck=True).match``.
+
+    Query keypoint i matches reference keypoint j = its nearest valid one when i is also j's
+    nearest valid query keypoint (the lower index wins a tie, as OpenCV's strict ``<`` scan).
+
+    Args:
+      desc_q, valid_q: query descriptors (nq, d) and validity (nq,).
+      desc_r, valid_r: reference descriptors (nr, d) and validity (nr,).
+
+    Returns:
+      nn (nq,) int32 the nearest valid reference keypoint, matched (nq,) bool, and dist (nq,)
+      float32 the L2 distance to nn computed directly (sqrt of the summed squares, as OpenCV
+      reports it, not from the matmul expansion used to rank).
+    """
+    valid_q = clean_valid(desc_q, valid_q)
+    valid_r = clean_valid(desc_r, valid_r)
+    d = l2_distances(desc_q, desc_r)
+    d = jnp.where(valid_q[:, None] & valid_r[None, :], d, jnp.inf)
+    nn = jnp.argmin(d, axis=1).astype(jnp.int32)
+    back = jnp.argmin(d, axis=0).astype(jnp.int32)
+    rows = jnp.arange(d.shape[0], dtype=jnp.int32)
+    matched = valid_q & valid_r[nn] & (back[nn] == rows)
+    q = jnp.where(jnp.isfinite(desc_q), desc_q, 0.0).astype(jnp.float32)
+    r = jnp.where(jnp.isfinite(desc_r), desc_r, 0.0).astype(jnp.float32)
+    dist = jnp.sqrt(jnp.sum(jnp.square(q - r[nn]), axis=-1))
+    return nn, matched, dist
+
+
+def crosscheck_distance(desc_q, valid_q, desc_r, valid_r, *, empty: float = 1.0) -> tuple[jax.Array, jax.Array]:
+    """EventGeM's SuperEvent-alone distance of one pair (``streamutils/stream.py``, ``bruteforce``):
+    the mean L2 distance over the cross-checked matches, ``empty`` (the authors' 1.0) when none.
+
+    Returns:
+      (distance () float32, matches () int32).
+    """
+    _, matched, dist = crosscheck_matches(desc_q, valid_q, desc_r, valid_r)
+    n = jnp.sum(matched).astype(jnp.int32)
+    total = jnp.sum(jnp.where(matched, dist, 0.0))
+    return jnp.where(n > 0, total / jnp.maximum(n, 1).astype(jnp.float32), jnp.float32(empty)), n
+
+
+@functools.partial(jax.jit, static_argnames=("empty", "refs_per_step"))
+def crosscheck_distances(desc_q, valid_q, descs_r, valids_r, *, empty: float = 1.0, refs_per_step: int = 64):
+    """:func:`crosscheck_distance` of one query against every reference, under one jit.
+
+    Args:
+      desc_q, valid_q: (nq, d), (nq,) the query's keypoints.
+      descs_r, valids_r: (R, nr, d), (R, nr) every reference's.
+      empty: the distance of a pair without a cross-checked match.
+      refs_per_step: references per step of the ``lax.map`` (bounds the (step, nq, nr) block).
+
+    Returns:
+      (distances (R,) float32, matches (R,) int32).
+    """
+    pair = functools.partial(crosscheck_distance, desc_q, valid_q, empty=empty)
+    return jax.lax.map(lambda a: pair(*a), (descs_r, valids_r), batch_size=refs_per_step)

@@ -1,0 +1,134 @@
+"""The method registry's derived rows (``NAME+rerank``) and the paper's method definitions.
+
+References: the +rerank row against ``eventgem`` (the same re-rank applied to ``global``) and
+against the inlier count a traverse matched with itself must give (every valid keypoint
+matches itself, the homography is the identity, so inliers = valid keypoints).
+"""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from conftest import shared_path
+
+from eventgem_jax.cli import main
+from eventgem_jax.errors import EventGemError
+from eventgem_jax.evaluation.methods import METHODS, RERANK_SUFFIX, MethodResult, register_method, unregister_method
+from eventgem_jax.evaluation.pipeline import Timed, keypoint_sets, write_random_weights
+from eventgem_jax.events.readers import open_events
+from eventgem_jax.events.synthetic import write_uniform_events
+
+
+@pytest.fixture(scope="module")
+def weights(tmp_path_factory):
+    root = tmp_path_factory.mktemp("weights")
+    write_random_weights(root, small=True, models=("ecdpt", "superevent"))
+    return root
+
+
+@pytest.fixture(scope="module")
+def traverse(tmp_path_factory):
+    d = tmp_path_factory.mktemp("trav")
+    write_uniform_events(d / "a.npz", 60_000, duration_us=250_000, seed=0)
+    (d / "a.csv").write_text("t,x,y\n0,0,0\n0.125,50,0\n0.25,100,0\n")
+    return d
+
+
+def _generic(traverse, weights, *methods, extra=()):
+    args = ["evaluate", "--dataset", "generic", "--reference", str(traverse / "a.npz"), "--query",
+            str(traverse / "a.npz"), "--reference-pose", str(traverse / "a.csv"), "--query-pose",
+            str(traverse / "a.csv"), "--tolerance-m", "5", "--weights", str(weights), "--quiet", *extra]
+    for m in methods:
+        args += ["--method", m]
+    return args
+
+
+def test_registering_a_method_adds_its_rerank_row():
+    assert METHODS["sad+rerank"].models == ("superevent",) and METHODS["sad+rerank"].base == "sad"
+    assert METHODS["sparse-event-vpr+rerank"].models == ("superevent",)
+    assert not any(f"{m}{RERANK_SUFFIX}" in METHODS for m in ("global", "eventgem", "eventgem-d", "superevent"))
+    register_method("toy-test", lambda ctx: None, help="test only", models=("ecdpt",))
+    try:
+        assert METHODS["toy-test+rerank"].models == ("ecdpt", "superevent")
+        register_method("toy-test", lambda ctx: None, rerank=False)  # replacing it drops the row
+        assert "toy-test+rerank" not in METHODS
+    finally:
+        unregister_method("toy-test")
+    assert "toy-test" not in METHODS
+    with pytest.raises(EventGemError, match="may not end in"):
+        register_method("x+rerank", lambda ctx: None)
+
+
+def test_rerank_row_needs_events(tmp_path, capsys):
+    root = shared_path("data", "lens_speck_example")
+    rc = main(["evaluate", "--dataset", "frames", "--data-root", str(root), "--reference", "example-reference",
+               "--query", "example-query", "--method", "sad+rerank", "--weights", str(tmp_path), "--out",
+               str(tmp_path / "o"), "--quiet"])
+    err = capsys.readouterr().err
+    assert rc == 2 and ("needs event traverses" in err or "superevent" in err) and not (tmp_path / "o").exists()
+
+
+@pytest.mark.slow
+def test_rerank_rows_are_eventgems_rerank(tmp_path, weights, traverse):
+    # A copy of `global` gets a +rerank row: it must be `eventgem`, bit for bit.
+    register_method("global-copy-test", METHODS["global"].fn, models=("ecdpt",))
+    try:
+        out = tmp_path / "o"
+        assert main(_generic(traverse, weights, "sad", "sad+rerank", "eventgem", "global-copy-test+rerank",
+                             extra=("--top-k", "3", "--out", str(out)))) == 0
+    finally:
+        unregister_method("global-copy-test")
+    doc = json.loads((out / "results.json").read_text())
+    np.testing.assert_array_equal(np.load(out / "similarity_global-copy-test+rerank.npy"),
+                                  np.load(out / "similarity_eventgem.npy"))
+    sad = np.load(out / "similarity_sad.npy")
+    np.testing.assert_array_equal(np.load(out / "similarity_sad+rerank_before_rerank.npy"), sad)
+    diff = np.load(out / "similarity_sad+rerank.npy").astype(np.float64) - sad
+    top = np.argsort(-sad, axis=0, kind="stable")[:3]
+    inside = np.zeros(sad.shape, bool)
+    inside[top, np.arange(sad.shape[1])] = True
+    assert not diff[~inside].any()  # outside each query's top-3 nothing moves
+    # Inside: + alpha * inliers. A window matched with itself: every valid keypoint is its own
+    # nearest neighbour at distance 0 (ratio test passes) and the identity homography fits all.
+    kps, _ = keypoint_sets(lambda: open_events(traverse / "a.npz"), str(weights / "superevent"), height=260,
+                           width=346, window_kw={"window_us": 50_000}, timer=Timed())
+    n_valid = kps.valid.sum(1)
+    assert (n_valid > 4).all()
+    for q in range(sad.shape[1]):
+        assert inside[q, q]  # identical windows: SAD's best reference is the query itself
+        assert diff[q, q] == pytest.approx(0.05 * n_valid[q], abs=1e-4)
+    rec = doc["methods"]["sad+rerank"]
+    assert rec["info"]["base"] == "sad" and rec["hz"] > 0
+    assert set(rec["stages"]) >= {"representations", "features", "matching", "keypoints", "rerank"}
+    assert rec["stages"]["features"]["total_s"] == doc["methods"]["sad"]["stages"]["features"]["total_s"]
+    # --rerank-alpha scales the bonus (features from the cache).
+    assert main(_generic(traverse, weights, "sad+rerank", extra=("--top-k", "3", "--rerank-alpha", "0.5", "--out",
+                                                              str(tmp_path / "a")))) == 0
+    d2 = np.load(tmp_path / "a" / "similarity_sad+rerank.npy").astype(np.float64) - sad
+    np.testing.assert_allclose(np.diag(d2), 0.5 * n_valid, atol=1e-3)
+
+
+def test_method_results_are_shared_within_a_run(tmp_path):
+    root = shared_path("data", "lens_speck_example")
+    calls = []
+
+    def counted(ctx):
+        calls.append(1)
+        n = sum(len(b) for b in ctx.reference.count_batches())
+        m = sum(len(b) for b in ctx.query.count_batches())
+        return MethodResult(np.eye(n, m, dtype=np.float32), {"matching": 0.01})
+
+    register_method("counted-test", counted)
+    register_method("counted-copy-test", METHODS["counted-test"].fn)
+    try:
+        assert main(["evaluate", "--dataset", "frames", "--data-root", str(root), "--reference", "example-reference",
+                     "--query", "example-query", "--method", "counted-test", "--method", "counted-copy-test",
+                     "--out", str(tmp_path / "o"), "--quiet"]) == 0
+    finally:
+        unregister_method("counted-test")
+        unregister_method("counted-copy-test")
+    assert len(calls) == 1
+    doc = json.loads((tmp_path / "o" / "results.json").read_text())
+    assert doc["methods"]["counted-copy-test"]["recall_at"]["1"] == 1.0

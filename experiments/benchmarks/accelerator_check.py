@@ -173,7 +173,8 @@ def main(argv=None) -> int:
 
     check.run("localiser", 1, localiser)
     ok = all(r["ok"] for r in check.rows)
-    print(f"\n| stage | batch | {check.candidate.platform} ms/window | cpu ms/window | max diff | tolerance | ok |")
+    print(f"\n| stage | batch | {check.candidate.platform} ({check.cand_policy} policy) ms/window | "
+          f"cpu (cpu policy) ms/window | max diff | tolerance | ok |")
     print("|---|---|---|---|---|---|---|")
     for r in check.rows:
         print(f"| {r['stage']} | {r['batch']} | {r['candidate_ms_per_window']:.2f} | {r['cpu_ms_per_window']:.2f} | "

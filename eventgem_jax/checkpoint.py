@@ -24,7 +24,7 @@ from flax import nnx
 
 from eventgem_jax import __version__
 from eventgem_jax.errors import EventGemError
-from eventgem_jax.fsutil import atomic_dir
+from eventgem_jax.fsutil import atomic_dir, read_json_record
 
 META_FILE = "eventgem_weights.json"
 FORMAT_VERSION = 1
@@ -90,28 +90,6 @@ def sha256_tree(root) -> str:
                 for block in iter(lambda: fh.read(1 << 20), b""):
                     h.update(block)
     return h.hexdigest()
-
-
-def read_json_record(directory, name: str, *, label: str, fmt: int, kind: str | None = None,
-                     record: str = "manifest", missing: str | None = None) -> dict:
-    """Reads the versioned JSON record ``directory/name`` (weights metadata, bank and artefact
-    manifests, train-gem results): clear errors when it is missing, unreadable, of another
-    ``kind`` (checked first, so a wrong folder is named as such) or of another format.
-    ``label`` names the folder's kind in messages ("weights", "bank", ...); ``missing`` what
-    the folder is not when the record is absent (default "an eventgem LABEL")."""
-    path = os.path.join(os.fspath(directory), name)
-    if not os.path.isfile(path):
-        raise EventGemError(f"{os.fspath(directory)}: not {missing or f'an eventgem {label}'} (no {name})")
-    try:
-        with open(path, encoding="utf-8") as f:
-            doc = json.load(f)
-    except (OSError, json.JSONDecodeError) as exc:
-        raise EventGemError(f"{path}: unreadable {record} ({exc})") from None
-    if kind is not None and doc.get("kind") != kind:
-        raise EventGemError(f"{directory}: holds an eventgem {doc.get('kind')!r}, not a {kind}")
-    if doc.get("format") != fmt:
-        raise EventGemError(f"{directory}: {label} format {doc.get('format')!r}, this version reads {fmt}")
-    return doc
 
 
 def read_meta(directory) -> dict:

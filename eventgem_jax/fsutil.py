@@ -1,4 +1,5 @@
-"""Atomic writes: build a file or a directory beside its target, then rename it into place.
+"""Atomic writes (build a file or a directory beside its target, then rename it into place),
+and reading the versioned JSON records those directories carry.
 
 A reader (or a later run) sees either the old target or the complete new one, never a
 half-written one, and a failure leaves no temporary file or folder behind. Overwrite checks
@@ -8,9 +9,12 @@ and their messages stay with the callers.
 from __future__ import annotations
 
 import contextlib
+import json
 import os
 import shutil
 import tempfile
+
+from eventgem_jax.errors import EventGemError
 
 
 @contextlib.contextmanager
@@ -63,3 +67,25 @@ def atomic_write_file(path, write, *, suffix: str = "") -> None:
     finally:
         if os.path.exists(tmp):
             os.remove(tmp)
+
+
+def read_json_record(directory, name: str, *, label: str, fmt: int, kind: str | None = None,
+                     record: str = "manifest", missing: str | None = None) -> dict:
+    """Reads the versioned JSON record ``directory/name`` (weights metadata, bank and artefact
+    manifests, train-gem results): clear errors when it is missing, unreadable, of another
+    ``kind`` (checked first, so a wrong folder is named as such) or of another format.
+    ``label`` names the folder's kind in messages ("weights", "bank", ...); ``missing`` what
+    the folder is not when the record is absent (default "an eventgem LABEL")."""
+    path = os.path.join(os.fspath(directory), name)
+    if not os.path.isfile(path):
+        raise EventGemError(f"{os.fspath(directory)}: not {missing or f'an eventgem {label}'} (no {name})")
+    try:
+        with open(path, encoding="utf-8") as f:
+            doc = json.load(f)
+    except (OSError, json.JSONDecodeError) as exc:
+        raise EventGemError(f"{path}: unreadable {record} ({exc})") from None
+    if kind is not None and doc.get("kind") != kind:
+        raise EventGemError(f"{directory}: holds an eventgem {doc.get('kind')!r}, not a {kind}")
+    if doc.get("format") != fmt:
+        raise EventGemError(f"{directory}: {label} format {doc.get('format')!r}, this version reads {fmt}")
+    return doc

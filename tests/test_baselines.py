@@ -9,19 +9,19 @@ from conftest import shared_path
 
 from eventgem_jax.errors import EventGemError
 from eventgem_jax.evaluation.baselines import (
-    area_matrix,
     sad_similarity,
     saliency_probabilities,
     select_sparse_pixels,
     sparse_event_vpr_similarity,
 )
 from eventgem_jax.evaluation.metrics import recall_at_k
+from eventgem_jax.frames.resize import area_weights
 
 
 @pytest.mark.parametrize("hw,out", [((80, 80), (32, 32)), ((260, 346), (30, 40)), ((7, 9), (7, 9))])
 def test_area_downsampling_equals_opencv_inter_area(hw, out):
     img = np.random.default_rng(1).random(hw).astype(np.float32) * 10
-    ours = area_matrix(hw[0], out[0]) @ img @ area_matrix(hw[1], out[1]).T
+    ours = area_weights(hw[0], out[0]) @ img @ area_weights(hw[1], out[1]).T
     ref = cv2.resize(img, (out[1], out[0]), interpolation=cv2.INTER_AREA)
     np.testing.assert_allclose(ours, ref, atol=2e-4)
 

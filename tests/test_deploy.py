@@ -17,7 +17,11 @@ import numpy as np
 import pytest
 
 from eventgem_jax.cli import main
-from eventgem_jax.deploy import export as D
+from eventgem_jax.deploy.artefact import Artefact
+from eventgem_jax.deploy.bank import bank_inputs, build_bank, load_bank, save_bank
+from eventgem_jax.deploy.export import export_query, save_artefact
+from eventgem_jax.deploy.localize import latency_summary, localize
+from eventgem_jax.deploy.query import live_query, state_names
 from eventgem_jax.errors import EventGemError
 from eventgem_jax.evaluation.pipeline import Timed, global_descriptors, write_random_weights
 from eventgem_jax.events.readers import open_events
@@ -83,7 +87,7 @@ def _windows(path, window_us=50_000):
 
 
 def test_bank_contents(bank, weights, traverse):
-    b = D.load_bank(bank)
+    b = load_bank(bank)
     assert b.size == 4 and b.method == "global"  # floor(0.25 s / 50 ms) minus the partial last window
     np.testing.assert_array_equal(b.arrays["t_start_us"], [0, 50_000, 100_000, 150_000])
     # positions at the window centres (25, 75, 125, 175 ms) on x = 400 t
@@ -106,12 +110,12 @@ def test_bank_refuses_existing_and_leaves_nothing_on_failure(tmp_path, bank, tra
 
 
 def test_artefact_matches_live_pipeline(artefact, bank, traverse):
-    art = D.Artefact(artefact)
+    art = Artefact(artefact)
     assert art.manifest["platforms"] == ["cpu", "cuda", "tpu"]  # lowered for all three; only cpu runs here
     assert art.stage_names == ("representations", "global", "rank") and art.manifest["format"] == 2
-    fused = D.Artefact(artefact, timing="fused")
+    fused = Artefact(artefact, timing="fused")
     assert fused.stage_names == ("query",)
-    b = D.load_bank(bank)
+    b = load_bank(bank)
     ref = b.arrays["descriptors"]
     bank_arr = np.zeros((BANK, ref.shape[1]), np.float32)
     bank_arr[:len(ref)] = ref
@@ -144,14 +148,14 @@ def test_artefact_refuses_other_formats(artefact, tmp_path):
     man = json.loads((tmp_path / "old" / "manifest.json").read_text())
     (tmp_path / "old" / "manifest.json").write_text(json.dumps(dict(man, format=1)))
     with pytest.raises(EventGemError, match="artefact format 1, this version reads 2"):
-        D.Artefact(tmp_path / "old")
+        Artefact(tmp_path / "old")
     (tmp_path / "old" / "manifest.json").write_text(json.dumps(dict(man, fused=None)))
     with pytest.raises(EventGemError, match="holds no fused function"):
-        D.Artefact(tmp_path / "old", timing="fused")
+        Artefact(tmp_path / "old", timing="fused")
 
 
 def test_artefact_refuses_other_shapes(artefact):
-    art = D.Artefact(artefact)
+    art = Artefact(artefact)
     inp = {k: np.zeros(s, d) for k, (s, d) in art.signature.items()}
     bad = dict(inp, x=np.zeros(CAP + 1, np.int16))
     with pytest.raises(EventGemError, match=r"x \(16385,\) int16 \(expected \(16384,\) int16\)"):
@@ -215,13 +219,13 @@ def test_localize_refuses_other_weights(tmp_path, artefact, bank, traverse, caps
 
 
 def test_localize_reports_overfull_windows_and_keeps_going(weights, bank, traverse):
-    b = D.load_bank(bank)
+    b = load_bank(bank)
     counts = [len(w.events) for w in _windows(traverse / "a.npz")]
     cap = int(np.median(counts))  # some windows fit, some do not
-    live, _ = D.live_query(weights, sensor_hw=(260, 346), top_k=K)
+    live, _ = live_query(weights, sensor_hw=(260, 346), top_k=K)
     out = []
-    D.localize(open_events(traverse / "a.npz"), b, live, capacity=cap, window_kw={"window_us": 50_000},
-               emit=out.append)
+    localize(open_events(traverse / "a.npz"), b, live, capacity=cap, window_kw={"window_us": 50_000},
+             emit=out.append)
     out = _per_window(out)
     assert [("error" in r) for r in out] == [c > cap for c in counts]
     assert all("holds" in r["error"] for r in out if "error" in r)
@@ -229,8 +233,8 @@ def test_localize_reports_overfull_windows_and_keeps_going(weights, bank, traver
 
 
 def test_localize_realtime_paces_at_the_recorded_rate(weights, bank, traverse):
-    b = D.load_bank(bank)
-    live, _ = D.live_query(weights, sensor_hw=(260, 346), top_k=K)
+    b = load_bank(bank)
+    live, _ = live_query(weights, sensor_hw=(260, 346), top_k=K)
     now, waits = [0.0], []
 
     def clock():
@@ -241,8 +245,8 @@ def test_localize_realtime_paces_at_the_recorded_rate(weights, bank, traverse):
         now[0] += dt
 
     out = []
-    D.localize(open_events(traverse / "a.npz"), b, live, capacity=None, window_kw={"window_us": 50_000},
-               emit=out.append, realtime=True, clock=clock, sleep=sleep)
+    localize(open_events(traverse / "a.npz"), b, live, capacity=None, window_kw={"window_us": 50_000},
+             emit=out.append, realtime=True, clock=clock, sleep=sleep)
     # a frozen clock: window i waits until (i + 1) * 50 ms after the start, once each
     np.testing.assert_allclose(np.cumsum(waits), [0.05, 0.10, 0.15, 0.20], atol=1e-12)
     assert len(_per_window(out)) == 4
@@ -250,7 +254,7 @@ def test_localize_realtime_paces_at_the_recorded_rate(weights, bank, traverse):
 
 def test_latency_summary_against_numpy():
     v = [0.01, 0.02, 0.03, 0.2, 0.06]
-    s = D.latency_summary({"end_to_end": v, "query": v}, budget_s=0.05)
+    s = latency_summary({"end_to_end": v, "query": v}, budget_s=0.05)
     e = s["stages"]["end_to_end"]
     np.testing.assert_allclose([e["mean_ms"], e["median_ms"], e["p95_ms"], e["max_ms"]],
                                [64.0, 30.0, np.percentile(np.array(v) * 1e3, 95), 200.0], rtol=1e-12)
@@ -273,15 +277,15 @@ def test_eventgem_artefact_matches_pipeline_rerank(tmp_path, weights_all, traver
     from eventgem_jax.rerank.fusion import KeypointSet
 
     root = weights_all
-    arrays, man = D.build_bank(lambda: open_events(traverse / "a.npz"), root, method="eventgem",
-                               window_kw={"window_us": 50_000}, batch_size=4)
-    D.save_bank(tmp_path / "bank", arrays, man)
-    files, aman = D.export_query(root, method="eventgem", sensor_hw=(260, 346), capacity=CAP, bank_size=4, top_k=K,
-                                 platforms=("cpu",))  # cpu, cuda and tpu lowering: test_artefact_matches_live_pipeline
-    D.save_artefact(tmp_path / "art", files, aman)
-    art = D.Artefact(tmp_path / "art")
-    b = D.load_bank(tmp_path / "bank")
-    bank_in = D.bank_inputs(b, 4)
+    arrays, man = build_bank(lambda: open_events(traverse / "a.npz"), root, method="eventgem",
+                             window_kw={"window_us": 50_000}, batch_size=4)
+    save_bank(tmp_path / "bank", arrays, man)
+    files, aman = export_query(root, method="eventgem", sensor_hw=(260, 346), capacity=CAP, bank_size=4, top_k=K,
+                               platforms=("cpu",))  # cpu, cuda and tpu lowering: test_artefact_matches_live_pipeline
+    save_artefact(tmp_path / "art", files, aman)
+    art = Artefact(tmp_path / "art")
+    b = load_bank(tmp_path / "bank")
+    bank_in = bank_inputs(b, 4)
     ref = KeypointSet(b.arrays["keypoints"], b.arrays["kp_descriptors"], b.arrays["kp_valid"])
     desc = b.arrays["descriptors"]
     for w in _windows(traverse / "a.npz")[:2]:
@@ -305,26 +309,26 @@ def test_eventgem_d_artefact_matches_live_and_offline_pipeline(tmp_path, weights
     from eventgem_jax.rerank.fusion import KeypointSet
 
     src = lambda: open_events(traverse / "a.npz")
-    arrays, man = D.build_bank(src, weights_all, method="eventgem-d", window_kw={"window_us": 50_000}, batch_size=4)
-    D.save_bank(tmp_path / "bank", arrays, man)
-    b = D.load_bank(tmp_path / "bank")
-    files, aman = D.export_query(weights_all, method="eventgem-d", sensor_hw=(260, 346), capacity=CAP, bank_size=4,
-                                 top_k=K, platforms=("cpu", "cuda", "tpu"), fused=True)
+    arrays, man = build_bank(src, weights_all, method="eventgem-d", window_kw={"window_us": 50_000}, batch_size=4)
+    save_bank(tmp_path / "bank", arrays, man)
+    b = load_bank(tmp_path / "bank")
+    files, aman = export_query(weights_all, method="eventgem-d", sensor_hw=(260, 346), capacity=CAP, bank_size=4,
+                               top_k=K, platforms=("cpu", "cuda", "tpu"), fused=True)
     assert aman["platforms"] == ["cpu", "cuda", "tpu"]
     assert [s["name"] for s in aman["stages"]] == ["representations", "global", "keypoints", "depth", "rank"]
-    assert aman["state"] == list(D.state_names()) and aman["depth_compat"] == "eventgem-0.1.0"
+    assert aman["state"] == list(state_names()) and aman["depth_compat"] == "eventgem-0.1.0"
     depth_stage = aman["stages"][3]
-    assert depth_stage["input_order"] == ["depth_input", *D.state_names()]
-    for name in D.state_names():  # the state goes in and comes out with the same signature
+    assert depth_stage["input_order"] == ["depth_input", *state_names()]
+    for name in state_names():  # the state goes in and comes out with the same signature
         assert aman["inputs"][name] == aman["outputs"][name] == depth_stage["outputs"][name]
-    D.save_artefact(tmp_path / "art", files, aman)
+    save_artefact(tmp_path / "art", files, aman)
     runs = {}
-    for name, q, cap, size in (("stages", D.Artefact(tmp_path / "art"), CAP, 4),
-                               ("fused", D.Artefact(tmp_path / "art", timing="fused"), CAP, 4),
-                               ("live", D.live_query(weights_all, sensor_hw=(260, 346), top_k=K,
-                                                     method="eventgem-d")[0], None, None)):
+    for name, q, cap, size in (("stages", Artefact(tmp_path / "art"), CAP, 4),
+                               ("fused", Artefact(tmp_path / "art", timing="fused"), CAP, 4),
+                               ("live", live_query(weights_all, sensor_hw=(260, 346), top_k=K,
+                                                   method="eventgem-d")[0], None, None)):
         out = []
-        s = D.localize(src(), b, q, capacity=cap, window_kw={"window_us": 50_000}, emit=out.append, bank_size=size)
+        s = localize(src(), b, q, capacity=cap, window_kw={"window_us": 50_000}, emit=out.append, bank_size=size)
         runs[name] = _per_window(out)
         if name != "fused":
             assert {"representations", "global", "keypoints", "depth", "rank"} <= set(s["stages"])
@@ -350,7 +354,7 @@ import sys
 for mod in ("flax", "optax", "orbax", "torch", "cv2", "h5py", "eventgem_jax.models", "eventgem_jax.evaluation.pipeline"):
     sys.modules[mod] = None  # any import of these now fails
 import numpy as np
-from eventgem_jax.deploy.export import Artefact
+from eventgem_jax.deploy.artefact import Artefact
 art = Artefact(sys.argv[1])
 inp = dict(np.load(sys.argv[2]))
 out = art(**inp)
@@ -363,9 +367,9 @@ def test_artefact_runs_with_jax_only(tmp_path, artefact, bank):
     """Loading and running an artefact needs jax (and numpy) only: in a fresh interpreter where
     flax, optax, orbax, torch, OpenCV, h5py and the model code cannot be imported, it gives the
     outputs this process gets."""
-    art = D.Artefact(artefact)
+    art = Artefact(artefact)
     rng = np.random.default_rng(3)
-    inp = D.bank_inputs(D.load_bank(bank), BANK)
+    inp = bank_inputs(load_bank(bank), BANK)
     n = 5000
     inp.update(x=np.zeros(CAP, np.int16), y=np.zeros(CAP, np.int16), t=np.zeros(CAP, np.int32),
                p=np.zeros(CAP, np.uint8), valid=np.zeros(CAP, bool), t_len=np.int32(50_000))

@@ -20,7 +20,9 @@ import pytest
 from conftest import shared_path
 
 from eventgem_jax.cli import main
-from eventgem_jax.deploy import export as D
+from eventgem_jax.deploy.bank import load_bank
+from eventgem_jax.deploy.localize import localize
+from eventgem_jax.deploy.query import live_query
 from eventgem_jax.errors import EventGemError
 from eventgem_jax.evaluation.pipeline import write_random_weights
 from eventgem_jax.events.live import open_network, parse_tcp_url
@@ -53,15 +55,15 @@ def bank(tmp_path_factory, weights, recording):
 
 @pytest.fixture(scope="module")
 def query(weights):
-    return D.live_query(weights, sensor_hw=(260, 346), top_k=K)[0]
+    return live_query(weights, sensor_hw=(260, 346), top_k=K)[0]
 
 
 @pytest.fixture(scope="module")
 def reference(bank, query, recording):
     """The file-source run: per-window lines and the summary."""
     out = []
-    summary = D.localize(open_events(recording), D.load_bank(bank), query, capacity=None,
-                         window_kw={"window_us": WINDOW_US}, emit=out.append)
+    summary = localize(open_events(recording), load_bank(bank), query, capacity=None,
+                       window_kw={"window_us": WINDOW_US}, emit=out.append)
     return out, summary
 
 
@@ -147,8 +149,8 @@ def test_stall_is_reported_and_the_run_completes(recording, bank, query, referen
                 released.append(w.release())  # the sender resumes only once the localiser has said it stalled
 
         w.release()  # start sending
-        summary = D.localize(src, D.load_bank(bank), query, capacity=None, window_kw={"window_us": WINDOW_US},
-                             emit=emit, stall_timeout_s=0.3)
+        summary = localize(src, load_bank(bank), query, capacity=None, window_kw={"window_us": WINDOW_US},
+                           emit=emit, stall_timeout_s=0.3)
     ev = [(i, r) for i, r in enumerate(out) if r.get("event") in ("stall", "resumed")]
     kinds = [r["event"] for _, r in ev]
     # one stall (a line per 0.3 s while it lasts), then the packets resume
@@ -167,9 +169,9 @@ def test_stall_abort_ends_mid_window(recording, bank, query, reference):
     with Writer(recording, "--start-on-stdin", "--hold-after", "7") as w:
         src = open_network(w.url)
         w.release()  # start sending; no release at packet 7
-        summary = D.localize(src, D.load_bank(bank), query, capacity=None,
-                             window_kw={"window_us": WINDOW_US}, emit=out.append, stall_timeout_s=0.3,
-                             stall_abort_s=0.5)
+        summary = localize(src, load_bank(bank), query, capacity=None,
+                           window_kw={"window_us": WINDOW_US}, emit=out.append, stall_timeout_s=0.3,
+                           stall_abort_s=0.5)
     stalls = [r for r in out if r.get("event") == "stall"]
     assert [r["action"] for r in stalls] == ["waiting", "end"]  # at 0.3 s, then 0.6 s >= the 0.5 s abort
     assert summary["end"] == "stall abort" and summary["stalls"] == 1 and summary["ended_mid_window"]
@@ -182,8 +184,8 @@ def test_malformed_events_are_reported_dropped_and_counted(recording, bank, quer
     with Writer(recording, "--start-on-stdin", "--backwards-after", "3", "--outside-after", "7") as w:
         src = open_network(w.url)
         w.release()
-        summary = D.localize(src, D.load_bank(bank), query, capacity=None,
-                             window_kw={"window_us": WINDOW_US}, emit=out.append)
+        summary = localize(src, load_bank(bank), query, capacity=None,
+                           window_kw={"window_us": WINDOW_US}, emit=out.append)
     bad = [r for r in out if r.get("event") == "malformed"]
     assert [(r["count"], r["reason"]) for r in bad] == [(100, "timestamps go backwards"),
                                                         (7, "coordinates outside the 346x260 sensor")]
@@ -268,8 +270,8 @@ def test_interrupt_reports_the_window_and_the_summary(recording, bank, query):
             return query(**inputs)
 
     out = []
-    summary = D.localize(open_events(recording), D.load_bank(bank), Stopping(), capacity=None,
-                         window_kw={"window_us": WINDOW_US}, emit=out.append)
+    summary = localize(open_events(recording), load_bank(bank), Stopping(), capacity=None,
+                       window_kw={"window_us": WINDOW_US}, emit=out.append)
     assert [r.get("place") for r in out[:2]] == [0, 1]
     assert out[2:] == [{"event": "interrupted", "window": 2}]
     assert summary["end"] == "interrupted" and summary["windows"] == 2 and not summary["ended_mid_window"]

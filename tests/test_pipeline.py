@@ -118,6 +118,38 @@ def test_rerank_changes_only_the_shortlist():
             assert out["depth"][q, q] == pytest.approx(sim[q, q] + 0.15, abs=1e-5)
 
 
+def test_depth_rerank_thumbnails_every_map_once(monkeypatch):
+    """eventgem_rank area-resizes each reference and each query depth map exactly once (not
+    the whole reference set again for every query batch), and ranks exactly as re-ranking
+    each query batch on the depth maps themselves."""
+    from eventgem_jax.rerank import fusion as RR
+
+    rng = np.random.default_rng(2)
+    n_ref, n_q, k, batch = 30, 7, 5, 2  # four query batches
+    sim = rng.uniform(-1, 1, (n_ref, n_q)).astype(np.float32)
+    depth_ref = rng.uniform(1, 20, (n_ref, 60, 80)).astype(np.float32)
+    depth_qry = depth_ref[:n_q] * rng.uniform(0.9, 1.1, (n_q, 60, 80)).astype(np.float32)
+    # the reference: the shortlist, then each batch re-ranked on the maps (public rerank_depth)
+    idx, d = (np.asarray(a) for a in RR.shortlist(1.0 - sim.T, k))
+    want = sim.copy()
+    for s in range(0, n_q, batch):
+        i2, d2 = (np.asarray(a) for a in RR.rerank_depth(idx[s:s + batch], d[s:s + batch], depth_qry[s:s + batch],
+                                                          depth_ref))
+        for j in range(len(i2)):
+            want[i2[j], s + j] = 1.0 - d2[j]
+    resized = []
+    real = RR.area_resize
+
+    def counting(x, out_hw):
+        resized.append(x.shape[0])
+        return real(x, out_hw)
+
+    monkeypatch.setattr(RR, "area_resize", counting)
+    out = eventgem_rank(sim, depth_ref=depth_ref, depth_qry=depth_qry, config=RankConfig(top_k=k, query_batch=batch))
+    assert sorted(resized) == sorted([n_ref] + [batch] * 3 + [1])  # the bank once, each query batch once
+    np.testing.assert_array_equal(out["depth"], want)
+
+
 def test_missing_weights_name_the_converter(tmp_path, capsys, traverse):
     rc = main(["evaluate", "--dataset", "generic", "--reference", str(traverse / "a.npz"), "--query",
                str(traverse / "a.npz"), "--reference-pose", str(traverse / "a.csv"), "--query-pose",

@@ -16,18 +16,20 @@ from conftest import shared_path
 from scipy.stats import spearmanr
 
 from eventgem_jax.errors import EventGemError
+from eventgem_jax.frames.resize import area_resize
 from eventgem_jax.rerank.fusion import (
     DepthRerankConfig,
     KeypointRerankConfig,
     KeypointSet,
-    area_resize,
     depth_ssim,
     depth_ssim_thumb,
+    depth_thumbnails,
     fuse_depth,
     fuse_inliers,
     keypoint_inliers,
     masked_percentile,
     rerank_depth,
+    rerank_depth_thumbs,
     rerank_keypoints,
     shortlist,
     ssim_map,
@@ -354,11 +356,10 @@ def test_rerank_depth_fuses_and_sorts():
         order = np.argsort(exp[a], kind="stable")
         np.testing.assert_array_equal(np.asarray(new_idx)[a], idx[a, order])
         np.testing.assert_allclose(np.asarray(new_dist)[a], exp[a, order], rtol=1e-5)
-    # Thumbnails give the same result as full maps.
-    from eventgem_jax.rerank.fusion import depth_thumbnails
-
-    t = rerank_depth(idx, dist, depth_thumbnails(q), depth_thumbnails(maps))
-    np.testing.assert_array_equal(np.asarray(t[0]), np.asarray(new_idx))
+    # The thumbnails path gives the very same result as the maps.
+    t = rerank_depth_thumbs(idx, dist, depth_thumbnails(q), depth_thumbnails(maps), return_err=True)
+    for got, want in zip(t, (new_idx, new_dist, err)):
+        np.testing.assert_array_equal(np.asarray(got), np.asarray(want))
 
 
 def test_depth_jit_equals_eager_and_bad_shapes():
@@ -370,6 +371,8 @@ def test_depth_jit_equals_eager_and_bad_shapes():
         rerank_depth(np.zeros((1, 2), np.int32), np.zeros((1, 2), np.float32), dq, np.stack([dr, dr]))
     with pytest.raises(EventGemError, match="lie in"):
         rerank_depth(np.array([[0, 2]], np.int32), np.zeros((1, 2), np.float32), dq[None], np.stack([dr, dr]))
+    with pytest.raises(EventGemError, match=r"\(q, 28, 28\) query"):  # maps, not thumbnails
+        rerank_depth_thumbs(np.zeros((1, 2), np.int32), np.zeros((1, 2), np.float32), dq[None], np.stack([dr, dr]))
     with pytest.raises(EventGemError):
         area_resize(jnp.zeros((10, 10)), (28, 28))
     assert DepthRerankConfig() == DepthRerankConfig() and hash(DepthRerankConfig())

@@ -10,8 +10,8 @@ from eventgem_jax.commands import (
     open_source,
     window_kwargs,
 )
-from eventgem_jax.deploy import export as D
-from eventgem_jax.deploy.export import METHODS
+from eventgem_jax.deploy.bank import build_bank, save_bank
+from eventgem_jax.deploy.common import METHODS, check_new_output
 from eventgem_jax.errors import EventGemError
 from eventgem_jax.evaluation.datasets import read_pose_csv
 
@@ -40,7 +40,7 @@ def add_arguments(p) -> None:
 
 def run(args) -> int:
 
-    D.check_new_output(args.out, overwrite=args.overwrite)
+    check_new_output(args.out, overwrite=args.overwrite)
     kw = window_kwargs(args)
     if kw["events_per_window"] is not None:
         raise EventGemError("build-bank uses time windows; --events-per-window is not supported")
@@ -52,10 +52,10 @@ def run(args) -> int:
     if args.pose:
 
         pose = read_pose_csv(args.pose)
-    arrays, manifest = D.build_bank(lambda: open_source(args), args.weights, method=args.method, window_kw=kw,
-                                    pose=pose, align=args.align, batch_size=args.batch_size,
-                                    origin_s=None if args.offset_s is None else args.offset_s,
-                                    compat=None if args.tencode == "paper" else "eventgem-0.1.0")
-    D.save_bank(args.out, arrays, manifest, overwrite=args.overwrite)
+    arrays, manifest = build_bank(lambda: open_source(args), args.weights, method=args.method, window_kw=kw,
+                                 pose=pose, align=args.align, batch_size=args.batch_size,
+                                 origin_s=None if args.offset_s is None else args.offset_s,
+                                 compat=None if args.tencode == "paper" else "eventgem-0.1.0")
+    save_bank(args.out, arrays, manifest, overwrite=args.overwrite)
     print(f"bank: {manifest['size']} places ({args.method}) -> {args.out}", file=sys.stderr)
     return 0

@@ -1,6 +1,7 @@
 """``eventgem export``: the per-window query as a ``jax.export`` artefact.
 
-The artefact (a directory, format 2; see :mod:`eventgem_jax.deploy.export` for every input and output)
+The artefact (a directory, format 2; see :mod:`eventgem_jax.deploy.artefact` and
+:mod:`eventgem_jax.deploy.query` for every input and output)
 holds one serialized function per stage of the query, representations -> global [-> keypoints
 [-> depth]] -> rank, each with its weights folded in as constants, and a manifest with the
 settings and every signature; ``--fused`` adds the whole chain as one more function
@@ -15,8 +16,8 @@ from __future__ import annotations
 import sys
 
 from eventgem_jax.commands import parse_sensor
-from eventgem_jax.deploy import export as D
-from eventgem_jax.deploy.export import METHODS
+from eventgem_jax.deploy.common import METHODS, check_new_output
+from eventgem_jax.deploy.export import export_query, save_artefact
 from eventgem_jax.errors import EventGemError
 
 NAME = "export"
@@ -49,15 +50,15 @@ def add_arguments(p) -> None:
 
 def run(args) -> int:
 
-    D.check_new_output(args.out, overwrite=args.overwrite)
+    check_new_output(args.out, overwrite=args.overwrite)
     hw = parse_sensor(args.sensor)
     platforms = tuple(s.strip() for s in args.platforms.split(",") if s.strip())
     if not platforms:
         raise EventGemError("--platforms is empty; give e.g. cpu,cuda")
-    files, manifest = D.export_query(args.weights, method=args.method, sensor_hw=hw, capacity=args.capacity,
-                                     bank_size=args.bank_size, top_k=args.top_k, platforms=platforms,
-                                     fused=args.fused, compat=None if args.tencode == "paper" else args.tencode)
-    D.save_artefact(args.out, files, manifest, overwrite=args.overwrite)
+    files, manifest = export_query(args.weights, method=args.method, sensor_hw=hw, capacity=args.capacity,
+                                   bank_size=args.bank_size, top_k=args.top_k, platforms=platforms,
+                                   fused=args.fused, compat=None if args.tencode == "paper" else args.tencode)
+    save_artefact(args.out, files, manifest, overwrite=args.overwrite)
     size = sum(len(b) for b in files.values())
     print(f"artefact: {args.method} for {', '.join(manifest['platforms'])}, stages "
           f"{' -> '.join(s['name'] for s in manifest['stages'])}{' + fused' if args.fused else ''}, "

@@ -51,7 +51,10 @@ import json
 import sys
 
 from eventgem_jax.commands import add_source_arguments, open_source, parse_sensor
-from eventgem_jax.deploy import export as D
+from eventgem_jax.deploy.artefact import Artefact
+from eventgem_jax.deploy.bank import check_compatible, load_bank
+from eventgem_jax.deploy.localize import localize
+from eventgem_jax.deploy.query import live_query
 from eventgem_jax.errors import EventGemError
 from eventgem_jax.events.live import open_network, parse_tcp_url
 from eventgem_jax.frames.windows import load_hot_pixels
@@ -102,7 +105,7 @@ def run(args) -> int:
             raise EventGemError("--realtime paces a recording; a live source is paced by its sender")
         if args.format != "auto" or args.time_unit != "auto":
             raise EventGemError("--format and --time-unit apply to recordings; a live stream declares its own (us)")
-    bank = D.load_bank(args.bank)
+    bank = load_bank(args.bank)
     if live:
 
         source = open_network(args.file, sensor_hw=parse_sensor(args.sensor), connect_timeout_s=args.connect_timeout)
@@ -110,21 +113,21 @@ def run(args) -> int:
         source = open_source(args)
     hw = (source.height, source.width)
     if args.artefact:
-        art = D.Artefact(args.artefact, timing=args.timing)
+        art = Artefact(args.artefact, timing=args.timing)
         man = art.manifest
         if list(man["sensor_hw"]) != list(hw):
             raise EventGemError(f"the artefact is for a {man['sensor_hw'][1]}x{man['sensor_hw'][0]} sensor, the "
                                 f"source is {hw[1]}x{hw[0]}")
-        D.check_compatible(bank, weights=man["weights"], method=man["method"], sensor_hw=hw, what="the artefact",
-                           depth_compat=man["depth_compat"])
+        check_compatible(bank, weights=man["weights"], method=man["method"], sensor_hw=hw, what="the artefact",
+                         depth_compat=man["depth_compat"])
         query, capacity, bank_size = art, man["capacity"], man["bank_size"]
     else:
         if args.top_k <= 0:
             raise EventGemError(f"--top-k must be positive, got {args.top_k}")
         compat = bank.manifest.get("depth_compat")
-        query, fp = D.live_query(args.weights, sensor_hw=hw, top_k=min(args.top_k, bank.size), method=bank.method,
-                                 timing=args.timing, compat=compat)
-        D.check_compatible(bank, weights=fp, method=bank.method, sensor_hw=hw, what="--weights", depth_compat=compat)
+        query, fp = live_query(args.weights, sensor_hw=hw, top_k=min(args.top_k, bank.size), method=bank.method,
+                               timing=args.timing, compat=compat)
+        check_compatible(bank, weights=fp, method=bank.method, sensor_hw=hw, what="--weights", depth_compat=compat)
         capacity, bank_size = None, None
     w = bank.manifest["window"]
     hot = None if args.hot_pixels is None else load_hot_pixels(args.hot_pixels)
@@ -132,8 +135,8 @@ def run(args) -> int:
         raise EventGemError(f"the bank was built removing {w['hot_pixels']} hot pixels but this run removes "
                             f"{0 if hot is None else len(hot)}: pass the same --hot-pixels file")
     kw = {"window_us": w["window_us"], "offset_us": None, "max_windows": args.max_windows, "hot_pixels": hot}
-    summary = D.localize(source, bank, query, capacity=capacity, window_kw=kw, realtime=args.realtime,
-                         bank_size=bank_size, stall_timeout_s=args.stall_timeout, stall_abort_s=args.stall_abort)
+    summary = localize(source, bank, query, capacity=capacity, window_kw=kw, realtime=args.realtime,
+                       bank_size=bank_size, stall_timeout_s=args.stall_timeout, stall_abort_s=args.stall_abort)
     sys.stdout.write(json.dumps({"summary": summary}) + "\n")
     sys.stdout.flush()
     s = summary["stages"].get("end_to_end")

@@ -6,8 +6,8 @@ methods and feed :func:`eventgem_jax.evaluation.metrics.recall_at_k` directly.
 
 * :func:`sad_similarity` -- sum of absolute differences (reported as the mean over pixels, a
   constant factor that changes no ranking) of downsampled, normalised frames. Downsampling is
-  area averaging (exactly OpenCV's ``INTER_AREA`` for shrinking, written as two small matrix
-  products); normalisation is per frame: subtract the mean, divide by the standard deviation
+  area averaging (OpenCV's ``INTER_AREA`` for shrinking: two small matrix products with
+  :func:`eventgem_jax.frames.resize.area_weights`); normalisation is per frame: subtract the mean, divide by the standard deviation
   (+1e-8), the usual SeqSLAM-style whole-image normalisation.
 * :func:`sparse_event_vpr_similarity` -- Fischer & Milford 2022, "How Many Events Do You Need?":
   event-count frames (both polarities summed), bursts clipped at 10 events per pixel; pixels
@@ -30,6 +30,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from eventgem_jax.errors import EventGemError
+from eventgem_jax.frames.resize import area_weights
 
 SPARSE_BURST_CLIP = 10.0
 SPARSE_NUM_PIXELS = 100
@@ -38,19 +39,6 @@ DEFAULT_MEMORY_BYTES = 256 << 20
 
 
 # --------------------------------------------------------------------------- helpers
-
-
-def area_matrix(n_in: int, n_out: int) -> np.ndarray:
-    """(n_out, n_in) area-averaging weights: output cell i averages input [i*s, (i+1)*s), s = n_in/n_out."""
-    if n_out > n_in:
-        raise EventGemError(f"area downsampling cannot enlarge ({n_in} -> {n_out})")
-    s = n_in / n_out
-    w = np.zeros((n_out, n_in), np.float64)
-    for i in range(n_out):
-        a, b = i * s, (i + 1) * s
-        for j in range(int(np.floor(a)), min(int(np.ceil(b)), n_in)):
-            w[i, j] = max(0.0, min(b, j + 1) - max(a, j))
-    return (w / s).astype(np.float32)
 
 
 def _as_frames(frames, name) -> np.ndarray:
@@ -125,7 +113,7 @@ def sad_features(frames, *, size=(32, 32), batch: int = 256) -> np.ndarray:
     H, W = f.shape[1:]
     if h > H or w > W:
         raise EventGemError(f"SAD size {h}x{w} is larger than the frames {H}x{W}")
-    wy, wx = jnp.asarray(area_matrix(H, h)), jnp.asarray(area_matrix(W, w))
+    wy, wx = jnp.asarray(area_weights(H, h)), jnp.asarray(area_weights(W, w))
     out = []
     for i in range(0, len(f), batch):
         chunk = f[i:i + batch]

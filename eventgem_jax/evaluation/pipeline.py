@@ -130,13 +130,19 @@ class Timed:
         return stage_stats(self.totals().get(stage, 0.0), self.per_window.get(stage))
 
 
+def latency_stats(seconds) -> dict:
+    """``samples`` and the mean / median / p95 / max in ms of per-window seconds (None without
+    samples): the one summary of timings that ``evaluate`` and ``localize`` both report."""
+    ms = np.asarray(seconds, np.float64) * 1e3
+    if not len(ms):
+        return {"samples": 0, "mean_ms": None, "median_ms": None, "p95_ms": None, "max_ms": None}
+    return {"samples": len(ms), "mean_ms": float(ms.mean()), "median_ms": float(np.median(ms)),
+            "p95_ms": float(np.percentile(ms, 95)), "max_ms": float(ms.max())}
+
+
 def stage_stats(total_s: float, per_window=None) -> dict:
-    """total_s, and mean / median / p95 (ms) over per-window samples (None without samples)."""
-    row = np.asarray([] if per_window is None else per_window, np.float64)
-    if not len(row):
-        return {"total_s": total_s, "samples": 0, "mean_ms": None, "median_ms": None, "p95_ms": None}
-    return {"total_s": total_s, "samples": len(row), "mean_ms": 1000 * float(row.mean()),
-            "median_ms": 1000 * float(np.median(row)), "p95_ms": 1000 * float(np.percentile(row, 95))}
+    """total_s, and :func:`latency_stats` of the per-window samples."""
+    return {"total_s": total_s, **latency_stats([] if per_window is None else per_window)}
 
 
 def _progress_bar(source, window_kw, desc, initial, enabled):
@@ -350,13 +356,13 @@ def eventgem_rank(sim: np.ndarray, kp_ref=None, kp_qry=None, depth_ref=None, dep
         out["keypoints"] = _write_back(sim, idx, d)
     if depth_ref is not None:
         t0 = time.perf_counter()
-        thumbs_r = RR.depth_thumbnails(depth_ref)
+        thumbs_r = jax.block_until_ready(RR.depth_thumbnails(depth_ref))  # once, not per query batch
         timer.add("depth_rerank", time.perf_counter() - t0, (0, n_q))
         new_i, new_d = [], []
         for s in range(0, n_q, config.query_batch):
             t0 = time.perf_counter()
             e = min(s + config.query_batch, n_q)
-            i2, d2 = RR.rerank_depth(idx[s:e], d[s:e], RR.depth_thumbnails(depth_qry[s:e]), thumbs_r)
+            i2, d2 = RR.rerank_depth_thumbs(idx[s:e], d[s:e], RR.depth_thumbnails(depth_qry[s:e]), thumbs_r)
             new_i.append(np.asarray(i2))
             new_d.append(np.asarray(d2))
             timer.add("depth_rerank", time.perf_counter() - t0, (s, e))

@@ -188,7 +188,7 @@ def evaluate(cfg: EvalConfig) -> dict:
         "recall_tie_rule": "stable descending sort: among equal similarities the lower reference index ranks first",
         "similarity_convention": "refs x queries, higher = more similar",
         "stage_statistics": "methods.NAME.stages.STAGE: total_s = seconds of the stage over the run's "
-                            "windows; mean_ms / median_ms / p95_ms over per-window samples, each window's "
+                            "windows; mean_ms / median_ms / p95_ms / max_ms over per-window samples, each window's "
                             "share of the compiled batch (or re-rank query batch) that computed it (batch "
                             "seconds / windows in the batch; representations: summed over the representations "
                             "a window needs); samples = how many (0: the stage is timed as a whole, totals "

@@ -26,6 +26,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from eventgem_jax.errors import EventGemError
+from eventgem_jax.frames.resize import area_resize
 from eventgem_jax.rerank.homography import ransac_homography
 from eventgem_jax.rerank.matching import clean_valid, ratio_test_matches
 
@@ -35,8 +36,6 @@ __all__ = [
     "KeypointMatches",
     "KeypointRerankConfig",
     "KeypointSet",
-    "area_resize",
-    "area_weights",
     "depth_ssim",
     "depth_ssim_thumb",
     "depth_thumbnails",
@@ -47,6 +46,7 @@ __all__ = [
     "masked_percentile",
     "masked_percentiles",
     "rerank_depth",
+    "rerank_depth_thumbs",
     "rerank_keypoints",
     "shortlist",
     "shortlist_pair_key",
@@ -333,52 +333,6 @@ class DepthRerankConfig:
     top_k: int = 50
 
 
-@functools.lru_cache(maxsize=32)
-def area_weights(in_size: int, out_size: int) -> np.ndarray:
-    """(out, in) float32 weights of ``cv2.resize(..., INTER_AREA)`` along one axis (downscaling).
-
-    Each output cell covers [i * s, (i + 1) * s) of the input, s = in / out, computed in
-    float64; every input pixel weighs its overlap with that cell divided by the cell's
-    width, and slivers of 1e-3 px or less are ignored, as OpenCV's area table does. For an
-    integer s this is the plain s-pixel mean. Upscaling (out > in) is bilinear in OpenCV
-    and is not supported here.
-    """
-    if in_size <= 0 or out_size <= 0:
-        raise EventGemError(f"area resize sizes must be positive, got {in_size} -> {out_size}")
-    if out_size > in_size:
-        raise EventGemError(f"area resize only shrinks; got {in_size} -> {out_size}")
-    s = in_size / out_size
-    w = np.zeros((out_size, in_size), np.float64)
-    for i in range(out_size):
-        f1 = i * s
-        f2 = f1 + s
-        cell = min(s, in_size - f1)
-        s1 = min(int(np.ceil(f1)), in_size - 1)
-        s2 = min(int(np.floor(f2)), in_size - 1)
-        s1 = min(s1, s2)
-        if s1 - f1 > 1e-3:
-            w[i, s1 - 1] = (s1 - f1) / cell
-        w[i, s1:s2] = 1.0 / cell
-        if f2 - s2 > 1e-3:
-            w[i, s2] = min(min(f2 - s2, 1.0), cell) / cell
-    return w.astype(np.float32)
-
-
-def area_resize(x: jax.Array, out_hw: tuple[int, int]) -> jax.Array:
-    """``cv2.resize(x, (ow, oh), interpolation=cv2.INTER_AREA)`` on (..., H, W) float32.
-
-    Separable: two matmuls with the tables of :func:`area_weights` (static per shape), so
-    it runs inside jit on any device; agreement with OpenCV is to float32 rounding (the
-    summation order differs), measured in tests/test_rerank.py.
-    """
-    h, w = x.shape[-2], x.shape[-1]
-    wy = jnp.asarray(area_weights(h, int(out_hw[0])))
-    wx = jnp.asarray(area_weights(w, int(out_hw[1])))
-    hp = jax.lax.Precision.HIGHEST
-    rows = jnp.einsum("...hw,ow->...ho", x.astype(jnp.float32), wx, precision=hp)
-    return jnp.einsum("...ho,ph->...po", rows, wy, precision=hp)
-
-
 def masked_percentiles(x: jax.Array, mask: jax.Array, qs: tuple[float, ...]) -> jax.Array:
     """``np.percentile(x[mask], qs)`` (linear method) with a static shape.
 
@@ -530,16 +484,53 @@ def _rerank_depth(indices, distances, thumbs_q, thumbs_r, config):
     return idx, dist, err
 
 
-def rerank_depth(indices, distances, depth_q, depth_refs, *, config: DepthRerankConfig = DepthRerankConfig(),
-                 return_err: bool = False):
-    """Depth SSIM re-rank of a batch of shortlists in one compiled call.
+def rerank_depth_thumbs(indices, distances, thumbs_q, thumbs_refs, *,
+                        config: DepthRerankConfig = DepthRerankConfig(), return_err: bool = False):
+    """Depth SSIM re-rank of a batch of shortlists on thumbnails, in one compiled call.
+
+    The thumbnails are :func:`depth_thumbnails` of the depth maps; thumbnail the reference
+    set once and pass it to every call (:func:`rerank_depth` thumbnails both sides per call).
+    Usable inside ``jax.jit``.
 
     Args:
       indices: (q, k) reference indices (the keypoint-re-ranked shortlist in EventGeM-D).
       distances: (q, k) distances.
-      depth_q: (q, H, W) query depth maps, or their (q, size, size) thumbnails.
-      depth_refs: (R, H, W) reference depth maps, or (R, size, size) thumbnails
-        (:func:`depth_thumbnails`; pass those to avoid resizing the database on every call).
+      thumbs_q: (q, size, size) query thumbnails.
+      thumbs_refs: (R, size, size) reference thumbnails.
+      config: :class:`DepthRerankConfig`.
+      return_err: also return the (q, k) errors in the input shortlist order.
+
+    Returns:
+      (indices, distances), each (q, k), sorted by the fused distance; plus err.
+    """
+    _check_shortlist(indices, distances, None)
+    tq, tr = np.shape(thumbs_q), np.shape(thumbs_refs)
+    side = (config.size, config.size)
+    if len(tq) != 3 or len(tr) != 3 or tq[1:] != side or tr[1:] != side:
+        raise EventGemError(f"expected (q, {config.size}, {config.size}) query and (R, {config.size}, {config.size}) "
+                            f"reference depth thumbnails, got {tq} and {tr}")
+    if tq[0] != np.shape(indices)[0]:
+        raise EventGemError(f"{tq[0]} query depth thumbnails for {np.shape(indices)[0]} shortlists")
+    _check_indices(indices, tr[0])
+    out = _rerank_depth(jnp.asarray(indices, jnp.int32), jnp.asarray(distances, jnp.float32),
+                        jnp.asarray(thumbs_q, jnp.float32), jnp.asarray(thumbs_refs, jnp.float32), config)
+    return out if return_err else out[:2]
+
+
+def rerank_depth(indices, distances, depth_q, depth_refs, *, config: DepthRerankConfig = DepthRerankConfig(),
+                 return_err: bool = False):
+    """Depth SSIM re-rank of a batch of shortlists on depth maps: both sides thumbnailed
+    (:func:`depth_thumbnails`), then :func:`rerank_depth_thumbs`.
+
+    This resizes the whole reference set on every call; a caller re-ranking batch after
+    batch against the same references thumbnails them once and calls
+    :func:`rerank_depth_thumbs`.
+
+    Args:
+      indices: (q, k) reference indices (the keypoint-re-ranked shortlist in EventGeM-D).
+      distances: (q, k) distances.
+      depth_q: (q, H, W) query depth maps.
+      depth_refs: (R, H', W') reference depth maps.
       config: :class:`DepthRerankConfig`.
       return_err: also return the (q, k) errors in the input shortlist order.
 
@@ -550,10 +541,5 @@ def rerank_depth(indices, distances, depth_q, depth_refs, *, config: DepthRerank
     dq, dr = np.shape(depth_q), np.shape(depth_refs)
     if len(dq) != 3 or len(dr) != 3:
         raise EventGemError(f"expected (q, H, W) query and (R, H, W) reference depth maps, got {dq} and {dr}")
-    if dq[0] != np.shape(indices)[0]:
-        raise EventGemError(f"{dq[0]} query depth maps for {np.shape(indices)[0]} shortlists")
-    _check_indices(indices, dr[0])
-    tq = depth_thumbnails(depth_q, config=config)
-    tr = depth_thumbnails(depth_refs, config=config)
-    out = _rerank_depth(jnp.asarray(indices, jnp.int32), jnp.asarray(distances, jnp.float32), tq, tr, config)
-    return out if return_err else out[:2]
+    return rerank_depth_thumbs(indices, distances, depth_thumbnails(depth_q, config=config),
+                               depth_thumbnails(depth_refs, config=config), config=config, return_err=return_err)

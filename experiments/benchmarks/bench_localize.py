@@ -66,38 +66,42 @@ def _pipeline(method, src, wdir, kw, bank, k):
 
 
 def bench(method, tmp, wdir, args):
-    from eventgem_jax.deploy import export as D
+    from eventgem_jax.deploy import artefact as A
+    from eventgem_jax.deploy import bank as B
+    from eventgem_jax.deploy import export as E
+    from eventgem_jax.deploy import localize as L
+    from eventgem_jax.deploy import query as Q
     from eventgem_jax.events.readers import open_events
 
     src = lambda: open_events(f"{tmp}/a.npz")
     kw = {"window_us": 50_000, "max_windows": args.windows}
     t0 = time.perf_counter()
-    arrays, man = D.build_bank(src, wdir, method=method, window_kw=kw, batch_size=8)
-    D.save_bank(f"{tmp}/bank-{method}", arrays, man)
-    bank = D.load_bank(f"{tmp}/bank-{method}")
+    arrays, man = B.build_bank(src, wdir, method=method, window_kw=kw, batch_size=8)
+    B.save_bank(f"{tmp}/bank-{method}", arrays, man)
+    bank = B.load_bank(f"{tmp}/bank-{method}")
     t_bank = time.perf_counter() - t0
     from eventgem_jax.frames.windows import bucket_capacity
 
     cap = bucket_capacity(int(args.events * 1.3))
     k = min(50, bank.size)
     t0 = time.perf_counter()
-    files, aman = D.export_query(wdir, method=method, sensor_hw=(260, 346), capacity=cap, bank_size=bank.size,
+    files, aman = E.export_query(wdir, method=method, sensor_hw=(260, 346), capacity=cap, bank_size=bank.size,
                                  top_k=k, fused=True)
-    D.save_artefact(f"{tmp}/art-{method}", files, aman)
+    E.save_artefact(f"{tmp}/art-{method}", files, aman)
     t_export = time.perf_counter() - t0
     res = {"method": method, "windows": bank.size, "capacity": cap, "bank_seconds": t_bank,
            "export_seconds": t_export, "artefact_bytes": {f: len(b) for f, b in files.items()}}
     quiet = lambda rec: None
-    art = D.Artefact(f"{tmp}/art-{method}")
-    art_fused = D.Artefact(f"{tmp}/art-{method}", timing="fused")
-    live, _ = D.live_query(wdir, sensor_hw=(260, 346), top_k=k, method=method)
-    live_fused, _ = D.live_query(wdir, sensor_hw=(260, 346), top_k=k, method=method, timing="fused")
+    art = A.Artefact(f"{tmp}/art-{method}")
+    art_fused = A.Artefact(f"{tmp}/art-{method}", timing="fused")
+    live, _ = Q.live_query(wdir, sensor_hw=(260, 346), top_k=k, method=method)
+    live_fused, _ = Q.live_query(wdir, sensor_hw=(260, 346), top_k=k, method=method, timing="fused")
     variants = {
-        "artefact": lambda: D.localize(src(), bank, art, capacity=cap, window_kw=kw, emit=quiet, bank_size=bank.size),
-        "artefact_fused": lambda: D.localize(src(), bank, art_fused, capacity=cap, window_kw=kw, emit=quiet,
+        "artefact": lambda: L.localize(src(), bank, art, capacity=cap, window_kw=kw, emit=quiet, bank_size=bank.size),
+        "artefact_fused": lambda: L.localize(src(), bank, art_fused, capacity=cap, window_kw=kw, emit=quiet,
                                              bank_size=bank.size),
-        "jit": lambda: D.localize(src(), bank, live, capacity=None, window_kw=kw, emit=quiet),
-        "jit_fused": lambda: D.localize(src(), bank, live_fused, capacity=None, window_kw=kw, emit=quiet),
+        "jit": lambda: L.localize(src(), bank, live, capacity=None, window_kw=kw, emit=quiet),
+        "jit_fused": lambda: L.localize(src(), bank, live_fused, capacity=None, window_kw=kw, emit=quiet),
         "pipeline": lambda: _pipeline(method, src, wdir, kw, bank, k),
     }
     for f in variants.values():  # compile every variant (and every capacity bucket) once
@@ -131,14 +135,14 @@ def main() -> None:
     ap.add_argument("--out", default=None, help="also write the JSON here")
     args = ap.parse_args()
 
-    from eventgem_jax.deploy import export as D
+    from eventgem_jax.deploy.common import METHODS
     from eventgem_jax.evaluation.methods import method_models
     from eventgem_jax.evaluation.pipeline import write_random_weights
     from eventgem_jax.events.synthetic import write_uniform_events
 
     methods = [m.strip() for m in args.methods.split(",") if m.strip()]
     for m in methods:
-        if m not in D.METHODS:
+        if m not in METHODS:
             raise SystemExit(f"unknown method {m!r}")
     tmp = tempfile.mkdtemp(prefix="bench-localize-")
     models = sorted({x for m in methods for x in method_models(m)})

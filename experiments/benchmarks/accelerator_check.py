@@ -30,7 +30,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from eventgem_jax import backend
-from eventgem_jax.deploy.export import live_query
+from eventgem_jax.deploy.query import live_query
 from eventgem_jax.evaluation.pipeline import RankConfig, eventgem_rank, write_random_weights
 from eventgem_jax.events.readers import open_events
 from eventgem_jax.events.synthetic import write_uniform_events

@@ -1,0 +1,292 @@
+"""E2VID (Rebecq et al., uzh-rpg/rpg_e2vid @ d0a7c00): ``E2VIDRecurrent`` -> ``UNetRecurrent``, in Flax NNX.
+
+head conv 5x5 (ReLU, no norm) -> ``num_encoders`` x [conv 5x5 s2 -> norm -> ReLU -> ConvLSTM]
+-> ``num_residual_blocks`` residual blocks -> decoders [skip (sum), ConvTranspose 5x5 s2
+(output_padding 1) -> norm -> ReLU] -> skip with the head -> 1x1 conv -> norm -> sigmoid.
+Inference only: BatchNorm uses its running statistics.
+
+Conventions: NHWC. Input (B, H, W, num_bins) normalised voxel grids with H and W multiples
+of ``2 ** num_encoders`` (the reconstructor pads to that); output (B, H, W, 1) in (0, 1).
+The recurrent state is a tuple, one ``(h, c)`` pair per encoder, each (B, h_i, w_i, C_i);
+:meth:`E2VID.init_state` gives the zeros the reference starts from (``prev_states=None``).
+
+The configuration is read from the checkpoint (its ``model`` entry), never assumed;
+:class:`E2VIDConfig` covers what ``E2VIDRecurrent`` builds with ConvLSTM blocks, sum or
+concat skips, BatchNorm or no norm, and transposed-conv decoders. Attribute names mirror
+the torch tree (``unetrecurrent.encoders[i].recurrent_block.Gates``), so the converter's
+table is names plus the kernel / scale / mean / var renames.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+
+import jax
+import jax.numpy as jnp
+from flax import nnx
+
+from eventgem_jax.errors import EventGemError
+
+__all__ = ["MODEL_NAME", "E2VID", "E2VIDConfig", "abstract_model", "from_params", "load", "param_shapes"]
+
+MODEL_NAME = "e2vid"
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class E2VIDConfig:
+    """``E2VIDRecurrent`` options (the checkpoint's ``model`` dict); defaults are
+    E2VID_lightweight's as far as they are known (``norm`` is inferred, see the converter)."""
+
+    num_bins: int = 5
+    skip_type: str = "sum"
+    recurrent_block_type: str = "convlstm"
+    num_encoders: int = 3
+    base_num_channels: int = 32
+    num_residual_blocks: int = 2
+    use_upsample_conv: bool = False
+    norm: str | None = "BN"
+    bn_eps: float = 1e-5  # torch BatchNorm2d default
+
+    def __post_init__(self):
+        problems = []
+        if self.skip_type not in ("sum", "concat"):
+            problems.append(f"skip_type {self.skip_type!r} (sum or concat)")
+        if self.recurrent_block_type != "convlstm":
+            problems.append(f"recurrent_block_type {self.recurrent_block_type!r} (only convlstm is ported)")
+        if self.use_upsample_conv:
+            problems.append("use_upsample_conv=True (only transposed-conv decoders are ported)")
+        if self.norm not in ("BN", None):
+            problems.append(f"norm {self.norm!r} (BN or None)")
+        if self.num_bins <= 0 or self.num_encoders <= 0 or self.base_num_channels <= 0:
+            problems.append("num_bins, num_encoders and base_num_channels must be positive")
+        if problems:
+            raise EventGemError("unsupported E2VID configuration: " + "; ".join(problems))
+
+    @property
+    def multiple(self) -> int:
+        """H and W of the network input must be multiples of this."""
+        return 2 ** self.num_encoders
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> E2VIDConfig:
+        names = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(d) - names)
+        if unknown:
+            raise EventGemError(f"unknown E2VID config entries {unknown}")
+        return cls(**d)
+
+
+def _conv(cin, cout, k, stride, pad, *, bias, rngs):
+    return nnx.Conv(cin, cout, (k, k), strides=stride, padding=((pad, pad), (pad, pad)), use_bias=bias, rngs=rngs)
+
+
+def _bn(c, cfg, rngs):
+    return nnx.BatchNorm(c, use_running_average=True, epsilon=cfg.bn_eps, rngs=rngs)
+
+
+class ConvLayer(nnx.Module):
+    """conv -> optional BN -> optional ReLU; the conv has a bias only without BN (as the reference)."""
+
+    def __init__(self, cin, cout, k, stride, pad, cfg, *, norm, relu, rngs):
+        self.conv2d = _conv(cin, cout, k, stride, pad, bias=norm is None, rngs=rngs)
+        self.norm_layer = _bn(cout, cfg, rngs) if norm == "BN" else None
+        self.relu = relu
+
+    def __call__(self, x):
+        x = self.conv2d(x)
+        if self.norm_layer is not None:
+            x = self.norm_layer(x)
+        return jax.nn.relu(x) if self.relu else x
+
+
+class TransposedConv(nnx.Module):
+    """torch ``ConvTranspose2d(k, stride=2, padding=p, output_padding=1)``, HWIO kernel (k, k, I, O).
+
+    Written as the equivalent direct conv: dilate the input by 2, pad (k-1-p, k-1-p+1),
+    correlate with the spatially flipped kernel.
+    """
+
+    def __init__(self, cin, cout, k, pad, *, bias, rngs):
+        self.kernel = nnx.Param(nnx.initializers.lecun_normal()(rngs.params(), (k, k, cin, cout)))
+        self.bias = nnx.Param(jnp.zeros((cout,))) if bias else None
+        self.pad = pad
+
+    def __call__(self, x):
+        w = self.kernel[...]
+        k = w.shape[0]
+        lo = k - 1 - self.pad
+        y = jax.lax.conv_general_dilated(x, w[::-1, ::-1], (1, 1), ((lo, lo + 1), (lo, lo + 1)),
+                                         lhs_dilation=(2, 2), dimension_numbers=("NHWC", "HWIO", "NHWC"))
+        return y + self.bias[...] if self.bias is not None else y
+
+
+class TransposedConvLayer(nnx.Module):
+    def __init__(self, cin, cout, cfg, *, rngs):
+        self.transposed_conv2d = TransposedConv(cin, cout, 5, 2, bias=cfg.norm is None, rngs=rngs)
+        self.norm_layer = _bn(cout, cfg, rngs) if cfg.norm == "BN" else None
+
+    def __call__(self, x):
+        x = self.transposed_conv2d(x)
+        if self.norm_layer is not None:
+            x = self.norm_layer(x)
+        return jax.nn.relu(x)
+
+
+class ConvLSTM(nnx.Module):
+    """Gates = conv3x3(cat(x, h)); chunks [input, forget, output, cell]; c' = s(f) c + s(i) tanh(g), h' = s(o) tanh(c')."""
+
+    def __init__(self, cin, hidden, *, rngs):
+        self.Gates = _conv(cin + hidden, 4 * hidden, 3, 1, 1, bias=True, rngs=rngs)
+
+    def __call__(self, x, state):
+        h, c = state
+        g = self.Gates(jnp.concatenate([x, h], axis=-1))
+        i, f, o, cell = jnp.split(g, 4, axis=-1)
+        c = jax.nn.sigmoid(f) * c + jax.nn.sigmoid(i) * jnp.tanh(cell)
+        h = jax.nn.sigmoid(o) * jnp.tanh(c)
+        return h, c
+
+
+class RecurrentConvLayer(nnx.Module):
+    def __init__(self, cin, cout, cfg, *, rngs):
+        self.conv = ConvLayer(cin, cout, 5, 2, 2, cfg, norm=cfg.norm, relu=True, rngs=rngs)
+        self.recurrent_block = ConvLSTM(cout, cout, rngs=rngs)
+
+    def __call__(self, x, state):
+        return self.recurrent_block(self.conv(x), state)
+
+
+class ResidualBlock(nnx.Module):
+    def __init__(self, c, cfg, *, rngs):
+        bias = cfg.norm is None
+        self.conv1 = _conv(c, c, 3, 1, 1, bias=bias, rngs=rngs)
+        self.bn1 = _bn(c, cfg, rngs) if cfg.norm == "BN" else None
+        self.conv2 = _conv(c, c, 3, 1, 1, bias=bias, rngs=rngs)
+        self.bn2 = _bn(c, cfg, rngs) if cfg.norm == "BN" else None
+
+    def __call__(self, x):
+        y = self.conv1(x)
+        y = jax.nn.relu(self.bn1(y) if self.bn1 is not None else y)
+        y = self.conv2(y)
+        y = self.bn2(y) if self.bn2 is not None else y
+        return jax.nn.relu(y + x)
+
+
+class UNetRecurrent(nnx.Module):
+    def __init__(self, cfg: E2VIDConfig, *, rngs):
+        b, n = cfg.base_num_channels, cfg.num_encoders
+        self.cfg = cfg
+        self.head = ConvLayer(cfg.num_bins, b, 5, 1, 2, cfg, norm=None, relu=True, rngs=rngs)
+        self.encoders = nnx.List([RecurrentConvLayer(b * 2 ** i, b * 2 ** (i + 1), cfg, rngs=rngs) for i in range(n)])
+        top = b * 2 ** n
+        self.resblocks = nnx.List([ResidualBlock(top, cfg, rngs=rngs) for _ in range(cfg.num_residual_blocks)])
+        mult = 1 if cfg.skip_type == "sum" else 2
+        sizes = [b * 2 ** (i + 1) for i in reversed(range(n))]
+        self.decoders = nnx.List([TransposedConvLayer(mult * s, s // 2, cfg, rngs=rngs) for s in sizes])
+        self.pred = ConvLayer(mult * b, 1, 1, 1, 0, cfg, norm=cfg.norm, relu=False, rngs=rngs)
+
+    def _skip(self, x, y):
+        return x + y if self.cfg.skip_type == "sum" else jnp.concatenate([x, y], axis=-1)
+
+    def __call__(self, x, states, *, intermediates: bool = False):
+        x = self.head(x)
+        head = x
+        blocks, new_states = [], []
+        for enc, st in zip(self.encoders, states):
+            h, c = enc(x, st)
+            x = h
+            blocks.append(h)
+            new_states.append((h, c))
+        for rb in self.resblocks:
+            x = rb(x)
+        for i, dec in enumerate(self.decoders):
+            x = dec(self._skip(x, blocks[-1 - i]))
+        img = jax.nn.sigmoid(self.pred(self._skip(x, head)))
+        if intermediates:
+            return img, tuple(new_states), {"head": head, "enc0_h": blocks[0]}
+        return img, tuple(new_states)
+
+
+class E2VID(nnx.Module):
+    """``E2VIDRecurrent``: the recurrent UNet under the reference's attribute name."""
+
+    def __init__(self, cfg: E2VIDConfig = E2VIDConfig(), *, rngs: nnx.Rngs):
+        self.cfg = cfg
+        self.unetrecurrent = UNetRecurrent(cfg, rngs=rngs)
+
+    def __call__(self, x, states, *, intermediates: bool = False):
+        """(B, H, W, num_bins), state -> ((B, H, W, 1) image in (0, 1), new state[, taps])."""
+        return self.unetrecurrent(x, states, intermediates=intermediates)
+
+    def init_state(self, batch: int, hw: tuple[int, int]):
+        return init_state(self.cfg, batch, hw)
+
+
+def init_state(cfg: E2VIDConfig, batch: int, hw: tuple[int, int]):
+    """Zero ConvLSTM states for a (batch, H, W) padded input (the reference's ``prev_states=None``)."""
+    h, w = hw
+    if h % cfg.multiple or w % cfg.multiple:
+        raise EventGemError(f"E2VID input {h}x{w} is not a multiple of {cfg.multiple} (pad it first)")
+    out = []
+    for i in range(cfg.num_encoders):
+        s = (batch, h >> (i + 1), w >> (i + 1), cfg.base_num_channels * 2 ** (i + 1))
+        out.append((jnp.zeros(s, jnp.float32), jnp.zeros(s, jnp.float32)))
+    return tuple(out)
+
+
+# --------------------------------------------------------------------------- weights
+
+
+@functools.lru_cache(maxsize=8)
+def _abstract_split(cfg: E2VIDConfig):
+    return nnx.split(nnx.eval_shape(lambda: E2VID(cfg, rngs=nnx.Rngs(0))))
+
+
+def abstract_model(cfg: E2VIDConfig = E2VIDConfig()) -> E2VID:
+    graphdef, state = _abstract_split(cfg)
+    return nnx.merge(graphdef, jax.tree.map(lambda a: a, state))
+
+
+def _str_keys(tree):
+    if isinstance(tree, dict):
+        return {str(k): _str_keys(v) for k, v in tree.items()}
+    return tree
+
+
+def _int_keys(tree):
+    if isinstance(tree, dict):
+        return {(int(k) if isinstance(k, str) and k.isdigit() else k): _int_keys(v) for k, v in tree.items()}
+    return tree
+
+
+def param_shapes(cfg: E2VIDConfig = E2VIDConfig()) -> dict:
+    """Every array the model holds, as a nested dict (string keys, as saved) of ShapeDtypeStructs."""
+    return _str_keys(nnx.to_pure_dict(nnx.state(abstract_model(cfg))))
+
+
+def from_params(params: dict, cfg: E2VIDConfig = E2VIDConfig()) -> E2VID:
+    """A model holding ``params`` (the nested dict the converter writes)."""
+    from eventgem_jax.checkpoint import check_tree
+
+    check_tree(params, param_shapes(cfg), what="E2VID weights")
+    graphdef, state = _abstract_split(cfg)
+    state = jax.tree.map(lambda a: a, state)
+    nnx.replace_by_pure_dict(state, jax.tree.map(lambda a: jnp.asarray(a, jnp.float32), _int_keys(params)))
+    return nnx.merge(graphdef, state)
+
+
+def load(directory) -> tuple[E2VID, dict]:
+    """Loads weights converted by ``python -m weights_convert e2vid``; returns (model, meta)."""
+    from eventgem_jax.checkpoint import load_weights, read_meta
+
+    meta = read_meta(directory)
+    if meta.get("model") != MODEL_NAME:
+        raise EventGemError(f"{directory}: holds weights for model {meta.get('model')!r}, not {MODEL_NAME!r} "
+                            f"(convert with 'python -m weights_convert e2vid SRC DIR')")
+    cfg = E2VIDConfig.from_dict(meta.get("config") or {})
+    params, meta = load_weights(directory, model=MODEL_NAME, expected=param_shapes(cfg))
+    return from_params(params, cfg), meta

@@ -51,8 +51,13 @@ def restore_tree(directory, like=None):
 
 
 def save_weights(directory, params: dict, *, model: str, config: dict, source: str | None = None,
-                 source_sha256: str | None = None, overwrite: bool = False) -> None:
-    """Writes converted weights (a nested dict of numpy arrays) and their metadata."""
+                 source_sha256: str | None = None, overwrite: bool = False,
+                 extra: dict[str, dict[str, np.ndarray]] | None = None) -> None:
+    """Writes converted weights (a nested dict of numpy arrays) and their metadata.
+
+    ``extra``: ``{file name: {key: array}}`` written beside as plain ``.npz`` files, for arrays
+    that must keep their dtype on the host (AP-GeM's float64 PCA), read by :func:`load_extra`.
+    """
     from eventgem_jax import __version__
 
     directory = os.path.abspath(os.fspath(directory))
@@ -60,6 +65,8 @@ def save_weights(directory, params: dict, *, model: str, config: dict, source: s
         raise EventGemError(f"{directory}: already exists; choose a new directory or pass --overwrite")
     with atomic_dir(directory) as tmp:
         save_tree(os.path.join(tmp, "params"), jax.tree.map(np.asarray, params))
+        for name, arrays in (extra or {}).items():
+            np.savez(os.path.join(tmp, name), **{k: np.asarray(v) for k, v in arrays.items()})
         meta = {
             "format": FORMAT_VERSION,
             "model": model,
@@ -139,6 +146,22 @@ def load_weights(directory, *, model: str, expected=None) -> tuple[dict, dict]:
     if expected is not None:
         check_tree(params, expected, what=os.fspath(directory))
     return params, meta
+
+
+def load_extra(directory, name: str, *, keys) -> dict[str, np.ndarray]:
+    """The ``.npz`` file ``name`` that :func:`save_weights` wrote beside the weights (no pickles)."""
+    path = os.path.join(os.fspath(directory), name)
+    if not os.path.isfile(path):
+        raise EventGemError(f"{os.fspath(directory)}: no {name} (convert the checkpoint again)")
+    try:
+        with np.load(path, allow_pickle=False) as f:
+            out = {k: f[k] for k in f.files}
+    except (OSError, ValueError) as exc:
+        raise EventGemError(f"{path}: unreadable ({exc})") from None
+    missing = sorted(set(keys) - set(out))
+    if missing:
+        raise EventGemError(f"{path}: missing arrays {missing}")
+    return out
 
 
 def _flatten(tree):

@@ -32,8 +32,10 @@ import jax.numpy as jnp
 import numpy as np
 from flax import nnx
 
+from eventgem_jax import voxel
 from eventgem_jax.errors import EventGemError
 from eventgem_jax.models.e2vid import E2VID, init_state
+from eventgem_jax.windows import bucket_capacity, pad_windows, time_windows
 
 COMPAT_MODES = (None, "event-lab")
 UNSHARP_AMOUNT = 0.3
@@ -231,3 +233,101 @@ def frames_from_outputs(out: dict) -> np.ndarray:
     half = np.asarray(out["half"])
     return np.stack([merge_color(g, hc) for g, hc in zip(gray, half)]) if len(gray) else \
         np.zeros(gray.shape + (3,), np.uint8)
+
+
+# --------------------------------------------------------------------------- whole traverse
+
+
+def _check_nonempty(n_events, index):
+    if n_events == 0:
+        raise EventGemError(f"window {index} holds no events: E2VID's voxel grid needs at least one event a "
+                            f"window (use longer windows, or --compat event-lab, whose windows never are empty)")
+
+
+def _voxels_grid(windows, hot_mask, hw, num_bins):
+    for w in windows:
+        _check_nonempty(len(w.events), w.index)
+        if w.events.t[-1] - w.events.t[0] > voxel.max_window_us(num_bins):
+            raise EventGemError(f"window {w.index} spans more than {voxel.max_window_us(num_bins):,} us")
+    padded = pad_windows(windows)
+    return voxel.voxel_grids(padded, hot_mask, height=hw[0], width=hw[1], num_bins=num_bins)
+
+
+def _voxels_eventlab(windows, hot_mask, hw, num_bins):
+    cap = bucket_capacity(max(len(ev) for ev, _ in windows))
+    n = len(windows)
+    cols = {k: np.zeros((n, cap), dt) for k, dt in (("x", np.int32), ("y", np.int32), ("b", np.int32),
+                                                    ("f", np.float32), ("p", np.uint8), ("v", bool))}
+    for i, (ev, ts) in enumerate(windows):
+        b, f = voxel.split_seconds(ts, num_bins=num_bins)
+        k = len(ev)
+        cols["x"][i, :k], cols["y"][i, :k], cols["b"][i, :k], cols["f"][i, :k] = ev.x, ev.y, b, f
+        cols["p"][i, :k], cols["v"][i, :k] = ev.p > 0, True
+    return voxel.voxel_grids_from_bins(cols["x"], cols["y"], cols["b"], cols["f"], cols["p"], cols["v"], hot_mask,
+                                       height=hw[0], width=hw[1], num_bins=num_bins)
+
+
+def reconstruct_stream(model: E2VID, chunks, *, window_ms: float = 50.0, compat: str | None = None,
+                       hot_pixels=None, offset_us: int | None = None, chunk_windows: int = 8, state=None):
+    """Reconstructs a whole recording, ``chunk_windows`` windows per jit call, the state carried.
+
+    Args:
+        chunks: time-ordered :class:`~eventgem_jax.events.Events` chunks (``open_events(p).chunks()``).
+        window_ms: window length. Default mode: the project's fixed window grid
+            (:func:`eventgem_jax.windows.time_windows`, so frames align with ground-truth
+            windows); ``compat="event-lab"``: E2VID's fixed-duration reader with drifting edges
+            (:func:`eventgem_jax.voxel.eventlab_windows`).
+        hot_pixels: (n, 2) (x, y) pixels zeroed in every voxel grid (their events still count
+            for the window edges and the time normalisation, as in the reference).
+        state: a state returned by an earlier call, to continue a traverse.
+
+    Yields:
+        ``(frames, info, state)`` per chunk: frames (n, H, W) uint8, or (n, H, W, 3) RGB under
+        compat; info ``{"t_end_us": (n,) int64 window ends, "event_end": (n,) cumulative event counts}``.
+    """
+    check_compat(compat)
+    if chunk_windows <= 0:
+        raise EventGemError(f"chunk_windows must be positive, got {chunk_windows}")
+    nb = model.cfg.num_bins
+    hw = mask = None
+    seen = 0
+    produced = 0
+    if compat is None:
+        source = time_windows(chunks, window_us=int(round(window_ms * 1000)), offset_us=offset_us)
+    else:
+        source = voxel.eventlab_windows(chunks, window_ms=window_ms)
+    batch = []
+
+    def flush(batch, state):
+        nonlocal hw, mask, seen
+        if compat is None:
+            first = batch[0].events
+            ends = np.array([w.t_end_us for w in batch], np.int64)
+            counts = np.array([len(w.events) for w in batch], np.int64)
+        else:
+            first = batch[0][0]
+            ends = np.array([int(ev.t[-1]) for ev, _ in batch], np.int64)
+            counts = np.array([len(ev) for ev, _ in batch], np.int64)
+        if hw is None:
+            hw = (first.height, first.width)
+            mask = voxel.hot_pixel_mask(hot_pixels, *hw)
+        build = _voxels_grid if compat is None else _voxels_eventlab
+        vox = build(batch, jnp.asarray(mask), hw, nb)
+        out, state = reconstruct_voxels(model, vox, state, compat=compat)
+        event_end = seen + np.cumsum(counts)
+        seen = int(event_end[-1])
+        return frames_from_outputs(out), {"t_end_us": ends, "event_end": event_end}, state
+
+    for w in source:
+        batch.append(w)
+        if len(batch) == chunk_windows:
+            frames, info, state = flush(batch, state)
+            produced += len(frames)
+            batch = []
+            yield frames, info, state
+    if batch:
+        frames, info, state = flush(batch, state)
+        produced += len(frames)
+        yield frames, info, state
+    if produced == 0:
+        raise EventGemError(f"the recording is shorter than one {window_ms:g} ms window: no frame to reconstruct")

@@ -159,3 +159,65 @@ def hot_pixel_mask(hot_pixels, height: int, width: int) -> np.ndarray:
         raise EventGemError(f"hot pixel {tuple(hp[bad][0])} (x, y) lies outside the {width}x{height} sensor")
     mask[hp[:, 1], hp[:, 0]] = True
     return mask
+
+
+# --------------------------------------------------------------------------- Event-LAB's reader
+
+
+def txt_seconds(t_us: np.ndarray, t0_us: int) -> np.ndarray:
+    """The times Event-LAB writes to E2VID's text file, as E2VID parses them back (float64 s).
+
+    ``f"{t * 1e-6 - t0 * 1e-6:.9f}"`` then ``float()``: the subtraction happens after scaling
+    to seconds, so epoch-sized ticks lose bits (0.24 us steps at 1.6e9 s). The decimal
+    rounding is ``rint(a * 1e9)`` except where ``a * 1e9`` lies within float64 rounding of a
+    half, which are formatted exactly.
+    """
+    a = np.asarray(t_us, np.int64) * 1e-6 - np.float64(t0_us) * 1e-6
+    p = a * 1e9
+    k = np.rint(p)
+    amb = np.abs(np.abs(p - k) - 0.5) <= 4 * np.spacing(np.abs(p) + 1.0)
+    out = k / 1e9
+    if amb.any():
+        out[amb] = np.array([float(f"{v:.9f}") for v in a[amb].tolist()])
+    return out
+
+
+def eventlab_windows(chunks, *, window_ms: float):
+    """rpg_e2vid ``FixedDurationEventReader`` over Event-LAB's exported times.
+
+    A window opens at its first event with ``last`` the previous window's closing time (the
+    first event's at the start); events are appended until the first with ``t > last + T``,
+    which closes the window, belongs to it, and becomes the next ``last``. So edges drift by
+    the inter-event gap, and the trailing partial window is dropped.
+
+    Yields:
+        (events, t_s): the window's :class:`~eventgem_jax.events.Events` and their float64
+        text-file seconds (for :func:`split_seconds`).
+    """
+    from eventgem_jax.events import Events
+
+    if not window_ms > 0:
+        raise EventGemError(f"window length must be positive, got {window_ms} ms")
+    dur = float(window_ms) / 1000.0
+    t0, last, buf, buf_t, hw = None, None, None, None, None
+    for ev in chunks:
+        if hw is None:
+            hw = (ev.height, ev.width)
+        if not len(ev):
+            continue
+        if t0 is None:
+            t0 = int(ev.t[0])
+        ts = txt_seconds(ev.t, t0)
+        if buf is None:
+            buf, buf_t = ev, ts
+        else:
+            buf, buf_t = Events.concatenate([buf, ev], *hw), np.concatenate([buf_t, ts])
+        while len(buf):
+            if last is None:
+                last = buf_t[0]
+            j = int(np.searchsorted(buf_t, last + dur, side="right"))
+            if j >= len(buf):
+                break
+            yield buf[: j + 1], buf_t[: j + 1]
+            last = buf_t[j]
+            buf, buf_t = buf[j + 1:], buf_t[j + 1:]

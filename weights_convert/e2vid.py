@@ -49,9 +49,9 @@ def read_config(obj, what: str):
     from eventgem_jax.errors import EventGemError
     from eventgem_jax.models.e2vid import E2VIDConfig
 
-    if not isinstance(obj, dict) or "state_dict" not in obj:
+    if not isinstance(obj, dict) or "state_dict" not in obj or "arch" not in obj:
         keys = sorted(map(str, obj))[:8] if isinstance(obj, dict) else type(obj).__name__
-        raise ConversionError(f"{what}: not an E2VID checkpoint (no 'state_dict' entry; found {keys})")
+        raise ConversionError(f"{what}: not an E2VID checkpoint (no 'state_dict' and 'arch' entries; found {keys})")
     arch = obj.get("arch")
     if arch != "E2VIDRecurrent":
         raise ConversionError(f"{what}: arch {arch!r} is not 'E2VIDRecurrent' (only the recurrent E2VID is ported)")

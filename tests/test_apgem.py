@@ -1,0 +1,232 @@
+"""ResNet101-AP-GeM port vs the golden fixture (VPR-methods-evaluation @ adbb6e2 + dirtorch @ 610247f),
+and the restricted unpickler that reads its pickled PCA.
+
+Tolerances are the fixture's suggested ones (``shared/golden/apgem/README.md``): 1e-5
+relative on backbone outputs (3e-4 absolute at their scale), 1e-4 on GeM and FC, 1e-6 on the
+L2-normalised and whitened descriptors and on the similarities (noise floor 2.1e-5 / 2.9e-6 /
+5.3e-6 / 6e-8 / 5.2e-8 / 1.2e-7).
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib.util
+import json
+import os
+import sys
+import types
+
+import numpy as np
+import pytest
+from conftest import shared_path
+
+from weights_convert import safe_pickle
+from weights_convert.core import ConversionError
+
+
+def _fake_sklearn_pca(module: str):
+    """A class that pickles as ``{module}.PCA``, as scikit-learn's does, without scikit-learn."""
+    parts = module.split(".")
+    for i in range(1, len(parts) + 1):
+        sys.modules.setdefault(".".join(parts[:i]), types.ModuleType(".".join(parts[:i])))
+    for i in range(1, len(parts)):
+        setattr(sys.modules[".".join(parts[:i])], parts[i], sys.modules[".".join(parts[:i + 1])])
+
+    class PCA:
+        pass
+
+    PCA.__module__, PCA.__qualname__ = module, "PCA"
+    sys.modules[module].PCA = PCA
+    return PCA
+
+
+def _make_pca(module, fields):
+    pca = _fake_sklearn_pca(module)()
+    pca.__dict__.update(n_components=2048, copy=True, whiten=True, svd_solver="auto", tol=0.0, iterated_power="auto",
+                        n_oversamples=10, power_iteration_normalizer="auto", random_state=None)
+    pca.__dict__.update(fields)
+    return pca
+
+
+@pytest.fixture(scope="module")
+def golden():
+    with np.load(shared_path("golden", "apgem", "cases.npz"), allow_pickle=False) as d:
+        return {k: d[k] for k in d.files}
+
+
+@pytest.fixture(scope="module")
+def golden_pt(tmp_path_factory):
+    """The fixture checkpoint as its README builds it: materialize.py + the PCA on top."""
+    torch = pytest.importorskip("torch")
+    spec = json.loads(shared_path("golden", "apgem", "spec.json").read_text())
+    m = importlib.util.spec_from_file_location("materialize", shared_path("golden", "materialize.py"))
+    mat = importlib.util.module_from_spec(m)
+    m.loader.exec_module(mat)
+    ckpt = mat.build_checkpoint(spec)
+    pca_sd = mat.build_state_dict({"seed": spec["pca"]["seed"], "tensors": spec["pca"]["tensors"]})
+    fields = {k: v.numpy().astype(np.float64) for k, v in pca_sd.items()}
+    fields.update(n_components_=2048, n_features_in_=2048)
+    ckpt["pca"] = {"Landmarks_clean": _make_pca("sklearn.decomposition._pca", fields)}
+    out = tmp_path_factory.mktemp("apgem") / "Resnet-101-AP-GeM.pt"
+    torch.save(ckpt, out)
+    return out
+
+
+@pytest.fixture(scope="module")
+def model(golden_pt, tmp_path_factory):
+    from eventgem_jax.models import apgem
+    from weights_convert import apgem as conv
+
+    dst = tmp_path_factory.mktemp("converted") / "apgem"
+    conv.run(argparse.Namespace(src=str(golden_pt), dst=str(dst), overwrite=False, whiten="Landmarks_clean"))
+    (net, white), meta = apgem.load(dst)
+    return net, white
+
+
+@pytest.mark.golden
+@pytest.mark.slow
+def test_apgem_golden(model, golden):
+    from eventgem_jax.models import apgem
+
+    net, white = model
+    assert float(net.adpool.p[...][0]) == pytest.approx(float(golden["gem_p"]), abs=0)  # read from the file
+    q0 = np.asarray(apgem.prepare_images(golden["query_images_rgb"][:1]))[0]
+    np.testing.assert_allclose(q0.transpose(2, 0, 1), golden["query_input_q0"], rtol=0, atol=1e-6)
+    stem = np.asarray(net.stem(apgem.prepare_images(golden["db_images_rgb"][:1])))[0]
+    np.testing.assert_allclose(stem.transpose(2, 0, 1), golden["db_stem_out_i0"], rtol=0, atol=1e-5)
+    descs = {}
+    # Database as one batch of 3 (main.py: batch 4), queries one at a time (batch 1).
+    for pre, batches in (("db", [golden["db_images_rgb"]]), ("query", [q[None] for q in golden["query_images_rgb"]])):
+        outs = [apgem.forward(net, b, intermediates=True) for b in batches]
+        out = np.concatenate([np.asarray(o[0]) for o in outs])
+        taps = {k: np.concatenate([np.asarray(o[1][k]) for o in outs]) for k in ("backbone", "gem", "fc")}
+        ref_bb = golden[f"{pre}_backbone_out"]
+        np.testing.assert_allclose(taps["backbone"].transpose(0, 3, 1, 2), ref_bb, rtol=0,
+                                   atol=1e-5 * np.abs(ref_bb).max() * 2)
+        np.testing.assert_allclose(taps["gem"], golden[f"{pre}_gem"], rtol=0, atol=1e-4)
+        np.testing.assert_allclose(taps["fc"], golden[f"{pre}_fc"], rtol=0, atol=1e-4)
+        np.testing.assert_allclose(out, golden[f"{pre}_net_out"], rtol=0, atol=1e-6)
+        descs[pre] = white(out)
+        np.testing.assert_allclose(descs[pre], golden[f"{pre}_whitened_f64"], rtol=0, atol=1e-6)
+        np.testing.assert_allclose(descs[pre], golden[f"{pre}_desc"], rtol=0, atol=1e-6)
+        np.testing.assert_allclose(apgem.describe(net, white, batches[0]), descs[pre][:len(batches[0])],
+                                   rtol=0, atol=1e-6)
+    db, q = descs["db"], descs["query"]
+    np.testing.assert_allclose(db @ q.T, golden["sim_db_query"], rtol=0, atol=1e-6)
+    np.testing.assert_allclose(db @ db.T, golden["sim_db_db"], rtol=0, atol=1e-6)
+    l2 = ((db[:, None] - q[None]) ** 2).sum(-1)
+    np.testing.assert_allclose(l2, golden["l2sq_db_query"], rtol=0, atol=2e-6)
+
+
+@pytest.mark.slow
+def test_grayscale_input_is_replicated(model, golden):
+    from eventgem_jax.models import apgem
+
+    net, white = model
+    gray = golden["db_images_rgb"][:1, :64, :96, 0]
+    np.testing.assert_array_equal(np.asarray(apgem.forward(net, gray)),
+                                  np.asarray(apgem.forward(net, np.repeat(gray[..., None], 3, -1))))
+
+
+def test_bad_images():
+    from eventgem_jax.errors import EventGemError
+    from eventgem_jax.models import apgem
+
+    with pytest.raises(EventGemError, match="8-bit"):
+        apgem.prepare_images(np.zeros((1, 64, 64, 3), np.float32))
+    with pytest.raises(EventGemError, match="smaller than 32x32"):
+        apgem.prepare_images(np.zeros((1, 16, 64, 3), np.uint8))
+    with pytest.raises(EventGemError, match="RGB or"):
+        apgem.prepare_images(np.zeros((1, 64, 64, 4), np.uint8))
+
+
+def _small_ckpt(torch, pca_module="sklearn.decomposition.pca"):
+    rng = np.random.default_rng(0)
+    fields = {"mean_": rng.normal(size=4), "components_": rng.normal(size=(4, 4)),
+              "explained_variance_": rng.uniform(size=4).astype(np.float32), "noise_variance_": np.float64(0.5)}
+    sd = {"conv1.weight": torch.randn(2, 3, 3, 3), "bn1.num_batches_tracked": torch.tensor(7),
+          "fc.weight": torch.randn(4, 6)[:, ::2], "adpool.p": torch.nn.Parameter(torch.tensor([3.1]))}
+    return {"state_dict": sd, "model_options": {"arch": "resnet101_rmac"},
+            "pca": {"Landmarks_clean": _make_pca(pca_module, fields)}}, fields
+
+
+@pytest.mark.parametrize("zip_format", [True, False])
+def test_safe_pickle_reads_tensors_arrays_and_pca(tmp_path, zip_format):
+    torch = pytest.importorskip("torch")
+    obj, fields = _small_ckpt(torch)
+    path = tmp_path / "small.pt"
+    torch.save(obj, path, _use_new_zipfile_serialization=zip_format)
+    got = safe_pickle.load(path)
+    for k, v in obj["state_dict"].items():
+        np.testing.assert_array_equal(got["state_dict"][k], v.detach().numpy())
+    assert got["state_dict"]["bn1.num_batches_tracked"].dtype == np.int64
+    pca = got["pca"]["Landmarks_clean"]
+    assert isinstance(pca, safe_pickle.PCAFields) and pca.whiten is True
+    for k, v in fields.items():
+        np.testing.assert_array_equal(getattr(pca, k), v)
+        assert np.asarray(getattr(pca, k)).dtype == np.asarray(v).dtype
+
+
+class _Evil:
+    def __init__(self, marker):
+        self.marker = marker
+
+    def __reduce__(self):
+        return (os.system, (f"touch {self.marker}",))
+
+
+@pytest.mark.parametrize("zip_format", [True, False])
+def test_safe_pickle_refuses_code(tmp_path, zip_format):
+    torch = pytest.importorskip("torch")
+    marker = tmp_path / "ran"
+    path = tmp_path / "evil.pt"
+    torch.save({"state_dict": {"fc.bias": torch.zeros(2)}, "pca": {"Landmarks_clean": _Evil(marker)}}, path,
+               _use_new_zipfile_serialization=zip_format)
+    with pytest.raises(ConversionError, match=r"refused: .* names (posix|os|nt)\.system.*nothing was executed"):
+        safe_pickle.load(path)
+    assert not marker.exists()
+    from weights_convert import apgem as conv
+
+    with pytest.raises(ConversionError, match="refused"):
+        conv.run(argparse.Namespace(src=str(path), dst=str(tmp_path / "out"), overwrite=False, whiten="Landmarks_clean"))
+    assert not marker.exists() and not (tmp_path / "out").exists()
+
+
+def test_converter_bad_checkpoints(tmp_path):
+    torch = pytest.importorskip("torch")
+    from eventgem_jax.models.apgem import param_shapes
+    from weights_convert import apgem as conv
+
+    # The other model's checkpoint (E2VID's layout).
+    other = tmp_path / "e2vid.pth.tar"
+    torch.save({"arch": "E2VIDRecurrent", "model": {"num_bins": 5},
+                "state_dict": {"unetrecurrent.head.conv2d.weight": torch.zeros(32, 5, 5, 5)}}, other)
+    with pytest.raises(ConversionError, match="not an AP-GeM checkpoint"):
+        conv.run(argparse.Namespace(src=str(other), dst=str(tmp_path / "o"), overwrite=False, whiten="Landmarks_clean"))
+    # A full-shaped state dict (zeros) with one key missing / one wrong shape / no PCA.
+    table, expected = conv.build_table(param_shapes())
+    sd = {}
+    for path, (key, rule) in table.items():
+        shape = expected[path]
+        if rule == "conv":
+            shape = (shape[3], shape[2], shape[0], shape[1])
+        elif rule == "linear":
+            shape = shape[::-1]
+        sd[key] = np.zeros(shape, np.float32)
+    pca = safe_pickle.PCAFields()
+    pca.__setstate__({"mean_": np.zeros(2048), "components_": np.eye(2048), "explained_variance_": np.ones(2048),
+                      "whiten": True})
+    obj = {"state_dict": {"module." + k: v for k, v in sd.items()}, "pca": {"Landmarks_clean": pca}}
+    params, white = conv.convert_checkpoint(obj)  # the module. prefix is stripped
+    assert params["adpool"]["p"].shape == (1,) and white["components"].dtype == np.float64
+    missing = dict(sd)
+    del missing["layer3.22.bn2.running_var"]
+    with pytest.raises(ConversionError, match=r"1 missing key\(s\): \['layer3\.22\.bn2\.running_var'\]"):
+        conv.convert_checkpoint(dict(obj, state_dict=missing))
+    bad = dict(sd, **{"fc.weight": np.zeros((1024, 2048), np.float32)})
+    with pytest.raises(ConversionError, match=r"shape mismatch.*fc\.weight"):
+        conv.convert_checkpoint(dict(obj, state_dict=bad))
+    with pytest.raises(ConversionError, match="no PCA whitening 'Landmarks_clean'"):
+        conv.convert_checkpoint({"state_dict": sd, "pca": {"Landmarks_noisy": pca}})
+    with pytest.raises(ConversionError, match="arch 'resnet50_rmac'"):
+        conv.convert_checkpoint(dict(obj, model_options={"arch": "resnet50_rmac"}))

@@ -104,23 +104,32 @@ class ConvLayer(nnx.Module):
 
 
 class TransposedConv(nnx.Module):
-    """torch ``ConvTranspose2d(k, stride=2, padding=p, output_padding=1)``, HWIO kernel (k, k, I, O).
+    """torch ``ConvTranspose2d(5, stride=2, padding=2, output_padding=1)``, HWIO kernel (5, 5, I, O).
 
-    Written as the equivalent direct conv: dilate the input by 2, pad (k-1-p, k-1-p+1),
-    correlate with the spatially flipped kernel.
+    Computed as its sub-pixel form: output pixel (2m + a, 2n + b) only meets kernel taps of
+    parity a + p (rows) and b + p (cols), so the four output phases are four 3x3 correlations
+    of the undilated input (taps (4, 2, 0) for an even phase, (-, 3, 1) for an odd one, at
+    input offsets -1, 0, +1), run as one conv with 4 O outputs and interleaved. The same sums
+    as the dilated form without its multiplications by inserted zeros (a third of the work).
     """
 
+    _TAPS = ((4, 2, 0), (5, 3, 1))  # per output phase; index 5 is a zero tap
+
     def __init__(self, cin, cout, k, pad, *, bias, rngs):
+        if (k, pad) != (5, 2):
+            raise EventGemError(f"only the 5x5, padding-2 transposed conv of E2VID is ported, got k={k} p={pad}")
         self.kernel = nnx.Param(nnx.initializers.lecun_normal()(rngs.params(), (k, k, cin, cout)))
         self.bias = nnx.Param(jnp.zeros((cout,))) if bias else None
-        self.pad = pad
 
     def __call__(self, x):
-        w = self.kernel[...]
-        k = w.shape[0]
-        lo = k - 1 - self.pad
-        y = jax.lax.conv_general_dilated(x, w[::-1, ::-1], (1, 1), ((lo, lo + 1), (lo, lo + 1)),
-                                         lhs_dilation=(2, 2), dimension_numbers=("NHWC", "HWIO", "NHWC"))
+        w = jnp.pad(self.kernel[...], ((0, 1), (0, 1), (0, 0), (0, 0)))
+        cin, cout = w.shape[2], w.shape[3]
+        rows = [jnp.take(w, jnp.array(t), axis=0) for t in self._TAPS]
+        phases = [jnp.take(r, jnp.array(t), axis=1) for r in rows for t in self._TAPS]  # (a, b) row-major
+        k = jnp.stack(phases, axis=3).reshape(3, 3, cin, 4 * cout)
+        y = jax.lax.conv_general_dilated(x, k, (1, 1), ((1, 1), (1, 1)), dimension_numbers=("NHWC", "HWIO", "NHWC"))
+        b, h, wd, _ = y.shape
+        y = y.reshape(b, h, wd, 2, 2, cout).transpose(0, 1, 3, 2, 4, 5).reshape(b, 2 * h, 2 * wd, cout)
         return y + self.bias[...] if self.bias is not None else y
 
 

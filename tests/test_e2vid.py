@@ -17,11 +17,11 @@ import numpy as np
 import pytest
 from conftest import shared_path
 
-from eventgem_jax import reconstruct as R
-from eventgem_jax import voxel
+from eventgem_jax.stages import reconstruct as R
+from eventgem_jax.frames import voxel
 from eventgem_jax.errors import EventGemError
 from eventgem_jax.events import Events
-from eventgem_jax.windows import PaddedEvents
+from eventgem_jax.frames.windows import PaddedEvents
 
 N_EXPORTED = 89_711
 H, W = 260, 346

@@ -26,12 +26,13 @@ import jax.numpy as jnp
 import numpy as np
 from flax import nnx
 
+from eventgem_jax.checkpoint import check_tree, fill_model, load_extra, load_model, model_tree
 from eventgem_jax.errors import EventGemError
 from eventgem_jax.models.resnet import ResNet
-from eventgem_jax.representations import exact_div
+from eventgem_jax.frames.representations import exact_div
 
-__all__ = ["MODEL_NAME", "APGeM", "APGeMConfig", "Whitening", "describe", "from_params", "load", "param_shapes",
-           "prepare_images"]
+__all__ = ["MODEL_NAME", "APGeM", "APGeMConfig", "Whitening", "abstract_model", "describe", "from_params", "load",
+           "param_shapes", "prepare_images"]
 
 MODEL_NAME = "apgem"
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
@@ -165,44 +166,27 @@ def _abstract_split(cfg: APGeMConfig):
     return nnx.split(nnx.eval_shape(lambda: APGeM(cfg, rngs=nnx.Rngs(0))))
 
 
-def _str_keys(tree):
-    if isinstance(tree, dict):
-        return {str(k): _str_keys(v) for k, v in tree.items()}
-    return tree
-
-
-def _int_keys(tree):
-    if isinstance(tree, dict):
-        return {(int(k) if isinstance(k, str) and k.isdigit() else k): _int_keys(v) for k, v in tree.items()}
-    return tree
+def abstract_model(cfg: APGeMConfig = APGeMConfig()) -> APGeM:
+    """The network with ShapeDtypeStructs in place of arrays (a fresh copy each call)."""
+    graphdef, state = _abstract_split(cfg)
+    return nnx.merge(graphdef, jax.tree.map(lambda a: a, state))
 
 
 def param_shapes(cfg: APGeMConfig = APGeMConfig()) -> dict:
     """Every array the network holds, as a nested dict (string keys, as saved) of ShapeDtypeStructs."""
-    graphdef, state = _abstract_split(cfg)
-    return _str_keys(nnx.to_pure_dict(state))
+    return model_tree(abstract_model(cfg))
 
 
 def from_params(params: dict, cfg: APGeMConfig = APGeMConfig()) -> APGeM:
-    from eventgem_jax.checkpoint import check_tree
-
     check_tree(params, param_shapes(cfg), what="AP-GeM weights")
-    graphdef, state = _abstract_split(cfg)
-    state = jax.tree.map(lambda a: a, state)
-    nnx.replace_by_pure_dict(state, jax.tree.map(lambda a: jnp.asarray(a, jnp.float32), _int_keys(params)))
-    return nnx.merge(graphdef, state)
+    return fill_model(abstract_model(cfg), params)
 
 
 def load(directory) -> tuple[tuple[APGeM, Whitening], dict]:
     """Loads ``python -m weights_convert apgem`` output: ((network, whitening), meta)."""
-    from eventgem_jax.checkpoint import load_extra, load_weights, read_meta
-
-    meta = read_meta(directory)
-    if meta.get("model") != MODEL_NAME:
-        raise EventGemError(f"{directory}: holds weights for model {meta.get('model')!r}, not {MODEL_NAME!r} "
-                            f"(convert with 'python -m weights_convert apgem SRC DIR')")
-    cfg = APGeMConfig.from_dict(meta.get("config") or {})
-    params, meta = load_weights(directory, model=MODEL_NAME, expected=param_shapes(cfg))
+    net, meta = load_model(directory, model=MODEL_NAME, build=lambda c: abstract_model(APGeMConfig.from_dict(c)),
+                           convert="python -m weights_convert apgem SRC DIR")
+    cfg = net.cfg
     w = load_extra(directory, WHITEN_FILE, keys=("mean", "components", "explained_variance"))
     d = cfg.out_dim
     for k, shape in (("mean", (d,)), ("components", (d, d)), ("explained_variance", (d,))):
@@ -210,4 +194,4 @@ def load(directory) -> tuple[tuple[APGeM, Whitening], dict]:
             raise EventGemError(f"{directory}: whitening {k} has shape {w[k].shape}, expected {shape}")
     whitening = Whitening(w["mean"].astype(np.float64), w["components"].astype(np.float64),
                           w["explained_variance"].astype(np.float64), cfg.whitenp, cfg.whitenm)
-    return (from_params(params, cfg), whitening), meta
+    return (net, whitening), meta

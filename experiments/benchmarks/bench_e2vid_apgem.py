@@ -160,7 +160,7 @@ def bench_e2vid(batches, repeats):
     import torch
     import torch.nn.functional as F
 
-    from eventgem_jax import reconstruct as R
+    from eventgem_jax.stages import reconstruct as R
     from eventgem_jax.models import e2vid as E
     from weights_convert import e2vid as conv
 

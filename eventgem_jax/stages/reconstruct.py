@@ -32,10 +32,10 @@ import jax.numpy as jnp
 import numpy as np
 from flax import nnx
 
-from eventgem_jax import voxel
+from eventgem_jax.frames import voxel
 from eventgem_jax.errors import EventGemError
 from eventgem_jax.models.e2vid import E2VID, init_state
-from eventgem_jax.windows import bucket_capacity, pad_windows, time_windows
+from eventgem_jax.frames.windows import bucket_capacity, pad_windows, time_windows
 
 COMPAT_MODES = (None, "event-lab")
 UNSHARP_AMOUNT = 0.3
@@ -172,7 +172,7 @@ def reconstruct_voxels(model: E2VID, voxels, state=None, *, compat: str | None =
     """Runs E2VID over consecutive windows' normalised voxel grids.
 
     Args:
-        voxels: (T, H, W, num_bins) float32 from :func:`eventgem_jax.voxel.voxel_grids`, in time order.
+        voxels: (T, H, W, num_bins) float32 from :func:`eventgem_jax.frames.voxel.voxel_grids`, in time order.
         state: the state returned by the previous call (None: start from zeros).
         compat: None or "event-lab" (see the module docstring).
 
@@ -274,9 +274,9 @@ def reconstruct_stream(model: E2VID, chunks, *, window_ms: float = 50.0, compat:
     Args:
         chunks: time-ordered :class:`~eventgem_jax.events.Events` chunks (``open_events(p).chunks()``).
         window_ms: window length. Default mode: the project's fixed window grid
-            (:func:`eventgem_jax.windows.time_windows`, so frames align with ground-truth
+            (:func:`eventgem_jax.frames.windows.time_windows`, so frames align with ground-truth
             windows); ``compat="event-lab"``: E2VID's fixed-duration reader with drifting edges
-            (:func:`eventgem_jax.voxel.eventlab_windows`).
+            (:func:`eventgem_jax.frames.voxel.eventlab_windows`).
         hot_pixels: (n, 2) (x, y) pixels zeroed in every voxel grid (their events still count
             for the window edges and the time normalisation, as in the reference).
         state: a state returned by an earlier call, to continue a traverse.

@@ -27,8 +27,9 @@ import jax.numpy as jnp
 import numpy as np
 
 from eventgem_jax.errors import EventGemError
-from eventgem_jax.representations import exact_div
-from eventgem_jax.windows import PaddedEvents
+from eventgem_jax.events import Events
+from eventgem_jax.frames.representations import exact_div
+from eventgem_jax.frames.windows import PaddedEvents
 
 NUM_BINS = 5
 # Per-window integer time split: (B - 1) * dt must fit int32.
@@ -194,8 +195,6 @@ def eventlab_windows(chunks, *, window_ms: float):
         (events, t_s): the window's :class:`~eventgem_jax.events.Events` and their float64
         text-file seconds (for :func:`split_seconds`).
     """
-    from eventgem_jax.events import Events
-
     if not window_ms > 0:
         raise EventGemError(f"window length must be positive, got {window_ms} ms")
     dur = float(window_ms) / 1000.0

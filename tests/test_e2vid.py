@@ -17,11 +17,11 @@ import numpy as np
 import pytest
 from conftest import shared_path
 
-from eventgem_jax.stages import reconstruct as R
-from eventgem_jax.frames import voxel
 from eventgem_jax.errors import EventGemError
 from eventgem_jax.events import Events
+from eventgem_jax.frames import voxel
 from eventgem_jax.frames.windows import PaddedEvents
+from eventgem_jax.stages import reconstruct as R
 
 N_EXPORTED = 89_711
 H, W = 260, 346
@@ -50,13 +50,20 @@ def golden_pth(tmp_path_factory):
 
 
 @pytest.fixture(scope="module")
-def model(golden_pth, tmp_path_factory):
-    from eventgem_jax.models import e2vid
+def weights_root(golden_pth, tmp_path_factory):
+    """A --weights folder holding e2vid/ (converted from the golden checkpoint)."""
     from weights_convert import e2vid as conv
 
-    dst = tmp_path_factory.mktemp("converted") / "e2vid"
-    conv.run(argparse.Namespace(src=str(golden_pth), dst=str(dst), overwrite=False))
-    m, meta = e2vid.load(dst)
+    root = tmp_path_factory.mktemp("converted")
+    conv.run(argparse.Namespace(src=str(golden_pth), dst=str(root / "e2vid"), overwrite=False))
+    return root
+
+
+@pytest.fixture(scope="module")
+def model(weights_root):
+    from eventgem_jax.models import e2vid
+
+    m, meta = e2vid.load(weights_root / "e2vid")
     assert meta["config"]["norm"] == "BN" and meta["config"]["num_encoders"] == 3  # read from the file
     return m
 
@@ -248,3 +255,29 @@ def test_converter_bad_checkpoints(golden_pth, tmp_path):
     # The config is read from the file: a norm-less config wants conv biases the file lacks.
     with pytest.raises(ConversionError, match="missing key"):
         conv.convert_state_dict(sd, conv.read_config(dict(obj, model=dict(obj["model"], norm=None)), "x"))
+
+
+@pytest.mark.golden
+@pytest.mark.slow
+def test_cli_reconstruct_eventlab(weights_root, golden, tmp_path):
+    import cv2
+
+    from eventgem_jax.cli import main
+
+    hot = tmp_path / "hot.txt"
+    hot.write_text("".join(f"{x}, {y}\n" for x, y in golden["hot_pixels_xy"]))
+    out = tmp_path / "frames.npz"
+    rc = main(["reconstruct", str(shared_path("data", "events", "davis346_events.npz")), "--weights", str(weights_root),
+               "--out", str(out), "--png", str(tmp_path / "png"), "--compat", "event-lab", "--window-ms", "30",
+               "--hot-pixels", str(hot), "--quiet"])
+    assert rc == 0
+    with np.load(out) as d:
+        frames, event_end = d["frames"], d["event_end"]
+    # The reader is causal: the first three windows of the whole file are the fixture's.
+    assert frames.ndim == 4 and len(frames) >= 3
+    np.testing.assert_array_equal(event_end[:3], golden["window_event_index"][:, 1])
+    _assert_bytes(frames[:3, ..., ::-1], golden["saved_png_bgr"])
+    png = cv2.imread(str(tmp_path / "png" / str(golden["png_names"][0])), cv2.IMREAD_COLOR)
+    np.testing.assert_array_equal(png, frames[0, ..., ::-1])
+    assert main(["reconstruct", str(shared_path("data", "events", "davis346_events.npz")), "--weights",
+                 str(tmp_path), "--out", str(tmp_path / "x.npz"), "--quiet"]) == 2  # no weights there: clear error

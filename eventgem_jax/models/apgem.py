@@ -28,8 +28,8 @@ from flax import nnx
 
 from eventgem_jax.checkpoint import check_tree, fill_model, load_extra, load_model, model_tree
 from eventgem_jax.errors import EventGemError
-from eventgem_jax.models.resnet import ResNet
 from eventgem_jax.frames.representations import exact_div
+from eventgem_jax.models.resnet import ResNet
 
 __all__ = ["MODEL_NAME", "APGeM", "APGeMConfig", "Whitening", "abstract_model", "describe", "from_params", "load",
            "param_shapes", "prepare_images"]

@@ -32,10 +32,10 @@ import jax.numpy as jnp
 import numpy as np
 from flax import nnx
 
-from eventgem_jax.frames import voxel
 from eventgem_jax.errors import EventGemError
-from eventgem_jax.models.e2vid import E2VID, init_state
+from eventgem_jax.frames import voxel
 from eventgem_jax.frames.windows import bucket_capacity, pad_windows, time_windows
+from eventgem_jax.models.e2vid import E2VID, init_state
 
 COMPAT_MODES = (None, "event-lab")
 UNSHARP_AMOUNT = 0.3

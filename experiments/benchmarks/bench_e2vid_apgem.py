@@ -160,8 +160,8 @@ def bench_e2vid(batches, repeats):
     import torch
     import torch.nn.functional as F
 
-    from eventgem_jax.stages import reconstruct as R
     from eventgem_jax.models import e2vid as E
+    from eventgem_jax.stages import reconstruct as R
     from weights_convert import e2vid as conv
 
     cfg = E.E2VIDConfig()

@@ -73,13 +73,27 @@ def golden_pt(tmp_path_factory):
 
 
 @pytest.fixture(scope="module")
-def model(golden_pt, tmp_path_factory):
-    from eventgem_jax.models import apgem
-    from weights_convert import apgem as conv
+def weights_root(golden_pt, tmp_path_factory):
+    """A --weights folder holding apgem/ (and e2vid/, both from the golden checkpoints)."""
+    import subprocess
 
-    dst = tmp_path_factory.mktemp("converted") / "apgem"
-    conv.run(argparse.Namespace(src=str(golden_pt), dst=str(dst), overwrite=False, whiten="Landmarks_clean"))
-    (net, white), meta = apgem.load(dst)
+    from weights_convert import apgem as conv
+    from weights_convert import e2vid as conv_e2vid
+
+    root = tmp_path_factory.mktemp("converted")
+    conv.run(argparse.Namespace(src=str(golden_pt), dst=str(root / "apgem"), overwrite=False, whiten="Landmarks_clean"))
+    e2 = golden_pt.parent / "E2VID_lightweight.pth.tar"
+    subprocess.run([sys.executable, str(shared_path("golden", "materialize.py")),
+                    str(shared_path("golden", "e2vid", "spec.json")), str(e2)], check=True)
+    conv_e2vid.run(argparse.Namespace(src=str(e2), dst=str(root / "e2vid"), overwrite=False))
+    return root
+
+
+@pytest.fixture(scope="module")
+def model(weights_root):
+    from eventgem_jax.models import apgem
+
+    (net, white), meta = apgem.load(weights_root / "apgem")
     return net, white
 
 
@@ -230,3 +244,49 @@ def test_converter_bad_checkpoints(tmp_path):
         conv.convert_checkpoint({"state_dict": sd, "pca": {"Landmarks_noisy": pca}})
     with pytest.raises(ConversionError, match="arch 'resnet50_rmac'"):
         conv.convert_checkpoint(dict(obj, model_options={"arch": "resnet50_rmac"}))
+
+
+@pytest.mark.slow
+def test_evaluate_e2vid_apgem_against_the_stages(weights_root, model, tmp_path, capsys):
+    """``evaluate --method e2vid-apgem`` equals reconstruct_stream + AP-GeM run by hand, and a
+    second run reads the feature cache (the E2VID state stored with its chunks)."""
+    import shutil
+
+    import h5py
+
+    from eventgem_jax.cli import main
+    from eventgem_jax.evaluation.datasets import BRISBANE_OFFSETS_S
+    from eventgem_jax.events import open_events
+    from eventgem_jax.models import apgem, e2vid
+    from eventgem_jax.stages import reconstruct as R
+
+    with np.load(shared_path("data", "events", "davis346_events.npz")) as e:
+        ev = {k: e[k] for k in ("x", "y", "t", "p")}
+    for name in ("sunset1", "sunset2"):
+        d = tmp_path / name
+        d.mkdir()
+        t_us = ev["t"] - ev["t"][0] + int(BRISBANE_OFFSETS_S[name] * 1e6)
+        with h5py.File(d / f"{name}.hdf5", "w") as h5:
+            h5["events/x"], h5["events/y"] = ev["x"], ev["y"]
+            h5["events/t"], h5["events/p"] = (t_us * 1000).astype(np.uint64), ev["p"]
+        shutil.copy(shared_path("data", "brisbane_gps", f"{name}.nmea"), d / f"{name}_ground_truth.nmea")
+    cli = ["evaluate", "--dataset", "brisbane", "--data-root", str(tmp_path), "--reference", "sunset2", "--query",
+           "sunset1", "--method", "e2vid-apgem", "--window-ms", "40", "--weights", str(weights_root),
+           "--cache", str(tmp_path / "cache"), "--quiet"]
+    assert main(cli + ["--out", str(tmp_path / "a")]) == 0, capsys.readouterr().err
+    sim = np.load(tmp_path / "a" / "similarity_e2vid-apgem.npy")
+    doc = json.loads((tmp_path / "a" / "results.json").read_text())
+    assert doc["reference"]["windows"] == 3 and "e2vid-apgem" in doc["methods"]
+    # By hand: the same windows (40 ms grid from the first event), E2VID grayscale, AP-GeM.
+    m, _ = e2vid.load(weights_root / "e2vid")
+    net, white = model
+    src = open_events(tmp_path / "sunset1" / "sunset1.hdf5")
+    frames = np.concatenate([f for f, _, _ in R.reconstruct_stream(m, src.chunks(), window_ms=40)])
+    want = apgem.describe(net, white, frames)
+    assert frames.shape == (3, 260, 346)
+    # Both traverses hold the same events (shifted in time): refs x queries = want @ want.T.
+    np.testing.assert_allclose(sim, want @ want.T, rtol=0, atol=1e-6)
+    assert main(cli + ["--out", str(tmp_path / "b")]) == 0
+    doc_b = json.loads((tmp_path / "b" / "results.json").read_text())
+    assert doc_b["methods"]["e2vid-apgem"]["recall_at"] == doc["methods"]["e2vid-apgem"]["recall_at"]
+    assert "hit" in json.dumps(doc_b)

@@ -6,7 +6,8 @@ A method is a callable ``fn(ctx: EvalContext) -> MethodResult`` returning a refs
 
 Shipped: the weight-free baselines ``sad`` (this project's definition: neither EventGeM's code
 nor Event-LAB defines one) and ``sparse-event-vpr``, and the network methods ``global``,
-``superevent``, ``eventgem`` and ``eventgem-d``, whose per-traverse features go through
+``superevent``, ``eventgem``, ``eventgem-d`` and the E2VID + AP-GeM baseline ``e2vid-apgem`` (``+rerank``:
+with the keypoint re-rank), whose per-traverse features go through
 :func:`~eventgem_jax.evaluation.context.cached_features`.
 """
 
@@ -30,6 +31,7 @@ from eventgem_jax.evaluation.pipeline import (
     global_descriptors,
     keypoint_sets,
 )
+from eventgem_jax.evaluation.reconstruction import VOXEL_SPEC, e2vid_apgem_descriptors
 from eventgem_jax.frames.build import GLOBAL_SPEC, KEYPOINT_SPEC, depth_spec
 from eventgem_jax.frames.windows import parse_size
 
@@ -285,3 +287,60 @@ register_method("eventgem", _model_method("eventgem"), help="global + keypoint r
                 models=("ecdpt", "superevent"))
 register_method("eventgem-d", _model_method("eventgem-d"), help="eventgem + depth SSIM re-rank",
                 models=("ecdpt", "superevent", "depthanyevent"))
+
+
+# --------------------------------------------------------------------------- E2VID + AP-GeM
+
+
+def e2vid_apgem_features(ctx: EvalContext, side: str):
+    """E2VID reconstructions -> AP-GeM descriptors of one side: ((n, 2048), window starts), :class:`Timed`."""
+    td = getattr(ctx, side)
+    inputs = stage_inputs(ctx, side, ("e2vid", "apgem"), VOXEL_SPEC, hot_pixels=True)
+    (desc, starts), timer = cached_features(
+        ctx, side, "e2vid-apgem", inputs, lambda timer, cache, progress: e2vid_apgem_descriptors(
+            td.traverse.open_events, ctx.run.weights["e2vid"], ctx.run.weights["apgem"],
+            window_kw=td.window_kw(hot_pixels=True), timer=timer, batch_size=min(ctx.config.batch_size, 8),
+            cache=cache, progress=progress))
+    td.n, td.t_start_us = len(desc), starts
+    return desc, timer
+
+
+def _e2vid_apgem_method(rerank: bool):
+    name = "e2vid-apgem" + ("+rerank" if rerank else "")
+
+    def run(ctx: EvalContext) -> MethodResult:
+        _needs_events(ctx, name)
+        query, used = Timed(), ["e2vid-apgem"]
+        ref, _ = e2vid_apgem_features(ctx, "reference")
+        qry, qt = e2vid_apgem_features(ctx, "query")
+        query.merge(qt)
+        sim = (ref @ qry.T).astype(np.float32)
+        info = {"similarity": "dot product of whitened AP-GeM descriptors of E2VID frames",
+                "e2vid_mode": "grayscale on the evaluation's window grid (see evaluation/reconstruction.py)",
+                "stages_are": "query side only"}
+        matrices = {}
+        if rerank:
+            cfg = RankConfig(top_k=ctx.config.top_k, hypotheses=ctx.config.ransac_hypotheses, seed=ctx.config.seed)
+            kr, _ = keypoint_features(ctx, "reference")
+            kq, kt = keypoint_features(ctx, "query")
+            _check_same_count(name, kr.valid, ref, "keypoint")
+            _check_same_count(name, kq.valid, qry, "keypoint")
+            query.merge(kt)
+            used.append("keypoints")
+            out = eventgem_rank(sim, kr, kq, config=cfg, timer=query)
+            matrices = {"before_rerank": sim}
+            sim = out["keypoints"]
+            info.update(top_k=cfg.top_k, alpha=cfg.alpha, ransac_hypotheses=cfg.hypotheses)
+        feats = {k: ctx.run.feature_report[k] for s in used for k in (f"reference/{s}", f"query/{s}")}
+        return MethodResult(sim, query.totals(), per_window=dict(query.per_window), features=feats,
+                            matrices=matrices, info=info)
+
+    return run
+
+
+register_method("e2vid-apgem", _e2vid_apgem_method(False),
+                help="the paper's E2VID + AP-GeM baseline: E2VID reconstructions described by ResNet101-AP-GeM",
+                models=("e2vid", "apgem"))
+register_method("e2vid-apgem+rerank", _e2vid_apgem_method(True),
+                help="e2vid-apgem with EventGeM's SuperEvent keypoint re-rank of the top-k",
+                models=("e2vid", "apgem", "superevent"))

@@ -19,9 +19,11 @@ from tqdm import tqdm
 
 from eventgem_jax.errors import EventGemError
 from eventgem_jax.frames import representations as R
+from eventgem_jax.frames import voxel as V
 from eventgem_jax.frames.windows import (
     DEFAULT_MAX_CAPACITY,
     FilterReport,
+    PaddedEvents,
     Window,
     bucket_capacity,
     count_windows,
@@ -30,7 +32,7 @@ from eventgem_jax.frames.windows import (
 )
 from eventgem_jax.fsutil import atomic_write_file
 
-KINDS = ("histogram", "ecdpt-input", "mcts", "tencode")
+KINDS = ("histogram", "ecdpt-input", "mcts", "tencode", "voxel")
 COMPAT = ("eventgem-0.1.0",)
 
 
@@ -72,13 +74,16 @@ class RepresentationSpec:
             return (height, width)
         if self.kind == "ecdpt-input":
             return R.ECDPT_SIZE
+        if self.kind == "voxel":
+            return height, width
         if self.kind == "mcts":
             return R.mcts_output_hw(height, width, self.mcts)
         rows = height if self.tencode_max_rows is None else min(height, self.tencode_max_rows)
         return (rows, width)
 
     def channels(self) -> int:
-        return {"histogram": 2, "ecdpt-input": 2, "mcts": self.mcts.channels, "tencode": 3}[self.kind]
+        return {"histogram": 2, "ecdpt-input": 2, "mcts": self.mcts.channels, "tencode": 3,
+                "voxel": V.NUM_BINS}[self.kind]
 
     def describe(self) -> str:
         """A one-line record of the settings, stored with the frames as ``kind``."""
@@ -88,6 +93,8 @@ class RepresentationSpec:
             m = self.mcts
             return (f"mcts decay={m.decay} taus_ms={','.join(f'{t:g}' for t in m.taus_ms)} t_ref={m.t_ref} "
                     f"order={m.order} max_rows={m.max_rows} crop_multiple={m.crop_multiple} history={self.history}")
+        if self.kind == "voxel":
+            return f"voxel bins={V.NUM_BINS} normalized=True"
         return f"tencode max_rows={self.tencode_max_rows} compat={self.compat or 'none'}"
 
 
@@ -97,6 +104,8 @@ def _compiled(spec: RepresentationSpec, height: int, width: int):
 
     def one(ev, t_len, t_origin_us, t_norm, stamps):
         x, y, t, p, valid = ev
+        if spec.kind == "voxel":  # E2VID's normalised voxel grid (per-window first/last event times)
+            return V.voxel_grid(PaddedEvents(x, y, t, p, valid), height=height, width=width), stamps
         if spec.kind == "tencode":
             return R.tencode(x, y, t, p, valid, height=height, width=width, max_rows=spec.tencode_max_rows,
                              t_norm=t_norm if spec.compat else None, time_ordered=True), stamps

@@ -1,0 +1,61 @@
+"""The paper's E2VID + AP-GeM baseline inside ``eventgem evaluate``: voxel grids -> E2VID -> AP-GeM.
+
+Each traverse's windows (the evaluation's window grid, so descriptor i belongs to
+ground-truth window i) become normalised voxel grids (:mod:`eventgem_jax.frames.voxel`;
+hot pixels removed in the windowing, as the histogram path does), E2VID reconstructions
+with the recurrent state carried across the whole traverse (stored with every feature-cache
+chunk, as the depth stage does, so a resume continues exactly), then AP-GeM descriptors of
+the frames (a grayscale reconstruction replicated to RGB, as ``PIL.convert("RGB")`` would)
+with the checkpoint's float64 PCA whitening. Similarity: the descriptors' dot product
+(= IndexFlatL2's ranking on unit vectors).
+
+Which E2VID mode: the grayscale default, on the evaluation's window grid. The paper's row
+ran Event-LAB's colour passes on E2VID's own fixed-duration reader, whose windows drift away
+from the ground-truth grid; ``eventgem reconstruct --compat event-lab`` reproduces that run,
+and ``--method apgem`` on its frames reproduces the descriptor half.
+"""
+
+from __future__ import annotations
+
+import jax
+import numpy as np
+
+from eventgem_jax.errors import EventGemError
+from eventgem_jax.evaluation.pipeline import Timed, _run_stage
+from eventgem_jax.frames.build import RepresentationSpec
+from eventgem_jax.models import apgem, e2vid
+from eventgem_jax.stages import reconstruct as REC
+
+VOXEL_SPEC = RepresentationSpec(kind="voxel")
+
+
+def e2vid_apgem_descriptors(source_factory, e2vid_dir, apgem_dir, *, window_kw: dict, timer: Timed,
+                            batch_size: int = 8, cache=None, progress: str | None = None):
+    """((n, 2048) float32 whitened AP-GeM descriptors of E2VID frames, (n,) window starts)."""
+
+    def make():
+        model, _ = e2vid.load(e2vid_dir)
+        (net, white), _ = apgem.load(apgem_dir)
+
+        def compute(vox, state):
+            empty = np.flatnonzero(~np.asarray(jax.numpy.any(vox != 0, axis=(1, 2, 3))))
+            if len(empty):
+                raise EventGemError("a window holds no events (E2VID needs at least one a window); "
+                                    "use longer windows")
+            out, state = REC.reconstruct_voxels(model, vox, state)
+            frames = REC.frames_from_outputs(out)
+            return {"desc": apgem.describe(net, white, frames)}, state
+
+        def restore(leaves):
+            src = source_factory()
+            like = REC.initial_state(model, src.height, src.width)
+            treedef = jax.tree.structure(like)
+            if treedef.num_leaves != len(leaves):
+                raise EventGemError(f"the cached E2VID state has {len(leaves)} arrays, the model's {treedef.num_leaves}")
+            return jax.tree.unflatten(treedef, [jax.numpy.asarray(x) for x in leaves])
+
+        return compute, restore
+
+    out = _run_stage("e2vid-apgem", source_factory, VOXEL_SPEC, window_kw, timer, batch_size, make, cache=cache,
+                     progress=progress)
+    return out["desc"], out["t_start_us"]

@@ -256,7 +256,7 @@ def test_evaluate_e2vid_apgem_against_the_stages(weights_root, model, tmp_path, 
 
     from eventgem_jax.cli import main
     from eventgem_jax.evaluation.datasets import BRISBANE_OFFSETS_S
-    from eventgem_jax.events import open_events
+    from eventgem_jax.events.readers import open_events
     from eventgem_jax.models import apgem, e2vid
     from eventgem_jax.stages import reconstruct as R
 

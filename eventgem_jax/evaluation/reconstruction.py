@@ -11,8 +11,8 @@ with the checkpoint's float64 PCA whitening. Similarity: the descriptors' dot pr
 
 Which E2VID mode: the grayscale default, on the evaluation's window grid. The paper's row
 ran Event-LAB's colour passes on E2VID's own fixed-duration reader, whose windows drift away
-from the ground-truth grid; ``eventgem reconstruct --compat event-lab`` reproduces that run,
-and ``--method apgem`` on its frames reproduces the descriptor half.
+from the ground-truth grid; ``eventgem reconstruct --compat event-lab`` reproduces that run's
+frames (their AP-GeM descriptors: :func:`eventgem_jax.models.apgem.describe`).
 """
 
 from __future__ import annotations

@@ -6,7 +6,8 @@ A method is a callable ``fn(ctx: EvalContext) -> MethodResult`` returning a refs
 
 Shipped: the weight-free baselines ``sad`` (this project's definition: neither EventGeM's code
 nor Event-LAB defines one) and ``sparse-event-vpr``, and the network methods ``global``,
-``superevent``, ``eventgem`` and ``eventgem-d``, whose per-traverse features go through
+``superevent``, ``eventgem``, ``eventgem-d`` and the E2VID + AP-GeM baseline ``e2vid-apgem``, whose
+per-traverse features go through
 :func:`~eventgem_jax.evaluation.context.cached_features`.
 
 **"+rerank" rows.** The paper re-ranks every baseline's top-k with SuperEvent keypoints and
@@ -44,6 +45,7 @@ from eventgem_jax.evaluation.pipeline import (
     global_descriptors,
     keypoint_sets,
 )
+from eventgem_jax.evaluation.reconstruction import VOXEL_SPEC, e2vid_apgem_descriptors
 from eventgem_jax.frames.build import GLOBAL_SPEC, KEYPOINT_SPEC, depth_spec
 from eventgem_jax.frames.windows import parse_size
 
@@ -392,3 +394,39 @@ register_method("eventgem", _model_method("eventgem"), help="global + keypoint r
                 models=("ecdpt", "superevent"), rerank=False)
 register_method("eventgem-d", _model_method("eventgem-d"), help="eventgem + depth SSIM re-rank",
                 models=("ecdpt", "superevent", "depthanyevent"), rerank=False)
+
+
+# --------------------------------------------------------------------------- E2VID + AP-GeM
+
+
+def e2vid_apgem_features(ctx: EvalContext, side: str):
+    """E2VID reconstructions -> AP-GeM descriptors of one side: ((n, 2048), window starts), :class:`Timed`."""
+    td = getattr(ctx, side)
+    inputs = stage_inputs(ctx, side, ("e2vid", "apgem"), VOXEL_SPEC, hot_pixels=True)
+    (desc, starts), timer = cached_features(
+        ctx, side, "e2vid-apgem", inputs, lambda timer, cache, progress: e2vid_apgem_descriptors(
+            td.traverse.open_events, ctx.run.weights["e2vid"], ctx.run.weights["apgem"],
+            window_kw=td.window_kw(hot_pixels=True), timer=timer, batch_size=min(ctx.config.batch_size, 8),
+            cache=cache, progress=progress))
+    td.n, td.t_start_us = len(desc), starts
+    return desc, timer
+
+
+def method_e2vid_apgem(ctx: EvalContext) -> MethodResult:
+    _needs_events(ctx, "e2vid-apgem")
+    query = Timed()
+    ref, _ = e2vid_apgem_features(ctx, "reference")
+    qry, qt = e2vid_apgem_features(ctx, "query")
+    query.merge(qt)
+    sim = (ref @ qry.T).astype(np.float32)
+    info = {"similarity": "dot product of whitened AP-GeM descriptors of E2VID frames",
+            "e2vid_mode": "grayscale on the evaluation's window grid (see evaluation/reconstruction.py)",
+            "stages_are": "query side only"}
+    feats = {k: ctx.run.feature_report[k] for k in ("reference/e2vid-apgem", "query/e2vid-apgem")}
+    return MethodResult(sim, query.totals(), per_window=dict(query.per_window), features=feats, info=info)
+
+
+# e2vid-apgem+rerank comes from register_method's generic NAME+rerank row.
+register_method("e2vid-apgem", method_e2vid_apgem,
+                help="the paper's E2VID + AP-GeM baseline: E2VID reconstructions described by ResNet101-AP-GeM",
+                models=("e2vid", "apgem"))

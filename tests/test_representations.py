@@ -247,3 +247,71 @@ def test_bad_configuration_is_a_clear_error():
                     height=4, width=4, order="up_down")
     with pytest.raises(EventGemError, match=r"histogram \(H, W, 2\)"):
         R.ecdpt_input(jnp.zeros((10, 10, 3)))
+
+
+# --------------------------------------------------------------------------- the sensor's rows
+
+
+def _nsavp_recording(path, n=4000, seed=3):
+    """An NSAVP-layout DVXplorer file (480x640, ns): one 50 ms window, half its events in rows >= 240."""
+    import h5py
+
+    rng = np.random.default_rng(seed)
+    t0 = 1_600_000_000_000_000_000
+    t = t0 + np.sort(rng.integers(0, 50_000, n)) * 1000  # whole microseconds, in ns
+    y = np.concatenate([rng.integers(0, 240, n // 2), rng.integers(240, 480, n - n // 2)])
+    rng.shuffle(y)
+    x, p = rng.integers(0, 640, n), rng.integers(0, 2, n)
+    # one more event 120 ms in, so that the first window is complete (the windowing emits no partial last one)
+    ex, ey, et, ep = np.append(x, 5), np.append(y, 5), np.append(t, t0 + 120_000_000), np.append(p, 1)
+    with h5py.File(path, "w") as h5:
+        g = h5.create_group("events")
+        g.attrs["height"], g.attrs["width"] = 480, 640
+        g["x_coordinates"], g["y_coordinates"] = ex.astype(np.uint16), ey.astype(np.uint16)
+        g["timestamps"], g["polarities"] = et.astype(np.uint64), ep.astype(np.uint8)
+        g["timestamps"].attrs["units"] = "nanoseconds"
+    return x, y, (t - t.min()) // 1000, p  # us since the window start (the first event)
+
+
+def _numpy_mcts_tencode(x, y, t, p, h, w, t_end_us=50_000, taus_ms=(10, 20, 30, 40, 50)):
+    """EventGeM's MCTS (exp decay, t_ref = window end, [pos x5, neg x5]) and the paper's Tencode, by loops."""
+    last = np.full((h, w, 2), -1, np.int64)
+    last_any = np.full((h, w), -1, np.int64)
+    pol = np.zeros((h, w), np.int64)
+    for xi, yi, ti, pi in zip(x, y, t, p):  # time-ordered: the later event wins
+        last[yi, xi, 0 if pi else 1] = ti
+        last_any[yi, xi], pol[yi, xi] = ti, pi
+    mcts = np.zeros((h, w, 10))
+    for c in range(2):
+        age = (t_end_us - last[..., c]) * 1e-6
+        for k, tau in enumerate(taus_ms):
+            mcts[..., c * 5 + k] = np.where((last[..., c] >= 0) & (age <= tau / 1000), np.exp(-age / (tau / 1000)), 0)
+    fired = last_any >= 0
+    g = np.where(fired, 1 - (last_any - t.min()) / (t.max() - t.min()), 0)
+    tenc = np.stack([fired & (pol == 1), g, fired & (pol == 0)], -1).astype(np.float64)
+    return mcts, tenc
+
+
+def test_nsavp_representations_keep_every_row(tmp_path):
+    """EventGeM builds MCTS and Tencode at the full 480x640 on NSAVP (generate_mcts.py,
+    feature_extraction.py); the 240-row cut is the DAVIS346 rule only."""
+    from eventgem_jax.events.readers import open_events
+    from eventgem_jax.frames.build import KEYPOINT_SPEC, build_frames, depth_spec
+    from eventgem_jax.stages.keypoints import default_top_k
+
+    x, y, t, p = _nsavp_recording(tmp_path / "R0_FA0_dvxplorer_left.h5")
+    src = open_events(tmp_path / "R0_FA0_dvxplorer_left.h5")
+    assert (src.height, src.width) == (480, 640)
+    mcts = build_frames(src, KEYPOINT_SPEC, window_us=50_000, max_windows=1).frames
+    tenc = build_frames(src, depth_spec(None), window_us=50_000, max_windows=1).frames
+    assert mcts.shape == (1, 480, 640, 10) and tenc.shape == (1, 480, 640, 3)
+    assert KEYPOINT_SPEC.frame_hw(480, 640) == (480, 640) and default_top_k(480, 640) == 320
+    ref_m, ref_t = _numpy_mcts_tencode(x, y, t, p, 480, 640)
+    np.testing.assert_allclose(mcts[0], ref_m, rtol=0, atol=1e-5)
+    np.testing.assert_allclose(tenc[0], ref_t, rtol=0, atol=1e-6)
+    assert (mcts[0, 240:] > 0).sum() > 1000  # the lower half is there
+    # A DAVIS346 (260 rows) keeps 240 rows as before: MCTS 240x320 after the crop, Tencode 240x346.
+    assert KEYPOINT_SPEC.frame_hw(260, 346) == (240, 320) and depth_spec(None).frame_hw(260, 346) == (240, 346)
+    assert R.kept_rows(260, 240) == 240 and R.kept_rows(480, None) == 480 and R.kept_rows(80, "sensor") == 80
+    with pytest.raises(EventGemError, match="max_rows"):
+        R.mcts_preset("eventgem", max_rows="all")

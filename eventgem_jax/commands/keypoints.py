@@ -110,9 +110,10 @@ def frame_batches(args, multiple: int):
         elif args.sensor:
             h, w = parse_sensor(args.sensor)
             fields = dict(f.split("=", 1) for f in kind.split()[1:] if "=" in f)
-            max_rows = None if fields.get("max_rows", "None") == "None" else int(fields["max_rows"])
+            mr = fields.get("max_rows", "None")
+            max_rows = None if mr == "None" else mr if mr == R.SENSOR_ROWS else int(mr)
             mult = None if fields.get("crop_multiple", "None") == "None" else int(fields["crop_multiple"])
-            rows = h if max_rows is None else min(h, max_rows)
+            rows = R.kept_rows(h, max_rows)
             t, l, b, r = R.crop_offsets(rows, w, mult)
             if (rows - t - b, w - l - r) != tuple(batch.frames.shape[1:3]):
                 raise EventGemError(f"{path}: frames are {batch.frames.shape[1]}x{batch.frames.shape[2]}, which a "

@@ -42,8 +42,9 @@ def add_arguments(p) -> None:
     p.add_argument("--taus-ms", default=None, help="MCTS time constants, comma-separated (default: the preset's)")
     p.add_argument("--no-crop", action="store_true", help="MCTS: skip the centre crop to multiples of 40")
     p.add_argument("--max-rows", type=int, default=None,
-                   help="MCTS/Tencode: drop rows >= this (default: 240 for eventgem conventions, "
-                        "as EventGeM does on the Brisbane DAVIS346; 0 keeps all rows)")
+                   help="MCTS/Tencode: drop rows >= this (default for eventgem conventions: EventGeM's "
+                        "per-sensor rule, 240 of a DAVIS346's 260 rows, all rows elsewhere, e.g. NSAVP's "
+                        "480x640; 0 keeps all rows)")
     p.add_argument("--history", action="store_true",
                    help="superevent MCTS: carry pixel stamps across windows (events2ts-style)")
     p.add_argument("--compat", choices=("eventgem-0.1.0",), default=None, help="Tencode: reproduce EventGeM 0.1.0")
@@ -72,7 +73,7 @@ def spec_from_args(args) -> RepresentationSpec:
     if args.max_rows is not None:
         overrides["max_rows"] = max_rows
     mcts = R.mcts_preset(args.preset, **overrides)
-    tencode_rows = 240 if args.max_rows is None else max_rows
+    tencode_rows = R.SENSOR_ROWS if args.max_rows is None else max_rows
     return RepresentationSpec(kind=args.kind, order=args.order, mcts=mcts, history=args.history,
                               tencode_max_rows=tencode_rows, compat=args.compat)
 

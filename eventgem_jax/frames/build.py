@@ -44,7 +44,8 @@ class RepresentationSpec:
     history: superevent MCTS only: carry each pixel's latest stamp from window to window
       (the surface at a time, as SuperEvent's events2ts builds it) instead of a fresh
       TsGenerator per window.
-    tencode_max_rows: Tencode rows >= this are dropped (EventGeM: 240); None keeps all.
+    tencode_max_rows: Tencode rows >= this are dropped; None keeps all; ``"sensor"`` (default):
+      EventGeM's per-sensor rule (``R.kept_rows``: 240 on a DAVIS346, all rows on NSAVP).
     compat: None (the paper's equation) or "eventgem-0.1.0" (Tencode's float32-epoch defect).
     """
 
@@ -52,7 +53,7 @@ class RepresentationSpec:
     order: str = "pos_neg"
     mcts: R.MCTSConfig = R.MCTS_PRESETS["eventgem"]
     history: bool = False
-    tencode_max_rows: int | None = 240
+    tencode_max_rows: int | str | None = R.SENSOR_ROWS
     compat: str | None = None
 
     def __post_init__(self):
@@ -74,8 +75,7 @@ class RepresentationSpec:
             return R.ECDPT_SIZE
         if self.kind == "mcts":
             return R.mcts_output_hw(height, width, self.mcts)
-        rows = height if self.tencode_max_rows is None else min(height, self.tencode_max_rows)
-        return (rows, width)
+        return (R.kept_rows(height, self.tencode_max_rows), width)
 
     def channels(self) -> int:
         return {"histogram": 2, "ecdpt-input": 2, "mcts": self.mcts.channels, "tencode": 3}[self.kind]

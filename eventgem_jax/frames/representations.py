@@ -123,6 +123,36 @@ def ecdpt_input(hist: jax.Array, *, size: tuple[int, int] = ECDPT_SIZE) -> jax.A
     return exact_div(jnp.minimum(r, m), m) * 2.0 - 1.0
 
 
+# --------------------------------------------------------------------------- sensor rows
+
+SENSOR_ROWS = "sensor"
+DAVIS346_ROWS = 260  # DAVIS346: 346x260 (Brisbane-Event-VPR, Fast-and-Slow)
+DAVIS346_KEPT_ROWS = 240
+
+
+def kept_rows(height: int, max_rows: int | str | None) -> int:
+    """The rows an MCTS / Tencode keeps of a ``height``-row sensor (rows y >= the result drop).
+
+    ``None``: all; an int: ``min(height, max_rows)``; ``"sensor"``: EventGeM's rule, which is
+    per sensor: 240 of a DAVIS346's 260 rows (``H, W = 240, 346`` for Brisbane-Event-VPR and
+    Fast-and-Slow), every row elsewhere (NSAVP's DVXplorer at the full 480x640:
+    ``generate_mcts.py`` and ``feature_extraction.py`` of EventGeM 0.1.0).
+    """
+    if max_rows is None:
+        return height
+    if max_rows == SENSOR_ROWS:
+        return DAVIS346_KEPT_ROWS if height == DAVIS346_ROWS else height
+    return min(height, int(max_rows))
+
+
+def _check_max_rows(max_rows) -> None:
+    if isinstance(max_rows, str):
+        if max_rows != SENSOR_ROWS:
+            raise EventGemError(f"max_rows must be a row count, None or {SENSOR_ROWS!r}, got {max_rows!r}")
+    elif max_rows is not None and max_rows <= 0:
+        raise EventGemError(f"max_rows must be positive, got {max_rows}")
+
+
 # --------------------------------------------------------------------------- MCTS
 
 
@@ -135,8 +165,9 @@ class MCTSConfig:
     taus_ms: the time constants, one channel per tau and polarity.
     t_ref: "window_end" (EventGeM) or "latest" (SuperEvent: the latest stamp held).
     order: "pos_neg" (EventGeM: [pos x taus, neg x taus]) or "neg_pos" (SuperEvent).
-    max_rows: rows y >= max_rows are dropped (EventGeM hard-codes 240 for the Brisbane
-      DAVIS346, leaving 240x346); None keeps the sensor's height.
+    max_rows: rows y >= max_rows are dropped; None keeps the sensor's height; ``"sensor"``
+      (the eventgem default) follows EventGeM's per-sensor rule (:func:`kept_rows`: 240 of a
+      DAVIS346's 260 rows, every row of NSAVP's 480x640).
     crop_multiple: centre-crop H and W down to multiples of this (EventGeM: 40, what
       SuperEvent's backbone needs; ceil(excess/2) comes off the top/left); None: no crop.
     """
@@ -145,7 +176,7 @@ class MCTSConfig:
     taus_ms: tuple[float, ...] = (10.0, 20.0, 30.0, 40.0, 50.0)
     t_ref: str = "window_end"
     order: str = "pos_neg"
-    max_rows: int | None = 240
+    max_rows: int | str | None = "sensor"
     crop_multiple: int | None = 40
 
     def __post_init__(self):
@@ -157,8 +188,7 @@ class MCTSConfig:
             raise EventGemError(f"MCTS order must be one of {POLARITY_ORDERS}, got {self.order!r}")
         if not self.taus_ms or any(not (t > 0) for t in self.taus_ms):
             raise EventGemError(f"MCTS taus must be positive, got {self.taus_ms}")
-        if self.max_rows is not None and self.max_rows <= 0:
-            raise EventGemError(f"max_rows must be positive, got {self.max_rows}")
+        _check_max_rows(self.max_rows)
         if self.crop_multiple is not None and self.crop_multiple <= 0:
             raise EventGemError(f"crop_multiple must be positive, got {self.crop_multiple}")
 
@@ -181,7 +211,7 @@ def mcts_preset(name: str, **overrides) -> MCTSConfig:
 
 
 def mcts_rows(height: int, cfg: MCTSConfig) -> int:
-    return height if cfg.max_rows is None else min(height, cfg.max_rows)
+    return kept_rows(height, cfg.max_rows)
 
 
 def crop_offsets(h: int, w: int, multiple: int | None) -> tuple[int, int, int, int]:
@@ -299,7 +329,7 @@ def surface_from_stamps(stamps, *, cfg: MCTSConfig):
 TENCODE_COMPAT = (None, "eventgem-0.1.0")
 
 
-def tencode(x, y, t, p, valid, *, height: int, width: int, max_rows: int | None = 240,
+def tencode(x, y, t, p, valid, *, height: int, width: int, max_rows: int | str | None = SENSOR_ROWS,
             t_norm=None, time_ordered: bool = False) -> jax.Array:
     """Tencode (H', W', 3) float32 in [0, 1]: R = positive, G = 1 - normalised time of the
     pixel's last event, B = negative; background 0.
@@ -310,7 +340,8 @@ def tencode(x, y, t, p, valid, *, height: int, width: int, max_rows: int | None 
 
     Args:
       t: int32 us since the window start (decides the last event).
-      max_rows: rows y >= max_rows are dropped (EventGeM: 240 on the Brisbane DAVIS346).
+      max_rows: rows y >= max_rows are dropped; ``"sensor"`` (default): EventGeM's per-sensor
+        rule (:func:`kept_rows`: 240 on a DAVIS346, all 480 rows on NSAVP).
       t_norm: optional float32 per-event times used for the normalisation instead of
         ``t``. ``compat="eventgem-0.1.0"`` passes float32(absolute epoch ns), which needs
         64-bit integers to form and so is computed on the host: see
@@ -318,7 +349,8 @@ def tencode(x, y, t, p, valid, *, height: int, width: int, max_rows: int | None 
       time_ordered: promise that valid events are in non-decreasing time order (what
         :mod:`eventgem_jax.frames.windows` guarantees); then one scatter finds the winners.
     """
-    rows = height if max_rows is None else min(height, max_rows)
+    _check_max_rows(max_rows)
+    rows = kept_rows(height, max_rows)
     x, y, t, p = _as_int32(x, y, t, p)
     inside = valid & (x >= 0) & (x < width) & (y >= 0) & (y < rows)
     n = rows * width

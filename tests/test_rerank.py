@@ -332,8 +332,35 @@ def test_depth_bad_input(case):
         dq[:] = np.nan
     elif case == "inf":
         dr[:] = np.inf
-    ssim, err = depth_ssim(dq, dr)
+    ssim, err = depth_ssim(dq, dr, config=DepthRerankConfig(constant="invalid"))
     assert float(err) == 1.0 and float(ssim) == 0.0
+    if case != "constant":  # the authors' rule differs only for a constant map
+        assert float(depth_ssim(dq, dr)[1]) == 1.0
+
+
+def test_constant_depth_maps_as_the_authors_normalise_them():
+    """normalize_depth divides by 1 when p99 <= p1: two constant maps are finite, err 0; a constant
+    against a varying map gets the SSIM of its (all-zero) normalisation, as skimage computes it."""
+    from skimage.metrics import structural_similarity
+
+    _, dr = _depth_pair(4, shape=(224, 224))
+    # 224 = 8 x 28: OpenCV's INTER_AREA keeps a constant map exactly constant (at 240x346 its float32
+    # weights leave a few-ulp ripple, which the authors' code would divide by its own span).
+    c2, c4 = np.full((224, 224), 2.0, np.float32), np.full((224, 224), 4.0, np.float32)
+    for a, b in ((c2, c4), (c2, dr)):
+        ssim, err = depth_ssim(a, b)
+        q = cv2.resize(a, (28, 28), interpolation=cv2.INTER_AREA)
+        r = cv2.resize(b, (28, 28), interpolation=cv2.INTER_AREA)
+        m = (q > 0) & (r > 0)
+
+        def norm(d):
+            v1, v99 = np.percentile(d[m], [1, 99])
+            return np.clip((d - v1) / (v99 - v1 if v99 > v1 else 1.0), 0, 1)
+
+        _, s = structural_similarity(norm(r), norm(q), full=True, data_range=1.0, win_size=7)
+        assert np.isfinite(float(err)) and abs(float(err) - (1.0 - s[m].mean())) < 1e-5
+    assert float(depth_ssim(c2, c4)[1]) == pytest.approx(0.0, abs=1e-6)
+    assert float(depth_ssim(c2, c4, config=DepthRerankConfig(constant="invalid"))[1]) == 1.0
 
 
 def test_rerank_depth_fuses_and_sorts():

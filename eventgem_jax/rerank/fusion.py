@@ -318,6 +318,12 @@ class DepthRerankConfig:
     percentiles: per-map normalisation range over the mask. win_size, k1, k2, data_range:
     SSIM as skimage's ``structural_similarity``. max_err, beta, tau: if err < max_err,
     distance -= beta * exp(-err / tau). top_k: shortlist length.
+    constant: a map whose 1st and 99th percentiles agree: "authors" (default; EventGeM-D's
+      ``normalize_depth`` divides by 1 there, so two constant maps are finite with err 0) or
+      "invalid" (err = 1, the pair is never adjusted). "Constant" allows a 1e-6 relative span:
+      float32 area resizing can leave a few-ulp ripple on a constant map (OpenCV's at some
+      sizes, which the authors' code then divides by that ripple's own span; ours is not
+      bit-identical to OpenCV's, so that case cannot be reproduced and counts as constant).
     """
 
     size: int = 28
@@ -331,6 +337,11 @@ class DepthRerankConfig:
     beta: float = 0.15
     tau: float = 0.3
     top_k: int = 50
+    constant: str = "authors"
+
+    def __post_init__(self):
+        if self.constant not in ("authors", "invalid"):
+            raise EventGemError(f"constant must be 'authors' or 'invalid', got {self.constant!r}")
 
 
 @functools.lru_cache(maxsize=32)
@@ -476,9 +487,12 @@ def depth_ssim_thumb(t_q: jax.Array, t_r: jax.Array, *, config: DepthRerankConfi
     s = ssim_map(nq, nr, win_size=config.win_size, k1=config.k1, k2=config.k2, data_range=config.data_range)
     m = mask.astype(jnp.float32)
     mean = jnp.sum(jnp.where(mask, s, 0.0)) / jnp.maximum(jnp.sum(m), 1.0)
-    # EventGeM-D: fewer than min_valid pixels -> err = 1. A constant map (1st = 99th
-    # percentile) divides 0 by 0 there (NaN, never an adjustment); err = 1 says the same.
-    ok = (jnp.sum(mask) >= config.min_valid) & ok_q & ok_r & jnp.isfinite(mean)
+    # EventGeM-D: fewer than min_valid pixels -> err = 1. A constant map (1st = 99th percentile)
+    # is divided by 1 (normalize_depth's `if v_max > v_min else 1.0`): "authors"; "invalid"
+    # instead gives it err = 1.
+    ok = (jnp.sum(mask) >= config.min_valid) & jnp.isfinite(mean)
+    if config.constant == "invalid":
+        ok = ok & ok_q & ok_r
     ssim = jnp.where(ok, mean, 0.0)
     return ssim, jnp.where(ok, 1.0 - mean, 1.0)
 
@@ -496,7 +510,7 @@ def depth_ssim(depth_q: jax.Array, depth_r: jax.Array, *, config: DepthRerankCon
 
     Returns:
       (ssim, err) float32 scalars, err = 1 - ssim; (0, 1) with fewer than min_valid valid
-      pixels or a constant map.
+      pixels (or, with ``config.constant="invalid"``, a constant map).
     """
     size = (config.size, config.size)
     q = area_resize(jnp.where(jnp.isfinite(depth_q), depth_q, 0.0), size)

@@ -23,7 +23,9 @@ def test_frames_lens_end_to_end(tmp_path, capsys):
     assert [doc["methods"]["sad"]["recall_at"][k] for k in "1 5 10".split()] == pytest.approx([0.09, 0.62, 0.70])
     for name in ("sad", "sparse-event-vpr"):
         r = doc["methods"][name]
-        assert r["num_evaluated"] == 100 and r["hz"] > 0 and set(r["stages"]) >= {"features", "matching"}
+        # sparse-event-vpr scores its (100 - 10 + 1)^2 sequence-matched matrix (Event-LAB's seq length 10)
+        assert r["num_evaluated"] == (100 if name == "sad" else 91)
+        assert r["hz"] > 0 and set(r["stages"]) >= {"features", "matching"}
         assert np.load(out / f"similarity_{name}.npy").shape == (100, 100)
         assert (out / f"distance_matrix_{name}.png").stat().st_size > 1000
     assert "| sad | 0.090 | 0.620 | 0.700 |" in (out / "results.md").read_text()

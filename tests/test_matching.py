@@ -10,7 +10,13 @@ import numpy as np
 import pytest
 from conftest import shared_path
 
-from eventgem_jax.rerank.matching import l2_distances, ratio_test_matches
+from eventgem_jax.rerank.matching import (
+    crosscheck_distance,
+    crosscheck_distances,
+    crosscheck_matches,
+    l2_distances,
+    ratio_test_matches,
+)
 
 
 def _real_sets():
@@ -117,3 +123,59 @@ def test_nan_reference_row_is_skipped():
     nn, good = ratio_test_matches(dq, np.ones(6, bool), dr, np.ones(10, bool))
     assert not bool(good[0]) or int(nn[0]) != 0
     assert np.asarray(good)[1:].all() and list(np.asarray(nn)[1:]) == [1, 2, 3, 4, 5]
+
+
+# --------------------------------------------------------------------------- SuperEvent alone (cross-check)
+
+
+def _real_descriptor_sets():
+    """The real keypoint descriptor sets of ../shared/data/superevent_examples (256-d, unit L2)."""
+    root = shared_path("data", "superevent_examples")
+    sets = []
+    for f in sorted(glob.glob(str(root / "*" / "*" / "sg_matches" / "*.npz"))):
+        with np.load(f) as d:
+            sets += [np.ascontiguousarray(d["descriptors0"].T, np.float32),
+                     np.ascontiguousarray(d["descriptors1"].T, np.float32)]
+    assert len(sets) >= 8
+    return sets
+
+
+def _pad_far(desc, n):
+    out = np.full((n, desc.shape[1]), 7.0, np.float32)  # padding rows that would match if counted
+    out[:len(desc)] = desc
+    return out, np.arange(n) < len(desc)
+
+
+def test_crosscheck_matches_opencv_bfmatcher_on_real_descriptors():
+    sets = _real_descriptor_sets()
+    cap = max(len(s) for s in sets) + 5
+    padded = [_pad_far(s, cap) for s in sets]
+    bf = cv2.BFMatcher(cv2.NORM_L2, crossCheck=True)
+    match = jax.jit(crosscheck_matches)
+    worst = 0.0
+    ref_d = np.empty((len(sets), len(sets)), np.float64)
+    for i, q in enumerate(sets):
+        for j, r in enumerate(sets):
+            cv = bf.match(q, r)
+            nn, ok, dist = (np.asarray(a) for a in match(*padded[i], *padded[j]))
+            assert sorted((m.queryIdx, m.trainIdx) for m in cv) == [(a, int(nn[a])) for a in np.flatnonzero(ok)]
+            got = {a: dist[a] for a in np.flatnonzero(ok)}
+            worst = max(worst, max(abs(got[m.queryIdx] - m.distance) for m in cv))
+            ref_d[j, i] = np.mean([m.distance for m in cv])  # EventGeM's bruteforce()
+            d, n = crosscheck_distance(*padded[i], *padded[j])
+            assert int(n) == len(cv)
+            np.testing.assert_allclose(float(d), ref_d[j, i], rtol=0, atol=2e-6)
+    assert worst < 2e-6
+    # Batched over references (lax.map, the last step padded) = the pair function.
+    dr = np.stack([p[0] for p in padded])
+    vr = np.stack([p[1] for p in padded])
+    for i in range(len(sets)):
+        d, n = crosscheck_distances(*padded[i], dr, vr, refs_per_step=3)
+        np.testing.assert_allclose(np.asarray(d), ref_d[:, i], rtol=0, atol=2e-6)
+    # Nothing valid on one side: the authors' 1.0; non-finite rows count as invalid.
+    none = np.zeros(cap, bool)
+    assert float(crosscheck_distance(padded[0][0], none, *padded[1])[0]) == 1.0
+    q = padded[0][0].copy()
+    q[0] = np.nan
+    _, ok, _ = crosscheck_matches(q, padded[0][1], *padded[1])
+    assert not bool(ok[0])

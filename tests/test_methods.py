@@ -76,7 +76,7 @@ def test_rerank_rows_are_eventgems_rerank(tmp_path, weights, traverse):
     register_method("global-copy-test", METHODS["global"].fn, models=("ecdpt",))
     try:
         out = tmp_path / "o"
-        assert main(_generic(traverse, weights, "sad", "sad+rerank", "eventgem", "global-copy-test+rerank",
+        assert main(_generic(traverse, weights, "sad", "sad+rerank", "eventgem", "global-copy-test+rerank", "superevent",
                              extra=("--top-k", "3", "--out", str(out)))) == 0
     finally:
         unregister_method("global-copy-test")
@@ -99,6 +99,16 @@ def test_rerank_rows_are_eventgems_rerank(tmp_path, weights, traverse):
     for q in range(sad.shape[1]):
         assert inside[q, q]  # identical windows: SAD's best reference is the query itself
         assert diff[q, q] == pytest.approx(0.05 * n_valid[q], abs=1e-4)
+    # superevent (SuperEvent alone): -(mean L2 of OpenCV's cross-checked matches), every pair.
+    import cv2
+
+    bf = cv2.BFMatcher(cv2.NORM_L2, crossCheck=True)
+    se = np.load(out / "similarity_superevent.npy")
+    for r in range(se.shape[0]):
+        for q in range(se.shape[1]):
+            dq, dr = kps.descriptors[q][kps.valid[q]], kps.descriptors[r][kps.valid[r]]
+            want = np.mean([m.distance for m in bf.match(dq.astype(np.float32), dr.astype(np.float32))])
+            assert -se[r, q] == pytest.approx(want, abs=1e-5)
     rec = doc["methods"]["sad+rerank"]
     assert rec["info"]["base"] == "sad" and rec["hz"] > 0
     assert set(rec["stages"]) >= {"representations", "features", "matching", "keypoints", "rerank"}
@@ -132,3 +142,90 @@ def test_method_results_are_shared_within_a_run(tmp_path):
     assert len(calls) == 1
     doc = json.loads((tmp_path / "o" / "results.json").read_text())
     assert doc["methods"]["counted-copy-test"]["recall_at"]["1"] == 1.0
+
+
+# --------------------------------------------------------------------------- Sparse-Event-VPR as Event-LAB runs it
+
+
+def _eventlab_sparse_recall(ref, qry, pix, seq_len, gt, rows, ks=(1, 5, 10)):
+    """Event-LAB's sparse-event-vpr on given pixels, restated in numpy/torch/skimage: clipped counts at
+    the pixels, cityblock (torch.cdist p=1), torch conv2d with eye(L) / L, run_metrics' GT (skimage
+    resize order 0, > 0.5, create_GTtol by loops) and VPR_Tutorial's recallAtK on max - dist."""
+    torch = pytest.importorskip("torch")
+    from skimage.transform import resize
+
+    a = np.minimum(ref, 10)[:, pix[:, 0], pix[:, 1]].astype(np.float32)
+    b = np.minimum(qry, 10)[:, pix[:, 0], pix[:, 1]].astype(np.float32)
+    d = torch.cdist(torch.from_numpy(a)[None], torch.from_numpy(b)[None], 1)[0]
+    seq = (torch.nn.functional.conv2d(d[None, None], torch.eye(seq_len)[None, None]).squeeze() / seq_len).numpy()
+    g = gt
+    if g.shape != seq.shape:
+        g = (resize(g.astype(float), seq.shape, order=0, preserve_range=True, anti_aliasing=False) > 0.5).astype(int)
+    tol = np.zeros_like(g)
+    for col in range(g.shape[1]):
+        for row in np.where(g[:, col] == 1)[0]:
+            tol[max(row - rows, 0):min(row + rows + 1, g.shape[0]), col] = 1
+    s = seq.max() - seq
+    keep = tol.sum(0) > 0
+    s, t = s[:, keep], tol[:, keep].astype(bool)
+    out = {}
+    for k in ks:
+        top = s.argsort(0)[-k:, :]
+        out[k] = float(np.sum(t[top, np.arange(t.shape[1])].sum(0) > 0) / t.shape[1])
+    return out, seq
+
+
+@pytest.mark.parametrize("seq_len,rows", [(10, 0), (5, 2)])
+def test_sparse_event_vpr_is_event_labs(tmp_path, seq_len, rows):
+    """On the 80x80 Speck frames (150 pixels cannot sit 7 px apart there: the radius shrinks)."""
+    import cv2
+
+    root = shared_path("data", "lens_speck_example")
+    out = tmp_path / "o"
+    assert main(["evaluate", "--dataset", "frames", "--data-root", str(root), "--reference", "example-reference",
+                 "--query", "example-query", "--method", "sparse-event-vpr", "--sparse-seq-len", str(seq_len),
+                 "--sparse-gt-rows", str(rows), "--out", str(out), "--quiet"]) == 0
+    doc = json.loads((out / "results.json").read_text())
+    rec = doc["methods"]["sparse-event-vpr"]
+    info = rec["info"]
+    pix = np.asarray(info["pixels_yx"])
+    assert pix.shape == (150, 2) and 1.0 <= info["radius"] < 7.0 and info["seq_len"] == seq_len
+    dd = np.hypot(*(pix[:, None, :] - pix[None, :, :]).transpose(2, 0, 1))
+    assert (dd[~np.eye(150, dtype=bool)] > info["radius"]).all()
+
+    def frames(name):
+        return np.stack([cv2.imread(str(f), cv2.IMREAD_UNCHANGED) for f in sorted((root / name).glob("*.png"))])
+
+    gt = np.load(root / "GT.npy").astype(int)
+    want, seq = _eventlab_sparse_recall(frames("example-reference").astype(np.float32),
+                                        frames("example-query").astype(np.float32), pix, seq_len, gt, rows)
+    sim = np.load(out / "similarity_sparse-event-vpr.npy")
+    n = 100 - seq_len + 1
+    np.testing.assert_allclose(-sim[:n, :n], seq, rtol=1e-6, atol=1e-4)
+    assert (sim[n:] < sim[:n, :n].min()).all()
+    assert rec["ground_truth"]["scored_shape"] == [n, n] and rec["ground_truth"]["dilation_rows"] == rows
+    assert rec["num_evaluated"] == n
+    for k in (1, 5, 10):
+        assert rec["recall_at"][str(k)] == pytest.approx(want[k], abs=1e-9)
+
+
+def test_eventlab_metric_gt_matches_skimage_and_create_gttol():
+    from skimage.transform import resize
+
+    from eventgem_jax.evaluation.baselines import dilate_rows, eventlab_metric_gt, nearest_indices
+
+    rng = np.random.default_rng(0)
+    for n_in, n_out in ((48, 44), (78, 69), (1000, 333), (641, 632), (37, 74)):
+        want = resize(np.arange(n_in, dtype=float)[:, None], (n_out, 1), order=0, preserve_range=True,
+                      anti_aliasing=False)[:, 0]
+        np.testing.assert_array_equal(nearest_indices(n_in, n_out), want.astype(int))
+    g = rng.random((50, 40)) < 0.05
+    for rows in (0, 1, 3, 70):
+        ref = np.zeros(g.shape, bool)
+        for c in range(g.shape[1]):
+            for r in np.flatnonzero(g[:, c]):
+                ref[max(r - rows, 0):r + rows + 1, c] = True
+        np.testing.assert_array_equal(dilate_rows(g, rows), ref)
+    got = eventlab_metric_gt(g, (41, 31), 2)
+    sk = resize(g.astype(float), (41, 31), order=0, preserve_range=True, anti_aliasing=False) > 0.5
+    np.testing.assert_array_equal(got, dilate_rows(sk, 2))

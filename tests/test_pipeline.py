@@ -37,7 +37,8 @@ def test_eventgem_methods_end_to_end(tmp_path, weights, traverse):
     args = ["evaluate", "--dataset", "generic", "--reference", str(traverse / "a.npz"), "--query",
             str(traverse / "a.npz"), "--reference-pose", str(traverse / "a.csv"), "--query-pose",
             str(traverse / "a.csv"), "--tolerance-m", "5", "--method", "global", "--method", "eventgem",
-            "--method", "eventgem-d", "--method", "superevent", "--weights", root, "--quiet"]
+            "--method", "eventgem-d", "--method", "superevent-inliers", "--method", "global+depth", "--weights", root,
+            "--quiet"]
     assert main(args + ["--out", str(tmp_path / "o")]) == 0
     doc = json.loads((tmp_path / "o" / "results.json").read_text())
     assert doc["reference"]["windows"] == 4  # floor(0.25 s / 50 ms) - the partial last window
@@ -48,6 +49,14 @@ def test_eventgem_methods_end_to_end(tmp_path, weights, traverse):
     assert set(doc["methods"]["eventgem-d"]["stages"]) >= {"representations", "global", "keypoints", "depth",
                                                           "rerank", "depth_rerank"}
     g = np.load(tmp_path / "o" / "similarity_global.npy")
+    # global+depth (the authors' --rerank_mode depth): the depth rule on the global shortlist only.
+    # A window against itself: SSIM 1, err 0, the full 0.15 bonus; nothing else in reach of the
+    # 4-window top-50 moves by more than that bonus.
+    gd = np.load(tmp_path / "o" / "similarity_global+depth.npy")
+    np.testing.assert_allclose(np.diag(gd) - np.diag(g), 0.15, atol=1e-5)
+    assert ((gd - g) >= -1e-6).all() and ((gd - g) <= 0.15 + 1e-5).all()
+    assert set(doc["methods"]["global+depth"]["stages"]) >= {"global", "depth", "depth_rerank"}
+    assert "keypoints" not in doc["methods"]["global+depth"]["stages"]
     # the global descriptors are computed once and shared by the methods that need them
     np.testing.assert_array_equal(np.load(tmp_path / "o" / "similarity_eventgem_before_rerank.npy"), g)
     np.testing.assert_allclose(np.diag(g), 1.0, atol=1e-5)  # L2-normalised descriptors
@@ -82,20 +91,20 @@ def _check_figures(out, doc):
     from test_plots import check_png
 
     assert set(doc["outputs"]) == {p.name for p in out.iterdir()}
-    for f in ("matches_eventgem.png", "matches_superevent.png", "depth_eventgem-d.png", "runtime_vs_recall.png"):
+    for f in ("matches_eventgem.png", "matches_superevent-inliers.png", "depth_eventgem-d.png", "runtime_vs_recall.png"):
         check_png(out / f, min_hw=(300, 400))
     assert not (out / "matches_global.png").exists() and not (out / "depth_eventgem.png").exists()
     ex = doc["examples"]
     # a traverse against itself: every top-1 is correct, so the examples are queries 0 and 1 (the rule)
     assert [(e["query"], e["reference"], e["correct"]) for e in ex["eventgem"]] == [(0, 0, True), (1, 1, True)]
-    sim = {m: np.load(out / f"similarity_{m}.npy") for m in ("eventgem", "superevent", "eventgem-d")}
+    sim = {m: np.load(out / f"similarity_{m}.npy") for m in ("eventgem", "superevent-inliers", "eventgem-d")}
     before = np.load(out / "similarity_eventgem_before_rerank.npy")
     kp_d = np.load(out / "similarity_eventgem-d_after_keypoint_rerank.npy")
     for e in ex["eventgem"]:
         q, r = e["query"], e["reference"]
         assert e["inliers"] > 0 and e["inliers"] == round((sim["eventgem"][r, q] - before[r, q]) / 0.05)
-    for e in ex["superevent"]:
-        assert e["inliers"] == round(sim["superevent"][e["reference"], e["query"]] / 0.05)
+    for e in ex["superevent-inliers"]:
+        assert e["inliers"] == round(sim["superevent-inliers"][e["reference"], e["query"]] / 0.05)
     for e in ex["eventgem-d"]:
         q, r = e["query"], e["reference"]
         bonus = 0.15 * np.exp(-e["err"] / 0.3) if e["err"] < 0.7 else 0.0  # EventGeM-D's fusion

@@ -79,8 +79,21 @@ def add_arguments(p) -> None:
                    help="eventgem-d: the Tencode EventGeM 0.1.0 feeds its depth model (default; G is constant) "
                         "or the paper's equation")
     p.add_argument("--sad-size", default="32x32", help="SAD: size after downsampling, WxH (default 32x32)")
-    p.add_argument("--sparse-pixels", type=int, default=100, help="sparse-event-vpr: pixels (default 100)")
-    p.add_argument("--seed", type=int, default=0, help="sparse-event-vpr pixel draw seed (default 0)")
+    p.add_argument("--sparse-pixels", type=int, default=150, help="sparse-event-vpr: pixels (default 150, Event-LAB's)")
+    p.add_argument("--sparse-seq-len", type=int, default=10,
+                   help="sparse-event-vpr: sequence length (default 10, Event-LAB's yaml; 1: single frames)")
+    p.add_argument("--sparse-radius", type=float, default=None,
+                   help="sparse-event-vpr: pixel spacing (default 7 px, less where a small sensor cannot hold "
+                        "--sparse-pixels at 7 px)")
+    p.add_argument("--sparse-gt", choices=("eventlab", "run"), default="eventlab",
+                   help="sparse-event-vpr: score on Event-LAB's metrics-step ground truth (resized to the "
+                        "sequence matrix, dilated by --sparse-gt-rows rows; default) or on the run's, cropped")
+    p.add_argument("--sparse-gt-rows", type=int, default=None,
+                   help="sparse-event-vpr, --sparse-gt eventlab: dilation rows (default: the tolerance number, "
+                        "70 outdoor / 3 indoor, as EventGeM sets Event-LAB's ground_truth_tolerance; 0 with a "
+                        "ground-truth file)")
+    p.add_argument("--seed", type=int, default=0,
+                   help="sparse-event-vpr pixel draw seed (default 0; Event-LAB's draw is unseeded)")
     p.add_argument("--batch-size", type=int, default=64,
                    help="windows per compiled call of the global stage (default 64; keypoints use 16, depth 8)")
     p.add_argument("--devices", default="all", metavar="all|N",

@@ -9,14 +9,22 @@ methods and feed :func:`eventgem_jax.evaluation.metrics.recall_at_k` directly.
   area averaging (exactly OpenCV's ``INTER_AREA`` for shrinking, written as two small matrix
   products); normalisation is per frame: subtract the mean, divide by the standard deviation
   (+1e-8), the usual SeqSLAM-style whole-image normalisation.
-* :func:`sparse_event_vpr_similarity` -- Fischer & Milford 2022, "How Many Events Do You Need?":
-  event-count frames (both polarities summed), bursts clipped at 10 events per pixel; pixels
-  chosen once, on the reference traverse, by sampling with probability proportional to the
-  pixel's mean count over the reference frames (pixels above mean + 2 std get weight 0.01, the
-  outlier correction), rejecting any pixel within 7 px (Euclidean, ``<=``) of one already
-  chosen; 100 pixels by default; the same pixels are read in the query; distance = sum of
-  absolute differences (cityblock) over those pixels. Sequence matching (their seq-length
-  option) is not included.
+* :func:`sparse_event_vpr_similarity` -- Fischer & Milford 2022, "How Many Events Do You Need?",
+  single-frame: event-count frames (both polarities summed), bursts clipped at 10 events per
+  pixel; pixels chosen once, on the reference traverse, by sampling with probability
+  proportional to the pixel's mean clipped count over the reference frames (pixels above mean +
+  2 std get weight 0.01, the outlier correction), rejecting any pixel within 7 px (Euclidean,
+  ``<=``) of one already chosen; the same pixels are read in the query; distance = sum of
+  absolute differences (cityblock) over those pixels.
+* As Event-LAB runs it (``baselines/sparse_event.py`` + ``sparse_event.yaml``): 150 pixels
+  (:data:`SPARSE_NUM_PIXELS`); :func:`sequence_distances` (their ``compute_distance_matrices``:
+  a 'valid' convolution of the cityblock matrix with an L x L identity kernel, / L; L = 10 in
+  the yaml, :data:`SPARSE_SEQ_LEN`) gives the (R - L + 1, Q - L + 1) matrix that is scored; and
+  its metrics step (``run_metrics``) resizes the ground truth nearest-neighbour to that shape and
+  dilates it again by ``ground_truth_tolerance`` rows (:func:`eventlab_metric_gt`). Event-LAB
+  draws the pixels with numpy's unseeded global generator; here the draw is seeded.
+  :func:`choose_sparse_pixels` shrinks the 7 px radius where a small sensor cannot hold the
+  pixels at that spacing (150 pixels cannot sit 7 px apart on an 80x80 Speck frame).
 
 The pairwise L1 runs under ``jit`` in fixed-size query chunks (the last one padded) and loops
 over reference rows inside, so memory stays under ``memory_bytes`` (default 256 MiB) and the
@@ -25,15 +33,22 @@ compiled shape never changes.
 
 from __future__ import annotations
 
+import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
+from scipy import ndimage
 
 from eventgem_jax.errors import EventGemError
 
 SPARSE_BURST_CLIP = 10.0
-SPARSE_NUM_PIXELS = 100
+SPARSE_NUM_PIXELS = 150  # Event-LAB's sparse_event.yaml (the paper of Fischer & Milford: up to 100s)
 SPARSE_SUPPRESSION_RADIUS = 7.0
+SPARSE_SEQ_LEN = 10  # Event-LAB's sparse_event.yaml (5 in an earlier commit)
+# Random sequential placement of discs jams near 55 % cover; a radius of 0.59 sqrt(area / n)
+# keeps the cover near half of that, where a draw rarely needs 100 tries in a row.
+SPARSE_RADIUS_FIT = 0.59
 DEFAULT_MEMORY_BYTES = 256 << 20
 
 
@@ -186,6 +201,69 @@ def select_sparse_pixels(prob: np.ndarray | None, *, shape, num_pixels: int = SP
                                     f"{radius} px from the others after {max_rejections} tries "
                                     f"(ask for fewer pixels or a smaller radius)")
     return np.asarray(chosen, np.int64)
+
+
+def choose_sparse_pixels(prob: np.ndarray | None, *, shape, num_pixels: int = SPARSE_NUM_PIXELS,
+                         radius: float = SPARSE_SUPPRESSION_RADIUS, seed: int = 0) -> tuple[np.ndarray, float]:
+    """:func:`select_sparse_pixels` on any sensor: the radius is capped at ``0.59 sqrt(H W / n)``
+    (so 7 px on a DAVIS346 or larger, less on a small sensor) and shrunk by 0.8 after a draw
+    that gets stuck. Returns ((num_pixels, 2) (y, x) pixels, the radius used)."""
+    H, W = shape
+    drawable = H * W if prob is None else int(np.count_nonzero(np.asarray(prob) > 0))
+    if num_pixels > drawable:
+        raise EventGemError(f"only {drawable} pixels of the {H}x{W} reference fired: cannot choose {num_pixels} "
+                            f"(ask for fewer --sparse-pixels)")
+    r = min(float(radius), SPARSE_RADIUS_FIT * float(np.sqrt(H * W / num_pixels)))
+    while True:
+        try:
+            return select_sparse_pixels(prob, shape=shape, num_pixels=num_pixels, radius=r, seed=seed), r
+        except EventGemError:
+            if r < 1.0:
+                raise
+            r *= 0.8
+
+
+@functools.partial(jax.jit, static_argnames=("seq_len",))
+def sequence_distances(dist, *, seq_len: int):
+    """(R - L + 1, Q - L + 1) sequence-matched distances: ``out[i, j] = mean_k dist[i + k, j + k]``,
+    k < L, as sparse-event-vpr's ``compute_distance_matrices`` (torch ``conv2d`` of the matrix
+    with ``eye(L)``, valid padding, divided by L)."""
+    R, Q = dist.shape
+    acc = sum(jax.lax.dynamic_slice(dist, (k, k), (R - seq_len + 1, Q - seq_len + 1)) for k in range(seq_len))
+    return acc / seq_len
+
+
+def dilate_rows(gt, rows: int) -> np.ndarray:
+    """Event-LAB's ``create_GTtol``: every true cell also marks the ``rows`` cells above and below it
+    in its column (clipped at the matrix edge)."""
+    g = np.asarray(gt, bool)
+    if rows <= 0:
+        return g.copy()
+    c = np.concatenate([np.zeros((1, g.shape[1]), np.int64), np.cumsum(g, axis=0)])
+    i = np.arange(g.shape[0])
+    return (c[np.minimum(i + rows + 1, g.shape[0])] - c[np.maximum(i - rows, 0)]) > 0
+
+
+def nearest_indices(n_in: int, n_out: int) -> np.ndarray:
+    """The input index each of ``n_out`` cells reads under skimage's ``resize(order=0,
+    anti_aliasing=False)`` of ``n_in`` cells: that call's own ``scipy.ndimage.zoom`` (zoom
+    ``1 / (n_in / n_out)``, grid mode, mirror edges) applied to the indices, so exact halves
+    round as skimage rounds them (``floor((i + 0.5) n_in / n_out)`` differs at some of them)."""
+    idx = ndimage.zoom(np.arange(n_in, dtype=np.float64), 1 / (n_in / n_out), order=0, mode="mirror",
+                       grid_mode=True)
+    if idx.shape != (n_out,):
+        raise EventGemError(f"cannot resize {n_in} cells to {n_out}")
+    return idx.astype(np.int64)
+
+
+def eventlab_metric_gt(gt, shape, rows: int) -> np.ndarray:
+    """The ground truth Event-LAB's ``run_metrics`` scores a (R', Q') matrix against: the ground
+    truth resized nearest-neighbour to (R', Q') when its shape differs (skimage ``resize(order=0)``),
+    then dilated by ``rows`` (``create_GTtol(GT, ground_truth_tolerance)``)."""
+    g = np.asarray(gt, bool)
+    if g.shape != tuple(shape):
+        g = g[nearest_indices(g.shape[0], shape[0])][:, nearest_indices(g.shape[1], shape[1])]
+    return dilate_rows(g, rows)
 
 
 def sparse_event_vpr_similarity(ref_counts, qry_counts, *, num_pixels: int = SPARSE_NUM_PIXELS,

@@ -50,7 +50,11 @@ class EvalConfig:
     rerank_alpha: float = 0.05
     tencode: str = "eventgem-0.1.0"
     sad_size: str = "32x32"
-    sparse_pixels: int = 100
+    sparse_pixels: int = 150
+    sparse_seq_len: int = 10
+    sparse_radius: float | None = None
+    sparse_gt: str = "eventlab"
+    sparse_gt_rows: int | None = None
     seed: int = 0
     batch_size: int = 64
     devices: str = "all"

@@ -6,7 +6,8 @@ A method is a callable ``fn(ctx: EvalContext) -> MethodResult`` returning a refs
 
 Shipped: the weight-free baselines ``sad`` (this project's definition: neither EventGeM's code
 nor Event-LAB defines one) and ``sparse-event-vpr``, and the network methods ``global``,
-``superevent``, ``eventgem`` and ``eventgem-d``, whose per-traverse features go through
+``superevent`` (the paper's: brute-force cross-checked matching), ``superevent-inliers``,
+``eventgem``, ``eventgem-d`` and ``global+depth``, whose per-traverse features go through
 :func:`~eventgem_jax.evaluation.context.cached_features`.
 
 **"+rerank" rows.** The paper re-ranks every baseline's top-k with SuperEvent keypoints and
@@ -21,7 +22,8 @@ query side's keypoints and re-rank; it saves NAME's similarity as ``before_reran
 method needs nothing else for its +rerank row, only event traverses (keypoints are built
 from events) and a similarity of the traverses' window counts. The network methods that
 already re-rank (``eventgem``, ``eventgem-d``, ``superevent*``) and ``global`` (whose
-re-rank is ``eventgem``) are registered with ``rerank=False``.
+re-rank is ``eventgem``) are registered with ``rerank=False``; ``global+depth`` is the
+authors' depth-only re-rank (``--rerank_mode depth``) of the global shortlist.
 """
 
 from __future__ import annotations
@@ -30,6 +32,7 @@ import dataclasses
 import time
 from typing import Callable
 
+import jax
 import numpy as np
 
 from eventgem_jax.checkpoint import sha256_tree
@@ -46,6 +49,7 @@ from eventgem_jax.evaluation.pipeline import (
 )
 from eventgem_jax.frames.build import GLOBAL_SPEC, KEYPOINT_SPEC, depth_spec
 from eventgem_jax.frames.windows import parse_size
+from eventgem_jax.rerank.matching import crosscheck_distances
 
 
 @dataclasses.dataclass
@@ -62,6 +66,9 @@ class MethodResult:
     per_window: optional ``{stage: per-query-window seconds}`` samples for the stage
       statistics (:class:`~eventgem_jax.evaluation.pipeline.Timed`); stages without them report totals only.
     features: where each traverse's features came from (the feature cache's report).
+    ground_truth: optional ``gt (R, Q) -> (gt' (R, Q), description)``: the ground truth this
+      method is scored against, derived from the run's (Event-LAB's metrics step re-derives it
+      for sparse-event-vpr's sequence-matched matrix); None: the run's.
     """
 
     similarity: np.ndarray
@@ -72,6 +79,7 @@ class MethodResult:
     examples: dict = dataclasses.field(default_factory=dict)
     per_window: dict = dataclasses.field(default_factory=dict)
     features: dict = dataclasses.field(default_factory=dict)
+    ground_truth: Callable | None = None
 
 
 @dataclasses.dataclass(frozen=True)
@@ -166,6 +174,11 @@ def method_sad(ctx: EvalContext) -> MethodResult:
 
 
 def method_sparse(ctx: EvalContext) -> MethodResult:
+    c = ctx.config
+    if c.sparse_radius is not None and not c.sparse_radius > 0:
+        raise EventGemError(f"--sparse-radius must be positive, got {c.sparse_radius}")
+    if c.sparse_gt_rows is not None and c.sparse_gt_rows < 0:
+        raise EventGemError(f"--sparse-gt-rows must be >= 0, got {c.sparse_gt_rows}")
     clip = B.SPARSE_BURST_CLIP
     # Pass 1: the reference's mean clipped count per pixel (saliency), streamed.
     t_feat = 0.0
@@ -179,9 +192,10 @@ def method_sparse(ctx: EvalContext) -> MethodResult:
     if not n:
         raise EventGemError(f"traverse {ctx.reference.traverse.name!r} has no windows: the traverse is empty")
     t0 = time.perf_counter()
+    cfg = ctx.config
     prob = B.saliency_probabilities((total / n)[None])
-    pix = B.select_sparse_pixels(prob, shape=prob.shape, num_pixels=ctx.config.sparse_pixels,
-                                 radius=B.SPARSE_SUPPRESSION_RADIUS, seed=ctx.config.seed)
+    pix, radius = B.choose_sparse_pixels(prob, shape=prob.shape, num_pixels=cfg.sparse_pixels,
+                                         radius=cfg.sparse_radius or B.SPARSE_SUPPRESSION_RADIUS, seed=cfg.seed)
     t_feat += time.perf_counter() - t0
     # Pass 2: read the chosen pixels in both traverses.
     ctx.reference.stage_seconds.pop("representations", None)  # Hz counts one reference pass
@@ -192,12 +206,38 @@ def method_sparse(ctx: EvalContext) -> MethodResult:
     rv, t_r = _timed_features(ctx.reference, gather)
     qv, t_q = _timed_features(ctx.query, gather)
     t0 = time.perf_counter()
-    sim = B.pairwise_neg_l1(rv, qv)
+    L = cfg.sparse_seq_len
+    if L > min(len(rv), len(qv)):
+        raise EventGemError(f"--sparse-seq-len {L} is longer than the traverses ({len(rv)} x {len(qv)} windows)")
+    dist = -B.pairwise_neg_l1(rv, qv)  # cityblock
+    seq = np.asarray(B.sequence_distances(dist, seq_len=L)) if L > 1 else dist
+    # The (R - L + 1, Q - L + 1) matrix sits at the top left of the (R, Q) one (entry (i, j): the
+    # sequences starting at reference i and query j); the other rows rank below every reference
+    # and the other queries have no true reference in the scoring ground truth (dropped).
+    sim = np.full(dist.shape, -float(seq.max()) - 1.0, np.float32)
+    sim[:seq.shape[0], :seq.shape[1]] = -seq
     stages = {"representations": _representation_seconds(ctx), "features": t_feat + t_r + t_q,
               "matching": time.perf_counter() - t0}
-    return MethodResult(sim, stages, info={"num_pixels": ctx.config.sparse_pixels, "seed": ctx.config.seed,
-                                           "radius": B.SPARSE_SUPPRESSION_RADIUS, "clip": clip,
-                                           "pixels_yx": pix.tolist(), "similarity": "-sum |a-b| over the pixels"})
+    from_file = ctx.reference.traverse.frames is not None or cfg.gt is not None
+    rows = cfg.sparse_gt_rows
+    if rows is None:  # EventGeM sets Event-LAB's ground_truth_tolerance to its 70 / 3 (m), used as rows
+        rows = 0 if from_file else int(cfg.tolerance_m if cfg.tolerance_m is not None
+                                       else ctx.reference.traverse.default_tolerance_m)
+
+    def scoring_gt(gt):
+        g = B.eventlab_metric_gt(gt, seq.shape, rows) if cfg.sparse_gt == "eventlab" else \
+            np.asarray(gt, bool)[:seq.shape[0], :seq.shape[1]]
+        out = np.zeros(np.shape(gt), bool)
+        out[:seq.shape[0], :seq.shape[1]] = g
+        return out, {"rule": cfg.sparse_gt, "dilation_rows": rows if cfg.sparse_gt == "eventlab" else 0,
+                     "scored_shape": list(seq.shape), "num_matches": int(g.sum())}
+
+    info = {"num_pixels": cfg.sparse_pixels, "seed": cfg.seed, "radius": radius, "clip": clip, "seq_len": L,
+            "pixels_yx": pix.tolist(),
+            "similarity": "-(sum |a-b| over the pixels), averaged along the L-window diagonal (sequence "
+                          "matching); the (R-L+1, Q-L+1) matrix at the top left"}
+    return MethodResult(sim, stages, info=info, ground_truth=scoring_gt,
+                        matrices={"single_frame": -dist} if L > 1 else {})
 
 
 # --------------------------------------------------------------------------- the network methods
@@ -255,6 +295,25 @@ def rank_config(ctx: EvalContext) -> RankConfig:
     return RankConfig(top_k=c.top_k, hypotheses=c.ransac_hypotheses, seed=c.seed, alpha=c.rerank_alpha)
 
 
+def bf_distance_matrix(kp_ref, kp_qry, *, timer: Timed | None = None, empty: float = 1.0) -> np.ndarray:
+    """(R, Q) SuperEvent-alone distances: :func:`~eventgem_jax.rerank.matching.crosscheck_distances`
+    of every query against every reference (the references on the device once); each query's
+    seconds go to ``timer``'s ``matching`` stage."""
+    t0 = time.perf_counter()
+    dr, vr = jax.device_put(kp_ref.descriptors), jax.device_put(kp_ref.valid)
+    jax.block_until_ready((dr, vr))
+    n_q = len(kp_qry.valid)
+    if timer is not None:
+        timer.add("matching", time.perf_counter() - t0, (0, n_q))
+    out = np.empty((len(kp_ref.valid), n_q), np.float32)
+    for j in range(n_q):
+        t0 = time.perf_counter()
+        out[:, j] = np.asarray(crosscheck_distances(kp_qry.descriptors[j], kp_qry.valid[j], dr, vr, empty=empty)[0])
+        if timer is not None:
+            timer.add("matching", time.perf_counter() - t0, (j, j + 1))
+    return out
+
+
 def _check_same_count(name, a, b, what):
     if len(a) != len(b):
         raise EventGemError(f"--method {name}: {len(a)} {what} windows but {len(b)} global windows; "
@@ -278,7 +337,16 @@ def _model_method(name):
 
         cfg = rank_config(ctx)
         if name == "superevent":
-            # The paper's SuperEvent baseline: every query matched against every reference.
+            # The paper's SuperEvent alone: OpenCV brute-force cross-checked matching of every
+            # query against every reference, distance = mean L2 of the matches (stream.py).
+            kr, _ = keypoint_features(ctx, "reference")
+            kq, qt = keypoint_features(ctx, "query")
+            add(qt, "keypoints")
+            dist = bf_distance_matrix(kr, kq, timer=query)
+            return result(-dist, info={"similarity": "-(mean L2 distance of the cross-checked descriptor matches; "
+                                                     "1 without any), cv2.BFMatcher(NORM_L2, crossCheck=True)"})
+        if name == "superevent-inliers":
+            # Every query against every reference by homography inliers (this project's variant).
             kr, _ = keypoint_features(ctx, "reference")
             kq, qt = keypoint_features(ctx, "query")
             add(qt, "keypoints")
@@ -301,7 +369,7 @@ def _model_method(name):
             add(qt, "keypoints")
             kp = dict(kp_ref=kr, kp_qry=kq)
         dp = dict(depth_ref=None, depth_qry=None)
-        if name == "eventgem-d":
+        if name in ("eventgem-d", "global+depth"):
             dr, _ = depth_features(ctx, "reference")
             dq, qt = depth_features(ctx, "query")
             _check_same_count(name, dr, ref, "depth")
@@ -315,9 +383,9 @@ def _model_method(name):
         info = {"top_k": cfg.top_k, "alpha": cfg.alpha, "ransac_hypotheses": cfg.hypotheses,
                 "similarity": "cosine of GeM descriptors; shortlist entries 1 - fused distance",
                 "stages_are": "query side only (the reference bank is built once, offline)"}
-        if name == "eventgem-d":
+        if dp["depth_ref"] is not None:
             info["tencode"] = ctx.config.tencode
-        examples = {"depth": dp} if name == "eventgem-d" else \
+        examples = {"depth": dp} if dp["depth_ref"] is not None else \
             {"keypoints": dict(sim=sim, kp_ref=kr, kp_qry=kq, config=cfg)} if name == "eventgem" else {}
         return result(final, matrices=extra, info=info, examples=examples)
 
@@ -370,7 +438,7 @@ def rerank_row(base: str):
                 "ransac_hypotheses": cfg.hypotheses,
                 "similarity": f"{base}'s similarity; shortlist entries 1 - (1 - similarity - alpha * inliers)"}
         return MethodResult(out["keypoints"], stages, query_stages=query_stages, matrices={"before_rerank": sim},
-                            info=info, per_window=per_window, features=feats,
+                            info=info, per_window=per_window, features=feats, ground_truth=res.ground_truth,
                             examples={"keypoints": dict(sim=sim, kp_ref=kr, kp_qry=kq, config=cfg)})
 
     return run
@@ -382,13 +450,22 @@ register_method("sad", method_sad,
                 help="sum of absolute differences of normalised, downsampled frames (this project's definition: "
                      "neither EventGeM's code nor Event-LAB defines SAD)")
 register_method("sparse-event-vpr", method_sparse,
-                help="Fischer & Milford 2022: SAD over ~100 informative pixels chosen on the reference")
+                help="Fischer & Milford 2022 as Event-LAB runs it: cityblock over --sparse-pixels (150) salient "
+                     "pixels, clipped at 10, sequence-matched over --sparse-seq-len (10) windows, scored on "
+                     "Event-LAB's resized and row-dilated ground truth (--sparse-gt)")
 register_method("global", _model_method("global"), help="ECDPT ViT-S/16 + GeM, cosine similarity",
                 models=("ecdpt",), rerank=False)
 register_method("superevent", _model_method("superevent"),
-                help="SuperEvent keypoints matched query x every reference (homography inliers)",
+                help="the paper's SuperEvent alone: every query x every reference, OpenCV brute-force "
+                     "cross-checked L2 matches, distance = their mean L2 (EventGeM's stream.py)",
+                models=("superevent",), rerank=False)
+register_method("superevent-inliers", _model_method("superevent-inliers"),
+                help="SuperEvent keypoints matched query x every reference by homography inliers (this project's)",
                 models=("superevent",), rerank=False)
 register_method("eventgem", _model_method("eventgem"), help="global + keypoint re-rank of the top-k",
                 models=("ecdpt", "superevent"), rerank=False)
 register_method("eventgem-d", _model_method("eventgem-d"), help="eventgem + depth SSIM re-rank",
                 models=("ecdpt", "superevent", "depthanyevent"), rerank=False)
+register_method("global+depth", _model_method("global+depth"),
+                help="global + depth SSIM re-rank of the top-k, no keypoints (the authors' --rerank_mode depth)",
+                models=("ecdpt", "depthanyevent"), rerank=False)

@@ -32,7 +32,7 @@ outputs (in --out; results.json's "outputs" lists the files of the run with what
   distance_matrix_METHOD.png   distance image, ground truth in white, top-1 matches green / red
   recall_at_k.png              Recall@K against K, every method
   runtime_vs_recall.png        queries per second (log) against R@1, every method with a rate
-  matches_METHOD.png           superevent / eventgem: example queries (the first 2 with a correct and the
+  matches_METHOD.png           superevent-inliers / eventgem / NAME+rerank: example queries (the first 2 with a correct and the
                                first 2 with a wrong top-1) beside their top-1 reference, the MCTS images the
                                keypoints were found on, ratio-test matches: RANSAC inliers green, outliers red
   depth_METHOD.png             eventgem-d: example queries (the same rule) with their depth maps beside their

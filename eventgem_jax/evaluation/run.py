@@ -37,7 +37,7 @@ def check_config(cfg: EvalConfig) -> None:
     """Refuses bad options before any work is done."""
     for name, v in (("--window-ms", cfg.window_ms), ("--sparse-pixels", cfg.sparse_pixels), ("--top-k", cfg.top_k),
                     ("--ransac-hypotheses", cfg.ransac_hypotheses), ("--batch-size", cfg.batch_size),
-                    ("--rerank-alpha", cfg.rerank_alpha)):
+                    ("--rerank-alpha", cfg.rerank_alpha), ("--sparse-seq-len", cfg.sparse_seq_len)):
         if not v > 0:
             raise EventGemError(f"{name} must be positive, got {v}")
     if cfg.max_windows is not None and cfg.max_windows <= 0:
@@ -175,7 +175,10 @@ def evaluate(cfg: EvalConfig) -> dict:
             gt, gt_info = ground_truth(cfg, ref, qry, n_ref, n_qry, r0, q0, frames_gt)
         elif gt.shape != sim.shape:
             raise EventGemError(f"method {name} evaluated {sim.shape} windows but an earlier method {gt.shape}")
-        results[name] = _method_record(res, recall_at_k(sim, gt, ks=CURVE_KS), n_qry, wall)
+        scored, scored_info = (gt, None) if res.ground_truth is None else res.ground_truth(gt)
+        results[name] = _method_record(res, recall_at_k(sim, scored, ks=CURVE_KS), n_qry, wall)
+        if scored_info is not None:
+            results[name]["ground_truth"] = scored_info
         matrices[name] = (sim, res.matrices)
         examples[name] = (sim, res.examples)
     doc = {

@@ -61,7 +61,7 @@ def weights_dir(golden_pth, tmp_path_factory):
 def model(weights_dir):
     from eventgem_jax.models import superevent as S
 
-    return S.load(weights_dir)
+    return S.load(weights_dir)[0]
 
 
 @pytest.fixture(scope="session")

@@ -1,0 +1,288 @@
+"""LENS (Hines, Milford, Fischer, Sci. Robotics 2025; AdamDHines/LENS @ f44a08c) inference in JAX.
+
+LENS is a three-layer spiking network for place recognition on tiny event frames:
+
+    frame (uint8, roi x roi) -> one pixel per k x k block (k = roi // dims) -> /255
+    -> Bernoulli raster over ``timebin`` steps -> IAF (identity on 0/1 input)
+    -> W1 (feature, FN x IN) -> IAF -> W2 (output, DB x FN) -> IAF -> spike counts per place.
+
+What the authors' code does, reproduced here (``shared/golden/lens/README.md``):
+
+* **Subsampling**: a one-hot stride-k convolution whose "centre" is ``k//2 - 1`` (not the
+  centre): pixel ``(k*i + c, k*j + c)`` with ``c = (k//2 - 1) mod k``, flattened ``i*dims + j``.
+* **Noise**: ``torch.manual_seed(seed)`` inside every ``__getitem__``, so every frame is compared
+  with **the same** uniform matrix ``U`` (timebin x roi*roi). It equals, bit for bit, numpy's
+  ``RandomState(seed).randint(0, 2**32, ...)`` masked to 24 bits times ``2**-24``
+  (:func:`noise_matrix`); spikes are ``U < x``.
+* **IAF** (sinabs ``IAFSqueeze`` + ``MultiSpike`` + ``MembraneSubtract``, threshold 1,
+  ``min_v_mem`` -1), per step: ``v += I; s = (v > 0) * trunc(v); v -= s; v = relu(v + 1) - 1``
+  (written as the clamp, which is not bit-identical to ``max(v, -1)``). A step can emit several
+  spikes.
+* **State carried across queries**: the membranes are never reset between frames (the authors'
+  loop); ``reset_state=True`` resets them at the start of every frame instead.
+* The trained thresholds (``*.thr``) are kept in the model but unused at inference, as there.
+
+Layout: weights are stored as NNX ``Linear`` kernels (in, out); rasters and currents are
+(steps, neurons). The per-step currents are one matmul over all steps of a block of frames
+(the inputs of a layer do not depend on its state), and the three IAF layers are ``lax.scan``
+recurrences over the concatenated steps of the block, so the state flows from frame to frame.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import math
+import re
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import nnx
+
+from eventgem_jax.errors import EventGemError
+
+__all__ = ["MODEL_NAME", "Lens", "LensConfig", "from_params", "iaf_scan", "input_intensity",
+           "load", "noise_matrix", "param_shapes", "run", "spike_counts", "subsample_index"]
+
+MODEL_NAME = "lens"
+THRESHOLD = 1.0   # sinabs IAFSqueeze spike_threshold
+MIN_V_MEM = -1.0  # sinabs from_model default min_v_mem
+_NAME_RE = re.compile(r"IN(\d+)_FN(\d+)_DB(\d+)")
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class LensConfig:
+    """LENS network and inference settings; defaults are the authors' ``main.py`` defaults
+    (dims 10, feature_multiplier 2, 100 places, timebin 250, torch seed 50)."""
+
+    n_input: int = 100      # IN = dims * dims
+    n_feature: int = 200    # FN
+    n_places: int = 100     # DB: one output neuron per reference place
+    timebin: int = 250      # simulation steps per frame
+    noise_seed: int = 50    # torch.manual_seed in CustomImageDataset.__getitem__
+    reset_state: bool = False  # authors: membranes carried from frame to frame
+
+    def __post_init__(self):
+        for name in ("n_input", "n_feature", "n_places", "timebin"):
+            if int(getattr(self, name)) < 1:
+                raise EventGemError(f"LENS {name} must be >= 1, got {getattr(self, name)}")
+        if math.isqrt(self.n_input) ** 2 != self.n_input:
+            raise EventGemError(f"LENS n_input must be a square (dims x dims), got {self.n_input}")
+
+    @property
+    def dims(self) -> int:
+        return math.isqrt(self.n_input)
+
+    @property
+    def name(self) -> str:
+        """The authors' architecture tag, e.g. ``IN100_FN200_DB100``."""
+        return f"IN{self.n_input}_FN{self.n_feature}_DB{self.n_places}"
+
+    @classmethod
+    def from_name(cls, name: str, **kw) -> LensConfig:
+        """Parses ``...LENS_IN100_FN200_DB100.pth`` (the authors' model file names)."""
+        m = _NAME_RE.search(str(name))
+        if m is None:
+            raise EventGemError(f"{name}: no LENS architecture tag INxx_FNxx_DBxx in the name")
+        return cls(n_input=int(m[1]), n_feature=int(m[2]), n_places=int(m[3]), **kw)
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> LensConfig:
+        names = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(d) - names)
+        if unknown:
+            raise EventGemError(f"unknown LENS config entries {unknown}")
+        return cls(**d)
+
+
+class LensLayer(nnx.Module):
+    """One trained layer: ``w`` (bias-free Linear, torch ``w.weight`` transposed) and ``thr``."""
+
+    def __init__(self, n_in: int, n_out: int, *, rngs: nnx.Rngs):
+        self.w = nnx.Linear(n_in, n_out, use_bias=False, rngs=rngs)
+        self.thr = nnx.Param(jnp.zeros((1, n_out), jnp.float32))
+
+
+class Lens(nnx.Module):
+    """The two trained LENS layers; attribute names mirror the authors' state dict."""
+
+    def __init__(self, cfg: LensConfig, *, rngs: nnx.Rngs | None = None):
+        rngs = rngs or nnx.Rngs(0)
+        self.cfg = cfg
+        self.feature_layer = LensLayer(cfg.n_input, cfg.n_feature, rngs=rngs)
+        self.output_layer = LensLayer(cfg.n_feature, cfg.n_places, rngs=rngs)
+
+    def weights(self) -> tuple[jax.Array, jax.Array]:
+        """(W1 (FN, IN), W2 (DB, FN)) in the authors' (out, in) layout."""
+        return self.feature_layer.w.kernel[...].T, self.output_layer.w.kernel[...].T
+
+
+def param_shapes(cfg: LensConfig) -> dict:
+    return nnx.state(nnx.eval_shape(lambda: Lens(cfg)), nnx.Param).to_pure_dict()
+
+
+def from_params(params: dict, cfg: LensConfig) -> Lens:
+    model = Lens(cfg)
+    nnx.update(model, jax.tree.map(lambda a: jnp.asarray(a, jnp.float32), params))
+    return model
+
+
+def load(directory) -> tuple[Lens, dict]:
+    """Loads a LENS model written by ``python -m weights_convert lens`` or ``eventgem train-lens``."""
+    from eventgem_jax.checkpoint import load_weights, read_meta
+
+    meta = read_meta(directory)
+    if meta.get("model") != MODEL_NAME:
+        raise EventGemError(f"{directory}: holds weights for model {meta.get('model')!r}, not {MODEL_NAME!r}")
+    cfg = LensConfig.from_dict(meta.get("config") or {})
+    params, meta = load_weights(directory, model=MODEL_NAME, expected=param_shapes(cfg))
+    return from_params(params, cfg), meta
+
+
+# --------------------------------------------------------------------------- input side
+
+
+def subsample_index(roi: int, dims: int) -> np.ndarray:
+    """Flat pixel indices (dims*dims,) the authors' one-hot stride-k convolution selects.
+
+    Raises when the frame side does not give exactly ``dims`` blocks (the authors' network would
+    then see another input size)."""
+    roi, dims = int(roi), int(dims)
+    k = roi // dims if dims else 0
+    if k < 1 or (roi - k) // k + 1 != dims:
+        raise EventGemError(f"LENS frames of {roi}x{roi} pixels do not subsample to {dims}x{dims} "
+                            f"(the authors' kernel roi // dims = {k} gives {(roi - k) // k + 1 if k else 0})")
+    c = (k // 2 - 1) % k  # the code's "centre", torch's negative index for k = 1
+    rows = k * np.arange(dims) + c
+    return (rows[:, None] * roi + rows[None, :]).reshape(-1)
+
+
+@functools.lru_cache(maxsize=4)
+def _noise_full(timebin: int, n_pixels: int, seed: int) -> np.ndarray:
+    u = np.random.RandomState(seed).randint(0, 2 ** 32, timebin * n_pixels, dtype=np.uint64).astype(np.uint32)
+    return ((u & 0xFFFFFF).astype(np.float32) * np.float32(2.0 ** -24)).reshape(timebin, n_pixels)
+
+
+def noise_matrix(timebin: int, roi: int, dims: int, seed: int = 50) -> np.ndarray:
+    """(timebin, dims*dims) float32: the columns of torch's ``manual_seed(seed); rand(timebin,
+    roi*roi)`` that the subsampling keeps, regenerated bit-exactly with numpy (torch's CPU
+    ``rand`` is mt19937 output masked to 24 bits times 2**-24)."""
+    full = _noise_full(int(timebin), int(roi) * int(roi), int(seed))
+    return np.ascontiguousarray(full[:, subsample_index(roi, dims)])
+
+
+def input_intensity(frames, dims: int) -> np.ndarray:
+    """(n, dims*dims) float32 ``uint8 / 255`` at the subsampled pixels of square uint8 frames."""
+    frames = np.asarray(frames)
+    if frames.ndim != 3 or frames.shape[1] != frames.shape[2]:
+        raise EventGemError(f"LENS frames must be square (n, roi, roi), got shape {frames.shape}")
+    if frames.dtype != np.uint8:
+        raise EventGemError(f"LENS frames must be uint8 event-count images, got {frames.dtype}")
+    idx = subsample_index(frames.shape[1], dims)
+    return frames.reshape(len(frames), -1)[:, idx].astype(np.float32) / np.float32(255)
+
+
+# --------------------------------------------------------------------------- the network
+
+
+def zero_state(cfg: LensConfig) -> tuple[jax.Array, jax.Array, jax.Array]:
+    return (jnp.zeros(cfg.n_input, jnp.float32), jnp.zeros(cfg.n_feature, jnp.float32),
+            jnp.zeros(cfg.n_places, jnp.float32))
+
+
+def _iaf_step(v, i):
+    v = v + i
+    s = jnp.where(v > 0, jnp.trunc(v / THRESHOLD), 0.0).astype(v.dtype)
+    v = v - s * THRESHOLD
+    v = jax.nn.relu(v - MIN_V_MEM) + MIN_V_MEM
+    return v, s
+
+
+def iaf_scan(currents: jax.Array, v0: jax.Array, reset: jax.Array | None = None) -> tuple[jax.Array, jax.Array]:
+    """sinabs IAF (MultiSpike, MembraneSubtract, min_v_mem -1) over steps.
+
+    Args:
+      currents: (steps, n) input currents.
+      v0: (n,) membrane before the first step.
+      reset: optional (steps,) bool; where True the membrane is zeroed before that step.
+
+    Returns:
+      (spikes (steps, n) float32 counts, final membrane (n,)).
+    """
+    if reset is None:
+        v, s = jax.lax.scan(_iaf_step, v0, currents)
+        return s, v
+
+    def step(v, xs):
+        i, r = xs
+        return _iaf_step(jnp.where(r, jnp.zeros_like(v), v), i)
+
+    v, s = jax.lax.scan(step, v0, (currents, reset))
+    return s, v
+
+
+@functools.partial(jax.jit, static_argnames=("reset_state", "with_spikes"))
+def spike_counts(w1, w2, intensity, noise, state, *, reset_state: bool = False, with_spikes: bool = False):
+    """LENS on a block of frames, membranes carried through the block.
+
+    Args:
+      w1: (FN, IN) feature weights; w2: (DB, FN) output weights (the authors' layout).
+      intensity: (n, IN) float32 ``uint8/255`` per frame at the subsampled pixels.
+      noise: (T, IN) the shared uniform matrix (:func:`noise_matrix`).
+      state: the three membranes before the first frame.
+      reset_state: zero the membranes at the start of every frame.
+      with_spikes: also return the per-step input raster and feature / output spikes and currents.
+
+    Returns:
+      dict with ``counts`` (n, DB) float32 output spike counts (the similarity row of each frame
+      against every place), ``state`` (the membranes after the last frame) and, with
+      ``with_spikes``, ``raster`` (n, T, IN), ``feature_spikes`` (n, T, FN), ``output_spikes``
+      (n, T, DB), ``feature_current`` (n, T, FN), ``output_current`` (n, T, DB).
+    """
+    n, n_in = intensity.shape
+    t = noise.shape[0]
+    raster = (noise[None, :, :] < intensity[:, None, :]).astype(jnp.float32).reshape(n * t, n_in)
+    reset = (jnp.arange(n * t) % t == 0) if reset_state else None
+    v1, v2, v3 = state
+    s1, v1 = iaf_scan(raster, v1, reset)
+    i2 = jnp.dot(s1, w1.T, precision=jax.lax.Precision.HIGHEST)
+    s2, v2 = iaf_scan(i2, v2, reset)
+    i3 = jnp.dot(s2, w2.T, precision=jax.lax.Precision.HIGHEST)
+    s3, v3 = iaf_scan(i3, v3, reset)
+    out = {"counts": s3.reshape(n, t, -1).sum(axis=1), "state": (v1, v2, v3)}
+    if with_spikes:
+        out.update(raster=raster.reshape(n, t, n_in), feature_spikes=s2.reshape(n, t, -1),
+                   output_spikes=s3.reshape(n, t, -1), feature_current=i2.reshape(n, t, -1),
+                   output_current=i3.reshape(n, t, -1))
+    return out
+
+
+def run(model: Lens, frames, *, state=None, block: int = 64, progress=None) -> tuple[np.ndarray, tuple]:
+    """Similarity rows of square uint8 frames (n, roi, roi) against the model's places.
+
+    Frames are processed in order, in blocks of ``block`` (the membranes flow across blocks
+    exactly as across frames). Returns ``(counts (n, DB) float32, state)``; pass the state back
+    to continue a traverse.
+    """
+    cfg = model.cfg
+    frames = np.asarray(frames)
+    if frames.ndim != 3 or len(frames) == 0:
+        raise EventGemError(f"LENS needs a non-empty stack of frames (n, roi, roi), got shape {frames.shape}")
+    x = input_intensity(frames, cfg.dims)
+    if x.shape[1] != cfg.n_input:
+        raise EventGemError(f"frames give {x.shape[1]} inputs, the model takes {cfg.n_input}")
+    noise = jnp.asarray(noise_matrix(cfg.timebin, frames.shape[1], cfg.dims, cfg.noise_seed))
+    w1, w2 = model.weights()
+    state = zero_state(cfg) if state is None else state
+    rows = []
+    for a in range(0, len(x), block):
+        out = spike_counts(w1, w2, jnp.asarray(x[a:a + block]), noise, state, reset_state=cfg.reset_state)
+        state = out["state"]
+        rows.append(np.asarray(out["counts"]))
+        if progress is not None:
+            progress(len(rows[-1]))
+    return np.concatenate(rows), state

@@ -8,7 +8,7 @@ import sys
 from eventgem_jax.errors import EventGemError
 
 # Each converter module exposes NAME, HELP, add_arguments(parser) and run(args).
-CONVERTERS: list[str] = ["ecdpt", "superevent", "depthanyevent"]
+CONVERTERS: list[str] = ["ecdpt", "superevent", "depthanyevent", "lens"]
 
 
 def main(argv=None) -> int:

@@ -1,0 +1,299 @@
+"""LENS against the authors' code (shared/golden/lens, AdamDHines/LENS @ f44a08c) and their data.
+
+Inference: inputs, noise matrix, every per-step spike and the similarity / sequence matrices are
+asserted exactly (integers and half-integers); the W1/W2 currents within 5e-7 (the golden f32 run
+sums in another order; its own f32-vs-f64 floor is 2.7e-7). Training: every snapshot and the
+final weights exactly (the port follows torch's float32 arithmetic, see training/lens.py).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from eventgem_jax.errors import EventGemError
+from eventgem_jax.lens_frames import lens_frame
+from eventgem_jax.lens_stage import lens_ground_truth, recall_tie_band, sequence_match
+from eventgem_jax.metrics import recall_at_k
+from eventgem_jax.models import lens as L
+from eventgem_jax.training import lens as T
+from tests.conftest import shared_path
+
+KS = (1, 5, 10, 15, 20, 25)
+
+
+@pytest.fixture(scope="module")
+def golden():
+    with np.load(shared_path("golden", "lens", "cases.npz"), allow_pickle=False) as d:
+        return {k: d[k] for k in d.files}
+
+
+@pytest.fixture(scope="module")
+def inference(golden):
+    import jax.numpy as jnp
+
+    cfg = L.LensConfig()
+    x = L.input_intensity(golden["query_images"], cfg.dims)
+    noise = L.noise_matrix(cfg.timebin, 80, cfg.dims, cfg.noise_seed)
+    out = L.spike_counts(jnp.asarray(golden["model_feature_w"]), jnp.asarray(golden["model_output_w"]),
+                         jnp.asarray(x), jnp.asarray(noise), L.zero_state(cfg), with_spikes=True)
+    return x, noise, {k: np.asarray(v) for k, v in out.items() if k != "state"}
+
+
+@pytest.mark.golden
+def test_inputs_and_noise_matrix_exact(golden, inference):
+    x, noise, out = inference
+    np.testing.assert_array_equal(x, golden["input_intensity"])
+    np.testing.assert_array_equal(noise, golden["rand_uniform_sel"])
+    np.testing.assert_array_equal(out["raster"], golden["input_raster"])
+
+
+@pytest.mark.golden
+def test_spikes_and_similarity_exact(golden, inference):
+    _, _, out = inference
+    np.testing.assert_array_equal(out["feature_spikes"], golden["feature_spikes"])
+    np.testing.assert_array_equal(out["output_spikes"], golden["output_spikes"])
+    np.testing.assert_array_equal(out["feature_spikes"].sum(axis=1), golden["feature_spike_counts"])
+    np.testing.assert_array_equal(out["counts"], golden["sim_matrix"])
+    assert out["output_spikes"].max() >= 2 or out["feature_spikes"].max() >= 2  # multi-spike steps occur
+    np.testing.assert_allclose(out["feature_current"][:3], golden["feature_current_q012"], rtol=0, atol=5e-7)
+    np.testing.assert_allclose(out["output_current"][:3], golden["output_current_q012"], rtol=0, atol=5e-7)
+
+
+@pytest.mark.golden
+def test_sequence_matching_ground_truth_and_recall(golden):
+    seq = np.asarray(sequence_match(golden["sim_matrix"], 2))
+    np.testing.assert_array_equal(seq, golden["sim_seq"])
+    gt = lens_ground_truth(golden["GT"], 2, 3)
+    np.testing.assert_array_equal(gt, golden["GTtol"].astype(bool))
+    r = recall_at_k(seq, gt, ks=KS)["recall_at"]
+    # The project's tie rule (lower reference index first) is the fixture's "stable, low index" row.
+    np.testing.assert_allclose([r[k] for k in KS], golden["recall_stable_low_index_wins"], rtol=0, atol=1e-12)
+    assert all(golden["recall_tie_lo"][i] <= r[k] <= golden["recall_tie_hi"][i] for i, k in enumerate(KS))
+    band = recall_tie_band(seq, gt, ks=KS)
+    np.testing.assert_allclose([band["hi"][k] for k in KS], golden["recall_tie_hi"], rtol=0, atol=1e-12)
+    # Our worst case counts a max tied only by true references as a hit, the fixture's as a miss.
+    assert all(golden["recall_tie_lo"][i] <= band["lo"][k] <= r[k] for i, k in enumerate(KS))
+    assert golden["recall_numpy_argsort"][0] <= band["hi"][1] and golden["recall_numpy_argsort"][0] >= band["lo"][1]
+
+
+@pytest.mark.golden
+def test_reset_state_option_changes_counts_as_the_readme_says(golden):
+    import jax.numpy as jnp
+
+    cfg = L.LensConfig(reset_state=True)
+    x = L.input_intensity(golden["query_images"], cfg.dims)
+    out = L.spike_counts(jnp.asarray(golden["model_feature_w"]), jnp.asarray(golden["model_output_w"]),
+                         jnp.asarray(x), jnp.asarray(L.noise_matrix(250, 80, 10)), L.zero_state(cfg), reset_state=True)
+    # README: "resetting per query changes 2,395 of the 10,000 output counts".
+    assert int((np.asarray(out["counts"]) != golden["sim_matrix"]).sum()) == 2395
+
+
+def test_state_carries_across_blocks():
+    """Blocks of frames give the same counts as one block: the state flows across calls."""
+    rng = np.random.default_rng(0)
+    cfg = L.LensConfig(n_input=16, n_feature=24, n_places=8, timebin=20)
+    model = L.Lens(cfg)
+    import jax.numpy as jnp
+    from flax import nnx
+
+    nnx.update(model, {"feature_layer": {"w": {"kernel": jnp.asarray(rng.normal(0, 0.5, (16, 24)), jnp.float32)}},
+                       "output_layer": {"w": {"kernel": jnp.asarray(rng.normal(0, 0.5, (24, 8)), jnp.float32)}}})
+    frames = rng.integers(0, 256, (7, 12, 12), dtype=np.uint8)
+    one, _ = L.run(model, frames, block=64)
+    parts, _ = L.run(model, frames, block=3)
+    np.testing.assert_array_equal(one, parts)
+    assert one.sum() > 0
+
+
+@pytest.mark.golden
+@pytest.mark.slow
+def test_training_snapshots_and_final_weights_exact(golden):
+    import jax.numpy as jnp
+
+    def layer(n):
+        keys = {"w": "w", "thr": "thr", "fire_rate": "fire_rate", "exc": "havconnCombinedExc",
+                "inh": "havconnCombinedInh", "eta_ip": "eta_ip", "eta_stdp": "eta_stdp"}
+        return {k: golden[f"train_init_{n}_{v}"] for k, v in keys.items()}
+
+    for n, force in (("feature", False), ("output", True)):
+        lay = layer(n)
+        ip, stdp = T.layer_schedule(lay["eta_ip"], lay["eta_stdp"], 12800)
+        np.testing.assert_array_equal(ip, golden[f"train_eta_ip_{n}"])
+        np.testing.assert_array_equal(stdp, golden[f"train_eta_stdp_{n}"])
+        order = golden[f"train_order_{n}"].reshape(-1).astype(np.int32)
+        inputs = golden["train_inputs"] if not force else T.feature_outputs(
+            golden["train_final_feature_w"], golden["train_final_feature_thr"], golden["train_inputs"])
+        consts = T.layer_consts(lay, golden["train_init_feature_fire_rate"] if force else None)
+        carry = (jnp.asarray(lay["w"]), jnp.asarray(lay["thr"].reshape(-1)))
+        done = 0
+        for stop in (1, 10, 100, 1000, 12800):
+            carry = T.run_layer_steps(consts, carry, jnp.asarray(inputs), jnp.asarray(order[done:stop]),
+                                      jnp.asarray(ip[done:stop]), jnp.asarray(stdp[done:stop]), jnp.uint32(0),
+                                      exact=True, force=force)
+            done = stop
+            tag = f"{n}_{{}}_after{stop}" if stop < 12800 else f"final_{n}_{{}}"
+            np.testing.assert_array_equal(np.asarray(carry[0]), golden["train_" + tag.format("w")], err_msg=tag)
+            np.testing.assert_array_equal(np.asarray(carry[1]), golden["train_" + tag.format("thr")].reshape(-1))
+
+
+@pytest.mark.golden
+@pytest.mark.slow
+def test_train_from_fixture_state_reproduces_final_weights(golden):
+    def layer(n):
+        keys = {"w": "w", "thr": "thr", "fire_rate": "fire_rate", "exc": "havconnCombinedExc",
+                "inh": "havconnCombinedInh", "eta_ip": "eta_ip", "eta_stdp": "eta_stdp"}
+        return {k: golden[f"train_init_{n}_{v}"] for k, v in keys.items()}
+
+    out = T.train(golden["train_inputs"], L.LensConfig(), init={"feature": layer("feature"), "output": layer("output")},
+                  orders={"feature": golden["train_order_feature"], "output": golden["train_order_output"]})
+    for n in ("feature", "output"):
+        np.testing.assert_array_equal(out[n]["w"], golden[f"train_final_{n}_w"])
+        np.testing.assert_array_equal(out[n]["thr"], golden[f"train_final_{n}_thr"])
+
+
+@pytest.mark.golden
+def test_training_inputs_match_within_one_powf_ulp(golden):
+    import imageio.v3 as iio
+
+    folder = shared_path("data", "lens_speck_example", "example-reference")
+    frames = np.stack([iio.imread(p) for p in sorted(folder.glob("*.png"))])
+    x = T.training_inputs(frames, 10)
+    g = golden["train_inputs"]
+    ulps = np.abs(x.view(np.int32).astype(np.int64) - g.view(np.int32).astype(np.int64))
+    assert ulps.max() <= 3 and (ulps == 0).mean() >= 0.99  # torch's SLEEF powf is 1-ulp accurate
+
+
+@pytest.mark.golden
+def test_init_layer_draws_as_the_authors(golden):
+    """Distributions as the authors' (seeded) draw: masks, magnitudes, fire rates, thresholds."""
+    import jax
+
+    specs = {"feature": (100, 200, (0, 0.75), (0.4, 0.6), (0.35, 0.75)), "output": (200, 100, (0, 0.5), (0.5, 0.5), (1, 1))}
+    for name, (n_in, n_out, thr, fire, p) in specs.items():
+        lay = T.init_layer(jax.random.key(0), n_in, n_out, thr_range=thr, fire_range=fire, p=p, eta_ip=0.02,
+                           eta_stdp=0.01)
+        g = golden[f"train_init_{name}_w"]
+        np.testing.assert_allclose(lay["fire_rate"], golden[f"train_init_{name}_fire_rate"], rtol=0, atol=1e-7)
+        assert lay["thr"].min() >= thr[0] and lay["thr"].max() <= thr[1] and lay["thr"].shape == (1, n_out)
+        np.testing.assert_array_equal(lay["exc"], lay["w"] > 0)
+        np.testing.assert_array_equal(lay["inh"], lay["w"] < 0)
+        assert abs(lay["exc"].mean() - (g > 0).mean()) < 0.06 and abs(lay["inh"].mean() - (g < 0).mean()) < 0.06
+        mag, gmag = np.abs(lay["w"][lay["w"] != 0]).mean(), np.abs(g[g != 0]).mean()
+        assert abs(mag / gmag - 1) < 0.15, (name, mag, gmag)
+
+
+def test_torch_order_matvec_against_numpy_loop():
+    """The lane order of torch_sse_matvec, written independently as a loop over the products."""
+    import jax
+    import jax.numpy as jnp
+
+    rng = np.random.default_rng(3)
+    for k in (1, 3, 4, 7, 49, 100, 200):
+        w = rng.standard_normal((8, k)).astype(np.float32)
+        x = rng.standard_normal(k).astype(np.float32)
+        peel = (k - 1) % 4 + 1
+        want = np.zeros(8, np.float32)
+        for r in range(8):
+            lanes = [np.float32(0)] * 4
+            lane0 = np.float32(0)
+            for i in range(peel):
+                lane0 = np.float32(lane0 + np.float32(w[r, i] * x[i]))
+            lanes[0] = lane0
+            for i in range(peel, k):
+                lanes[(i - peel) % 4] = np.float32(lanes[(i - peel) % 4] + np.float32(w[r, i] * x[i]))
+            want[r] = np.float32(np.float32(lanes[0] + lanes[2]) + np.float32(lanes[1] + lanes[3]))
+        got = jax.jit(T.torch_sse_matvec)(jnp.asarray(w), jnp.asarray(x), jnp.uint32(0))
+        np.testing.assert_array_equal(np.asarray(got), want, err_msg=f"K={k}")
+
+
+def test_lens_frame_against_the_authors_loop():
+    rng = np.random.default_rng(1)
+    h, w, roi = 30, 40, 16
+    xs, ys = rng.integers(0, w, 3000), rng.integers(0, h, 3000)
+    xs[:400], ys[:400] = 20, 15  # a pixel with more than 255 events wraps
+    counts = np.zeros((h, w), np.int64)
+    np.add.at(counts, (ys, xs), 1)
+    x0, y0 = (w - roi) // 2, (h - roi) // 2
+    want = np.zeros((roi, roi), np.int64)
+    for x, y in zip(xs, ys):
+        if x0 <= x < x0 + roi and y0 <= y < y0 + roi:
+            want[y - y0 - 1, x - x0 - 1] += 1  # the authors' frame[event.y-1, event.x-1] += 1
+    got = np.asarray(lens_frame(counts.astype(np.float32), roi=roi))
+    np.testing.assert_array_equal(got, want.astype(np.uint8))
+    assert want.max() > 255
+    with pytest.raises(EventGemError, match="does not fit"):
+        lens_frame(counts.astype(np.float32), roi=64)
+
+
+def test_bad_inputs_raise_clear_errors():
+    with pytest.raises(EventGemError, match="square"):
+        L.input_intensity(np.zeros((2, 8, 9), np.uint8), 4)
+    with pytest.raises(EventGemError, match="uint8"):
+        L.input_intensity(np.zeros((2, 8, 8), np.float32), 4)
+    with pytest.raises(EventGemError, match="do not subsample"):
+        L.subsample_index(5, 10)
+    with pytest.raises(EventGemError, match="INxx_FNxx_DBxx"):
+        L.LensConfig.from_name("model.pth")
+    with pytest.raises(EventGemError, match="square"):
+        L.LensConfig(n_input=50)
+    with pytest.raises(EventGemError, match="reference vectors"):
+        T.train(np.zeros((5, 100), np.float32), L.LensConfig(), key=None)
+    with pytest.raises(EventGemError, match="non-empty"):
+        L.run(L.Lens(L.LensConfig()), np.zeros((0, 80, 80), np.uint8))
+
+
+@pytest.mark.golden
+def test_converter_real_models(golden, tmp_path):
+    pytest.importorskip("torch")
+    from weights_convert import lens as C
+    from weights_convert.__main__ import main
+
+    src = shared_path("data", "lens_models", "example-reference_LENS_IN100_FN200_DB100.pth")
+    assert main(["lens", str(src), str(tmp_path / "example")]) == 0
+    model, meta = L.load(tmp_path / "example")
+    assert model.cfg == L.LensConfig() and meta["model"] == "lens"
+    w1, w2 = model.weights()
+    np.testing.assert_array_equal(np.asarray(w1), golden["model_feature_w"])
+    np.testing.assert_array_equal(np.asarray(w2), golden["model_output_w"])
+    np.testing.assert_array_equal(np.asarray(model.feature_layer.thr[...]), golden["model_feature_thr"])
+
+    sun = shared_path("data", "lens_models", "sunset2_LENS_IN49_FN63_DB641.pth")
+    assert main(["lens", str(sun), str(tmp_path / "sunset2")]) == 0
+    assert L.load(tmp_path / "sunset2")[0].cfg.name == "IN49_FN63_DB641"
+
+    # a name whose tag disagrees with the tensors, and a state dict with a key missing
+    import shutil
+
+    import torch
+
+    bad = tmp_path / "x_LENS_IN100_FN200_DB100.pth"
+    shutil.copy(sun, bad)
+    assert main(["lens", str(bad), str(tmp_path / "bad")]) == 2
+    sd = torch.load(src, weights_only=True)
+    with pytest.raises(EventGemError, match="shape mismatch"):
+        C.convert_state_dict({k: v.numpy() for k, v in torch.load(sun, weights_only=True).items()}, L.LensConfig())
+    del sd["output_layer.thr"]
+    sd["extra"] = torch.zeros(1)
+    with pytest.raises(EventGemError, match=r"missing key.*output_layer\.thr.*unexpected key.*extra"):
+        C.convert_state_dict({k: v.numpy() for k, v in sd.items()}, L.LensConfig())
+
+
+@pytest.mark.golden
+def test_real_data_real_weights(golden, tmp_path):
+    """The converted shipped model on the real Speck query frames reproduces the authors' matrix."""
+    pytest.importorskip("torch")
+    import imageio.v3 as iio
+
+    from weights_convert.__main__ import main
+
+    src = shared_path("data", "lens_models", "example-reference_LENS_IN100_FN200_DB100.pth")
+    assert main(["lens", str(src), str(tmp_path / "m")]) == 0
+    model, _ = L.load(tmp_path / "m")
+    folder = shared_path("data", "lens_speck_example", "example-query")
+    frames = np.stack([iio.imread(p) for p in sorted(folder.glob("*.png"))])
+    counts, _ = L.run(model, frames, block=32)
+    np.testing.assert_array_equal(counts, golden["sim_matrix"])
+    gt = np.load(shared_path("data", "lens_speck_example", "GT.npy"))
+    r1 = recall_at_k(sequence_match(counts, 2), lens_ground_truth(gt, 2, 3), ks=(1,))["recall_at"][1]
+    assert 0.535 <= r1 <= 0.697 and abs(r1 - golden["recall_stable_low_index_wins"][0]) < 1e-12

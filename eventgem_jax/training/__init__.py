@@ -1,6 +1,6 @@
-"""Training: learning rules and loops that turn reference traverses into trained parameters.
+"""Training: cached backbone features or reference frames in, trained parameters and logs out.
 
-In: frames or cached features of a reference traverse (and, for supervised heads, its ground
-truth). Out: parameter trees written with :mod:`eventgem_jax.checkpoint`. ``lens``: the LENS
-spiking network's STDP / intrinsic-plasticity training.
+``gem``: the GeM exponent (and optional whitening) trained with optax on GPS-tagged traverses,
+with orbax checkpoints and resume. ``lens``: the LENS spiking network's STDP and intrinsic
+plasticity on a reference traverse's frames, bit-exact to the authors' float32 arithmetic.
 """

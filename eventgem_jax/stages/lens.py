@@ -1,7 +1,7 @@
 """LENS's evaluation around the network: sequence matching, its ground truth, recall tie bands.
 
 Conventions: the network gives ``counts`` (Q, R), queries x references (the authors' ``out``);
-everything returned here is refs x queries, as :mod:`eventgem_jax.metrics` expects.
+everything returned here is refs x queries, as :mod:`eventgem_jax.evaluation.metrics` expects.
 
 * Sequence matching (``run_model.py``): ``conv2d(out, eye(L)) / L``, transposed:
   ``S[r, q] = sum_l out[q + l, r + l] / L``, shape (R - L + 1, Q - L + 1), float32 (sums of

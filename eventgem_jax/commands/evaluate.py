@@ -78,6 +78,20 @@ def add_arguments(p) -> None:
     p.add_argument("--sad-size", default="32x32", help="SAD: size after downsampling, WxH (default 32x32)")
     p.add_argument("--sparse-pixels", type=int, default=100, help="sparse-event-vpr: pixels (default 100)")
     p.add_argument("--seed", type=int, default=0, help="sparse-event-vpr pixel draw seed (default 0)")
+    g = p.add_argument_group("lens")
+    g.add_argument("--lens-model", default=None, metavar="DIR",
+                   help="a converted or train-lens model (default: train one on the reference, cached)")
+    g.add_argument("--lens-frame-size", type=int, default=80,
+                   help="event datasets: side of the square region counted into LENS frames (default 80)")
+    g.add_argument("--lens-origin", default=None, metavar="X,Y",
+                   help="event datasets: top-left pixel of that region (default: centred; the Speck set-up: 23,0)")
+    g.add_argument("--lens-timebin", type=int, default=250, help="simulation steps per frame (default 250)")
+    g.add_argument("--lens-sequence", type=int, default=2, help="sequence-matching length (default 2)")
+    g.add_argument("--lens-tolerance", type=int, default=3, help="ground-truth dilation in frames (default 3)")
+    g.add_argument("--lens-reset-state", action="store_true",
+                   help="reset the membranes for every query frame (the authors carry them across)")
+    g.add_argument("--lens-seed", type=int, default=0, help="seed of LENS's initial state and sample order")
+    g.add_argument("--lens-epochs", type=int, default=128, help="LENS training epochs per layer (default 128)")
     p.add_argument("--batch-size", type=int, default=64,
                    help="windows per compiled call of the global stage (default 64; keypoints use 16, depth 8)")
     p.add_argument("--devices", default="all", metavar="all|N",

@@ -51,6 +51,15 @@ class EvalConfig:
     sad_size: str = "32x32"
     sparse_pixels: int = 100
     seed: int = 0
+    lens_model: str | None = None
+    lens_frame_size: int = 80
+    lens_origin: str | None = None
+    lens_timebin: int = 250
+    lens_sequence: int = 2
+    lens_tolerance: int = 3
+    lens_reset_state: bool = False
+    lens_seed: int = 0
+    lens_epochs: int = 128
     batch_size: int = 64
     devices: str = "all"
     cache: str | None = None

@@ -4,7 +4,7 @@ A method is a callable ``fn(ctx: EvalContext) -> MethodResult`` returning a refs
 **similarity** (higher = more similar) and per-stage seconds, registered with
 :func:`register_method` under a name together with the converted models it needs.
 
-Shipped: the weight-free baselines ``sad`` (this project's definition: neither EventGeM's code
+Shipped: ``lens`` (LENS, trained on the reference traverse or given with ``--lens-model``), the weight-free baselines ``sad`` (this project's definition: neither EventGeM's code
 nor Event-LAB defines one) and ``sparse-event-vpr``, and the network methods ``global``,
 ``superevent``, ``eventgem`` and ``eventgem-d``, whose per-traverse features go through
 :func:`~eventgem_jax.evaluation.context.cached_features`.
@@ -13,6 +13,7 @@ nor Event-LAB defines one) and ``sparse-event-vpr``, and the network methods ``g
 from __future__ import annotations
 
 import dataclasses
+import pathlib
 import time
 from typing import Callable
 
@@ -22,6 +23,7 @@ from eventgem_jax.checkpoint import sha256_tree
 from eventgem_jax.errors import EventGemError
 from eventgem_jax.evaluation import baselines as B
 from eventgem_jax.evaluation.context import EvalContext, TraverseData, cached_features, stage_inputs
+from eventgem_jax.evaluation.feature_cache import array_sha256
 from eventgem_jax.evaluation.pipeline import (
     RankConfig,
     Timed,
@@ -31,7 +33,11 @@ from eventgem_jax.evaluation.pipeline import (
     keypoint_sets,
 )
 from eventgem_jax.frames.build import GLOBAL_SPEC, KEYPOINT_SPEC, depth_spec
+from eventgem_jax.frames.lens_frames import frames_as_uint8, frames_from_counts, parse_origin
 from eventgem_jax.frames.windows import parse_size
+from eventgem_jax.models import lens as lens_model
+from eventgem_jax.stages import lens as lens_stage
+from eventgem_jax.training.lens import LensTrainConfig
 
 
 @dataclasses.dataclass
@@ -48,6 +54,9 @@ class MethodResult:
     per_window: optional ``{stage: per-query-window seconds}`` samples for the stage
       statistics (:class:`~eventgem_jax.evaluation.pipeline.Timed`); stages without them report totals only.
     features: where each traverse's features came from (the feature cache's report).
+    recall_on: optional ``(similarity, gt_fn)``: the method's own evaluation protocol; Recall@K is
+      then computed on ``similarity`` against ``gt_fn(gt)`` (LENS: sequence-matched similarity
+      against the sliced, dilated ground truth), while ``similarity`` stays the (R, Q) matrix.
     """
 
     similarity: np.ndarray
@@ -58,6 +67,7 @@ class MethodResult:
     examples: dict = dataclasses.field(default_factory=dict)
     per_window: dict = dataclasses.field(default_factory=dict)
     features: dict = dataclasses.field(default_factory=dict)
+    recall_on: tuple | None = None
 
 
 @dataclasses.dataclass(frozen=True)
@@ -285,3 +295,88 @@ register_method("eventgem", _model_method("eventgem"), help="global + keypoint r
                 models=("ecdpt", "superevent"))
 register_method("eventgem-d", _model_method("eventgem-d"), help="eventgem + depth SSIM re-rank",
                 models=("ecdpt", "superevent", "depthanyevent"))
+
+
+# --------------------------------------------------------------------------- LENS
+
+
+def lens_frames(ctx: EvalContext, side: str) -> tuple[np.ndarray, float]:
+    """One side's LENS frames (n, roi, roi) uint8 and the seconds spent building them: a frames
+    dataset's images as they are, else event-count images of each window's region of interest."""
+    td = getattr(ctx, side)
+    t0 = time.perf_counter()
+    if td.traverse.frames is not None:
+        frames = frames_as_uint8(np.concatenate(list(td.count_batches())), what=f"traverse {td.traverse.name!r}")
+    else:
+        origin = parse_origin(ctx.config.lens_origin)
+        frames = frames_from_counts(td.count_batches(), roi=ctx.config.lens_frame_size, origin=origin)
+    return frames, time.perf_counter() - t0
+
+
+def _lens_model(ctx: EvalContext, ref_frames: np.ndarray):
+    """(model, description, training seconds): --lens-model, or one trained on the reference
+    (kept in the feature cache under a key of the frames and every training setting)."""
+    cfg = ctx.config
+    if cfg.lens_model is not None:
+        model, meta = lens_model.load(cfg.lens_model)
+        lens_stage.check_fits(model.cfg, n_reference=len(ref_frames), roi=ref_frames.shape[1],
+                              what=f"--lens-model {cfg.lens_model}")
+        return model, {"model": str(cfg.lens_model), "source": meta.get("source")}, 0.0
+    tcfg = LensTrainConfig(epochs_feature=cfg.lens_epochs, epochs_output=cfg.lens_epochs)
+    settings = {"frames_sha256": lens_stage.frames_sha256(ref_frames), "seed": cfg.lens_seed, "timebin": cfg.lens_timebin,
+                "train": tcfg.to_dict(), "dims": 10, "feature_multiplier": 2.0}
+    desc = {"model": "trained on the reference traverse", **settings}
+    key = array_sha256(np.frombuffer(repr(sorted(settings.items())).encode(), np.uint8))[:24]
+    folder = None if ctx.run.cache_root is None else pathlib.Path(ctx.run.cache_root) / "lens-models" / key
+    if folder is not None and folder.is_dir():
+        return lens_model.load(folder)[0], {**desc, "cache": str(folder)}, 0.0
+    t0 = time.perf_counter()
+    bar = None
+    if not ctx.config.quiet:
+        from tqdm import tqdm
+
+        bar = tqdm(total=len(ref_frames) * 2 * cfg.lens_epochs, unit="step", desc="train LENS", leave=False)
+    model = lens_stage.train_model(ref_frames, seed=cfg.lens_seed, tcfg=tcfg, timebin=cfg.lens_timebin,
+                                   progress=None if bar is None else bar.update)
+    if bar is not None:
+        bar.close()
+    seconds = time.perf_counter() - t0
+    if folder is not None:
+        lens_stage.save_model(folder, model, source=f"eventgem evaluate: LENS trained on {ctx.config.reference}",
+                              source_sha256=settings["frames_sha256"], overwrite=True)
+    return model, {**desc, "cache": None if folder is None else str(folder)}, seconds
+
+
+def method_lens(ctx: EvalContext) -> MethodResult:
+    cfg = ctx.config
+    ref, t_ref = lens_frames(ctx, "reference")
+    qry, t_qry = lens_frames(ctx, "query")
+    if ref.shape[1:] != qry.shape[1:]:
+        raise EventGemError(f"LENS frames differ in size: reference {ref.shape[1:]}, query {qry.shape[1:]}")
+    model, desc, t_train = _lens_model(ctx, ref)
+    model.cfg = dataclasses.replace(model.cfg, reset_state=cfg.lens_reset_state, timebin=cfg.lens_timebin)
+    t0 = time.perf_counter()
+    counts, _ = lens_model.run(model, qry)
+    t_feat = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    seq = np.asarray(lens_stage.sequence_match(counts, cfg.lens_sequence))
+    t_match = time.perf_counter() - t0
+    length, tol = cfg.lens_sequence, cfg.lens_tolerance
+
+    def gt_fn(gt):
+        return lens_stage.lens_ground_truth(gt, length, tol)
+
+    info = {"similarity": "output spike counts (R, Q); Recall@K on the sequence-matched matrix "
+                          f"(L = {length}) against the ground truth dilated by {tol} frames, as LENS's run_model.py",
+            "lens": {**desc, "network": model.cfg.name, "timebin": model.cfg.timebin,
+                     "reset_state": model.cfg.reset_state, "frame_size": int(ref.shape[1]),
+                     "origin": cfg.lens_origin, "sequence_length": length, "gt_tolerance_frames": tol}}
+    stages = {"representations": t_qry, "features": t_feat, "matching": t_match,
+              "reference_representations": t_ref, "training": t_train}
+    return MethodResult(counts.T.astype(np.float32), stages, query_stages=("representations", "features", "matching"),
+                        info=info, recall_on=(seq, gt_fn), matrices={"sequence_matched": seq})
+
+
+register_method("lens", method_lens,
+                help="LENS spiking network (Hines et al. 2025): trained on the reference (or --lens-model), "
+                     "spike-count similarity, sequence matching")

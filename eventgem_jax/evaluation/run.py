@@ -174,7 +174,12 @@ def evaluate(cfg: EvalConfig) -> dict:
             gt, gt_info = ground_truth(cfg, ref, qry, n_ref, n_qry, r0, q0, frames_gt)
         elif gt.shape != sim.shape:
             raise EventGemError(f"method {name} evaluated {sim.shape} windows but an earlier method {gt.shape}")
-        results[name] = _method_record(res, recall_at_k(sim, gt, ks=CURVE_KS), n_qry, wall)
+        if res.recall_on is not None:  # the method's own protocol (LENS: sequences, dilated GT)
+            s_eval, gt_fn = res.recall_on
+            rec = recall_at_k(s_eval, gt_fn(gt), ks=CURVE_KS)
+        else:
+            rec = recall_at_k(sim, gt, ks=CURVE_KS)
+        results[name] = _method_record(res, rec, n_qry, wall)
         matrices[name] = (sim, res.matrices)
         examples[name] = (sim, res.examples)
     doc = {

@@ -16,10 +16,11 @@ import functools
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from eventgem_jax.errors import EventGemError
 
-__all__ = ["lens_frame", "roi_origin"]
+__all__ = ["frames_as_uint8", "frames_from_counts", "lens_frame", "parse_origin", "roi_origin"]
 
 DEFAULT_ROI = 80  # the authors' roi_dim
 
@@ -55,3 +56,46 @@ def lens_frame(counts: jax.Array, *, roi: int = DEFAULT_ROI, origin: tuple[int, 
     if authors_shift:
         crop = jnp.roll(crop, (-1, -1), axis=(-2, -1))
     return (crop & 0xFF).astype(jnp.uint8)
+
+
+def frames_as_uint8(frames, *, what: str = "frames") -> np.ndarray:
+    """Ready frames (a frames dataset's PNGs, read as float32) as the uint8 images LENS reads.
+
+    LENS's ``read_image`` gives 8-bit grayscale; anything else (values outside 0..255 or not
+    integers, i.e. not an 8-bit image) is refused rather than rounded.
+    """
+    f = np.asarray(frames)
+    if f.ndim != 3 or len(f) == 0:
+        raise EventGemError(f"{what}: LENS needs a stack of grayscale frames (n, H, W), got shape {f.shape}")
+    if f.dtype != np.uint8:
+        if not (np.isfinite(f).all() and (f == np.round(f)).all() and f.min() >= 0 and f.max() <= 255):
+            raise EventGemError(f"{what}: LENS reads 8-bit grayscale images; these frames hold values outside "
+                                f"the integers 0..255 (RGB or 16-bit PNGs?)")
+        f = f.astype(np.uint8)
+    if f.shape[1] != f.shape[2]:
+        raise EventGemError(f"{what}: LENS needs square frames (the authors' roi_dim x roi_dim), got "
+                            f"{f.shape[1]}x{f.shape[2]}")
+    return f
+
+
+def frames_from_counts(batches, *, roi: int = DEFAULT_ROI, origin: tuple[int, int] | None = None,
+                       authors_shift: bool = True) -> np.ndarray:
+    """(n, roi, roi) uint8 LENS frames of an iterable of (b, H, W) count batches (window order)."""
+    out = [np.asarray(lens_frame(jnp.asarray(b), roi=roi, origin=origin, authors_shift=authors_shift))
+           for b in batches]
+    if not out:
+        raise EventGemError("the traverse has no windows: no LENS frames to build")
+    return np.concatenate(out)
+
+
+def parse_origin(text) -> tuple[int, int] | None:
+    """``"X,Y"`` -> ``(x0, y0)``, non-negative; None stays None."""
+    if text is None:
+        return None
+    try:
+        x, y = (int(v) for v in str(text).split(","))
+    except ValueError:
+        raise EventGemError(f"--lens-origin must look like X,Y (e.g. 23,0), got {text!r}") from None
+    if x < 0 or y < 0:
+        raise EventGemError(f"--lens-origin must be non-negative, got {text!r}")
+    return x, y

@@ -13,7 +13,7 @@ import sys
 from eventgem_jax import __version__
 from eventgem_jax.errors import EventGemError
 
-COMMANDS = ["info", "represent", "describe", "retrieve", "keypoints", "depth", "evaluate", "train-gem", "build-bank",
+COMMANDS = ["info", "represent", "describe", "retrieve", "keypoints", "depth", "evaluate", "train-gem", "train-lens", "build-bank",
             "export", "localize", "demo"]
 
 

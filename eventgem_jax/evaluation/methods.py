@@ -300,16 +300,18 @@ register_method("eventgem-d", _model_method("eventgem-d"), help="eventgem + dept
 # --------------------------------------------------------------------------- LENS
 
 
-def lens_frames(ctx: EvalContext, side: str) -> tuple[np.ndarray, float]:
-    """One side's LENS frames (n, roi, roi) uint8 and the seconds spent building them: a frames
-    dataset's images as they are, else event-count images of each window's region of interest."""
-    td = getattr(ctx, side)
-    t0 = time.perf_counter()
+def lens_frames_of(td: TraverseData, *, frame_size: int = 80, origin: str | None = None) -> np.ndarray:
+    """A traverse's LENS frames (n, roi, roi) uint8: a frames dataset's images as they are, else
+    event-count images of each window's region of interest (``origin`` "X,Y", default centred)."""
     if td.traverse.frames is not None:
-        frames = frames_as_uint8(np.concatenate(list(td.count_batches())), what=f"traverse {td.traverse.name!r}")
-    else:
-        origin = parse_origin(ctx.config.lens_origin)
-        frames = frames_from_counts(td.count_batches(), roi=ctx.config.lens_frame_size, origin=origin)
+        return frames_as_uint8(np.concatenate(list(td.count_batches())), what=f"traverse {td.traverse.name!r}")
+    return frames_from_counts(td.count_batches(), roi=frame_size, origin=parse_origin(origin))
+
+
+def lens_frames(ctx: EvalContext, side: str) -> tuple[np.ndarray, float]:
+    """One side's LENS frames and the seconds spent building them."""
+    t0 = time.perf_counter()
+    frames = lens_frames_of(getattr(ctx, side), frame_size=ctx.config.lens_frame_size, origin=ctx.config.lens_origin)
     return frames, time.perf_counter() - t0
 
 

@@ -94,25 +94,32 @@ def torch_sse_matvec(w: jax.Array, x: jax.Array, zero: jax.Array | None = None) 
     Returns:
       (n,) float32.
     """
-    k = w.shape[1]
-    p = w * x[None, :]
+    return _sse_matvec_t(w.T, x, zero)
+
+
+def _sse_matvec_t(wt, x, zero):
+    """:func:`torch_sse_matvec` of the transposed (K, n) weights: every add is over contiguous rows."""
+    k = wt.shape[0]
+    p = wt * x[:, None]
     if zero is not None:
         p = rounded(p, zero)
     peel = (k - 1) % 4 + 1
-    s0 = p[:, 0]
+    s0 = p[0]
     for i in range(1, peel):
-        s0 = s0 + p[:, i]
-    rest = p[:, peel:].reshape(p.shape[0], -1, 4)
-    if rest.shape[1] == 0:
+        s0 = s0 + p[i]
+    rest = p[peel:].reshape(-1, 4, p.shape[1])
+    if rest.shape[0] == 0:
         return s0
-    lanes = [s0 + rest[:, 0, 0]] + [rest[:, 0, l] for l in (1, 2, 3)]
-    for m in range(1, rest.shape[1]):
-        lanes = [lanes[l] + rest[:, m, l] for l in range(4)]
+    # A rolled loop over the 4-wide blocks: XLA does not re-associate adds across iterations
+    # (an unrolled chain lets its simplifier move the s0 add).
+    first = jnp.concatenate([(s0 + rest[0, 0])[None], rest[0, 1:]])
+    lanes, _ = jax.lax.scan(lambda acc, blk: (acc + blk, None), first, rest[1:])
     return (lanes[0] + lanes[2]) + (lanes[1] + lanes[3])
 
 
-def _matvec(w, x, exact: bool, zero=None):
-    return torch_sse_matvec(w, x, zero) if exact else jnp.dot(w, x, precision=jax.lax.Precision.HIGHEST)
+def _matvec_t(wt, x, exact: bool, zero=None):
+    """``W x`` from the transposed (K, n) weights."""
+    return _sse_matvec_t(wt, x, zero) if exact else jnp.dot(x, wt, precision=jax.lax.Precision.HIGHEST)
 
 
 def training_inputs(frames, dims: int) -> np.ndarray:
@@ -200,22 +207,24 @@ def layer_schedule(eta_ip0, eta_stdp0, n_steps: int) -> tuple[np.ndarray, np.nda
 
 
 def _step(consts, exact, force, zero, carry, xs):
+    # Layout inside the scan: w is (n_in, n_out) (torch's W transposed, as the authors' tiles
+    # are), so the products of W x and every update are over contiguous rows.
     w, thr = carry
     x, target, eta_ip, eta_stdp = xs
-    y = _matvec(w, x, exact, zero)
+    y = _matvec_t(w, x, exact, zero)
     s = jnp.clip(y - thr, F32(0), F32(1))
     exc, inh = consts["exc"], consts["inh"]
     if force:
         xs_target = jnp.zeros_like(thr).at[target].set(F32(0.5))
         xdiff = jnp.clip(xs_target - s, F32(0), F32(1))
         mpre = x / consts["prev_fire_rate"]
-        dw = rounded((xdiff[:, None] * mpre[None, :]) * eta_stdp, zero)
+        dw = rounded((mpre[:, None] * xdiff[None, :]) * eta_stdp, zero)
         w = w + jnp.where(exc | inh, dw, F32(0))
     else:
         xs_target = jnp.zeros_like(thr)
-        a = rounded((F32(0.5) - s) * eta_stdp, zero)[:, None]
-        b = rounded((F32(0.5) - s) * (eta_stdp * F32(-1)), zero)[:, None]
-        active = (x > 0)[None, :] & (s > 0)[:, None]
+        a = rounded((F32(0.5) - s) * eta_stdp, zero)[None, :]
+        b = rounded((F32(0.5) - s) * (eta_stdp * F32(-1)), zero)[None, :]
+        active = (x > 0)[:, None] & (s > 0)[None, :]
         w = w + jnp.where(exc & active, a, F32(0))
         w = w + jnp.where(inh & active, b, F32(0))
     w = jnp.where(exc, jnp.clip(w, F32(1e-6), F32(10)), w)
@@ -223,7 +232,7 @@ def _step(consts, exact, force, zero, carry, xs):
     thr_new = thr + rounded(eta_ip * (xs_target - consts["fire_rate"]), zero)
     thr_new = jnp.where(thr_new < 0, F32(0), thr_new)
     thr = jnp.where(consts["have_rate"] & (eta_ip > 0), thr_new, thr)
-    homeo = rounded(((y[:, None] * jnp.minimum(w, F32(0))) * eta_stdp) * F32(50), zero)
+    homeo = rounded(((y[None, :] * jnp.minimum(w, F32(0))) * eta_stdp) * F32(50), zero)
     w = jnp.where(jnp.any(w != 0) & (eta_stdp != 0), w + homeo, w)
     return (w, thr), None
 
@@ -248,10 +257,11 @@ def run_layer_steps(consts: dict, carry, inputs, idx, eta_ip, eta_stdp, zero, *,
     """
     def body(c, xs):
         i, a, b = xs
-        return _step(consts, exact, force, zero, c, (inputs[i], i, a, b))
+        return _step(consts_t, exact, force, zero, c, (inputs[i], i, a, b))
 
-    carry, _ = jax.lax.scan(body, carry, (idx, eta_ip, eta_stdp))
-    return carry
+    consts_t = {**consts, "exc": consts["exc"].T, "inh": consts["inh"].T}
+    (w, thr), _ = jax.lax.scan(body, (carry[0].T, carry[1]), (idx, eta_ip, eta_stdp))
+    return w.T, thr
 
 
 def layer_consts(layer: dict, prev_fire_rate=None) -> dict:
@@ -265,7 +275,7 @@ def layer_consts(layer: dict, prev_fire_rate=None) -> dict:
 
 @functools.partial(jax.jit, static_argnames=("exact",))
 def _feature_outputs(w_f, thr_f, inputs, zero, *, exact: bool):
-    y = jax.vmap(lambda x: _matvec(w_f, x, exact, zero))(inputs)
+    y = jax.vmap(lambda x: _matvec_t(w_f.T, x, exact, zero))(inputs)
     return jnp.clip(y - thr_f.reshape(1, -1), F32(0), F32(1))
 
 

@@ -297,3 +297,102 @@ def test_real_data_real_weights(golden, tmp_path):
     gt = np.load(shared_path("data", "lens_speck_example", "GT.npy"))
     r1 = recall_at_k(sequence_match(counts, 2), lens_ground_truth(gt, 2, 3), ks=(1,))["recall_at"][1]
     assert 0.535 <= r1 <= 0.697 and abs(r1 - golden["recall_stable_low_index_wins"][0]) < 1e-12
+
+
+# --------------------------------------------------------------------------- the commands
+
+
+def _frames_dataset(root, n=8, size=20, seed=0, sizes=None):
+    import imageio.v3 as iio
+
+    rng = np.random.default_rng(seed)
+    base = rng.integers(0, 40, (n, size, size), dtype=np.uint8)
+    for name, noise in (("ref", 0), ("qry", 3)):
+        d = root / name
+        d.mkdir(parents=True)
+        for i in range(n):
+            img = np.clip(base[i].astype(int) + rng.integers(0, noise + 1, (size, size)), 0, 255).astype(np.uint8)
+            if sizes is not None and name == "qry" and i == 1:
+                img = np.zeros(sizes, np.uint8)
+            iio.imwrite(d / f"image_{i:04d}.png", img)
+    np.save(root / "GT.npy", np.eye(n, dtype=bool))
+    return root
+
+
+@pytest.mark.golden
+def test_evaluate_command_real_data_real_weights(golden, tmp_path):
+    pytest.importorskip("torch")
+    from eventgem_jax.cli import main as eventgem
+    from weights_convert.__main__ import main as convert
+
+    src = shared_path("data", "lens_models", "example-reference_LENS_IN100_FN200_DB100.pth")
+    assert convert(["lens", str(src), str(tmp_path / "m")]) == 0
+    out = tmp_path / "ev"
+    data = shared_path("data", "lens_speck_example")
+    assert eventgem(["evaluate", "--dataset", "frames", "--data-root", str(data), "--reference", "example-reference",
+                     "--query", "example-query", "--method", "lens", "--lens-model", str(tmp_path / "m"),
+                     "--no-cache", "--quiet", "--out", str(out)]) == 0
+    np.testing.assert_array_equal(np.load(out / "similarity_lens.npy"), golden["sim_matrix"].T)
+    np.testing.assert_array_equal(np.load(out / "similarity_lens_sequence_matched.npy"), golden["sim_seq"])
+    import json
+
+    doc = json.loads((out / "results.json").read_text())
+    r1 = doc["methods"]["lens"]["recall_at"]["1"]
+    assert 0.535 <= r1 <= 0.697 and abs(r1 - golden["recall_stable_low_index_wins"][0]) < 1e-12
+    assert "lower reference index ranks first" in (out / "results.md").read_text()
+    # a model of another size than the data
+    assert convert(["lens", str(shared_path("data", "lens_models", "sunset2_LENS_IN49_FN63_DB641.pth")),
+                    str(tmp_path / "sun")]) == 0
+    with pytest.raises(EventGemError, match="641 places but the reference traverse has 100 frames"):
+        from eventgem_jax.evaluation.context import EvalConfig
+        from eventgem_jax.evaluation.run import evaluate
+
+        evaluate(EvalConfig(dataset="frames", data_root=str(data), reference="example-reference",
+                            query="example-query", method=("lens",), lens_model=str(tmp_path / "sun"),
+                            out=str(tmp_path / "ev2"), no_cache=True, quiet=True))
+
+
+def test_train_lens_and_evaluate_commands(tmp_path, capsys):
+    import json
+
+    from eventgem_jax.cli import main as eventgem
+
+    root = _frames_dataset(tmp_path / "data")
+    common = ["--dataset", "frames", "--data-root", str(root), "--reference", "ref"]
+    assert eventgem(["train-lens", *common, "--epochs", "3", "--seed", "1", "--quiet", "--out", str(tmp_path / "m")]) == 0
+    model, meta = L.load(tmp_path / "m")
+    assert model.cfg.name == "IN100_FN200_DB8" and "train-lens" in meta["source"]
+    assert eventgem(["train-lens", *common, "--epochs", "3", "--quiet", "--out", str(tmp_path / "m")]) == 2
+    assert "already exists" in capsys.readouterr().err
+    ev = ["evaluate", *common, "--query", "qry", "--method", "lens", "--lens-epochs", "3", "--quiet",
+          "--cache", str(tmp_path / "cache")]
+    assert eventgem(ev + ["--lens-model", str(tmp_path / "m"), "--out", str(tmp_path / "e1")]) == 0
+    # without --lens-model: trained on the reference, then read back from the cache
+    assert eventgem(ev + ["--lens-seed", "1", "--out", str(tmp_path / "e2")]) == 0
+    assert eventgem(ev + ["--lens-seed", "1", "--out", str(tmp_path / "e3")]) == 0
+    d1, d2, d3 = (json.loads((tmp_path / e / "results.json").read_text())["methods"]["lens"] for e in ("e1", "e2", "e3"))
+    assert d2["info"]["lens"]["cache"] and d3["stages"]["training"]["total_s"] == 0
+    for e in ("e2", "e3"):  # the same seed and settings as train-lens: the same model, the same matrix
+        np.testing.assert_array_equal(np.load(tmp_path / e / "similarity_lens.npy"),
+                                      np.load(tmp_path / "e1" / "similarity_lens.npy"))
+    assert d1["recall_at"]["1"] == d2["recall_at"]["1"]
+
+
+def test_lens_commands_bad_input(tmp_path, capsys):
+    from eventgem_jax.cli import main as eventgem
+
+    mixed = _frames_dataset(tmp_path / "mixed", sizes=(30, 30))
+    common = ["--dataset", "frames", "--reference", "ref", "--query", "qry", "--method", "lens", "--quiet"]
+    assert eventgem(["evaluate", *common, "--data-root", str(mixed), "--out", str(tmp_path / "o1")]) == 2
+    assert "different sizes" in capsys.readouterr().err
+    empty = tmp_path / "empty"
+    (empty / "ref").mkdir(parents=True)
+    (empty / "qry").mkdir()
+    assert eventgem(["evaluate", *common, "--data-root", str(empty), "--out", str(tmp_path / "o2")]) == 2
+    assert "no .png frames" in capsys.readouterr().err
+    assert eventgem(["train-lens", "--dataset", "frames", "--data-root", str(empty), "--reference", "ref",
+                     "--out", str(tmp_path / "m")]) == 2
+    small = _frames_dataset(tmp_path / "small", size=6)
+    assert eventgem(["train-lens", "--dataset", "frames", "--data-root", str(small), "--reference", "ref",
+                     "--out", str(tmp_path / "m")]) == 2
+    assert "subsample" in capsys.readouterr().err

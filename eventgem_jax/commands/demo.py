@@ -3,8 +3,13 @@
 Steps: generate a reference and a query traverse of one synthetic route
 (:mod:`eventgem_jax.events.synthetic`, Brisbane-Event-VPR layout) into ``OUT/data``; write random-init
 weights into ``OUT/weights`` unless ``--weights`` names converted ones; run ``eventgem evaluate
---dataset brisbane`` on them with ``sad``, ``global``, ``eventgem`` and ``eventgem-d`` into
+--dataset brisbane`` on them with ``sad``, ``lens``, ``global``, ``eventgem`` and ``eventgem-d`` into
 ``OUT/results``; print the table and where everything is.
+
+``lens`` is the demo's one trained method: the LENS spiking network is trained (the authors' STDP,
+a few seconds) on the generated reference traverse's 80 x 80 centre event-count frames, so its row
+shows something learned while the random-init networks' rows show the pipeline running. Its
+ground truth is the demo's own (tolerance 20 m), not dilated by LENS's 3 frames, so the rows compare.
 
 Default budget (under 5 minutes on a 2-core CPU): the full EventGeM-D stack on CPU costs about
 2.5 s per window (Depth AnyEvent's ViT-S about 1.8 s of it), plus about 50 s to generate the
@@ -30,7 +35,7 @@ from eventgem_jax.evaluation.run import evaluate
 from eventgem_jax.events import synthetic as S
 
 NAME = "demo"
-HELP = "generate a synthetic two-traverse event dataset and evaluate sad/global/eventgem/eventgem-d on it"
+HELP = "generate a synthetic two-traverse event dataset and evaluate sad/lens/global/eventgem/eventgem-d on it"
 DESCRIPTION = HELP + """
 
 Everything is written under --out (default ./eventgem-demo): data/ (the generated traverses, in the
@@ -38,7 +43,7 @@ Brisbane-Event-VPR layout), weights/ (random-init, unless --weights), results/ (
 results.md, distance-matrix and Recall@K plots). Re-running reuses data/ and weights/ when the
 settings are unchanged."""
 
-DEFAULT_METHODS = ("sad", "global", "eventgem", "eventgem-d")
+DEFAULT_METHODS = ("sad", "lens", "global", "eventgem", "eventgem-d")
 NOTICE = """
 !!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!
 !!  RANDOM-INIT WEIGHTS: the ECDPT, SuperEvent and Depth AnyEvent networks in this demo have never
@@ -59,7 +64,7 @@ def add_arguments(p) -> None:
                    help="window length (default 2000: keeps the CPU run under 5 minutes; the paper uses 50)")
     p.add_argument("--max-windows", type=int, default=None, help="evaluate only the first N windows of each traverse")
     p.add_argument("--tolerance-m", type=float, default=20.0, help="ground-truth tolerance along the route (default 20)")
-    p.add_argument("--method", action="append", default=None, choices=("sad", "sparse-event-vpr", "global",
+    p.add_argument("--method", action="append", default=None, choices=("sad", "sparse-event-vpr", "lens", "global",
                                                                        "superevent", "eventgem", "eventgem-d"),
                    help=f"methods (repeatable; default {', '.join(DEFAULT_METHODS)})")
     p.add_argument("--seed", type=int, default=0, help="dataset seed (default 0)")
@@ -136,7 +141,7 @@ def run(args) -> int:
     cfg = EvalConfig(dataset="brisbane", data_root=str(data), reference=ref, query=qry, method=tuple(methods),
                      window_ms=args.window_ms, tolerance_m=args.tolerance_m,
                      ransac_hypotheses=args.ransac_hypotheses, top_k=args.top_k, batch_size=16, out=str(results),
-                     overwrite=True, weights=weights, max_windows=args.max_windows)
+                     overwrite=True, weights=weights, max_windows=args.max_windows, lens_tolerance=0)
     print(f"evaluating {', '.join(methods)} ({args.window_ms:g} ms windows); a progress bar per traverse "
           f"and stage...", file=sys.stderr)
     evaluate(cfg)

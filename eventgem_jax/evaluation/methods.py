@@ -72,20 +72,22 @@ class MethodResult:
 
 @dataclasses.dataclass(frozen=True)
 class Method:
-    """A registered method: its function, ``--help`` line and the converted models it needs."""
+    """A registered method: its function, ``--help`` line, the converted models it needs, and
+    whether it keeps something in the feature cache without needing a converted model."""
 
     name: str
     fn: Callable[[EvalContext], MethodResult]
     help: str
     models: tuple[str, ...] = ()
+    uses_cache: bool = False
 
 
 METHODS: dict[str, Method] = {}
 
 
-def register_method(name: str, fn, *, help: str = "", models: tuple[str, ...] = ()) -> None:
+def register_method(name: str, fn, *, help: str = "", models: tuple[str, ...] = (), uses_cache: bool = False) -> None:
     """Adds (or replaces) a method in :data:`METHODS`."""
-    METHODS[name] = Method(name=name, fn=fn, help=help, models=tuple(models))
+    METHODS[name] = Method(name=name, fn=fn, help=help, models=tuple(models), uses_cache=uses_cache)
 
 
 def method_models(name: str) -> tuple[str, ...]:
@@ -381,4 +383,4 @@ def method_lens(ctx: EvalContext) -> MethodResult:
 
 register_method("lens", method_lens,
                 help="LENS spiking network (Hines et al. 2025): trained on the reference (or --lens-model), "
-                     "spike-count similarity, sequence matching")
+                     "spike-count similarity, sequence matching", uses_cache=True)

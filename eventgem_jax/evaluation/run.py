@@ -106,9 +106,9 @@ def run_context(cfg: EvalConfig) -> RunContext:
     """The run's shared state: the weights folders of every model the methods need, the device
     mesh and the feature cache's root (none of them when no method needs a network)."""
     needed = list(dict.fromkeys(m for name in cfg.method for m in method_models(name)))
-    if not needed:
-        return RunContext()
     root = None if cfg.no_cache else pathlib.Path(cfg.cache or default_root())
+    if not needed:  # a method may still keep what it trains in the cache (lens)
+        return RunContext(cache_root=root if any(METHODS[n].uses_cache for n in cfg.method) else None)
     return RunContext(weights=weights_dirs(cfg.weights, needed),
                       mesh=mesh_for(0 if str(cfg.devices) == "all" else int(cfg.devices)), cache_root=root)
 

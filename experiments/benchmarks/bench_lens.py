@@ -77,9 +77,9 @@ def _csv(folder: pathlib.Path, tmp: pathlib.Path) -> pathlib.Path:
 
 
 def authors_inference(lens_repo, model_path, query_dir, tmp, n_frames):
+    import sinabs.layers as sl
     import torch
     import torch.nn as nn
-    import sinabs.layers as sl
     from sinabs.from_torch import from_model
 
     sys.path.insert(0, str(lens_repo))

@@ -6,6 +6,7 @@ weights into ``OUT/weights`` unless ``--weights`` names converted ones; run ``ev
 --dataset brisbane`` on them with ``sad``, ``lens``, ``global``, ``eventgem`` and ``eventgem-d`` into
 ``OUT/results``; print the table and where everything is.
 
+<<<<<<< HEAD
 ``lens`` is the demo's one trained method: the LENS spiking network is trained (the authors' STDP,
 a few seconds) on the generated reference traverse's 80 x 80 centre event-count frames, so its row
 shows something learned while the random-init networks' rows show the pipeline running. Its
@@ -18,6 +19,13 @@ uses 50 ms): a one-minute route gives 29 reference and 24 query windows. Measure
 project's 2-core machine: see the README. The re-rank shortlist is 10 (the paper's 50 would be
 nearly every reference) and the ground-truth tolerance 20 m (the real benchmark's 70 m would
 cover two fifths of this 360 m route).
+=======
+Default budget (a few minutes on a 2-core CPU, figures in the README): the full EventGeM-D
+stack is the costly part on CPU, so the demo evaluates 2000 ms windows (the paper uses 50 ms):
+a one-minute route gives 29 reference and 24 query windows. The re-rank shortlist is 10 (the
+paper's 50 would be nearly every reference) and the ground-truth tolerance 20 m (the real
+benchmark's 70 m would cover two fifths of this 360 m route).
+>>>>>>> main
 """
 
 from __future__ import annotations

@@ -27,7 +27,11 @@ torch's ``Linear`` on one sample computes through MKL's SSE4.2 sgemm (the kernel
 AVX2-only CPU used): the first ``(K-1) % 4 + 1`` products summed in order into lane 0, the rest
 in four strided lanes, then ``(l0 + l2) + (l1 + l3)`` (:func:`torch_sse_matvec`; found by the
 FPRev pair test and checked on the golden inputs; it holds for rows in blocks of four, i.e. for
-layer widths that are multiples of 4). ``exact_torch_order=False`` uses a plain ``jnp.dot``.
+layer widths that are multiples of 4). XLA:CPU would contract ``a + b * c`` into one FMA (one
+rounding where torch has two), so every product that feeds an add goes through :func:`rounded`,
+and the lane sums run as a rolled loop (XLA re-associated the unrolled chain). Checked: every
+golden snapshot and the final weights of both layers are bit-identical. ``exact_torch_order=False``
+uses a plain ``jnp.dot`` instead (faster; drifts as any other float32 order does).
 """
 
 from __future__ import annotations
@@ -43,8 +47,8 @@ import numpy as np
 from eventgem_jax.errors import EventGemError
 from eventgem_jax.models.lens import LensConfig, subsample_index
 
-__all__ = ["LensTrainConfig", "init_layer", "layer_schedule", "params_from_layers", "run_layer_steps",
-           "sample_orders", "torch_sse_matvec", "train", "training_inputs"]
+__all__ = ["LensTrainConfig", "feature_outputs", "init_layer", "layer_consts", "layer_schedule", "params_from_layers",
+           "rounded", "run_layer_steps", "sample_orders", "torch_sse_matvec", "train", "training_inputs"]
 
 F32 = np.float32
 

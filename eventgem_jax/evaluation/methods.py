@@ -4,11 +4,13 @@ A method is a callable ``fn(ctx: EvalContext) -> MethodResult`` returning a refs
 **similarity** (higher = more similar) and per-stage seconds, registered with
 :func:`register_method` under a name together with the converted models it needs.
 
-Shipped: the weight-free baselines ``sad`` (this project's definition: neither EventGeM's code
-nor Event-LAB defines one) and ``sparse-event-vpr``, and the network methods ``global``,
-``superevent`` (the paper's: brute-force cross-checked matching), ``superevent-inliers``,
-``eventgem``, ``eventgem-d``, ``global+depth`` and the E2VID + AP-GeM baseline ``e2vid-apgem``,
-whose per-traverse features go through
+Shipped: ``lens`` (LENS, trained on the reference traverse or given with ``--lens-model``; its
+recall uses LENS's own protocol, ``MethodResult.recall_on``), the weight-free baselines ``sad``
+(this project's definition: neither EventGeM's code nor Event-LAB defines one) and
+``sparse-event-vpr``, and the network methods ``global``, ``superevent`` (the paper's:
+brute-force cross-checked matching), ``superevent-inliers``, ``eventgem``, ``eventgem-d``,
+``global+depth`` and the E2VID + AP-GeM baseline ``e2vid-apgem``, whose per-traverse features go
+through
 :func:`~eventgem_jax.evaluation.context.cached_features`.
 
 **"+rerank" rows.** The paper re-ranks every baseline's top-k with SuperEvent keypoints and
@@ -24,12 +26,15 @@ method needs nothing else for its +rerank row, only event traverses (keypoints a
 from events) and a similarity of the traverses' window counts. The network methods that
 already re-rank (``eventgem``, ``eventgem-d``, ``superevent*``) and ``global`` (whose
 re-rank is ``eventgem``) are registered with ``rerank=False``; ``global+depth`` is the
-authors' depth-only re-rank (``--rerank_mode depth``) of the global shortlist.
+authors' depth-only re-rank (``--rerank_mode depth``) of the global shortlist. ``lens+rerank``
+re-ranks LENS's spike-count similarity (R, Q) and, LENS's ``recall_on`` being on another matrix,
+is scored on the window ground truth (no sequence matching, no dilation).
 """
 
 from __future__ import annotations
 
 import dataclasses
+import pathlib
 import time
 from typing import Callable
 
@@ -40,6 +45,7 @@ from eventgem_jax.checkpoint import sha256_tree
 from eventgem_jax.errors import EventGemError
 from eventgem_jax.evaluation import baselines as B
 from eventgem_jax.evaluation.context import EvalContext, TraverseData, cached_features, stage_inputs
+from eventgem_jax.evaluation.feature_cache import array_sha256
 from eventgem_jax.evaluation.pipeline import (
     RankConfig,
     Timed,
@@ -50,8 +56,12 @@ from eventgem_jax.evaluation.pipeline import (
 )
 from eventgem_jax.evaluation.reconstruction import VOXEL_SPEC, e2vid_apgem_descriptors
 from eventgem_jax.frames.build import GLOBAL_SPEC, KEYPOINT_SPEC, depth_spec
+from eventgem_jax.frames.lens_frames import frames_as_uint8, frames_from_counts, parse_origin
 from eventgem_jax.frames.windows import parse_size
+from eventgem_jax.models import lens as lens_model
 from eventgem_jax.rerank.matching import crosscheck_distances
+from eventgem_jax.stages import lens as lens_stage
+from eventgem_jax.training.lens import LensTrainConfig
 
 
 @dataclasses.dataclass
@@ -68,9 +78,11 @@ class MethodResult:
     per_window: optional ``{stage: per-query-window seconds}`` samples for the stage
       statistics (:class:`~eventgem_jax.evaluation.pipeline.Timed`); stages without them report totals only.
     features: where each traverse's features came from (the feature cache's report).
-    ground_truth: optional ``gt (R, Q) -> (gt' (R, Q), description)``: the ground truth this
-      method is scored against, derived from the run's (Event-LAB's metrics step re-derives it
-      for sparse-event-vpr's sequence-matched matrix); None: the run's.
+    recall_on: optional ``(similarity or None, gt_fn)``: the method's own evaluation protocol;
+      Recall@K is computed on ``similarity`` (None: the method's ``similarity``) against
+      ``gt_fn(gt)``, which returns the derived ground truth or (it, a description recorded in
+      results.json). LENS: its sequence-matched matrix against the sliced, dilated ground truth;
+      sparse-event-vpr: its own matrix against Event-LAB's metrics-step ground truth.
     """
 
     similarity: np.ndarray
@@ -81,36 +93,41 @@ class MethodResult:
     examples: dict = dataclasses.field(default_factory=dict)
     per_window: dict = dataclasses.field(default_factory=dict)
     features: dict = dataclasses.field(default_factory=dict)
-    ground_truth: Callable | None = None
+    recall_on: tuple | None = None
 
 
 @dataclasses.dataclass(frozen=True)
 class Method:
-    """A registered method: its function, ``--help`` line and the converted models it needs."""
+    """A registered method: its function, ``--help`` line, the converted models it needs, and
+    whether it keeps something in the feature cache without needing a converted model."""
 
     name: str
     fn: Callable[[EvalContext], MethodResult]
     help: str
     models: tuple[str, ...] = ()
     base: str | None = None  # NAME+rerank rows: NAME
+    uses_cache: bool = False
 
 
 METHODS: dict[str, Method] = {}
 RERANK_SUFFIX = "+rerank"
 
 
-def register_method(name: str, fn, *, help: str = "", models: tuple[str, ...] = (), rerank: bool = True) -> None:
+def register_method(name: str, fn, *, help: str = "", models: tuple[str, ...] = (), rerank: bool = True,
+                    uses_cache: bool = False) -> None:
     """Adds (or replaces) a method in :data:`METHODS`; with ``rerank``, also ``NAME+rerank``
-    (module docstring). ``fn``'s result is computed at most once per run and shared."""
+    (module docstring). ``fn``'s result is computed at most once per run and shared.
+    ``uses_cache``: the method keeps something in the feature cache without a converted model."""
     if name.endswith(RERANK_SUFFIX):
         raise EventGemError(f"method names may not end in {RERANK_SUFFIX!r} (that row is made by register_method)")
-    METHODS[name] = Method(name=name, fn=_shared(name, fn), help=help, models=tuple(models))
+    METHODS[name] = Method(name=name, fn=_shared(name, fn), help=help, models=tuple(models), uses_cache=uses_cache)
     row = name + RERANK_SUFFIX
     METHODS.pop(row, None)
     if rerank:
         METHODS[row] = Method(name=row, fn=rerank_row(name),
                               help=f"{name}, its top --top-k re-ranked with SuperEvent keypoint inliers",
-                              models=tuple(dict.fromkeys((*models, "superevent"))), base=name)
+                              models=tuple(dict.fromkeys((*models, "superevent"))), base=name,
+                              uses_cache=uses_cache)
 
 
 def unregister_method(name: str) -> None:
@@ -238,7 +255,7 @@ def method_sparse(ctx: EvalContext) -> MethodResult:
             "pixels_yx": pix.tolist(),
             "similarity": "-(sum |a-b| over the pixels), averaged along the L-window diagonal (sequence "
                           "matching); the (R-L+1, Q-L+1) matrix at the top left"}
-    return MethodResult(sim, stages, info=info, ground_truth=scoring_gt,
+    return MethodResult(sim, stages, info=info, recall_on=(None, scoring_gt),
                         matrices={"single_frame": -dist} if L > 1 else {})
 
 
@@ -440,7 +457,8 @@ def rerank_row(base: str):
                 "ransac_hypotheses": cfg.hypotheses,
                 "similarity": f"{base}'s similarity; shortlist entries 1 - (1 - similarity - alpha * inliers)"}
         return MethodResult(out["keypoints"], stages, query_stages=query_stages, matrices={"before_rerank": sim},
-                            info=info, per_window=per_window, features=feats, ground_truth=res.ground_truth,
+                            info=info, per_window=per_window, features=feats,
+                            recall_on=res.recall_on if res.recall_on and res.recall_on[0] is None else None,
                             examples={"keypoints": dict(sim=sim, kp_ref=kr, kp_qry=kq, config=cfg)})
 
     return run
@@ -507,3 +525,90 @@ def method_e2vid_apgem(ctx: EvalContext) -> MethodResult:
 register_method("e2vid-apgem", method_e2vid_apgem,
                 help="the paper's E2VID + AP-GeM baseline: E2VID reconstructions described by ResNet101-AP-GeM",
                 models=("e2vid", "apgem"))
+
+
+# --------------------------------------------------------------------------- LENS
+
+
+def lens_frames_of(td: TraverseData, *, frame_size: int = 80, origin: str | None = None) -> np.ndarray:
+    """A traverse's LENS frames (n, roi, roi) uint8: a frames dataset's images as they are, else
+    event-count images of each window's region of interest (``origin`` "X,Y", default centred)."""
+    if td.traverse.frames is not None:
+        return frames_as_uint8(np.concatenate(list(td.count_batches())), what=f"traverse {td.traverse.name!r}")
+    return frames_from_counts(td.count_batches(), roi=frame_size, origin=parse_origin(origin))
+
+
+def lens_frames(ctx: EvalContext, side: str) -> tuple[np.ndarray, float]:
+    """One side's LENS frames and the seconds spent building them."""
+    t0 = time.perf_counter()
+    frames = lens_frames_of(getattr(ctx, side), frame_size=ctx.config.lens_frame_size, origin=ctx.config.lens_origin)
+    return frames, time.perf_counter() - t0
+
+
+def _lens_model(ctx: EvalContext, ref_frames: np.ndarray):
+    """(model, description, training seconds): --lens-model, or one trained on the reference
+    (kept in the feature cache under a key of the frames and every training setting)."""
+    cfg = ctx.config
+    if cfg.lens_model is not None:
+        model, meta = lens_model.load(cfg.lens_model)
+        lens_stage.check_fits(model.cfg, n_reference=len(ref_frames), roi=ref_frames.shape[1],
+                              what=f"--lens-model {cfg.lens_model}")
+        return model, {"model": str(cfg.lens_model), "source": meta.get("source")}, 0.0
+    tcfg = LensTrainConfig(epochs_feature=cfg.lens_epochs, epochs_output=cfg.lens_epochs)
+    settings = {"frames_sha256": lens_stage.frames_sha256(ref_frames), "seed": cfg.lens_seed, "timebin": cfg.lens_timebin,
+                "train": tcfg.to_dict(), "dims": 10, "feature_multiplier": 2.0}
+    desc = {"model": "trained on the reference traverse", **settings}
+    key = array_sha256(np.frombuffer(repr(sorted(settings.items())).encode(), np.uint8))[:24]
+    folder = None if ctx.run.cache_root is None else pathlib.Path(ctx.run.cache_root) / "lens-models" / key
+    if folder is not None and folder.is_dir():
+        return lens_model.load(folder)[0], {**desc, "cache": str(folder)}, 0.0
+    t0 = time.perf_counter()
+    bar = None
+    if not ctx.config.quiet:
+        from tqdm import tqdm
+
+        bar = tqdm(total=len(ref_frames) * 2 * cfg.lens_epochs, unit="step", desc="train LENS", leave=False)
+    model = lens_stage.train_model(ref_frames, seed=cfg.lens_seed, tcfg=tcfg, timebin=cfg.lens_timebin,
+                                   progress=None if bar is None else bar.update)
+    if bar is not None:
+        bar.close()
+    seconds = time.perf_counter() - t0
+    if folder is not None:
+        lens_stage.save_model(folder, model, source=f"eventgem evaluate: LENS trained on {ctx.config.reference}",
+                              source_sha256=settings["frames_sha256"], overwrite=True)
+    return model, {**desc, "cache": None if folder is None else str(folder)}, seconds
+
+
+def method_lens(ctx: EvalContext) -> MethodResult:
+    cfg = ctx.config
+    ref, t_ref = lens_frames(ctx, "reference")
+    qry, t_qry = lens_frames(ctx, "query")
+    if ref.shape[1:] != qry.shape[1:]:
+        raise EventGemError(f"LENS frames differ in size: reference {ref.shape[1:]}, query {qry.shape[1:]}")
+    model, desc, t_train = _lens_model(ctx, ref)
+    model.cfg = dataclasses.replace(model.cfg, reset_state=cfg.lens_reset_state, timebin=cfg.lens_timebin)
+    t0 = time.perf_counter()
+    counts, _ = lens_model.run(model, qry)
+    t_feat = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    seq = np.asarray(lens_stage.sequence_match(counts, cfg.lens_sequence))
+    t_match = time.perf_counter() - t0
+    length, tol = cfg.lens_sequence, cfg.lens_tolerance
+
+    def gt_fn(gt):
+        return lens_stage.lens_ground_truth(gt, length, tol)
+
+    info = {"similarity": "output spike counts (R, Q); Recall@K on the sequence-matched matrix "
+                          f"(L = {length}) against the ground truth dilated by {tol} frames, as LENS's run_model.py",
+            "lens": {**desc, "network": model.cfg.name, "timebin": model.cfg.timebin,
+                     "reset_state": model.cfg.reset_state, "frame_size": int(ref.shape[1]),
+                     "origin": cfg.lens_origin, "sequence_length": length, "gt_tolerance_frames": tol}}
+    stages = {"representations": t_qry, "features": t_feat, "matching": t_match,
+              "reference_representations": t_ref, "training": t_train}
+    return MethodResult(counts.T.astype(np.float32), stages, query_stages=("representations", "features", "matching"),
+                        info=info, recall_on=(seq, gt_fn), matrices={"sequence_matched": seq})
+
+
+register_method("lens", method_lens,
+                help="LENS spiking network (Hines et al. 2025): trained on the reference (or --lens-model), "
+                     "spike-count similarity, sequence matching", uses_cache=True)

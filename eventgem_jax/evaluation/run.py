@@ -107,9 +107,9 @@ def run_context(cfg: EvalConfig) -> RunContext:
     """The run's shared state: the weights folders of every model the methods need, the device
     mesh and the feature cache's root (none of them when no method needs a network)."""
     needed = list(dict.fromkeys(m for name in cfg.method for m in method_models(name)))
-    if not needed:
-        return RunContext()
     root = None if cfg.no_cache else pathlib.Path(cfg.cache or default_root())
+    if not needed:  # a method may still keep what it trains in the cache (lens)
+        return RunContext(cache_root=root if any(METHODS[n].uses_cache for n in cfg.method) else None)
     return RunContext(weights=weights_dirs(cfg.weights, needed),
                       mesh=mesh_for(0 if str(cfg.devices) == "all" else int(cfg.devices)), cache_root=root)
 
@@ -175,8 +175,13 @@ def evaluate(cfg: EvalConfig) -> dict:
             gt, gt_info = ground_truth(cfg, ref, qry, n_ref, n_qry, r0, q0, frames_gt)
         elif gt.shape != sim.shape:
             raise EventGemError(f"method {name} evaluated {sim.shape} windows but an earlier method {gt.shape}")
-        scored, scored_info = (gt, None) if res.ground_truth is None else res.ground_truth(gt)
-        results[name] = _method_record(res, recall_at_k(sim, scored, ks=CURVE_KS), n_qry, wall)
+        s_eval, scored, scored_info = sim, gt, None
+        if res.recall_on is not None:  # the method's own protocol (LENS: sequences; sparse-event-vpr: its GT)
+            s_own, gt_fn = res.recall_on
+            got = gt_fn(gt)
+            scored, scored_info = got if isinstance(got, tuple) else (got, None)
+            s_eval = sim if s_own is None else s_own
+        results[name] = _method_record(res, recall_at_k(s_eval, scored, ks=CURVE_KS), n_qry, wall)
         if scored_info is not None:
             results[name]["ground_truth"] = scored_info
         matrices[name] = (sim, res.matrices)

@@ -19,6 +19,7 @@ from typing import Iterator
 import numpy as np
 
 from eventgem_jax.checkpoint import weights_fingerprint
+from eventgem_jax.errors import EventGemError
 from eventgem_jax.evaluation.feature_cache import StageCache, array_sha256, file_identity
 from eventgem_jax.evaluation.pipeline import Timed
 from eventgem_jax.frames.build import RepresentationSpec, iter_frames
@@ -199,3 +200,42 @@ def cached_features(ctx: EvalContext, side: str, stage: str, inputs: dict, fn):
             f"cache); the rest: measured in this run")
         ctx.run.feature_report[f"{side}/{stage}"] = rep
     return memo[key]
+
+
+@dataclasses.dataclass
+class MethodResult:
+    """A method's output.
+
+    similarity: (R, Q) float32 refs x queries, higher = more similar.
+    stages: seconds per stage (e.g. {"representations": ..., "features": ..., "matching": ...}).
+    query_stages: the stages whose time scales with the queries (used for Hz); default all.
+    matrices: extra (R, Q) matrices to save, e.g. {"before_rerank": ...}.
+    info: JSON-serialisable details recorded in results.json.
+    examples: what the example figures need, not saved (``keypoints`` / ``depth``, see
+      :func:`eventgem_jax.evaluation.plots.write_example_figures`); empty: no example figures.
+    per_window: optional ``{stage: per-query-window seconds}`` samples for the stage
+      statistics (:class:`~eventgem_jax.evaluation.pipeline.Timed`); stages without them report totals only.
+    features: where each traverse's features came from (the feature cache's report).
+    recall_on: optional ``(similarity or None, gt_fn)``: the method's own evaluation protocol;
+      Recall@K is computed on ``similarity`` (None: the method's ``similarity``) against
+      ``gt_fn(gt)``, which returns the derived ground truth or (it, a description recorded in
+      results.json). LENS: its sequence-matched matrix against the sliced, dilated ground truth;
+      sparse-event-vpr: its own matrix against Event-LAB's metrics-step ground truth.
+    """
+
+    similarity: np.ndarray
+    stages: dict
+    query_stages: tuple | None = None
+    matrices: dict = dataclasses.field(default_factory=dict)
+    info: dict = dataclasses.field(default_factory=dict)
+    examples: dict = dataclasses.field(default_factory=dict)
+    per_window: dict = dataclasses.field(default_factory=dict)
+    features: dict = dataclasses.field(default_factory=dict)
+    recall_on: tuple | None = None
+
+
+def needs_events(ctx, name):
+    """Refuses frames datasets for a method that builds its representations from events."""
+    if ctx.reference.traverse.frames is not None or ctx.query.traverse.frames is not None:
+        raise EventGemError(f"--method {name} needs event traverses: a frames dataset holds ready count frames, "
+                            f"not the events its representations are built from")

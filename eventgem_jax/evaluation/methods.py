@@ -4,14 +4,12 @@ A method is a callable ``fn(ctx: EvalContext) -> MethodResult`` returning a refs
 **similarity** (higher = more similar) and per-stage seconds, registered with
 :func:`register_method` under a name together with the converted models it needs.
 
-Shipped: ``lens`` (LENS, trained on the reference traverse or given with ``--lens-model``; its
-recall uses LENS's own protocol, ``MethodResult.recall_on``), the weight-free baselines ``sad``
-(this project's definition: neither EventGeM's code nor Event-LAB defines one) and
-``sparse-event-vpr``, and the network methods ``global``, ``superevent`` (the paper's:
-brute-force cross-checked matching), ``superevent-inliers``, ``eventgem``, ``eventgem-d``,
-``global+depth`` and the E2VID + AP-GeM baseline ``e2vid-apgem``, whose per-traverse features go
-through
-:func:`~eventgem_jax.evaluation.context.cached_features`.
+Registered here: EventGeM's network methods ``global``, ``superevent`` (the paper's:
+brute-force cross-checked matching), ``superevent-inliers``, ``eventgem``, ``eventgem-d`` and
+``global+depth``, whose per-traverse features go through
+:func:`~eventgem_jax.evaluation.context.cached_features`. The paper's other baselines (``sad``,
+``sparse-event-vpr``, ``e2vid-apgem``, ``lens``) are written in
+:mod:`eventgem_jax.evaluation.baseline_methods` and registered here, at the end, with the rest.
 
 **"+rerank" rows.** The paper re-ranks every baseline's top-k with SuperEvent keypoints and
 RANSAC, as EventGeM re-ranks its global shortlist. ``register_method(NAME, fn, ...)`` also
@@ -34,7 +32,6 @@ is scored on the window ground truth (no sequence matching, no dilation).
 from __future__ import annotations
 
 import dataclasses
-import pathlib
 import time
 from typing import Callable
 
@@ -43,9 +40,8 @@ import numpy as np
 
 from eventgem_jax.checkpoint import sha256_tree
 from eventgem_jax.errors import EventGemError
-from eventgem_jax.evaluation import baselines as B
-from eventgem_jax.evaluation.context import EvalContext, TraverseData, cached_features, stage_inputs
-from eventgem_jax.evaluation.feature_cache import array_sha256
+from eventgem_jax.evaluation.baseline_methods import method_e2vid_apgem, method_lens, method_sad, method_sparse
+from eventgem_jax.evaluation.context import EvalContext, MethodResult, cached_features, needs_events, stage_inputs
 from eventgem_jax.evaluation.pipeline import (
     RankConfig,
     Timed,
@@ -54,46 +50,8 @@ from eventgem_jax.evaluation.pipeline import (
     global_descriptors,
     keypoint_sets,
 )
-from eventgem_jax.evaluation.reconstruction import VOXEL_SPEC, e2vid_apgem_descriptors
 from eventgem_jax.frames.build import GLOBAL_SPEC, KEYPOINT_SPEC, depth_spec
-from eventgem_jax.frames.lens_frames import frames_as_uint8, frames_from_counts, parse_origin
-from eventgem_jax.frames.windows import parse_size
-from eventgem_jax.models import lens as lens_model
 from eventgem_jax.rerank.matching import crosscheck_distances
-from eventgem_jax.stages import lens as lens_stage
-from eventgem_jax.training.lens import LensTrainConfig
-
-
-@dataclasses.dataclass
-class MethodResult:
-    """A method's output.
-
-    similarity: (R, Q) float32 refs x queries, higher = more similar.
-    stages: seconds per stage (e.g. {"representations": ..., "features": ..., "matching": ...}).
-    query_stages: the stages whose time scales with the queries (used for Hz); default all.
-    matrices: extra (R, Q) matrices to save, e.g. {"before_rerank": ...}.
-    info: JSON-serialisable details recorded in results.json.
-    examples: what the example figures need, not saved (``keypoints`` / ``depth``, see
-      :func:`eventgem_jax.evaluation.plots.write_example_figures`); empty: no example figures.
-    per_window: optional ``{stage: per-query-window seconds}`` samples for the stage
-      statistics (:class:`~eventgem_jax.evaluation.pipeline.Timed`); stages without them report totals only.
-    features: where each traverse's features came from (the feature cache's report).
-    recall_on: optional ``(similarity or None, gt_fn)``: the method's own evaluation protocol;
-      Recall@K is computed on ``similarity`` (None: the method's ``similarity``) against
-      ``gt_fn(gt)``, which returns the derived ground truth or (it, a description recorded in
-      results.json). LENS: its sequence-matched matrix against the sliced, dilated ground truth;
-      sparse-event-vpr: its own matrix against Event-LAB's metrics-step ground truth.
-    """
-
-    similarity: np.ndarray
-    stages: dict
-    query_stages: tuple | None = None
-    matrices: dict = dataclasses.field(default_factory=dict)
-    info: dict = dataclasses.field(default_factory=dict)
-    examples: dict = dataclasses.field(default_factory=dict)
-    per_window: dict = dataclasses.field(default_factory=dict)
-    features: dict = dataclasses.field(default_factory=dict)
-    recall_on: tuple | None = None
 
 
 @dataclasses.dataclass(frozen=True)
@@ -161,111 +119,7 @@ def method_models(name: str) -> tuple[str, ...]:
     return METHODS[name].models
 
 
-# --------------------------------------------------------------------------- the baselines
-
-
-def _timed_features(td: TraverseData, fn):
-    """Applies ``fn`` to every count batch; returns (concatenated output, feature seconds)."""
-    out, feat = [], 0.0
-    for batch in td.count_batches():
-        t0 = time.perf_counter()
-        out.append(fn(batch))
-        feat += time.perf_counter() - t0
-    if not out:
-        raise EventGemError(f"traverse {td.traverse.name!r} has no windows: the traverse is empty")
-    return np.concatenate(out), feat
-
-
-def _representation_seconds(ctx: EvalContext) -> float:
-    return (ctx.reference.stage_seconds.get("representations", 0.0)
-            + ctx.query.stage_seconds.get("representations", 0.0))
-
-
-def method_sad(ctx: EvalContext) -> MethodResult:
-    size = parse_size(ctx.config.sad_size, what="--sad-size")
-    rf, t_rf = _timed_features(ctx.reference, lambda b: B.sad_features(b, size=size))
-    qf, t_qf = _timed_features(ctx.query, lambda b: B.sad_features(b, size=size))
-    t0 = time.perf_counter()
-    sim = B.pairwise_neg_l1(rf, qf, mean=True)
-    stages = {"representations": _representation_seconds(ctx), "features": t_rf + t_qf,
-              "matching": time.perf_counter() - t0}
-    return MethodResult(sim, stages, info={"size_hw": list(size), "similarity": "-mean |a-b| (SAD / pixels)"})
-
-
-def method_sparse(ctx: EvalContext) -> MethodResult:
-    c = ctx.config
-    if c.sparse_radius is not None and not c.sparse_radius > 0:
-        raise EventGemError(f"--sparse-radius must be positive, got {c.sparse_radius}")
-    if c.sparse_gt_rows is not None and c.sparse_gt_rows < 0:
-        raise EventGemError(f"--sparse-gt-rows must be >= 0, got {c.sparse_gt_rows}")
-    clip = B.SPARSE_BURST_CLIP
-    # Pass 1: the reference's mean clipped count per pixel (saliency), streamed.
-    t_feat = 0.0
-    total, n = None, 0
-    for batch in ctx.reference.count_batches():
-        t0 = time.perf_counter()
-        c = np.minimum(batch, clip).astype(np.float64)
-        total = c.sum(0) if total is None else total + c.sum(0)
-        n += len(c)
-        t_feat += time.perf_counter() - t0
-    if not n:
-        raise EventGemError(f"traverse {ctx.reference.traverse.name!r} has no windows: the traverse is empty")
-    t0 = time.perf_counter()
-    cfg = ctx.config
-    prob = B.saliency_probabilities((total / n)[None])
-    pix, radius = B.choose_sparse_pixels(prob, shape=prob.shape, num_pixels=cfg.sparse_pixels,
-                                         radius=cfg.sparse_radius or B.SPARSE_SUPPRESSION_RADIUS, seed=cfg.seed)
-    t_feat += time.perf_counter() - t0
-    # Pass 2: read the chosen pixels in both traverses.
-    ctx.reference.stage_seconds.pop("representations", None)  # Hz counts one reference pass
-
-    def gather(b):
-        return np.minimum(b, clip)[:, pix[:, 0], pix[:, 1]]
-
-    rv, t_r = _timed_features(ctx.reference, gather)
-    qv, t_q = _timed_features(ctx.query, gather)
-    t0 = time.perf_counter()
-    L = cfg.sparse_seq_len
-    if L > min(len(rv), len(qv)):
-        raise EventGemError(f"--sparse-seq-len {L} is longer than the traverses ({len(rv)} x {len(qv)} windows)")
-    dist = -B.pairwise_neg_l1(rv, qv)  # cityblock
-    seq = np.asarray(B.sequence_distances(dist, seq_len=L)) if L > 1 else dist
-    # The (R - L + 1, Q - L + 1) matrix sits at the top left of the (R, Q) one (entry (i, j): the
-    # sequences starting at reference i and query j); the other rows rank below every reference
-    # and the other queries have no true reference in the scoring ground truth (dropped).
-    sim = np.full(dist.shape, -float(seq.max()) - 1.0, np.float32)
-    sim[:seq.shape[0], :seq.shape[1]] = -seq
-    stages = {"representations": _representation_seconds(ctx), "features": t_feat + t_r + t_q,
-              "matching": time.perf_counter() - t0}
-    from_file = ctx.reference.traverse.frames is not None or cfg.gt is not None
-    rows = cfg.sparse_gt_rows
-    if rows is None:  # EventGeM sets Event-LAB's ground_truth_tolerance to its 70 / 3 (m), used as rows
-        rows = 0 if from_file else int(cfg.tolerance_m if cfg.tolerance_m is not None
-                                       else ctx.reference.traverse.default_tolerance_m)
-
-    def scoring_gt(gt):
-        g = B.eventlab_metric_gt(gt, seq.shape, rows) if cfg.sparse_gt == "eventlab" else \
-            np.asarray(gt, bool)[:seq.shape[0], :seq.shape[1]]
-        out = np.zeros(np.shape(gt), bool)
-        out[:seq.shape[0], :seq.shape[1]] = g
-        return out, {"rule": cfg.sparse_gt, "dilation_rows": rows if cfg.sparse_gt == "eventlab" else 0,
-                     "scored_shape": list(seq.shape), "num_matches": int(g.sum())}
-
-    info = {"num_pixels": cfg.sparse_pixels, "seed": cfg.seed, "radius": radius, "clip": clip, "seq_len": L,
-            "pixels_yx": pix.tolist(),
-            "similarity": "-(sum |a-b| over the pixels), averaged along the L-window diagonal (sequence "
-                          "matching); the (R-L+1, Q-L+1) matrix at the top left"}
-    return MethodResult(sim, stages, info=info, recall_on=(None, scoring_gt),
-                        matrices={"single_frame": -dist} if L > 1 else {})
-
-
 # --------------------------------------------------------------------------- the network methods
-
-
-def _needs_events(ctx, name):
-    if ctx.reference.traverse.frames is not None or ctx.query.traverse.frames is not None:
-        raise EventGemError(f"--method {name} needs event traverses: a frames dataset holds ready count frames, "
-                            f"not the events its representations are built from")
 
 
 def global_features(ctx: EvalContext, side: str):
@@ -341,7 +195,7 @@ def _check_same_count(name, a, b, what):
 
 def _model_method(name):
     def run(ctx: EvalContext) -> MethodResult:
-        _needs_events(ctx, name)
+        needs_events(ctx, name)
         query = Timed()  # the query side: what Hz and the stage statistics measure
         used = []
 
@@ -438,7 +292,7 @@ def rerank_row(base: str):
     name = base + RERANK_SUFFIX
 
     def run(ctx: EvalContext) -> MethodResult:
-        _needs_events(ctx, name)
+        needs_events(ctx, name)
         res = METHODS[base].fn(ctx)
         sim = np.asarray(res.similarity, np.float32)
         kr, _ = keypoint_features(ctx, "reference")
@@ -466,13 +320,6 @@ def rerank_row(base: str):
 
 # --------------------------------------------------------------------------- the registry's contents
 
-register_method("sad", method_sad,
-                help="sum of absolute differences of normalised, downsampled frames (this project's definition: "
-                     "neither EventGeM's code nor Event-LAB defines SAD)")
-register_method("sparse-event-vpr", method_sparse,
-                help="Fischer & Milford 2022 as Event-LAB runs it: cityblock over --sparse-pixels (150) salient "
-                     "pixels, clipped at 10, sequence-matched over --sparse-seq-len (10) windows, scored on "
-                     "Event-LAB's resized and row-dilated ground truth (--sparse-gt)")
 register_method("global", _model_method("global"), help="ECDPT ViT-S/16 + GeM, cosine similarity",
                 models=("ecdpt",), rerank=False)
 register_method("superevent", _model_method("superevent"),
@@ -490,124 +337,17 @@ register_method("global+depth", _model_method("global+depth"),
                 help="global + depth SSIM re-rank of the top-k, no keypoints (the authors' --rerank_mode depth)",
                 models=("ecdpt", "depthanyevent"), rerank=False)
 
+register_method("sad", method_sad,
+                help="sum of absolute differences of normalised, downsampled frames (this project's definition: "
+                     "neither EventGeM's code nor Event-LAB defines SAD)")
+register_method("sparse-event-vpr", method_sparse,
+                help="Fischer & Milford 2022 as Event-LAB runs it: cityblock over --sparse-pixels (150) salient "
+                     "pixels, clipped at 10, sequence-matched over --sparse-seq-len (10) windows, scored on "
+                     "Event-LAB's resized and row-dilated ground truth (--sparse-gt)")
 
-# --------------------------------------------------------------------------- E2VID + AP-GeM
-
-
-def e2vid_apgem_features(ctx: EvalContext, side: str):
-    """E2VID reconstructions -> AP-GeM descriptors of one side: ((n, 2048), window starts), :class:`Timed`."""
-    td = getattr(ctx, side)
-    inputs = stage_inputs(ctx, side, ("e2vid", "apgem"), VOXEL_SPEC, hot_pixels=True)
-    (desc, starts), timer = cached_features(
-        ctx, side, "e2vid-apgem", inputs, lambda timer, cache, progress: e2vid_apgem_descriptors(
-            td.traverse.open_events, ctx.run.weights["e2vid"], ctx.run.weights["apgem"],
-            window_kw=td.window_kw(hot_pixels=True), timer=timer, batch_size=min(ctx.config.batch_size, 8),
-            cache=cache, progress=progress))
-    td.n, td.t_start_us = len(desc), starts
-    return desc, timer
-
-
-def method_e2vid_apgem(ctx: EvalContext) -> MethodResult:
-    _needs_events(ctx, "e2vid-apgem")
-    query = Timed()
-    ref, _ = e2vid_apgem_features(ctx, "reference")
-    qry, qt = e2vid_apgem_features(ctx, "query")
-    query.merge(qt)
-    sim = (ref @ qry.T).astype(np.float32)
-    info = {"similarity": "dot product of whitened AP-GeM descriptors of E2VID frames",
-            "e2vid_mode": "grayscale on the evaluation's window grid (see evaluation/reconstruction.py)",
-            "stages_are": "query side only"}
-    feats = {k: ctx.run.feature_report[k] for k in ("reference/e2vid-apgem", "query/e2vid-apgem")}
-    return MethodResult(sim, query.totals(), per_window=dict(query.per_window), features=feats, info=info)
-
-
-# e2vid-apgem+rerank comes from register_method's generic NAME+rerank row.
 register_method("e2vid-apgem", method_e2vid_apgem,
                 help="the paper's E2VID + AP-GeM baseline: E2VID reconstructions described by ResNet101-AP-GeM",
                 models=("e2vid", "apgem"))
-
-
-# --------------------------------------------------------------------------- LENS
-
-
-def lens_frames_of(td: TraverseData, *, frame_size: int = 80, origin: str | None = None) -> np.ndarray:
-    """A traverse's LENS frames (n, roi, roi) uint8: a frames dataset's images as they are, else
-    event-count images of each window's region of interest (``origin`` "X,Y", default centred)."""
-    if td.traverse.frames is not None:
-        return frames_as_uint8(np.concatenate(list(td.count_batches())), what=f"traverse {td.traverse.name!r}")
-    return frames_from_counts(td.count_batches(), roi=frame_size, origin=parse_origin(origin))
-
-
-def lens_frames(ctx: EvalContext, side: str) -> tuple[np.ndarray, float]:
-    """One side's LENS frames and the seconds spent building them."""
-    t0 = time.perf_counter()
-    frames = lens_frames_of(getattr(ctx, side), frame_size=ctx.config.lens_frame_size, origin=ctx.config.lens_origin)
-    return frames, time.perf_counter() - t0
-
-
-def _lens_model(ctx: EvalContext, ref_frames: np.ndarray):
-    """(model, description, training seconds): --lens-model, or one trained on the reference
-    (kept in the feature cache under a key of the frames and every training setting)."""
-    cfg = ctx.config
-    if cfg.lens_model is not None:
-        model, meta = lens_model.load(cfg.lens_model)
-        lens_stage.check_fits(model.cfg, n_reference=len(ref_frames), roi=ref_frames.shape[1],
-                              what=f"--lens-model {cfg.lens_model}")
-        return model, {"model": str(cfg.lens_model), "source": meta.get("source")}, 0.0
-    tcfg = LensTrainConfig(epochs_feature=cfg.lens_epochs, epochs_output=cfg.lens_epochs)
-    settings = {"frames_sha256": lens_stage.frames_sha256(ref_frames), "seed": cfg.lens_seed, "timebin": cfg.lens_timebin,
-                "train": tcfg.to_dict(), "dims": 10, "feature_multiplier": 2.0}
-    desc = {"model": "trained on the reference traverse", **settings}
-    key = array_sha256(np.frombuffer(repr(sorted(settings.items())).encode(), np.uint8))[:24]
-    folder = None if ctx.run.cache_root is None else pathlib.Path(ctx.run.cache_root) / "lens-models" / key
-    if folder is not None and folder.is_dir():
-        return lens_model.load(folder)[0], {**desc, "cache": str(folder)}, 0.0
-    t0 = time.perf_counter()
-    bar = None
-    if not ctx.config.quiet:
-        from tqdm import tqdm
-
-        bar = tqdm(total=len(ref_frames) * 2 * cfg.lens_epochs, unit="step", desc="train LENS", leave=False)
-    model = lens_stage.train_model(ref_frames, seed=cfg.lens_seed, tcfg=tcfg, timebin=cfg.lens_timebin,
-                                   progress=None if bar is None else bar.update)
-    if bar is not None:
-        bar.close()
-    seconds = time.perf_counter() - t0
-    if folder is not None:
-        lens_stage.save_model(folder, model, source=f"eventgem evaluate: LENS trained on {ctx.config.reference}",
-                              source_sha256=settings["frames_sha256"], overwrite=True)
-    return model, {**desc, "cache": None if folder is None else str(folder)}, seconds
-
-
-def method_lens(ctx: EvalContext) -> MethodResult:
-    cfg = ctx.config
-    ref, t_ref = lens_frames(ctx, "reference")
-    qry, t_qry = lens_frames(ctx, "query")
-    if ref.shape[1:] != qry.shape[1:]:
-        raise EventGemError(f"LENS frames differ in size: reference {ref.shape[1:]}, query {qry.shape[1:]}")
-    model, desc, t_train = _lens_model(ctx, ref)
-    model.cfg = dataclasses.replace(model.cfg, reset_state=cfg.lens_reset_state, timebin=cfg.lens_timebin)
-    t0 = time.perf_counter()
-    counts, _ = lens_model.run(model, qry)
-    t_feat = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    seq = np.asarray(lens_stage.sequence_match(counts, cfg.lens_sequence))
-    t_match = time.perf_counter() - t0
-    length, tol = cfg.lens_sequence, cfg.lens_tolerance
-
-    def gt_fn(gt):
-        return lens_stage.lens_ground_truth(gt, length, tol)
-
-    info = {"similarity": "output spike counts (R, Q); Recall@K on the sequence-matched matrix "
-                          f"(L = {length}) against the ground truth dilated by {tol} frames, as LENS's run_model.py",
-            "lens": {**desc, "network": model.cfg.name, "timebin": model.cfg.timebin,
-                     "reset_state": model.cfg.reset_state, "frame_size": int(ref.shape[1]),
-                     "origin": cfg.lens_origin, "sequence_length": length, "gt_tolerance_frames": tol}}
-    stages = {"representations": t_qry, "features": t_feat, "matching": t_match,
-              "reference_representations": t_ref, "training": t_train}
-    return MethodResult(counts.T.astype(np.float32), stages, query_stages=("representations", "features", "matching"),
-                        info=info, recall_on=(seq, gt_fn), matrices={"sequence_matched": seq})
-
 
 register_method("lens", method_lens,
                 help="LENS spiking network (Hines et al. 2025): trained on the reference (or --lens-model), "

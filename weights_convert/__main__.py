@@ -7,8 +7,9 @@ import sys
 
 from eventgem_jax.errors import EventGemError
 
-# Each converter module exposes NAME, HELP, add_arguments(parser) and run(args).
-CONVERTERS: list[str] = ["ecdpt", "superevent", "depthanyevent"]
+# Each converter module exposes NAME, HELP, add_arguments(parser) and run(args), or a list
+# COMMANDS of objects with those four attributes (one module, several checkpoints).
+CONVERTERS: list[str] = ["ecdpt", "superevent", "depthanyevent", "eventvlad"]
 
 
 def main(argv=None) -> int:
@@ -19,12 +20,13 @@ def main(argv=None) -> int:
     sub = parser.add_subparsers(dest="model", required=True, metavar="MODEL")
     for modname in CONVERTERS:
         mod = importlib.import_module(f"weights_convert.{modname}")
-        p = sub.add_parser(mod.NAME, help=mod.HELP, description=mod.HELP)
-        p.add_argument("src", help="the authors' checkpoint file")
-        p.add_argument("dst", help="output weights directory (must not exist unless --overwrite)")
-        p.add_argument("--overwrite", action="store_true", help="replace an existing output directory")
-        mod.add_arguments(p)
-        p.set_defaults(func=mod.run)
+        for cmd in getattr(mod, "COMMANDS", [mod]):
+            p = sub.add_parser(cmd.NAME, help=cmd.HELP, description=cmd.HELP)
+            p.add_argument("src", help="the authors' checkpoint file")
+            p.add_argument("dst", help="output weights directory (must not exist unless --overwrite)")
+            p.add_argument("--overwrite", action="store_true", help="replace an existing output directory")
+            cmd.add_arguments(p)
+            p.set_defaults(func=cmd.run)
     args = parser.parse_args(argv)
     try:
         args.func(args)

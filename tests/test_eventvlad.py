@@ -238,8 +238,9 @@ def test_pipeline_from_frames(pipeline, golden):
     """Frames -> denoiser -> PNG on the device: the PNG within a few 1-level flips of the
     reference's; descriptors those of the VGG stage on this PNG; streaming in batches that
     cut triplets apart gives the same descriptors."""
+    described = {}
     for name in ("ref", "qry"):
-        out = pipeline.describe(golden[f"{name}_frames"], keep_u8=True)
+        out = described[name] = pipeline.describe(golden[f"{name}_frames"], keep_u8=True)
         np.testing.assert_array_equal(out.windows, np.arange(1, len(golden[f"{name}_frames"]) - 1))
         diff = out.denoised_u8.astype(int) - golden[f"{name}_denoised_u8"]
         assert np.abs(diff).max() <= 1 and np.count_nonzero(diff) <= MAX_U8_FLIPS, (name, np.count_nonzero(diff))
@@ -250,7 +251,7 @@ def test_pipeline_from_frames(pipeline, golden):
     frames = golden["ref_frames"]
     streamed = list(pipeline.stream([frames[:1], frames[1:3], frames[3:]]))
     assert [len(s) for s in streamed] == [0, 1, 1]
-    np.testing.assert_allclose(np.concatenate(streamed), pipeline.describe(frames).descriptors, rtol=0, atol=1e-6)
+    np.testing.assert_allclose(np.concatenate(streamed), described["ref"].descriptors, rtol=0, atol=1e-6)
 
 
 # --------------------------------------------------------------------------- bad input

@@ -7,14 +7,16 @@ import jax.numpy as jnp
 import numpy as np
 from flax import nnx
 
+from eventgem_jax.backend import policy
+
 
 def gelu(x, approximate: bool = False):
     """torch's ``nn.GELU``: exact ``x/2 (1 + erf(x/sqrt 2))``, or its tanh form when ``approximate``.
 
     The exact form is written as torch writes it, with ``erf``: ``jax.nn.gelu`` goes through
-    ``erfc`` of ``-x/sqrt 2`` instead, whose two-branch rational approximation costs twice
-    as much on XLA:CPU (0.73 vs 0.36 ms on a 514x1536 ViT-S MLP activation, where a bare
-    multiply is 0.28 ms) for no gain in agreement with torch (both within 1.2e-6 of it).
+    ``erfc`` of ``-x/sqrt 2`` instead, whose two-branch rational approximation costs more
+    on XLA:CPU for no gain in agreement with torch (both within 1.2e-6 of it; figures in
+    ``experiments/results/design_measurements.md``).
     """
     if approximate:
         return jax.nn.gelu(x, approximate=True)
@@ -25,20 +27,17 @@ def attention(q, k, v, *, query_chunks: int = 1):
     """Softmax attention over heads-major (B, H, N, Dh) arrays, scale Dh**-0.5 (as torch SDPA).
 
     Written as plain batched matmuls on (B, H, N, Dh) with the softmax normalisation
-    applied after the value product (N x Dh divides instead of N x N): on XLA:CPU this
-    runs about 3x faster than the equivalent einsum over (B, N, H, Dh); the results agree
-    to float32 rounding (~4e-7).
+    applied after the value product (N x Dh divides instead of N x N), which XLA:CPU runs
+    faster than the equivalent einsum over (B, N, H, Dh); the results agree to float32
+    rounding (~4e-7).
 
     ``query_chunks > 1`` splits the queries into that many consecutive runs, each attending
-    to all keys as its own graph, when tracing with the CPU as JAX's default backend (on an
-    accelerator it is ignored; a CPU host exporting for an accelerator keeps the split, which
-    changes no result). Every query row is computed exactly as before (bit-identical), but
-    XLA's runtime overlaps the chunks, and each chunk's score matrix is a fraction of the
-    whole: DINOv2 at EventGeM-D's 266x378 input (514 tokens, 6.3 MB of scores a window) runs
-    3-5% faster a window in halves, 2.5% slower in quarters or thirds; ECDPT's 197 tokens
-    (0.9 MB) gain nothing.
+    to all keys as its own graph. Every query row is computed exactly as before
+    (bit-identical), but XLA's runtime overlaps the chunks, and each chunk's score matrix is a
+    fraction of the whole, which helps XLA:CPU's caches (:class:`Attention` asks the backend
+    policy, :mod:`eventgem_jax.backend`, whether to split).
     """
-    if query_chunks > 1 and jax.default_backend() == "cpu":
+    if query_chunks > 1:
         n = q.shape[-2]
         step = -(-n // query_chunks)
         return jnp.concatenate([attention(q[..., i:i + step, :], k, v) for i in range(0, n, step)], axis=-2)
@@ -50,10 +49,12 @@ def attention(q, k, v, *, query_chunks: int = 1):
 class Attention(nnx.Module):
     """timm / DINOv2 multi-head self-attention: one qkv Linear, :func:`attention`, proj."""
 
-    def __init__(self, dim: int, num_heads: int, *, qkv_bias: bool = True, query_chunks: int = 1,
+    def __init__(self, dim: int, num_heads: int, *, qkv_bias: bool = True, split_queries: bool = False,
                  rngs: nnx.Rngs):
         self.num_heads = num_heads
-        self.query_chunks = query_chunks  # see attention(); a speed setting, never a result
+        # split_queries: run attention() in the backend policy's query chunks (a speed setting,
+        # never a result; DINOv2's 514-token score matrices gain from it on CPU, ECDPT's do not).
+        self.split_queries = split_queries
         self.qkv = nnx.Linear(dim, 3 * dim, use_bias=qkv_bias, rngs=rngs)
         self.proj = nnx.Linear(dim, dim, rngs=rngs)
 
@@ -62,17 +63,17 @@ class Attention(nnx.Module):
         # torch: reshape(B, N, 3, heads, head_dim): [q | k | v], head_dim consecutive rows a head.
         qkv = self.qkv(x).reshape(b, n, 3, self.num_heads, d // self.num_heads)
         q, k, v = jnp.transpose(qkv, (2, 0, 3, 1, 4))  # (3, B, H, N, Dh)
-        return self.proj(jnp.swapaxes(attention(q, k, v, query_chunks=self.query_chunks), 1, 2).reshape(b, n, d))
+        chunks = policy().attention_query_chunks if self.split_queries else 1
+        return self.proj(jnp.swapaxes(attention(q, k, v, query_chunks=chunks), 1, 2).reshape(b, n, d))
 
 
 class PointwiseConv(nnx.Conv):
     """``nn.Conv2d(i, o, 1)``: an ``nnx.Conv`` with a 1x1 kernel (same parameters, ``kernel``
     (1, 1, i, o) and ``bias``), computed as a matmul over the channel axis.
 
-    XLA:CPU runs a 1x1 convolution through its convolution kernel at about half its matmul
-    speed (DPT head shapes: 152x216x64 -> 64 channels 3.5 vs 1.7 ms, 266x378x32 -> 1 channel
-    2.4 vs 0.7 ms). Same result bit for bit at 64 -> 64 channels; at 32 -> 1 within 2.4e-7
-    (another summation order).
+    XLA:CPU runs a 1x1 convolution through its convolution kernel well below its matmul
+    speed (figures in ``experiments/results/design_measurements.md``). Same result bit for
+    bit at 64 -> 64 channels; at 32 -> 1 within 2.4e-7 (another summation order).
     """
 
     def __init__(self, i: int, o: int, *, use_bias: bool = True, rngs: nnx.Rngs):

@@ -33,7 +33,7 @@ class Policy:
     """How the networks batch their windows on one kind of device."""
 
     name: str
-    pair_windows: bool  # Depth AnyEvent / SuperEvent: two windows a step instead of the batched graph
+    pair_windows: bool  # Depth AnyEvent / SuperEvent / EventVLAD: two windows a step instead of the batched graph
     ecdpt_micro_batch: int | None  # ECDPT: windows per lax.map step inside a batch (None: the whole batch)
     attention_query_chunks: int  # DINOv2 attention: consecutive query runs, each its own graph
 

@@ -101,8 +101,8 @@ def port_outputs(args, z):
     import jax.numpy as jnp
     from flax import nnx
 
-    from eventgem_jax.eventvlad import EventVLAD, distance_matrix
     from eventgem_jax.models import eventvlad_denoiser as Dn
+    from eventgem_jax.stages.eventvlad import EventVLAD, distance_matrix
 
     den, _ = Dn.load(args.denoiser_weights)
     g, s = nnx.split(den)

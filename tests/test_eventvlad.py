@@ -66,7 +66,7 @@ def weights(checkpoints, tmp_path_factory):
 
 @pytest.fixture(scope="session")
 def pipeline(weights):
-    from eventgem_jax.eventvlad import EventVLAD
+    from eventgem_jax.stages.eventvlad import EventVLAD
 
     return EventVLAD.load(weights["denoiser"], weights["netvlad"], batch_size=2)
 
@@ -77,8 +77,8 @@ def pipeline(weights):
 def test_polarity_frames_are_event_lab_frames(golden, davis_events):
     """Event-LAB's polarity frames are this package's histogram windows; they differ only where
     Event-LAB's builder loses the events at exactly the first start tick (the project keeps them)."""
-    from eventgem_jax.representations import histogram
-    from eventgem_jax.windows import pad_windows, time_windows
+    from eventgem_jax.frames.representations import histogram
+    from eventgem_jax.frames.windows import pad_windows, time_windows
 
     ev = davis_events
     for name in ("ref", "qry"):
@@ -100,7 +100,7 @@ def test_polarity_frames_are_event_lab_frames(golden, davis_events):
 def test_denoiser_input_matches_fixture(golden):
     import jax
 
-    from eventgem_jax import triplets as T
+    from eventgem_jax.frames import triplets as T
 
     for name in ("ref", "qry"):
         frames = golden[f"{name}_frames"]
@@ -115,7 +115,7 @@ def test_denoiser_input_matches_fixture(golden):
 
 @pytest.mark.parametrize("q", [99.0, 50.0, 98.5, 0.0, 100.0, 37.3])
 def test_percentile_matches_numpy(q):
-    from eventgem_jax import triplets as T
+    from eventgem_jax.frames import triplets as T
 
     rng = np.random.default_rng(int(q * 10))
     x = rng.standard_normal((17, 59)).astype(np.float32)
@@ -136,7 +136,7 @@ def _to_float01_numpy(arr, percentile=99.0):
 
 
 def test_to_float01_branches():
-    from eventgem_jax import triplets as T
+    from eventgem_jax.frames import triplets as T
 
     rng = np.random.default_rng(0)
     sparse = np.zeros((40, 50), np.float32)
@@ -150,7 +150,7 @@ def test_to_float01_branches():
 def test_vgg_gray_is_bit_exact_with_opencv(golden):
     import cv2
 
-    from eventgem_jax.eventvlad import vgg_gray
+    from eventgem_jax.stages.eventvlad import vgg_gray
 
     for name in ("ref", "qry"):
         np.testing.assert_array_equal(np.asarray(vgg_gray(golden[f"{name}_denoised_u8"])),
@@ -161,7 +161,7 @@ def test_vgg_gray_is_bit_exact_with_opencv(golden):
 
 
 def test_to_uint8_rounds_as_numpy():
-    from eventgem_jax.eventvlad import to_uint8
+    from eventgem_jax.stages.eventvlad import to_uint8
 
     k = np.arange(256, dtype=np.float32)
     edges = np.concatenate([(k + 0.5) / 255, (k - 0.5) / 255]).astype(np.float32)
@@ -182,7 +182,7 @@ def test_upsample2_matches_torch():
 
 
 def test_distance_matrix_orientation(golden):
-    from eventgem_jax.eventvlad import distance_matrix
+    from eventgem_jax.stages.eventvlad import distance_matrix
 
     d = distance_matrix(golden["ref_descriptor"], golden["qry_descriptor"])
     assert d.shape == (2, 1)  # rows = references
@@ -217,7 +217,7 @@ def test_denoiser_parity(weights, golden):
 @pytest.mark.golden
 @pytest.mark.slow
 def test_vgg_netvlad_parity_from_the_png(pipeline, golden):
-    from eventgem_jax.eventvlad import distance_matrix
+    from eventgem_jax.stages.eventvlad import distance_matrix
 
     desc = {}
     for name in ("ref", "qry"):
@@ -338,9 +338,9 @@ def test_converter_cli_refuses_swapped_files(checkpoints, weights, tmp_path, cap
 
 def test_bad_frames_are_refused():
     from eventgem_jax.errors import EventGemError
-    from eventgem_jax.eventvlad import EventVLAD
     from eventgem_jax.models import eventvlad as V
     from eventgem_jax.models import eventvlad_denoiser as Dn
+    from eventgem_jax.stages.eventvlad import EventVLAD
 
     ev = EventVLAD(Dn.abstract_model(), V.abstract_model())
     with pytest.raises(EventGemError, match="at least 3 windows"):
@@ -351,3 +351,63 @@ def test_bad_frames_are_refused():
         ev.describe(np.zeros((4, 200, 346, 2), np.float32))
     with pytest.raises(EventGemError, match="uint8"):
         ev.describe_png(np.zeros((1, 256, 256), np.float32))
+
+
+# --------------------------------------------------------------------------- eventgem evaluate
+
+
+@pytest.fixture(scope="module")
+def small_weights(tmp_path_factory):
+    """Small random EventVLAD networks (4-channel denoiser, narrow VGG) and SuperEvent."""
+    from eventgem_jax.evaluation.pipeline import write_random_weights
+
+    root = tmp_path_factory.mktemp("eventvlad_small")
+    write_random_weights(root, small=True, models=("eventvlad-denoiser", "eventvlad-netvlad", "superevent"))
+    return root
+
+
+@pytest.mark.slow
+def test_evaluate_eventvlad_excludes_windows_without_a_triplet(tmp_path, small_weights):
+    """``--method eventvlad`` / ``eventvlad+rerank``: 5 windows a side give descriptors for
+    windows 1..3; the similarity is q . r there (the stage run directly on the traverse's
+    polarity frames), reference windows 0 and 4 rank below everything, query windows 0 and 4
+    are excluded from Recall@K and counted; a second run reads the feature cache."""
+    import json
+
+    from eventgem_jax.cli import main
+    from eventgem_jax.events.readers import open_events
+    from eventgem_jax.events.synthetic import write_uniform_events
+    from eventgem_jax.frames.build import EVENTVLAD_SPEC, build_frames
+    from eventgem_jax.stages.eventvlad import EventVLAD
+
+    # 300 ms: the last event just before 0.3 s, so 5 whole 50 ms windows (the partial 6th is dropped)
+    write_uniform_events(tmp_path / "a.npz", 40_000, duration_us=300_000, seed=3)
+    (tmp_path / "a.csv").write_text("t,x,y\n0,0,0\n0.15,50,0\n0.3,100,0\n")
+    cache = tmp_path / "cache"
+
+    def run(out, *methods):
+        args = ["evaluate", "--dataset", "generic", "--reference", str(tmp_path / "a.npz"), "--query",
+                str(tmp_path / "a.npz"), "--reference-pose", str(tmp_path / "a.csv"), "--query-pose",
+                str(tmp_path / "a.csv"), "--tolerance-m", "5", "--weights", str(small_weights), "--quiet",
+                "--top-k", "3", "--cache", str(cache), "--out", str(out)]
+        for m in methods:
+            args += ["--method", m]
+        assert main(args) == 0
+        return json.loads((out / "results.json").read_text())
+
+    doc = run(tmp_path / "o", "eventvlad", "eventvlad+rerank")
+    sim = np.load(tmp_path / "o" / "similarity_eventvlad.npy")
+    assert sim.shape == (5, 5)
+    frames = build_frames(open_events(tmp_path / "a.npz"), EVENTVLAD_SPEC, window_us=50_000).frames
+    ev = EventVLAD.load(small_weights / "eventvlad-denoiser", small_weights / "eventvlad-netvlad")
+    d = ev.describe(frames).descriptors
+    np.testing.assert_allclose(sim[1:4, 1:4], d @ d.T, rtol=0, atol=1e-6)
+    assert sim[[0, 4]].max() < sim[1:4, 1:4].min()
+    for name in ("eventvlad", "eventvlad+rerank"):
+        rec = doc["methods"][name]
+        assert rec["excluded_queries"]["windows"] == [0, 4] and rec["num_queries"] == 3, name
+    assert doc["methods"]["eventvlad"]["features"]["query/eventvlad"]["cache"] == "computed"
+    np.testing.assert_array_equal(np.load(tmp_path / "o" / "similarity_eventvlad+rerank_before_rerank.npy"), sim)
+    again = run(tmp_path / "o2", "eventvlad")
+    assert again["methods"]["eventvlad"]["features"]["query/eventvlad"]["cache"] == "hit"
+    np.testing.assert_array_equal(np.load(tmp_path / "o2" / "similarity_eventvlad.npy"), sim)

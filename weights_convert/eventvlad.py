@@ -27,8 +27,14 @@ import types
 import jax
 import numpy as np
 
-from weights_convert.core import (ConversionError, convert, load_torch_checkpoint, sha256_file, strip_prefixes,
-                                  to_numpy_state_dict)
+from weights_convert.core import (
+    ConversionError,
+    convert,
+    load_torch_checkpoint,
+    sha256_file,
+    strip_prefixes,
+    to_numpy_state_dict,
+)
 
 DENOISER_ROOTS = ("ReconNet.", "ErrorNet.")
 VLAD_ROOTS = ("encoder.", "pool.")

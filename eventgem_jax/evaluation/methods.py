@@ -5,8 +5,9 @@ A method is a callable ``fn(ctx: EvalContext) -> MethodResult`` returning a refs
 :func:`register_method` under a name together with the converted models it needs.
 
 Shipped: the weight-free baselines ``sad`` (this project's definition: neither EventGeM's code
-nor Event-LAB defines one) and ``sparse-event-vpr``, and the network methods ``global``,
-``superevent``, ``eventgem`` and ``eventgem-d``, whose per-traverse features go through
+nor Event-LAB defines one) and ``sparse-event-vpr``, the baseline ``eventvlad`` (Event-LAB's
+EventVLAD: denoiser, VGG16 + NetVLAD), and the network methods ``global``, ``superevent``,
+``eventgem`` and ``eventgem-d``, whose per-traverse features go through
 :func:`~eventgem_jax.evaluation.context.cached_features`.
 
 **"+rerank" rows.** The paper re-ranks every baseline's top-k with SuperEvent keypoints and
@@ -37,14 +38,17 @@ from eventgem_jax.errors import EventGemError
 from eventgem_jax.evaluation import baselines as B
 from eventgem_jax.evaluation.context import EvalContext, TraverseData, cached_features, stage_inputs
 from eventgem_jax.evaluation.pipeline import (
+    EVENTVLAD_MODELS,
     RankConfig,
     Timed,
     depth_maps,
     eventgem_rank,
+    eventvlad_descriptors,
     global_descriptors,
     keypoint_sets,
 )
-from eventgem_jax.frames.build import GLOBAL_SPEC, KEYPOINT_SPEC, depth_spec
+from eventgem_jax.frames.build import EVENTVLAD_SPEC, GLOBAL_SPEC, KEYPOINT_SPEC, depth_spec
+from eventgem_jax.frames.triplets import DenoiserInputSpec
 from eventgem_jax.frames.windows import parse_size
 
 
@@ -62,6 +66,9 @@ class MethodResult:
     per_window: optional ``{stage: per-query-window seconds}`` samples for the stage
       statistics (:class:`~eventgem_jax.evaluation.pipeline.Timed`); stages without them report totals only.
     features: where each traverse's features came from (the feature cache's report).
+    excluded_queries: query windows the method has no feature for (e.g. EventVLAD's first and
+      last window: no triplet is centred on them); they are left out of Recall@K and counted
+      in results.json, never scored. Their similarity columns are filler.
     """
 
     similarity: np.ndarray
@@ -72,6 +79,7 @@ class MethodResult:
     examples: dict = dataclasses.field(default_factory=dict)
     per_window: dict = dataclasses.field(default_factory=dict)
     features: dict = dataclasses.field(default_factory=dict)
+    excluded_queries: tuple = ()
 
 
 @dataclasses.dataclass(frozen=True)
@@ -249,6 +257,51 @@ def depth_features(ctx: EvalContext, side: str):
         mesh=ctx.run.mesh, cache=cache, progress=progress))
 
 
+def eventvlad_features(ctx: EvalContext, side: str):
+    """EventVLAD descriptors of one side: ({descriptors (n, D), valid (n,), t_start_us}, :class:`Timed`)."""
+    td = getattr(ctx, side)
+    w = ctx.run.weights
+    inputs = stage_inputs(ctx, side, EVENTVLAD_MODELS, EVENTVLAD_SPEC, hot_pixels=True,
+                          denoiser_input=dataclasses.asdict(DenoiserInputSpec()))
+    out, timer = cached_features(ctx, side, "eventvlad", inputs, lambda timer, cache, progress: eventvlad_descriptors(
+        td.traverse.open_events, w["eventvlad-denoiser"], w["eventvlad-netvlad"],
+        window_kw=td.window_kw(hot_pixels=True), timer=timer, batch_size=ctx.config.batch_size, cache=cache,
+        progress=progress))
+    td.n, td.t_start_us = len(out["valid"]), out["t_start_us"]
+    return out, timer
+
+
+def method_eventvlad(ctx: EvalContext) -> MethodResult:
+    """Event-LAB's EventVLAD: similarity = q . r (its distance D = 1 - q . r) on the raw
+    descriptors. Window j is described by the triplet (j - 1, j, j + 1), so each traverse's
+    first and last window have no descriptor: as references they can never be retrieved (a
+    similarity below every real one), as queries they are excluded from Recall@K and counted."""
+    _needs_events(ctx, "eventvlad")
+    ref, _ = eventvlad_features(ctx, "reference")
+    qry, qt = eventvlad_features(ctx, "query")
+    timer = Timed()  # the query side: what Hz and the stage statistics measure
+    timer.merge(qt)
+    for side, f in (("reference", ref), ("query", qry)):
+        if not f["valid"].any():
+            raise EventGemError(f"--method eventvlad: the {side} traverse has {len(f['valid'])} windows; EventVLAD "
+                                f"needs at least 3 (one triplet)")
+    t0 = time.perf_counter()
+    sim = (ref["descriptors"] @ qry["descriptors"].T).astype(np.float32)
+    real = sim[np.ix_(ref["valid"], qry["valid"])]
+    sim[~ref["valid"], :] = real.min() - 1.0
+    sim[:, ~qry["valid"]] = real.min() - 1.0
+    timer.add("matching", time.perf_counter() - t0, (0, len(qry["valid"])))
+    excluded = tuple(int(i) for i in np.flatnonzero(~qry["valid"]))
+    info = {"similarity": "q . r of the raw (not unit) descriptors; Event-LAB's distance is 1 - q . r",
+            "window_ms": ctx.config.window_ms, "denoiser_input": dataclasses.asdict(DenoiserInputSpec()),
+            "reference_windows_without_descriptor": [int(i) for i in np.flatnonzero(~ref["valid"])],
+            "query_windows_excluded": list(excluded),
+            "stages_are": "query side only (the reference bank is built once, offline)"}
+    feats = {k: ctx.run.feature_report[k] for k in ("reference/eventvlad", "query/eventvlad")}
+    return MethodResult(sim, timer.totals(), per_window=dict(timer.per_window), features=feats, info=info,
+                        excluded_queries=excluded)
+
+
 def rank_config(ctx: EvalContext) -> RankConfig:
     """The keypoint / depth re-rank settings of the run's options."""
     c = ctx.config
@@ -371,7 +424,8 @@ def rerank_row(base: str):
                 "similarity": f"{base}'s similarity; shortlist entries 1 - (1 - similarity - alpha * inliers)"}
         return MethodResult(out["keypoints"], stages, query_stages=query_stages, matrices={"before_rerank": sim},
                             info=info, per_window=per_window, features=feats,
-                            examples={"keypoints": dict(sim=sim, kp_ref=kr, kp_qry=kq, config=cfg)})
+                            examples={"keypoints": dict(sim=sim, kp_ref=kr, kp_qry=kq, config=cfg)},
+                            excluded_queries=res.excluded_queries)
 
     return run
 
@@ -383,6 +437,10 @@ register_method("sad", method_sad,
                      "neither EventGeM's code nor Event-LAB defines SAD)")
 register_method("sparse-event-vpr", method_sparse,
                 help="Fischer & Milford 2022: SAD over ~100 informative pixels chosen on the reference")
+register_method("eventvlad", method_eventvlad, models=EVENTVLAD_MODELS,
+                help="Event-LAB's EventVLAD baseline: polarity-frame triplets -> denoiser -> VGG16 fc8 -> NetVLAD, "
+                     "1 - dot distance (windows of --window-ms: Event-LAB's config.yaml default is 100 ms, the "
+                     "paper's places 50 ms)")
 register_method("global", _model_method("global"), help="ECDPT ViT-S/16 + GeM, cosine similarity",
                 models=("ecdpt",), rerank=False)
 register_method("superevent", _model_method("superevent"),

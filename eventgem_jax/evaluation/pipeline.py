@@ -46,19 +46,30 @@ from tqdm import tqdm
 from eventgem_jax.checkpoint import save_weights, str_keys
 from eventgem_jax.errors import EventGemError
 from eventgem_jax.frames import representations as R
-from eventgem_jax.frames.build import GLOBAL_SPEC, KEYPOINT_SPEC, depth_spec, expected_windows, iter_frames
+from eventgem_jax.frames.build import (
+    EVENTVLAD_SPEC,
+    GLOBAL_SPEC,
+    KEYPOINT_SPEC,
+    depth_spec,
+    expected_windows,
+    iter_frames,
+)
 from eventgem_jax.models import depthanyevent, ecdpt, superevent
 from eventgem_jax.models.depthanyevent import DepthAnyEvent, DepthAnyEventConfig
 from eventgem_jax.models.ecdpt import EcdptConfig, EcdptGeM
+from eventgem_jax.models.eventvlad import EventVLADNet, VladConfig
+from eventgem_jax.models.eventvlad_denoiser import DenoiserConfig, EventDenoiser
 from eventgem_jax.models.gem import apply_gem
 from eventgem_jax.models.superevent import SuperEvent, SuperEventConfig
 from eventgem_jax.rerank import fusion as RR
 from eventgem_jax.rerank.fusion import KeypointSet, keypoint_matches
 from eventgem_jax.stages.depth import DepthPredictor, network_size
+from eventgem_jax.stages.eventvlad import EventVLAD
 from eventgem_jax.stages.keypoints import KeypointExtractor
 from eventgem_jax.stages.retrieval import DescriptorExtractor
 
 MODELS = ("ecdpt", "superevent", "depthanyevent")
+EVENTVLAD_MODELS = ("eventvlad-denoiser", "eventvlad-netvlad")  # not in MODELS: written only when asked for
 CONVERT_HINT = "python -m weights_convert {model} SRC {dir}"
 
 
@@ -237,6 +248,39 @@ def global_descriptors(source_factory, weights_dir, *, window_kw: dict, timer: T
     out = _run_stage("global", source_factory, GLOBAL_SPEC, window_kw, timer, batch_size, make, cache=cache,
                      progress=progress)
     return out["descriptors"], out["t_start_us"]
+
+
+def eventvlad_descriptors(source_factory, denoiser_dir, netvlad_dir, *, window_kw: dict, timer: Timed,
+                          batch_size: int = 16, cache=None, progress: str | None = None) -> dict:
+    """EventVLAD descriptors of every window of a traverse (:mod:`eventgem_jax.stages.eventvlad`).
+
+    Returns ``descriptors`` (n, D) float32, ``valid`` (n,) bool and ``t_start_us`` (n,): row j
+    describes window j, from the triplet (j - 1, j, j + 1); the first and last window have no
+    triplet (``valid`` False, zeros). The stage's state is the last two denoiser images, so a
+    partial cache resumes exactly.
+    """
+
+    def make():
+        ev = EventVLAD.load(denoiser_dir, netvlad_dir, batch_size=batch_size)
+
+        def compute(frames, state):
+            imgs = ev.images(frames)
+            held = imgs if state is None else jnp.concatenate([state, imgs])
+            n = frames.shape[0]
+            rows, valid = np.zeros((n, ev.dim), np.float32), np.zeros(n, bool)
+            if held.shape[0] >= 3:  # row i: the triplet that ends at frame i
+                desc = ev.describe_images(held)
+                rows[n - len(desc):], valid[n - len(desc):] = desc, True
+            return {"descriptors": rows, "valid": valid}, held[-2:]
+
+        return compute, lambda leaves: jnp.asarray(leaves[0])
+
+    out = _run_stage("eventvlad", source_factory, EVENTVLAD_SPEC, window_kw, timer, batch_size, make, cache=cache,
+                     progress=progress)
+    # The triplet ending at frame i describes its centre, window i - 1.
+    desc, valid = np.zeros_like(out["descriptors"]), np.zeros_like(out["valid"])
+    desc[:-1], valid[:-1] = out["descriptors"][1:], out["valid"][1:]
+    return {"descriptors": desc, "valid": valid, "t_start_us": out["t_start_us"]}
 
 
 def keypoint_sets(source_factory, weights_dir, *, height: int, width: int, window_kw: dict, timer: Timed,
@@ -450,12 +494,19 @@ def write_random_weights(root, *, seed: int = 0, models=MODELS, small: bool = Fa
         elif m == "superevent":
             cfg = SuperEventConfig()
             params, conf = pure(lambda: SuperEvent(cfg, rngs=nnx.Rngs(seed))), cfg.to_dict()
+        elif m == "eventvlad-denoiser":
+            cfg = DenoiserConfig(base_channels=4, dncnn_filters=8) if small else DenoiserConfig()
+            params, conf = pure(lambda: EventDenoiser(cfg, rngs=nnx.Rngs(seed))), cfg.to_dict()
+        elif m == "eventvlad-netvlad":
+            cfg = VladConfig(num_clusters=8, dim=32, vgg_widths=(4, 8, 8, 16, 16), fc_width=32) if small \
+                else VladConfig()
+            params, conf = pure(lambda: EventVLADNet(cfg, rngs=nnx.Rngs(seed))), cfg.to_dict()
         elif m == "depthanyevent":
             cfg = depth_config if isinstance(depth_config, DepthAnyEventConfig) \
                 else DepthAnyEventConfig(**(depth_config or {}))
             params, conf = pure(lambda: DepthAnyEvent(cfg, rngs=nnx.Rngs(seed))), cfg.to_json()
         else:
-            raise EventGemError(f"unknown model {m!r}; expected one of {MODELS}")
+            raise EventGemError(f"unknown model {m!r}; expected one of {MODELS + EVENTVLAD_MODELS}")
         save_weights(d, params, model=m, config=conf, source="random-init (no trained weights)",
                      overwrite=overwrite)
         out[m] = d

@@ -175,7 +175,15 @@ def evaluate(cfg: EvalConfig) -> dict:
             gt, gt_info = ground_truth(cfg, ref, qry, n_ref, n_qry, r0, q0, frames_gt)
         elif gt.shape != sim.shape:
             raise EventGemError(f"method {name} evaluated {sim.shape} windows but an earlier method {gt.shape}")
-        results[name] = _method_record(res, recall_at_k(sim, gt, ks=CURVE_KS), n_qry, wall)
+        keep = np.ones(n_qry, bool)
+        keep[list(res.excluded_queries)] = False
+        rec = recall_at_k(sim[:, keep], gt[:, keep], ks=CURVE_KS)
+        results[name] = _method_record(res, rec, n_qry, wall)
+        if not keep.all():
+            results[name]["excluded_queries"] = {
+                "count": int((~keep).sum()), "windows": [int(i) for i in np.flatnonzero(~keep)],
+                "why": "the method has no feature for these query windows; left out of Recall@K (num_queries "
+                       "counts the others)"}
         matrices[name] = (sim, res.matrices)
         examples[name] = (sim, res.examples)
     doc = {

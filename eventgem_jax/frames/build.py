@@ -366,6 +366,7 @@ def load_frames(path, *, kinds: tuple[str, ...] | None = None) -> tuple[FrameBat
 
 # The representation each EventGeM stage uses, as EventGeM 0.1.0 builds it.
 GLOBAL_SPEC = RepresentationSpec(kind="ecdpt-input")
+EVENTVLAD_SPEC = RepresentationSpec(kind="histogram")  # Event-LAB's polarity frames, [pos, neg]
 KEYPOINT_SPEC = RepresentationSpec(kind="mcts", mcts=R.MCTS_PRESETS["eventgem"])
 
 

@@ -5,6 +5,9 @@ antialiases on downsampling; neither dm-pix nor OpenCV offers torch's float32 so
 rule. So the interpolation taps and weights are computed here once per static shape, in
 numpy float32 with torch's exact operation order, and applied as two separable gathers
 (first along width, then along height, as torch's kernel nests them).
+
+``area_weights`` / ``area_resize``: OpenCV's ``INTER_AREA`` shrink as two matmuls with a
+static weight table (EventGeM-D's depth thumbnails, EventVLAD's denoiser and VGG inputs).
 """
 
 from __future__ import annotations
@@ -12,6 +15,7 @@ from __future__ import annotations
 import functools
 import math
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -178,3 +182,52 @@ def resize_bicubic(x: jnp.ndarray, out_hw: tuple[int, int] | None = None, *, sca
     hi, hw = bicubic_taps(h, oh, align_corners, sh)
     rows = _apply_taps(x, wi, ww, x.ndim - 2)
     return _apply_taps(rows, hi, hw, x.ndim - 3)
+
+
+# --------------------------------------------------------------------------- area (OpenCV INTER_AREA)
+
+
+@functools.lru_cache(maxsize=32)
+def area_weights(in_size: int, out_size: int) -> np.ndarray:
+    """(out, in) float32 weights of ``cv2.resize(..., INTER_AREA)`` along one axis (downscaling).
+
+    Each output cell covers [i * s, (i + 1) * s) of the input, s = in / out, computed in
+    float64; every input pixel weighs its overlap with that cell divided by the cell's
+    width, and slivers of 1e-3 px or less are ignored, as OpenCV's area table does. For an
+    integer s this is the plain s-pixel mean. Upscaling (out > in) is bilinear in OpenCV
+    and is not supported here.
+    """
+    if in_size <= 0 or out_size <= 0:
+        raise EventGemError(f"area resize sizes must be positive, got {in_size} -> {out_size}")
+    if out_size > in_size:
+        raise EventGemError(f"area resize only shrinks; got {in_size} -> {out_size}")
+    s = in_size / out_size
+    w = np.zeros((out_size, in_size), np.float64)
+    for i in range(out_size):
+        f1 = i * s
+        f2 = f1 + s
+        cell = min(s, in_size - f1)
+        s1 = min(int(np.ceil(f1)), in_size - 1)
+        s2 = min(int(np.floor(f2)), in_size - 1)
+        s1 = min(s1, s2)
+        if s1 - f1 > 1e-3:
+            w[i, s1 - 1] = (s1 - f1) / cell
+        w[i, s1:s2] = 1.0 / cell
+        if f2 - s2 > 1e-3:
+            w[i, s2] = min(min(f2 - s2, 1.0), cell) / cell
+    return w.astype(np.float32)
+
+
+def area_resize(x: jax.Array, out_hw: tuple[int, int]) -> jax.Array:
+    """``cv2.resize(x, (ow, oh), interpolation=cv2.INTER_AREA)`` on (..., H, W) float32.
+
+    Separable: two matmuls with the tables of :func:`area_weights` (static per shape), so
+    it runs inside jit on any device; agreement with OpenCV is to float32 rounding (the
+    summation order differs), measured in tests/test_rerank.py.
+    """
+    h, w = x.shape[-2], x.shape[-1]
+    wy = jnp.asarray(area_weights(h, int(out_hw[0])))
+    wx = jnp.asarray(area_weights(w, int(out_hw[1])))
+    hp = jax.lax.Precision.HIGHEST
+    rows = jnp.einsum("...hw,ow->...ho", x.astype(jnp.float32), wx, precision=hp)
+    return jnp.einsum("...ho,ph->...po", rows, wy, precision=hp)

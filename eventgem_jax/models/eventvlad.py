@@ -28,8 +28,9 @@ import jax
 import jax.numpy as jnp
 from flax import nnx
 
+from eventgem_jax.checkpoint import check_tree, fill_model, load_model, model_tree
 from eventgem_jax.errors import EventGemError
-from eventgem_jax.representations import exact_div
+from eventgem_jax.frames.representations import exact_div
 
 __all__ = ["MODEL_NAME", "VGG_MEAN_RGB", "EventVLADNet", "NetVLAD", "VGG16", "VladConfig", "abstract_model",
            "from_params", "load", "param_shapes"]
@@ -37,7 +38,7 @@ __all__ = ["MODEL_NAME", "VGG_MEAN_RGB", "EventVLADNet", "NetVLAD", "VGG16", "Vl
 MODEL_NAME = "eventvlad-netvlad"
 # Imagenet_matconvnet_vgg_verydeep_16_dag.meta['mean'] as Event-LAB's preprocessing writes it (RGB).
 VGG_MEAN_RGB = (122.7449417, 114.9440994, 101.6417770)
-VGG_STAGES = ((64, 64), (128, 128), (256, 256, 256), (512, 512, 512), (512, 512, 512))
+VGG_DEPTHS = (2, 2, 3, 3, 3)  # 3x3 convs per stage, a max-pool after each stage
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
@@ -50,6 +51,8 @@ class VladConfig:
     eps: float = 1e-12  # F.normalize
     input_size: int = 224
     mean_rgb: tuple[float, float, float] = VGG_MEAN_RGB
+    vgg_widths: tuple[int, ...] = (64, 128, 256, 512, 512)  # conv channels per stage (smaller only in tests)
+    fc_width: int = 4096  # fc6 / fc7
 
     def to_dict(self) -> dict:
         return {k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(self).items()}
@@ -80,18 +83,18 @@ class VGG16(nnx.Module):
 
     def __init__(self, cfg: VladConfig, *, rngs: nnx.Rngs):
         cin = 3
-        for s, widths in enumerate(VGG_STAGES, 1):
-            for j, cout in enumerate(widths, 1):
+        for s, (depth, cout) in enumerate(zip(VGG_DEPTHS, cfg.vgg_widths), 1):
+            for j in range(1, depth + 1):
                 setattr(self, f"conv{s}_{j}", nnx.Conv(cin, cout, (3, 3), padding=((1, 1), (1, 1)), rngs=rngs))
                 cin = cout
-        self.fc6 = nnx.Conv(cin, 4096, (7, 7), padding="VALID", rngs=rngs)
-        self.fc7 = nnx.Linear(4096, 4096, rngs=rngs)
-        self.fc8 = nnx.Linear(4096, cfg.dim, rngs=rngs)
+        self.fc6 = nnx.Conv(cin, cfg.fc_width, (7, 7), padding="VALID", rngs=rngs)
+        self.fc7 = nnx.Linear(cfg.fc_width, cfg.fc_width, rngs=rngs)
+        self.fc8 = nnx.Linear(cfg.fc_width, cfg.dim, rngs=rngs)
 
     def __call__(self, x, trace: dict | None = None):
         """(B, 224, 224, 3) mean-subtracted RGB -> (B, 1000) logits; ``trace`` gets the taps."""
-        for s, widths in enumerate(VGG_STAGES, 1):
-            for j in range(1, len(widths) + 1):
+        for s, depth in enumerate(VGG_DEPTHS, 1):
+            for j in range(1, depth + 1):
                 x = jax.nn.relu(getattr(self, f"conv{s}_{j}")(x))
             if trace is not None and s == 5:
                 trace["conv5_3_relu"] = x
@@ -169,29 +172,17 @@ def abstract_model(cfg: VladConfig = VladConfig()) -> EventVLADNet:
 
 
 def param_shapes(cfg: VladConfig = VladConfig()) -> dict:
-    """Every parameter as a nested dict of ShapeDtypeStructs."""
-    return nnx.to_pure_dict(nnx.state(abstract_model(cfg)))
+    """Every parameter as a nested dict (string keys, as saved) of ShapeDtypeStructs."""
+    return model_tree(abstract_model(cfg))
 
 
 def from_params(params: dict, cfg: VladConfig = VladConfig()) -> EventVLADNet:
     """A model holding ``params`` (the nested dict the converter writes), shapes checked."""
-    from eventgem_jax.checkpoint import check_tree
-
     check_tree(params, param_shapes(cfg), what="EventVLAD VGG16 + NetVLAD weights")
-    graphdef, state = _abstract_split(cfg)
-    state = jax.tree.map(lambda a: a, state)
-    nnx.replace_by_pure_dict(state, jax.tree.map(lambda a: jnp.asarray(a, jnp.float32), params))
-    return nnx.merge(graphdef, state)
+    return fill_model(abstract_model(cfg), params)
 
 
 def load(directory) -> tuple[EventVLADNet, dict]:
     """Weights converted by ``python -m weights_convert eventvlad-netvlad``: (model, meta)."""
-    from eventgem_jax.checkpoint import load_weights, read_meta
-
-    meta = read_meta(directory)
-    if meta.get("model") != MODEL_NAME:
-        raise EventGemError(f"{directory}: holds weights for model {meta.get('model')!r}, not {MODEL_NAME!r} "
-                            f"(convert vgg16_eventvlad.tar with 'python -m weights_convert eventvlad-netvlad SRC DIR')")
-    cfg = VladConfig.from_dict(meta.get("config") or {})
-    params, meta = load_weights(directory, model=MODEL_NAME, expected=param_shapes(cfg))
-    return from_params(params, cfg), meta
+    return load_model(directory, model=MODEL_NAME, build=lambda c: abstract_model(VladConfig.from_dict(c)),
+                      convert="python -m weights_convert eventvlad-netvlad SRC DIR")

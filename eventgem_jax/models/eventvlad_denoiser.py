@@ -34,6 +34,7 @@ import jax
 import jax.numpy as jnp
 from flax import nnx
 
+from eventgem_jax.checkpoint import check_tree, fill_model, load_model, model_tree
 from eventgem_jax.errors import EventGemError
 
 __all__ = ["MODEL_NAME", "DenoiserConfig", "EventDenoiser", "abstract_model", "from_params", "load",
@@ -291,40 +292,18 @@ def abstract_model(cfg: DenoiserConfig = DenoiserConfig()) -> EventDenoiser:
     return nnx.merge(graphdef, jax.tree.map(lambda a: a, state))
 
 
-def _str_keys(tree):
-    return {str(k): _str_keys(v) for k, v in tree.items()} if isinstance(tree, dict) else tree
-
-
-def _int_keys(tree):
-    if isinstance(tree, dict):
-        return {(int(k) if isinstance(k, str) and k.isdigit() else k): _int_keys(v) for k, v in tree.items()}
-    return tree
-
-
 def param_shapes(cfg: DenoiserConfig = DenoiserConfig()) -> dict:
     """Every parameter as a nested dict (string keys, as saved) of ShapeDtypeStructs."""
-    return _str_keys(nnx.to_pure_dict(nnx.state(abstract_model(cfg))))
+    return model_tree(abstract_model(cfg))
 
 
 def from_params(params: dict, cfg: DenoiserConfig = DenoiserConfig()) -> EventDenoiser:
     """A model holding ``params`` (the nested dict the converter writes), shapes checked."""
-    from eventgem_jax.checkpoint import check_tree
-
     check_tree(params, param_shapes(cfg), what="EventVLAD denoiser weights")
-    graphdef, state = _abstract_split(cfg)
-    state = jax.tree.map(lambda a: a, state)
-    nnx.replace_by_pure_dict(state, jax.tree.map(lambda a: jnp.asarray(a, jnp.float32), _int_keys(params)))
-    return nnx.merge(graphdef, state)
+    return fill_model(abstract_model(cfg), params)
 
 
 def load(directory) -> tuple[EventDenoiser, dict]:
     """Weights converted by ``python -m weights_convert eventvlad-denoiser``: (model, meta)."""
-    from eventgem_jax.checkpoint import load_weights, read_meta
-
-    meta = read_meta(directory)
-    if meta.get("model") != MODEL_NAME:
-        raise EventGemError(f"{directory}: holds weights for model {meta.get('model')!r}, not {MODEL_NAME!r} "
-                            f"(convert the denoiser with 'python -m weights_convert eventvlad-denoiser SRC DIR')")
-    cfg = DenoiserConfig.from_dict(meta.get("config") or {})
-    params, meta = load_weights(directory, model=MODEL_NAME, expected=param_shapes(cfg))
-    return from_params(params, cfg), meta
+    return load_model(directory, model=MODEL_NAME, build=lambda c: abstract_model(DenoiserConfig.from_dict(c)),
+                      convert="python -m weights_convert eventvlad-denoiser SRC DIR")

@@ -63,10 +63,11 @@ def timed(fn):
     return time.perf_counter() - t
 
 
-def alternate(fns: dict, repeats: int) -> dict:
-    """Seconds per call for each of ``fns``, run in turn ``repeats`` times after one warm-up each."""
-    for f in fns.values():
-        f()
+def alternate(fns: dict, repeats: int, warm=("jax",)) -> dict:
+    """Seconds per call for each of ``fns``, run in turn ``repeats`` times, after one warm-up
+    call of those named in ``warm`` (JAX compiles on its first call; torch does not)."""
+    for k in warm:
+        fns[k]()
     out = {k: [] for k in fns}
     for _ in range(repeats):
         for k, f in fns.items():
@@ -117,9 +118,9 @@ def main():
     import torch
     from flax import nnx
 
-    from eventgem_jax.eventvlad import EventVLAD
     from eventgem_jax.models import eventvlad as V
     from eventgem_jax.models import eventvlad_denoiser as Dn
+    from eventgem_jax.stages.eventvlad import EventVLAD
     from weights_convert.eventvlad import convert_denoiser_state_dict, convert_vlad_state_dict
 
     torch.set_num_threads(args.threads)
@@ -136,7 +137,7 @@ def main():
 
     dg, ds = nnx.split(den_j)
     ng, ns = nnx.split(net_j)
-    from eventgem_jax.eventvlad import _per_window
+    from eventgem_jax.stages.eventvlad import _per_window
 
     den_fn = jax.jit(lambda s, x: _per_window(nnx.merge(dg, s).reconstruct, x))
     net_fn = jax.jit(lambda s, x: _per_window(nnx.merge(ng, s), x))
@@ -158,11 +159,12 @@ def main():
             with torch.no_grad():
                 net_t(vt)
 
+        warm = ("jax", "torch") if b == 1 else ("jax",)
         stages = {
             "denoiser": alternate({"torch": den_torch, "jax": lambda: den_fn(ds, xj).block_until_ready()},
-                                  args.repeats),
+                                  args.repeats, warm),
             "vgg16_netvlad": alternate({"torch": net_torch, "jax": lambda: net_fn(ns, vj).block_until_ready()},
-                                       args.repeats),
+                                       args.repeats, warm),
         }
         for name, t in stages.items():
             s = summary(t, b)

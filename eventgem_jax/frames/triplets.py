@@ -5,7 +5,7 @@ the ``frame_%06d.npy`` polarity frames it is given, as pure jit-able functions:
 
 * The frames are Event-LAB's polarity frames: per-pixel counts (H, W, 2), channel 0 =
   positive, one per non-overlapping time window, i.e. this package's
-  :func:`eventgem_jax.representations.histogram` with the ``pos_neg`` order.
+  :func:`eventgem_jax.frames.representations.histogram` with the ``pos_neg`` order.
 * Per frame (:func:`denoiser_image`): ``g = pos + neg`` (``npy_mode="sum"``); ``to_float01``:
   a frame already in [0, 1] is only clipped, otherwise it is divided by its 99th percentile
   (numpy's linear percentile over every pixel, zeros included; the frame's max, at least
@@ -35,8 +35,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from eventgem_jax.errors import EventGemError
-from eventgem_jax.representations import exact_div
-from eventgem_jax.rerank import area_weights
+from eventgem_jax.frames.representations import exact_div
+from eventgem_jax.frames.resize import area_weights
 
 __all__ = ["GRAY_MODES", "DenoiserInputSpec", "denoiser_image", "gray_from_polarity", "percentile_linear",
            "sliding_triplets", "to_float01", "triplet_centres"]

@@ -3,7 +3,7 @@
 Stages (Event-LAB @ 7426cd6 ``baselines/eventvlad.py`` + ``utils/eventvlad_denoiser.py`` +
 ``baselines/eventvlad_featureextraction.py``; the golden fixture ``shared/golden/eventvlad``):
 
-1. per frame, the denoiser's normalised 256x256 image (:mod:`eventgem_jax.triplets`);
+1. per frame, the denoiser's normalised 256x256 image (:mod:`eventgem_jax.frames.triplets`);
 2. sliding triplets (frames i, i+1, i+2) -> ``EventDenoiser``'s reconstruction after the
    third bin (:mod:`eventgem_jax.models.eventvlad_denoiser`);
 3. the saved 8-bit PNG, ``uint8(clip(y, 0, 1) * 255 + 0.5)``, kept on the device
@@ -15,13 +15,12 @@ Stages (Event-LAB @ 7426cd6 ``baselines/eventvlad.py`` + ``utils/eventvlad_denoi
    (:func:`distance_matrix`).
 
 Places: triplet i describes window i + 1 (its centre frame), so a traverse of n windows has
-n - 2 descriptors and its first and last window none (:func:`eventgem_jax.triplets.triplet_centres`).
+n - 2 descriptors and its first and last window none (:func:`eventgem_jax.frames.triplets.triplet_centres`).
 
 Everything from the polarity frames to the descriptors is one jit-compiled function of a
 fixed batch of triplets; a traverse streams through it batch by batch, carrying the last
-two images so triplets cross batch boundaries. On XLA:CPU the networks run window by window
-inside the batch (``lax.map``; a batched graph's activations outgrow the caches), elsewhere
-batched.
+two images so triplets cross batch boundaries. How a batch's windows run (two at a time
+on XLA:CPU, batched elsewhere) is the backend policy's choice (:mod:`eventgem_jax.backend`).
 """
 
 from __future__ import annotations
@@ -35,11 +34,12 @@ import jax.numpy as jnp
 import numpy as np
 from flax import nnx
 
-from eventgem_jax import triplets as T
+from eventgem_jax.backend import map_pairs, policy
 from eventgem_jax.errors import EventGemError
+from eventgem_jax.frames import triplets as T
+from eventgem_jax.frames.resize import area_weights
 from eventgem_jax.models import eventvlad as V
 from eventgem_jax.models import eventvlad_denoiser as Dn
-from eventgem_jax.rerank import area_weights
 
 __all__ = ["EventVLAD", "distance_matrix", "to_uint8", "vgg_gray", "vgg_input"]
 
@@ -89,10 +89,11 @@ def distance_matrix(references, queries) -> np.ndarray:
 
 
 def _per_window(fn, xs):
-    """``fn`` of one item over a batch: window by window on XLA:CPU (the batched graph's
-    activations outgrow the caches), as one batched graph elsewhere."""
-    if jax.default_backend() == "cpu" and xs.shape[0] > 1:
-        return jax.lax.map(lambda x: fn(x[None])[0], xs)
+    """``fn`` (batch in, batch out) over a batch as the backend policy says: on XLA:CPU two
+    windows a step as independent batch-1 graphs (:func:`~eventgem_jax.backend.map_pairs`;
+    the batched graph's activations outgrow the caches), elsewhere as one batched graph."""
+    if policy().pair_windows and xs.shape[0] > 1:
+        return map_pairs(lambda x: fn(x[None])[0], xs)
     return fn(xs)
 
 
@@ -174,13 +175,21 @@ class EventVLAD:
         self.spec.cropped_hw(frames.shape[1], frames.shape[2])
         return _images(frames, self.spec)
 
+    def describe_images(self, images) -> np.ndarray:
+        """(m + 2, S, S) consecutive denoiser images -> (m, D) descriptors, one per triplet."""
+        return self._describe_images(jnp.asarray(images, jnp.float32), False)
+
     def _describe_images(self, images, with_u8: bool):
-        """(m + 2, S, S) images -> descriptors (m, D) [and u8], in fixed batches."""
-        m, b = images.shape[0] - 2, self.batch_size
+        """(m + 2, S, S) images -> descriptors (m, D) [and u8], in batches of ``batch_size``
+        triplets; a shorter remainder is padded to the next power of two (at most log2 of the
+        batch size extra compiles, never a full batch of padding for a few windows)."""
+        m = images.shape[0] - 2
         fn = _describe_fn(self._den[0], self._net[0], with_u8)
         out = []
-        for s in range(0, m, b):
-            chunk = images[s:s + b + 2]
+        for s in range(0, m, self.batch_size):
+            left = min(self.batch_size, m - s)
+            b = min(self.batch_size, 1 << (left - 1).bit_length())
+            chunk = images[s:s + left + 2]
             pad = b + 2 - chunk.shape[0]
             if pad:  # repeat the last image: the padded triplets' results are dropped
                 chunk = jnp.concatenate([chunk, jnp.repeat(chunk[-1:], pad, axis=0)])

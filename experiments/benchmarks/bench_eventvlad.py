@@ -110,6 +110,7 @@ def main():
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--query-repeats", type=int, default=5)
     ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--no-query", action="store_true", help="skip the per-query rate")
     ap.add_argument("--out")
     args = ap.parse_args()
 
@@ -145,7 +146,7 @@ def main():
     results = {"command": " ".join(sys.argv), "machine": platform.processor() or platform.machine(),
                "cpus": os.cpu_count(), "torch_threads": args.threads, "jax": jax.__version__,
                "torch": torch.__version__, "backend": jax.default_backend(), "stages": {}}
-    for b in [int(s) for s in args.batches.split(",")]:
+    for b in [int(s) for s in args.batches.split(",") if s]:  # --batches "": the per-query rate only
         x = rng.uniform(0, 1, (b, 3, 256, 256)).astype(np.float32)
         xt, xj = torch.from_numpy(x), jnp.asarray(x.transpose(0, 2, 3, 1))
         v = (rng.uniform(0, 255, (b, 3, 224, 224)) - 115).astype(np.float32)
@@ -175,6 +176,11 @@ def main():
                   f"{s['jax']['per_s_best']:.3f} win/s, ratio {s['ratio_best']:.2f}x best "
                   f"({s['ratio_median']:.2f}x median)", flush=True)
 
+    if args.no_query:
+        if args.out:
+            with open(args.out, "w", encoding="utf-8") as f:
+                json.dump(results, f, indent=2)
+        return
     # Per-query Hz: one new window at a time, the two previous images held.
     frames = rng.poisson(0.5, (3 + args.query_repeats, 260, 346, 2)).astype(np.float32)
     prev = [np.clip(frames[i].sum(-1) / 5.0, 0, 1)[:256, :256] for i in range(2)]

@@ -1,13 +1,13 @@
-"""Resizes that reproduce ``torch.nn.functional.interpolate`` on CPU, float32, NHWC.
+"""Resizes that reproduce ``torch.nn.functional.interpolate`` on CPU (float32, NHWC), and
+OpenCV's ``INTER_AREA`` shrink (on (..., H, W) maps).
 
 jax.image.resize computes its weights in a different (exact) arithmetic and always
 antialiases on downsampling; neither dm-pix nor OpenCV offers torch's float32 source-index
 rule. So the interpolation taps and weights are computed here once per static shape, in
 numpy float32 with torch's exact operation order, and applied as two separable gathers
-(first along width, then along height, as torch's kernel nests them).
-
-``area_weights`` / ``area_resize``: OpenCV's ``INTER_AREA`` shrink as two matmuls with a
-static weight table (EventGeM-D's depth thumbnails, EventVLAD's denoiser and VGG inputs).
+(first along width, then along height, as torch's kernel nests them). The area shrink is
+two matmuls with OpenCV's per-axis area table (:func:`area_weights`), shared by the depth
+re-rank and the SAD baseline.
 """
 
 from __future__ import annotations
@@ -187,7 +187,7 @@ def resize_bicubic(x: jnp.ndarray, out_hw: tuple[int, int] | None = None, *, sca
 # --------------------------------------------------------------------------- area (OpenCV INTER_AREA)
 
 
-@functools.lru_cache(maxsize=32)
+@functools.lru_cache(maxsize=64)
 def area_weights(in_size: int, out_size: int) -> np.ndarray:
     """(out, in) float32 weights of ``cv2.resize(..., INTER_AREA)`` along one axis (downscaling).
 
@@ -223,7 +223,8 @@ def area_resize(x: jax.Array, out_hw: tuple[int, int]) -> jax.Array:
 
     Separable: two matmuls with the tables of :func:`area_weights` (static per shape), so
     it runs inside jit on any device; agreement with OpenCV is to float32 rounding (the
-    summation order differs), measured in tests/test_rerank.py.
+    summation order differs), measured in tests/test_rerank.py. Used by the depth re-rank's
+    thumbnails and the SAD baseline.
     """
     h, w = x.shape[-2], x.shape[-1]
     wy = jnp.asarray(area_weights(h, int(out_hw[0])))

@@ -26,7 +26,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from eventgem_jax.errors import EventGemError
-from eventgem_jax.frames.resize import area_resize, area_weights  # noqa: F401 - re-exported
+from eventgem_jax.frames.resize import area_resize
 from eventgem_jax.rerank.homography import ransac_homography
 from eventgem_jax.rerank.matching import clean_valid, ratio_test_matches
 
@@ -36,8 +36,6 @@ __all__ = [
     "KeypointMatches",
     "KeypointRerankConfig",
     "KeypointSet",
-    "area_resize",
-    "area_weights",
     "depth_ssim",
     "depth_ssim_thumb",
     "depth_thumbnails",
@@ -48,6 +46,7 @@ __all__ = [
     "masked_percentile",
     "masked_percentiles",
     "rerank_depth",
+    "rerank_depth_thumbs",
     "rerank_keypoints",
     "shortlist",
     "shortlist_pair_key",
@@ -485,16 +484,53 @@ def _rerank_depth(indices, distances, thumbs_q, thumbs_r, config):
     return idx, dist, err
 
 
-def rerank_depth(indices, distances, depth_q, depth_refs, *, config: DepthRerankConfig = DepthRerankConfig(),
-                 return_err: bool = False):
-    """Depth SSIM re-rank of a batch of shortlists in one compiled call.
+def rerank_depth_thumbs(indices, distances, thumbs_q, thumbs_refs, *,
+                        config: DepthRerankConfig = DepthRerankConfig(), return_err: bool = False):
+    """Depth SSIM re-rank of a batch of shortlists on thumbnails, in one compiled call.
+
+    The thumbnails are :func:`depth_thumbnails` of the depth maps; thumbnail the reference
+    set once and pass it to every call (:func:`rerank_depth` thumbnails both sides per call).
+    Usable inside ``jax.jit``.
 
     Args:
       indices: (q, k) reference indices (the keypoint-re-ranked shortlist in EventGeM-D).
       distances: (q, k) distances.
-      depth_q: (q, H, W) query depth maps, or their (q, size, size) thumbnails.
-      depth_refs: (R, H, W) reference depth maps, or (R, size, size) thumbnails
-        (:func:`depth_thumbnails`; pass those to avoid resizing the database on every call).
+      thumbs_q: (q, size, size) query thumbnails.
+      thumbs_refs: (R, size, size) reference thumbnails.
+      config: :class:`DepthRerankConfig`.
+      return_err: also return the (q, k) errors in the input shortlist order.
+
+    Returns:
+      (indices, distances), each (q, k), sorted by the fused distance; plus err.
+    """
+    _check_shortlist(indices, distances, None)
+    tq, tr = np.shape(thumbs_q), np.shape(thumbs_refs)
+    side = (config.size, config.size)
+    if len(tq) != 3 or len(tr) != 3 or tq[1:] != side or tr[1:] != side:
+        raise EventGemError(f"expected (q, {config.size}, {config.size}) query and (R, {config.size}, {config.size}) "
+                            f"reference depth thumbnails, got {tq} and {tr}")
+    if tq[0] != np.shape(indices)[0]:
+        raise EventGemError(f"{tq[0]} query depth thumbnails for {np.shape(indices)[0]} shortlists")
+    _check_indices(indices, tr[0])
+    out = _rerank_depth(jnp.asarray(indices, jnp.int32), jnp.asarray(distances, jnp.float32),
+                        jnp.asarray(thumbs_q, jnp.float32), jnp.asarray(thumbs_refs, jnp.float32), config)
+    return out if return_err else out[:2]
+
+
+def rerank_depth(indices, distances, depth_q, depth_refs, *, config: DepthRerankConfig = DepthRerankConfig(),
+                 return_err: bool = False):
+    """Depth SSIM re-rank of a batch of shortlists on depth maps: both sides thumbnailed
+    (:func:`depth_thumbnails`), then :func:`rerank_depth_thumbs`.
+
+    This resizes the whole reference set on every call; a caller re-ranking batch after
+    batch against the same references thumbnails them once and calls
+    :func:`rerank_depth_thumbs`.
+
+    Args:
+      indices: (q, k) reference indices (the keypoint-re-ranked shortlist in EventGeM-D).
+      distances: (q, k) distances.
+      depth_q: (q, H, W) query depth maps.
+      depth_refs: (R, H', W') reference depth maps.
       config: :class:`DepthRerankConfig`.
       return_err: also return the (q, k) errors in the input shortlist order.
 
@@ -505,10 +541,5 @@ def rerank_depth(indices, distances, depth_q, depth_refs, *, config: DepthRerank
     dq, dr = np.shape(depth_q), np.shape(depth_refs)
     if len(dq) != 3 or len(dr) != 3:
         raise EventGemError(f"expected (q, H, W) query and (R, H, W) reference depth maps, got {dq} and {dr}")
-    if dq[0] != np.shape(indices)[0]:
-        raise EventGemError(f"{dq[0]} query depth maps for {np.shape(indices)[0]} shortlists")
-    _check_indices(indices, dr[0])
-    tq = depth_thumbnails(depth_q, config=config)
-    tr = depth_thumbnails(depth_refs, config=config)
-    out = _rerank_depth(jnp.asarray(indices, jnp.int32), jnp.asarray(distances, jnp.float32), tq, tr, config)
-    return out if return_err else out[:2]
+    return rerank_depth_thumbs(indices, distances, depth_thumbnails(depth_q, config=config),
+                               depth_thumbnails(depth_refs, config=config), config=config, return_err=return_err)

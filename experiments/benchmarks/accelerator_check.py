@@ -30,7 +30,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from eventgem_jax import backend
-from eventgem_jax.deploy.export import live_query
+from eventgem_jax.deploy.query import live_query
 from eventgem_jax.evaluation.pipeline import RankConfig, eventgem_rank, write_random_weights
 from eventgem_jax.events.readers import open_events
 from eventgem_jax.events.synthetic import write_uniform_events
@@ -173,7 +173,8 @@ def main(argv=None) -> int:
 
     check.run("localiser", 1, localiser)
     ok = all(r["ok"] for r in check.rows)
-    print(f"\n| stage | batch | {check.candidate.platform} ms/window | cpu ms/window | max diff | tolerance | ok |")
+    print(f"\n| stage | batch | {check.candidate.platform} ({check.cand_policy} policy) ms/window | "
+          f"cpu (cpu policy) ms/window | max diff | tolerance | ok |")
     print("|---|---|---|---|---|---|---|")
     for r in check.rows:
         print(f"| {r['stage']} | {r['batch']} | {r['candidate_ms_per_window']:.2f} | {r['cpu_ms_per_window']:.2f} | "

@@ -406,7 +406,9 @@ def test_evaluate_eventvlad_excludes_windows_without_a_triplet(tmp_path, small_w
     for name in ("eventvlad", "eventvlad+rerank"):
         rec = doc["methods"][name]
         assert rec["excluded_queries"]["windows"] == [0, 4] and rec["num_queries"] == 3, name
-    assert doc["methods"]["eventvlad"]["features"]["query/eventvlad"]["cache"] == "computed"
+    feats = doc["methods"]["eventvlad"]["features"]
+    # reference and query are one recording: the query side reads what the reference side stored
+    assert feats["reference/eventvlad"]["cache"] == "computed" and feats["query/eventvlad"]["cache"] == "hit"
     np.testing.assert_array_equal(np.load(tmp_path / "o" / "similarity_eventvlad+rerank_before_rerank.npy"), sim)
     again = run(tmp_path / "o2", "eventvlad")
     assert again["methods"]["eventvlad"]["features"]["query/eventvlad"]["cache"] == "hit"

@@ -1,6 +1,7 @@
 """The paper's baselines as ``eventgem evaluate`` methods (registered by
 :mod:`eventgem_jax.evaluation.methods`): ``sad`` (this project's definition: neither EventGeM's code nor Event-LAB
-defines one), ``sparse-event-vpr`` (as Event-LAB runs it), ``e2vid-apgem`` (E2VID
+defines one), ``sparse-event-vpr`` (as Event-LAB runs it), ``eventvlad`` (Event-LAB's EventVLAD:
+denoiser, VGG16 + NetVLAD), ``e2vid-apgem`` (E2VID
 reconstructions described by ResNet101-AP-GeM) and ``lens`` (LENS, trained on the reference
 traverse or given with ``--lens-model``; its recall uses LENS's own protocol,
 ``MethodResult.recall_on``). Each also gets its ``NAME+rerank`` row from the registry.
@@ -26,10 +27,14 @@ from eventgem_jax.evaluation.context import (
 )
 from eventgem_jax.evaluation.feature_cache import array_sha256
 from eventgem_jax.evaluation.pipeline import (
+    EVENTVLAD_MODELS,
     Timed,
+    eventvlad_descriptors,
 )
 from eventgem_jax.evaluation.reconstruction import VOXEL_SPEC, e2vid_apgem_descriptors
+from eventgem_jax.frames.build import EVENTVLAD_SPEC
 from eventgem_jax.frames.lens_frames import frames_as_uint8, frames_from_counts, parse_origin
+from eventgem_jax.frames.triplets import DenoiserInputSpec
 from eventgem_jax.frames.windows import parse_size
 from eventgem_jax.models import lens as lens_model
 from eventgem_jax.stages import lens as lens_stage
@@ -248,3 +253,48 @@ def method_lens(ctx: EvalContext) -> MethodResult:
               "reference_representations": t_ref, "training": t_train}
     return MethodResult(counts.T.astype(np.float32), stages, query_stages=("representations", "features", "matching"),
                         info=info, recall_on=(seq, gt_fn), matrices={"sequence_matched": seq})
+
+
+def eventvlad_features(ctx: EvalContext, side: str):
+    """EventVLAD descriptors of one side: ({descriptors (n, D), valid (n,), t_start_us}, :class:`Timed`)."""
+    td = getattr(ctx, side)
+    w = ctx.run.weights
+    inputs = stage_inputs(ctx, side, EVENTVLAD_MODELS, EVENTVLAD_SPEC, hot_pixels=True,
+                          denoiser_input=dataclasses.asdict(DenoiserInputSpec()))
+    out, timer = cached_features(ctx, side, "eventvlad", inputs, lambda timer, cache, progress: eventvlad_descriptors(
+        td.traverse.open_events, w["eventvlad-denoiser"], w["eventvlad-netvlad"],
+        window_kw=td.window_kw(hot_pixels=True), timer=timer, batch_size=ctx.config.batch_size, cache=cache,
+        progress=progress))
+    td.n, td.t_start_us = len(out["valid"]), out["t_start_us"]
+    return out, timer
+
+
+def method_eventvlad(ctx: EvalContext) -> MethodResult:
+    """Event-LAB's EventVLAD: similarity = q . r (its distance D = 1 - q . r) on the raw
+    descriptors. Window j is described by the triplet (j - 1, j, j + 1), so each traverse's
+    first and last window have no descriptor: as references they can never be retrieved (a
+    similarity below every real one), as queries they are excluded from Recall@K and counted."""
+    needs_events(ctx, "eventvlad")
+    ref, _ = eventvlad_features(ctx, "reference")
+    qry, qt = eventvlad_features(ctx, "query")
+    timer = Timed()  # the query side: what Hz and the stage statistics measure
+    timer.merge(qt)
+    for side, f in (("reference", ref), ("query", qry)):
+        if not f["valid"].any():
+            raise EventGemError(f"--method eventvlad: the {side} traverse has {len(f['valid'])} windows; EventVLAD "
+                                f"needs at least 3 (one triplet)")
+    t0 = time.perf_counter()
+    sim = (ref["descriptors"] @ qry["descriptors"].T).astype(np.float32)
+    real = sim[np.ix_(ref["valid"], qry["valid"])]
+    sim[~ref["valid"], :] = real.min() - 1.0
+    sim[:, ~qry["valid"]] = real.min() - 1.0
+    timer.add("matching", time.perf_counter() - t0, (0, len(qry["valid"])))
+    excluded = tuple(int(i) for i in np.flatnonzero(~qry["valid"]))
+    info = {"similarity": "q . r of the raw (not unit) descriptors; Event-LAB's distance is 1 - q . r",
+            "window_ms": ctx.config.window_ms, "denoiser_input": dataclasses.asdict(DenoiserInputSpec()),
+            "reference_windows_without_descriptor": [int(i) for i in np.flatnonzero(~ref["valid"])],
+            "query_windows_excluded": list(excluded),
+            "stages_are": "query side only (the reference bank is built once, offline)"}
+    feats = {k: ctx.run.feature_report[k] for k in ("reference/eventvlad", "query/eventvlad")}
+    return MethodResult(sim, timer.totals(), per_window=dict(timer.per_window), features=feats, info=info,
+                        excluded_queries=excluded)

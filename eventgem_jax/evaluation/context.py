@@ -231,6 +231,7 @@ class MethodResult:
     examples: dict = dataclasses.field(default_factory=dict)
     per_window: dict = dataclasses.field(default_factory=dict)
     features: dict = dataclasses.field(default_factory=dict)
+    excluded_queries: tuple = ()
     recall_on: tuple | None = None
 
 

@@ -8,7 +8,7 @@ Registered here: EventGeM's network methods ``global``, ``superevent`` (the pape
 brute-force cross-checked matching), ``superevent-inliers``, ``eventgem``, ``eventgem-d`` and
 ``global+depth``, whose per-traverse features go through
 :func:`~eventgem_jax.evaluation.context.cached_features`. The paper's other baselines (``sad``,
-``sparse-event-vpr``, ``e2vid-apgem``, ``lens``) are written in
+``sparse-event-vpr``, ``eventvlad``, ``e2vid-apgem``, ``lens``) are written in
 :mod:`eventgem_jax.evaluation.baseline_methods` and registered here, at the end, with the rest.
 
 **"+rerank" rows.** The paper re-ranks every baseline's top-k with SuperEvent keypoints and
@@ -40,9 +40,16 @@ import numpy as np
 
 from eventgem_jax.checkpoint import sha256_tree
 from eventgem_jax.errors import EventGemError
-from eventgem_jax.evaluation.baseline_methods import method_e2vid_apgem, method_lens, method_sad, method_sparse
+from eventgem_jax.evaluation.baseline_methods import (
+    method_e2vid_apgem,
+    method_eventvlad,
+    method_lens,
+    method_sad,
+    method_sparse,
+)
 from eventgem_jax.evaluation.context import EvalContext, MethodResult, cached_features, needs_events, stage_inputs
 from eventgem_jax.evaluation.pipeline import (
+    EVENTVLAD_MODELS,
     RankConfig,
     Timed,
     depth_maps,
@@ -313,7 +320,8 @@ def rerank_row(base: str):
         return MethodResult(out["keypoints"], stages, query_stages=query_stages, matrices={"before_rerank": sim},
                             info=info, per_window=per_window, features=feats,
                             recall_on=res.recall_on if res.recall_on and res.recall_on[0] is None else None,
-                            examples={"keypoints": dict(sim=sim, kp_ref=kr, kp_qry=kq, config=cfg)})
+                            examples={"keypoints": dict(sim=sim, kp_ref=kr, kp_qry=kq, config=cfg)},
+                            excluded_queries=res.excluded_queries)
 
     return run
 
@@ -345,6 +353,10 @@ register_method("sparse-event-vpr", method_sparse,
                      "pixels, clipped at 10, sequence-matched over --sparse-seq-len (10) windows, scored on "
                      "Event-LAB's resized and row-dilated ground truth (--sparse-gt)")
 
+register_method("eventvlad", method_eventvlad, models=EVENTVLAD_MODELS,
+                help="Event-LAB's EventVLAD baseline: polarity-frame triplets -> denoiser -> VGG16 fc8 -> NetVLAD, "
+                     "1 - dot distance (windows of --window-ms: Event-LAB's config.yaml default is 100 ms, the "
+                     "paper's places 50 ms)")
 register_method("e2vid-apgem", method_e2vid_apgem,
                 help="the paper's E2VID + AP-GeM baseline: E2VID reconstructions described by ResNet101-AP-GeM",
                 models=("e2vid", "apgem"))

@@ -181,9 +181,17 @@ def evaluate(cfg: EvalConfig) -> dict:
             got = gt_fn(gt)
             scored, scored_info = got if isinstance(got, tuple) else (got, None)
             s_eval = sim if s_own is None else s_own
-        results[name] = _method_record(res, recall_at_k(s_eval, scored, ks=CURVE_KS), n_qry, wall)
+        keep = np.ones(s_eval.shape[1], bool)  # excluded_queries index the (R, Q) similarity's queries
+        if res.excluded_queries and s_eval is sim:
+            keep[list(res.excluded_queries)] = False
+        results[name] = _method_record(res, recall_at_k(s_eval[:, keep], scored[:, keep], ks=CURVE_KS), n_qry, wall)
         if scored_info is not None:
             results[name]["ground_truth"] = scored_info
+        if not keep.all():
+            results[name]["excluded_queries"] = {
+                "count": int((~keep).sum()), "windows": [int(i) for i in np.flatnonzero(~keep)],
+                "why": "the method has no feature for these query windows; left out of Recall@K (num_queries "
+                       "counts the others)"}
         matrices[name] = (sim, res.matrices)
         examples[name] = (sim, res.examples)
     doc = {

@@ -1,8 +1,15 @@
 """Shared test set-up.
 
-* ``shared`` fixture: the read-only ``../shared`` folder (real data and golden fixtures).
-  Tests that need it skip with a clear reason when it is absent (a user's fresh clone);
-  ``.ci/run`` sets EVENTGEM_REQUIRE_SHARED=1, which turns that skip into a failure.
+* ``shared_path`` / the ``shared`` fixture: the read-only ``../shared`` folder (real data and
+  golden fixtures; ``EVENTGEM_SHARED`` points elsewhere). Tests that need it skip with a clear
+  reason when it is absent (a user's fresh clone). A test that reads ``../shared/golden`` must be
+  marked ``golden`` (checked when it calls ``shared_path``).
+* EVENTGEM_REQUIRE_SHARED=1 (``.ci/run`` sets it): every skip becomes a failure that carries
+  the skip's reason, ``pytest.importorskip`` and module-level skips included, so CI cannot pass
+  by skipping the tests it exists to run.
+* Markers (registered in pyproject.toml): ``golden``, ``torch`` (needs torch: such a test
+  skips before its fixtures run where torch is not installed, so it may simply ``import torch``),
+  ``slow`` (over ~10 s; ``-m "not slow"`` is the fast subset).
 * torch / timm: the project pins the CPU build torch==2.13.0. PyPI's torchvision (which
   timm imports) fails to import beside it ("operator torchvision::nms does not exist")
   because its compiled ops are missing; timm never calls them, so we define the two ops
@@ -13,6 +20,8 @@ from __future__ import annotations
 
 import os
 import pathlib
+import subprocess
+import sys
 
 import pytest
 
@@ -21,7 +30,50 @@ from weights_convert.torch_setup import stub_torchvision_ops
 REPO = pathlib.Path(__file__).resolve().parents[1]
 SHARED = pathlib.Path(os.environ.get("EVENTGEM_SHARED", REPO.parent / "shared"))
 
+REQUIRE_SHARED = os.environ.get("EVENTGEM_REQUIRE_SHARED") == "1"
+_RUNNING: list[pytest.Item] = []  # the test being set up / run, for shared_path's marker check
+
 stub_torchvision_ops()  # before any test imports timm
+
+
+def _no_skips(report):
+    """Under EVENTGEM_REQUIRE_SHARED=1, turn a skipped report (not an xfail) into a failure."""
+    if REQUIRE_SHARED and report.skipped and not hasattr(report, "wasxfail"):
+        reason = report.longrepr[2] if isinstance(report.longrepr, tuple) else str(report.longrepr)
+        report.outcome = "failed"
+        report.longrepr = f"skipped under EVENTGEM_REQUIRE_SHARED=1, which allows none: {reason.removeprefix('Skipped: ')}"
+    return report
+
+
+@pytest.hookimpl(wrapper=True)
+def pytest_runtest_makereport(item, call):
+    return _no_skips((yield))
+
+
+@pytest.hookimpl(wrapper=True)
+def pytest_make_collect_report(collector):
+    return _no_skips((yield))  # a module-level skip / importorskip
+
+
+@pytest.hookimpl(wrapper=True)
+def pytest_runtest_setup(item):
+    """A test marked ``torch`` skips (before its fixtures run) where torch is not installed."""
+    _RUNNING.append(item)
+    try:
+        if item.get_closest_marker("torch") is not None:
+            pytest.importorskip("torch")
+        return (yield)
+    finally:
+        _RUNNING.pop()
+
+
+@pytest.hookimpl(wrapper=True)
+def pytest_runtest_call(item):
+    _RUNNING.append(item)
+    try:
+        return (yield)
+    finally:
+        _RUNNING.pop()
 
 
 @pytest.fixture(autouse=True, scope="session")
@@ -58,12 +110,11 @@ def ecdpt_traces(monkeypatch):
 
 def shared_path(*parts) -> pathlib.Path:
     """A path under ../shared, or a skip (a failure under EVENTGEM_REQUIRE_SHARED=1)."""
+    if parts and parts[0] == "golden" and _RUNNING and _RUNNING[-1].get_closest_marker("golden") is None:
+        pytest.fail(f"{_RUNNING[-1].nodeid} reads ../shared/golden: mark it @pytest.mark.golden", pytrace=False)
     p = SHARED.joinpath(*parts)
     if not p.exists():
-        msg = f"needs {p} (the project's ../shared data folder is not here)"
-        if os.environ.get("EVENTGEM_REQUIRE_SHARED") == "1":
-            pytest.fail(msg)
-        pytest.skip(msg)
+        pytest.skip(f"needs {p} (the project's ../shared data folder is not here)")
     return p
 
 
@@ -86,3 +137,37 @@ def davis_events():
     from eventgem_jax.events.readers import open_events
 
     return open_events(shared_path("data", "events", "davis346_events.npz")).read_all()
+
+
+# --------------------------------------------------------------------------- SuperEvent golden weights
+# Shared by test_superevent.py and test_keypoints.py (session scope: converted once a run).
+
+
+def materialize_golden(name: str, out: pathlib.Path) -> pathlib.Path:
+    """../shared/golden/NAME/spec.json materialised into the .pth OUT (its tests: ``golden``, ``torch``)."""
+    spec = shared_path("golden", name, "spec.json")
+    subprocess.run([sys.executable, str(shared_path("golden", "materialize.py")), str(spec), str(out)], check=True)
+    return out
+
+
+@pytest.fixture(scope="session")
+def superevent_pth(tmp_path_factory):
+    """The golden SuperEvent spec materialised into a .pth under a temp dir (../shared is read-only)."""
+    return materialize_golden("superevent", tmp_path_factory.mktemp("superevent") / "super_event_weights.pth")
+
+
+@pytest.fixture(scope="session")
+def superevent_weights(superevent_pth, tmp_path_factory):
+    """``superevent_pth`` through the converter CLI: an eventgem weights directory."""
+    from weights_convert.__main__ import main
+
+    dst = tmp_path_factory.mktemp("converted") / "superevent"
+    assert main(["superevent", str(superevent_pth), str(dst)]) == 0
+    return dst
+
+
+@pytest.fixture(scope="session")
+def superevent_model(superevent_weights):
+    from eventgem_jax.models import superevent as S
+
+    return S.load(superevent_weights)[0]  # (model, meta)

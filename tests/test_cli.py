@@ -21,6 +21,7 @@ def test_info_on_real_recordings(capsys):
     assert "640x480" in capsys.readouterr().out
 
 
+@pytest.mark.golden
 @pytest.mark.parametrize("kind,key,extra", [
     ("histogram", "hist", []),
     ("ecdpt-input", "ecdpt_input", []),
@@ -45,6 +46,7 @@ def test_represent_reproduces_golden_windows(tmp_path, golden_representations, k
     np.testing.assert_allclose(d["frames"], want, rtol=0, atol=2e-7)
 
 
+@pytest.mark.golden
 def test_represent_superevent_preset_with_offset_and_pngs(tmp_path, golden_representations):
     g = golden_representations
     out, png = tmp_path / "s.npz", tmp_path / "png"
@@ -66,6 +68,7 @@ def test_represent_superevent_preset_with_offset_and_pngs(tmp_path, golden_repre
     assert img.shape == (2 * 260, 5 * 346, 3) and img.max() > 0
 
 
+@pytest.mark.golden
 def test_represent_superevent_history_carries_stamps(tmp_path, golden_representations):
     g = golden_representations
     out = tmp_path / "h.npz"
@@ -125,6 +128,7 @@ def test_capacity_is_never_exceeded_silently(tmp_path, capsys):
     assert not out.exists()
 
 
+@pytest.mark.slow
 def test_console_script_exit_codes(tmp_path):
     exe = [sys.executable, "-m", "eventgem_jax"]
     r = subprocess.run(exe + ["info", str(tmp_path / "missing.aedat4")], capture_output=True, text=True)

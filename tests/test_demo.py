@@ -3,10 +3,12 @@
 import json
 
 import numpy as np
+import pytest
 
 from eventgem_jax.cli import main
 
 
+@pytest.mark.slow
 def test_demo_end_to_end(tmp_path, capsys):
     out = tmp_path / "demo"
     base = ["demo", "--out", str(out), "--route-seconds", "4", "--window-ms", "500", "--small-weights",

@@ -12,22 +12,18 @@ independent rounding noise, plus margin); the measured maxima are ~0.1-1.5x the 
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from conftest import shared_path
+from conftest import materialize_golden, shared_path
 from flax import nnx
 
 from eventgem_jax.errors import EventGemError
 from eventgem_jax.models.depthanyevent import DepthAnyEventConfig, state_shapes
 from eventgem_jax.models.dinov2 import DINOv2Config, DinoVisionTransformer
 from eventgem_jax.stages import depth as D
-
-torch = pytest.importorskip("torch")
 
 NET_HW, FRAME_HW = (266, 378), (240, 346)
 
@@ -49,10 +45,10 @@ def close(got, want, floor, what):
 
 
 def _materialize_and_convert(tmp, name):
-    spec = shared_path("golden", name, "spec.json")
-    pth, out = tmp / f"{name}.pth", tmp / f"{name}_weights"
-    subprocess.run([sys.executable, str(shared_path("golden", "materialize.py")), str(spec), str(pth)], check=True)
     from weights_convert.__main__ import main
+
+    pth = materialize_golden(name, tmp / f"{name}.pth")
+    out = tmp / f"{name}_weights"
 
     assert main(["depthanyevent", str(pth), str(out)]) == 0
     return pth, out
@@ -91,6 +87,8 @@ def test_network_size_rule():
         D.network_size(0, 346)
 
 
+@pytest.mark.golden
+@pytest.mark.torch
 def test_dav2_parity_layer_by_layer(converted):
     g = golden("depthanyevent")
     model = D.load_model(converted["depthanyevent"][1])
@@ -112,6 +110,8 @@ def test_dav2_parity_layer_by_layer(converted):
     np.testing.assert_allclose(np.asarray(depth), np.clip(np.asarray(pred), 0, 80), rtol=0, atol=1e-6)
 
 
+@pytest.mark.golden
+@pytest.mark.torch
 def test_recdav2_parity_two_windows_carried_state(converted):
     g = golden("depthanyevent_recurrent")
     model = D.load_model(converted["depthanyevent_recurrent"][1])
@@ -149,6 +149,8 @@ def test_recdav2_parity_two_windows_carried_state(converted):
     assert np.abs(np.asarray(cold[0]) - g["pred_w2"][0, 0]).max() > 0.01
 
 
+@pytest.mark.golden
+@pytest.mark.torch
 @pytest.mark.parametrize("name", ["depthanyevent", "depthanyevent_recurrent"])
 def test_batch_equals_windows_one_by_one(converted, name):
     """A CPU batch runs its windows in pairs of batch-1 graphs plus an odd one out: a batch of
@@ -173,8 +175,12 @@ def test_batch_equals_windows_one_by_one(converted, name):
     assert np.abs(np.asarray(pred[0]) - np.asarray(pred[2])).max() > 0.01  # the windows differ
 
 
+@pytest.mark.torch
 def test_encoder_matches_timm_dinov2_random_weights():
+    import torch
+
     timm = pytest.importorskip("timm")
+
     from weights_convert.core import convert
     from weights_convert.depthanyevent import table_for
 
@@ -219,6 +225,7 @@ def _hf_to_ours(hf_key: str) -> str:
     return "depth_head." + k
 
 
+@pytest.mark.torch
 def test_dpt_neck_and_head_against_transformers():
     """transformers' DepthAnything (V2 vits sizes) neck and relative head, random weights.
 
@@ -226,6 +233,8 @@ def test_dpt_neck_and_head_against_transformers():
     upsample align_corners=True, ReLU output, no inversion); the fused maps (path_4 ..
     path_1) are the neck's outputs and do not depend on those options.
     """
+    import torch
+
     pytest.importorskip("transformers", reason="transformers is not installed in this environment")
     from transformers import DepthAnythingConfig, Dinov2Config
     from transformers.models.depth_anything.modeling_depth_anything import (
@@ -277,6 +286,8 @@ def test_dpt_neck_and_head_against_transformers():
     close(got[..., 0], depth, 1e-5, "relative depth")
 
 
+@pytest.mark.golden
+@pytest.mark.torch
 def test_cli_depth_on_recording_matches_golden(converted, tmp_path):
     from eventgem_jax.cli import main
 
@@ -298,6 +309,8 @@ def test_cli_depth_on_recording_matches_golden(converted, tmp_path):
 
 
 def _save(path, obj):
+    import torch
+
     torch.save(obj, path)
     return str(path)
 
@@ -314,22 +327,32 @@ def _run_convert(src, dst):
 
 @pytest.fixture(scope="module")
 def dav2_ckpt(converted):
+    import torch
+
     return torch.load(converted["depthanyevent"][0], weights_only=True)
 
 
+@pytest.mark.golden
+@pytest.mark.torch
 def test_converter_reads_variant_and_encoder_from_config(converted):
     meta = json.loads((converted["depthanyevent_recurrent"][1] / "eventgem_weights.json").read_text())
     assert meta["model"] == "depthanyevent" and len(meta["source_sha256"]) == 64
     assert meta["config"]["recurrent"] is True and meta["config"]["encoder"] == "vits"
 
 
+@pytest.mark.golden
+@pytest.mark.torch
 def test_converter_unknown_encoder(dav2_ckpt, tmp_path):
     ck = {"config": {"model": {**dav2_ckpt["config"]["model"], "encoder": "vitx"}}, "state_dict": {}}
     with pytest.raises(EventGemError, match="unknown encoder 'vitx'"):
         _run_convert(_save(tmp_path / "a.pth", ck), tmp_path / "o")
 
 
+@pytest.mark.golden
+@pytest.mark.torch
 def test_converter_other_model_and_missing_config(dav2_ckpt, tmp_path):
+    import torch
+
     sd = {"backbone.conv1.weight": torch.zeros(4, 3, 3, 3)}
     cfg = dav2_ckpt["config"]
     with pytest.raises(EventGemError, match="another model"):
@@ -343,7 +366,11 @@ def test_converter_other_model_and_missing_config(dav2_ckpt, tmp_path):
         _run_convert(_save(tmp_path / "e.pth", bad), tmp_path / "o")
 
 
+@pytest.mark.golden
+@pytest.mark.torch
 def test_converter_strict_lists_every_problem(dav2_ckpt, tmp_path):
+    import torch
+
     sd = dict(dav2_ckpt["state_dict"])
     del sd["pretrained.blocks.3.ls1.gamma"]
     sd["depth_head.extra.weight"] = torch.zeros(1)
@@ -355,7 +382,11 @@ def test_converter_strict_lists_every_problem(dav2_ckpt, tmp_path):
     assert "pretrained.blocks.3.ls1.gamma" in msg and "depth_head.extra.weight" in msg and "projects.0.bias" in msg
 
 
+@pytest.mark.golden
+@pytest.mark.torch
 def test_converter_variant_mismatch(converted, tmp_path):
+    import torch
+
     # A DAv2 config over RecDAv2 weights: the ConvLSTM keys are unexpected.
     rec = torch.load(converted["depthanyevent_recurrent"][0], weights_only=True)
     rec["config"]["model"]["model_type"] = "DAv2"
@@ -363,6 +394,8 @@ def test_converter_variant_mismatch(converted, tmp_path):
         _run_convert(_save(tmp_path / "g.pth", rec), tmp_path / "o")
 
 
+@pytest.mark.golden
+@pytest.mark.torch
 def test_model_bad_input(converted):
     model = D.load_model(converted["depthanyevent"][1])
     with pytest.raises(EventGemError, match="2 channels; build them with --kind tencode"):
@@ -399,7 +432,10 @@ def test_encoder_sizes_build_the_reference_tree(encoder, dim, depth, taps):
         assert len(table) == 255 - 5
 
 
+@pytest.mark.torch
 def test_softplus_threshold_and_activations():
+    import torch
+
     from eventgem_jax.models.depthanyevent import final_activation
 
     x = jnp.asarray([-30.0, 0.0, 19.9, 20.0, 20.5, 50.0])

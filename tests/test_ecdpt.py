@@ -12,14 +12,12 @@ from __future__ import annotations
 
 import json
 import os
-import subprocess
-import sys
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from conftest import shared_path
+from conftest import materialize_golden, shared_path
 from flax import nnx
 
 from eventgem_jax.checkpoint import save_weights
@@ -57,11 +55,8 @@ def golden():
 @pytest.fixture(scope="session")
 def golden_weights(tmp_path_factory):
     """The golden spec materialised to a .pth (tmp), converted with the CLI: (sha256, dir)."""
-    spec = shared_path("golden", "ecdpt", "spec.json")
-    mat = shared_path("golden", "materialize.py")
     tmp = tmp_path_factory.mktemp("ecdpt_golden")
-    pth = tmp / "pr.pt"
-    subprocess.run([sys.executable, str(mat), str(spec), str(pth)], check=True)
+    pth = materialize_golden("ecdpt", tmp / "pr.pt")
     out = tmp / "weights"
     assert convert_cli(pth, out) == 0
     sha = sha256_file(pth)
@@ -72,6 +67,8 @@ def golden_weights(tmp_path_factory):
 # --------------------------------------------------------------------------- golden
 
 
+@pytest.mark.golden
+@pytest.mark.torch
 def test_golden_parity(golden, golden_weights):
     model, meta = load_model(golden_weights[1])
     assert model.cfg == EcdptConfig()  # the shapes give the reference config
@@ -91,6 +88,8 @@ def test_golden_parity(golden, golden_weights):
     assert meta["model"] == "ecdpt" and meta["config"]["num_heads"] == 12
 
 
+@pytest.mark.golden
+@pytest.mark.torch
 def test_golden_describe_from_events(golden, golden_weights, tmp_path):
     """Recording -> windows -> ecdpt-input -> descriptors, through the CLI: W0 and W1."""
     from eventgem_jax.cli import main
@@ -130,6 +129,7 @@ def _ecdpt_state_dict(tm):
     return {"encoder_q." + k.replace("reg_token", "tokens"): v.detach().numpy() for k, v in tm.state_dict().items()}
 
 
+@pytest.mark.torch
 @pytest.mark.parametrize("batch", [1, 4])
 def test_timm_parity(batch):
     import torch
@@ -284,6 +284,7 @@ def _params_of(dst):
     return model_params(model), meta
 
 
+@pytest.mark.torch
 def test_converter_accepts_layouts(tmp_path):
     import torch
 
@@ -324,6 +325,7 @@ def _assert_fails(tmp_path, src, match, capsys, *extra):
     return err
 
 
+@pytest.mark.torch
 def test_converter_bad_inputs(tmp_path, capsys):
     import torch
 

@@ -163,6 +163,7 @@ def test_spread_identity_does_not_run_p_away():
 # --------------------------------------------------------------------------- checkpoints
 
 
+@pytest.mark.slow
 def test_interrupted_run_resumes_to_the_uninterrupted_parameters(tmp_path):
     ref, q, v = synthetic("peaky", seed=2)
     cfg = TrainConfig(p_init=1.0, epochs=3, batch_size=10, learning_rate=0.2, whiten=True, save_every=3, keep=2)

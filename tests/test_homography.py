@@ -115,6 +115,7 @@ def test_ransac_recovers_known_homography(ratio):
             assert abs(int(m.sum()) - int(count)) <= 2
 
 
+@pytest.mark.slow
 def test_low_inlier_ratio_needs_budget():
     """At 20 % inliers 100 hypotheses rarely find the model; 1000 usually do."""
     cases = [_synthetic(100 + seed, ratio=0.2) for seed in range(10)]

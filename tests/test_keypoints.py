@@ -16,7 +16,6 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 from conftest import REPO, shared_path
-from test_superevent import golden_pth, model, weights_dir  # noqa: F401 - session fixtures shared with it
 
 
 def numpy_reference(prob, k, *, box=5, threshold=1e-6):
@@ -81,6 +80,7 @@ def test_threshold_is_strict():
     assert int(valid.sum()) == 1 and tuple(np.asarray(rc)[0]) == (7, 7)
 
 
+@pytest.mark.torch
 def test_descriptor_sampling_equals_torch_upsample_then_lookup():
     """Bilinear taps on the coarse grid == F.interpolate(x8, bilinear) then / (||d|| + 1e-6),
     read at the pixel, then F.normalize (EventGeM), within 1e-6 (fp32 rounding only)."""
@@ -145,7 +145,9 @@ def _frames_file(path, frames, kind="mcts decay=exp taus_ms=10,20,30,40,50 t_ref
              t_end_us=np.arange(1, n + 1, dtype=np.int64) * 50_000, kind=np.array(kind))
 
 
-def test_cli_frames_file(tmp_path, weights_dir, model):  # noqa: F811
+@pytest.mark.golden
+@pytest.mark.torch
+def test_cli_frames_file(tmp_path, superevent_weights, superevent_model):
     from eventgem_jax.cli import main
     from eventgem_jax.stages.keypoints import KeypointExtractor
 
@@ -154,7 +156,7 @@ def test_cli_frames_file(tmp_path, weights_dir, model):  # noqa: F811
     src = tmp_path / "frames.npz"
     _frames_file(src, frames)
     out = tmp_path / "kp.npz"
-    assert main(["keypoints", str(src), "--weights", str(weights_dir), "--out", str(out), "--png",
+    assert main(["keypoints", str(src), "--weights", str(superevent_weights), "--out", str(out), "--png",
                  str(tmp_path / "png"), "--batch-size", "2", "--crop-offset", "10,13", "--quiet"]) == 0
     with np.load(out) as d:
         got = {k: d[k] for k in d.files}
@@ -164,7 +166,7 @@ def test_cli_frames_file(tmp_path, weights_dir, model):  # noqa: F811
     assert got["scores"].shape == (3, k) and got["descriptors"].shape == (3, k, 256)
     assert got["descriptors"].dtype == np.float32 and got["valid"].dtype == bool
     np.testing.assert_array_equal(got["t_start_us"], [0, 50_000, 100_000])
-    ex = KeypointExtractor(model, offset=(10, 13))  # the CLI's batches: 2, then 1 padded to 2
+    ex = KeypointExtractor(superevent_model, offset=(10, 13))  # the CLI's batches: 2, then 1 padded to 2
     parts = [ex(frames[:2]), ex(np.concatenate([frames[2:], np.zeros_like(frames[2:])]))]
     want = {k: np.concatenate([parts[0][k], parts[1][k][:1]]) for k in parts[0]}
     for key in ("keypoints", "valid"):
@@ -173,14 +175,16 @@ def test_cli_frames_file(tmp_path, weights_dir, model):  # noqa: F811
     assert sorted(p.name for p in (tmp_path / "png").iterdir()) == [f"keypoints_{i:06d}.png" for i in range(3)]
 
 
-def test_batch_equals_windows_one_by_one(model):  # noqa: F811
+@pytest.mark.golden
+@pytest.mark.torch
+def test_batch_equals_windows_one_by_one(superevent_model):
     """A batch runs its windows two a step as independent graphs (batching.map_pairs) plus an
     odd one out: a batch of 3 gives each window exactly what it gives alone."""
     from eventgem_jax.stages.keypoints import KeypointExtractor
 
     rng = np.random.default_rng(1)
     frames = (rng.random((3, 40, 80, 10)) < 0.1).astype(np.float32) * rng.random((3, 40, 80, 10)).astype(np.float32)
-    ex = KeypointExtractor(model, offset=(10, 13))
+    ex = KeypointExtractor(superevent_model, offset=(10, 13))
     batch = ex(frames)
     for i in range(3):
         alone = ex(frames[i:i + 1])
@@ -189,14 +193,16 @@ def test_batch_equals_windows_one_by_one(model):  # noqa: F811
     assert not np.array_equal(batch["keypoints"][0], batch["keypoints"][1])  # the windows differ
 
 
+@pytest.mark.golden
+@pytest.mark.torch
 @pytest.mark.parametrize("shape,match", [((2, 40, 80, 8), "needs 10 input channels"),
                                          ((2, 50, 80, 10), "not a multiple of 40")])
-def test_cli_bad_frames(tmp_path, weights_dir, shape, match, capsys):  # noqa: F811
+def test_cli_bad_frames(tmp_path, superevent_weights, shape, match, capsys):
     from eventgem_jax.cli import main
 
     src = tmp_path / "frames.npz"
     _frames_file(src, np.zeros(shape, np.float32))
-    assert main(["keypoints", str(src), "--weights", str(weights_dir), "--out", str(tmp_path / "kp.npz")]) == 2
+    assert main(["keypoints", str(src), "--weights", str(superevent_weights), "--out", str(tmp_path / "kp.npz")]) == 2
     err = capsys.readouterr().err
     assert err.startswith("eventgem: error: ") and err.count("\n") == 1 and match in err, err
     assert not (tmp_path / "kp.npz").exists()
@@ -209,35 +215,41 @@ def test_cli_bad_weights_dir(tmp_path):
     assert r.returncode == 2 and r.stderr.count("\n") == 1 and "no such weights directory" in r.stderr
 
 
-def test_cli_nan_frames(tmp_path, weights_dir, capsys):  # noqa: F811
+@pytest.mark.golden
+@pytest.mark.torch
+def test_cli_nan_frames(tmp_path, superevent_weights, capsys):
     from eventgem_jax.cli import main
 
     src = tmp_path / "frames.npz"
     f = np.zeros((2, 40, 80, 10), np.float32)
     f[0, 0, 0, 0] = np.nan
     _frames_file(src, f)
-    assert main(["keypoints", str(src), "--weights", str(weights_dir), "--out", str(tmp_path / "kp.npz")]) == 2
+    assert main(["keypoints", str(src), "--weights", str(superevent_weights), "--out", str(tmp_path / "kp.npz")]) == 2
     assert "frame 0 holds NaN" in capsys.readouterr().err
 
 
-def test_cli_superevent_time_surface(tmp_path, weights_dir):  # noqa: F811
+@pytest.mark.golden
+@pytest.mark.torch
+def test_cli_superevent_time_surface(tmp_path, superevent_weights):
     ts = shared_path("data", "superevent_examples", "ddd20", "rec1499023756", "time_surfaces", "00000867.npz")
     from eventgem_jax.cli import main
 
     out = tmp_path / "kp.npz"
-    assert main(["keypoints", str(ts), "--weights", str(weights_dir), "--out", str(out), "--quiet"]) == 0
+    assert main(["keypoints", str(ts), "--weights", str(superevent_weights), "--out", str(out), "--quiet"]) == 0
     golden = shared_path("golden", "superevent", "cases.npz")
     with np.load(out) as d, np.load(golden) as g:
         assert set(map(tuple, d["keypoints"][0].tolist())) == set(map(tuple, g["case0_kpts_xy_full"].tolist()))
 
 
-def test_cli_event_recording(tmp_path, weights_dir):  # noqa: F811
+@pytest.mark.golden
+@pytest.mark.torch
+def test_cli_event_recording(tmp_path, superevent_weights):
     """A real DAVIS346 recording: EventGeM's MCTS per 50 ms window (240x320, left offset 13)."""
     from eventgem_jax.cli import main
 
     rec = shared_path("data", "events", "davis346_events.npz")
     out = tmp_path / "kp.npz"
-    assert main(["keypoints", str(rec), "--weights", str(weights_dir), "--out", str(out), "--max-windows", "1",
+    assert main(["keypoints", str(rec), "--weights", str(superevent_weights), "--out", str(out), "--max-windows", "1",
                  "--batch-size", "1", "--quiet"]) == 0
     with np.load(out) as d, np.load(rec) as ev:
         assert d["keypoints"].shape == (1, 160, 2) and d["valid"].all()
@@ -246,7 +258,9 @@ def test_cli_event_recording(tmp_path, weights_dir):  # noqa: F811
         assert d["t_start_us"][0] == ev["t"][0] and d["t_end_us"][0] == ev["t"][0] + 50_000
 
 
-def test_frames_file_from_represent_keeps_sensor_coordinates(tmp_path, weights_dir):  # noqa: F811
+@pytest.mark.golden
+@pytest.mark.torch
+def test_frames_file_from_represent_keeps_sensor_coordinates(tmp_path, superevent_weights):
     """`represent --kind mcts` records the crop offset, so keypoints from its frames file are
     the same as keypoints straight from the recording (full sensor frame, +13 columns)."""
     from eventgem_jax.cli import main
@@ -257,9 +271,9 @@ def test_frames_file_from_represent_keeps_sensor_coordinates(tmp_path, weights_d
     with np.load(frames) as d:
         assert tuple(d["crop_offset"]) == (0, 13) and tuple(d["sensor_hw"]) == (260, 346)
     a, b = tmp_path / "a.npz", tmp_path / "b.npz"
-    assert main(["keypoints", str(frames), "--weights", str(weights_dir), "--out", str(a), "--batch-size", "1",
+    assert main(["keypoints", str(frames), "--weights", str(superevent_weights), "--out", str(a), "--batch-size", "1",
                  "--quiet"]) == 0
-    assert main(["keypoints", str(rec), "--weights", str(weights_dir), "--out", str(b), "--max-windows", "1",
+    assert main(["keypoints", str(rec), "--weights", str(superevent_weights), "--out", str(b), "--max-windows", "1",
                  "--batch-size", "1", "--quiet"]) == 0
     with np.load(a) as da, np.load(b) as db:
         np.testing.assert_array_equal(da["keypoints"], db["keypoints"])

@@ -5,13 +5,15 @@ from __future__ import annotations
 import jax
 import numpy as np
 import pytest
-import torch
 
 from eventgem_jax.models.layers import attention, gelu
 
 
+@pytest.mark.torch
 @pytest.mark.parametrize("approximate", [False, True])
 def test_gelu_matches_torch(approximate):
+    import torch
+
     # Dense over the range where GELU is neither 0 nor x, plus the tails and exact zeros.
     x = np.concatenate([np.linspace(-12, 12, 200_001), [0.0, -0.0, -40.0, 40.0, -1e-30]]).astype(np.float32)
     ours = np.asarray(jax.jit(lambda v: gelu(v, approximate=approximate))(x))
@@ -21,7 +23,10 @@ def test_gelu_matches_torch(approximate):
     assert np.all(ours[x <= -12] == 0.0) and np.all(ours[x >= 12] == x[x >= 12])  # the tails, exactly
 
 
+@pytest.mark.torch
 def test_attention_matches_torch_sdpa():
+    import torch
+
     rng = np.random.default_rng(0)
     # ViT-S/14 on a 266x378 input: 6 heads of 64 over 514 tokens; q, k scaled so the softmax
     # is peaked (logit std ~9), where float32 rounding of the logits is amplified most.

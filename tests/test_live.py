@@ -26,10 +26,14 @@ from eventgem_jax.evaluation.pipeline import write_random_weights
 from eventgem_jax.events.live import open_network, parse_tcp_url
 from eventgem_jax.events.readers import open_events
 
-pytest.importorskip("dv_processing")
-
 REPLAY = pathlib.Path(__file__).with_name("dv_replay.py")
 WINDOW_US, K = 10_000, 3
+
+
+@pytest.fixture
+def dv_processing():
+    """dv-processing (the ``live`` extra), or a skip: tcp:// sources and the sender need it."""
+    return pytest.importorskip("dv_processing")
 
 
 @pytest.fixture(scope="module")
@@ -120,6 +124,7 @@ def test_reference_run_reports_the_partial_window(reference, recording):
     assert summary["malformed_dropped"] == {"backwards": 0, "out_of_sensor": 0}
 
 
+@pytest.mark.usefixtures("dv_processing")
 def test_loopback_cli_matches_the_file(recording, bank, weights, reference, capsys):
     with Writer(recording) as w:
         rc = main(["localize", "--bank", str(bank), "--weights", str(weights), "--source", w.url,
@@ -134,6 +139,7 @@ def test_loopback_cli_matches_the_file(recording, bank, weights, reference, caps
     assert s["end"] == "disconnected" and s["ended_mid_window"] and s["windows"] == len(_windows(reference[0]))
 
 
+@pytest.mark.usefixtures("dv_processing")
 def test_stall_is_reported_and_the_run_completes(recording, bank, query, reference):
     out = []
     with Writer(recording, "--start-on-stdin", "--hold-after", "5") as w:
@@ -162,6 +168,7 @@ def test_stall_is_reported_and_the_run_completes(recording, bank, query, referen
     assert summary["stalls"] == 1 and summary["end"] == "disconnected"
 
 
+@pytest.mark.usefixtures("dv_processing")
 def test_stall_abort_ends_mid_window(recording, bank, query, reference):
     out = []
     with Writer(recording, "--start-on-stdin", "--hold-after", "7") as w:
@@ -177,6 +184,7 @@ def test_stall_abort_ends_mid_window(recording, bank, query, reference):
     assert out[-1]["event"] == "ended_mid_window" and out[-1]["window"] == 7 and out[-1]["end"] == "stall abort"
 
 
+@pytest.mark.usefixtures("dv_processing")
 def test_malformed_events_are_reported_dropped_and_counted(recording, bank, query, reference):
     out = []
     with Writer(recording, "--start-on-stdin", "--backwards-after", "3", "--outside-after", "7") as w:
@@ -239,6 +247,7 @@ class FlushRecorder:
         return [json.loads(self.calls[i][1]) for i in writes]
 
 
+@pytest.mark.usefixtures("dv_processing")
 def test_cli_flushes_every_line_and_stall_abort_exits_3(recording, bank, weights, reference, monkeypatch):
     out = FlushRecorder()
     with Writer(recording, "--hold-after", "5") as w:
@@ -275,6 +284,7 @@ def test_interrupt_reports_the_window_and_the_summary(recording, bank, query):
     assert summary["end"] == "interrupted" and summary["windows"] == 2 and not summary["ended_mid_window"]
 
 
+@pytest.mark.usefixtures("dv_processing")
 def test_bad_addresses_fail_clearly(bank, weights, capsys):
     assert parse_tcp_url("tcp://127.0.0.1:7777") == ("127.0.0.1", 7777)
     assert parse_tcp_url("tcp://[::1]:80") == ("::1", 80)
@@ -294,6 +304,7 @@ def test_bad_addresses_fail_clearly(bank, weights, capsys):
     assert "--stall-timeout must be positive" in capsys.readouterr().err
 
 
+@pytest.mark.usefixtures("dv_processing")
 def test_silent_server_times_out(tmp_path):
     with socket.socket() as srv:  # accepts, never speaks
         srv.bind(("127.0.0.1", 0))

@@ -27,6 +27,7 @@ def golden_window(g, ev, i, capacity=1 << 16):
     return pad_window(Window(i, ts, te, ev[a:b]), capacity), ts, te, (a, b)
 
 
+@pytest.mark.golden
 @pytest.mark.parametrize("i", [0, 1, 2])
 def test_histogram_and_ecdpt_input_match_golden(golden_representations, davis_events, i):
     g = golden_representations
@@ -45,6 +46,7 @@ def test_histogram_and_ecdpt_input_match_golden(golden_representations, davis_ev
     assert float(R.robust_max(r)) == float(g["ecdpt_robust_max"][i])
 
 
+@pytest.mark.golden
 def test_histogram_other_order(golden_representations, davis_events):
     g = golden_representations
     pe, *_ = golden_window(g, davis_events, 0)
@@ -52,6 +54,7 @@ def test_histogram_other_order(golden_representations, davis_events):
     np.testing.assert_array_equal(np.asarray(h), g["hist"][0][..., ::-1])
 
 
+@pytest.mark.golden
 @pytest.mark.parametrize("i", [0, 1, 2])
 def test_mcts_eventgem_matches_golden(golden_representations, davis_events, i):
     g = golden_representations
@@ -67,6 +70,7 @@ def test_mcts_eventgem_matches_golden(golden_representations, davis_events, i):
     np.testing.assert_allclose(uncropped, g["mcts_eventgem"][i].transpose(1, 2, 0), rtol=0, atol=2e-7)
 
 
+@pytest.mark.golden
 def test_mcts_crop_offsets_match_golden(golden_representations):
     g = golden_representations
     assert R.crop_offsets(240, 346, 40) == tuple(g["mcts_crop_offsets_tlbr"])
@@ -76,6 +80,7 @@ def test_mcts_crop_offsets_match_golden(golden_representations):
         R.crop_offsets(30, 346, 40)
 
 
+@pytest.mark.golden
 @pytest.mark.parametrize("i", [0, 1, 2])
 def test_mcts_superevent_window_matches_golden(golden_representations, davis_events, i):
     g = golden_representations
@@ -91,6 +96,7 @@ def test_mcts_superevent_window_matches_golden(golden_representations, davis_eve
         assert abs(float(np.asarray(m)[never, 4].mean()) - (1 - t_ref / 0.1)) < 1e-5
 
 
+@pytest.mark.golden
 def test_mcts_superevent_history_matches_golden(golden_representations, davis_events):
     """State carried across windows = a surface fed every event from t0 (events2ts)."""
     g = golden_representations
@@ -106,6 +112,7 @@ def test_mcts_superevent_history_matches_golden(golden_representations, davis_ev
         np.testing.assert_allclose(m, g["mcts_superevent_history_W1W2"][j], rtol=0, atol=1e-6)
 
 
+@pytest.mark.golden
 @pytest.mark.parametrize("i", [0, 1, 2])
 def test_tencode_matches_golden(golden_representations, davis_events, i):
     g = golden_representations
@@ -121,6 +128,7 @@ def test_tencode_matches_golden(golden_representations, davis_events, i):
     np.testing.assert_array_equal(R.tencode_depth_input(compat), g["tencode_depth_input"][i].transpose(1, 2, 0))
 
 
+@pytest.mark.golden
 def test_tencode_tie_rule_matches_golden(golden_representations):
     g = golden_representations
     e = g["tie_events_xytp"]

@@ -297,6 +297,7 @@ def test_depth_ssim_equals_reference_pipeline(seed, holes):
     assert abs(float(ssim) - (1 - ref_err)) < 2e-5
 
 
+@pytest.mark.golden
 def test_depth_golden_fixture():
     p = shared_path("golden", "depthanyevent", "cases.npz")
     with np.load(p) as g:

@@ -10,13 +10,13 @@ import pytest
 from eventgem_jax.errors import EventGemError
 from eventgem_jax.frames.resize import bicubic_taps, resize_bicubic, resize_bilinear
 
-torch = pytest.importorskip("torch")
-F = torch.nn.functional
-
 
 def _torch(x_nhwc, **kw):
+    """torch.nn.functional.interpolate on an NHWC array (its tests are marked ``torch``)."""
+    import torch
+
     t = torch.from_numpy(np.ascontiguousarray(x_nhwc.transpose(0, 3, 1, 2)))
-    return F.interpolate(t, **kw).numpy().transpose(0, 2, 3, 1)
+    return torch.nn.functional.interpolate(t, **kw).numpy().transpose(0, 2, 3, 1)
 
 
 BICUBIC_CASES = [  # (h, w, out_hw, align_corners): odd sizes, up and down
@@ -28,6 +28,7 @@ BICUBIC_CASES = [  # (h, w, out_hw, align_corners): odd sizes, up and down
 ]
 
 
+@pytest.mark.torch
 @pytest.mark.parametrize("h,w,out_hw,ac", BICUBIC_CASES)
 def test_bicubic_size_bit_exact_under_jit(h, w, out_hw, ac):
     x = np.random.default_rng(h * w).standard_normal((2, h, w, 3)).astype(np.float32)
@@ -35,6 +36,7 @@ def test_bicubic_size_bit_exact_under_jit(h, w, out_hw, ac):
     np.testing.assert_array_equal(got, _torch(x, size=out_hw, mode="bicubic", align_corners=ac))
 
 
+@pytest.mark.torch
 def test_bicubic_scale_factor_rule_pos_embed():
     # DINOv2's interpolate_pos_encoding: 37x37 grid, scale_factor (19.1/37, 27.1/37): output
     # floor(37 s) = (19, 27) and coordinates mapped with 1/s, not 37/19.
@@ -48,7 +50,10 @@ def test_bicubic_scale_factor_rule_pos_embed():
     assert np.abs(by_size - want).max() > 1e-3  # the two rules really differ
 
 
+@pytest.mark.torch
 def test_bicubic_weights_match_torch_impulses():
+    import torch
+
     w, ow = 17, 29
     got = np.zeros((ow, w), np.float32)
     idx, wt = bicubic_taps(w, ow, False)
@@ -56,7 +61,8 @@ def test_bicubic_weights_match_torch_impulses():
         for k in range(4):
             got[j, idx[j, k]] += wt[j, k]
     eye = np.eye(w, dtype=np.float32)[:, None, None, :]  # (w, 1, 1, w) NCHW impulses
-    want = F.interpolate(torch.from_numpy(eye), size=(1, ow), mode="bicubic", align_corners=False).numpy()[:, 0, 0, :].T
+    want = torch.nn.functional.interpolate(torch.from_numpy(eye), size=(1, ow), mode="bicubic", align_corners=False)
+    want = want.numpy()[:, 0, 0, :].T
     np.testing.assert_array_equal(got, want)
 
 
@@ -77,6 +83,7 @@ BILINEAR_CASES = [  # (c, h, w, out_hw, align_corners, layout, exact)
 ]
 
 
+@pytest.mark.torch
 @pytest.mark.parametrize("c,h,w,out_hw,ac,layout,exact", BILINEAR_CASES)
 def test_bilinear_against_torch_odd_sizes(c, h, w, out_hw, ac, layout, exact):
     x = np.random.default_rng(c + h).standard_normal((1, h, w, c)).astype(np.float32)

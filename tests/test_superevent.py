@@ -40,60 +40,40 @@ def golden():
 
 
 @pytest.fixture(scope="session")
-def golden_pth(tmp_path_factory):
-    """The golden spec materialised into a .pth under a temp dir (../shared is read-only)."""
-    spec = shared_path("golden", "superevent", "spec.json")
-    out = tmp_path_factory.mktemp("superevent") / "super_event_weights.pth"
-    subprocess.run([sys.executable, str(shared_path("golden", "materialize.py")), str(spec), str(out)], check=True)
-    return out
-
-
-@pytest.fixture(scope="session")
-def weights_dir(golden_pth, tmp_path_factory):
-    from weights_convert.__main__ import main
-
-    dst = tmp_path_factory.mktemp("converted") / "superevent"
-    assert main(["superevent", str(golden_pth), str(dst)]) == 0
-    return dst
-
-
-@pytest.fixture(scope="session")
-def model(weights_dir):
-    from eventgem_jax.models import superevent as S
-
-    return S.load(weights_dir)
-
-
-@pytest.fixture(scope="session")
-def outputs(model, golden):
+def outputs(superevent_model, golden):
     """All three golden cases in one batch, with intermediates."""
     from eventgem_jax.models import superevent as S
 
     x = np.concatenate([golden[f"case{i}_input"] for i in range(3)]).transpose(0, 2, 3, 1)
-    return {k: (v if k == "stages" else np.asarray(v)) for k, v in S.forward(model, x, intermediates=True).items()}
+    out = S.forward(superevent_model, x, intermediates=True)
+    return {k: (v if k == "stages" else np.asarray(v)) for k, v in out.items()}
 
 
 @pytest.fixture(scope="session")
-def torch_sd(golden_pth):
+def torch_sd(superevent_pth):
     from weights_convert.core import load_torch_checkpoint, to_numpy_state_dict
 
-    return to_numpy_state_dict(load_torch_checkpoint(golden_pth), "golden", containers=())
+    return to_numpy_state_dict(load_torch_checkpoint(superevent_pth), "golden", containers=())
 
 
 # --------------------------------------------------------------------------- converter
 
 
-def test_converter_metadata_and_param_count(weights_dir, golden_pth, golden):
+@pytest.mark.golden
+@pytest.mark.torch
+def test_converter_metadata_and_param_count(superevent_weights, superevent_pth, golden):
     from eventgem_jax.models import superevent as S
     from weights_convert.core import sha256_file
 
-    meta = json.loads((weights_dir / "eventgem_weights.json").read_text())
+    meta = json.loads((superevent_weights / "eventgem_weights.json").read_text())
     assert meta["model"] == "superevent"
-    assert meta["source_sha256"] == sha256_file(golden_pth)
+    assert meta["source_sha256"] == sha256_file(superevent_pth)
     assert S.SuperEventConfig.from_dict(meta["config"]) == S.SuperEventConfig()
     assert S.count_params() == int(golden["meta_param_count"]) == 1_535_683
 
 
+@pytest.mark.golden
+@pytest.mark.torch
 def test_converter_carries_batchnorm_statistics(torch_sd):
     from weights_convert.superevent import convert_state_dict
 
@@ -108,6 +88,8 @@ def test_converter_carries_batchnorm_statistics(torch_sd):
     assert "norm1" not in p["backbone"]["stages"]["0"]["att_blocks"]["0"]["att_window"]
 
 
+@pytest.mark.golden
+@pytest.mark.torch
 @pytest.mark.parametrize("case", ["missing", "extra", "shape", "dustbin", "other_model"])
 def test_converter_rejects_bad_checkpoints(torch_sd, case):
     from weights_convert.core import ConversionError
@@ -134,6 +116,8 @@ def test_converter_rejects_bad_checkpoints(torch_sd, case):
     assert "\n" not in str(exc.value)
 
 
+@pytest.mark.golden
+@pytest.mark.torch
 def test_converter_cli_one_line_error(tmp_path, torch_sd):
     import torch
 
@@ -147,7 +131,9 @@ def test_converter_cli_one_line_error(tmp_path, torch_sd):
     assert not (tmp_path / "out").exists()
 
 
-def test_load_rejects_wrong_weights_dir(tmp_path, weights_dir):
+@pytest.mark.golden
+@pytest.mark.torch
+def test_load_rejects_wrong_weights_dir(tmp_path, superevent_weights):
     import shutil
 
     from eventgem_jax.errors import EventGemError
@@ -156,7 +142,7 @@ def test_load_rejects_wrong_weights_dir(tmp_path, weights_dir):
     with pytest.raises(EventGemError, match="no such weights directory"):
         S.load(tmp_path / "nope")
     other = tmp_path / "other"
-    shutil.copytree(weights_dir, other)
+    shutil.copytree(superevent_weights, other)
     meta = json.loads((other / "eventgem_weights.json").read_text())
     meta["model"] = "ecdpt"
     (other / "eventgem_weights.json").write_text(json.dumps(meta))
@@ -167,6 +153,8 @@ def test_load_rejects_wrong_weights_dir(tmp_path, weights_dir):
 # --------------------------------------------------------------------------- parity, layer by layer
 
 
+@pytest.mark.golden
+@pytest.mark.torch
 def test_backbone_stages(outputs, golden):
     s1, s2, s3 = (nchw(s) for s in outputs["stages"])
     assert s1.shape == (3, 32, 120, 160) and s2.shape == (3, 64, 60, 80) and s3.shape == (3, 128, 30, 40)
@@ -175,16 +163,22 @@ def test_backbone_stages(outputs, golden):
     np.testing.assert_allclose(s3[:1], golden["case0_backbone_s3"], rtol=0, atol=TOL["backbone_s3"])
 
 
+@pytest.mark.golden
+@pytest.mark.torch
 def test_fpn(outputs, golden):
     np.testing.assert_allclose(nchw(outputs["fpn"])[:1], golden["case0_fpn"], rtol=0, atol=TOL["fpn"])
 
 
+@pytest.mark.golden
+@pytest.mark.torch
 @pytest.mark.parametrize("i", [0, 1, 2])
 def test_detector_logits_and_prob(outputs, golden, i):
     np.testing.assert_allclose(nchw(outputs["logits"])[i:i + 1], golden[f"case{i}_logits"], rtol=0, atol=TOL["logits"])
     np.testing.assert_allclose(outputs["prob"][i:i + 1], golden[f"case{i}_prob"], rtol=0, atol=TOL["prob"])
 
 
+@pytest.mark.golden
+@pytest.mark.torch
 def test_descriptors_raw_and_dense(outputs, golden):
     from eventgem_jax.stages.keypoints import dense_descriptors
 
@@ -198,13 +192,15 @@ def test_descriptors_raw_and_dense(outputs, golden):
 
 
 @pytest.fixture(scope="session")
-def golden_keypoints(model, golden):
+def golden_keypoints(superevent_model, golden):
     from eventgem_jax.stages.keypoints import KeypointExtractor
 
     x = np.concatenate([golden[f"case{i}_input"] for i in range(3)]).transpose(0, 2, 3, 1)
-    return KeypointExtractor(model, offset=OFFSET)(x)
+    return KeypointExtractor(superevent_model, offset=OFFSET)(x)
 
 
+@pytest.mark.golden
+@pytest.mark.torch
 @pytest.mark.parametrize("i", [0, 1, 2])
 def test_keypoints_match_golden(golden_keypoints, golden, i):
     """Sets of (x, y) equal (the README's smallest cut-off gap, 2.1e-6, is 120x the prob floor,
@@ -234,6 +230,7 @@ def _ts_files():
     return sorted(root.glob("*/*/time_surfaces/*.npz"))
 
 
+@pytest.mark.golden
 def test_time_surface_loader_matches_golden_inputs(golden):
     from eventgem_jax.frames.superevent_ts import load_time_surface
 
@@ -275,7 +272,9 @@ def test_time_surface_loader_refuses_non_arrays(tmp_path, payload, capsys):
     pickle.dumps(payload)  # the payload itself was a valid pickle
 
 
-def test_real_time_surfaces_through_the_port(model):
+@pytest.mark.golden
+@pytest.mark.torch
+def test_real_time_surfaces_through_the_port(superevent_model):
     """All real SuperEvent time surfaces: shapes, finiteness, determinism, jit == eager."""
     import jax.numpy as jnp
 
@@ -286,7 +285,7 @@ def test_real_time_surfaces_through_the_port(model):
     files = _ts_files()
     assert len(files) == 8
     x = np.stack([load_time_surface(f)[10:250, 13:333] for f in files])
-    ex = KeypointExtractor(model, offset=OFFSET)
+    ex = KeypointExtractor(superevent_model, offset=OFFSET)
 
     def run():  # batches of 3 (the golden batch shape: no extra compilation), last one padded
         parts = [ex(np.concatenate([x[i:i + 3], np.zeros((3 - len(x[i:i + 3]),) + x.shape[1:], np.float32)]))
@@ -306,8 +305,8 @@ def test_real_time_surfaces_through_the_port(model):
     # Eager (op by op, no jit) equals the compiled path on three real surfaces (eager
     # dispatch compiles every op once: about 20 s on 2 cores; the jitted side reuses the
     # golden batch's compilation).
-    eager = model(jnp.asarray(x[:3]), intermediates=True)
-    jitted = S.forward(model, x[:3], intermediates=True)
+    eager = superevent_model(jnp.asarray(x[:3]), intermediates=True)
+    jitted = S.forward(superevent_model, x[:3], intermediates=True)
     for k in ("fpn", "logits", "prob", "descriptors_raw"):
         np.testing.assert_allclose(np.asarray(eager[k]), np.asarray(jitted[k]), rtol=0, atol=TOL[k])
 
@@ -315,26 +314,30 @@ def test_real_time_surfaces_through_the_port(model):
 # --------------------------------------------------------------------------- bad input
 
 
+@pytest.mark.golden
+@pytest.mark.torch
 @pytest.mark.parametrize("shape,match", [((1, 240, 320, 8), "needs 10 input channels"),
                                          ((1, 250, 320, 10), "not a multiple of 40"),
                                          ((1, 240, 330, 10), "not a multiple of 40"),
                                          ((240, 320, 10), r"must be \(n, H, W, 10\)")])
-def test_bad_input_shapes(model, shape, match):
+def test_bad_input_shapes(superevent_model, shape, match):
     from eventgem_jax.errors import EventGemError
     from eventgem_jax.stages.keypoints import KeypointExtractor
 
     with pytest.raises(EventGemError, match=match):
-        KeypointExtractor(model)(np.zeros(shape, np.float32))
+        KeypointExtractor(superevent_model)(np.zeros(shape, np.float32))
 
 
-def test_nan_input(model):
+@pytest.mark.golden
+@pytest.mark.torch
+def test_nan_input(superevent_model):
     from eventgem_jax.errors import EventGemError
     from eventgem_jax.stages.keypoints import KeypointExtractor
 
     x = np.zeros((2, 40, 40, 10), np.float32)
     x[1, 3, 4, 5] = np.nan
     with pytest.raises(EventGemError, match="frame 1 holds NaN"):
-        KeypointExtractor(model)(x)
+        KeypointExtractor(superevent_model)(x)
 
 
 @pytest.mark.parametrize("grid", [False, True])

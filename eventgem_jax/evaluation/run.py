@@ -36,7 +36,8 @@ CURVE_KS = (1, 2, 5, 10, 20, 50)  # Recall@K curve; 1, 5, 10 are the reported fi
 def check_config(cfg: EvalConfig) -> None:
     """Refuses bad options before any work is done."""
     for name, v in (("--window-ms", cfg.window_ms), ("--sparse-pixels", cfg.sparse_pixels), ("--top-k", cfg.top_k),
-                    ("--ransac-hypotheses", cfg.ransac_hypotheses), ("--batch-size", cfg.batch_size)):
+                    ("--ransac-hypotheses", cfg.ransac_hypotheses), ("--batch-size", cfg.batch_size),
+                    ("--rerank-alpha", cfg.rerank_alpha)):
         if not v > 0:
             raise EventGemError(f"{name} must be positive, got {v}")
     if cfg.max_windows is not None and cfg.max_windows <= 0:
@@ -188,7 +189,7 @@ def evaluate(cfg: EvalConfig) -> dict:
         "recall_tie_rule": "stable descending sort: among equal similarities the lower reference index ranks first",
         "similarity_convention": "refs x queries, higher = more similar",
         "stage_statistics": "methods.NAME.stages.STAGE: total_s = seconds of the stage over the run's "
-                            "windows; mean_ms / median_ms / p95_ms over per-window samples, each window's "
+                            "windows; mean_ms / median_ms / p95_ms / max_ms over per-window samples, each window's "
                             "share of the compiled batch (or re-rank query batch) that computed it (batch "
                             "seconds / windows in the batch; representations: summed over the representations "
                             "a window needs); samples = how many (0: the stage is timed as a whole, totals "

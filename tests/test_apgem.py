@@ -97,6 +97,7 @@ def model(weights_root):
     return net, white
 
 
+@pytest.mark.torch
 @pytest.mark.golden
 @pytest.mark.slow
 def test_apgem_golden(model, golden):
@@ -132,6 +133,8 @@ def test_apgem_golden(model, golden):
     np.testing.assert_allclose(l2, golden["l2sq_db_query"], rtol=0, atol=2e-6)
 
 
+@pytest.mark.golden
+@pytest.mark.torch
 @pytest.mark.slow
 def test_grayscale_input_is_replicated(model, golden):
     from eventgem_jax.models import apgem
@@ -164,6 +167,7 @@ def _small_ckpt(torch, pca_module="sklearn.decomposition.pca"):
             "pca": {"Landmarks_clean": _make_pca(pca_module, fields)}}, fields
 
 
+@pytest.mark.torch
 @pytest.mark.parametrize("zip_format", [True, False])
 def test_safe_pickle_reads_tensors_arrays_and_pca(tmp_path, zip_format):
     torch = pytest.importorskip("torch")
@@ -189,6 +193,7 @@ class _Evil:
         return (os.system, (f"touch {self.marker}",))
 
 
+@pytest.mark.torch
 @pytest.mark.parametrize("zip_format", [True, False])
 def test_safe_pickle_refuses_code(tmp_path, zip_format):
     torch = pytest.importorskip("torch")
@@ -206,6 +211,7 @@ def test_safe_pickle_refuses_code(tmp_path, zip_format):
     assert not marker.exists() and not (tmp_path / "out").exists()
 
 
+@pytest.mark.torch
 def test_converter_bad_checkpoints(tmp_path):
     torch = pytest.importorskip("torch")
     from eventgem_jax.models.apgem import param_shapes
@@ -246,6 +252,8 @@ def test_converter_bad_checkpoints(tmp_path):
         conv.convert_checkpoint(dict(obj, model_options={"arch": "resnet50_rmac"}))
 
 
+@pytest.mark.golden
+@pytest.mark.torch
 @pytest.mark.slow
 def test_evaluate_e2vid_apgem_against_the_stages(weights_root, model, tmp_path, capsys):
     """``evaluate --method e2vid-apgem`` equals reconstruct_stream + AP-GeM run by hand, and a

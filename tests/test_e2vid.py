@@ -73,6 +73,7 @@ def _chunks(ev, size=20_000):
         yield ev[i:i + size]
 
 
+@pytest.mark.golden
 def test_txt_seconds_and_reader_windows(events, golden):
     ts = voxel.txt_seconds(events.t, int(events.t[0]))
     np.testing.assert_array_equal(ts, golden["events_t_txt_s"])  # bit-exact text-file seconds
@@ -82,6 +83,7 @@ def test_txt_seconds_and_reader_windows(events, golden):
     np.testing.assert_array_equal([t[-1] for _, t in wins], golden["window_last_t_s"])
 
 
+@pytest.mark.golden
 def test_voxel_grid_golden(events, golden):
     ts = golden["events_t_txt_s"]
     mask = voxel.hot_pixel_mask(golden["hot_pixels_xy"], H, W)
@@ -136,6 +138,7 @@ def test_unsharp_kernel_and_crop():
     assert half.padded_hw == (136, 176) and half.pads == ((3, 3), (2, 1)) and half.window == (3, 133, 2, 175)
 
 
+@pytest.mark.torch
 @pytest.mark.golden
 @pytest.mark.slow
 def test_network_taps_golden(model, golden):
@@ -167,6 +170,7 @@ def _assert_bytes(got, want, *, max_frac=1e-4, max_diff=3):
     assert d.max() <= max_diff and np.count_nonzero(d) <= max_frac * d.size, (d.max(), np.count_nonzero(d))
 
 
+@pytest.mark.torch
 @pytest.mark.golden
 @pytest.mark.slow
 def test_reconstruct_stream_eventlab_golden(model, golden, events):
@@ -193,6 +197,8 @@ def test_reconstruct_stream_eventlab_golden(model, golden, events):
     np.testing.assert_array_equal(np.asarray(plain["gray"]), np.asarray(out["gray"]))
 
 
+@pytest.mark.golden
+@pytest.mark.torch
 @pytest.mark.slow
 def test_reconstruct_stream_grid_mode_and_state_chunks(model, events):
     a = list(R.reconstruct_stream(model, _chunks(events), window_ms=30, chunk_windows=1))
@@ -205,6 +211,8 @@ def test_reconstruct_stream_grid_mode_and_state_chunks(model, events):
                                   int(events.t[0]) + 30_000 * np.arange(1, n + 1))
 
 
+@pytest.mark.golden
+@pytest.mark.torch
 def test_bad_inputs(model, events):
     with pytest.raises(EventGemError, match="shorter than one"):
         list(R.reconstruct_stream(model, _chunks(events[:1000]), window_ms=30, compat="event-lab"))
@@ -224,6 +232,8 @@ def test_bad_inputs(model, events):
         voxel.hot_pixel_mask([[346, 0]], H, W)
 
 
+@pytest.mark.golden
+@pytest.mark.torch
 def test_converter_bad_checkpoints(golden_pth, tmp_path):
     import torch
 
@@ -257,6 +267,7 @@ def test_converter_bad_checkpoints(golden_pth, tmp_path):
         conv.convert_state_dict(sd, conv.read_config(dict(obj, model=dict(obj["model"], norm=None)), "x"))
 
 
+@pytest.mark.torch
 @pytest.mark.golden
 @pytest.mark.slow
 def test_cli_reconstruct_eventlab(weights_root, golden, tmp_path):

@@ -221,6 +221,7 @@ def _generic(d, name, seed, n_windows=12):
     (d / f"{name}.csv").write_text(f"t,x,y\n0,0,0\n{t_end * 1e-6},{10 * n_windows},0\n")  # 10 m per window
 
 
+@pytest.mark.slow
 def test_train_gem_command_end_to_end(tmp_path, capsys):
     from eventgem_jax.cli import main
     from eventgem_jax.evaluation.pipeline import write_random_weights

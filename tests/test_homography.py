@@ -128,6 +128,7 @@ def test_low_inlier_ratio_needs_budget():
     assert found[1000] >= 5 and found[1000] > found[100], found
 
 
+@pytest.mark.slow
 def test_deterministic_and_jit_equals_eager():
     src, dst, _ = _synthetic(7, ratio=0.4)
     mask = np.ones(len(src), bool)
@@ -170,6 +171,7 @@ def test_bad_input_gives_zero_inliers(case):
     assert np.isfinite(np.asarray(h)).all()
 
 
+@pytest.mark.slow
 def test_vmap_over_pairs_matches_single():
     pairs = [_synthetic(20 + i, ratio=0.5) for i in range(3)]
     src = np.stack([p[0] for p in pairs])

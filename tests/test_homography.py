@@ -115,6 +115,7 @@ def test_ransac_recovers_known_homography(ratio):
             assert abs(int(m.sum()) - int(count)) <= 2
 
 
+@pytest.mark.slow
 def test_low_inlier_ratio_needs_budget():
     """At 20 % inliers 100 hypotheses rarely find the model; 1000 usually do."""
     cases = [_synthetic(100 + seed, ratio=0.2) for seed in range(10)]
@@ -127,6 +128,7 @@ def test_low_inlier_ratio_needs_budget():
     assert found[1000] >= 5 and found[1000] > found[100], found
 
 
+@pytest.mark.slow
 def test_deterministic_and_jit_equals_eager():
     src, dst, _ = _synthetic(7, ratio=0.4)
     mask = np.ones(len(src), bool)
@@ -169,6 +171,7 @@ def test_bad_input_gives_zero_inliers(case):
     assert np.isfinite(np.asarray(h)).all()
 
 
+@pytest.mark.slow
 def test_vmap_over_pairs_matches_single():
     pairs = [_synthetic(20 + i, ratio=0.5) for i in range(3)]
     src = np.stack([p[0] for p in pairs])

@@ -26,16 +26,41 @@ RUN_KIND = "eventgem-gem-training"
 def gem(x: jax.Array, p, eps: float = 1e-6) -> jax.Array:
     """Generalised mean pooling over the spatial axes: ``mean(clamp(x, eps) ** p) ** (1/p)``.
 
-    Equals EventGeM's ``avg_pool2d(x.clamp(min=eps).pow(p), (h, w)).pow(1/p)``. ``p`` may
-    be a traced scalar (it is learnable); channels negative everywhere give exactly eps.
+    Args:
+      x: (..., h, w, c) token grids.
+      p: the exponent, a float or a traced scalar (it is learnable); finite and correct for
+        every ``p >= 1`` (tested against float64 for p in [1, 20] and at 50 and 100).
+      eps: the clamp, EventGeM's 1e-6.
+
+    Returns:
+      (..., c) pooled features. A channel at or below eps everywhere gives exactly eps.
+
+    Computed as ``m * mean((v / m) ** p) ** (1/p)`` with ``v = clamp(x, eps)`` and ``m`` the
+    per-channel maximum of ``v``: the generalised mean is homogeneous of degree one, so this is
+    the same function as EventGeM's ``avg_pool2d(x.clamp(min=eps).pow(p), (h, w)).pow(1/p)``,
+    but every power is of a number in (0, 1] and the mean is at least 1/(h*w). The naive form
+    underflows ``eps ** p`` below float32's smallest normal number once p > 6.32 (XLA:CPU
+    flushes it to zero: the value becomes 0 and its p-gradient NaN) and overflows large
+    tokens at high p. ``m`` is held constant under differentiation (``stop_gradient``): by
+    homogeneity its derivative terms cancel, so the gradients are exact without routing them
+    through the argmax. This is the one GeM of the package (the ECDPT model and training
+    both call it); at p = 5 it stays within the golden fixture's tolerance of the authors'
+    naive form (tests/test_ecdpt.py, tests/test_gem.py).
     """
     p = jnp.asarray(p, x.dtype)
-    return jnp.mean(jnp.maximum(x, eps) ** p, axis=(-3, -2)) ** (1.0 / p)
+    v = jnp.maximum(x, eps)
+    m = jax.lax.stop_gradient(jnp.max(v, axis=(-3, -2), keepdims=True))
+    return m[..., 0, 0, :] * jnp.mean((v / m) ** p, axis=(-3, -2)) ** (1.0 / p)
 
 
 def l2_normalize(x: jax.Array, eps: float = 1e-12) -> jax.Array:
-    """``F.normalize(x, p=2, dim=-1, eps)``: ``x / max(||x||, eps)``."""
-    return x / jnp.maximum(jnp.linalg.norm(x, axis=-1, keepdims=True), eps)
+    """``F.normalize(x, p=2, dim=-1, eps)``: ``x / max(||x||, eps)``.
+
+    Written as ``x / sqrt(max(sum(x**2), eps**2))``, the same value, so that the gradient of a
+    vector shorter than eps (a whitening that collapses a descriptor to 0) is finite: the
+    gradient of ``||x||`` at 0 is 0/0.
+    """
+    return x / jnp.sqrt(jnp.maximum(jnp.sum(x * x, axis=-1, keepdims=True), eps * eps))
 
 
 class GeM(nnx.Module):

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 
 import jax
 import jax.numpy as jnp
@@ -294,3 +295,163 @@ def test_pair_losses_equal_their_numpy_formulas():
     np.testing.assert_allclose(float(triplet_loss(jnp.asarray(sp), jnp.asarray(sn), margin=0.1)), want_t, rtol=1e-6)
     np.testing.assert_allclose(float(contrastive_loss(jnp.asarray(sp), jnp.asarray(sn), margin=0.1)), want_c,
                                rtol=1e-6)
+
+
+# --------------------------------------------------------------------------- non-finite guard
+
+
+class _PoisonedGrids:
+    """Token grids whose batch gathers (fancy indexing, as the train step's ``_gather`` reads
+    them) return NaN once ``poisoned`` is set; slices (the per-epoch describe passes) stay clean."""
+
+    def __init__(self, grids):
+        self.grids, self.poisoned = grids, False
+        self.shape, self.dtype = grids.shape, grids.dtype
+
+    def __len__(self):
+        return len(self.grids)
+
+    def __getitem__(self, idx):
+        out = np.asarray(self.grids[idx])
+        if self.poisoned and isinstance(idx, np.ndarray):
+            out = np.full_like(out, np.nan)
+        return out
+
+
+@pytest.mark.parametrize("whiten", [False, True])
+def test_forced_nan_stops_at_the_step_and_keeps_the_best_epoch(tmp_path, whiten):
+    from eventgem_jax.checkpoint import TrainCheckpoints
+    from eventgem_jax.training.gem import TrainingDiverged
+
+    ref, q, v = synthetic("peaky", seed=1)
+    qp = _PoisonedGrids(q)
+    cfg = TrainConfig(p_init=1.0, epochs=3, batch_size=10, learning_rate=0.2, whiten=whiten, save_every=2, keep=5)
+    logged = []
+
+    def log(rec):  # after epoch 0 the next gathered batch is NaN: step 5 = epoch 1, batch 1
+        logged.append(rec)
+        qp.poisoned = True
+
+    with pytest.raises(TrainingDiverged, match=r"at step 5 \(epoch 1, batch 1/4\): loss nan") as info:
+        train(ref, qp, EYE, NEAR, val_tokens=v, val_gt=EYE, cfg=cfg, run_dir=tmp_path, log=log)
+    res = info.value.result
+    assert "update was not applied" in str(info.value)
+    assert [r["epoch"] for r in logged] == [0] and res.best_epoch == 0 and res.steps == 4
+    assert res.p == pytest.approx(logged[0]["p"], abs=1e-7) and res.best_recall[1] == logged[0]["val_recall"]["1"]
+    assert all(np.isfinite(a).all() for a in res.params.values())
+    hist = json.loads((tmp_path / "history.json").read_text())
+    assert [h["epoch"] for h in hist] == [0]
+    # nothing was saved from the bad step on: the last checkpoint is the epoch-0 one, finite
+    mgr = TrainCheckpoints(tmp_path / "checkpoints", keep=5, meta=json.loads(
+        (tmp_path / "checkpoints" / "eventgem_run.json").read_text()))
+    try:
+        assert mgr.all_steps() == [2, 4]
+    finally:
+        mgr.close()
+
+
+def test_non_finite_token_grids_are_named_not_trained_on():
+    ref, q, v = synthetic("peaky")
+    q = q.copy()
+    q[7, 0, 0, 0] = np.inf
+    with pytest.raises(EventGemError, match=r"training query token grids give non-finite descriptors at windows \[7\]"):
+        train(ref, q, EYE, NEAR, val_tokens=v, val_gt=EYE, cfg=TrainConfig(epochs=1, batch_size=20))
+
+
+def test_whitening_at_a_high_learning_rate_stays_finite():
+    """Whitening with lr 1 (20x the default) on grids with channels at or below eps everywhere
+    (the GeM underflow case) and p driven up: every loss, p and parameter stays finite."""
+    ref, q, v = synthetic("peaky", seed=3)
+    for g in (ref, q, v):
+        g[..., :4] = -1.0  # four channels negative at every token
+    cfg = TrainConfig(p_init=6.0, epochs=4, batch_size=10, learning_rate=1.0, whiten=True, patience=4, loss="ap")
+    res = train(ref, q, EYE, NEAR, val_tokens=v, val_gt=EYE, cfg=cfg)
+    assert len(res.history) == 4
+    assert all(np.isfinite(h["loss"]) and np.isfinite(h["p"]) for h in res.history), res.history
+    assert max(h["p"] for h in res.history) > 6.4  # past the old float32 underflow point
+    assert all(np.isfinite(a).all() for a in res.params.values())
+    assert np.abs(res.params["w"] - np.eye(C)).max() > 0.1  # the whitening did move
+
+
+# --------------------------------------------------------------------------- token-grid cache
+
+
+@pytest.fixture(scope="module")
+def recordings(tmp_path_factory):
+    """Small random ECDPT weights and four generic recordings a, b, c, d (d: other events)."""
+    from eventgem_jax.evaluation.pipeline import write_random_weights
+
+    d = tmp_path_factory.mktemp("recordings")
+    write_random_weights(d / "w", small=True, models=("ecdpt",))
+    for i, name in enumerate("abcd"):
+        _generic(d, name, i, n_windows=6)
+    return d
+
+
+def _direct_grids(weights_dir, events, pose, n=4):
+    """The backbone's token grids of the first n windows, computed directly (no cache)."""
+    from flax import nnx
+
+    from eventgem_jax.evaluation.datasets import generic_traverse
+    from eventgem_jax.frames.build import GLOBAL_SPEC, iter_frames
+    from eventgem_jax.models.ecdpt import load as load_model
+
+    model, _ = load_model(weights_dir)
+    t = generic_traverse(events, pose)
+    b = next(iter_frames(t.open_events(), GLOBAL_SPEC, window_us=50_000, offset_us=t.offset_us, batch_size=n))
+    return np.asarray(nnx.jit(lambda m, x: m.backbone(x))(model, b.frames))
+
+
+def test_token_cache_is_keyed_by_recording_and_weights(recordings, tmp_path):
+    from eventgem_jax.checkpoint import load_weights, save_weights
+    from eventgem_jax.evaluation.datasets import generic_traverse
+    from eventgem_jax.training.tokens import token_grids
+
+    d = recordings
+    w = tmp_path / "w"
+    shutil.copytree(d / "w", w)
+    cache = tmp_path / "tokens" / "reference.npy"
+    ta, td = (generic_traverse(d / f"{n}.npz", d / f"{n}.csv") for n in "ad")
+    kw = {"window_us": 50_000, "cache_path": cache, "batch_size": 4}
+    ga = np.array(token_grids(ta, w / "ecdpt", **kw))
+    hit = token_grids(ta, w / "ecdpt", **kw)
+    assert isinstance(hit, np.memmap)  # the same request is a cache hit
+    np.testing.assert_array_equal(hit, ga)
+    gd = np.array(token_grids(td, w / "ecdpt", **kw))  # another recording, same window settings
+    np.testing.assert_allclose(gd[:4].astype(np.float32), _direct_grids(w / "ecdpt", d / "d.npz", d / "d.csv"),
+                               rtol=2e-3, atol=2e-3)
+    assert np.abs(gd.astype(np.float32) - ga.astype(np.float32)).max() > 0.1
+    # a re-conversion into the same weights folder (other values, same metadata) invalidates it
+    params, meta = load_weights(w / "ecdpt", model="ecdpt")
+    params = jax.tree.map(lambda a: np.asarray(a) * 1.5, params)
+    save_weights(w / "ecdpt", params, model="ecdpt", config=meta["config"], overwrite=True)
+    gd1 = np.array(token_grids(td, w / "ecdpt", **kw))
+    np.testing.assert_allclose(gd1[:4].astype(np.float32), _direct_grids(w / "ecdpt", d / "d.npz", d / "d.csv"),
+                               rtol=2e-3, atol=2e-3)
+    assert np.abs(gd1.astype(np.float32) - gd.astype(np.float32)).max() > 0.1
+    # so do other window settings
+    assert len(token_grids(td, w / "ecdpt", **dict(kw, window_us=100_000))) == len(gd) // 2
+
+
+def test_train_gem_does_not_reuse_another_recordings_token_grids(recordings, capsys):
+    """The issue-15 defect: rerunning train-gem into the same --out with another --reference
+    (same window settings) took the first recording's cached grids and trained on them."""
+    from eventgem_jax.cli import main
+
+    d = recordings
+
+    def args(ref):
+        return ["train-gem", "--dataset", "generic", "--reference", str(d / f"{ref}.npz"), "--query", str(d / "b.npz"),
+                "--val-query", str(d / "c.npz"), "--reference-pose", str(d / f"{ref}.csv"),
+                "--query-pose", str(d / "b.csv"), "--val-query-pose", str(d / "c.csv"), "--tolerance-m", "5",
+                "--weights", str(d / "w"), "--epochs", "1", "--batch-size", "4", "--negatives", "2", "--quiet",
+                "--out", str(d / "run")]
+
+    assert main(args("a")) == 0
+    capsys.readouterr()
+    rc = main(args("d"))
+    tok = np.load(d / "run" / "tokens" / "reference.npy")
+    np.testing.assert_allclose(tok[:4].astype(np.float32), _direct_grids(d / "w" / "ecdpt", d / "d.npz", d / "d.csv"),
+                               rtol=2e-3, atol=2e-3)
+    # ... and the run directory's checkpoints, trained on a, are not resumed on d
+    assert rc == 2 and "checkpoints of a different run" in capsys.readouterr().err

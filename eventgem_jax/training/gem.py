@@ -3,9 +3,8 @@
 Conventions (stated once):
 
 * Token grids are the frozen ECDPT backbone's output, (n, h, w, c) channels-last
-  (14 x 14 x 384 for the real model). They are computed once per traverse and cached on
-  disk as **float16** (halves the cache; GeM is computed from them in float32, so p and the
-  descriptors see float16-rounded features, relative error <= 2^-11).
+  (14 x 14 x 384 for the real model), computed once per traverse and cached on disk as
+  float16 by :mod:`eventgem_jax.training.tokens`.
 * Ground truth matrices are refs x queries (R, Q) booleans, as in :mod:`eventgem_jax.evaluation.metrics`.
   ``positives`` = references within the tolerance; ``near`` = references within the negative
   margin (default 3x the tolerance); negatives are the references outside ``near``.
@@ -13,7 +12,16 @@ Conventions (stated once):
   b init zero). Similarity = dot product (cosine).
 * Only the :class:`GemHead` parameters train: the model is split with
   ``nnx.split(head, nnx.Param, ...)`` and the parameter state goes through a plain
-  ``jax.jit`` train step with optax; ``p`` is kept in ``[p_min, p_max]`` after every update.
+  ``jax.jit`` train step with optax. The parameters and the optimiser state stay on the
+  device between steps (donated to each step); they are copied to the host only for
+  checkpoints and the per-epoch passes.
+* ``p`` is constrained to ``[p_min, p_max]`` (``p_min`` >= 1) by projection after every
+  update. :func:`eventgem_jax.models.gem.gem` is finite for every such p.
+* Every step checks its loss, its gradients and the updated parameters: if any is not
+  finite the update is not applied and :func:`train` raises :class:`TrainingDiverged`
+  (naming the step and the values) with the best-validation result so far; the log and
+  the checkpoints written until then stay as they were. Descriptors of the per-epoch passes
+  are checked too (non-finite token grids).
 * Hard negatives are mined once per epoch from the current similarities (the ``n_neg`` most
   similar negatives of each query); the positive is the most similar true reference.
 * Data order is a pure function of ``(seed, epoch)``; the per-epoch plan (order, positive,
@@ -26,6 +34,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
+import pathlib
 import time
 
 import jax
@@ -41,9 +50,7 @@ from eventgem_jax import checkpoint as ck
 from eventgem_jax.checkpoint import save_tree
 from eventgem_jax.errors import EventGemError
 from eventgem_jax.evaluation.metrics import recall_at_k
-from eventgem_jax.frames.build import GLOBAL_SPEC, iter_frames
-from eventgem_jax.fsutil import atomic_dir
-from eventgem_jax.models import ecdpt
+from eventgem_jax.fsutil import atomic_dir, atomic_write_file
 from eventgem_jax.models.gem import RUN_FORMAT, RUN_KIND, GemHead
 
 LOSSES = ("triplet", "contrastive", "ap")
@@ -56,7 +63,7 @@ class TrainConfig:
     loss: str = "triplet"
     whiten: bool = False
     p_init: float = 5.0
-    p_min: float = 1.0
+    p_min: float = 1.0        # p is projected onto [p_min, p_max] after every update (p_min >= 1)
     p_max: float = 20.0
     learning_rate: float = 0.05
     epochs: int = 20
@@ -205,9 +212,12 @@ def make_describe(graphdef, rest, *, batch_size: int = 256):
 
 
 def make_train_step(graphdef, rest, tx, *, cfg: TrainConfig):
-    """A plain ``jax.jit`` step ``(params, opt_state, q, pos, pos_valid, neg) -> (params, opt_state, loss)``.
+    """A plain ``jax.jit`` step ``(params, opt_state, q, pos, pos_valid, neg) -> (params, opt_state, loss, finite)``.
 
     ``q`` (B, h, w, c) query grids, ``pos`` (B, P, h, w, c), ``neg`` (B, K, h, w, c).
+    ``params`` and ``opt_state`` are donated. ``finite``: ``{"loss": bool, "grad": {name: bool},
+    "params": {name: bool}}`` (the updated parameters); when any is False the returned
+    parameters and optimiser state are the inputs, unchanged.
     """
 
     def loss_fn(params, q, pos, pos_valid, neg):
@@ -230,16 +240,44 @@ def make_train_step(graphdef, rest, tx, *, cfg: TrainConfig):
 
     def step(params, opt_state, q, pos, pos_valid, neg):
         loss, grads = jax.value_and_grad(loss_fn)(params, q, pos, pos_valid, neg)
-        updates, opt_state = tx.update(grads, opt_state, params)
-        params = optax.apply_updates(params, updates)
-        params["p"] = jnp.clip(params["p"], cfg.p_min, cfg.p_max)
-        return params, opt_state, loss
+        updates, new_opt = tx.update(grads, opt_state, params)
+        new = optax.apply_updates(params, updates)
+        new["p"] = jnp.clip(new["p"], cfg.p_min, cfg.p_max)  # clip(nan) is nan: the check below sees it
+        finite = {"loss": jnp.isfinite(loss),
+                  "grad": {k: jnp.all(jnp.isfinite(g)) for k, g in grads.items()},
+                  "params": {k: jnp.all(jnp.isfinite(v)) for k, v in new.items()}}
+        ok = jnp.all(jnp.stack(jax.tree.leaves(finite)))
+        keep = lambda n, o: jnp.where(ok, n, o)  # noqa: E731 - never step on a non-finite value
+        return jax.tree.map(keep, new, params), jax.tree.map(keep, new_opt, opt_state), loss, finite
 
     return jax.jit(step, donate_argnums=(0, 1))
 
 
 def _pure(state) -> dict:
     return jax.tree.map(np.asarray, nnx.to_pure_dict(state))
+
+
+class TrainingDiverged(EventGemError):
+    """A step met a non-finite loss, gradient or parameter; ``result`` is the best so far."""
+
+    def __init__(self, message: str, result: "TrainResult"):
+        super().__init__(message)
+        self.result = result
+
+
+def _diverged_message(step: int, epoch: int, batch: int, n_batches: int, loss: float, finite: dict,
+                      params: dict) -> str:
+    bad = []
+    if not finite["loss"]:
+        bad.append(f"loss {loss}")
+    grads = sorted(k for k, v in finite["grad"].items() if not v)
+    if grads:
+        bad.append(f"non-finite gradient of {', '.join(grads)}")
+    new = sorted(k for k, v in finite["params"].items() if not v)
+    if new:
+        bad.append(f"the update would make {', '.join(new)} non-finite")
+    return (f"training diverged at step {step} (epoch {epoch}, batch {batch}/{n_batches}): {'; '.join(bad)} "
+            f"(loss {loss}, p {float(params['p']):.6g} before the step); the update was not applied")
 
 
 # --------------------------------------------------------------------------- the loop
@@ -256,7 +294,8 @@ class TrainResult:
 
 
 def train(ref_tokens, qry_tokens, positives, near, *, val_tokens, val_gt, cfg: TrainConfig,
-          run_dir=None, max_steps: int | None = None, progress: bool = False, log=None) -> TrainResult:
+          run_dir=None, max_steps: int | None = None, progress: bool = False, log=None,
+          data: dict | None = None) -> TrainResult:
     """Trains :class:`GemHead` on cached token grids.
 
     Args:
@@ -271,9 +310,16 @@ def train(ref_tokens, qry_tokens, positives, near, *, val_tokens, val_gt, cfg: T
       max_steps: stop after this many steps in total (for interruption tests); None: no limit.
       progress: show a tqdm bar over steps.
       log: callable receiving each epoch's record (a JSON-serialisable dict).
+      data: what the token grids are (e.g. :func:`eventgem_jax.training.tokens.token_inputs` of
+        each traverse); stored with the checkpoints, so a run directory is resumed only on
+        the same data.
 
     Returns:
       :class:`TrainResult`.
+
+    Raises:
+      TrainingDiverged: at the first step whose loss, gradient or updated parameters are not
+        finite (nothing is applied or saved from that step on).
     """
 
     positives, near = check_ground_truth(positives, near)
@@ -293,26 +339,35 @@ def train(ref_tokens, qry_tokens, positives, near, *, val_tokens, val_gt, cfg: T
     graphdef, params_state, rest = nnx.split(head, nnx.Param, ...)
     params = _pure(params_state)
     tx = optax.adam(cfg.learning_rate)
-    opt_state = jax.tree.map(np.asarray, tx.init(params))
+    opt_state = jax.tree.map(np.asarray, tx.init(params))  # host copies: the checkpoint template
     rebuild = lambda pure: _rebuild(params_state, pure)
     describe = make_describe(graphdef, rest)
     step_fn = make_train_step(graphdef, rest, tx, cfg=cfg)
 
     memo = {}
 
+    def checked(p_pure, tokens, what):
+        d = describe(rebuild(p_pure), tokens)
+        bad = np.flatnonzero(~np.isfinite(d).all(axis=1))
+        if len(bad):
+            raise EventGemError(f"the {what} token grids give non-finite descriptors at windows "
+                                f"{bad[:10].tolist()}{' ...' if len(bad) > 10 else ''} (p {float(p_pure['p']):.6g}): "
+                                f"the token cache holds NaN or infinite values; delete it to recompute")
+        return d
+
     def ref_descriptors(p_pure):
         # mining at the start of epoch e uses the parameters validated at the end of e - 1
         key = b"".join(np.asarray(v).tobytes() for v in jax.tree.leaves(p_pure))
         if memo.get("key") != key:
-            memo["key"], memo["desc"] = key, describe(rebuild(p_pure), ref_tokens)
+            memo["key"], memo["desc"] = key, checked(p_pure, ref_tokens, "reference")
         return memo["desc"]
 
     def evaluate(p_pure):
-        dv = describe(rebuild(p_pure), val_tokens)
+        dv = checked(p_pure, val_tokens, "validation")
         return recall_at_k(ref_descriptors(p_pure) @ dv.T, val_gt)["recall_at"]
 
     def similarity(p_pure):
-        return ref_descriptors(p_pure) @ describe(rebuild(p_pure), qry_tokens).T
+        return ref_descriptors(p_pure) @ checked(p_pure, qry_tokens, "training query").T
 
     state = {"params": params, "opt_state": opt_state, "step": np.int64(0), "epoch": np.int32(0),
              "best_params": params, "best_r1": np.float64(-1.0), "best_epoch": np.int32(-1),
@@ -320,9 +375,10 @@ def train(ref_tokens, qry_tokens, positives, near, *, val_tokens, val_gt, cfg: T
     mgr = None
     history = []
     if run_dir is not None:
-        mgr = ck.TrainCheckpoints(os.path.join(os.fspath(run_dir), "checkpoints"), keep=cfg.keep,
-                                  meta={"kind": RUN_KIND, "format": RUN_FORMAT, "config": cfg.to_dict(),
-                                        "grid": list(shape)})
+        meta = {"kind": RUN_KIND, "format": RUN_FORMAT, "config": cfg.to_dict(), "grid": list(shape)}
+        if data is not None:
+            meta["data"] = data
+        mgr = ck.TrainCheckpoints(os.path.join(os.fspath(run_dir), "checkpoints"), keep=cfg.keep, meta=meta)
         if mgr.latest_step() is not None:
             first_plan = epoch_plan(np.zeros((R, Q), np.float32), positives, near, cfg=cfg, epoch=0)
             first_plan["start_step"] = np.int64(0)
@@ -332,6 +388,10 @@ def train(ref_tokens, qry_tokens, positives, near, *, val_tokens, val_gt, cfg: T
         if os.path.isfile(hist_path) and int(state["step"]) > 0:
             with open(hist_path, encoding="utf-8") as f:
                 history = [h for h in json.load(f) if h["epoch"] < int(state["epoch"])]
+    # the train state lives on the device from here on; best_params stays a host copy
+    # (copies: a donated buffer must never alias a host array still in use)
+    state["params"] = jax.tree.map(lambda a: jnp.array(a, copy=True), state["params"])
+    state["opt_state"] = jax.tree.map(lambda a: jnp.array(a, copy=True), state["opt_state"])
 
     bar = None
     if progress:
@@ -358,11 +418,13 @@ def train(ref_tokens, qry_tokens, positives, near, *, val_tokens, val_gt, cfg: T
                 q = _gather(qry_tokens, plan["query"][sl])
                 pos = _gather(ref_tokens, plan["pos"][sl])
                 neg = _gather(ref_tokens, plan["neg"][sl])
-                p_new, o_new, loss = step_fn(jax.tree.map(jnp.asarray, state["params"]),
-                                             jax.tree.map(jnp.asarray, state["opt_state"]),
-                                             q, pos, plan["pos_valid"][sl], neg)
-                state["params"] = jax.tree.map(np.asarray, p_new)
-                state["opt_state"] = jax.tree.map(np.asarray, o_new)
+                state["params"], state["opt_state"], loss, finite = step_fn(
+                    state["params"], state["opt_state"], q, pos, plan["pos_valid"][sl], neg)
+                loss, finite = jax.device_get((loss, finite))
+                if not all(jax.tree.leaves(finite)):
+                    result = _result(state, history)
+                    raise TrainingDiverged(_diverged_message(int(state["step"]) + 1, epoch, i + 1, n_steps,
+                                                             float(loss), finite, state["params"]), result)
                 state["step"] = np.int64(int(state["step"]) + 1)
                 losses.append(float(loss))
                 if bar is not None:
@@ -376,7 +438,7 @@ def train(ref_tokens, qry_tokens, positives, near, *, val_tokens, val_gt, cfg: T
             r1 = float(rec[1])
             improved = r1 > float(state["best_r1"])
             if improved:
-                state["best_params"] = jax.tree.map(np.copy, state["params"])
+                state["best_params"] = jax.device_get(state["params"])  # a host copy: the device ones are donated
                 state["best_r1"] = np.float64(r1)
                 state["best_epoch"] = np.int32(epoch)
                 state["bad_epochs"] = np.int32(0)
@@ -393,8 +455,7 @@ def train(ref_tokens, qry_tokens, positives, near, *, val_tokens, val_gt, cfg: T
             if int(state["bad_epochs"]) >= cfg.patience:
                 stopped = True
             if mgr is not None:
-                if run_dir is not None:
-                    _write_json_atomic(os.path.join(os.fspath(run_dir), "history.json"), history)
+                _write_json(os.path.join(os.fspath(run_dir), "history.json"), history)
                 if improved or int(state["step"]) % cfg.save_every == 0 or stopped or epoch + 1 == cfg.epochs:
                     mgr.save(int(state["step"]), state, overwrite=True)
     finally:
@@ -402,11 +463,15 @@ def train(ref_tokens, qry_tokens, positives, near, *, val_tokens, val_gt, cfg: T
             bar.close()
         if mgr is not None:
             mgr.close()
+    return _result(state, history)
+
+
+def _result(state, history) -> TrainResult:
     best = state["best_params"] if int(state["best_epoch"]) >= 0 else state["params"]
     best_rec = next((h["val_recall"] for h in history if h["epoch"] == int(state["best_epoch"])), {})
     return TrainResult(p=float(best["p"]), params=jax.tree.map(np.asarray, best),
                        best_recall={int(k): v for k, v in best_rec.items()}, best_epoch=int(state["best_epoch"]),
-                       history=history, steps=int(state["step"]))
+                       history=list(history), steps=int(state["step"]))
 
 
 def _gather(tokens, idx: np.ndarray) -> np.ndarray:
@@ -421,61 +486,12 @@ def _rebuild(template, pure):
     return st
 
 
-def _write_json_atomic(path, obj) -> None:
-    tmp = f"{path}.tmp{os.getpid()}"
-    with open(tmp, "w", encoding="utf-8") as f:
-        json.dump(obj, f, indent=1)
-    os.replace(tmp, path)
+def _write_json(path, obj) -> None:
+    text = json.dumps(obj, indent=1)
+    atomic_write_file(path, lambda tmp: pathlib.Path(tmp).write_text(text, encoding="utf-8"))
 
 
-# --------------------------------------------------------------------------- token-grid cache
-
-
-def token_grids(source_factory, weights_dir, *, window_kw: dict, cache_path=None, batch_size: int = 16,
-                progress: bool = False) -> np.ndarray:
-    """(n, h, w, c) float16 backbone token grids of every window of a traverse, cached.
-
-    The frozen ECDPT backbone (``EcdptGeM.backbone``, features before GeM) runs under one jit
-    per batch. With ``cache_path`` (a ``.npy``) the grids are written once (atomically, with a
-    ``.json`` key of weights and window options beside it) and memory-mapped on later calls;
-    a key mismatch recomputes.
-    """
-
-    key = {"weights": os.path.abspath(os.fspath(weights_dir)), "window": {k: (v.tolist() if isinstance(v, np.ndarray)
-                                                                              else v) for k, v in window_kw.items()},
-           "dtype": "float16"}
-    key = json.loads(json.dumps(key, default=str))
-    if cache_path is not None:
-        cache_path = os.fspath(cache_path)
-        key_path = cache_path[:-4] + ".json" if cache_path.endswith(".npy") else cache_path + ".json"
-        if os.path.isfile(cache_path) and os.path.isfile(key_path):
-            with open(key_path, encoding="utf-8") as f:
-                if json.load(f) == key:
-                    return np.load(cache_path, mmap_mode="r")
-    model, _ = ecdpt.load(weights_dir)
-    graphdef, state = nnx.split(model.backbone)
-
-    @jax.jit
-    def forward(state, x):
-        return nnx.merge(graphdef, state)(x).astype(jnp.float16)
-
-    out = []
-    for b in iter_frames(source_factory(), GLOBAL_SPEC, batch_size=batch_size, progress=progress, **window_kw):
-        x = np.asarray(b.frames)
-        n = len(x)
-        if n < batch_size:  # one compiled shape
-            x = np.concatenate([x, np.zeros((batch_size - n, *x.shape[1:]), x.dtype)])
-        out.append(np.asarray(forward(state, x))[:n])
-    if not out:
-        raise EventGemError("the traverse has no windows")
-    grids = np.concatenate(out)
-    if cache_path is not None:
-        os.makedirs(os.path.dirname(os.path.abspath(cache_path)), exist_ok=True)
-        tmp = f"{cache_path}.tmp{os.getpid()}.npy"
-        np.save(tmp, grids)
-        os.replace(tmp, cache_path)
-        _write_json_atomic(key_path, key)
-    return grids
+# --------------------------------------------------------------------------- results
 
 
 def save_result(run_dir, result: TrainResult, *, cfg: TrainConfig) -> None:
@@ -484,7 +500,7 @@ def save_result(run_dir, result: TrainResult, *, cfg: TrainConfig) -> None:
     run_dir = os.fspath(run_dir)
     with atomic_dir(os.path.join(run_dir, "gem_params"), create=False) as tmp:
         save_tree(tmp, {k: np.asarray(v) for k, v in result.params.items()})
-    _write_json_atomic(os.path.join(run_dir, "gem.json"),
+    _write_json(os.path.join(run_dir, "gem.json"),
                        {"kind": RUN_KIND, "format": RUN_FORMAT, "p": result.p, "whiten": cfg.whiten,
                         "best_epoch": result.best_epoch, "best_val_recall": {str(k): v for k, v in
                                                                              result.best_recall.items()},
@@ -506,7 +522,7 @@ def plot_history(history: list, path) -> None:
     ax2.set_ylabel("validation Recall@1", color="tab:red")
     ax2.set_ylim(0, 1.02)
     fig.tight_layout()
-    tmp = f"{os.fspath(path)}.tmp{os.getpid()}.png"
-    fig.savefig(tmp, dpi=100)
-    plt.close(fig)
-    os.replace(tmp, path)
+    try:
+        atomic_write_file(path, lambda tmp: fig.savefig(tmp, dpi=100), suffix=".png")
+    finally:
+        plt.close(fig)

@@ -3,7 +3,7 @@
 Run from the repository root, on a finished ``eventgem train-gem`` run (it reuses the run's
 cached float16 token grids and ground truth: reference vs the held-out validation query)::
 
-    PYTHONPATH=$PWD python experiments/gem_p_ablation.py RUN_DIR [--p 1 2.5 5 7.5 10] [--out TABLE.md]
+    PYTHONPATH=$PWD python experiments/gem_p_ablation.py RUN_DIR [--p 1 2.5 3 4 5 7.5 10] [--out TABLE.md]
 
 Prints (and with ``--out`` writes) a markdown table of Recall@1/5/10 for the global stage
 (GeM -> L2 -> cosine) at each fixed p, then the learned p (and whitening, if trained).
@@ -31,7 +31,7 @@ def describe(head, tokens, batch=256):
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("run_dir")
-    ap.add_argument("--p", type=float, nargs="+", default=[1.0, 2.5, 5.0, 7.5, 10.0])
+    ap.add_argument("--p", type=float, nargs="+", default=[1.0, 2.5, 3.0, 4.0, 5.0, 7.5, 10.0])
     ap.add_argument("--out", default=None, help="write the markdown table here")
     a = ap.parse_args(argv)
     tok = os.path.join(a.run_dir, "tokens")

@@ -455,3 +455,40 @@ def test_train_gem_does_not_reuse_another_recordings_token_grids(recordings, cap
                                rtol=2e-3, atol=2e-3)
     # ... and the run directory's checkpoints, trained on a, are not resumed on d
     assert rc == 2 and "checkpoints of a different run" in capsys.readouterr().err
+
+
+def test_train_gem_command_exits_2_on_divergence_and_keeps_the_best_epoch(recordings, tmp_path, monkeypatch,
+                                                                           capsys):
+    """A NaN forced into the batches after epoch 0's validation: exit 2, the message names the
+    step, gem.json holds epoch 0's head, log.jsonl its line."""
+    import eventgem_jax.training.gem as G
+    from eventgem_jax.cli import main
+    from eventgem_jax.models.gem import load_gem
+
+    d = recordings
+    poisoned = {"on": False}
+    real_gather, real_recall = G._gather, G.recall_at_k
+
+    def gather(tokens, idx):
+        out = real_gather(tokens, idx)
+        return np.full_like(out, np.nan) if poisoned["on"] else out
+
+    def recall(*a, **k):
+        poisoned["on"] = True
+        return real_recall(*a, **k)
+
+    monkeypatch.setattr(G, "_gather", gather)
+    monkeypatch.setattr(G, "recall_at_k", recall)
+    run = tmp_path / "run"
+    rc = main(["train-gem", "--dataset", "generic", "--reference", str(d / "a.npz"), "--query", str(d / "b.npz"),
+               "--val-query", str(d / "c.npz"), "--reference-pose", str(d / "a.csv"), "--query-pose", str(d / "b.csv"),
+               "--val-query-pose", str(d / "c.csv"), "--tolerance-m", "5", "--weights", str(d / "w"), "--epochs", "3",
+               "--batch-size", "4", "--negatives", "2", "--quiet", "--out", str(run)])
+    err = capsys.readouterr().err
+    assert rc == 2
+    assert "training diverged at step" in err and "(epoch 1, batch 1/" in err and "loss nan" in err, err
+    assert "the best epoch so far (epoch 0" in err
+    lines = [json.loads(s) for s in (run / "log.jsonl").read_text().splitlines()]
+    assert [r["epoch"] for r in lines] == [0]
+    p, _ = load_gem(run)
+    assert p == pytest.approx(lines[0]["p"], abs=1e-6) and np.isfinite(p)

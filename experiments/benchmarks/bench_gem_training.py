@@ -1,7 +1,10 @@
 """GeM-exponent training speed on cached token grids: steps/s, time per epoch, peak memory.
 
     PYTHONPATH=$PWD python experiments/benchmarks/bench_gem_training.py [--refs 13000] [--queries 15000]
-        [--steps 30] [--loss triplet] [--whiten] [--out experiments/results/gem_training.json]
+        [--steps 30] [--loop-steps 40] [--loss triplet] [--whiten] [--out experiments/results/gem_training.json]
+
+Runs against whichever package is first on PYTHONPATH (the same script measured the code
+before and after a change: see experiments/results/gem_training.md).
 
 Synthetic float16 (n, 14, 14, 384) grids (the size of a Brisbane-Event-VPR traverse pair by
 default), memory-mapped from a temporary .npy as the training cache is. Measured, each in
@@ -10,6 +13,9 @@ losses, 4 positives for AP) as the median over ``--steps`` steps after compilati
 all references and queries (GeM + L2, the per-epoch pass that mining and validation need);
 mining (similarity matrix + per-query top-k). Time per epoch = ceil(Q / 32) steps (the grids gathered from the memory map included) + describe +
 mining (the validation pass is describe of the validation traverse plus Recall@K, not counted).
+The training loop itself (:func:`train`: the step plus the batch gathers from the memory map,
+the host transfers and the per-step checks) is timed as the difference of two runs that stop
+after ``2`` and ``2 + --loop-steps`` steps, so compilation, describing and mining cancel.
 Peak memory is the process's peak RSS (``ru_maxrss``); it counts the pages of the memory-mapped
 grids that were touched (file-backed, reclaimable), so it overstates the anonymous memory.
 """
@@ -17,6 +23,7 @@ grids that were touched (file-backed, reclaimable), so it overstates the anonymo
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import resource
@@ -37,6 +44,7 @@ from eventgem_jax.training.gem import (
     epoch_plan,
     make_describe,
     make_train_step,
+    train,
 )
 
 
@@ -54,6 +62,7 @@ def main(argv=None) -> int:
     ap.add_argument("--refs", type=int, default=13000)
     ap.add_argument("--queries", type=int, default=15000)
     ap.add_argument("--steps", type=int, default=30)
+    ap.add_argument("--loop-steps", type=int, default=40)
     ap.add_argument("--loss", default="triplet", choices=("triplet", "contrastive", "ap"))
     ap.add_argument("--whiten", action="store_true")
     ap.add_argument("--out", default=None)
@@ -94,15 +103,25 @@ def main(argv=None) -> int:
             sl = slice(i * B, (i + 1) * B)
             qi, pi, ni = plan["query"][sl], plan["pos"][sl], plan["neg"][sl]
             q, p_, n_ = _gather(qry, qi), _gather(ref, pi), _gather(ref, ni)
-            params, opt, loss = step(params, opt, q, p_, plan["pos_valid"][sl], n_)
+            params, opt, loss = step(params, opt, q, p_, plan["pos_valid"][sl], n_)[:3]
             jax.block_until_ready(loss)
             times.append(time.perf_counter() - t)
         step_s = float(np.median(times[1:]))  # the first includes compilation
         n_steps = -(-Q // B)
         epoch_s = n_steps * step_s + describe_s + mine_s
+        loop = {}
+        nv = min(Q, 512)
+        for k in (2, 2 + a.loop_steps):
+            t = time.perf_counter()
+            r = train(ref, qry, pos, near, val_tokens=qry[:nv], val_gt=pos[:, :nv],
+                      cfg=dataclasses.replace(cfg, epochs=1), max_steps=k)
+            loop[k] = (time.perf_counter() - t, r.steps)
+        (t_a, s_a), (t_b, s_b) = loop.values()
+        loop_step_s = (t_b - t_a) / (s_b - s_a)
     peak_gib = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20
     res = {"refs": R, "queries": Q, "grid": [14, 14, 384], "dtype": "float16", "loss": a.loss, "whiten": a.whiten,
            "batch": B, "negatives": cfg.n_neg, "step_s_median": step_s, "steps_per_s": 1 / step_s,
+           "loop_step_s": loop_step_s, "loop_steps_per_s": 1 / loop_step_s, "loop_steps": a.loop_steps,
            "steps_per_epoch": n_steps, "describe_all_s": describe_s, "mining_s": mine_s, "epoch_s": epoch_s,
            "peak_rss_gib": peak_gib, "cpus": os.cpu_count(), "jax": jax.__version__,
            "synthetic_generation_s": gen_s}

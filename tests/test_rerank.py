@@ -16,18 +16,20 @@ from conftest import shared_path
 from scipy.stats import spearmanr
 
 from eventgem_jax.errors import EventGemError
+from eventgem_jax.frames.resize import area_resize
 from eventgem_jax.rerank.fusion import (
     DepthRerankConfig,
     KeypointRerankConfig,
     KeypointSet,
-    area_resize,
     depth_ssim,
     depth_ssim_thumb,
+    depth_thumbnails,
     fuse_depth,
     fuse_inliers,
     keypoint_inliers,
     masked_percentile,
     rerank_depth,
+    rerank_depth_thumbs,
     rerank_keypoints,
     shortlist,
     ssim_map,
@@ -332,8 +334,35 @@ def test_depth_bad_input(case):
         dq[:] = np.nan
     elif case == "inf":
         dr[:] = np.inf
-    ssim, err = depth_ssim(dq, dr)
+    ssim, err = depth_ssim(dq, dr, config=DepthRerankConfig(constant="invalid"))
     assert float(err) == 1.0 and float(ssim) == 0.0
+    if case != "constant":  # the authors' rule differs only for a constant map
+        assert float(depth_ssim(dq, dr)[1]) == 1.0
+
+
+def test_constant_depth_maps_as_the_authors_normalise_them():
+    """normalize_depth divides by 1 when p99 <= p1: two constant maps are finite, err 0; a constant
+    against a varying map gets the SSIM of its (all-zero) normalisation, as skimage computes it."""
+    from skimage.metrics import structural_similarity
+
+    _, dr = _depth_pair(4, shape=(224, 224))
+    # 224 = 8 x 28: OpenCV's INTER_AREA keeps a constant map exactly constant (at 240x346 its float32
+    # weights leave a few-ulp ripple, which the authors' code would divide by its own span).
+    c2, c4 = np.full((224, 224), 2.0, np.float32), np.full((224, 224), 4.0, np.float32)
+    for a, b in ((c2, c4), (c2, dr)):
+        ssim, err = depth_ssim(a, b)
+        q = cv2.resize(a, (28, 28), interpolation=cv2.INTER_AREA)
+        r = cv2.resize(b, (28, 28), interpolation=cv2.INTER_AREA)
+        m = (q > 0) & (r > 0)
+
+        def norm(d):
+            v1, v99 = np.percentile(d[m], [1, 99])
+            return np.clip((d - v1) / (v99 - v1 if v99 > v1 else 1.0), 0, 1)
+
+        _, s = structural_similarity(norm(r), norm(q), full=True, data_range=1.0, win_size=7)
+        assert np.isfinite(float(err)) and abs(float(err) - (1.0 - s[m].mean())) < 1e-5
+    assert float(depth_ssim(c2, c4)[1]) == pytest.approx(0.0, abs=1e-6)
+    assert float(depth_ssim(c2, c4, config=DepthRerankConfig(constant="invalid"))[1]) == 1.0
 
 
 def test_rerank_depth_fuses_and_sorts():
@@ -354,11 +383,10 @@ def test_rerank_depth_fuses_and_sorts():
         order = np.argsort(exp[a], kind="stable")
         np.testing.assert_array_equal(np.asarray(new_idx)[a], idx[a, order])
         np.testing.assert_allclose(np.asarray(new_dist)[a], exp[a, order], rtol=1e-5)
-    # Thumbnails give the same result as full maps.
-    from eventgem_jax.rerank.fusion import depth_thumbnails
-
-    t = rerank_depth(idx, dist, depth_thumbnails(q), depth_thumbnails(maps))
-    np.testing.assert_array_equal(np.asarray(t[0]), np.asarray(new_idx))
+    # The thumbnails path gives the very same result as the maps.
+    t = rerank_depth_thumbs(idx, dist, depth_thumbnails(q), depth_thumbnails(maps), return_err=True)
+    for got, want in zip(t, (new_idx, new_dist, err)):
+        np.testing.assert_array_equal(np.asarray(got), np.asarray(want))
 
 
 def test_depth_jit_equals_eager_and_bad_shapes():
@@ -370,6 +398,8 @@ def test_depth_jit_equals_eager_and_bad_shapes():
         rerank_depth(np.zeros((1, 2), np.int32), np.zeros((1, 2), np.float32), dq, np.stack([dr, dr]))
     with pytest.raises(EventGemError, match="lie in"):
         rerank_depth(np.array([[0, 2]], np.int32), np.zeros((1, 2), np.float32), dq[None], np.stack([dr, dr]))
+    with pytest.raises(EventGemError, match=r"\(q, 28, 28\) query"):  # maps, not thumbnails
+        rerank_depth_thumbs(np.zeros((1, 2), np.int32), np.zeros((1, 2), np.float32), dq[None], np.stack([dr, dr]))
     with pytest.raises(EventGemError):
         area_resize(jnp.zeros((10, 10)), (28, 28))
     assert DepthRerankConfig() == DepthRerankConfig() and hash(DepthRerankConfig())

@@ -46,19 +46,30 @@ from tqdm import tqdm
 from eventgem_jax.checkpoint import save_weights, str_keys
 from eventgem_jax.errors import EventGemError
 from eventgem_jax.frames import representations as R
-from eventgem_jax.frames.build import GLOBAL_SPEC, KEYPOINT_SPEC, depth_spec, expected_windows, iter_frames
+from eventgem_jax.frames.build import (
+    EVENTVLAD_SPEC,
+    GLOBAL_SPEC,
+    KEYPOINT_SPEC,
+    depth_spec,
+    expected_windows,
+    iter_frames,
+)
 from eventgem_jax.models import depthanyevent, ecdpt, superevent
 from eventgem_jax.models.depthanyevent import DepthAnyEvent, DepthAnyEventConfig
 from eventgem_jax.models.ecdpt import EcdptConfig, EcdptGeM
+from eventgem_jax.models.eventvlad import EventVLADNet, VladConfig
+from eventgem_jax.models.eventvlad_denoiser import DenoiserConfig, EventDenoiser
 from eventgem_jax.models.gem import apply_gem
 from eventgem_jax.models.superevent import SuperEvent, SuperEventConfig
 from eventgem_jax.rerank import fusion as RR
 from eventgem_jax.rerank.fusion import KeypointSet, keypoint_matches
 from eventgem_jax.stages.depth import DepthPredictor, network_size
+from eventgem_jax.stages.eventvlad import EventVLAD
 from eventgem_jax.stages.keypoints import KeypointExtractor
 from eventgem_jax.stages.retrieval import DescriptorExtractor
 
 MODELS = ("ecdpt", "superevent", "depthanyevent")
+EVENTVLAD_MODELS = ("eventvlad-denoiser", "eventvlad-netvlad")  # not in MODELS: written only when asked for
 CONVERT_HINT = "python -m weights_convert {model} SRC {dir}"
 
 
@@ -130,13 +141,19 @@ class Timed:
         return stage_stats(self.totals().get(stage, 0.0), self.per_window.get(stage))
 
 
+def latency_stats(seconds) -> dict:
+    """``samples`` and the mean / median / p95 / max in ms of per-window seconds (None without
+    samples): the one summary of timings that ``evaluate`` and ``localize`` both report."""
+    ms = np.asarray(seconds, np.float64) * 1e3
+    if not len(ms):
+        return {"samples": 0, "mean_ms": None, "median_ms": None, "p95_ms": None, "max_ms": None}
+    return {"samples": len(ms), "mean_ms": float(ms.mean()), "median_ms": float(np.median(ms)),
+            "p95_ms": float(np.percentile(ms, 95)), "max_ms": float(ms.max())}
+
+
 def stage_stats(total_s: float, per_window=None) -> dict:
-    """total_s, and mean / median / p95 (ms) over per-window samples (None without samples)."""
-    row = np.asarray([] if per_window is None else per_window, np.float64)
-    if not len(row):
-        return {"total_s": total_s, "samples": 0, "mean_ms": None, "median_ms": None, "p95_ms": None}
-    return {"total_s": total_s, "samples": len(row), "mean_ms": 1000 * float(row.mean()),
-            "median_ms": 1000 * float(np.median(row)), "p95_ms": 1000 * float(np.percentile(row, 95))}
+    """total_s, and :func:`latency_stats` of the per-window samples."""
+    return {"total_s": total_s, **latency_stats([] if per_window is None else per_window)}
 
 
 def _progress_bar(source, window_kw, desc, initial, enabled):
@@ -237,6 +254,39 @@ def global_descriptors(source_factory, weights_dir, *, window_kw: dict, timer: T
     out = _run_stage("global", source_factory, GLOBAL_SPEC, window_kw, timer, batch_size, make, cache=cache,
                      progress=progress)
     return out["descriptors"], out["t_start_us"]
+
+
+def eventvlad_descriptors(source_factory, denoiser_dir, netvlad_dir, *, window_kw: dict, timer: Timed,
+                          batch_size: int = 16, cache=None, progress: str | None = None) -> dict:
+    """EventVLAD descriptors of every window of a traverse (:mod:`eventgem_jax.stages.eventvlad`).
+
+    Returns ``descriptors`` (n, D) float32, ``valid`` (n,) bool and ``t_start_us`` (n,): row j
+    describes window j, from the triplet (j - 1, j, j + 1); the first and last window have no
+    triplet (``valid`` False, zeros). The stage's state is the last two denoiser images, so a
+    partial cache resumes exactly.
+    """
+
+    def make():
+        ev = EventVLAD.load(denoiser_dir, netvlad_dir, batch_size=batch_size)
+
+        def compute(frames, state):
+            imgs = ev.images(frames)
+            held = imgs if state is None else jnp.concatenate([state, imgs])
+            n = frames.shape[0]
+            rows, valid = np.zeros((n, ev.dim), np.float32), np.zeros(n, bool)
+            if held.shape[0] >= 3:  # row i: the triplet that ends at frame i
+                desc = ev.describe_images(held)
+                rows[n - len(desc):], valid[n - len(desc):] = desc, True
+            return {"descriptors": rows, "valid": valid}, held[-2:]
+
+        return compute, lambda leaves: jnp.asarray(leaves[0])
+
+    out = _run_stage("eventvlad", source_factory, EVENTVLAD_SPEC, window_kw, timer, batch_size, make, cache=cache,
+                     progress=progress)
+    # The triplet ending at frame i describes its centre, window i - 1.
+    desc, valid = np.zeros_like(out["descriptors"]), np.zeros_like(out["valid"])
+    desc[:-1], valid[:-1] = out["descriptors"][1:], out["valid"][1:]
+    return {"descriptors": desc, "valid": valid, "t_start_us": out["t_start_us"]}
 
 
 def keypoint_sets(source_factory, weights_dir, *, height: int, width: int, window_kw: dict, timer: Timed,
@@ -350,13 +400,13 @@ def eventgem_rank(sim: np.ndarray, kp_ref=None, kp_qry=None, depth_ref=None, dep
         out["keypoints"] = _write_back(sim, idx, d)
     if depth_ref is not None:
         t0 = time.perf_counter()
-        thumbs_r = RR.depth_thumbnails(depth_ref)
+        thumbs_r = jax.block_until_ready(RR.depth_thumbnails(depth_ref))  # once, not per query batch
         timer.add("depth_rerank", time.perf_counter() - t0, (0, n_q))
         new_i, new_d = [], []
         for s in range(0, n_q, config.query_batch):
             t0 = time.perf_counter()
             e = min(s + config.query_batch, n_q)
-            i2, d2 = RR.rerank_depth(idx[s:e], d[s:e], RR.depth_thumbnails(depth_qry[s:e]), thumbs_r)
+            i2, d2 = RR.rerank_depth_thumbs(idx[s:e], d[s:e], RR.depth_thumbnails(depth_qry[s:e]), thumbs_r)
             new_i.append(np.asarray(i2))
             new_d.append(np.asarray(d2))
             timer.add("depth_rerank", time.perf_counter() - t0, (s, e))
@@ -450,12 +500,19 @@ def write_random_weights(root, *, seed: int = 0, models=MODELS, small: bool = Fa
         elif m == "superevent":
             cfg = SuperEventConfig()
             params, conf = pure(lambda: SuperEvent(cfg, rngs=nnx.Rngs(seed))), cfg.to_dict()
+        elif m == "eventvlad-denoiser":
+            cfg = DenoiserConfig(base_channels=4, dncnn_filters=8) if small else DenoiserConfig()
+            params, conf = pure(lambda: EventDenoiser(cfg, rngs=nnx.Rngs(seed))), cfg.to_dict()
+        elif m == "eventvlad-netvlad":
+            cfg = VladConfig(num_clusters=8, dim=32, vgg_widths=(4, 8, 8, 16, 16), fc_width=32) if small \
+                else VladConfig()
+            params, conf = pure(lambda: EventVLADNet(cfg, rngs=nnx.Rngs(seed))), cfg.to_dict()
         elif m == "depthanyevent":
             cfg = depth_config if isinstance(depth_config, DepthAnyEventConfig) \
                 else DepthAnyEventConfig(**(depth_config or {}))
             params, conf = pure(lambda: DepthAnyEvent(cfg, rngs=nnx.Rngs(seed))), cfg.to_json()
         else:
-            raise EventGemError(f"unknown model {m!r}; expected one of {MODELS}")
+            raise EventGemError(f"unknown model {m!r}; expected one of {MODELS + EVENTVLAD_MODELS}")
         save_weights(d, params, model=m, config=conf, source="random-init (no trained weights)",
                      overwrite=overwrite)
         out[m] = d

@@ -290,3 +290,116 @@ def test_evaluate_e2vid_apgem_against_the_stages(weights_root, model, tmp_path, 
     doc_b = json.loads((tmp_path / "b" / "results.json").read_text())
     assert doc_b["methods"]["e2vid-apgem"]["recall_at"] == doc["methods"]["e2vid-apgem"]["recall_at"]
     assert "hit" in json.dumps(doc_b)
+
+
+# --------------------------------------------------------------------------- eventgem evaluate --method apgem
+
+
+def _small_apgem_weights(root):
+    """A --weights folder holding apgem/: a one-block-a-stage ResNet, 16-d FC, random PCA."""
+    from flax import nnx
+
+    from eventgem_jax.checkpoint import model_tree, save_weights
+    from eventgem_jax.models import apgem
+
+    cfg = apgem.APGeMConfig(layers=(1, 1, 1, 1), out_dim=16)
+    net = apgem.APGeM(cfg, rngs=nnx.Rngs(0))
+    rng = np.random.default_rng(3)
+    white = {"mean": rng.normal(0, 0.1, 16), "components": np.linalg.qr(rng.normal(size=(16, 16)))[0],
+             "explained_variance": rng.uniform(0.5, 2.0, 16)}
+    params = {k: np.asarray(v) for k, v in _flat(model_tree(net)).items()}
+    save_weights(root / "apgem", _unflat(params), model="apgem", config=cfg.to_dict(),
+                 extra={apgem.WHITEN_FILE: white})
+    return root
+
+
+def _flat(tree, prefix=()):
+    out = {}
+    for k, v in tree.items():
+        out.update(_flat(v, prefix + (k,)) if isinstance(v, dict) else {prefix + (k,): v})
+    return out
+
+
+def _unflat(flat):
+    out = {}
+    for path, v in flat.items():
+        d = out
+        for k in path[:-1]:
+            d = d.setdefault(k, {})
+        d[path[-1]] = v
+    return out
+
+
+@pytest.mark.slow
+def test_evaluate_apgem_on_image_folders(tmp_path, capsys):
+    """``--method apgem`` on RGB and gray PNG folders of mixed sizes = AP-GeM run by hand, one
+    image at a time, on the images as PIL reads them (an independent reader: checks the BGR ->
+    RGB order, the gray replication and the alpha drop)."""
+    import cv2
+    from PIL import Image
+
+    from eventgem_jax.cli import main
+    from eventgem_jax.models import apgem
+
+    rng = np.random.default_rng(0)
+    data = tmp_path / "data"
+    (data / "ref").mkdir(parents=True)
+    (data / "qry").mkdir()
+    # Reference: RGB of two sizes and one RGBA; query: grayscale of another size.
+    for i, (h, w) in enumerate([(64, 80), (48, 64), (64, 80)]):
+        cv2.imwrite(str(data / "ref" / f"{i:03d}.png"), rng.integers(0, 256, (h, w, 3), dtype=np.uint8))
+    cv2.imwrite(str(data / "ref" / "003.png"), rng.integers(0, 256, (40, 56, 4), dtype=np.uint8))
+    for i in range(3):
+        cv2.imwrite(str(data / "qry" / f"{i:03d}.png"), rng.integers(0, 256, (56, 72), dtype=np.uint8))
+    np.save(data / "GT.npy", np.eye(4, 3, dtype=bool))
+    weights = _small_apgem_weights(tmp_path / "w")
+    base = ["evaluate", "--dataset", "frames", "--data-root", str(data), "--reference", "ref", "--query", "qry",
+            "--weights", str(weights), "--quiet", "--no-cache"]
+    assert main(base + ["--method", "apgem", "--out", str(tmp_path / "o")]) == 0
+    got = np.load(tmp_path / "o" / "similarity_apgem.npy")
+
+    (net, white), _ = apgem.load(weights / "apgem")
+
+    def by_hand(folder):
+        files = sorted((data / folder).glob("*.png"))
+        return np.concatenate([apgem.describe(net, white, np.asarray(Image.open(f).convert("RGB"))[None])
+                               for f in files])
+
+    want = by_hand("ref") @ by_hand("qry").T
+    assert got.shape == (4, 3)
+    np.testing.assert_allclose(got, want, atol=1e-5)  # float32 batch-of-2 vs batch-of-1 rounding
+    assert np.abs(want).max() > 0.05  # not a degenerate (all-zero) similarity
+    doc = json.loads((tmp_path / "o" / "results.json").read_text())
+    assert doc["methods"]["apgem"]["stages"]["apgem"]["samples"] == 3  # the query side's images
+    # The count-frame baselines refuse the mixed sizes; SAD is fine once they agree.
+    assert main(base + ["--method", "sad", "--out", str(tmp_path / "s")]) == 2
+    assert "different sizes" in capsys.readouterr().err
+    # apgem+rerank: no such row (a frames dataset has no events for SuperEvent's keypoints).
+    with pytest.raises(SystemExit):
+        main(base + ["--method", "apgem+rerank", "--out", str(tmp_path / "r")])
+    assert "invalid choice" in capsys.readouterr().err
+    # An unreadable PNG, a 16-bit PNG: clear errors.
+    (data / "qry" / "001.png").write_bytes(b"not a png")
+    assert main(base + ["--method", "apgem", "--out", str(tmp_path / "u")]) == 2
+    assert "001.png: not a readable image" in capsys.readouterr().err
+    cv2.imwrite(str(data / "qry" / "001.png"), np.zeros((56, 72), np.uint16))
+    assert main(base + ["--method", "apgem", "--out", str(tmp_path / "v")]) == 2
+    assert "8-bit" in capsys.readouterr().err
+
+
+def test_apgem_needs_frames_and_e2vid_apgem_needs_events(tmp_path, capsys):
+    import cv2
+
+    from eventgem_jax.cli import main
+
+    for name in ("r", "q"):
+        (tmp_path / name).mkdir()
+        for i in range(2):
+            cv2.imwrite(str(tmp_path / name / f"{i}.png"), np.full((40, 40), 10 * i, np.uint8))
+    np.save(tmp_path / "GT.npy", np.eye(2, dtype=bool))
+    (tmp_path / "w" / "e2vid").mkdir(parents=True)
+    (tmp_path / "w" / "apgem").mkdir()
+    assert main(["evaluate", "--dataset", "frames", "--data-root", str(tmp_path), "--reference", "r", "--query", "q",
+                 "--weights", str(tmp_path / "w"), "--method", "e2vid-apgem", "--out", str(tmp_path / "o"),
+                 "--quiet", "--no-cache"]) == 2
+    assert "needs event traverses" in capsys.readouterr().err

@@ -90,8 +90,9 @@ class TraverseData:
     """One side of the evaluation as a method sees it.
 
     ``count_batches()`` yields (n, H, W) float32 event-count frames (both polarities summed) in
-    window order, re-reading the events each call (frames datasets: slices of the array); it
-    adds the time it spends to ``stage_seconds["representations"]``.
+    window order, re-reading the events each call (frames datasets: slices of
+    :meth:`~eventgem_jax.evaluation.datasets.Traverse.count_frames`); it adds the time it spends
+    to ``stage_seconds["representations"]``.
     """
 
     traverse: object
@@ -105,8 +106,8 @@ class TraverseData:
 
     def count_batches(self) -> Iterator[np.ndarray]:
         t0 = time.perf_counter()
-        frames = self.traverse.frames
-        if frames is not None:
+        if self.traverse.events_path is None:
+            frames = self.traverse.count_frames()
             stop = len(frames) if self.max_windows is None else min(len(frames), self.max_windows)
             self.n = stop
             for i in range(0, stop, self.batch_size):

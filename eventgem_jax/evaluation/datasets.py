@@ -23,8 +23,11 @@ Event-LAB, ``datasets/*.yaml``, ``datasets/dataloader.py``, ``datasets/groundtru
     any event file :func:`open_events` reads plus a pose CSV with a header: a time column
     (``t``/``time``/``timestamp``...) and ``lat``,``lon`` or ``x``,``y``.
 ``frames``
-    ``ROOT/NAME/*.png`` sorted by name (ready frames; channels summed if colour), ground truth
-    ``ROOT/GT.npy`` (refs x queries) or a given file; see :func:`load_frames_traverse_pair`.
+    ``ROOT/NAME/*.png`` sorted by name, ground truth ``ROOT/GT.npy`` (refs x queries) or a given
+    file; see :func:`load_frames_traverse_pair`. The images are kept as read (RGB, gray, any
+    bit depth; :attr:`Traverse.images`) for the image methods (``apgem``), and as count frames
+    (channels summed) for the count-frame methods (:meth:`Traverse.count_frames`), which need
+    every frame of both folders at one size; the image methods take any sizes.
 
 Pose time units (parquet, CSV with ``time_unit="auto"``): Event-LAB's magnitude rule -- median
 > 1e14 ns, > 1e11 us, > 1e10 ms, else seconds.
@@ -85,8 +88,11 @@ class Traverse:
       hot_pixels_path: hot-pixel list (Brisbane), or None.
       pose: the pose track, or None.
       environment: "outdoor" or "indoor" (picks the default tolerance, 70 m / 3 m).
-      frames: (N, H, W) float32 for a frames traverse, else None.
+      frames: (N, H, W) float32 count frames of a frames traverse whose frames share one size,
+        else None (:meth:`count_frames` says why).
       frame_files: the frame files, in order.
+      images: a frames traverse's images as read, in order: (H, W) gray or (H, W, 3) RGB (an
+        alpha channel dropped, as ``PIL.convert("RGB")`` does), the file's dtype.
     """
 
     dataset: str
@@ -100,6 +106,7 @@ class Traverse:
     environment: str = "outdoor"
     frames: np.ndarray | None = None
     frame_files: tuple = ()
+    images: tuple = ()
 
     @property
     def offset_us(self) -> int | None:
@@ -115,6 +122,17 @@ class Traverse:
         if self.events_path is None:
             raise EventGemError(f"traverse {self.name!r} ({self.dataset}) has no event file")
         return open_events(self.events_path, sensor_hw=self.sensor_hw, time_unit=self.time_unit)
+
+    def count_frames(self) -> np.ndarray:
+        """(N, H, W) float32 count frames of a frames traverse; a clear error when its frames
+        differ in size (the count-frame methods compare frames pixel by pixel)."""
+        if self.frames is None:
+            if not self.images:
+                raise EventGemError(f"traverse {self.name!r} ({self.dataset}) holds events, not frames")
+            shapes = sorted({im.shape[:2] for im in self.images})
+            raise EventGemError(f"{self.name}: frames have different sizes {shapes}; the count-frame methods "
+                                f"(sad, sparse-event-vpr) need one size (apgem takes any)")
+        return self.frames
 
     def hot_pixels(self) -> np.ndarray | None:
 
@@ -298,14 +316,16 @@ def generic_traverse(events, pose_csv, *, name: str | None = None, time_unit: st
                     pose=read_pose_csv(pose_csv, time_unit=pose_time_unit), environment=environment)
 
 
-def _read_frame(path: pathlib.Path) -> np.ndarray:
-
+def _read_image(path: pathlib.Path) -> tuple[np.ndarray, np.ndarray]:
+    """(the image as an image method sees it, its count frame) of one PNG."""
     im = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
     if im is None:
         raise EventGemError(f"{path}: not a readable image")
+    counts = (im.sum(axis=-1) if im.ndim == 3 else im).astype(np.float32)
     if im.ndim == 3:
-        im = im.sum(axis=-1)
-    return im.astype(np.float32)
+        # OpenCV reads B, G, R(, A); gray + alpha comes back as BGR(A) too. Alpha is dropped.
+        im = np.ascontiguousarray(im[..., 2::-1]) if im.shape[-1] >= 3 else im[..., 0]
+    return im, counts
 
 
 def frames_traverse(root, name: str) -> Traverse:
@@ -317,15 +337,17 @@ def frames_traverse(root, name: str) -> Traverse:
     files = tuple(sorted(folder.glob("*.png")))
     if not files:
         raise EventGemError(f"{folder} has no .png frames: the traverse is empty")
-    frames = [_read_frame(f) for f in files]
-    shapes = {f.shape for f in frames}
-    if len(shapes) != 1:
-        raise EventGemError(f"{folder}: frames have different sizes {sorted(shapes)}")
-    return Traverse(dataset="frames", name=name, frames=np.stack(frames), frame_files=files, environment="indoor")
+    read = [_read_image(f) for f in files]
+    counts = [c for _, c in read]
+    frames = np.stack(counts) if len({c.shape for c in counts}) == 1 else None
+    return Traverse(dataset="frames", name=name, frames=frames, frame_files=files,
+                    images=tuple(im for im, _ in read), environment="indoor")
 
 
 def load_frames_traverse_pair(root, *, reference: str, query: str, gt=None) -> FramesPair:
-    """Two frame folders and their ground truth (``ROOT/GT.npy`` unless ``gt`` names a file)."""
+    """Two frame folders and their ground truth (``ROOT/GT.npy`` unless ``gt`` names a file).
+    Frame sizes are checked by the methods that need them to agree
+    (:func:`check_count_frames`), not here: the image methods take any sizes."""
     root = _root(root)
     ref = frames_traverse(root, reference)
     qry = frames_traverse(root, query)
@@ -340,9 +362,17 @@ def load_frames_traverse_pair(root, *, reference: str, query: str, gt=None) -> F
     if g.shape != want:
         raise EventGemError(f"{gt_path}: ground truth is {g.shape} but the traverses have {want[0]} reference x "
                             f"{want[1]} query frames (refs x queries expected)")
-    if ref.frames.shape[1:] != qry.frames.shape[1:]:
-        raise EventGemError(f"reference frames are {ref.frames.shape[1:]} but query frames {qry.frames.shape[1:]}")
     return FramesPair(reference=ref, query=qry, gt=g.astype(bool), gt_path=gt_path)
+
+
+def check_count_frames(reference: Traverse, query: Traverse) -> None:
+    """Refuses frames traverses whose count frames the count-frame methods cannot compare:
+    frames of several sizes in one folder, or of different sizes in the two."""
+    if reference.events_path is None and query.events_path is None:
+        a, b = reference.count_frames(), query.count_frames()
+        if a.shape[1:] != b.shape[1:]:
+            raise EventGemError(f"reference frames are {a.shape[1:]} but query frames {b.shape[1:]}; the count-frame "
+                                f"methods (sad, sparse-event-vpr) need one size (apgem takes any)")
 
 
 DATASETS = {

@@ -8,7 +8,9 @@ Shipped: the weight-free baselines ``sad`` (this project's definition: neither E
 nor Event-LAB defines one) and ``sparse-event-vpr``, and the network methods ``global``,
 ``superevent``, ``eventgem``, ``eventgem-d`` and the E2VID + AP-GeM baseline ``e2vid-apgem``, whose
 per-traverse features go through
-:func:`~eventgem_jax.evaluation.context.cached_features`.
+:func:`~eventgem_jax.evaluation.context.cached_features`; and ``apgem``, AP-GeM alone on a
+``--dataset frames`` traverse's images (any size; e.g. reconstructions made elsewhere; not
+kept in the on-disk feature cache: the images are in memory already).
 
 **"+rerank" rows.** The paper re-ranks every baseline's top-k with SuperEvent keypoints and
 RANSAC, as EventGeM re-ranks its global shortlist. ``register_method(NAME, fn, ...)`` also
@@ -36,6 +38,7 @@ import numpy as np
 from eventgem_jax.checkpoint import sha256_tree
 from eventgem_jax.errors import EventGemError
 from eventgem_jax.evaluation import baselines as B
+from eventgem_jax.evaluation import datasets as D
 from eventgem_jax.evaluation.context import EvalContext, TraverseData, cached_features, stage_inputs
 from eventgem_jax.evaluation.pipeline import (
     RankConfig,
@@ -45,7 +48,7 @@ from eventgem_jax.evaluation.pipeline import (
     global_descriptors,
     keypoint_sets,
 )
-from eventgem_jax.evaluation.reconstruction import VOXEL_SPEC, e2vid_apgem_descriptors
+from eventgem_jax.evaluation.reconstruction import VOXEL_SPEC, apgem_image_descriptors, e2vid_apgem_descriptors
 from eventgem_jax.frames.build import GLOBAL_SPEC, KEYPOINT_SPEC, depth_spec
 from eventgem_jax.frames.windows import parse_size
 
@@ -157,6 +160,7 @@ def _representation_seconds(ctx: EvalContext) -> float:
 
 
 def method_sad(ctx: EvalContext) -> MethodResult:
+    D.check_count_frames(ctx.reference.traverse, ctx.query.traverse)
     size = parse_size(ctx.config.sad_size, what="--sad-size")
     rf, t_rf = _timed_features(ctx.reference, lambda b: B.sad_features(b, size=size))
     qf, t_qf = _timed_features(ctx.query, lambda b: B.sad_features(b, size=size))
@@ -168,6 +172,7 @@ def method_sad(ctx: EvalContext) -> MethodResult:
 
 
 def method_sparse(ctx: EvalContext) -> MethodResult:
+    D.check_count_frames(ctx.reference.traverse, ctx.query.traverse)
     clip = B.SPARSE_BURST_CLIP
     # Pass 1: the reference's mean clipped count per pixel (saliency), streamed.
     t_feat = 0.0
@@ -206,9 +211,10 @@ def method_sparse(ctx: EvalContext) -> MethodResult:
 
 
 def _needs_events(ctx, name):
-    if ctx.reference.traverse.frames is not None or ctx.query.traverse.frames is not None:
-        raise EventGemError(f"--method {name} needs event traverses: a frames dataset holds ready count frames, "
-                            f"not the events its representations are built from")
+    if ctx.reference.traverse.events_path is None or ctx.query.traverse.events_path is None:
+        raise EventGemError(f"--method {name} needs event traverses: a frames dataset holds images, not the "
+                            f"events its representations are built from (on image folders use --method apgem, "
+                            f"sad or sparse-event-vpr)")
 
 
 def global_features(ctx: EvalContext, side: str):
@@ -426,7 +432,35 @@ def method_e2vid_apgem(ctx: EvalContext) -> MethodResult:
     return MethodResult(sim, query.totals(), per_window=dict(query.per_window), features=feats, info=info)
 
 
+def method_apgem(ctx: EvalContext) -> MethodResult:
+    """AP-GeM on a frames dataset's images (e.g. reconstructions made elsewhere)."""
+    for td in (ctx.reference, ctx.query):
+        if td.traverse.events_path is not None:
+            raise EventGemError("--method apgem describes images: it needs --dataset frames (image folders); "
+                                "on event traverses use --method e2vid-apgem")
+    query = Timed()
+    descs = []
+    for td in (ctx.reference, ctx.query):
+        images = td.traverse.images[:td.max_windows]
+        files = td.traverse.frame_files[:td.max_windows]
+        timer = Timed()
+        descs.append(apgem_image_descriptors(images, ctx.run.weights["apgem"], timer=timer,
+                                             batch_size=min(ctx.config.batch_size, 16), files=files))
+        td.n, td.t_start_us = len(images), None
+        if td is ctx.query:
+            query.merge(timer)
+    sim = (descs[0] @ descs[1].T).astype(np.float32)
+    info = {"similarity": "dot product of whitened AP-GeM descriptors of the images",
+            "images": "each at its own size (no resize), gray replicated to RGB, alpha dropped",
+            "stages_are": "query side only"}
+    return MethodResult(sim, query.totals(), per_window=dict(query.per_window), info=info)
+
+
 # e2vid-apgem+rerank comes from register_method's generic NAME+rerank row.
 register_method("e2vid-apgem", method_e2vid_apgem,
                 help="the paper's E2VID + AP-GeM baseline: E2VID reconstructions described by ResNet101-AP-GeM",
                 models=("e2vid", "apgem"))
+# No apgem+rerank row: the keypoint re-rank needs events (SuperEvent), which a frames dataset lacks.
+register_method("apgem", method_apgem,
+                help="ResNet101-AP-GeM on --dataset frames images (e.g. reconstructions made elsewhere), any size",
+                models=("apgem",), rerank=False)

@@ -1,4 +1,5 @@
-"""The paper's E2VID + AP-GeM baseline inside ``eventgem evaluate``: voxel grids -> E2VID -> AP-GeM.
+"""The paper's E2VID + AP-GeM baseline inside ``eventgem evaluate``: voxel grids -> E2VID -> AP-GeM;
+and AP-GeM alone on a frames dataset's images (:func:`apgem_image_descriptors`).
 
 Each traverse's windows (the evaluation's window grid, so descriptor i belongs to
 ground-truth window i) become normalised voxel grids (:mod:`eventgem_jax.frames.voxel`;
@@ -16,6 +17,8 @@ frames (their AP-GeM descriptors: :func:`eventgem_jax.models.apgem.describe`).
 """
 
 from __future__ import annotations
+
+import time
 
 import jax
 import numpy as np
@@ -59,3 +62,45 @@ def e2vid_apgem_descriptors(source_factory, e2vid_dir, apgem_dir, *, window_kw: 
     out = _run_stage("e2vid-apgem", source_factory, VOXEL_SPEC, window_kw, timer, batch_size, make, cache=cache,
                      progress=progress)
     return out["desc"], out["t_start_us"]
+
+
+def _rgb8(image: np.ndarray, where) -> np.ndarray:
+    """(H, W) gray or (H, W, 3) RGB uint8 -> (H, W, 3) uint8 (gray replicated, as ``PIL.convert("RGB")``)."""
+    if image.dtype != np.uint8:
+        raise EventGemError(f"{where}: a {image.dtype} image; AP-GeM takes 8-bit images (save the frames as "
+                            f"8-bit PNGs)")
+    if image.ndim == 2:
+        image = np.repeat(image[..., None], 3, axis=-1)
+    if image.shape[0] < apgem.MIN_SIDE or image.shape[1] < apgem.MIN_SIDE:
+        raise EventGemError(f"{where}: a {image.shape[0]}x{image.shape[1]} image is smaller than "
+                            f"{apgem.MIN_SIDE}x{apgem.MIN_SIDE} (ResNet-101's stride)")
+    return image
+
+
+def apgem_image_descriptors(images, apgem_dir, *, timer: Timed, batch_size: int = 16, files=()) -> np.ndarray:
+    """(n, 2048) float32 whitened AP-GeM descriptors of ``images`` ((H, W) gray or (H, W, 3) RGB
+    uint8, any sizes), in order.
+
+    Each image goes in at its own size, as VPR-methods-evaluation feeds them (no resize); images
+    of one size are batched together (``batch_size`` a call), so a folder of mixed sizes costs
+    one compilation per size. ``timer`` gets stage ``"apgem"``, each batch's seconds shared
+    among its images. ``files`` (the images' paths) name the culprit in errors.
+    """
+    if not len(images):
+        raise EventGemError("no images to describe: the traverse is empty")
+    names = list(files) if len(files) == len(images) else [f"image {i}" for i in range(len(images))]
+    rgb = [_rgb8(im, f) for im, f in zip(images, names)]
+    (net, white), _ = apgem.load(apgem_dir)
+    groups: dict[tuple, list[int]] = {}
+    for i, im in enumerate(rgb):
+        groups.setdefault(im.shape, []).append(i)
+    out = np.zeros((len(rgb), net.cfg.out_dim), np.float32)
+    for idx in groups.values():
+        for s in range(0, len(idx), batch_size):
+            chunk = idx[s:s + batch_size]
+            t0 = time.perf_counter()
+            out[chunk] = apgem.describe(net, white, np.stack([rgb[i] for i in chunk]))
+            share = (time.perf_counter() - t0) / len(chunk)
+            for i in chunk:
+                timer.add_per_window("apgem", i, [share])
+    return out

@@ -17,6 +17,7 @@ import numpy as np
 
 from eventgem_jax.errors import EventGemError
 from eventgem_jax.evaluation import baselines as B
+from eventgem_jax.evaluation import datasets as D
 from eventgem_jax.evaluation.context import (
     EvalContext,
     MethodResult,
@@ -31,7 +32,7 @@ from eventgem_jax.evaluation.pipeline import (
     Timed,
     eventvlad_descriptors,
 )
-from eventgem_jax.evaluation.reconstruction import VOXEL_SPEC, e2vid_apgem_descriptors
+from eventgem_jax.evaluation.reconstruction import VOXEL_SPEC, apgem_image_descriptors, e2vid_apgem_descriptors
 from eventgem_jax.frames.build import EVENTVLAD_SPEC
 from eventgem_jax.frames.lens_frames import frames_as_uint8, frames_from_counts, parse_origin
 from eventgem_jax.frames.triplets import DenoiserInputSpec
@@ -61,6 +62,7 @@ def _representation_seconds(ctx: EvalContext) -> float:
 
 
 def method_sad(ctx: EvalContext) -> MethodResult:
+    D.check_count_frames(ctx.reference.traverse, ctx.query.traverse)
     size = parse_size(ctx.config.sad_size, what="--sad-size")
     rf, t_rf = _timed_features(ctx.reference, lambda b: B.sad_features(b, size=size))
     qf, t_qf = _timed_features(ctx.query, lambda b: B.sad_features(b, size=size))
@@ -72,6 +74,7 @@ def method_sad(ctx: EvalContext) -> MethodResult:
 
 
 def method_sparse(ctx: EvalContext) -> MethodResult:
+    D.check_count_frames(ctx.reference.traverse, ctx.query.traverse)
     c = ctx.config
     if c.sparse_radius is not None and not c.sparse_radius > 0:
         raise EventGemError(f"--sparse-radius must be positive, got {c.sparse_radius}")
@@ -298,3 +301,27 @@ def method_eventvlad(ctx: EvalContext) -> MethodResult:
     feats = {k: ctx.run.feature_report[k] for k in ("reference/eventvlad", "query/eventvlad")}
     return MethodResult(sim, timer.totals(), per_window=dict(timer.per_window), features=feats, info=info,
                         excluded_queries=excluded)
+
+
+def method_apgem(ctx: EvalContext) -> MethodResult:
+    """AP-GeM on a frames dataset's images (e.g. reconstructions made elsewhere)."""
+    for td in (ctx.reference, ctx.query):
+        if td.traverse.events_path is not None:
+            raise EventGemError("--method apgem describes images: it needs --dataset frames (image folders); "
+                                "on event traverses use --method e2vid-apgem")
+    query = Timed()
+    descs = []
+    for td in (ctx.reference, ctx.query):
+        images = td.traverse.images[:td.max_windows]
+        files = td.traverse.frame_files[:td.max_windows]
+        timer = Timed()
+        descs.append(apgem_image_descriptors(images, ctx.run.weights["apgem"], timer=timer,
+                                             batch_size=min(ctx.config.batch_size, 16), files=files))
+        td.n, td.t_start_us = len(images), None
+        if td is ctx.query:
+            query.merge(timer)
+    sim = (descs[0] @ descs[1].T).astype(np.float32)
+    info = {"similarity": "dot product of whitened AP-GeM descriptors of the images",
+            "images": "each at its own size (no resize), gray replicated to RGB, alpha dropped",
+            "stages_are": "query side only"}
+    return MethodResult(sim, query.totals(), per_window=dict(query.per_window), info=info)

@@ -104,8 +104,9 @@ class TraverseData:
     """One side of the evaluation as a method sees it.
 
     ``count_batches()`` yields (n, H, W) float32 event-count frames (both polarities summed) in
-    window order, re-reading the events each call (frames datasets: slices of the array); it
-    adds the time it spends to ``stage_seconds["representations"]``.
+    window order, re-reading the events each call (frames datasets: slices of
+    :meth:`~eventgem_jax.evaluation.datasets.Traverse.count_frames`); it adds the time it spends
+    to ``stage_seconds["representations"]``.
     """
 
     traverse: object
@@ -119,8 +120,8 @@ class TraverseData:
 
     def count_batches(self) -> Iterator[np.ndarray]:
         t0 = time.perf_counter()
-        frames = self.traverse.frames
-        if frames is not None:
+        if self.traverse.events_path is None:
+            frames = self.traverse.count_frames()
             stop = len(frames) if self.max_windows is None else min(len(frames), self.max_windows)
             self.n = stop
             for i in range(0, stop, self.batch_size):
@@ -237,6 +238,7 @@ class MethodResult:
 
 def needs_events(ctx, name):
     """Refuses frames datasets for a method that builds its representations from events."""
-    if ctx.reference.traverse.frames is not None or ctx.query.traverse.frames is not None:
-        raise EventGemError(f"--method {name} needs event traverses: a frames dataset holds ready count frames, "
-                            f"not the events its representations are built from")
+    if ctx.reference.traverse.events_path is None or ctx.query.traverse.events_path is None:
+        raise EventGemError(f"--method {name} needs event traverses: a frames dataset holds images, not the "
+                            f"events its representations are built from (on image folders use --method apgem, "
+                            f"sad or sparse-event-vpr)")

@@ -8,7 +8,8 @@ Registered here: EventGeM's network methods ``global``, ``superevent`` (the pape
 brute-force cross-checked matching), ``superevent-inliers``, ``eventgem``, ``eventgem-d`` and
 ``global+depth``, whose per-traverse features go through
 :func:`~eventgem_jax.evaluation.context.cached_features`. The paper's other baselines (``sad``,
-``sparse-event-vpr``, ``eventvlad``, ``e2vid-apgem``, ``lens``) are written in
+``sparse-event-vpr``, ``eventvlad``, ``e2vid-apgem``, ``apgem`` (AP-GeM alone on a
+``--dataset frames`` traverse's images), ``lens``) are written in
 :mod:`eventgem_jax.evaluation.baseline_methods` and registered here, at the end, with the rest.
 
 **"+rerank" rows.** The paper re-ranks every baseline's top-k with SuperEvent keypoints and
@@ -41,6 +42,7 @@ import numpy as np
 from eventgem_jax.checkpoint import sha256_tree
 from eventgem_jax.errors import EventGemError
 from eventgem_jax.evaluation.baseline_methods import (
+    method_apgem,
     method_e2vid_apgem,
     method_eventvlad,
     method_lens,
@@ -360,6 +362,10 @@ register_method("eventvlad", method_eventvlad, models=EVENTVLAD_MODELS,
 register_method("e2vid-apgem", method_e2vid_apgem,
                 help="the paper's E2VID + AP-GeM baseline: E2VID reconstructions described by ResNet101-AP-GeM",
                 models=("e2vid", "apgem"))
+# No apgem+rerank row: the keypoint re-rank needs events (SuperEvent), which a frames dataset lacks.
+register_method("apgem", method_apgem,
+                help="ResNet101-AP-GeM on --dataset frames images (e.g. reconstructions made elsewhere), any size",
+                models=("apgem",), rerank=False)
 
 register_method("lens", method_lens,
                 help="LENS spiking network (Hines et al. 2025): trained on the reference (or --lens-model), "

@@ -13,8 +13,8 @@ import sys
 
 from eventgem_jax.errors import EventGemError
 from eventgem_jax.evaluation import datasets as D
+from eventgem_jax.evaluation.baseline_methods import lens_frames_of
 from eventgem_jax.evaluation.context import TraverseData
-from eventgem_jax.evaluation.methods import lens_frames_of
 from eventgem_jax.stages import lens as S
 from eventgem_jax.training.lens import LensTrainConfig
 

@@ -1,7 +1,7 @@
 """E2VID windows/s and AP-GeM images/s as ratios to the authors' PyTorch models, same process.
 
     python experiments/benchmarks/bench_e2vid_apgem.py [--parts e2vid,apgem,hz] [--batches 1,16]
-        [--repeats 3] [--out experiments/results/bench_e2vid_apgem.json]
+        [--repeats 3] [--hz-windows 4] [--out experiments/results/bench_e2vid_apgem.json]
 
 The torch references are rebuilt here from the published architectures (plain ``torch.nn``
 for rpg_e2vid's ``E2VIDRecurrent``; timm's ``resnet101``, whose state-dict layout is
@@ -14,7 +14,8 @@ sanity check. Both sides run float32 on the same threads (torch.set_num_threads 
 * apgem: network (no whitening: float64 NumPy on the host, identical on both sides) on
   260x346 uint8 images (the E2VID frame size), batch 1 and 16.
 * hz: per-query rate of ``e2vid-apgem`` as the paper times its methods (one window at a
-  time: voxel grid, E2VID, AP-GeM, whitening; Event-LAB compat mode = five E2VID passes).
+  time, events in memory: voxel grid, E2VID with its state carried, AP-GeM, whitening, and the
+  ranking against a 1000-image bank), random weights, 20k random events a 50 ms window.
 
 Reports best and median seconds per item over the repeats (best is the closest to the
 code's own speed on a shared machine).
@@ -32,6 +33,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from eventgem_jax import backend
 from weights_convert.torch_setup import stub_torchvision_ops
 
 H, W = 260, 346
@@ -269,12 +271,69 @@ def bench_apgem(batches, repeats):
 
         diff = float(np.abs(run_torch() - run_jax()).max())
         tt, tj = timed(run_torch, repeats) / b, timed(run_jax, repeats) / b
-        rows.append({"part": "apgem", "batch": b, "torch_s_per_image": [float(tt.min()), float(np.median(tt))],
-                     "jax_s_per_image": [float(tj.min()), float(np.median(tj))],
-                     "ratio_best": float(tt.min() / tj.min()), "ratio_median": float(np.median(tt) / np.median(tj)),
-                     "sanity_max_abs_diff": diff})
+        row = {"part": "apgem", "batch": b, "policy": backend.policy().name,
+               "step_images": A.step_images(H, W, backend.policy().apgem_step_pixels),
+               "torch_s_per_image": [float(tt.min()), float(np.median(tt))],
+               "jax_s_per_image": [float(tj.min()), float(np.median(tj))],
+               "ratio_best": float(tt.min() / tj.min()), "ratio_median": float(np.median(tt) / np.median(tj)),
+               "sanity_max_abs_diff": diff}
+        if b > 1 and backend.policy().apgem_step_pixels is not None:
+            with backend.use_policy("accelerator"):  # the whole batch as one graph, for comparison
+                d2 = float(np.abs(run_torch() - run_jax()).max())
+                ta = timed(run_jax, repeats) / b
+            row.update({"jax_whole_batch_s_per_image": [float(ta.min()), float(np.median(ta))],
+                        "ratio_whole_batch_best": float(tt.min() / ta.min()), "whole_batch_max_abs_diff": d2})
+        rows.append(row)
         print(json.dumps(rows[-1]), flush=True)
     return rows
+
+
+def bench_hz(windows, repeats, bank=1000, events_per_window=20_000):
+    """Per-query seconds of e2vid-apgem, one window at a time, events in memory -> voxel grid ->
+    E2VID (state carried) -> AP-GeM -> whitening -> ranking against a ``bank``-image reference bank."""
+    from flax import nnx
+
+    from eventgem_jax.events import Events
+    from eventgem_jax.frames import voxel
+    from eventgem_jax.frames.windows import time_windows
+    from eventgem_jax.models import apgem as A
+    from eventgem_jax.models import e2vid as E
+    from eventgem_jax.stages import reconstruct as R
+
+    rng = np.random.default_rng(0)
+    n = events_per_window * (windows + 1)
+    ev = Events(x=rng.integers(0, W, n).astype(np.uint16), y=rng.integers(0, H, n).astype(np.uint16),
+                t=np.sort(rng.integers(0, 50_000 * (windows + 1), n)).astype(np.int64),
+                p=rng.integers(0, 2, n).astype(np.uint8), height=H, width=W)
+    wins = list(time_windows([ev], window_us=50_000, offset_us=0))[:windows + 1]
+    model = E.E2VID(E.E2VIDConfig(), rngs=nnx.Rngs(0))
+    net = A.APGeM(A.APGeMConfig(), rngs=nnx.Rngs(1))
+    white = A.Whitening(np.zeros(2048), np.linalg.qr(rng.normal(size=(2048, 2048)))[0], np.ones(2048))
+    ref = rng.normal(size=(bank, 2048)).astype(np.float32)
+    ref /= np.linalg.norm(ref, axis=1, keepdims=True)
+    mask = jnp.asarray(voxel.hot_pixel_mask(None, H, W))
+    state = None
+
+    def query(w):
+        nonlocal state
+        vox = R._voxels_grid([w], mask, (H, W), model.cfg.num_bins)
+        out, state = R.reconstruct_voxels(model, vox, state)
+        desc = A.describe(net, white, R.frames_from_outputs(out))
+        return np.argsort(-(ref @ desc[0]))
+
+    query(wins[0])  # compile
+    secs = []
+    for _ in range(repeats):
+        for w in wins[1:]:
+            t = time.perf_counter()
+            query(w)
+            secs.append(time.perf_counter() - t)
+    secs = np.array(secs)
+    row = {"part": "hz", "windows": len(secs), "events_per_window": events_per_window, "bank": bank,
+           "s_per_query": [float(secs.min()), float(np.median(secs))], "hz_best": float(1 / secs.min()),
+           "hz_median": float(1 / np.median(secs)), "paper_hz_gpu": 27.17}
+    print(json.dumps(row), flush=True)
+    return [row]
 
 
 def main():
@@ -282,6 +341,7 @@ def main():
     ap.add_argument("--parts", default="e2vid,apgem")
     ap.add_argument("--batches", default="1,16")
     ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--hz-windows", type=int, default=4)
     ap.add_argument("--out")
     args = ap.parse_args()
     stub_torchvision_ops()
@@ -295,6 +355,8 @@ def main():
         rows += bench_e2vid(batches, args.repeats)
     if "apgem" in parts:
         rows += bench_apgem(batches, args.repeats)
+    if "hz" in parts:
+        rows += bench_hz(args.hz_windows, args.repeats)
     rec = {"machine": platform.processor() or platform.machine(), "cpus": os.cpu_count(),
            "jax": jax.__version__, "torch": torch.__version__, "backend": jax.default_backend(), "rows": rows}
     if args.out:

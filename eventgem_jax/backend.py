@@ -3,8 +3,7 @@
 On XLA:CPU a whole batch as one graph runs slower per window than batch 1 (its activations
 outgrow the caches), so on CPU the networks loop over windows: Depth AnyEvent and SuperEvent
 two windows a step as independent batch-1 graphs (:func:`map_pairs`), ECDPT eight windows a
-step (``lax.map``), AP-GeM's ResNet-101 on about 180k pixels a step (two 260x346 images),
-and DINOv2's attention in two query halves. None of these changes a
+step (``lax.map``), and DINOv2's attention in two query halves. None of these changes a
 result beyond float32 rounding of the reduction order (bit-identical where measured; see the
 tests), and none helps an accelerator, whose parallelism needs the batched graph: GPUs and
 TPUs get :data:`ACCELERATOR`. The measurements behind each choice are in
@@ -37,13 +36,10 @@ class Policy:
     pair_windows: bool  # Depth AnyEvent / SuperEvent: two windows a step instead of the batched graph
     ecdpt_micro_batch: int | None  # ECDPT: windows per lax.map step inside a batch (None: the whole batch)
     attention_query_chunks: int  # DINOv2 attention: consecutive query runs, each its own graph
-    apgem_step_pixels: int | None = None  # AP-GeM: images a lax.map step = max(1, this // (H * W)) (None: whole batch)
 
 
-CPU = Policy(name="cpu", pair_windows=True, ecdpt_micro_batch=8, attention_query_chunks=2,
-             apgem_step_pixels=180_000)
-ACCELERATOR = Policy(name="accelerator", pair_windows=False, ecdpt_micro_batch=None, attention_query_chunks=1,
-                     apgem_step_pixels=None)
+CPU = Policy(name="cpu", pair_windows=True, ecdpt_micro_batch=8, attention_query_chunks=2)
+ACCELERATOR = Policy(name="accelerator", pair_windows=False, ecdpt_micro_batch=None, attention_query_chunks=1)
 POLICIES = {p.name: p for p in (CPU, ACCELERATOR)}
 
 _forced: list[Policy] = []

@@ -403,27 +403,3 @@ def test_apgem_needs_frames_and_e2vid_apgem_needs_events(tmp_path, capsys):
                  "--weights", str(tmp_path / "w"), "--method", "e2vid-apgem", "--out", str(tmp_path / "o"),
                  "--quiet", "--no-cache"]) == 2
     assert "needs event traverses" in capsys.readouterr().err
-
-
-def test_cpu_policy_steps_match_the_whole_batch(monkeypatch):
-    """The CPU policy's few-images-a-step batch (here 2 a step, 5 images: two lax.map steps and
-    a remainder) = the accelerator policy's one-graph batch, to float32 rounding."""
-    import dataclasses
-
-    from flax import nnx
-
-    from eventgem_jax import backend
-    from eventgem_jax.models import apgem
-
-    net = apgem.APGeM(apgem.APGeMConfig(layers=(1, 1, 1, 1), out_dim=16), rngs=nnx.Rngs(0))
-    imgs = np.random.default_rng(0).integers(0, 256, (5, 48, 64, 3), dtype=np.uint8)
-    monkeypatch.setitem(backend.POLICIES, "cpu", dataclasses.replace(backend.CPU, apgem_step_pixels=2 * 48 * 64))
-    assert apgem.step_images(48, 64, 2 * 48 * 64) == 2
-    with backend.use_policy("cpu"):
-        stepped = np.asarray(apgem.forward(net, imgs))
-    with backend.use_policy("accelerator"):
-        whole = np.asarray(apgem.forward(net, imgs))
-        single = np.concatenate([np.asarray(apgem.forward(net, imgs[i:i + 1])) for i in range(5)])
-    assert np.abs(whole).max() > 0.05
-    np.testing.assert_allclose(stepped, whole, atol=1e-6)
-    np.testing.assert_allclose(stepped, single, atol=1e-6)

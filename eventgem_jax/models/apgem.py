@@ -13,8 +13,7 @@ Input preparation (``test_dataset.py``): RGB uint8 (a grayscale image replicated
 channels, as ``PIL.convert("RGB")`` does), ``/ 255``, ImageNet mean / std, **no resize**:
 images go in at their own size. Batches are of equal-size images.
 
-Conventions: NHWC. :func:`describe` is the batched, jit-compiled entry point; on CPU it runs
-the batch a few images a step (the backend policy, :mod:`eventgem_jax.backend`).
+Conventions: NHWC. :func:`describe` is the batched, jit-compiled entry point.
 """
 
 from __future__ import annotations
@@ -27,7 +26,6 @@ import jax.numpy as jnp
 import numpy as np
 from flax import nnx
 
-from eventgem_jax import backend
 from eventgem_jax.checkpoint import check_tree, fill_model, load_extra, load_model, model_tree
 from eventgem_jax.errors import EventGemError
 from eventgem_jax.frames.representations import exact_div
@@ -138,36 +136,21 @@ def prepare_images(images) -> jax.Array:
     return exact_div(x - jnp.asarray(IMAGENET_MEAN, jnp.float32), jnp.asarray(IMAGENET_STD, jnp.float32))
 
 
-def step_images(height: int, width: int, step_pixels: int | None) -> int | None:
-    """Images per ``lax.map`` step under the backend policy's ``apgem_step_pixels`` (None: the whole batch)."""
-    return None if step_pixels is None else max(1, step_pixels // (height * width))
-
-
 @functools.lru_cache(maxsize=8)
-def _jitted(graphdef, intermediates: bool, step_pixels: int | None):
+def _jitted(graphdef, intermediates: bool):
     def f(state, images):
-        model = nnx.merge(graphdef, state)
-        x = prepare_images(images)
-        step = step_images(x.shape[1], x.shape[2], step_pixels)
-        if intermediates or step is None or x.shape[0] <= step:
-            return model(x, intermediates=intermediates)
-        # CPU policy: a few images a step keeps each step's activations in the caches; every
-        # image is computed by the same per-step graph (no cross-image reduction).
-        n, full = x.shape[0], x.shape[0] // step * step
-        out = jax.lax.map(model, x[:full].reshape(full // step, step, *x.shape[1:])).reshape(full, -1)
-        return out if full == n else jnp.concatenate([out, model(x[full:])])
+        return nnx.merge(graphdef, state)(prepare_images(images), intermediates=intermediates)
 
     return jax.jit(f)
 
 
 def forward(model: APGeM, images, *, intermediates: bool = False):
-    """Jit-compiled network on a batch of equal-size uint8 images (no whitening); the batch is
-    split into steps as :mod:`eventgem_jax.backend`'s policy says (``apgem_step_pixels``)."""
+    """Jit-compiled network on a batch of equal-size uint8 images (no whitening)."""
     images = np.asarray(images)
     if images.dtype != np.uint8:
         raise EventGemError(f"AP-GeM takes 8-bit images, got dtype {images.dtype}")
     graphdef, state = nnx.split(model)
-    return _jitted(graphdef, intermediates, backend.policy().apgem_step_pixels)(state, images)
+    return _jitted(graphdef, intermediates)(state, images)
 
 
 def describe(model: APGeM, whitening: Whitening, images) -> np.ndarray:

@@ -33,7 +33,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from eventgem_jax import backend
 from weights_convert.torch_setup import stub_torchvision_ops
 
 H, W = 260, 346
@@ -271,18 +270,10 @@ def bench_apgem(batches, repeats):
 
         diff = float(np.abs(run_torch() - run_jax()).max())
         tt, tj = timed(run_torch, repeats) / b, timed(run_jax, repeats) / b
-        row = {"part": "apgem", "batch": b, "policy": backend.policy().name,
-               "step_images": A.step_images(H, W, backend.policy().apgem_step_pixels),
-               "torch_s_per_image": [float(tt.min()), float(np.median(tt))],
+        row = {"part": "apgem", "batch": b, "torch_s_per_image": [float(tt.min()), float(np.median(tt))],
                "jax_s_per_image": [float(tj.min()), float(np.median(tj))],
                "ratio_best": float(tt.min() / tj.min()), "ratio_median": float(np.median(tt) / np.median(tj)),
                "sanity_max_abs_diff": diff}
-        if b > 1 and backend.policy().apgem_step_pixels is not None:
-            with backend.use_policy("accelerator"):  # the whole batch as one graph, for comparison
-                d2 = float(np.abs(run_torch() - run_jax()).max())
-                ta = timed(run_jax, repeats) / b
-            row.update({"jax_whole_batch_s_per_image": [float(ta.min()), float(np.median(ta))],
-                        "ratio_whole_batch_best": float(tt.min() / ta.min()), "whole_batch_max_abs_diff": d2})
         rows.append(row)
         print(json.dumps(rows[-1]), flush=True)
     return rows

@@ -17,10 +17,10 @@ import numpy as np
 import pytest
 
 from eventgem_jax.cli import main
-from eventgem_jax.deploy.artefact import Artefact
+from eventgem_jax.deploy.artefact import Artefact, resolve_signature
 from eventgem_jax.deploy.bank import bank_inputs, build_bank, load_bank, save_bank
 from eventgem_jax.deploy.export import export_query, save_artefact
-from eventgem_jax.deploy.localize import latency_summary, localize
+from eventgem_jax.deploy.localize import bucket_ladder, latency_summary, localize
 from eventgem_jax.deploy.query import live_query, state_names
 from eventgem_jax.errors import EventGemError
 from eventgem_jax.evaluation.pipeline import Timed, global_descriptors, write_random_weights
@@ -112,7 +112,8 @@ def test_bank_refuses_existing_and_leaves_nothing_on_failure(tmp_path, bank, tra
 def test_artefact_matches_live_pipeline(artefact, bank, traverse):
     art = Artefact(artefact)
     assert art.manifest["platforms"] == ["cpu", "cuda", "tpu"]  # lowered for all three; only cpu runs here
-    assert art.stage_names == ("representations", "global", "rank") and art.manifest["format"] == 2
+    assert art.stage_names == ("representations", "global", "rank") and art.manifest["format"] == 3
+    assert art.capacities == (CAP,) and art.manifest["capacities"] == [CAP]  # --capacity: a ladder of one
     fused = Artefact(artefact, timing="fused")
     assert fused.stage_names == ("query",)
     b = load_bank(bank)
@@ -147,7 +148,7 @@ def test_artefact_refuses_other_formats(artefact, tmp_path):
     shutil.copytree(artefact, tmp_path / "old")
     man = json.loads((tmp_path / "old" / "manifest.json").read_text())
     (tmp_path / "old" / "manifest.json").write_text(json.dumps(dict(man, format=1)))
-    with pytest.raises(EventGemError, match="artefact format 1, this version reads 2"):
+    with pytest.raises(EventGemError, match="artefact format 1, this version reads 3"):
         Artefact(tmp_path / "old")
     (tmp_path / "old" / "manifest.json").write_text(json.dumps(dict(man, fused=None)))
     with pytest.raises(EventGemError, match="holds no fused function"):
@@ -156,10 +157,12 @@ def test_artefact_refuses_other_formats(artefact, tmp_path):
 
 def test_artefact_refuses_other_shapes(artefact):
     art = Artefact(artefact)
-    inp = {k: np.zeros(s, d) for k, (s, d) in art.signature.items()}
-    bad = dict(inp, x=np.zeros(CAP + 1, np.int16))
-    with pytest.raises(EventGemError, match=r"x \(16385,\) int16 \(expected \(16384,\) int16\)"):
-        art(**bad)
+    inp = {k: np.zeros(s, d) for k, (s, d) in resolve_signature(art.signature, CAP).items()}
+    with pytest.raises(EventGemError, match="a window padded to 16385 events, but it was exported for the "
+                                            "capacities 16384"):
+        art(**dict(inp, x=np.zeros(CAP + 1, np.int16)))
+    with pytest.raises(EventGemError, match=r"y \(16385,\) int16 \(expected \(16384,\) int16\)"):
+        art(**dict(inp, y=np.zeros(CAP + 1, np.int16)))
     with pytest.raises(EventGemError, match=r"bank \(8, 384\) float64 \(expected \(8, 384\) float32\)"):
         art(**dict(inp, bank=np.zeros((BANK, 384))))
     with pytest.raises(EventGemError, match="missing inputs bank_valid"):
@@ -218,18 +221,35 @@ def test_localize_refuses_other_weights(tmp_path, artefact, bank, traverse, caps
     assert "hot pixels" in capsys.readouterr().err
 
 
-def test_localize_reports_overfull_windows_and_keeps_going(weights, bank, traverse):
+def test_windows_above_the_largest_capacity_keep_their_latest_events(weights, bank, traverse):
+    """--weights with a largest bucket below some windows: those are localised on their last
+    `cap` events, flagged and counted; none is dropped. Reference: the same query run on a
+    window built by hand from the window's last `cap` events."""
+    from eventgem_jax.frames.windows import Window, pad_window
+
     b = load_bank(bank)
-    counts = [len(w.events) for w in _windows(traverse / "a.npz")]
+    wins = _windows(traverse / "a.npz")
+    counts = [len(w.events) for w in wins]
     cap = int(np.median(counts))  # some windows fit, some do not
+    assert bucket_ladder(cap) == (cap,)  # below the smallest bucket: a ladder of one
     live, _ = live_query(weights, sensor_hw=(260, 346), top_k=K)
     out = []
-    localize(open_events(traverse / "a.npz"), b, live, capacity=cap, window_kw={"window_us": 50_000},
-             emit=out.append)
+    summary = localize(open_events(traverse / "a.npz"), b, live, window_kw={"window_us": 50_000, "max_capacity": cap},
+                       emit=out.append)
     out = _per_window(out)
-    assert [("error" in r) for r in out] == [c > cap for c in counts]
-    assert all("holds" in r["error"] for r in out if "error" in r)
-    assert [r["place"] for r in out if "error" not in r] == [i for i, c in enumerate(counts) if c <= cap]
+    assert [r["window"] for r in out] == list(range(len(wins))) and not any("error" in r for r in out)
+    assert [r.get("truncated") for r in out] == [
+        {"events": c, "kept": cap, "rule": "the window's latest events"} if c > cap else None for c in counts]
+    assert summary["truncated_windows"] == sum(c > cap for c in counts) > 0
+    assert summary["capacities"][str(cap)]["windows"] == len(wins) and summary["max_window_events"] == max(counts)
+    bank_in = bank_inputs(b, b.size)
+    for w, r in zip(wins, out):
+        kept = Window(w.index, w.t_start_us, w.t_end_us, w.events[max(len(w.events) - cap, 0):])
+        assert len(kept.events) == min(len(w.events), cap)
+        ev = pad_window(kept, cap)
+        want = live(x=ev.x, y=ev.y, t=ev.t, p=ev.p, valid=ev.valid, t_len=np.int32(50_000), **bank_in)
+        assert r["place"] == int(want["indices"][0]) and r["capacity"] == cap
+        np.testing.assert_allclose(r["score"], want["scores"][0], atol=1e-6)
 
 
 def test_localize_realtime_paces_at_the_recorded_rate(weights, bank, traverse):
@@ -245,11 +265,81 @@ def test_localize_realtime_paces_at_the_recorded_rate(weights, bank, traverse):
         now[0] += dt
 
     out = []
-    localize(open_events(traverse / "a.npz"), b, live, capacity=None, window_kw={"window_us": 50_000},
-             emit=out.append, realtime=True, clock=clock, sleep=sleep)
+    localize(open_events(traverse / "a.npz"), b, live, window_kw={"window_us": 50_000}, emit=out.append,
+             realtime=True, clock=clock, sleep=sleep)
     # a frozen clock: window i waits until (i + 1) * 50 ms after the start, once each
     np.testing.assert_allclose(np.cumsum(waits), [0.05, 0.10, 0.15, 0.20], atol=1e-12)
     assert len(_per_window(out)) == 4
+
+
+BUSY = [6_000, 20_000, 40_000, 10_000, 70_000]  # events per 50 ms window
+LADDER = (16384, 32768, 65536)  # windows 0-3 take three different capacities, window 4 is above them all
+
+
+@pytest.fixture(scope="module")
+def busy(tmp_path_factory, weights):
+    """A traverse whose windows span the ladder, its bank, and an artefact for the ladder."""
+    d = tmp_path_factory.mktemp("busy")
+    rng = np.random.default_rng(5)
+    t = np.concatenate([np.sort(rng.integers(i * 50_000, (i + 1) * 50_000, n))
+                        for i, n in enumerate(BUSY + [50])])  # 50 events of a partial window close the last one
+    t[0] = 0
+    n = len(t)
+    np.savez(d / "busy.npz", x=rng.integers(0, 346, n).astype(np.uint16), y=rng.integers(0, 260, n).astype(np.uint16),
+             t=t.astype(np.int64), p=rng.integers(0, 2, n).astype(np.uint8), sensor_hw=np.array([260, 346]))
+    src = lambda: open_events(d / "busy.npz")  # noqa: E731
+    save_bank(d / "bank", *build_bank(src, weights, window_kw={"window_us": 50_000}, batch_size=8))
+    save_artefact(d / "art", *export_query(weights, method="global", sensor_hw=(260, 346), capacities=LADDER,
+                                           bank_size=BANK, top_k=K))
+    return d
+
+
+def test_capacity_ladder_localises_every_window_as_weights_do(busy, weights, capsys):
+    """Windows spanning three exported capacities and one above them: each runs at the smallest
+    capacity that holds it and agrees with --weights (which buckets as the offline pipeline
+    does); the one above is localised on its latest events, flagged and counted; the weights
+    are stored once, each capacity adding one small representations file."""
+    from eventgem_jax.frames.windows import Window, bucket_capacity, pad_window
+
+    path = busy / "busy.npz"
+    assert main(["localize", "--bank", str(busy / "bank"), "--artefact", str(busy / "art"), "--source", str(path)]) == 0
+    out = capsys.readouterr()
+    lines = _lines(out.out)
+    a, summary = _per_window(lines), lines[-1]["summary"]
+    assert "windows per event capacity 16,384: 2, 32,768: 1, 65,536: 2; 1 above the largest" in out.err
+    assert main(["localize", "--bank", str(busy / "bank"), "--weights", str(weights), "--source", str(path),
+                 "--top-k", str(K)]) == 0
+    w = _per_window(_lines(capsys.readouterr().out))
+    t = np.load(path)["t"]
+    counts = np.diff(np.searchsorted(t, 50_000 * np.arange(len(BUSY) + 1)))  # events per window, from the file
+    assert list(counts) == BUSY and len(a) == len(w) == len(BUSY)
+    assert not any("error" in r for r in a + w)
+    assert [r["capacity"] for r in a] == [16384, 32768, 65536, 16384, 65536]
+    assert [r["capacity"] for r in w] == [bucket_capacity(n) for n in BUSY]  # 16384, 24576, 49152, 16384, 98304
+    for ra, rw, n in zip(a[:4], w[:4], BUSY[:4]):
+        assert ra["place"] == rw["place"] and "truncated" not in ra
+        np.testing.assert_allclose(ra["score"], rw["score"], atol=1e-5)
+    assert a[4]["truncated"] == {"events": 70_000, "kept": 65536, "rule": "the window's latest events"}
+    # the window above the ladder, by hand: the artefact on its last 65536 events
+    win = _windows(path)[4]
+    ev = pad_window(Window(4, win.t_start_us, win.t_end_us, win.events[70_000 - 65536:]), 65536)
+    b = load_bank(busy / "bank")
+    want = Artefact(busy / "art")(x=ev.x, y=ev.y, t=ev.t, p=ev.p, valid=ev.valid, t_len=np.int32(50_000),
+                                  **bank_inputs(b, BANK))
+    assert a[4]["place"] == int(want["indices"][0])
+    np.testing.assert_allclose(a[4]["score"], want["scores"][0], atol=1e-6)
+    assert summary["truncated_windows"] == 1 and summary["max_window_events"] == 70_000
+    assert summary["largest_capacity"] == 65536
+    caps = summary["capacities"]
+    assert {c: v["windows"] for c, v in caps.items()} == {"16384": 2, "32768": 1, "65536": 2}
+    assert all(v["compiled"] == "before the stream" and v["first_call_ms"] > 0 for v in caps.values())
+    # sizes: the folder's files, less one capacity's representations file, are the folder of a ladder without it
+    man = json.loads((busy / "art" / "manifest.json").read_text())
+    sizes = {f.name: f.stat().st_size for f in (busy / "art").iterdir()}
+    assert man["capacities"] == list(LADDER) and man["bytes"] == {k: v for k, v in sizes.items() if k != "manifest.json"}
+    rungs = [sizes[f] for f in man["stages"][0]["files"].values()]
+    smallest_folder = sum(sizes.values()) - sum(rungs) + min(rungs)  # the same export for one capacity
+    assert max(rungs) < 0.1 * smallest_folder, (rungs, smallest_folder)
 
 
 def test_latency_summary_against_numpy():
@@ -280,8 +370,8 @@ def test_eventgem_artefact_matches_pipeline_rerank(tmp_path, weights_all, traver
     arrays, man = build_bank(lambda: open_events(traverse / "a.npz"), root, method="eventgem",
                              window_kw={"window_us": 50_000}, batch_size=4)
     save_bank(tmp_path / "bank", arrays, man)
-    files, aman = export_query(root, method="eventgem", sensor_hw=(260, 346), capacity=CAP, bank_size=4, top_k=K,
-                               platforms=("cpu",))  # cpu, cuda and tpu lowering: test_artefact_matches_live_pipeline
+    files, aman = export_query(root, method="eventgem", sensor_hw=(260, 346), capacities=(CAP,), bank_size=4,
+                               top_k=K, platforms=("cpu",))  # cpu, cuda and tpu lowering: test_artefact_matches_live_pipeline
     save_artefact(tmp_path / "art", files, aman)
     art = Artefact(tmp_path / "art")
     b = load_bank(tmp_path / "bank")
@@ -312,8 +402,8 @@ def test_eventgem_d_artefact_matches_live_and_offline_pipeline(tmp_path, weights
     arrays, man = build_bank(src, weights_all, method="eventgem-d", window_kw={"window_us": 50_000}, batch_size=4)
     save_bank(tmp_path / "bank", arrays, man)
     b = load_bank(tmp_path / "bank")
-    files, aman = export_query(weights_all, method="eventgem-d", sensor_hw=(260, 346), capacity=CAP, bank_size=4,
-                               top_k=K, platforms=("cpu", "cuda", "tpu"), fused=True)
+    files, aman = export_query(weights_all, method="eventgem-d", sensor_hw=(260, 346), capacities=(CAP,),
+                               bank_size=4, top_k=K, platforms=("cpu", "cuda", "tpu"), fused=True)
     assert aman["platforms"] == ["cpu", "cuda", "tpu"]
     assert [s["name"] for s in aman["stages"]] == ["representations", "global", "keypoints", "depth", "rank"]
     assert aman["state"] == list(state_names()) and aman["depth_compat"] == "eventgem-0.1.0"
@@ -323,12 +413,12 @@ def test_eventgem_d_artefact_matches_live_and_offline_pipeline(tmp_path, weights
         assert aman["inputs"][name] == aman["outputs"][name] == depth_stage["outputs"][name]
     save_artefact(tmp_path / "art", files, aman)
     runs = {}
-    for name, q, cap, size in (("stages", Artefact(tmp_path / "art"), CAP, 4),
-                               ("fused", Artefact(tmp_path / "art", timing="fused"), CAP, 4),
-                               ("live", live_query(weights_all, sensor_hw=(260, 346), top_k=K,
-                                                   method="eventgem-d")[0], None, None)):
+    for name, q, size in (("stages", Artefact(tmp_path / "art"), 4),
+                          ("fused", Artefact(tmp_path / "art", timing="fused"), 4),
+                          ("live", live_query(weights_all, sensor_hw=(260, 346), top_k=K, method="eventgem-d")[0],
+                           None)):
         out = []
-        s = localize(src(), b, q, capacity=cap, window_kw={"window_us": 50_000}, emit=out.append, bank_size=size)
+        s = localize(src(), b, q, window_kw={"window_us": 50_000}, emit=out.append, bank_size=size)
         runs[name] = _per_window(out)
         if name != "fused":
             assert {"representations", "global", "keypoints", "depth", "rank"} <= set(s["stages"])
@@ -354,7 +444,7 @@ import sys
 for mod in ("flax", "optax", "orbax", "torch", "cv2", "h5py", "eventgem_jax.models", "eventgem_jax.evaluation.pipeline"):
     sys.modules[mod] = None  # any import of these now fails
 import numpy as np
-from eventgem_jax.deploy.artefact import Artefact
+from eventgem_jax.deploy.artefact import Artefact, resolve_signature
 art = Artefact(sys.argv[1])
 inp = dict(np.load(sys.argv[2]))
 out = art(**inp)

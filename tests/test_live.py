@@ -62,7 +62,7 @@ def query(weights):
 def reference(bank, query, recording):
     """The file-source run: per-window lines and the summary."""
     out = []
-    summary = localize(open_events(recording), load_bank(bank), query, capacity=None,
+    summary = localize(open_events(recording), load_bank(bank), query,
                        window_kw={"window_us": WINDOW_US}, emit=out.append)
     return out, summary
 
@@ -149,7 +149,7 @@ def test_stall_is_reported_and_the_run_completes(recording, bank, query, referen
                 released.append(w.release())  # the sender resumes only once the localiser has said it stalled
 
         w.release()  # start sending
-        summary = localize(src, load_bank(bank), query, capacity=None, window_kw={"window_us": WINDOW_US},
+        summary = localize(src, load_bank(bank), query, window_kw={"window_us": WINDOW_US},
                            emit=emit, stall_timeout_s=0.3)
     ev = [(i, r) for i, r in enumerate(out) if r.get("event") in ("stall", "resumed")]
     kinds = [r["event"] for _, r in ev]
@@ -169,7 +169,7 @@ def test_stall_abort_ends_mid_window(recording, bank, query, reference):
     with Writer(recording, "--start-on-stdin", "--hold-after", "7") as w:
         src = open_network(w.url)
         w.release()  # start sending; no release at packet 7
-        summary = localize(src, load_bank(bank), query, capacity=None,
+        summary = localize(src, load_bank(bank), query,
                            window_kw={"window_us": WINDOW_US}, emit=out.append, stall_timeout_s=0.3,
                            stall_abort_s=0.5)
     stalls = [r for r in out if r.get("event") == "stall"]
@@ -184,7 +184,7 @@ def test_malformed_events_are_reported_dropped_and_counted(recording, bank, quer
     with Writer(recording, "--start-on-stdin", "--backwards-after", "3", "--outside-after", "7") as w:
         src = open_network(w.url)
         w.release()
-        summary = localize(src, load_bank(bank), query, capacity=None,
+        summary = localize(src, load_bank(bank), query,
                            window_kw={"window_us": WINDOW_US}, emit=out.append)
     bad = [r for r in out if r.get("event") == "malformed"]
     assert [(r["count"], r["reason"]) for r in bad] == [(100, "timestamps go backwards"),
@@ -270,7 +270,7 @@ def test_interrupt_reports_the_window_and_the_summary(recording, bank, query):
             return query(**inputs)
 
     out = []
-    summary = localize(open_events(recording), load_bank(bank), Stopping(), capacity=None,
+    summary = localize(open_events(recording), load_bank(bank), Stopping(),
                        window_kw={"window_us": WINDOW_US}, emit=out.append)
     assert [r.get("place") for r in out[:2]] == [0, 1]
     assert out[2:] == [{"event": "interrupted", "window": 2}]

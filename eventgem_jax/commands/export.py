@@ -1,14 +1,26 @@
 """``eventgem export``: the per-window query as a ``jax.export`` artefact.
 
-The artefact (a directory, format 2; see :mod:`eventgem_jax.deploy.artefact` and
-:mod:`eventgem_jax.deploy.query` for every input and output)
-holds one serialized function per stage of the query, representations -> global [-> keypoints
-[-> depth]] -> rank, each with its weights folded in as constants, and a manifest with the
-settings and every signature; ``--fused`` adds the whole chain as one more function
-(``query.jaxexport``, which repeats the weights), for ``eventgem localize --timing fused``.
-Shapes are fixed: ``--capacity`` events per window and ``--bank-size`` places. eventgem-d
-takes the recurrent Depth AnyEvent state in and out (the localiser threads it). Loading and
-running an artefact needs jax only.
+The artefact (a directory, format 3; see :mod:`eventgem_jax.deploy.artefact` and
+:mod:`eventgem_jax.deploy.query` for every input and output) holds the query as a chain of
+serialized stage functions, representations -> global [-> keypoints [-> depth]] -> rank, with a
+manifest of the settings and every signature. Only the representations stage sees the
+window's events, and it holds no weights: it is stored once per event capacity of a ladder,
+every later stage once with its weights folded in as constants, so each capacity more adds a
+small file and no copy of the weights. ``eventgem localize`` runs each window at the smallest
+capacity that holds it; a window above the largest is localised on its latest events, flagged.
+
+Choosing the ladder: the largest capacity should hold the busiest window you expect, the
+sensor's event rate at the fastest motion and densest texture times the window length (the
+demo's generated route in 500 ms windows reached 390,143 events in one window); ``localize
+--weights`` on a recording of the route reports ``max_window_events`` and how many windows
+each capacity took. Rungs a factor of two apart
+(the default: powers of two from 16,384 up to ``--max-capacity``) pad a window by less than
+half; each rung costs one compile when the localiser starts (the summary's
+``first_call_ms``). ``--fused`` adds the whole chain as one function per capacity
+(``query-C.jaxexport``; each repeats the weights), for ``eventgem localize --timing fused``.
+The bank size is fixed (``--bank-size`` places; smaller banks are padded). eventgem-d takes
+the recurrent Depth AnyEvent state in and out (the localiser threads it). Loading and running
+an artefact needs jax only.
 """
 
 from __future__ import annotations
@@ -17,7 +29,7 @@ import sys
 
 from eventgem_jax.commands import parse_sensor
 from eventgem_jax.deploy.common import METHODS, check_new_output
-from eventgem_jax.deploy.export import export_query, save_artefact
+from eventgem_jax.deploy.export import DEFAULT_MAX_CAPACITY, capacity_ladder, export_query, save_artefact
 from eventgem_jax.errors import EventGemError
 
 NAME = "export"
@@ -34,8 +46,13 @@ def add_arguments(p) -> None:
                         "eventgem-d (+ depth re-rank) (default global)")
     p.add_argument("--sensor", required=True, metavar="WxH", help="sensor size, e.g. 346x260")
     p.add_argument("--platforms", default="cpu", help="comma-separated lowering targets: cpu,cuda,tpu (default cpu)")
-    p.add_argument("--capacity", type=int, default=1 << 17,
-                   help="fixed events per window (default 131072); a larger window is reported, never truncated")
+    cap = p.add_mutually_exclusive_group()
+    cap.add_argument("--max-capacity", type=int, default=None, metavar="N",
+                     help=f"event capacities: powers of two from 16,384 below N, then N (default "
+                          f"{DEFAULT_MAX_CAPACITY:,}); a window above N is localised on its latest N events")
+    cap.add_argument("--capacities", metavar="LIST", default=None,
+                     help="event capacities as a comma-separated list instead, e.g. 16384,65536,262144")
+    cap.add_argument("--capacity", type=int, default=None, metavar="N", help="one capacity only (--capacities N)")
     p.add_argument("--bank-size", type=int, default=4096,
                    help="most reference places (default 4096); smaller banks are padded")
     p.add_argument("--top-k", type=int, default=50, help="shortlist / ranked places per window (default 50)")
@@ -55,12 +72,27 @@ def run(args) -> int:
     platforms = tuple(s.strip() for s in args.platforms.split(",") if s.strip())
     if not platforms:
         raise EventGemError("--platforms is empty; give e.g. cpu,cuda")
-    files, manifest = export_query(args.weights, method=args.method, sensor_hw=hw, capacity=args.capacity,
+    caps = _ladder(args)
+    files, manifest = export_query(args.weights, method=args.method, sensor_hw=hw, capacities=caps,
                                    bank_size=args.bank_size, top_k=args.top_k, platforms=platforms,
                                    fused=args.fused, compat=None if args.tencode == "paper" else args.tencode)
     save_artefact(args.out, files, manifest, overwrite=args.overwrite)
     size = sum(len(b) for b in files.values())
+    rungs = [len(files[f]) for f in manifest["stages"][0]["files"].values()]
     print(f"artefact: {args.method} for {', '.join(manifest['platforms'])}, stages "
           f"{' -> '.join(s['name'] for s in manifest['stages'])}{' + fused' if args.fused else ''}, "
-          f"{size:,} bytes -> {args.out}", file=sys.stderr)
+          f"capacities {', '.join(f'{c:,}' for c in caps)} (the representations stage: {min(rungs):,} to "
+          f"{max(rungs):,} bytes each), {size:,} bytes -> {args.out}", file=sys.stderr)
     return 0
+
+
+def _ladder(args) -> tuple[int, ...]:
+    if args.capacity is not None:
+        return capacity_ladder(capacities=[args.capacity])
+    if args.capacities is not None:
+        try:
+            caps = [int(v) for v in args.capacities.split(",") if v.strip()]
+        except ValueError:
+            raise EventGemError(f"--capacities must be comma-separated event counts, got {args.capacities!r}") from None
+        return capacity_ladder(capacities=caps)
+    return capacity_ladder(max_capacity=args.max_capacity)

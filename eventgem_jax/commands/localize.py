@@ -3,8 +3,10 @@
 One JSON line per window on stdout, flushed as it is written: ``window``, ``t_start_us``,
 ``place`` (bank index), ``place_t_start_us``, ``position`` (null without a pose track),
 ``score`` (cosine similarity for global, 1 - the re-ranked distance for eventgem and
-eventgem-d), ``latency_ms``; a window the artefact's capacity cannot hold gives
-``{"window", "t_start_us", "error"}`` instead. The last line is ``{"summary": ...}``: per
+eventgem-d), ``capacity`` (the event capacity it ran at: the smallest of the artefact's, or of
+the offline pipeline's buckets for --weights, that holds it), ``latency_ms``; a window above the
+largest capacity C is localised on its latest C events and says so in ``truncated`` ({"events",
+"kept", "rule"}). The last line is ``{"summary": ...}``: per
 stage mean / median / p95 / max in ms, and the windows whose end-to-end time exceeded the
 window length. The stages are read, pad, then with ``--timing stages`` (default) the query's
 own: representations, global, keypoints (eventgem, eventgem-d), depth (eventgem-d), rank, each
@@ -29,7 +31,10 @@ Stream events are lines with an ``event`` key:
 
 The summary also holds ``end`` ("end of file", "disconnected", "stall abort", "max windows",
 "error", "interrupted"), ``error``, ``ended_mid_window``, ``partial_window_events``, ``stalls``,
-``malformed_dropped``.
+``malformed_dropped``, and for sizing an artefact's capacity ladder ``capacities`` (per
+capacity: ``windows`` run at it, ``first_call_ms`` its first call, compile included, and
+``compiled``: "before the stream" (every capacity of an artefact, the smallest for --weights)
+or "in the stream"), ``largest_capacity``, ``truncated_windows`` and ``max_window_events``.
 
 A live source is ``--source tcp://HOST:PORT``: a dv-processing NetworkWriter or DV's network
 output (needs the ``live`` extra: pip install 'eventgem-jax[live]'); the sensor size is the
@@ -120,7 +125,7 @@ def run(args) -> int:
                                 f"source is {hw[1]}x{hw[0]}")
         check_compatible(bank, weights=man["weights"], method=man["method"], sensor_hw=hw, what="the artefact",
                          depth_compat=man["depth_compat"])
-        query, capacity, bank_size = art, man["capacity"], man["bank_size"]
+        query, bank_size = art, man["bank_size"]
     else:
         if args.top_k <= 0:
             raise EventGemError(f"--top-k must be positive, got {args.top_k}")
@@ -128,15 +133,15 @@ def run(args) -> int:
         query, fp = live_query(args.weights, sensor_hw=hw, top_k=min(args.top_k, bank.size), method=bank.method,
                                timing=args.timing, compat=compat)
         check_compatible(bank, weights=fp, method=bank.method, sensor_hw=hw, what="--weights", depth_compat=compat)
-        capacity, bank_size = None, None
+        bank_size = None
     w = bank.manifest["window"]
     hot = None if args.hot_pixels is None else load_hot_pixels(args.hot_pixels)
     if (0 if hot is None else len(hot)) != w["hot_pixels"]:
         raise EventGemError(f"the bank was built removing {w['hot_pixels']} hot pixels but this run removes "
                             f"{0 if hot is None else len(hot)}: pass the same --hot-pixels file")
     kw = {"window_us": w["window_us"], "offset_us": None, "max_windows": args.max_windows, "hot_pixels": hot}
-    summary = localize(source, bank, query, capacity=capacity, window_kw=kw, realtime=args.realtime,
-                       bank_size=bank_size, stall_timeout_s=args.stall_timeout, stall_abort_s=args.stall_abort)
+    summary = localize(source, bank, query, window_kw=kw, realtime=args.realtime, bank_size=bank_size,
+                       stall_timeout_s=args.stall_timeout, stall_abort_s=args.stall_abort)
     sys.stdout.write(json.dumps({"summary": summary}) + "\n")
     sys.stdout.flush()
     s = summary["stages"].get("end_to_end")
@@ -144,6 +149,10 @@ def run(args) -> int:
         print(f"localize: {summary['windows']} windows, {summary['hz']:.1f} Hz; end to end mean {s['mean_ms']:.1f} "
               f"ms, p95 {s['p95_ms']:.1f} ms, max {s['max_ms']:.1f} ms; {summary['over_budget']} over the "
               f"{summary['window_budget_ms']:.0f} ms budget", file=sys.stderr)
+    use = ", ".join(f"{int(c):,}: {v['windows']}" for c, v in summary["capacities"].items())
+    print(f"localize: windows per event capacity {use}; {summary['truncated_windows']} above the largest "
+          f"({summary['largest_capacity']:,}) localised on their latest events; the busiest window held "
+          f"{summary['max_window_events']:,}", file=sys.stderr)
     drops = summary["malformed_dropped"]
     print(f"localize: stream ended ({summary['end']}){' inside a window' if summary['ended_mid_window'] else ''}; "
           f"{summary['stalls']} stalls, {drops['backwards']:,} events dropped going backwards in time, "

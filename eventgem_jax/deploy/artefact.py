@@ -1,23 +1,30 @@
 """Running an exported query: the artefact's format, its loader and the stage-chain runner.
 
-An **artefact** (``eventgem export``, format 2) is a directory::
+An **artefact** (``eventgem export``, format 3) is a directory::
 
-    ART/representations.jaxexport   one ``jax.export`` serialization per stage of the query
-    ART/global.jaxexport            chain, the stage's weights folded in as constants:
-    ART/keypoints.jaxexport         representations -> global [-> keypoints [-> depth]] -> rank
-    ART/depth.jaxexport             (keypoints: eventgem, eventgem-d; depth: eventgem-d)
-    ART/rank.jaxexport
-    ART/query.jaxexport             with ``--fused`` only: the whole chain as one function
-    ART/manifest.json               format, method, sensor, capacity, bank size, top-k, Tencode
-                                    compat, platforms, the query's input signature and order,
-                                    its outputs, the recurrent state's names, per stage its file,
-                                    input order and input / output signature, the weights
-                                    fingerprint, versions
+    ART/representations-{C}.jaxexport  the query's first stage, once per event capacity C of
+                                       the ladder (``capacities``): it alone sees the window's
+                                       events, and it holds no weights
+    ART/global.jaxexport               the later stages, once each, their weights folded in
+    ART/keypoints.jaxexport            as constants: global [-> keypoints [-> depth]] -> rank
+    ART/depth.jaxexport                (keypoints: eventgem, eventgem-d; depth: eventgem-d);
+    ART/rank.jaxexport                 their inputs do not depend on the capacity
+    ART/query-{C}.jaxexport            with ``--fused`` only: the whole chain as one function
+                                       per capacity (each repeats the weights)
+    ART/manifest.json                  format, method, sensor, capacities, bank size, top-k,
+                                       Tencode compat, platforms, the query's input signature
+                                       (a window input's length is the string "capacity") and
+                                       order, its outputs, the recurrent state's names, per stage
+                                       its file (``files`` per capacity for representations),
+                                       input order and input / output signature, the fused
+                                       files, every file's size in bytes, the weights
+                                       fingerprint, versions
 
 (the query's inputs and outputs: :mod:`eventgem_jax.deploy.query`; writing one:
 :mod:`eventgem_jax.deploy.export`). :class:`QueryChain` runs a chain of stage calls, timing each;
-:class:`Artefact` is one loaded from such a directory. This module imports jax and numpy only
-(and flatbuffers, which ``jax.export`` deserialization imports): running an artefact needs
+:class:`Artefact` is one loaded from such a directory, running each window's representations
+at the capacity its padded arrays have (one of the ladder's). This module imports jax and numpy
+only (and flatbuffers, which ``jax.export`` deserialization imports): running an artefact needs
 neither flax nor the model code.
 """
 
@@ -32,9 +39,23 @@ import numpy as np
 from eventgem_jax.deploy.common import flatbuffers, read_manifest
 from eventgem_jax.errors import EventGemError
 
-ARTEFACT_FORMAT = 2  # 1: one query.jaxexport (global, eventgem); 2: a chain of stage functions
-FUSED_FILE = "query.jaxexport"
+ARTEFACT_FORMAT = 3  # 1: one query.jaxexport; 2: a chain of stage functions; 3: 2 for a ladder of capacities
+CAPACITY = "capacity"  # a window input's length in a signature, resolved per call
 TIMINGS = ("stages", "fused")
+
+
+def representations_file(capacity: int) -> str:
+    return f"representations-{int(capacity)}.jaxexport"
+
+
+def fused_file(capacity: int) -> str:
+    return f"query-{int(capacity)}.jaxexport"
+
+
+def resolve_signature(signature: dict, capacity: int) -> dict:
+    """``signature`` with every ``"capacity"`` dimension replaced by ``capacity``."""
+    return {k: (tuple(capacity if d == CAPACITY else d for d in shape), dtype)
+            for k, (shape, dtype) in signature.items()}
 
 
 def check_inputs(inputs: dict, signature: dict, *, what: str = "artefact") -> None:
@@ -52,7 +73,7 @@ def check_inputs(inputs: dict, signature: dict, *, what: str = "artefact") -> No
             bad.append(f"{k} {tuple(np.shape(a))} {np.dtype(a.dtype)} (expected {tuple(shape)} {dtype})")
     if bad:
         raise EventGemError(f"{what}: inputs of another shape or dtype than it was exported for: {'; '.join(bad)} "
-                            f"(re-export with --capacity / --bank-size to match)")
+                            f"(re-export with --capacities / --bank-size to match)")
 
 
 class QueryChain:
@@ -62,22 +83,30 @@ class QueryChain:
     (``{stage: [seconds]}``) each stage is waited for (``block_until_ready``) and timed.
 
     ``stages``: ``(name, call, input names)``, ``call(*arrays) -> {name: array}``.
-    ``signature``: checked on every call when given (artefacts: fixed shapes).
+    ``signature``: checked on every call when given (artefacts: fixed shapes but the window
+    inputs' length, the capacity, which must be one of ``capacities``). ``capacities``: the
+    event capacities the chain runs (None: any; each new one compiles the first stage anew).
     """
 
     def __init__(self, stages, *, method: str, output_names, state_signature: dict, signature: dict | None = None,
-                 what: str = "query", depth_compat: str | None = None):
+                 capacities=None, what: str = "query", depth_compat: str | None = None):
         self.stages = tuple(stages)
         self.method = method
         self.output_names = tuple(output_names)
         self.state_signature = dict(state_signature)
         self.signature = signature
+        self.capacities = None if capacities is None else tuple(sorted(int(c) for c in capacities))
         self.what = what
         self.depth_compat = depth_compat
 
     @property
     def stage_names(self) -> tuple[str, ...]:
         return tuple(s[0] for s in self.stages)
+
+    @property
+    def capacity_stage(self) -> str:
+        """The stage that sees the events, the one each new capacity compiles anew."""
+        return self.stages[0][0]
 
     @property
     def needs_t_norm(self) -> bool:
@@ -92,7 +121,12 @@ class QueryChain:
     def __call__(self, *, timings: dict | None = None, clock=time.perf_counter, **inputs) -> dict:
 
         if self.signature is not None:
-            check_inputs(inputs, self.signature, what=self.what)
+            x = inputs.get("x")
+            cap = int(np.shape(x)[0]) if x is not None and np.ndim(x) == 1 else None
+            if cap is not None and self.capacities is not None and cap not in self.capacities:
+                raise EventGemError(f"{self.what}: a window padded to {cap} events, but it was exported for the "
+                                    f"capacities {', '.join(map(str, self.capacities))}; pad to one of them")
+            check_inputs(inputs, resolve_signature(self.signature, cap), what=self.what)
         env = dict(inputs)
         for name, call, names in self.stages:
             t0 = clock()
@@ -104,10 +138,22 @@ class QueryChain:
         return {k: (env[k] if k in self.state_signature else np.asarray(env[k])) for k in self.output_names}
 
 
+class _ByCapacity:
+    """One exported function per capacity; a call runs the one for its first input's length
+    (the window's ``x``), each compiled on its first call."""
+
+    def __init__(self, calls: dict):
+        self.calls = calls
+
+    def __call__(self, *args):
+        return self.calls[int(np.shape(args[0])[0])](*args)
+
+
 class Artefact(QueryChain):
     """A loaded artefact (see the module docstring); ``timing``: ``"stages"`` runs the chain
-    of stage functions, ``"fused"`` the one fused function (exported with ``--fused``).
-    Every call checks each input's shape and dtype against the manifest. Needs jax only."""
+    of stage functions, ``"fused"`` the fused function (exported with ``--fused``). Every
+    call checks each input's shape and dtype against the manifest and the window's capacity
+    against the ladder. Needs jax only."""
 
     def __init__(self, directory, *, timing: str = "stages"):
 
@@ -126,15 +172,20 @@ class Artefact(QueryChain):
                                     f"or use --timing stages")
             parts = [("query", man["fused"], man["input_order"])]
         else:
-            parts = [(s["name"], s["file"], s["input_order"]) for s in man["stages"]]
+            parts = [(s["name"], s.get("files") or s["file"], s["input_order"]) for s in man["stages"]]
         stages = []
         for name, file, ins in parts:
-            exp = self._load(file)
-            stages.append((name, jax.jit(exp.call), tuple(ins)))
+            if isinstance(file, dict):  # one function per capacity, dispatched on the window's length
+                if ins[0] != "x":
+                    raise EventGemError(f"{self.directory}: stage {name} takes {ins[0]} first, not the window's x")
+                call = _ByCapacity({int(c): jax.jit(self._load(f).call) for c, f in file.items()})
+            else:
+                call = jax.jit(self._load(file).call)
+            stages.append((name, call, tuple(ins)))
         sig = {k: (tuple(s), d) for k, (s, d) in man["inputs"].items()}
         super().__init__(stages, method=man["method"], output_names=list(man["outputs"]),
-                         state_signature={k: sig[k] for k in man["state"]}, signature=sig, what=self.directory,
-                         depth_compat=man["depth_compat"])
+                         state_signature={k: sig[k] for k in man["state"]}, signature=sig,
+                         capacities=man["capacities"], what=self.directory, depth_compat=man["depth_compat"])
 
     def _load(self, file):
 
@@ -148,4 +199,4 @@ class Artefact(QueryChain):
             raise EventGemError(f"{path}: unreadable exported function ({exc})") from None
 
 
-__all__ = ["ARTEFACT_FORMAT", "Artefact", "QueryChain", "check_inputs"]
+__all__ = ["ARTEFACT_FORMAT", "CAPACITY", "Artefact", "QueryChain", "check_inputs", "resolve_signature"]

@@ -1,7 +1,8 @@
 """The online localiser: a recorded or live event stream in, one place estimate per window out.
 
 :func:`localize` windows the stream as ``eventgem evaluate`` does (Event-LAB time windows),
-pads each window to an event capacity, runs the query (:class:`~eventgem_jax.deploy.artefact.Artefact`
+pads each window to the smallest event capacity of a ladder that holds it (one above the
+largest keeps its latest events: :func:`fit_window`), runs the query (:class:`~eventgem_jax.deploy.artefact.Artefact`
 or :func:`~eventgem_jax.deploy.query.live_query`'s chain) with the bank's inputs kept on the
 device, threads a recurrent depth state from window to window, and emits one JSON-ready
 record per window and per stream event (stalls, malformed events, reader errors, Ctrl-C, a
@@ -21,7 +22,15 @@ from eventgem_jax.deploy.common import print_json
 from eventgem_jax.errors import EventGemError
 from eventgem_jax.evaluation.pipeline import latency_stats
 from eventgem_jax.frames.representations import tencode_compat_times
-from eventgem_jax.frames.windows import MIN_CAPACITY, FilterReport, bucket_capacity, pad_window, time_windows
+from eventgem_jax.frames.windows import (
+    DEFAULT_MAX_CAPACITY,
+    MIN_CAPACITY,
+    FilterReport,
+    Window,
+    bucket_capacity,
+    pad_window,
+    time_windows,
+)
 
 
 class _Stream:
@@ -111,63 +120,114 @@ class _Latencies:
         self.seconds["end_to_end"].append(end_to_end)
 
 
-class _Localiser:
-    """The per-window work: padding a window, running the query on it with the bank and the
-    recurrent state, and the window's record."""
+def bucket_ladder(max_capacity: int) -> tuple[int, ...]:
+    """The offline pipeline's capacity buckets (:func:`~eventgem_jax.frames.windows.bucket_capacity`:
+    2^k and 1.5 * 2^k from 16,384) up to ``max_capacity``; ``(max_capacity,)`` below the first."""
+    caps, c = [], MIN_CAPACITY
+    while c <= max_capacity:
+        caps.append(c)
+        c = bucket_capacity(c + 1, max_capacity=2 * c)
+    return tuple(caps) or (int(max_capacity),)
 
-    def __init__(self, bank: Bank, query, *, capacity, bank_size, window_us, max_capacity, clock):
-        self.query, self.capacity, self.window_us, self.max_capacity, self.clock = (query, capacity, window_us,
-                                                                                    max_capacity, clock)
+
+def fit_window(w: Window, ladder: tuple[int, ...]) -> tuple[int, Window, int | None]:
+    """The smallest capacity of ``ladder`` that holds window ``w``, as the offline pipeline's
+    buckets pick one; returns (capacity, window, None). A window larger than the largest
+    capacity C keeps its last C events, the latest in time (a time surface keeps the latest
+    stamps too), and returns (C, the shortened window, the window's event count)."""
+    n = len(w.events)
+    for c in ladder:
+        if n <= c:
+            return c, w, None
+    c = ladder[-1]
+    return c, dataclasses.replace(w, events=w.events[n - c:]), n
+
+
+class _Localiser:
+    """The per-window work: fitting a window to a capacity, padding it, running the query on
+    it with the bank and the recurrent state, and the window's record; counts the windows
+    per capacity and the first call at each."""
+
+    def __init__(self, bank: Bank, query, *, bank_size, window_us, max_capacity, clock):
+        self.query, self.window_us, self.clock = query, window_us, clock
+        self.ladder = query.capacities or bucket_ladder(max_capacity)
         size = bank.size if bank_size is None else bank_size
         self.bank_in = {k: jax.device_put(v) for k, v in bank_inputs(bank, size).items()}  # on the device once
         self.state = query.initial_state()
         self.positions = bank.arrays.get("positions")
         self.t_ref = bank.arrays["t_start_us"]
+        self.windows = {c: 0 for c in self.ladder}
+        self.first_call = {}  # capacity -> {"first_call_ms", "compiled"}
+        self.truncated = 0
 
     def warm_up(self) -> float:
-        """Compiles before the stream starts, so the first window's latency is a steady-state
-        one; returns the seconds it took. Its state output is discarded: the stream starts
-        from zeros."""
+        """Compiles before the stream starts, so no window waits for a compile it could have
+        had earlier: every capacity of an artefact's ladder; the smallest bucket for
+        ``--weights`` (the others compile on first use). Returns the seconds it took. The
+        state outputs are discarded: the stream starts from zeros."""
         t0 = self.clock()
-        c = self.capacity if self.capacity is not None else MIN_CAPACITY
-        empty = {"x": np.zeros(c, np.int16), "y": np.zeros(c, np.int16), "t": np.zeros(c, np.int32),
-                 "p": np.zeros(c, np.uint8), "valid": np.zeros(c, bool), "t_len": np.int32(self.window_us)}
-        if self.query.needs_t_norm:
-            empty["t_norm"] = np.zeros(c, np.float32)
-        self.query(**empty, **self.state, **self.bank_in)
+        for c in self.query.capacities or self.ladder[:1]:
+            empty = {"x": np.zeros(c, np.int16), "y": np.zeros(c, np.int16), "t": np.zeros(c, np.int32),
+                     "p": np.zeros(c, np.uint8), "valid": np.zeros(c, bool), "t_len": np.int32(self.window_us)}
+            if self.query.needs_t_norm:
+                empty["t_norm"] = np.zeros(c, np.float32)
+            timings = {}
+            self.query(**empty, **self.state, **self.bank_in, timings=timings, clock=self.clock)
+            self._first_call(c, timings, "before the stream")
         return self.clock() - t0
 
-    def pad(self, w) -> dict:
-        """The window as the query's inputs; an EventGemError when no capacity holds it."""
-        cap = self.capacity if self.capacity is not None else bucket_capacity(len(w.events),
-                                                                              max_capacity=self.max_capacity)
+    def _first_call(self, capacity, timings, when):
+        if capacity not in self.first_call:
+            self.first_call[capacity] = {"first_call_ms": timings[self.query.capacity_stage][0] * 1e3,
+                                         "compiled": when}
+
+    def pad(self, w) -> tuple[dict, int, int | None]:
+        """The window as the query's inputs, its capacity and (when it was cut to the largest
+        capacity) its event count; an EventGemError for a window no query can take."""
+        cap, w, cut = fit_window(w, self.ladder)
         ev = pad_window(w, cap)
         win = {"x": ev.x, "y": ev.y, "t": ev.t, "p": ev.p, "valid": ev.valid,
                "t_len": np.int32(w.t_end_us - w.t_start_us)}
         if self.query.needs_t_norm:  # Tencode compat eventgem-0.1.0: float32 epoch ns, formed on the host
             win["t_norm"] = np.zeros(cap, np.float32)
             win["t_norm"][:len(w.events)] = tencode_compat_times(w.events.t)
-        return win
+        return win, cap, cut
 
-    def run(self, win: dict, timings: dict) -> dict:
+    def run(self, win: dict, capacity: int, timings: dict) -> dict:
         """The query on one padded window; carries the recurrent state on."""
         out = self.query(**win, **self.state, **self.bank_in, timings=timings, clock=self.clock)
         self.state = {k: out[k] for k in self.state}
+        self.windows[capacity] += 1
+        self._first_call(capacity, timings, "in the stream")
         return out
 
-    def record(self, w, out: dict, latency_s: float) -> dict:
+    def record(self, w, out: dict, capacity: int, cut: int | None, latency_s: float) -> dict:
         best = int(out["indices"][0])
-        return {"window": w.index, "t_start_us": int(w.t_start_us), "place": best,
-                "place_t_start_us": int(self.t_ref[best]), "score": float(out["scores"][0]),
-                "position": None if self.positions is None else [float(v) for v in self.positions[best]],
-                "latency_ms": latency_s * 1e3}
+        rec = {"window": w.index, "t_start_us": int(w.t_start_us), "place": best,
+               "place_t_start_us": int(self.t_ref[best]), "score": float(out["scores"][0]),
+               "position": None if self.positions is None else [float(v) for v in self.positions[best]],
+               "capacity": capacity, "latency_ms": latency_s * 1e3}
+        if cut is not None:
+            self.truncated += 1
+            rec["truncated"] = {"events": cut, "kept": capacity, "rule": "the window's latest events"}
+        return rec
+
+    def capacity_summary(self) -> dict:
+        """Per capacity used or compiled: windows, and its first call's ms (compile + one run)."""
+        return {str(c): {"windows": self.windows[c], **self.first_call.get(c, {})}
+                for c in self.ladder if self.windows[c] or c in self.first_call}
 
 
-def localize(source, bank: Bank, query, *, capacity: int | None, window_kw: dict, realtime: bool = False,
+def localize(source, bank: Bank, query, *, window_kw: dict, realtime: bool = False,
              emit=None, bank_size: int | None = None, clock=time.perf_counter, sleep=time.sleep,
              stall_timeout_s: float | None = 2.0, stall_abort_s: float | None = None,
              chunk_size: int = 1 << 16) -> dict:
     """Streams ``source`` window by window and emits one place estimate per window.
+
+    Each window runs at the smallest capacity of the ladder that holds it (an artefact's
+    exported capacities; for ``--weights`` the offline pipeline's buckets up to
+    ``max_capacity``); a window above the largest capacity C is localised on its last C
+    events (:func:`fit_window`), flagged ``truncated`` on its line and counted, never dropped.
 
     Args:
       source: an :class:`~eventgem_jax.events.readers.EventSource`, a file or a live
@@ -175,8 +235,8 @@ def localize(source, bank: Bank, query, *, capacity: int | None, window_kw: dict
       bank: the reference :class:`Bank` (any method; the query's).
       query: a :class:`QueryChain` (an :class:`Artefact` or :func:`live_query`'s chain): each
         of its stages is timed; a recurrent depth state is threaded from window to window.
-      capacity: the artefact's fixed event capacity; None buckets per window (live model).
-      window_kw: ``window_us``, ``offset_us``, ``max_windows``, ``hot_pixels``, ``max_capacity``.
+      window_kw: ``window_us``, ``offset_us``, ``max_windows``, ``hot_pixels``, ``max_capacity``
+        (``--weights``: the largest bucket, default 2^24; an artefact's ladder is its own).
       realtime: pace windows at the recorded rate (window i is processed no earlier than
         (i + 1) window lengths after the start); recordings only.
       emit: called with each result dict (default: a JSON line on stdout, flushed).
@@ -195,9 +255,13 @@ def localize(source, bank: Bank, query, *, capacity: int | None, window_kw: dict
       windows", "error", "interrupted"), ``error`` (the message, or None),
       ``ended_mid_window``, ``partial_window_events``, ``stalls`` and ``malformed_dropped``
       ({"backwards"}; {"out_of_sensor"} counted, dropped by the windowing as for files, also
-      in ``filter``). Windows the capacity cannot hold are reported through ``emit`` as
-      ``{"window": i, "error": ...}`` and skipped (the depth state skips them too);
-      timestamps that go backwards as ``{"event": "malformed", ...}`` and dropped; a reader
+      in ``filter``); ``capacities`` ({capacity: {"windows", "first_call_ms", "compiled"}}:
+      windows run at it, and its first call, compile and one run, "before the stream" or "in
+      the stream"), ``largest_capacity``, ``truncated_windows`` and ``max_window_events``.
+      Each window's record holds its ``capacity`` (and ``truncated``: {"events", "kept",
+      "rule"} when cut); a window no capacity can take for another reason (beyond int16
+      coordinates or int32 microseconds) is reported as ``{"window": i, "error": ...}`` and
+      skipped (the depth state skips it too); timestamps that go backwards as ``{"event": "malformed", ...}`` and dropped; a reader
       error as ``{"event": "error", "message"}``, ending the stream; a trailing partial window
       (not a window, as in Event-LAB) as ``{"event": "ended_mid_window", ...}``; Ctrl-C as
       ``{"event": "interrupted", "window"}`` (the window in progress, not localised). For a
@@ -217,8 +281,8 @@ def localize(source, bank: Bank, query, *, capacity: int | None, window_kw: dict
         raise EventGemError("--realtime paces a recording; a live source is paced by its sender")
     windows = time_windows(stream.chunks(), window_us=window_us, offset_us=window_kw.get("offset_us"),
                            max_windows=max_windows, hot_pixels=window_kw.get("hot_pixels"), report=report)
-    loc = _Localiser(bank, query, capacity=capacity, bank_size=bank_size, window_us=window_us,
-                     max_capacity=window_kw.get("max_capacity", 1 << 24), clock=clock)
+    loc = _Localiser(bank, query, bank_size=bank_size, window_us=window_us,
+                     max_capacity=window_kw.get("max_capacity", DEFAULT_MAX_CAPACITY), clock=clock)
     lat = _Latencies(tuple(s for s in query.stage_names if s != "query"))
     warmup_s = loc.warm_up()
     end, error = _stream_windows(windows, loc, lat, stream, report, emit, realtime=realtime, clock=clock, sleep=sleep)
@@ -229,6 +293,8 @@ def localize(source, bank: Bank, query, *, capacity: int | None, window_kw: dict
     summary = latency_summary(lat.seconds, budget_s=window_us / 1e6)
     summary["filter"] = report.summary()
     summary["warmup_ms"] = warmup_s * 1e3
+    summary.update(capacities=loc.capacity_summary(), largest_capacity=loc.ladder[-1],
+                   truncated_windows=loc.truncated, max_window_events=report.max_window_events)
     summary.update(end=end, error=error, ended_mid_window=mid, partial_window_events=report.after_last_window if mid else 0,
                    stalls=stream.stalls, malformed_dropped={"backwards": stream.backwards,
                                                             "out_of_sensor": stream.out_of_sensor})
@@ -264,16 +330,16 @@ def _stream_windows(windows, loc: _Localiser, lat: _Latencies, stream: _Stream, 
             t0 = clock() - read_s  # end to end = read + pad + query, the pacing wait excluded
             t1 = clock()
             try:
-                win = loc.pad(w)
+                win, cap, cut = loc.pad(w)
             except EventGemError as exc:
                 emit({"window": w.index, "t_start_us": int(w.t_start_us), "error": str(exc)})
                 i, busy = i + 1, False
                 continue
             t2 = clock()
             timings = {}
-            out = loc.run(win, timings)
+            out = loc.run(win, cap, timings)
             t3 = clock()
-            emit(loc.record(w, out, t3 - t0))
+            emit(loc.record(w, out, cap, cut, t3 - t0))
             busy = False
             lat.add(read=read_s, pad=t2 - t1, stages=timings, query=t3 - t2, end_to_end=t3 - t0)
             i += 1
@@ -306,4 +372,4 @@ def latency_summary(seconds: dict, *, budget_s: float) -> dict:
             "stages": stages}
 
 
-__all__ = ["latency_summary", "localize"]
+__all__ = ["bucket_ladder", "fit_window", "latency_summary", "localize"]

@@ -8,7 +8,8 @@
   ``--windows`` 50 ms windows with ``--events`` uniform events each: speed only, never accuracy.
   The bank is the same traverse.
 * ``artefact``: ``eventgem localize --artefact`` (the chain of exported stage functions, weights
-  as constants), capacity = the bucket of the largest window, the bank padded to its size;
+  as constants), exported for one capacity, the bucket of the largest window (every window
+  runs at it; the jit variants at each window's own bucket), the bank padded to its size;
   ``artefact_fused``: the same artefact's ``--fused`` function (``--timing fused``).
 * ``jit``: ``eventgem localize --weights`` (the same stage functions jit-compiled from the Python
   model code); ``jit_fused``: the whole chain as one jit.
@@ -85,7 +86,7 @@ def bench(method, tmp, wdir, args):
     cap = bucket_capacity(int(args.events * 1.3))
     k = min(50, bank.size)
     t0 = time.perf_counter()
-    files, aman = E.export_query(wdir, method=method, sensor_hw=(260, 346), capacity=cap, bank_size=bank.size,
+    files, aman = E.export_query(wdir, method=method, sensor_hw=(260, 346), capacities=(cap,), bank_size=bank.size,
                                  top_k=k, fused=True)
     E.save_artefact(f"{tmp}/art-{method}", files, aman)
     t_export = time.perf_counter() - t0
@@ -97,11 +98,10 @@ def bench(method, tmp, wdir, args):
     live, _ = Q.live_query(wdir, sensor_hw=(260, 346), top_k=k, method=method)
     live_fused, _ = Q.live_query(wdir, sensor_hw=(260, 346), top_k=k, method=method, timing="fused")
     variants = {
-        "artefact": lambda: L.localize(src(), bank, art, capacity=cap, window_kw=kw, emit=quiet, bank_size=bank.size),
-        "artefact_fused": lambda: L.localize(src(), bank, art_fused, capacity=cap, window_kw=kw, emit=quiet,
-                                             bank_size=bank.size),
-        "jit": lambda: L.localize(src(), bank, live, capacity=None, window_kw=kw, emit=quiet),
-        "jit_fused": lambda: L.localize(src(), bank, live_fused, capacity=None, window_kw=kw, emit=quiet),
+        "artefact": lambda: L.localize(src(), bank, art, window_kw=kw, emit=quiet, bank_size=bank.size),
+        "artefact_fused": lambda: L.localize(src(), bank, art_fused, window_kw=kw, emit=quiet, bank_size=bank.size),
+        "jit": lambda: L.localize(src(), bank, live, window_kw=kw, emit=quiet),
+        "jit_fused": lambda: L.localize(src(), bank, live_fused, window_kw=kw, emit=quiet),
         "pipeline": lambda: _pipeline(method, src, wdir, kw, bank, k),
     }
     for f in variants.values():  # compile every variant (and every capacity bucket) once

@@ -9,7 +9,7 @@ import pytest
 from conftest import shared_path
 
 from eventgem_jax.cli import main
-from eventgem_jax.evaluation.methods import METHODS, MethodResult, register_method
+from eventgem_jax.evaluation.methods import MethodResult, register_method, unregister_method
 
 
 def test_frames_lens_end_to_end(tmp_path, capsys):
@@ -23,7 +23,9 @@ def test_frames_lens_end_to_end(tmp_path, capsys):
     assert [doc["methods"]["sad"]["recall_at"][k] for k in "1 5 10".split()] == pytest.approx([0.09, 0.62, 0.70])
     for name in ("sad", "sparse-event-vpr"):
         r = doc["methods"][name]
-        assert r["num_evaluated"] == 100 and r["hz"] > 0 and set(r["stages"]) >= {"features", "matching"}
+        # sparse-event-vpr scores its (100 - 10 + 1)^2 sequence-matched matrix (Event-LAB's seq length 10)
+        assert r["num_evaluated"] == (100 if name == "sad" else 91)
+        assert r["hz"] > 0 and set(r["stages"]) >= {"features", "matching"}
         assert np.load(out / f"similarity_{name}.npy").shape == (100, 100)
         assert (out / f"distance_matrix_{name}.png").stat().st_size > 1000
     assert "| sad | 0.090 | 0.620 | 0.700 |" in (out / "results.md").read_text()
@@ -64,7 +66,7 @@ def test_registered_method_is_used(tmp_path):
         assert doc["methods"]["oracle-test"]["recall_at"]["1"] == 1.0
         assert doc["methods"]["oracle-test"]["hz"] == pytest.approx(100 / 0.01)
     finally:
-        METHODS.pop("oracle-test")
+        unregister_method("oracle-test")
 
 
 def _brisbane_traverse(root, name, t0_s, seed):
@@ -97,13 +99,15 @@ def test_brisbane_events_end_to_end_and_bad_input(tmp_path, capsys):
     doc = json.loads((out / "results.json").read_text())
     # 1 s of events at 100 ms: the windows the windowing emits (the last, incomplete one is not).
     assert doc["reference"]["windows"] == 9 and doc["query"]["windows"] == 9
-    assert doc["ground_truth"]["rule"] == "eventlab-route-percentage" and doc["ground_truth"]["tolerance_m"] == 70.0
+    # The default: EventGeM 0.1.0's ground truth, Event-LAB virtual frames over the whole GPS track, resized.
+    gi = doc["ground_truth"]
+    assert gi["rule"] == "eventgem-0.1.0" and gi["tolerance_m"] == 70.0 and gi["virtual_shape"] == [6300, 7140]
     assert doc["reference"]["hot_pixels"].endswith("sunset2_hot_pixels.txt")
     assert np.load(out / "gt.npy").shape == (9, 9)
-    # EventGeM 0.1.0's ground truth: Event-LAB virtual frames over the whole GPS track, resized.
-    assert main(cli(out=tmp_path / "compat", extra=("--gt-rule", "eventgem-0.1.0"))) == 0
-    gi = json.loads((tmp_path / "compat" / "results.json").read_text())["ground_truth"]
-    assert gi["rule"] == "eventgem-0.1.0-virtual-frames" and gi["virtual_shape"] == [6300, 7140]
+    # The per-window rule: 9 windows from the first NMEA sentence, inside the track (none clamped).
+    assert main(cli(out=tmp_path / "pw", extra=("--gt-rule", "per-window"))) == 0
+    gi = json.loads((tmp_path / "pw" / "results.json").read_text())["ground_truth"]
+    assert gi["rule"] == "per-window" and gi["clamped"]["query"] == {"before_track": 0, "after_track": 0}
     # Bad input: a missing traverse, and --gt with the wrong shape: clear one-line errors, no output.
     assert main(cli(ref="night", out=tmp_path / "x")) == 2
     assert "not found" in capsys.readouterr().err and not (tmp_path / "x").exists()

@@ -4,10 +4,30 @@ A method is a callable ``fn(ctx: EvalContext) -> MethodResult`` returning a refs
 **similarity** (higher = more similar) and per-stage seconds, registered with
 :func:`register_method` under a name together with the converted models it needs.
 
-Shipped: the weight-free baselines ``sad`` (this project's definition: neither EventGeM's code
-nor Event-LAB defines one) and ``sparse-event-vpr``, and the network methods ``global``,
-``superevent``, ``eventgem`` and ``eventgem-d``, whose per-traverse features go through
-:func:`~eventgem_jax.evaluation.context.cached_features`.
+Registered here: EventGeM's network methods ``global``, ``superevent`` (the paper's:
+brute-force cross-checked matching), ``superevent-inliers``, ``eventgem``, ``eventgem-d`` and
+``global+depth``, whose per-traverse features go through
+:func:`~eventgem_jax.evaluation.context.cached_features`. The paper's other baselines (``sad``,
+``sparse-event-vpr``, ``eventvlad``, ``e2vid-apgem``, ``apgem`` (AP-GeM alone on a
+``--dataset frames`` traverse's images), ``lens``) are written in
+:mod:`eventgem_jax.evaluation.baseline_methods` and registered here, at the end, with the rest.
+
+**"+rerank" rows.** The paper re-ranks every baseline's top-k with SuperEvent keypoints and
+RANSAC, as EventGeM re-ranks its global shortlist. ``register_method(NAME, fn, ...)`` also
+registers ``NAME+rerank`` (unless ``rerank=False``): it runs NAME (once per run: a method's
+result is kept in the run's memo, ``RunContext.features[("method", NAME)]``, so ``NAME`` and
+``NAME+rerank`` in one run share it), takes distance = 1 - similarity, and applies
+:func:`~eventgem_jax.evaluation.pipeline.eventgem_rank`'s keypoint re-rank to each query's
+``--top-k`` shortlist (``distance - --rerank-alpha * inliers``; the SuperEvent keypoint sets
+are the ones ``eventgem`` uses, shared through the same memo). Its stages are NAME's plus the
+query side's keypoints and re-rank; it saves NAME's similarity as ``before_rerank``. A new
+method needs nothing else for its +rerank row, only event traverses (keypoints are built
+from events) and a similarity of the traverses' window counts. The network methods that
+already re-rank (``eventgem``, ``eventgem-d``, ``superevent*``) and ``global`` (whose
+re-rank is ``eventgem``) are registered with ``rerank=False``; ``global+depth`` is the
+authors' depth-only re-rank (``--rerank_mode depth``) of the global shortlist. ``lens+rerank``
+re-ranks LENS's spike-count similarity (R, Q) and, LENS's ``recall_on`` being on another matrix,
+is scored on the window ground truth (no sequence matching, no dilation).
 """
 
 from __future__ import annotations
@@ -16,13 +36,22 @@ import dataclasses
 import time
 from typing import Callable
 
+import jax
 import numpy as np
 
 from eventgem_jax.checkpoint import sha256_tree
 from eventgem_jax.errors import EventGemError
-from eventgem_jax.evaluation import baselines as B
-from eventgem_jax.evaluation.context import EvalContext, TraverseData, cached_features, stage_inputs
+from eventgem_jax.evaluation.baseline_methods import (
+    method_apgem,
+    method_e2vid_apgem,
+    method_eventvlad,
+    method_lens,
+    method_sad,
+    method_sparse,
+)
+from eventgem_jax.evaluation.context import EvalContext, MethodResult, cached_features, needs_events, stage_inputs
 from eventgem_jax.evaluation.pipeline import (
+    EVENTVLAD_MODELS,
     RankConfig,
     Timed,
     depth_maps,
@@ -31,51 +60,65 @@ from eventgem_jax.evaluation.pipeline import (
     keypoint_sets,
 )
 from eventgem_jax.frames.build import GLOBAL_SPEC, KEYPOINT_SPEC, depth_spec
-from eventgem_jax.frames.windows import parse_size
-
-
-@dataclasses.dataclass
-class MethodResult:
-    """A method's output.
-
-    similarity: (R, Q) float32 refs x queries, higher = more similar.
-    stages: seconds per stage (e.g. {"representations": ..., "features": ..., "matching": ...}).
-    query_stages: the stages whose time scales with the queries (used for Hz); default all.
-    matrices: extra (R, Q) matrices to save, e.g. {"before_rerank": ...}.
-    info: JSON-serialisable details recorded in results.json.
-    examples: what the example figures need, not saved (``keypoints`` / ``depth``, see
-      :func:`eventgem_jax.evaluation.plots.write_example_figures`); empty: no example figures.
-    per_window: optional ``{stage: per-query-window seconds}`` samples for the stage
-      statistics (:class:`~eventgem_jax.evaluation.pipeline.Timed`); stages without them report totals only.
-    features: where each traverse's features came from (the feature cache's report).
-    """
-
-    similarity: np.ndarray
-    stages: dict
-    query_stages: tuple | None = None
-    matrices: dict = dataclasses.field(default_factory=dict)
-    info: dict = dataclasses.field(default_factory=dict)
-    examples: dict = dataclasses.field(default_factory=dict)
-    per_window: dict = dataclasses.field(default_factory=dict)
-    features: dict = dataclasses.field(default_factory=dict)
+from eventgem_jax.rerank.matching import crosscheck_distances
 
 
 @dataclasses.dataclass(frozen=True)
 class Method:
-    """A registered method: its function, ``--help`` line and the converted models it needs."""
+    """A registered method: its function, ``--help`` line, the converted models it needs, and
+    whether it keeps something in the feature cache without needing a converted model."""
 
     name: str
     fn: Callable[[EvalContext], MethodResult]
     help: str
     models: tuple[str, ...] = ()
+    base: str | None = None  # NAME+rerank rows: NAME
+    uses_cache: bool = False
 
 
 METHODS: dict[str, Method] = {}
+RERANK_SUFFIX = "+rerank"
 
 
-def register_method(name: str, fn, *, help: str = "", models: tuple[str, ...] = ()) -> None:
-    """Adds (or replaces) a method in :data:`METHODS`."""
-    METHODS[name] = Method(name=name, fn=fn, help=help, models=tuple(models))
+def register_method(name: str, fn, *, help: str = "", models: tuple[str, ...] = (), rerank: bool = True,
+                    uses_cache: bool = False) -> None:
+    """Adds (or replaces) a method in :data:`METHODS`; with ``rerank``, also ``NAME+rerank``
+    (module docstring). ``fn``'s result is computed at most once per run and shared.
+    ``uses_cache``: the method keeps something in the feature cache without a converted model."""
+    if name.endswith(RERANK_SUFFIX):
+        raise EventGemError(f"method names may not end in {RERANK_SUFFIX!r} (that row is made by register_method)")
+    METHODS[name] = Method(name=name, fn=_shared(name, fn), help=help, models=tuple(models), uses_cache=uses_cache)
+    row = name + RERANK_SUFFIX
+    METHODS.pop(row, None)
+    if rerank:
+        METHODS[row] = Method(name=row, fn=rerank_row(name),
+                              help=f"{name}, its top --top-k re-ranked with SuperEvent keypoint inliers",
+                              models=tuple(dict.fromkeys((*models, "superevent"))), base=name,
+                              uses_cache=uses_cache)
+
+
+def unregister_method(name: str) -> None:
+    """Removes a method and its +rerank row."""
+    METHODS.pop(name, None)
+    METHODS.pop(name + RERANK_SUFFIX, None)
+
+
+def _shared(name, fn):
+    """``fn`` computed at most once per run: its result (and the window counts it set) kept
+    in the run's memo, so ``NAME`` and ``NAME+rerank`` share it."""
+
+    def run(ctx: EvalContext) -> MethodResult:
+        key = ("method", name)
+        sides = (ctx.reference, ctx.query)
+        if key not in ctx.run.features:
+            res = fn(ctx)
+            ctx.run.features[key] = (res, tuple((td.n, td.t_start_us) for td in sides))
+        res, counts = ctx.run.features[key]
+        for td, (n, starts) in zip(sides, counts):
+            td.n, td.t_start_us = n, starts
+        return res
+
+    return run
 
 
 def method_models(name: str) -> tuple[str, ...]:
@@ -85,86 +128,7 @@ def method_models(name: str) -> tuple[str, ...]:
     return METHODS[name].models
 
 
-# --------------------------------------------------------------------------- the baselines
-
-
-def _timed_features(td: TraverseData, fn):
-    """Applies ``fn`` to every count batch; returns (concatenated output, feature seconds)."""
-    out, feat = [], 0.0
-    for batch in td.count_batches():
-        t0 = time.perf_counter()
-        out.append(fn(batch))
-        feat += time.perf_counter() - t0
-    if not out:
-        raise EventGemError(f"traverse {td.traverse.name!r} has no windows: the traverse is empty")
-    return np.concatenate(out), feat
-
-
-def _representation_seconds(ctx: EvalContext) -> float:
-    return (ctx.reference.stage_seconds.get("representations", 0.0)
-            + ctx.query.stage_seconds.get("representations", 0.0))
-
-
-def method_sad(ctx: EvalContext) -> MethodResult:
-    size = parse_size(ctx.config.sad_size, what="--sad-size")
-    rf, t_rf = _timed_features(ctx.reference, lambda b: B.sad_features(b, size=size))
-    qf, t_qf = _timed_features(ctx.query, lambda b: B.sad_features(b, size=size))
-    t0 = time.perf_counter()
-    sim = B.pairwise_neg_l1(rf, qf, mean=True)
-    stages = {"representations": _representation_seconds(ctx), "features": t_rf + t_qf,
-              "matching": time.perf_counter() - t0}
-    return MethodResult(sim, stages, info={"size_hw": list(size), "similarity": "-mean |a-b| (SAD / pixels)"})
-
-
-def method_sparse(ctx: EvalContext) -> MethodResult:
-    clip = B.SPARSE_BURST_CLIP
-    # Pass 1: the reference's mean clipped count per pixel (saliency), streamed.
-    t_feat = 0.0
-    total, n = None, 0
-    for batch in ctx.reference.count_batches():
-        t0 = time.perf_counter()
-        c = np.minimum(batch, clip).astype(np.float64)
-        total = c.sum(0) if total is None else total + c.sum(0)
-        n += len(c)
-        t_feat += time.perf_counter() - t0
-    if not n:
-        raise EventGemError(f"traverse {ctx.reference.traverse.name!r} has no windows: the traverse is empty")
-    t0 = time.perf_counter()
-    prob = B.saliency_probabilities((total / n)[None])
-    pix = B.select_sparse_pixels(prob, shape=prob.shape, num_pixels=ctx.config.sparse_pixels,
-                                 radius=B.SPARSE_SUPPRESSION_RADIUS, seed=ctx.config.seed)
-    t_feat += time.perf_counter() - t0
-    # Pass 2: read the chosen pixels in both traverses.
-    ctx.reference.stage_seconds.pop("representations", None)  # Hz counts one reference pass
-
-    def gather(b):
-        return np.minimum(b, clip)[:, pix[:, 0], pix[:, 1]]
-
-    rv, t_r = _timed_features(ctx.reference, gather)
-    qv, t_q = _timed_features(ctx.query, gather)
-    t0 = time.perf_counter()
-    sim = B.pairwise_neg_l1(rv, qv)
-    stages = {"representations": _representation_seconds(ctx), "features": t_feat + t_r + t_q,
-              "matching": time.perf_counter() - t0}
-    return MethodResult(sim, stages, info={"num_pixels": ctx.config.sparse_pixels, "seed": ctx.config.seed,
-                                           "radius": B.SPARSE_SUPPRESSION_RADIUS, "clip": clip,
-                                           "pixels_yx": pix.tolist(), "similarity": "-sum |a-b| over the pixels"})
-
-
-register_method("sad", method_sad,
-                help="sum of absolute differences of normalised, downsampled frames (this project's definition: "
-                     "neither EventGeM's code nor Event-LAB defines SAD)")
-register_method("sparse-event-vpr", method_sparse,
-                help="Fischer & Milford 2022: SAD over ~100 informative pixels chosen on the reference")
-
-
 # --------------------------------------------------------------------------- the network methods
-
-
-def _needs_events(ctx, name):
-    if ctx.reference.traverse.frames is not None or ctx.query.traverse.frames is not None:
-        raise EventGemError(f"--method {name} needs event traverses: a frames dataset holds ready count frames, "
-                            f"not the events its representations are built from")
 
 
 def global_features(ctx: EvalContext, side: str):
@@ -207,6 +171,31 @@ def depth_features(ctx: EvalContext, side: str):
         mesh=ctx.run.mesh, cache=cache, progress=progress))
 
 
+def rank_config(ctx: EvalContext) -> RankConfig:
+    """The keypoint / depth re-rank settings of the run's options."""
+    c = ctx.config
+    return RankConfig(top_k=c.top_k, hypotheses=c.ransac_hypotheses, seed=c.seed, alpha=c.rerank_alpha)
+
+
+def bf_distance_matrix(kp_ref, kp_qry, *, timer: Timed | None = None, empty: float = 1.0) -> np.ndarray:
+    """(R, Q) SuperEvent-alone distances: :func:`~eventgem_jax.rerank.matching.crosscheck_distances`
+    of every query against every reference (the references on the device once); each query's
+    seconds go to ``timer``'s ``matching`` stage."""
+    t0 = time.perf_counter()
+    dr, vr = jax.device_put(kp_ref.descriptors), jax.device_put(kp_ref.valid)
+    jax.block_until_ready((dr, vr))
+    n_q = len(kp_qry.valid)
+    if timer is not None:
+        timer.add("matching", time.perf_counter() - t0, (0, n_q))
+    out = np.empty((len(kp_ref.valid), n_q), np.float32)
+    for j in range(n_q):
+        t0 = time.perf_counter()
+        out[:, j] = np.asarray(crosscheck_distances(kp_qry.descriptors[j], kp_qry.valid[j], dr, vr, empty=empty)[0])
+        if timer is not None:
+            timer.add("matching", time.perf_counter() - t0, (j, j + 1))
+    return out
+
+
 def _check_same_count(name, a, b, what):
     if len(a) != len(b):
         raise EventGemError(f"--method {name}: {len(a)} {what} windows but {len(b)} global windows; "
@@ -215,7 +204,7 @@ def _check_same_count(name, a, b, what):
 
 def _model_method(name):
     def run(ctx: EvalContext) -> MethodResult:
-        _needs_events(ctx, name)
+        needs_events(ctx, name)
         query = Timed()  # the query side: what Hz and the stage statistics measure
         used = []
 
@@ -228,9 +217,18 @@ def _model_method(name):
                      for k in (f"reference/{s}", f"query/{s}")}
             return MethodResult(sim, query.totals(), per_window=dict(query.per_window), features=feats, **kw)
 
-        cfg = RankConfig(top_k=ctx.config.top_k, hypotheses=ctx.config.ransac_hypotheses, seed=ctx.config.seed)
+        cfg = rank_config(ctx)
         if name == "superevent":
-            # The paper's SuperEvent baseline: every query matched against every reference.
+            # The paper's SuperEvent alone: OpenCV brute-force cross-checked matching of every
+            # query against every reference, distance = mean L2 of the matches (stream.py).
+            kr, _ = keypoint_features(ctx, "reference")
+            kq, qt = keypoint_features(ctx, "query")
+            add(qt, "keypoints")
+            dist = bf_distance_matrix(kr, kq, timer=query)
+            return result(-dist, info={"similarity": "-(mean L2 distance of the cross-checked descriptor matches; "
+                                                     "1 without any), cv2.BFMatcher(NORM_L2, crossCheck=True)"})
+        if name == "superevent-inliers":
+            # Every query against every reference by homography inliers (this project's variant).
             kr, _ = keypoint_features(ctx, "reference")
             kq, qt = keypoint_features(ctx, "query")
             add(qt, "keypoints")
@@ -253,7 +251,7 @@ def _model_method(name):
             add(qt, "keypoints")
             kp = dict(kp_ref=kr, kp_qry=kq)
         dp = dict(depth_ref=None, depth_qry=None)
-        if name == "eventgem-d":
+        if name in ("eventgem-d", "global+depth"):
             dr, _ = depth_features(ctx, "reference")
             dq, qt = depth_features(ctx, "query")
             _check_same_count(name, dr, ref, "depth")
@@ -267,21 +265,108 @@ def _model_method(name):
         info = {"top_k": cfg.top_k, "alpha": cfg.alpha, "ransac_hypotheses": cfg.hypotheses,
                 "similarity": "cosine of GeM descriptors; shortlist entries 1 - fused distance",
                 "stages_are": "query side only (the reference bank is built once, offline)"}
-        if name == "eventgem-d":
+        if dp["depth_ref"] is not None:
             info["tencode"] = ctx.config.tencode
-        examples = {"depth": dp} if name == "eventgem-d" else \
+        examples = {"depth": dp} if dp["depth_ref"] is not None else \
             {"keypoints": dict(sim=sim, kp_ref=kr, kp_qry=kq, config=cfg)} if name == "eventgem" else {}
         return result(final, matrices=extra, info=info, examples=examples)
 
     return run
 
 
+
+
+# --------------------------------------------------------------------------- NAME+rerank rows
+
+
+def _add_stages(res: MethodResult, timer: Timed) -> tuple[dict, dict]:
+    """``res``'s stages plus ``timer``'s (summed per stage), and the per-window samples of
+    both; a stage that ``res`` times as a whole keeps totals only (no partial samples)."""
+    stages = dict(res.stages)
+    for k, v in timer.totals().items():
+        stages[k] = stages.get(k, 0.0) + v
+    per_window = {k: list(v) for k, v in res.per_window.items()}
+    for k, row in timer.per_window.items():
+        if k in res.stages and k not in res.per_window:
+            continue
+        old = per_window.get(k, [])
+        n = max(len(old), len(row))
+        per_window[k] = [(old[i] if i < len(old) else 0.0) + (row[i] if i < len(row) else 0.0) for i in range(n)]
+    return stages, per_window
+
+
+def rerank_row(base: str):
+    """The ``BASE+rerank`` method: BASE's similarity, each query's top-k re-ranked by SuperEvent
+    keypoint inliers exactly as ``eventgem`` re-ranks ``global`` (module docstring)."""
+    name = base + RERANK_SUFFIX
+
+    def run(ctx: EvalContext) -> MethodResult:
+        needs_events(ctx, name)
+        res = METHODS[base].fn(ctx)
+        sim = np.asarray(res.similarity, np.float32)
+        kr, _ = keypoint_features(ctx, "reference")
+        kq, qt = keypoint_features(ctx, "query")
+        if sim.shape != (len(kr.valid), len(kq.valid)):
+            raise EventGemError(f"--method {name}: {base} gave a {sim.shape} similarity but the traverses have "
+                                f"{len(kr.valid)} x {len(kq.valid)} keypoint windows")
+        cfg = rank_config(ctx)
+        timer = Timed()
+        timer.merge(qt)
+        out = eventgem_rank(sim, kr, kq, config=cfg, timer=timer)
+        stages, per_window = _add_stages(res, timer)
+        feats = {**res.features, **{k: ctx.run.feature_report[k] for k in ("reference/keypoints", "query/keypoints")}}
+        query_stages = None if res.query_stages is None else tuple(dict.fromkeys((*res.query_stages, *timer.seconds)))
+        info = {"base": base, "base_info": res.info, "top_k": cfg.top_k, "alpha": cfg.alpha,
+                "ransac_hypotheses": cfg.hypotheses,
+                "similarity": f"{base}'s similarity; shortlist entries 1 - (1 - similarity - alpha * inliers)"}
+        return MethodResult(out["keypoints"], stages, query_stages=query_stages, matrices={"before_rerank": sim},
+                            info=info, per_window=per_window, features=feats,
+                            recall_on=res.recall_on if res.recall_on and res.recall_on[0] is None else None,
+                            examples={"keypoints": dict(sim=sim, kp_ref=kr, kp_qry=kq, config=cfg)},
+                            excluded_queries=res.excluded_queries)
+
+    return run
+
+
+# --------------------------------------------------------------------------- the registry's contents
+
 register_method("global", _model_method("global"), help="ECDPT ViT-S/16 + GeM, cosine similarity",
-                models=("ecdpt",))
+                models=("ecdpt",), rerank=False)
 register_method("superevent", _model_method("superevent"),
-                help="SuperEvent keypoints matched query x every reference (homography inliers)",
-                models=("superevent",))
+                help="the paper's SuperEvent alone: every query x every reference, OpenCV brute-force "
+                     "cross-checked L2 matches, distance = their mean L2 (EventGeM's stream.py)",
+                models=("superevent",), rerank=False)
+register_method("superevent-inliers", _model_method("superevent-inliers"),
+                help="SuperEvent keypoints matched query x every reference by homography inliers (this project's)",
+                models=("superevent",), rerank=False)
 register_method("eventgem", _model_method("eventgem"), help="global + keypoint re-rank of the top-k",
-                models=("ecdpt", "superevent"))
+                models=("ecdpt", "superevent"), rerank=False)
 register_method("eventgem-d", _model_method("eventgem-d"), help="eventgem + depth SSIM re-rank",
-                models=("ecdpt", "superevent", "depthanyevent"))
+                models=("ecdpt", "superevent", "depthanyevent"), rerank=False)
+register_method("global+depth", _model_method("global+depth"),
+                help="global + depth SSIM re-rank of the top-k, no keypoints (the authors' --rerank_mode depth)",
+                models=("ecdpt", "depthanyevent"), rerank=False)
+
+register_method("sad", method_sad,
+                help="sum of absolute differences of normalised, downsampled frames (this project's definition: "
+                     "neither EventGeM's code nor Event-LAB defines SAD)")
+register_method("sparse-event-vpr", method_sparse,
+                help="Fischer & Milford 2022 as Event-LAB runs it: cityblock over --sparse-pixels (150) salient "
+                     "pixels, clipped at 10, sequence-matched over --sparse-seq-len (10) windows, scored on "
+                     "Event-LAB's resized and row-dilated ground truth (--sparse-gt)")
+
+register_method("eventvlad", method_eventvlad, models=EVENTVLAD_MODELS,
+                help="Event-LAB's EventVLAD baseline: polarity-frame triplets -> denoiser -> VGG16 fc8 -> NetVLAD, "
+                     "1 - dot distance (windows of --window-ms: Event-LAB's config.yaml default is 100 ms, the "
+                     "paper's places 50 ms)")
+register_method("e2vid-apgem", method_e2vid_apgem,
+                help="the paper's E2VID + AP-GeM baseline: E2VID reconstructions described by ResNet101-AP-GeM",
+                models=("e2vid", "apgem"))
+# No apgem+rerank row: the keypoint re-rank needs events (SuperEvent), which a frames dataset lacks.
+register_method("apgem", method_apgem,
+                help="ResNet101-AP-GeM on --dataset frames images (e.g. reconstructions made elsewhere), any size",
+                models=("apgem",), rerank=False)
+
+register_method("lens", method_lens,
+                help="LENS spiking network (Hines et al. 2025): trained on the reference (or --lens-model), "
+                     "spike-count similarity, sequence matching", uses_cache=True)

@@ -2,5 +2,6 @@
 
 ``retrieval``: ECDPT + GeM global descriptors, blockwise cosine top-k, device meshes;
 ``keypoints``: SuperEvent keypoints and descriptors (NMS, top-k, bilinear sampling);
-``depth``: Depth AnyEvent depth maps (pre- and post-processing, recurrent scans).
+``depth``: Depth AnyEvent depth maps (pre- and post-processing, recurrent scans);
+``lens``: LENS's sequence matching, its dilated ground truth and recall tie bands.
 """

@@ -9,7 +9,11 @@ folder for ``eventgem evaluate --method lens --lens-model MODEL_DIR``.
 
 from __future__ import annotations
 
+import os
+import pathlib
 import sys
+
+from tqdm import tqdm
 
 from eventgem_jax.errors import EventGemError
 from eventgem_jax.evaluation import datasets as D
@@ -42,16 +46,12 @@ def add_arguments(p) -> None:
 
 
 def run(args) -> int:
-    import os
-
     if os.path.exists(args.out) and not args.overwrite:
         raise EventGemError(f"{args.out}: already exists; choose a new --out or pass --overwrite")
     for name in ("epochs", "dims", "timebin"):
         if getattr(args, name) < 1:
             raise EventGemError(f"--{name} must be positive, got {getattr(args, name)}")
     if args.dataset == "generic":
-        import pathlib
-
         t = D.Traverse(dataset="generic", name=pathlib.Path(args.reference).stem, events_path=pathlib.Path(args.reference))
     else:
         if args.data_root is None:
@@ -64,8 +64,6 @@ def run(args) -> int:
     tcfg = LensTrainConfig(epochs_feature=args.epochs, epochs_output=args.epochs)
     bar = None
     if not args.quiet:
-        from tqdm import tqdm
-
         bar = tqdm(total=2 * args.epochs * len(frames), unit="step", desc="train-lens", dynamic_ncols=True)
     model = S.train_model(frames, seed=args.seed, dims=args.dims, feature_multiplier=args.feature_multiplier,
                           tcfg=tcfg, timebin=args.timebin, progress=None if bar is None else bar.update)

@@ -14,6 +14,7 @@ import pathlib
 import time
 
 import numpy as np
+from tqdm import tqdm
 
 from eventgem_jax.errors import EventGemError
 from eventgem_jax.evaluation import baselines as B
@@ -214,8 +215,6 @@ def _lens_model(ctx: EvalContext, ref_frames: np.ndarray):
     t0 = time.perf_counter()
     bar = None
     if not ctx.config.quiet:
-        from tqdm import tqdm
-
         bar = tqdm(total=len(ref_frames) * 2 * cfg.lens_epochs, unit="step", desc="train LENS", leave=False)
     model = lens_stage.train_model(ref_frames, seed=cfg.lens_seed, tcfg=tcfg, timebin=cfg.lens_timebin,
                                    progress=None if bar is None else bar.update)

@@ -54,14 +54,17 @@ def add_arguments(p) -> None:
     p.add_argument("--window-ms", type=float, default=50.0, help="window length in ms (default 50)")
     p.add_argument("--max-windows", type=int, default=None, help="evaluate only the first N windows of each traverse")
     p.add_argument("--gt", default=None, help="ground-truth .npy (refs x queries) instead of the dataset's")
-    p.add_argument("--gt-rule", choices=("eventlab", "radius", "eventgem-0.1.0"), default="eventlab",
-                   help="eventlab: route percentage + tolerance along the reference route (default); "
-                        "radius: within --tolerance-m of the query position; eventgem-0.1.0: Event-LAB's "
-                        "virtual frames resized nearest-neighbour to the windows, as EventGeM 0.1.0 does")
+    p.add_argument("--gt-rule", choices=("eventgem-0.1.0", "per-window", "eventlab", "radius"), default="eventgem-0.1.0",
+                   help="eventgem-0.1.0 (default, the rule behind the paper's numbers): Event-LAB's pose-only ground "
+                        "truth on virtual 50 ms frames timed from each track's first NMEA sentence, +-tolerance "
+                        "along the reference route, resized nearest-neighbour to the windows, as EventGeM 0.1.0 "
+                        "does; per-window (alias eventlab): the same route-percentage rule at each evaluated "
+                        "window's centre (windows past the track clamped to its ends and counted in "
+                        "results.json); radius: within --tolerance-m of the query position")
     p.add_argument("--tolerance-m", type=float, default=None, help="default 70 outdoor, 3 indoor")
     p.add_argument("--align", choices=("pose-start", "absolute"), default="pose-start",
-                   help="place windows on the pose clock from its first sample (Event-LAB, default) "
-                        "or at their absolute times")
+                   help="per-window / radius rules: place windows on the pose clock from its time origin (the "
+                        "first NMEA sentence, as Event-LAB; default) or at their absolute times")
     p.add_argument("--hot-pixels", choices=("dataset", "none"), default="dataset",
                    help="remove the dataset's hot-pixel list (default) or nothing; recorded in results.json")
     p.add_argument("--weights", default=None, metavar="DIR",
@@ -79,8 +82,35 @@ def add_arguments(p) -> None:
                    help="eventgem-d: the Tencode EventGeM 0.1.0 feeds its depth model (default; G is constant) "
                         "or the paper's equation")
     p.add_argument("--sad-size", default="32x32", help="SAD: size after downsampling, WxH (default 32x32)")
-    p.add_argument("--sparse-pixels", type=int, default=100, help="sparse-event-vpr: pixels (default 100)")
-    p.add_argument("--seed", type=int, default=0, help="sparse-event-vpr pixel draw seed (default 0)")
+    p.add_argument("--sparse-pixels", type=int, default=150, help="sparse-event-vpr: pixels (default 150, Event-LAB's)")
+    p.add_argument("--sparse-seq-len", type=int, default=10,
+                   help="sparse-event-vpr: sequence length (default 10, Event-LAB's yaml; 1: single frames)")
+    p.add_argument("--sparse-radius", type=float, default=None,
+                   help="sparse-event-vpr: pixel spacing (default 7 px, less where a small sensor cannot hold "
+                        "--sparse-pixels at 7 px)")
+    p.add_argument("--sparse-gt", choices=("eventlab", "run"), default="eventlab",
+                   help="sparse-event-vpr: score on Event-LAB's metrics-step ground truth (resized to the "
+                        "sequence matrix, dilated by --sparse-gt-rows rows; default) or on the run's, cropped")
+    p.add_argument("--sparse-gt-rows", type=int, default=None,
+                   help="sparse-event-vpr, --sparse-gt eventlab: dilation rows (default: the tolerance number, "
+                        "70 outdoor / 3 indoor, as EventGeM sets Event-LAB's ground_truth_tolerance; 0 with a "
+                        "ground-truth file)")
+    p.add_argument("--seed", type=int, default=0,
+                   help="sparse-event-vpr pixel draw seed (default 0; Event-LAB's draw is unseeded)")
+    g = p.add_argument_group("lens")
+    g.add_argument("--lens-model", default=None, metavar="DIR",
+                   help="a converted or train-lens model (default: train one on the reference, cached)")
+    g.add_argument("--lens-frame-size", type=int, default=80,
+                   help="event datasets: side of the square region counted into LENS frames (default 80)")
+    g.add_argument("--lens-origin", default=None, metavar="X,Y",
+                   help="event datasets: top-left pixel of that region (default: centred; the Speck set-up: 23,0)")
+    g.add_argument("--lens-timebin", type=int, default=250, help="simulation steps per frame (default 250)")
+    g.add_argument("--lens-sequence", type=int, default=2, help="sequence-matching length (default 2)")
+    g.add_argument("--lens-tolerance", type=int, default=3, help="ground-truth dilation in frames (default 3)")
+    g.add_argument("--lens-reset-state", action="store_true",
+                   help="reset the membranes for every query frame (the authors carry them across)")
+    g.add_argument("--lens-seed", type=int, default=0, help="seed of LENS's initial state and sample order")
+    g.add_argument("--lens-epochs", type=int, default=128, help="LENS training epochs per layer (default 128)")
     p.add_argument("--batch-size", type=int, default=64,
                    help="windows per compiled call of the global stage (default 64; keypoints use 16, depth 8)")
     p.add_argument("--devices", default="all", metavar="all|N",

@@ -19,6 +19,7 @@ from typing import Iterator
 import numpy as np
 
 from eventgem_jax.checkpoint import weights_fingerprint
+from eventgem_jax.errors import EventGemError
 from eventgem_jax.evaluation.feature_cache import StageCache, array_sha256, file_identity
 from eventgem_jax.evaluation.pipeline import Timed
 from eventgem_jax.frames.build import RepresentationSpec, iter_frames
@@ -39,7 +40,7 @@ class EvalConfig:
     window_ms: float = 50.0
     max_windows: int | None = None
     gt: str | None = None
-    gt_rule: str = "eventlab"
+    gt_rule: str = "eventgem-0.1.0"
     tolerance_m: float | None = None
     align: str = "pose-start"
     hot_pixels: str = "dataset"
@@ -50,8 +51,21 @@ class EvalConfig:
     rerank_alpha: float = 0.05
     tencode: str = "eventgem-0.1.0"
     sad_size: str = "32x32"
-    sparse_pixels: int = 100
+    sparse_pixels: int = 150
+    sparse_seq_len: int = 10
+    sparse_radius: float | None = None
+    sparse_gt: str = "eventlab"
+    sparse_gt_rows: int | None = None
     seed: int = 0
+    lens_model: str | None = None
+    lens_frame_size: int = 80
+    lens_origin: str | None = None
+    lens_timebin: int = 250
+    lens_sequence: int = 2
+    lens_tolerance: int = 3
+    lens_reset_state: bool = False
+    lens_seed: int = 0
+    lens_epochs: int = 128
     batch_size: int = 64
     devices: str = "all"
     cache: str | None = None
@@ -187,3 +201,44 @@ def cached_features(ctx: EvalContext, side: str, stage: str, inputs: dict, fn):
             f"cache); the rest: measured in this run")
         ctx.run.feature_report[f"{side}/{stage}"] = rep
     return memo[key]
+
+
+@dataclasses.dataclass
+class MethodResult:
+    """A method's output.
+
+    similarity: (R, Q) float32 refs x queries, higher = more similar.
+    stages: seconds per stage (e.g. {"representations": ..., "features": ..., "matching": ...}).
+    query_stages: the stages whose time scales with the queries (used for Hz); default all.
+    matrices: extra (R, Q) matrices to save, e.g. {"before_rerank": ...}.
+    info: JSON-serialisable details recorded in results.json.
+    examples: what the example figures need, not saved (``keypoints`` / ``depth``, see
+      :func:`eventgem_jax.evaluation.plots.write_example_figures`); empty: no example figures.
+    per_window: optional ``{stage: per-query-window seconds}`` samples for the stage
+      statistics (:class:`~eventgem_jax.evaluation.pipeline.Timed`); stages without them report totals only.
+    features: where each traverse's features came from (the feature cache's report).
+    recall_on: optional ``(similarity or None, gt_fn)``: the method's own evaluation protocol;
+      Recall@K is computed on ``similarity`` (None: the method's ``similarity``) against
+      ``gt_fn(gt)``, which returns the derived ground truth or (it, a description recorded in
+      results.json). LENS: its sequence-matched matrix against the sliced, dilated ground truth;
+      sparse-event-vpr: its own matrix against Event-LAB's metrics-step ground truth.
+    """
+
+    similarity: np.ndarray
+    stages: dict
+    query_stages: tuple | None = None
+    matrices: dict = dataclasses.field(default_factory=dict)
+    info: dict = dataclasses.field(default_factory=dict)
+    examples: dict = dataclasses.field(default_factory=dict)
+    per_window: dict = dataclasses.field(default_factory=dict)
+    features: dict = dataclasses.field(default_factory=dict)
+    excluded_queries: tuple = ()
+    recall_on: tuple | None = None
+
+
+def needs_events(ctx, name):
+    """Refuses frames datasets for a method that builds its representations from events."""
+    if ctx.reference.traverse.events_path is None or ctx.query.traverse.events_path is None:
+        raise EventGemError(f"--method {name} needs event traverses: a frames dataset holds images, not the "
+                            f"events its representations are built from (on image folders use --method apgem, "
+                            f"sad or sparse-event-vpr)")

@@ -37,7 +37,7 @@ def check_config(cfg: EvalConfig) -> None:
     """Refuses bad options before any work is done."""
     for name, v in (("--window-ms", cfg.window_ms), ("--sparse-pixels", cfg.sparse_pixels), ("--top-k", cfg.top_k),
                     ("--ransac-hypotheses", cfg.ransac_hypotheses), ("--batch-size", cfg.batch_size),
-                    ("--rerank-alpha", cfg.rerank_alpha)):
+                    ("--rerank-alpha", cfg.rerank_alpha), ("--sparse-seq-len", cfg.sparse_seq_len)):
         if not v > 0:
             raise EventGemError(f"{name} must be positive, got {v}")
     if cfg.max_windows is not None and cfg.max_windows <= 0:
@@ -107,9 +107,9 @@ def run_context(cfg: EvalConfig) -> RunContext:
     """The run's shared state: the weights folders of every model the methods need, the device
     mesh and the feature cache's root (none of them when no method needs a network)."""
     needed = list(dict.fromkeys(m for name in cfg.method for m in method_models(name)))
-    if not needed:
-        return RunContext()
     root = None if cfg.no_cache else pathlib.Path(cfg.cache or default_root())
+    if not needed:  # a method may still keep what it trains in the cache (lens)
+        return RunContext(cache_root=root if any(METHODS[n].uses_cache for n in cfg.method) else None)
     return RunContext(weights=weights_dirs(cfg.weights, needed),
                       mesh=mesh_for(0 if str(cfg.devices) == "all" else int(cfg.devices)), cache_root=root)
 
@@ -175,7 +175,23 @@ def evaluate(cfg: EvalConfig) -> dict:
             gt, gt_info = ground_truth(cfg, ref, qry, n_ref, n_qry, r0, q0, frames_gt)
         elif gt.shape != sim.shape:
             raise EventGemError(f"method {name} evaluated {sim.shape} windows but an earlier method {gt.shape}")
-        results[name] = _method_record(res, recall_at_k(sim, gt, ks=CURVE_KS), n_qry, wall)
+        s_eval, scored, scored_info = sim, gt, None
+        if res.recall_on is not None:  # the method's own protocol (LENS: sequences; sparse-event-vpr: its GT)
+            s_own, gt_fn = res.recall_on
+            got = gt_fn(gt)
+            scored, scored_info = got if isinstance(got, tuple) else (got, None)
+            s_eval = sim if s_own is None else s_own
+        keep = np.ones(s_eval.shape[1], bool)  # excluded_queries index the (R, Q) similarity's queries
+        if res.excluded_queries and s_eval is sim:
+            keep[list(res.excluded_queries)] = False
+        results[name] = _method_record(res, recall_at_k(s_eval[:, keep], scored[:, keep], ks=CURVE_KS), n_qry, wall)
+        if scored_info is not None:
+            results[name]["ground_truth"] = scored_info
+        if not keep.all():
+            results[name]["excluded_queries"] = {
+                "count": int((~keep).sum()), "windows": [int(i) for i in np.flatnonzero(~keep)],
+                "why": "the method has no feature for these query windows; left out of Recall@K (num_queries "
+                       "counts the others)"}
         matrices[name] = (sim, res.matrices)
         examples[name] = (sim, res.examples)
     doc = {

@@ -5,5 +5,6 @@ fixed event capacity with a validity mask; ``representations`` holds the pure ji
 on one padded window (histogram, ECDPT input, MCTS, Tencode; ``jax.vmap`` over windows);
 ``resize`` the torch-exact resizes; ``build`` runs a whole recording through them in compiled
 batches (:class:`~eventgem_jax.frames.build.RepresentationSpec`, frames files) and holds the
-stage specs; ``superevent_ts`` reads SuperEvent's own time-surface files.
+stage specs; ``superevent_ts`` reads SuperEvent's own time-surface files; ``lens_frames`` makes
+LENS's 8-bit event-count images of a region of interest, as the LENS repository's tools do.
 """

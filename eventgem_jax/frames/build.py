@@ -46,7 +46,8 @@ class RepresentationSpec:
     history: superevent MCTS only: carry each pixel's latest stamp from window to window
       (the surface at a time, as SuperEvent's events2ts builds it) instead of a fresh
       TsGenerator per window.
-    tencode_max_rows: Tencode rows >= this are dropped (EventGeM: 240); None keeps all.
+    tencode_max_rows: Tencode rows >= this are dropped; None keeps all; ``"sensor"`` (default):
+      EventGeM's per-sensor rule (``R.kept_rows``: 240 on a DAVIS346, all rows on NSAVP).
     compat: None (the paper's equation) or "eventgem-0.1.0" (Tencode's float32-epoch defect).
     """
 
@@ -54,7 +55,7 @@ class RepresentationSpec:
     order: str = "pos_neg"
     mcts: R.MCTSConfig = R.MCTS_PRESETS["eventgem"]
     history: bool = False
-    tencode_max_rows: int | None = 240
+    tencode_max_rows: int | str | None = R.SENSOR_ROWS
     compat: str | None = None
 
     def __post_init__(self):
@@ -78,8 +79,7 @@ class RepresentationSpec:
             return height, width
         if self.kind == "mcts":
             return R.mcts_output_hw(height, width, self.mcts)
-        rows = height if self.tencode_max_rows is None else min(height, self.tencode_max_rows)
-        return (rows, width)
+        return (R.kept_rows(height, self.tencode_max_rows), width)
 
     def channels(self) -> int:
         return {"histogram": 2, "ecdpt-input": 2, "mcts": self.mcts.channels, "tencode": 3,
@@ -375,6 +375,7 @@ def load_frames(path, *, kinds: tuple[str, ...] | None = None) -> tuple[FrameBat
 
 # The representation each EventGeM stage uses, as EventGeM 0.1.0 builds it.
 GLOBAL_SPEC = RepresentationSpec(kind="ecdpt-input")
+EVENTVLAD_SPEC = RepresentationSpec(kind="histogram")  # Event-LAB's polarity frames, [pos, neg]
 KEYPOINT_SPEC = RepresentationSpec(kind="mcts", mcts=R.MCTS_PRESETS["eventgem"])
 
 

@@ -9,7 +9,7 @@ import pytest
 from conftest import shared_path
 
 from eventgem_jax.cli import main
-from eventgem_jax.evaluation.methods import METHODS, MethodResult, register_method
+from eventgem_jax.evaluation.methods import MethodResult, register_method, unregister_method
 
 
 def test_frames_lens_end_to_end(tmp_path, capsys):
@@ -24,13 +24,16 @@ def test_frames_lens_end_to_end(tmp_path, capsys):
     assert [q["methods"]["sad"]["recall_at"][k] for k in "1 5 10".split()] == pytest.approx([0.09, 0.62, 0.70])
     for name in ("sad", "sparse-event-vpr"):
         r = q["methods"][name]
-        assert r["num_evaluated"] == 100 and r["hz_batched"] > 0 and set(r["stages"]) >= {"features", "matching"}
+        # sparse-event-vpr scores its (100 - 10 + 1)^2 sequence-matched matrix (Event-LAB's seq length 10)
+        assert r["num_evaluated"] == (100 if name == "sad" else 91)
+        assert r["hz_batched"] > 0 and set(r["stages"]) >= {"features", "matching"}
         assert np.load(out / "example-query" / f"similarity_{name}.npy").shape == (100, 100)
         assert (out / "example-query" / f"distance_matrix_{name}.png").stat().st_size > 1000
         # Frames are the windows: the batch-1 path is features + distances + best, on 10 frames.
         assert doc["latency"][name]["windows"] == 10 and doc["summary"][name]["hz_latency"] > 0
-    # The paper's layout: R@1 0.10 for sparse-event-vpr beats sad's 0.09 (second: underlined).
-    assert "| sad | <u>0.090</u> | **0.620** | **0.700** |" in (out / "results.md").read_text()
+    # The paper's layout: best bold, second underlined per column (sparse-event-vpr's sequence-matched
+    # R@1 is lower, its R@5 and R@10 higher).
+    assert "| sad | **0.090** | <u>0.620</u> | <u>0.700</u> |" in (out / "results.md").read_text()
     curve = q["methods"]["sad"]["recall_curve"]
     assert list(curve) == ["1", "2", "5", "10", "20", "50"] and curve["10"] == pytest.approx(0.70)
     assert all(a <= b for a, b in zip(list(curve.values()), list(curve.values())[1:]))
@@ -69,7 +72,7 @@ def test_registered_method_is_used(tmp_path):
         assert r["recall_at"]["1"] == 1.0 and r["hz_batched"] == pytest.approx(100 / 0.01)
         assert doc["latency"]["oracle-test"] == {"hz": None, "reason": "no batch-1 path for this method yet"}
     finally:
-        METHODS.pop("oracle-test")
+        unregister_method("oracle-test")
 
 
 def _brisbane_traverse(root, name, t0_s, seed):

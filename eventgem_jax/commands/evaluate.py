@@ -47,7 +47,7 @@ methods (--method, repeatable): """
 
 
 def add_arguments(p) -> None:
-    p.description = DESCRIPTION + "\n" + "\n".join(f"  {m.name:<17} {m.help}" for m in METHODS.values())
+    p.description = DESCRIPTION + "\n" + "\n".join(f"  {m.name:<24} {m.help}" for m in METHODS.values())
     p.epilog = OUTPUTS
     p.add_argument("--dataset", required=True, choices=("brisbane", "nsavp", "fast-slow", "generic", "frames"))
     p.add_argument("--data-root", default=None, help="dataset folder (not for generic)")
@@ -84,12 +84,42 @@ def add_arguments(p) -> None:
     p.add_argument("--top-k", type=int, default=50, help="shortlist length for the re-ranks (default 50)")
     p.add_argument("--ransac-hypotheses", type=int, default=1000,
                    help="homography RANSAC samples per pair (default 1000; the authors' OpenCV call uses 100)")
+    p.add_argument("--rerank-alpha", type=float, default=0.05,
+                   help="keypoint re-rank weight: distance -= alpha * inliers (default 0.05, EventGeM's; the "
+                        "authors' baseline re-rank script eventgem/rerank.py defaults to 0.5 with --top-k 100)")
     p.add_argument("--tencode", choices=("eventgem-0.1.0", "paper"), default="eventgem-0.1.0",
                    help="eventgem-d: the Tencode EventGeM 0.1.0 feeds its depth model (default; G is constant) "
                         "or the paper's equation")
     p.add_argument("--sad-size", default="32x32", help="SAD: size after downsampling, WxH (default 32x32)")
-    p.add_argument("--sparse-pixels", type=int, default=100, help="sparse-event-vpr: pixels (default 100)")
-    p.add_argument("--seed", type=int, default=0, help="sparse-event-vpr pixel draw seed (default 0)")
+    p.add_argument("--sparse-pixels", type=int, default=150, help="sparse-event-vpr: pixels (default 150, Event-LAB's)")
+    p.add_argument("--sparse-seq-len", type=int, default=10,
+                   help="sparse-event-vpr: sequence length (default 10, Event-LAB's yaml; 1: single frames)")
+    p.add_argument("--sparse-radius", type=float, default=None,
+                   help="sparse-event-vpr: pixel spacing (default 7 px, less where a small sensor cannot hold "
+                        "--sparse-pixels at 7 px)")
+    p.add_argument("--sparse-gt", choices=("eventlab", "run"), default="eventlab",
+                   help="sparse-event-vpr: score on Event-LAB's metrics-step ground truth (resized to the "
+                        "sequence matrix, dilated by --sparse-gt-rows rows; default) or on the run's, cropped")
+    p.add_argument("--sparse-gt-rows", type=int, default=None,
+                   help="sparse-event-vpr, --sparse-gt eventlab: dilation rows (default: the tolerance number, "
+                        "70 outdoor / 3 indoor, as EventGeM sets Event-LAB's ground_truth_tolerance; 0 with a "
+                        "ground-truth file)")
+    p.add_argument("--seed", type=int, default=0,
+                   help="sparse-event-vpr pixel draw seed (default 0; Event-LAB's draw is unseeded)")
+    g = p.add_argument_group("lens")
+    g.add_argument("--lens-model", default=None, metavar="DIR",
+                   help="a converted or train-lens model (default: train one on the reference, cached)")
+    g.add_argument("--lens-frame-size", type=int, default=80,
+                   help="event datasets: side of the square region counted into LENS frames (default 80)")
+    g.add_argument("--lens-origin", default=None, metavar="X,Y",
+                   help="event datasets: top-left pixel of that region (default: centred; the Speck set-up: 23,0)")
+    g.add_argument("--lens-timebin", type=int, default=250, help="simulation steps per frame (default 250)")
+    g.add_argument("--lens-sequence", type=int, default=2, help="sequence-matching length (default 2)")
+    g.add_argument("--lens-tolerance", type=int, default=3, help="ground-truth dilation in frames (default 3)")
+    g.add_argument("--lens-reset-state", action="store_true",
+                   help="reset the membranes for every query frame (the authors carry them across)")
+    g.add_argument("--lens-seed", type=int, default=0, help="seed of LENS's initial state and sample order")
+    g.add_argument("--lens-epochs", type=int, default=128, help="LENS training epochs per layer (default 128)")
     p.add_argument("--batch-size", type=int, default=64,
                    help="windows per compiled call of the global stage (default 64; keypoints use 16, depth 8)")
     p.add_argument("--latency-windows", type=int, default=10, metavar="N",

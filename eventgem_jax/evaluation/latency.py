@@ -11,28 +11,32 @@ window, then each window timed from its events to the ranking's top index.
 The batch-1 paths (:data:`LATENCY`, one per method that has one):
 
 * ``global``, ``eventgem``, ``eventgem-d``: the deploy query chain
-  (:func:`eventgem_jax.deploy.export.query_spec`: representations -> ECDPT + GeM [-> SuperEvent
+  (:func:`eventgem_jax.deploy.query.query_spec`: representations -> ECDPT + GeM [-> SuperEvent
   keypoints [-> Depth AnyEvent]] -> rank and re-ranks) against the reference bank this run
-  computed, with the run's top-k, RANSAC hypotheses and Tencode setting; the recurrent depth
+  computed, with the run's top-k, RANSAC hypotheses, re-rank alpha and Tencode setting; the recurrent depth
   state is carried from window to window, starting from zeros.
 * ``sad``, ``sparse-event-vpr``: the window's count frame (the same histogram, jit-compiled),
   its features, the distances to every reference and the best one, on the host as the offline
-  method computes them.
+  method computes them (sparse-event-vpr: the single-frame match; its sequence matching over the
+  last windows, O(R L) additions, is not timed).
 
 A method without a path reports ``hz`` None and why.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import time
 
 import jax
 import numpy as np
 
-from eventgem_jax.deploy.export import Bank, QueryChain, bank_inputs, query_spec
+from eventgem_jax.deploy.artefact import QueryChain
+from eventgem_jax.deploy.bank import Bank, bank_inputs
+from eventgem_jax.deploy.query import query_spec
 from eventgem_jax.evaluation import baselines as B
 from eventgem_jax.evaluation import methods as M
-from eventgem_jax.evaluation.pipeline import RankConfig, weights_dirs
+from eventgem_jax.evaluation.pipeline import weights_dirs
 from eventgem_jax.frames import representations as R
 from eventgem_jax.frames.representations import tencode_compat_times
 from eventgem_jax.frames.windows import bucket_capacity, pad_window, parse_size, time_windows
@@ -114,7 +118,7 @@ def _network(name):
         bank = {k: jax.device_put(v) for k, v in bank_inputs(Bank({"method": name}, arrays), n_ref).items()}
         src = ctx.query.traverse.open_events()
         compat = None if cfg.tencode == "paper" else "eventgem-0.1.0"
-        rank = RankConfig(top_k=min(cfg.top_k, n_ref), hypotheses=cfg.ransac_hypotheses, seed=cfg.seed)
+        rank = dataclasses.replace(M.rank_config(ctx), top_k=min(cfg.top_k, n_ref))
         spec = query_spec(weights_dirs(cfg.weights, M.method_models(name)), method=name,
                           sensor_hw=(src.height, src.width), top_k=rank.top_k, compat=compat, rank=rank)
         state_sig = {k: (tuple(s), "float32")

@@ -36,9 +36,10 @@ outputs (in --out; results.json's "outputs" lists the files of the run with what
   QUERY/similarity_METHOD.npy        (R, Q) float32 similarity, higher = more similar
   QUERY/similarity_METHOD_STAGE.npy  eventgem / eventgem-d: the similarity before_rerank, after_keypoint_rerank
   QUERY/distance_matrix_METHOD.png   distance image, ground truth in white, top-1 matches green / red
-  QUERY/matches_METHOD.png           superevent / eventgem: example queries (the first 2 with a correct and the
-                                     first 2 with a wrong top-1) beside their top-1 reference, the MCTS images the
-                                     keypoints were found on, ratio-test matches: RANSAC inliers green, outliers red
+  QUERY/matches_METHOD.png           superevent-inliers / eventgem / NAME+rerank: example queries (the first 2
+                                     with a correct and the first 2 with a wrong top-1) beside their top-1
+                                     reference, the MCTS images the keypoints were found on, ratio-test matches:
+                                     RANSAC inliers green, outliers red
   QUERY/depth_METHOD.png             eventgem-d: example queries (the same rule) with their depth maps beside their
                                      top-1 reference's, and the 28x28 thumbnails the depth re-rank's SSIM compares
 """

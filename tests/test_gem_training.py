@@ -404,6 +404,7 @@ def _direct_grids(weights_dir, events, pose, n=4):
     return np.asarray(nnx.jit(lambda m, x: m.backbone(x))(model, b.frames))
 
 
+@pytest.mark.slow
 def test_token_cache_is_keyed_by_recording_and_weights(recordings, tmp_path):
     from eventgem_jax.checkpoint import load_weights, save_weights
     from eventgem_jax.evaluation.datasets import generic_traverse
@@ -435,6 +436,7 @@ def test_token_cache_is_keyed_by_recording_and_weights(recordings, tmp_path):
     assert len(token_grids(td, w / "ecdpt", **dict(kw, window_us=100_000))) == len(gd) // 2
 
 
+@pytest.mark.slow
 def test_train_gem_does_not_reuse_another_recordings_token_grids(recordings, capsys):
     """The issue-15 defect: rerunning train-gem into the same --out with another --reference
     (same window settings) took the first recording's cached grids and trained on them."""
@@ -459,6 +461,7 @@ def test_train_gem_does_not_reuse_another_recordings_token_grids(recordings, cap
     assert rc == 2 and "checkpoints of a different run" in capsys.readouterr().err
 
 
+@pytest.mark.slow
 def test_train_gem_command_exits_2_on_divergence_and_keeps_the_best_epoch(recordings, tmp_path, monkeypatch,
                                                                            capsys):
     """A NaN forced into the batches after epoch 0's validation: exit 2, the message names the

@@ -21,6 +21,7 @@ from conftest import materialize_golden, shared_path
 from flax import nnx
 
 from eventgem_jax.errors import EventGemError
+from eventgem_jax.models import depthanyevent
 from eventgem_jax.models.depthanyevent import DepthAnyEventConfig, state_shapes
 from eventgem_jax.models.dinov2 import DINOv2Config, DinoVisionTransformer
 from eventgem_jax.stages import depth as D
@@ -91,7 +92,7 @@ def test_network_size_rule():
 @pytest.mark.torch
 def test_dav2_parity_layer_by_layer(converted):
     g = golden("depthanyevent")
-    model = D.load_model(converted["depthanyevent"][1])
+    model = depthanyevent.load(converted["depthanyevent"][1])[0]
     assert not model.cfg.recurrent and model.cfg.encoder == "vits" and model.cfg.activation == "softplus"
     frames = np.concatenate([nhwc(g["tencode_w1"]), nhwc(g["tencode_w2"])])  # batch of 2 windows
     x, pred, _, tr = traced(model)(frames)
@@ -114,7 +115,7 @@ def test_dav2_parity_layer_by_layer(converted):
 @pytest.mark.torch
 def test_recdav2_parity_two_windows_carried_state(converted):
     g = golden("depthanyevent_recurrent")
-    model = D.load_model(converted["depthanyevent_recurrent"][1])
+    model = depthanyevent.load(converted["depthanyevent_recurrent"][1])[0]
     assert model.cfg.recurrent
     run = traced(model)
     state = model.init_state(1, NET_HW)
@@ -156,7 +157,7 @@ def test_batch_equals_windows_one_by_one(converted, name):
     """A CPU batch runs its windows in pairs of batch-1 graphs plus an odd one out: a batch of
     3 must give each window exactly what it gives alone (output, recurrent state, trace)."""
     g = golden(name)
-    model = D.load_model(converted[name][1])
+    model = depthanyevent.load(converted[name][1])[0]
     w1, w2 = nhwc(g["tencode_w1"]), nhwc(g["tencode_w2"])
     frames = np.concatenate([w1, w2, w1[:, ::-1]])  # 3 windows: one pair, one odd
     state = None
@@ -397,7 +398,7 @@ def test_converter_variant_mismatch(converted, tmp_path):
 @pytest.mark.golden
 @pytest.mark.torch
 def test_model_bad_input(converted):
-    model = D.load_model(converted["depthanyevent"][1])
+    model = depthanyevent.load(converted["depthanyevent"][1])[0]
     with pytest.raises(EventGemError, match="2 channels; build them with --kind tencode"):
         D.predict_depth(model, np.zeros((1, 240, 346, 2), np.float32))
     with pytest.raises(EventGemError, match="smaller than one 14x14 patch"):
@@ -411,7 +412,7 @@ def test_model_bad_input(converted):
     with pytest.raises(EventGemError, match="unknown encoder"):
         DepthAnyEventConfig.named("vitg")
     with pytest.raises(EventGemError, match="not 'depthanyevent'|not a"):
-        D.load_model(converted["depthanyevent"][0].parent)  # a folder that is not a weights dir
+        depthanyevent.load(converted["depthanyevent"][0].parent)[0]  # a folder that is not a weights dir
 
 
 @pytest.mark.parametrize("encoder,dim,depth,taps", [("vits", 384, 12, (2, 5, 8, 11)), ("vitb", 768, 12, (2, 5, 8, 11)),

@@ -24,6 +24,7 @@ from eventgem_jax.evaluation.feature_cache import StageCache
 from eventgem_jax.evaluation.pipeline import Timed, depth_maps, global_descriptors, keypoint_sets, write_random_weights
 from eventgem_jax.frames import build as B
 from eventgem_jax.frames import representations as R
+from eventgem_jax.models import depthanyevent
 from eventgem_jax.stages.retrieval import DescriptorExtractor
 
 REPO = pathlib.Path(__file__).resolve().parents[1]
@@ -194,7 +195,7 @@ def test_recurrent_depth_resumes_exactly(tmp_path, monkeypatch, data, weights):
 
     frames = B.build_frames(tr.open_events(), B.RepresentationSpec(kind="tencode", compat="eventgem-0.1.0"),
                             skip_windows=4, **_kw(tr, 6)).frames
-    zero_start, _ = D.predict_depth_sequence(D.load_model(weights["depth-rec"]), tencode_depth_input(frames))
+    zero_start, _ = D.predict_depth_sequence(depthanyevent.load(weights["depth-rec"])[0], tencode_depth_input(frames))
     assert not np.array_equal(np.asarray(zero_start), plain[4:])
 
 

@@ -53,9 +53,10 @@ def main(argv=None) -> int:
             assert eventgem(["evaluate", *common, "--query", "example-query", "--method", "lens", "--lens-model",
                              str(mdir), "--no-cache", "--quiet", "--out", str(out)]) == 0
             doc = json.loads((out / "results.json").read_text())
-            r = doc["methods"]["lens"]
-            seq = np.load(out / "similarity_lens_sequence_matched.npy")
-            band = recall_tie_band(seq, lens_ground_truth(np.load(out / "gt.npy"), 2, 3), ks=(1, 5, 10))
+            r = doc["queries"]["example-query"]["methods"]["lens"]
+            seq = np.load(out / "example-query" / "similarity_lens_sequence_matched.npy")
+            band = recall_tie_band(seq, lens_ground_truth(np.load(out / "example-query" / "gt.npy"), 2, 3),
+                                   ks=(1, 5, 10))
             rows[name] = {"recall_at": r["recall_at"], "tie_band_R@1": [band["lo"][1], band["hi"][1]],
                           "ties_at_k": r["ties_at_k"]}
             print(f"{name:34s} R@1 {r['recall_at']['1']:.3f} (ties: {band['lo'][1]:.3f}-{band['hi'][1]:.3f})  "

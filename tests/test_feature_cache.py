@@ -182,7 +182,7 @@ def test_recurrent_depth_resumes_exactly(tmp_path, monkeypatch, data, weights):
 
     plain = run()
     with monkeypatch.context() as m:
-        Counter(m, D, "predict_depth_sequence", fail_at=3)
+        Counter(m, D.DepthPredictor, "sequence", fail_at=3)  # the pipeline calls DepthPredictor.sequence
         with pytest.raises(KeyboardInterrupt):
             run(StageCache(tmp_path, "depth", {"test": "rec"}))
     cache = StageCache(tmp_path, "depth", {"test": "rec"})

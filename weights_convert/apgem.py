@@ -22,7 +22,7 @@ import jax
 import numpy as np
 
 from weights_convert import safe_pickle
-from weights_convert.core import ConversionError, convert, sha256_file, strip_prefixes
+from weights_convert.core import ConversionError, convert, nnx_table, sha256_file, strip_prefixes
 
 NAME = "apgem"
 HELP = "ResNet101-AP-GeM global descriptor (Resnet-101-AP-GeM.pt, naver/deep-image-retrieval @ 610247f)"
@@ -34,17 +34,7 @@ DEFAULT_WHITEN = "Landmarks_clean"
 
 def build_table(shapes: dict) -> tuple[dict, dict]:
     """(table, expected) for :func:`weights_convert.core.convert` from the model's param shapes."""
-    table, expected = {}, {}
-    for path, leaf in jax.tree_util.tree_flatten_with_path(shapes)[0]:
-        keys = tuple(p.key for p in path)
-        name = keys[-1]
-        if name == "kernel":
-            torch_leaf, rule = "weight", ("conv" if len(leaf.shape) == 4 else "linear")
-        else:
-            torch_leaf, rule = _LEAF[name], "identity"
-        table[keys] = (".".join(keys[:-1] + (torch_leaf,)), rule)
-        expected[keys] = tuple(leaf.shape)
-    return table, expected
+    return nnx_table(shapes, _LEAF)
 
 
 def _state_dict(obj, what) -> dict[str, np.ndarray]:

@@ -15,6 +15,7 @@ import re
 import zipfile
 from collections.abc import Callable, Iterable
 
+import jax
 import numpy as np
 
 from eventgem_jax.errors import EventGemError
@@ -149,3 +150,24 @@ def convert(sd: dict[str, np.ndarray], table: dict[tuple, tuple[str, str]],
             d = d.setdefault(part, {})
         d[path[-1]] = arr
     return nested
+
+
+def _default_kernel_rule(keys: tuple, shape: tuple) -> str:
+    return "conv" if len(shape) == 4 else "linear"
+
+
+def nnx_table(shapes: dict, leaves: dict[str, str], *, kernel_rule=_default_kernel_rule) -> tuple[dict, dict]:
+    """(table, expected) for :func:`convert` from a model's string-keyed parameter shapes, when its
+    NNX attribute tree mirrors the torch module tree: every ``kernel`` is the torch ``weight``
+    under ``kernel_rule(keys, shape)`` (default: ``conv`` for 4-d kernels, else ``linear``);
+    every other leaf is renamed by ``leaves`` (e.g. BatchNorm ``scale`` -> ``weight``) as is."""
+    table, expected = {}, {}
+    for path, leaf in jax.tree_util.tree_flatten_with_path(shapes)[0]:
+        keys = tuple(p.key for p in path)
+        if keys[-1] == "kernel":
+            torch_leaf, rule = "weight", kernel_rule(keys, tuple(leaf.shape))
+        else:
+            torch_leaf, rule = leaves[keys[-1]], "identity"
+        table[keys] = (".".join(keys[:-1] + (torch_leaf,)), rule)
+        expected[keys] = tuple(leaf.shape)
+    return table, expected

@@ -19,7 +19,14 @@ from __future__ import annotations
 import jax
 import numpy as np
 
-from weights_convert.core import ConversionError, convert, load_torch_checkpoint, sha256_file, to_numpy_state_dict
+from weights_convert.core import (
+    ConversionError,
+    convert,
+    load_torch_checkpoint,
+    nnx_table,
+    sha256_file,
+    to_numpy_state_dict,
+)
 
 NAME = "e2vid"
 HELP = "E2VID recurrent reconstruction network (E2VID_lightweight.pth.tar, uzh-rpg/rpg_e2vid @ d0a7c00)"
@@ -28,20 +35,13 @@ IGNORE = (r".*\.num_batches_tracked",)
 _LEAF = {"scale": "weight", "mean": "running_mean", "var": "running_var", "bias": "bias"}
 
 
+def _kernel_rule(keys: tuple, shape: tuple) -> str:
+    return "conv_transpose" if keys[-2] == "transposed_conv2d" else "conv"
+
+
 def build_table(shapes: dict) -> tuple[dict, dict]:
     """(table, expected) for :func:`weights_convert.core.convert` from the model's param shapes."""
-    table, expected = {}, {}
-    for path, leaf in jax.tree_util.tree_flatten_with_path(shapes)[0]:
-        keys = tuple(p.key for p in path)
-        name = keys[-1]
-        if name == "kernel":
-            rule = "conv_transpose" if keys[-2] == "transposed_conv2d" else "conv"
-            torch_leaf = "weight"
-        else:
-            torch_leaf, rule = _LEAF[name], "identity"
-        table[keys] = (".".join(keys[:-1] + (torch_leaf,)), rule)
-        expected[keys] = tuple(leaf.shape)
-    return table, expected
+    return nnx_table(shapes, _LEAF, kernel_rule=_kernel_rule)
 
 
 def read_config(obj, what: str):

@@ -14,7 +14,14 @@ from __future__ import annotations
 import jax
 import numpy as np
 
-from weights_convert.core import ConversionError, convert, load_torch_checkpoint, sha256_file, to_numpy_state_dict
+from weights_convert.core import (
+    ConversionError,
+    convert,
+    load_torch_checkpoint,
+    nnx_table,
+    sha256_file,
+    to_numpy_state_dict,
+)
 
 NAME = "superevent"
 HELP = "SuperEvent keypoint network (super_event_weights.pth, ethz-mrl/SuperEvent @ 7d71ec5)"
@@ -26,17 +33,7 @@ _LEAF = {"scale": "weight", "mean": "running_mean", "var": "running_var", "gamma
 
 def build_table(shapes: dict) -> tuple[dict, dict]:
     """(table, expected) for :func:`weights_convert.core.convert` from the model's param shapes."""
-    table, expected = {}, {}
-    for path, leaf in jax.tree_util.tree_flatten_with_path(shapes)[0]:
-        keys = tuple(p.key for p in path)
-        name = keys[-1]
-        if name == "kernel":
-            torch_leaf, rule = "weight", ("conv" if len(leaf.shape) == 4 else "linear")
-        else:
-            torch_leaf, rule = _LEAF[name], "identity"
-        table[keys] = (".".join(keys[:-1] + (torch_leaf,)), rule)
-        expected[keys] = tuple(leaf.shape)
-    return table, expected
+    return nnx_table(shapes, _LEAF)
 
 
 def check_dustbin(sd: dict, n_channels: int, what: str) -> None:

@@ -171,3 +171,15 @@ def superevent_model(superevent_weights):
     from eventgem_jax.models import superevent as S
 
     return S.load(superevent_weights)[0]  # (model, meta)
+
+
+@pytest.fixture(scope="session")
+def uniform_traverse(tmp_path_factory):
+    """A 250 ms recording of 60k uniform events (``a.npz``) and a straight 100 m pose track
+    (``a.csv``), for the evaluate tests that match a traverse with itself."""
+    from eventgem_jax.events.synthetic import write_uniform_events
+
+    d = tmp_path_factory.mktemp("uniform-traverse")
+    write_uniform_events(d / "a.npz", 60_000, duration_us=250_000, seed=0)
+    (d / "a.csv").write_text("t,x,y\n0,0,0\n0.125,50,0\n0.25,100,0\n")
+    return d

@@ -18,7 +18,6 @@ from eventgem_jax.errors import EventGemError
 from eventgem_jax.evaluation.methods import METHODS, RERANK_SUFFIX, MethodResult, register_method, unregister_method
 from eventgem_jax.evaluation.pipeline import Timed, keypoint_sets, write_random_weights
 from eventgem_jax.events.readers import open_events
-from eventgem_jax.events.synthetic import write_uniform_events
 
 
 @pytest.fixture(scope="module")
@@ -28,18 +27,10 @@ def weights(tmp_path_factory):
     return root
 
 
-@pytest.fixture(scope="module")
-def traverse(tmp_path_factory):
-    d = tmp_path_factory.mktemp("trav")
-    write_uniform_events(d / "a.npz", 60_000, duration_us=250_000, seed=0)
-    (d / "a.csv").write_text("t,x,y\n0,0,0\n0.125,50,0\n0.25,100,0\n")
-    return d
-
-
-def _generic(traverse, weights, *methods, extra=()):
-    args = ["evaluate", "--dataset", "generic", "--reference", str(traverse / "a.npz"), "--query",
-            str(traverse / "a.npz"), "--reference-pose", str(traverse / "a.csv"), "--query-pose",
-            str(traverse / "a.csv"), "--tolerance-m", "5", "--weights", str(weights), "--quiet", *extra]
+def _generic(uniform_traverse, weights, *methods, extra=()):
+    args = ["evaluate", "--dataset", "generic", "--reference", str(uniform_traverse / "a.npz"), "--query",
+            str(uniform_traverse / "a.npz"), "--reference-pose", str(uniform_traverse / "a.csv"), "--query-pose",
+            str(uniform_traverse / "a.csv"), "--tolerance-m", "5", "--weights", str(weights), "--quiet", *extra]
     for m in methods:
         args += ["--method", m]
     return args
@@ -71,12 +62,12 @@ def test_rerank_row_needs_events(tmp_path, capsys):
 
 
 @pytest.mark.slow
-def test_rerank_rows_are_eventgems_rerank(tmp_path, weights, traverse):
+def test_rerank_rows_are_eventgems_rerank(tmp_path, weights, uniform_traverse):
     # A copy of `global` gets a +rerank row: it must be `eventgem`, bit for bit.
     register_method("global-copy-test", METHODS["global"].fn, models=("ecdpt",))
     try:
         out = tmp_path / "o"
-        assert main(_generic(traverse, weights, "sad", "sad+rerank", "eventgem", "global-copy-test+rerank", "superevent",
+        assert main(_generic(uniform_traverse, weights, "sad", "sad+rerank", "eventgem", "global-copy-test+rerank", "superevent",
                              extra=("--top-k", "3", "--out", str(out)))) == 0
     finally:
         unregister_method("global-copy-test")
@@ -92,7 +83,7 @@ def test_rerank_rows_are_eventgems_rerank(tmp_path, weights, traverse):
     assert not diff[~inside].any()  # outside each query's top-3 nothing moves
     # Inside: + alpha * inliers. A window matched with itself: every valid keypoint is its own
     # nearest neighbour at distance 0 (ratio test passes) and the identity homography fits all.
-    kps, _ = keypoint_sets(lambda: open_events(traverse / "a.npz"), str(weights / "superevent"), height=260,
+    kps, _ = keypoint_sets(lambda: open_events(uniform_traverse / "a.npz"), str(weights / "superevent"), height=260,
                            width=346, window_kw={"window_us": 50_000}, timer=Timed())
     n_valid = kps.valid.sum(1)
     assert (n_valid > 4).all()
@@ -114,7 +105,7 @@ def test_rerank_rows_are_eventgems_rerank(tmp_path, weights, traverse):
     assert set(rec["stages"]) >= {"representations", "features", "matching", "keypoints", "rerank"}
     assert rec["stages"]["features"]["total_s"] == doc["methods"]["sad"]["stages"]["features"]["total_s"]
     # --rerank-alpha scales the bonus (features from the cache).
-    assert main(_generic(traverse, weights, "sad+rerank", extra=("--top-k", "3", "--rerank-alpha", "0.5", "--out",
+    assert main(_generic(uniform_traverse, weights, "sad+rerank", extra=("--top-k", "3", "--rerank-alpha", "0.5", "--out",
                                                               str(tmp_path / "a")))) == 0
     d2 = np.load(tmp_path / "a" / "similarity_sad+rerank.npy").astype(np.float64) - sad
     np.testing.assert_allclose(np.diag(d2), 0.5 * n_valid, atol=1e-3)

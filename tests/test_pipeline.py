@@ -14,7 +14,6 @@ import pytest
 
 from eventgem_jax.cli import main
 from eventgem_jax.evaluation.pipeline import RankConfig, eventgem_rank, write_random_weights
-from eventgem_jax.events.synthetic import write_uniform_events
 
 
 @pytest.fixture(scope="module")
@@ -24,19 +23,11 @@ def weights(tmp_path_factory):
     return root
 
 
-@pytest.fixture(scope="module")
-def traverse(tmp_path_factory):
-    d = tmp_path_factory.mktemp("trav")
-    write_uniform_events(d / "a.npz", 60_000, duration_us=250_000, seed=0)
-    (d / "a.csv").write_text("t,x,y\n0,0,0\n0.125,50,0\n0.25,100,0\n")
-    return d
-
-
-def test_eventgem_methods_end_to_end(tmp_path, weights, traverse):
+def test_eventgem_methods_end_to_end(tmp_path, weights, uniform_traverse):
     root = str(weights)
-    args = ["evaluate", "--dataset", "generic", "--reference", str(traverse / "a.npz"), "--query",
-            str(traverse / "a.npz"), "--reference-pose", str(traverse / "a.csv"), "--query-pose",
-            str(traverse / "a.csv"), "--tolerance-m", "5", "--method", "global", "--method", "eventgem",
+    args = ["evaluate", "--dataset", "generic", "--reference", str(uniform_traverse / "a.npz"), "--query",
+            str(uniform_traverse / "a.npz"), "--reference-pose", str(uniform_traverse / "a.csv"), "--query-pose",
+            str(uniform_traverse / "a.csv"), "--tolerance-m", "5", "--method", "global", "--method", "eventgem",
             "--method", "eventgem-d", "--method", "superevent-inliers", "--method", "global+depth", "--weights", root,
             "--quiet"]
     assert main(args + ["--out", str(tmp_path / "o")]) == 0
@@ -66,13 +57,13 @@ def test_eventgem_methods_end_to_end(tmp_path, weights, traverse):
         np.testing.assert_array_equal(np.load(tmp_path / "o" / f), np.load(tmp_path / "o2" / f))
 
 
-def test_global_descriptors_compile_once_per_model(ecdpt_traces, weights, traverse):
+def test_global_descriptors_compile_once_per_model(ecdpt_traces, weights, uniform_traverse):
     """A second call with the same weights (loaded again) reuses the compiled forward."""
     from eventgem_jax.evaluation.pipeline import Timed, global_descriptors
     from eventgem_jax.events.readers import open_events
 
     def run():
-        return global_descriptors(lambda: open_events(traverse / "a.npz"), str(weights / "ecdpt"),
+        return global_descriptors(lambda: open_events(uniform_traverse / "a.npz"), str(weights / "ecdpt"),
                                   window_kw={"window_us": 50_000}, timer=Timed(), batch_size=4)
 
     traces = ecdpt_traces
@@ -159,10 +150,10 @@ def test_depth_rerank_thumbnails_every_map_once(monkeypatch):
     np.testing.assert_array_equal(out["depth"], want)
 
 
-def test_missing_weights_name_the_converter(tmp_path, capsys, traverse):
-    rc = main(["evaluate", "--dataset", "generic", "--reference", str(traverse / "a.npz"), "--query",
-               str(traverse / "a.npz"), "--reference-pose", str(traverse / "a.csv"), "--query-pose",
-               str(traverse / "a.csv"), "--method", "eventgem", "--weights", str(tmp_path / "none"),
+def test_missing_weights_name_the_converter(tmp_path, capsys, uniform_traverse):
+    rc = main(["evaluate", "--dataset", "generic", "--reference", str(uniform_traverse / "a.npz"), "--query",
+               str(uniform_traverse / "a.npz"), "--reference-pose", str(uniform_traverse / "a.csv"), "--query-pose",
+               str(uniform_traverse / "a.csv"), "--method", "eventgem", "--weights", str(tmp_path / "none"),
                "--out", str(tmp_path / "o"), "--quiet"])
     err = capsys.readouterr().err
     assert rc == 2 and "python -m weights_convert ecdpt SRC" in err and not (tmp_path / "o").exists()

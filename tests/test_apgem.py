@@ -10,6 +10,8 @@ L2-normalised and whitened descriptors and on the similarities (noise floor 2.1e
 from __future__ import annotations
 
 import argparse
+import contextlib
+import importlib.machinery
 import importlib.util
 import json
 import os
@@ -25,19 +27,48 @@ from weights_convert.core import ConversionError
 
 
 def _fake_sklearn_pca(module: str):
-    """A class that pickles as ``{module}.PCA``, as scikit-learn's does, without scikit-learn."""
-    parts = module.split(".")
-    for i in range(1, len(parts) + 1):
-        sys.modules.setdefault(".".join(parts[:i]), types.ModuleType(".".join(parts[:i])))
-    for i in range(1, len(parts)):
-        setattr(sys.modules[".".join(parts[:i])], parts[i], sys.modules[".".join(parts[:i + 1])])
+    """A class that pickles as ``{module}.PCA``, as scikit-learn's does, without scikit-learn.
 
+    Pickling a class looks it up by module name, so ``_save`` installs the modules for the length
+    of ``torch.save`` only: a module left in ``sys.modules`` would shadow a real scikit-learn for
+    every later test (torch._dynamo probes ``sklearn.__spec__``).
+    """
     class PCA:
         pass
 
     PCA.__module__, PCA.__qualname__ = module, "PCA"
-    sys.modules[module].PCA = PCA
     return PCA
+
+
+@contextlib.contextmanager
+def _importable(cls):
+    """``cls`` importable as ``cls.__module__.PCA`` while the block runs; sys.modules restored after."""
+    parts = cls.__module__.split(".")
+    names = [".".join(parts[:i]) for i in range(1, len(parts) + 1)]
+    saved = {n: sys.modules.get(n) for n in names}
+    try:
+        for n in names:
+            sys.modules[n] = types.ModuleType(n)
+            sys.modules[n].__spec__ = importlib.machinery.ModuleSpec(n, None)
+        for parent, child in zip(names, names[1:]):
+            setattr(sys.modules[parent], child.rsplit(".", 1)[1], sys.modules[child])
+        sys.modules[names[-1]].PCA = cls
+        yield
+    finally:
+        for n, m in saved.items():
+            if m is None:
+                sys.modules.pop(n, None)
+            else:
+                sys.modules[n] = m
+
+
+def _save(torch, obj, path, **kw):
+    """torch.save with every fake PCA class in OBJ importable for the pickler."""
+    with contextlib.ExitStack() as stack:
+        for pca in obj.get("pca", {}).values():
+            if type(pca).__qualname__ == "PCA":
+                stack.enter_context(_importable(type(pca)))
+        torch.save(obj, path, **kw)
 
 
 def _make_pca(module, fields):
@@ -68,7 +99,7 @@ def golden_pt(tmp_path_factory):
     fields.update(n_components_=2048, n_features_in_=2048)
     ckpt["pca"] = {"Landmarks_clean": _make_pca("sklearn.decomposition._pca", fields)}
     out = tmp_path_factory.mktemp("apgem") / "Resnet-101-AP-GeM.pt"
-    torch.save(ckpt, out)
+    _save(torch, ckpt, out)
     return out
 
 
@@ -173,7 +204,9 @@ def test_safe_pickle_reads_tensors_arrays_and_pca(tmp_path, zip_format):
     torch = pytest.importorskip("torch")
     obj, fields = _small_ckpt(torch)
     path = tmp_path / "small.pt"
-    torch.save(obj, path, _use_new_zipfile_serialization=zip_format)
+    before = {n for n in sys.modules if n.split(".")[0] == "sklearn"}
+    _save(torch, obj, path, _use_new_zipfile_serialization=zip_format)
+    assert {n for n in sys.modules if n.split(".")[0] == "sklearn"} == before  # nothing fake left behind
     got = safe_pickle.load(path)
     for k, v in obj["state_dict"].items():
         np.testing.assert_array_equal(got["state_dict"][k], v.detach().numpy())

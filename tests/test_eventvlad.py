@@ -74,6 +74,7 @@ def pipeline(weights):
 # --------------------------------------------------------------------------- frames and preprocessing
 
 
+@pytest.mark.golden
 def test_polarity_frames_are_event_lab_frames(golden, davis_events):
     """Event-LAB's polarity frames are this package's histogram windows; they differ only where
     Event-LAB's builder loses the events at exactly the first start tick (the project keeps them)."""
@@ -97,6 +98,7 @@ def test_polarity_frames_are_event_lab_frames(golden, davis_events):
     assert np.count_nonzero(ev.t == int(golden["ref_start_tick_us"])) == 2  # what the fixture lost
 
 
+@pytest.mark.golden
 def test_denoiser_input_matches_fixture(golden):
     import jax
 
@@ -147,6 +149,7 @@ def test_to_float01_branches():
         np.testing.assert_array_equal(np.asarray(T.to_float01(g)), _to_float01_numpy(g), err_msg=name)
 
 
+@pytest.mark.golden
 def test_vgg_gray_is_bit_exact_with_opencv(golden):
     import cv2
 
@@ -181,6 +184,7 @@ def test_upsample2_matches_torch():
     np.testing.assert_allclose(np.asarray(upsample2_bilinear(x)), want, rtol=0, atol=1e-6)
 
 
+@pytest.mark.golden
 def test_distance_matrix_orientation(golden):
     from eventgem_jax.stages.eventvlad import distance_matrix
 

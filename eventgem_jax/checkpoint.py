@@ -30,9 +30,18 @@ META_FILE = "eventgem_weights.json"
 FORMAT_VERSION = 1
 
 
-def _checkpointer():
+def _this_process_only():
+    """orbax options that keep a save or restore to this process: orbax otherwise syncs every
+    process of a distributed run (:mod:`eventgem_jax.distributed`) at each call, and here a
+    process reads weights or writes a run on its own (a recurrent stream's owner loads a model
+    the others never load; process 0 alone writes)."""
+    i = jax.process_index()
+    return ocp.options.MultiprocessingOptions(primary_host=i, active_processes={i},
+                                              barrier_sync_key_prefix=f"eventgem-process-{i}")
 
-    return ocp.StandardCheckpointer()
+
+def _checkpointer():
+    return ocp.StandardCheckpointer(multiprocessing_options=_this_process_only())
 
 
 def save_tree(directory, tree) -> None:
@@ -268,7 +277,8 @@ class TrainCheckpoints:
             self._mgr = ocp.CheckpointManager(
                 self.directory,
                 options=ocp.CheckpointManagerOptions(max_to_keep=keep, create=True,
-                                                     enable_async_checkpointing=False))
+                                                     enable_async_checkpointing=False,
+                                                     multiprocessing_options=_this_process_only()))
         except Exception as exc:  # noqa: BLE001 - orbax raises many types for damaged directories
             raise EventGemError(f"{self.directory}: cannot open the checkpoint directory ({exc})") from None
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from eventgem_jax.distributed import DEFAULT_PEER_TIMEOUT_S, Cluster, initialize
 from eventgem_jax.errors import EventGemError
 from eventgem_jax.events.container import TIME_UNITS
 from eventgem_jax.events.readers import FORMATS, open_events
@@ -61,3 +62,25 @@ def window_kwargs(args) -> dict:
         max_windows=args.max_windows,
         hot_pixels=None if args.hot_pixels is None else load_hot_pixels(args.hot_pixels),
     )
+
+
+def add_distributed_arguments(p) -> None:
+    """Options of the commands that run as N cooperating processes (:mod:`eventgem_jax.distributed`)."""
+    g = p.add_argument_group("several processes (JAX's distributed runtime; one process needs none of these)")
+    g.add_argument("--coordinator", metavar="HOST:PORT", default=None,
+                   help="process 0's address, the same for every process (with --num-processes and --process-id)")
+    g.add_argument("--num-processes", type=int, default=None, metavar="N", help="how many processes the run has")
+    g.add_argument("--process-id", type=int, default=None, metavar="I", help="this process's index, 0 .. N-1")
+    g.add_argument("--distributed", action="store_true",
+                   help="join the run JAX finds in the environment (jax.distributed.initialize's cluster "
+                        "detection: SLURM, Open MPI, Cloud TPU, JAX_COORDINATOR_ADDRESS); implied by a SLURM or "
+                        "Open MPI job of more than one task")
+    g.add_argument("--peer-timeout", type=int, default=DEFAULT_PEER_TIMEOUT_S, metavar="S",
+                   help=f"seconds to wait for the other processes (joining, barriers) and after which a silent "
+                        f"one counts as dead (default {DEFAULT_PEER_TIMEOUT_S})")
+
+
+def join_run(args) -> Cluster:
+    """Joins the distributed run the options describe (nothing for one process)."""
+    return initialize(coordinator=args.coordinator, num_processes=args.num_processes, process_id=args.process_id,
+                      auto=args.distributed, timeout_s=args.peer_timeout)

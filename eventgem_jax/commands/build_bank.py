@@ -5,13 +5,16 @@ from __future__ import annotations
 import sys
 
 from eventgem_jax.commands import (
+    add_distributed_arguments,
     add_source_arguments,
     add_window_arguments,
+    join_run,
     open_source,
     window_kwargs,
 )
 from eventgem_jax.deploy.bank import build_bank, save_bank
 from eventgem_jax.deploy.common import METHODS, check_new_output
+from eventgem_jax.distributed import barrier
 from eventgem_jax.errors import EventGemError
 from eventgem_jax.evaluation.datasets import read_pose_csv
 
@@ -20,7 +23,6 @@ HELP = "build a reference bank (descriptors, keypoints, depth, times, positions)
 
 
 def add_arguments(p) -> None:
-
     p.add_argument("file", metavar="REF_FILE", help="the reference traverse's event file")
     p.add_argument("--weights", required=True, metavar="DIR",
                    help="converted weights root (DIR/ecdpt, DIR/superevent, DIR/depthanyevent as the method needs)")
@@ -36,11 +38,13 @@ def add_arguments(p) -> None:
     p.add_argument("--overwrite", action="store_true", help="replace an existing BANK_DIR")
     add_source_arguments(p)
     add_window_arguments(p)
+    add_distributed_arguments(p)
 
 
 def run(args) -> int:
-
-    check_new_output(args.out, overwrite=args.overwrite)
+    cluster = join_run(args)
+    if cluster.writer:  # process 0 alone writes the bank
+        check_new_output(args.out, overwrite=args.overwrite)
     kw = window_kwargs(args)
     if kw["events_per_window"] is not None:
         raise EventGemError("build-bank uses time windows; --events-per-window is not supported")
@@ -50,12 +54,13 @@ def run(args) -> int:
     open_source(args)  # a bad file fails here, before any model loads
     pose = None
     if args.pose:
-
         pose = read_pose_csv(args.pose)
     arrays, manifest = build_bank(lambda: open_source(args), args.weights, method=args.method, window_kw=kw,
                                  pose=pose, align=args.align, batch_size=args.batch_size,
                                  origin_s=None if args.offset_s is None else args.offset_s,
                                  compat=None if args.tencode == "paper" else "eventgem-0.1.0")
-    save_bank(args.out, arrays, manifest, overwrite=args.overwrite)
-    print(f"bank: {manifest['size']} places ({args.method}) -> {args.out}", file=sys.stderr)
+    barrier("build-bank: every share computed")
+    if cluster.writer:
+        save_bank(args.out, arrays, manifest, overwrite=args.overwrite)
+        print(f"bank: {manifest['size']} places ({args.method}) -> {args.out}", file=sys.stderr)
     return 0

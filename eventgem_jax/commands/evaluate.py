@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import sys
 
+from eventgem_jax.commands import add_distributed_arguments, join_run
 from eventgem_jax.evaluation.context import EvalConfig
 from eventgem_jax.evaluation.methods import METHODS
 from eventgem_jax.evaluation.reports import OUTPUTS, results_markdown
@@ -134,12 +135,14 @@ def add_arguments(p) -> None:
     p.add_argument("--out", required=True, help="output folder (refused if it exists, unless --overwrite)")
     p.add_argument("--overwrite", action="store_true", help="replace an existing --out folder")
     p.add_argument("--quiet", action="store_true", help="no summary or progress bars on stderr")
+    add_distributed_arguments(p)
 
 
 def run(args) -> int:
+    cluster = join_run(args)
     cfg = EvalConfig.from_namespace(args)
     doc = evaluate(cfg)
-    if not cfg.quiet:
+    if not cfg.quiet and cluster.writer:
         print(results_markdown(doc), file=sys.stderr)
         print(f"wrote {cfg.out}", file=sys.stderr)
     return 0

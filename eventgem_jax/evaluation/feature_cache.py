@@ -104,7 +104,8 @@ def _write_json_atomic(path: pathlib.Path, doc) -> None:
 class Loaded:
     """What :meth:`StageCache.load` found.
 
-    windows: windows in the usable prefix [0, windows). arrays: their feature arrays.
+    windows: the end of the usable prefix [start, windows) (start: 0 unless a share was asked
+    for). arrays: their feature arrays.
     seconds: ``{stage: (windows,) per-window seconds}`` as measured when they were computed.
     state: the recurrent state's leaves after the last loaded window (None if none stored).
     complete: the stage finished (a cache hit). tail: ``complete.json``'s extra timing.
@@ -136,6 +137,7 @@ class StageCache:
         self.stage = stage
         self.dir = pathlib.Path(root) / stage / self.key
         self.status = None  # set by the pipeline: "hit", "resumed at window N" or "computed"
+        self.processes, self.owner = 1, None  # a distributed run: its process count, a stream's owner
 
     # ------------------------------------------------------------------ reading
 
@@ -167,14 +169,43 @@ class StageCache:
         state = [got[f"s/{i}"] for i in idx] if idx else None
         return arrays, seconds, state
 
-    def load(self) -> Loaded:
-        """The usable prefix of the cache (see the module docstring); deletes bad chunks."""
-        res = Loaded()
+    def load(self, start: int = 0, stop: int | None = None) -> Loaded:
+        """The usable prefix of the cache (see the module docstring); deletes bad chunks.
+
+        ``start`` / ``stop``: one process's share of a distributed run
+        (:meth:`eventgem_jax.distributed.Cluster.share`): the prefix of windows [start, stop)
+        from ``start`` (``Loaded.windows`` counts from 0, so it is where the share resumes),
+        and only chunks that begin in the share are ever deleted: another process owns the
+        rest. A finished stage is loaded whole whatever the share (``complete``)."""
+        if start == 0 and stop is None:
+            return self._load_from(0, None)
+        if self.is_complete():
+            whole = self._load_from(0, None, delete=False)
+            if whole.complete:
+                return whole
+        return self._load_from(start, stop)
+
+    def is_complete(self) -> bool:
+        """Whether the stage looks finished (its marker, and chunk names that tile [0, windows)),
+        from the names alone: :meth:`load` still checks every chunk's contents."""
+        try:
+            windows = json.loads((self.dir / COMPLETE_FILE).read_text()).get("windows")
+        except (OSError, ValueError, AttributeError):
+            return False
+        pos = 0
+        for c0, c1, _ in self._chunks():
+            if c0 == pos and c1 > c0:
+                pos = c1
+        return isinstance(windows, int) and windows > 0 and pos == windows
+
+    def _load_from(self, start: int, stop: int | None, *, delete: bool = True) -> Loaded:
+        res = Loaded(windows=start)
         parts, secs = [], []
-        chunks = self._chunks()
+        mine = [c for c in self._chunks() if c[0] >= start and (stop is None or c[0] < stop)]
         bad_from = None
-        for i, (start, stop, path) in enumerate(chunks):
-            got = None if start != res.windows or stop <= start else self._read_chunk(path, start, stop)
+        for i, (c0, c1, path) in enumerate(mine):
+            ok = c0 == res.windows and c1 > c0 and (stop is None or c1 <= stop)
+            got = self._read_chunk(path, c0, c1) if ok else None
             if got is not None and parts and (set(got[0]) != set(parts[0]) or set(got[1]) != set(secs[0])):
                 got = None
             if got is None:
@@ -183,13 +214,14 @@ class StageCache:
             parts.append(got[0])
             secs.append(got[1])
             res.state = got[2]
-            res.windows = stop
+            res.windows = c1
         if bad_from is not None:
-            for _, _, path in chunks[bad_from:]:
+            for _, _, path in mine[bad_from:]:
                 res.dropped.append(path.name)
-                path.unlink(missing_ok=True)
+                if delete:
+                    path.unlink(missing_ok=True)
         marker = self.dir / COMPLETE_FILE
-        if marker.is_file():
+        if marker.is_file() and start == 0 and stop is None:
             try:
                 done = json.loads(marker.read_text())
             except (OSError, json.JSONDecodeError):
@@ -197,7 +229,7 @@ class StageCache:
             if done is not None and done.get("windows") == res.windows and res.windows > 0 and not res.dropped:
                 res.complete = True
                 res.tail = done.get("tail", {})
-            else:
+            elif delete:
                 marker.unlink(missing_ok=True)
         if parts:
             res.arrays = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
@@ -238,4 +270,8 @@ class StageCache:
 
     def report(self) -> dict:
         """What results.json records for this stage."""
-        return {"cache": self.status, "key": self.key, "dir": str(self.dir)}
+        out = {"cache": self.status, "key": self.key, "dir": str(self.dir)}
+        if self.processes > 1:  # a distributed run: who computed what
+            out["processes"] = self.processes
+            out["computed_by"] = "shares of every process" if self.owner is None else f"process {self.owner}"
+        return out

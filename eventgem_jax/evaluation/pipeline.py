@@ -41,18 +41,17 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from flax import nnx
-from tqdm import tqdm
 
-from eventgem_jax.checkpoint import save_weights, str_keys
+from eventgem_jax import distributed
+from eventgem_jax.checkpoint import read_meta, save_weights, str_keys
 from eventgem_jax.errors import EventGemError
+from eventgem_jax.evaluation.streaming import run_stage
 from eventgem_jax.frames import representations as R
 from eventgem_jax.frames.build import (
     EVENTVLAD_SPEC,
     GLOBAL_SPEC,
     KEYPOINT_SPEC,
     depth_spec,
-    expected_windows,
-    iter_frames,
 )
 from eventgem_jax.models import depthanyevent, ecdpt, superevent
 from eventgem_jax.models.depthanyevent import DepthAnyEvent, DepthAnyEventConfig
@@ -131,6 +130,27 @@ class Timed:
         for k, row in other.per_window.items():
             self._charge(k, 0, np.asarray(row, np.float64))
 
+    def to_arrays(self, start: int = 0) -> dict:
+        """This timer as arrays (per-window rows from window ``start`` on), for
+        :func:`eventgem_jax.distributed.gather_arrays`; :meth:`add_arrays` adds them back."""
+        out = {f"s/{k}": np.float64(v) for k, v in self.seconds.items()}
+        for k, row in self.per_window.items():
+            out[f"w/{k}"], out[f"o/{k}"] = np.asarray(row[start:], np.float64), np.int64(start)
+        return out
+
+    def add_arrays(self, got: dict) -> None:
+        """Adds a :meth:`to_arrays` of another timer (keys other than its own are ignored)."""
+        for k, v in got.items():
+            kind, _, name = k.partition("/")
+            if kind != "s":
+                continue
+            row = got.get(f"w/{name}")
+            if row is None:
+                self.add(name, float(v))
+            else:  # the per-window samples, then what had no window attached
+                self.add_per_window(name, int(got[f"o/{name}"]), row)
+                self.add(name, float(v) - float(np.sum(row)))
+
     def totals(self) -> dict:
         """Seconds per stage; for a stage with per-window samples, their sum (equal to the
         measured total up to float rounding), so features served from the cache report the
@@ -156,91 +176,12 @@ def stage_stats(total_s: float, per_window=None) -> dict:
     return {"total_s": total_s, **latency_stats([] if per_window is None else per_window)}
 
 
-def _progress_bar(source, window_kw, desc, initial, enabled):
-
-
-    total = expected_windows(source, window_us=window_kw.get("window_us"), offset_us=window_kw.get("offset_us"),
-                             max_windows=window_kw.get("max_windows")) if enabled else None
-    return tqdm(total=total, initial=initial, unit="win", desc=desc, leave=False, dynamic_ncols=True,
-                disable=not enabled)
-
-
-def _run_stage(stage, source_factory, spec, window_kw, timer, batch_size, make_compute, *, cache=None,
-               progress: str | None = None) -> dict:
-    """Streams a traverse's windows through ``compute`` batch by batch; returns the
-    concatenated arrays (with ``t_start_us``).
-
-    ``make_compute()`` -> (compute(frames, state) -> (dict of (n, ...) arrays, state),
-    restore(state leaves) -> state); it is only called when something must be computed, so
-    a cache hit never loads a model. ``cache``: a
-    :class:`~eventgem_jax.evaluation.feature_cache.StageCache`; a hit returns the stored features and
-    charges ``timer`` the seconds measured when they were computed; a partial cache resumes
-    at its first missing window without building the finished windows' representations
-    (``iter_frames(skip_windows=...)``). ``progress``: a progress-bar label (None: silent).
-    """
-    parts, done, state, got = [], 0, None, None
-    if cache is not None:
-        got = cache.load()
-        done = got.windows
-        if done:
-            parts.append(got.arrays)
-            for k, v in got.seconds.items():
-                timer.add_per_window(k, 0, v)
-        if got.complete:
-            for k, v in got.tail.items():
-                timer.add(k, float(v["seconds"]), tuple(v["windows"]))
-            cache.status = "hit"
-            return _concat(parts)
-        cache.begin()
-    compute, restore = make_compute()
-    if got is not None and got.state is not None:
-        state = restore(got.state)
-    source = source_factory()
-    it = iter_frames(source, spec, batch_size=batch_size, skip_windows=done, device=True, **window_kw)
-    start, last = done, (max(done - 1, 0), done)
-    with _progress_bar(source, window_kw, progress, done, progress is not None) as bar:
-        while True:
-            t0 = time.perf_counter()
-            try:
-                b = next(it)
-            except StopIteration:
-                tail = time.perf_counter() - t0  # the windowing after the last batch
-                break
-            t_rep = time.perf_counter() - t0
-            t1 = time.perf_counter()
-            arrays, state = compute(b.frames, state)
-            t_feat = time.perf_counter() - t1
-            n = len(b.frames)
-            arrays = {**arrays, "t_start_us": b.t_start_us}
-            last = (start, start + n)
-            timer.add("representations", t_rep, last)
-            timer.add(stage, t_feat, last)
-            if cache is not None:
-                leaves = None if state is None else [np.asarray(x) for x in jax.tree.leaves(state)]
-                cache.write_chunk(start, arrays, {"representations": np.full(n, t_rep / n),
-                                                  stage: np.full(n, t_feat / n)}, leaves)
-            parts.append(arrays)
-            start += n
-            bar.update(n)
-    if start == 0:
-        raise EventGemError("the traverse has no windows")
-    timer.add("representations", tail, last)
-    if cache is not None:
-        cache.finish(start, {"representations": {"seconds": tail, "windows": list(last)}})
-        cache.status = "computed" if done == 0 else f"resumed at window {done}"
-    return _concat(parts)
-
-
-def _concat(parts: list) -> dict:
-    return {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
-
-
 def global_descriptors(source_factory, weights_dir, *, window_kw: dict, timer: Timed, batch_size: int = 32,
                        mesh=None, gem_dir=None, cache=None, progress: str | None = None
                        ) -> tuple[np.ndarray, np.ndarray]:
     """(descriptors (n, 384), t_start_us (n,)) for every window of a traverse; ``gem_dir``: a
     ``train-gem`` run whose p (and whitening) replace the weights' GeM. ``cache`` /
-    ``progress``: see :func:`_run_stage`."""
+    ``progress``: see :func:`~eventgem_jax.evaluation.streaming.run_stage`."""
 
     def make():
 
@@ -251,8 +192,8 @@ def global_descriptors(source_factory, weights_dir, *, window_kw: dict, timer: T
         ex = DescriptorExtractor(model, batch_size=batch_size, mesh=mesh)
         return (lambda frames, state: ({"descriptors": np.concatenate(list(ex.stream([frames])))}, None)), None
 
-    out = _run_stage("global", source_factory, GLOBAL_SPEC, window_kw, timer, batch_size, make, cache=cache,
-                     progress=progress)
+    out = run_stage("global", source_factory, GLOBAL_SPEC, window_kw, timer, batch_size, make, cache=cache,
+                    progress=progress)
     return out["descriptors"], out["t_start_us"]
 
 
@@ -281,8 +222,8 @@ def eventvlad_descriptors(source_factory, denoiser_dir, netvlad_dir, *, window_k
 
         return compute, lambda leaves: jnp.asarray(leaves[0])
 
-    out = _run_stage("eventvlad", source_factory, EVENTVLAD_SPEC, window_kw, timer, batch_size, make, cache=cache,
-                     progress=progress)
+    out = run_stage("eventvlad", source_factory, EVENTVLAD_SPEC, window_kw, timer, batch_size, make, cache=cache,
+                    progress=progress, split=False)
     # The triplet ending at frame i describes its centre, window i - 1.
     desc, valid = np.zeros_like(out["descriptors"]), np.zeros_like(out["valid"])
     desc[:-1], valid[:-1] = out["descriptors"][1:], out["valid"][1:]
@@ -305,8 +246,8 @@ def keypoint_sets(source_factory, weights_dir, *, height: int, width: int, windo
             return {k: r[k] for k in ("keypoints", "descriptors", "valid")}, None
         return compute, None
 
-    out = _run_stage("keypoints", source_factory, KEYPOINT_SPEC, window_kw, timer, batch_size, make, cache=cache,
-                     progress=progress)
+    out = run_stage("keypoints", source_factory, KEYPOINT_SPEC, window_kw, timer, batch_size, make, cache=cache,
+                    progress=progress)
     return (KeypointSet(keypoints=out["keypoints"], descriptors=out["descriptors"], valid=out["valid"]),
             out["t_start_us"])
 
@@ -340,8 +281,9 @@ def depth_maps(source_factory, weights_dir, *, window_kw: dict, timer: Timed, co
             return jax.tree.unflatten(treedef, [jax.numpy.asarray(x) for x in leaves])
         return compute, restore
 
-    return _run_stage("depth", source_factory, depth_spec(compat), window_kw, timer, batch_size, make, cache=cache,
-                      progress=progress)["depth"]
+    recurrent = DepthAnyEventConfig.from_json(read_meta(weights_dir).get("config") or {}).recurrent
+    return run_stage("depth", source_factory, depth_spec(compat), window_kw, timer, batch_size, make, cache=cache,
+                     progress=progress, split=not recurrent)["depth"]
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
@@ -377,6 +319,14 @@ def eventgem_rank(sim: np.ndarray, kp_ref=None, kp_qry=None, depth_ref=None, dep
     dist = 1.0 - sim.T  # (Q, R)
     idx, d = RR.shortlist(dist, k)
     idx, d = np.asarray(idx), np.asarray(d)
+    # A distributed run re-ranks each process's share of the query batches (the same batches,
+    # and so the same RANSAC keys, as one process) and gathers the shortlists.
+    cl = distributed.current()
+    n_batches = -(-n_q // config.query_batch)
+    b0, b1 = cl.share(n_batches)
+    lo, hi = b0 * config.query_batch, n_q if b1 is None else min(b1 * config.query_batch, n_q)
+    local = Timed() if cl.count > 1 else timer
+    got = {}
     # Each query batch's seconds are charged to its queries; one-off set-up (the reference
     # keypoints to the device, the reference thumbnails) is spread over all queries.
     if kp_ref is not None:
@@ -386,32 +336,42 @@ def eventgem_rank(sim: np.ndarray, kp_ref=None, kp_qry=None, depth_ref=None, dep
         # seconds at Brisbane size (13k x 160 x 256 float32 = 2 GiB).
         kp_ref = RR.KeypointSet(*(jax.device_put(a) for a in kp_ref))
         jax.block_until_ready(kp_ref)
-        timer.add("rerank", time.perf_counter() - t0, (0, n_q))
-        new_i, new_d = [], []
-        for s in range(0, n_q, config.query_batch):
+        local.add("rerank", time.perf_counter() - t0, (0, n_q))
+        new_i, new_d = [idx[:0]], [d[:0]]
+        for s in range(lo, hi, config.query_batch):
             t0 = time.perf_counter()
             e = min(s + config.query_batch, n_q)
             q = RR.KeypointSet(*(a[s:e] for a in kp_qry))
             i2, d2 = RR.rerank_keypoints(_batch_key(config, s), idx[s:e], d[s:e], q, kp_ref, config=cfg)
             new_i.append(np.asarray(i2))
             new_d.append(np.asarray(d2))
-            timer.add("rerank", time.perf_counter() - t0, (s, e))
-        idx, d = np.concatenate(new_i), np.concatenate(new_d)
-        out["keypoints"] = _write_back(sim, idx, d)
+            local.add("rerank", time.perf_counter() - t0, (s, e))
+        got["keypoints"] = (np.concatenate(new_i), np.concatenate(new_d))
     if depth_ref is not None:
         t0 = time.perf_counter()
         thumbs_r = jax.block_until_ready(RR.depth_thumbnails(depth_ref))  # once, not per query batch
-        timer.add("depth_rerank", time.perf_counter() - t0, (0, n_q))
-        new_i, new_d = [], []
-        for s in range(0, n_q, config.query_batch):
+        local.add("depth_rerank", time.perf_counter() - t0, (0, n_q))
+        i1, d1 = got.get("keypoints", (idx[lo:hi], d[lo:hi]))
+        new_i, new_d = [idx[:0]], [d[:0]]
+        for s in range(lo, hi, config.query_batch):
             t0 = time.perf_counter()
             e = min(s + config.query_batch, n_q)
-            i2, d2 = RR.rerank_depth_thumbs(idx[s:e], d[s:e], RR.depth_thumbnails(depth_qry[s:e]), thumbs_r)
+            i2, d2 = RR.rerank_depth_thumbs(i1[s - lo:e - lo], d1[s - lo:e - lo],
+                                            RR.depth_thumbnails(depth_qry[s:e]), thumbs_r)
             new_i.append(np.asarray(i2))
             new_d.append(np.asarray(d2))
-            timer.add("depth_rerank", time.perf_counter() - t0, (s, e))
-        idx, d = np.concatenate(new_i), np.concatenate(new_d)
-        out["depth"] = _write_back(out.get("keypoints", sim), idx, d)
+            local.add("depth_rerank", time.perf_counter() - t0, (s, e))
+        got["depth"] = (np.concatenate(new_i), np.concatenate(new_d))
+    if cl.count > 1:
+        payload = {f"{st}/{j}": a for st, pair in got.items() for j, a in enumerate(pair)}
+        shares = distributed.gather_arrays({**payload, **local.to_arrays(lo)}, what="re-rank")
+        for g in shares:
+            timer.add_arrays(g)
+        got = {st: tuple(np.concatenate([g[f"{st}/{j}"] for g in shares]) for j in (0, 1)) for st in got}
+    if "keypoints" in got:
+        out["keypoints"] = _write_back(sim, *got["keypoints"])
+    if "depth" in got:
+        out["depth"] = _write_back(out.get("keypoints", sim), *got["depth"])
     return out
 
 

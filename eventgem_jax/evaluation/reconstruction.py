@@ -24,7 +24,8 @@ import jax
 import numpy as np
 
 from eventgem_jax.errors import EventGemError
-from eventgem_jax.evaluation.pipeline import Timed, _run_stage
+from eventgem_jax.evaluation.pipeline import Timed
+from eventgem_jax.evaluation.streaming import run_stage
 from eventgem_jax.frames.build import RepresentationSpec
 from eventgem_jax.models import apgem, e2vid
 from eventgem_jax.stages import reconstruct as REC
@@ -59,8 +60,8 @@ def e2vid_apgem_descriptors(source_factory, e2vid_dir, apgem_dir, *, window_kw: 
 
         return compute, restore
 
-    out = _run_stage("e2vid-apgem", source_factory, VOXEL_SPEC, window_kw, timer, batch_size, make, cache=cache,
-                     progress=progress)
+    out = run_stage("e2vid-apgem", source_factory, VOXEL_SPEC, window_kw, timer, batch_size, make, cache=cache,
+                    progress=progress, split=False)
     return out["desc"], out["t_start_us"]
 
 

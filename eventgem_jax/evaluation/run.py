@@ -18,7 +18,7 @@ import time
 
 import numpy as np
 
-from eventgem_jax import __version__
+from eventgem_jax import __version__, distributed
 from eventgem_jax.errors import EventGemError
 from eventgem_jax.evaluation import datasets as D
 from eventgem_jax.evaluation.context import EvalConfig, EvalContext, RunContext, TraverseData
@@ -226,13 +226,18 @@ def evaluate(cfg: EvalConfig) -> dict:
     """Runs the evaluation ``cfg`` describes and writes its results folder; returns results.json's document
     (``queries.QUERY.methods.METHOD``: one query's records; ``summary.METHOD``: over the queries)."""
     check_config(cfg)
-    out = check_out(cfg)
+    cluster = distributed.current()
+    out = check_out(cfg) if cluster.writer else pathlib.Path(cfg.out)
     run = run_context(cfg)
     ref, queries, frames_gt = open_traverses(cfg)
     window_us = int(round(cfg.window_ms * 1000))
     per_query = {q.name: _run_query(cfg, run, ref, q, window_us, frames_gt) for q in queries}
-    latency = measure_latency(cfg, {name: [r["contexts"][name] for r in per_query.values()]
-                                    for name in dict.fromkeys(cfg.method)})
+    # Latency is one process timing single windows: process 0 alone, on its own features.
+    latency = {}
+    if cluster.writer:
+        with distributed.local_only():
+            latency = measure_latency(cfg, {name: [r["contexts"][name] for r in per_query.values()]
+                                            for name in dict.fromkeys(cfg.method)})
     doc = {
         "eventgem_jax_version": __version__,
         "python": sys.version.split()[0], "platform": platform.platform(),
@@ -259,11 +264,19 @@ def evaluate(cfg: EvalConfig) -> dict:
                             "only); per_query_ms = total_s / queries. EventGeM methods: query side only.",
         "feature_cache": {"dir": None if run.cache_root is None else str(run.cache_root),
                           "sharded_over_devices": 1 if run.mesh is None else int(run.mesh.devices.size)},
+        "processes": {"count": cluster.count,
+                      "split": "independent windows of each traverse in contiguous shares, one share per process; "
+                               "a stateful stream (recurrent depth, EventVLAD, E2VID) on one process; re-rank query "
+                               "batches in contiguous shares; stage seconds summed over the processes"}
+        if cluster.count > 1 else {"count": 1},
     }
     doc["summary"] = summarise(doc)
     sources = {"reference": (ref.open_events, _side(cfg, ref, window_us).window_kw(hot_pixels=False)),
                **{f"query:{q.name}": (q.open_events, _side(cfg, q, window_us).window_kw(hot_pixels=False))
                   for q in queries}}
-    write_outputs(out, doc, {name: {k: r[k] for k in ("gt", "matrices", "examples")} for name, r in per_query.items()},
-                  overwrite=cfg.overwrite, sources=sources, progress=not cfg.quiet)
+    distributed.barrier("evaluate: every process done")  # outputs only once all of them have finished
+    if cluster.writer:
+        write_outputs(out, doc, {name: {k: r[k] for k in ("gt", "matrices", "examples")}
+                                 for name, r in per_query.items()},
+                      overwrite=cfg.overwrite, sources=sources, progress=not cfg.quiet)
     return doc

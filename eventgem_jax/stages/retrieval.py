@@ -283,8 +283,9 @@ def pad_to_devices(frames, mesh: Mesh) -> tuple[jax.Array, int]:
 
 def mesh_for(devices: int) -> Mesh | None:
     """The CLI's ``--devices N``: None for 1 (the default device), a mesh over the first N
-    devices otherwise (0: all of them)."""
-    avail = jax.devices()
+    devices otherwise (0: all of them). This process's devices only: in a distributed run
+    (:mod:`eventgem_jax.distributed`) each process shards its own share over its own devices."""
+    avail = jax.local_devices()
     if devices < 0:
         raise EventGemError(f"--devices must be >= 0, got {devices}")
     if devices == 1 or (devices == 0 and len(avail) == 1):

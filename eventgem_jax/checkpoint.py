@@ -234,7 +234,7 @@ def load_model(directory, *, model: str, build, convert: str):
 RUN_META_FILE = "eventgem_run.json"
 
 
-def _flat_leaves(tree) -> dict:
+def flat_leaves(tree) -> dict:
     """``{keystr: numpy leaf}``: a flat, string-keyed tree orbax stores without custom nodes."""
     leaves = jax.tree_util.tree_flatten_with_path(tree)[0]
     return {jax.tree_util.keystr(p): np.asarray(leaf) for p, leaf in leaves}
@@ -294,7 +294,7 @@ class TrainCheckpoints:
             if not overwrite:
                 return
             self._mgr.delete(step)
-        self._mgr.save(step, args=self._ocp.args.StandardSave(_flat_leaves(state)), force=True)
+        self._mgr.save(step, args=self._ocp.args.StandardSave(flat_leaves(state)), force=True)
         self._mgr.wait_until_finished()
 
     def restore(self, like, *, step: int | None = None):
@@ -302,7 +302,7 @@ class TrainCheckpoints:
         step = self._mgr.latest_step() if step is None else step
         if step is None:
             raise EventGemError(f"{self.directory}: no checkpoint to resume from")
-        flat_like = _flat_leaves(like)
+        flat_like = flat_leaves(like)
         abstract = {k: jax.ShapeDtypeStruct(v.shape, v.dtype) for k, v in flat_like.items()}
         try:
             got = self._mgr.restore(step, args=self._ocp.args.StandardRestore(abstract))

@@ -195,3 +195,34 @@ def test_partial_distributed_options_are_refused(capsys):
     assert main(["evaluate", "--dataset", "generic", "--reference", "a.npz", "--query", "a.npz", "--method", "sad", "--out", "o",
                  "--coordinator", "127.0.0.1:1234"]) == 2
     assert "go together" in capsys.readouterr().err
+
+
+@pytest.mark.slow
+def test_train_gem_data_parallel_over_two_processes(tmp_path):
+    """Tolerances: the mesh sums two half-batch gradients where one process sums the whole batch,
+    so the float32 sums differ in order: epoch losses agree to 1e-6 relative (measured 3e-7) and p
+    to 1e-5 after 9 Adam steps (measured 1.4e-6; p moves by ~3e-2). Without --whiten: Adam divides
+    each gradient entry by its own running magnitude, so the whitening matrix's near-zero entries
+    turn reduction-order noise into whole steps (measured 1.5e-5 on p with it)."""
+    from test_gem_training import _generic
+
+    write_random_weights(tmp_path / "w", small=True, models=("ecdpt",))
+    for i, name in enumerate("abc"):
+        _generic(tmp_path, name, i)
+    argv = ["train-gem", "--dataset", "generic", "--reference", str(tmp_path / "a.npz"),
+            "--query", str(tmp_path / "b.npz"), "--val-query", str(tmp_path / "c.npz"),
+            "--reference-pose", str(tmp_path / "a.csv"), "--query-pose", str(tmp_path / "b.csv"),
+            "--val-query-pose", str(tmp_path / "c.csv"), "--tolerance-m", "5", "--weights", str(tmp_path / "w"),
+            "--epochs", "3", "--batch-size", "4", "--negatives", "4", "--quiet", "--patience", "9"]
+    assert main([*argv, "--out", str(tmp_path / "one")]) == 0
+    res = _wait(_launch([*argv, "--out", str(tmp_path / "two")]))
+    assert [r[0] for r in res] == [0, 0], [r[2][-2000:] for r in res]
+    one, two = ([json.loads(s) for s in (tmp_path / d / "log.jsonl").read_text().splitlines()] for d in ("one", "two"))
+    assert [r["epoch"] for r in two] == [0, 1, 2] and [r["steps"] for r in two] == [r["steps"] for r in one]
+    assert abs(one[-1]["p"] - one[0]["p"]) > 1e-3  # p trains
+    for a, b in zip(one, two):
+        assert b["loss"] == pytest.approx(a["loss"], rel=1e-6)
+        assert b["p"] == pytest.approx(a["p"], abs=1e-5) and b["val_recall"] == a["val_recall"]
+    ga, gb = (json.loads((tmp_path / d / "gem.json").read_text()) for d in ("one", "two"))
+    assert gb["p"] == pytest.approx(ga["p"], abs=1e-5)
+    assert not (tmp_path / "two" / "log.jsonl").read_text().count("\n") > 3  # one writer

@@ -16,7 +16,9 @@ import os
 
 import numpy as np
 
+from eventgem_jax import distributed
 from eventgem_jax.checkpoint import weights_fingerprint
+from eventgem_jax.commands import add_distributed_arguments, join_run
 from eventgem_jax.errors import EventGemError
 from eventgem_jax.evaluation.datasets import generic_traverse, ground_truth, open_traverse
 from eventgem_jax.evaluation.pipeline import weights_dirs
@@ -70,6 +72,7 @@ def add_arguments(p) -> None:
     p.add_argument("--max-windows", type=int, default=None, help="use only the first N windows of each traverse")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--quiet", action="store_true", help="no progress bars")
+    add_distributed_arguments(p)
 
 
 def _open(args, name, pose):
@@ -85,7 +88,7 @@ def _open(args, name, pose):
 
 
 def run(args) -> int:
-
+    cluster = join_run(args)  # several processes: data parallel; process 0 alone writes
     if args.max_windows is not None and args.max_windows <= 0:
         raise EventGemError(f"--max-windows must be positive, got {args.max_windows}")
     if args.neg_margin < 1.0:
@@ -95,11 +98,13 @@ def run(args) -> int:
                         patience=args.patience, seed=args.seed, save_every=args.save_every, keep=args.keep)
     wdir = weights_dirs(args.weights, ["ecdpt"])["ecdpt"]
     out = os.fspath(args.out)
-    if os.path.exists(out) and not os.path.isdir(out):
-        raise EventGemError(f"{out}: exists and is not a directory")
-    if os.path.isdir(out) and not set(os.listdir(out)) <= RUN_FILES:
-        raise EventGemError(f"{out}: exists and is not a train-gem run directory; choose a new --out")
-    os.makedirs(out, exist_ok=True)
+    if cluster.writer:
+        if os.path.exists(out) and not os.path.isdir(out):
+            raise EventGemError(f"{out}: exists and is not a directory")
+        if os.path.isdir(out) and not set(os.listdir(out)) <= RUN_FILES:
+            raise EventGemError(f"{out}: exists and is not a train-gem run directory; choose a new --out")
+        os.makedirs(out, exist_ok=True)
+    quiet = args.quiet or not cluster.writer
     window_us = round(args.window_ms * 1000)
     trav = {"reference": _open(args, args.reference, args.reference_pose),
             "query": _open(args, args.query, args.query_pose),
@@ -110,10 +115,10 @@ def run(args) -> int:
         hp = t.hot_pixels() if t.hot_pixels_path is not None else None
         kw = {"window_us": window_us, "max_windows": args.max_windows, "hot_pixels": hp}
         data[side] = token_inputs(t, wdir, fingerprint=fingerprint, **kw)
-        if not args.quiet:
+        if not quiet:
             print(f"token grids: {side} {t.name}")
-        grids[side] = token_grids(t, wdir, inputs=data[side], batch_size=16, progress=not args.quiet,
-                                  cache_path=os.path.join(out, "tokens", f"{side}.npy"), **kw)
+        grids[side] = token_grids(t, wdir, inputs=data[side], batch_size=16, progress=not quiet,
+                                  cache_path=os.path.join(out, "tokens", f"{side}.npy"), write=cluster.writer, **kw)
     n_ref = len(grids["reference"])
     gkw = {"window_s": window_us * 1e-6, "rule": args.gt_rule}
     tol = trav["reference"].default_tolerance_m if args.tolerance_m is None else args.tolerance_m
@@ -127,27 +132,34 @@ def run(args) -> int:
     val_gt = gt("val", tol)
 
     # the pairs beside the cached grids, so experiments (the p ablation) reuse this run's data
-    save_npz_atomic(os.path.join(out, "tokens", "ground_truth.npz"), positives=pos, near=near, val=val_gt,
-                    tolerance_m=np.float64(tol), neg_margin=np.float64(args.neg_margin))
+    if cluster.writer:
+        save_npz_atomic(os.path.join(out, "tokens", "ground_truth.npz"), positives=pos, near=near, val=val_gt,
+                        tolerance_m=np.float64(tol), neg_margin=np.float64(args.neg_margin))
     log_path = os.path.join(out, "log.jsonl")
 
     def log(rec):
+        if not cluster.writer:
+            return
         with open(log_path, "a", encoding="utf-8") as f:
             f.write(json.dumps(rec) + "\n")
-        if not args.quiet:
+        if not quiet:
             r = rec["val_recall"]
             print(f"epoch {rec['epoch']}: loss {rec['loss']:.4f}  p {rec['p']:.3f}  val R@1 {r['1']:.3f} "
                   f"R@5 {r['5']:.3f} R@10 {r['10']:.3f}{'  (best)' if rec['best'] else ''}")
 
     try:
         res = G.train(grids["reference"], grids["query"], pos, near, val_tokens=grids["val"], val_gt=val_gt,
-                      cfg=cfg, run_dir=out, progress=not args.quiet, log=log, data=data)
+                      cfg=cfg, run_dir=out, progress=not quiet, log=log, data=data)
     except G.TrainingDiverged as exc:
-        _finish(out, exc.result, cfg)
+        if cluster.writer:
+            _finish(out, exc.result, cfg)
         kept = (f"the best epoch so far (epoch {exc.result.best_epoch}, p {exc.result.p:.4f}) is in {out}/gem.json"
                 if exc.result.best_epoch >= 0 else "no epoch finished, so there is no result")
         raise G.TrainingDiverged(f"{exc}. {kept}; log.jsonl and checkpoints/ hold the run up to the last finite "
                                  f"step. Try a lower --lr.", exc.result) from None
+    distributed.barrier("train-gem: every process done")
+    if not cluster.writer:
+        return 0
     _finish(out, res, cfg)
     print(f"best p {res.p:.4f} (epoch {res.best_epoch}), val Recall@1/5/10 "
           f"{res.best_recall.get(1, float('nan')):.3f} / {res.best_recall.get(5, float('nan')):.3f} / "

@@ -24,6 +24,13 @@ Conventions (stated once):
   are checked too (non-finite token grids).
 * Hard negatives are mined once per epoch from the current similarities (the ``n_neg`` most
   similar negatives of each query); the positive is the most similar true reference.
+* Several processes (:mod:`eventgem_jax.distributed`): data parallel. Each step's batch is a
+  global array over a 1-D mesh of every device of every process, each process loading only
+  its devices' rows; the parameters and optimiser state are replicated, so XLA averages the
+  gradients over the mesh (the loss is a mean over the batch). The per-epoch passes (mining,
+  validation) run whole on every process, on the host copy of the parameters, so every
+  process takes the same decisions; process 0 alone writes checkpoints and hands a resumed
+  state to the others.
 * Data order is a pure function of ``(seed, epoch)``; the per-epoch plan (order, positive,
   negatives) is part of the checkpointed state, so a run resumed mid-epoch replays exactly
   the steps of an uninterrupted one.
@@ -44,9 +51,12 @@ import matplotlib.pyplot as plt
 import numpy as np
 import optax
 from flax import nnx
+from jax.sharding import Mesh, NamedSharding
+from jax.sharding import PartitionSpec as P
 from tqdm import tqdm
 
 from eventgem_jax import checkpoint as ck
+from eventgem_jax import distributed
 from eventgem_jax.checkpoint import save_tree
 from eventgem_jax.errors import EventGemError
 from eventgem_jax.evaluation.metrics import recall_at_k
@@ -343,11 +353,12 @@ def train(ref_tokens, qry_tokens, positives, near, *, val_tokens, val_gt, cfg: T
     rebuild = lambda pure: _rebuild(params_state, pure)
     describe = make_describe(graphdef, rest)
     step_fn = make_train_step(graphdef, rest, tx, cfg=cfg)
+    dp = _DataParallel(cfg.batch_size) if distributed.current().count > 1 else None
 
     memo = {}
 
     def checked(p_pure, tokens, what):
-        d = describe(rebuild(p_pure), tokens)
+        d = describe(rebuild(jax.device_get(p_pure)), tokens)
         bad = np.flatnonzero(~np.isfinite(d).all(axis=1))
         if len(bad):
             raise EventGemError(f"the {what} token grids give non-finite descriptors at windows "
@@ -374,7 +385,8 @@ def train(ref_tokens, qry_tokens, positives, near, *, val_tokens, val_gt, cfg: T
              "bad_epochs": np.int32(0), "plan": None}
     mgr = None
     history = []
-    if run_dir is not None:
+    writer = distributed.current().writer
+    if run_dir is not None and writer:
         meta = {"kind": RUN_KIND, "format": RUN_FORMAT, "config": cfg.to_dict(), "grid": list(shape)}
         if data is not None:
             meta["data"] = data
@@ -388,10 +400,14 @@ def train(ref_tokens, qry_tokens, positives, near, *, val_tokens, val_gt, cfg: T
         if os.path.isfile(hist_path) and int(state["step"]) > 0:
             with open(hist_path, encoding="utf-8") as f:
                 history = [h for h in json.load(f) if h["epoch"] < int(state["epoch"])]
+    if dp is not None and run_dir is not None:  # process 0's checkpoint (or a fresh start) for all
+        state, history = dp.share_state(state, history, like=dict(state, plan=epoch_plan(
+            np.zeros((R, Q), np.float32), positives, near, cfg=cfg, epoch=0) | {"start_step": np.int64(0)}))
     # the train state lives on the device from here on; best_params stays a host copy
     # (copies: a donated buffer must never alias a host array still in use)
-    state["params"] = jax.tree.map(lambda a: jnp.array(a, copy=True), state["params"])
-    state["opt_state"] = jax.tree.map(lambda a: jnp.array(a, copy=True), state["opt_state"])
+    to_device = dp.replicate if dp is not None else (lambda a: jnp.array(a, copy=True))
+    state["params"] = jax.tree.map(to_device, state["params"])
+    state["opt_state"] = jax.tree.map(to_device, state["opt_state"])
 
     bar = None
     if progress:
@@ -415,11 +431,15 @@ def train(ref_tokens, qry_tokens, positives, near, *, val_tokens, val_gt, cfg: T
                     stopped = True
                     break
                 sl = slice(i * cfg.batch_size, (i + 1) * cfg.batch_size)
-                q = _gather(qry_tokens, plan["query"][sl])
-                pos = _gather(ref_tokens, plan["pos"][sl])
-                neg = _gather(ref_tokens, plan["neg"][sl])
+                rows = plan["query"][sl], plan["pos"][sl], plan["neg"][sl], plan["pos_valid"][sl]
+                if dp is not None:  # this process's rows of the batch only
+                    rows = tuple(r[dp.rows] for r in rows)
+                q, pos, neg = _gather(qry_tokens, rows[0]), _gather(ref_tokens, rows[1]), _gather(ref_tokens, rows[2])
+                pos_valid = rows[3]
+                if dp is not None:
+                    q, pos, neg, pos_valid = (dp.batch(a) for a in (q, pos, neg, pos_valid))
                 state["params"], state["opt_state"], loss, finite = step_fn(
-                    state["params"], state["opt_state"], q, pos, plan["pos_valid"][sl], neg)
+                    state["params"], state["opt_state"], q, pos, pos_valid, neg)
                 loss, finite = jax.device_get((loss, finite))
                 if not all(jax.tree.leaves(finite)):
                     result = _result(state, history)
@@ -464,6 +484,43 @@ def train(ref_tokens, qry_tokens, positives, near, *, val_tokens, val_gt, cfg: T
         if mgr is not None:
             mgr.close()
     return _result(state, history)
+
+
+class _DataParallel:
+    """A distributed run's batch layout: a 1-D mesh over every device of every process, the
+    batch split over it, the state replicated (see the module docstring)."""
+
+    def __init__(self, batch_size: int):
+        self.mesh = Mesh(np.array(jax.devices()), ("batch",))
+        n = self.mesh.devices.size
+        if batch_size % n:
+            raise EventGemError(f"--batch-size {batch_size} must be a multiple of the run's {n} devices "
+                                f"(data parallel: each device takes the same number of triplets)")
+        self.split, self.rep = NamedSharding(self.mesh, P("batch")), NamedSharding(self.mesh, P())
+        got = self.split.addressable_devices_indices_map((batch_size,)).values()
+        self.rows = slice(min(ix[0].start or 0 for ix in got), max(ix[0].stop or batch_size for ix in got))
+        self.batch_size = batch_size
+
+    def batch(self, local: np.ndarray) -> jax.Array:
+        """This process's rows -> the global (batch, ...) array."""
+        return jax.make_array_from_process_local_data(self.split, np.asarray(local),
+                                                      (self.batch_size, *np.shape(local)[1:]))
+
+    def replicate(self, a) -> jax.Array:
+        a = np.array(a, copy=True)
+        return jax.make_array_from_callback(a.shape, self.rep, lambda idx: a[idx])
+
+    def share_state(self, state: dict, history: list, *, like: dict) -> tuple[dict, list]:
+        """Process 0's state and history (resumed from its checkpoints, or fresh) on every
+        process; ``like``: the structure of a resumed state (with an epoch plan)."""
+        mine = {}
+        if distributed.current().writer:
+            mine = {**ck.flat_leaves(state), "__history__": np.frombuffer(json.dumps(history).encode(), np.uint8)}
+        got = distributed.gather_arrays(mine, what="train-gem resume")[0]
+        history = json.loads(got.pop("__history__").tobytes())
+        template = like if any(k.startswith("['plan']") for k in got) else state
+        paths, treedef = jax.tree_util.tree_flatten_with_path(template)
+        return treedef.unflatten([got[jax.tree_util.keystr(p)] for p, _ in paths]), history
 
 
 def _result(state, history) -> TrainResult:

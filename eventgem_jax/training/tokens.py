@@ -70,7 +70,7 @@ def _key_record(inputs: dict) -> dict:
 
 def token_grids(traverse, weights_dir, *, window_us: int, max_windows: int | None = None, hot_pixels=None,
                 cache_path=None, inputs: dict | None = None, batch_size: int = 16,
-                progress: bool = False) -> np.ndarray:
+                progress: bool = False, write: bool = True) -> np.ndarray:
     """(n, h, w, c) float16 backbone token grids of every window of a traverse, cached.
 
     The backbone (``EcdptGeM.backbone``: the features before GeM) runs under one jit per
@@ -80,6 +80,8 @@ def token_grids(traverse, weights_dir, *, window_us: int, max_windows: int | Non
       traverse, weights_dir, window_us, max_windows, hot_pixels: see :func:`token_inputs`.
       cache_path: a ``.npy`` path, or None for no cache. Its ``.json`` sibling holds the key.
       inputs: :func:`token_inputs` of the same arguments, if the caller already has them.
+      write: store computed grids at ``cache_path`` (False: read a hit only; the processes of a
+        distributed run other than 0 never write).
 
     Returns:
       the grids; a memory map of ``cache_path`` on a cache hit.
@@ -112,7 +114,7 @@ def token_grids(traverse, weights_dir, *, window_us: int, max_windows: int | Non
     if not out:
         raise EventGemError(f"traverse {traverse.name!r} has no windows")
     grids = np.concatenate(out)
-    if cache_path is not None:
+    if cache_path is not None and write:
         os.makedirs(os.path.dirname(os.path.abspath(cache_path)), exist_ok=True)
         if os.path.isfile(key_path):
             os.remove(key_path)  # never a new key beside old grids, nor new grids beside an old key

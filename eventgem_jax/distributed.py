@@ -81,6 +81,13 @@ class Cluster:
 
 
 _CLUSTER = Cluster()
+_STATS = {"gathers": 0, "gather_s": 0.0, "gathered_bytes": 0, "barriers": 0, "barrier_s": 0.0}
+
+
+def stats() -> dict:
+    """This process's time in collectives so far: gathers (their count, seconds and the bytes
+    received) and barriers; the seconds include waiting for the slowest process."""
+    return dict(_STATS)
 
 
 def current() -> Cluster:
@@ -191,10 +198,13 @@ def barrier(name: str) -> None:
     cl = current()
     if cl.count == 1:
         return
+    t0 = time.perf_counter()
     try:
         _client().wait_at_barrier(f"eventgem:{name}", cl.timeout_s * 1000)
     except Exception as exc:  # noqa: BLE001 - the client raises its own runtime error types
         raise _lost(f"barrier {name!r}", exc) from None
+    _STATS["barriers"] += 1
+    _STATS["barrier_s"] += time.perf_counter() - t0
 
 
 def _allgather_bytes(payload: bytes, what: str) -> list[bytes]:
@@ -219,14 +229,19 @@ def gather_arrays(arrays: dict, what: str = "gather") -> list[dict]:
     order. One process: ``[arrays]``."""
     if current().count == 1:
         return [arrays]
+    t0 = time.perf_counter()
     buf = io.BytesIO()
     np.savez(buf, **{k: np.asarray(v) for k, v in arrays.items()})
     out = []
-    for blob in _allgather_bytes(buf.getvalue(), what):
+    blobs = _allgather_bytes(buf.getvalue(), what)
+    for blob in blobs:
         with np.load(io.BytesIO(blob), allow_pickle=False) as d:
             out.append({k: d[k] for k in d.files})
+    _STATS["gathers"] += 1
+    _STATS["gather_s"] += time.perf_counter() - t0
+    _STATS["gathered_bytes"] += sum(len(b) for b in blobs)
     return out
 
 
 __all__ = ["Cluster", "DEFAULT_PEER_TIMEOUT_S", "PeerLost", "barrier", "current", "environment_names_a_job",
-           "gather_arrays", "initialize", "local_only"]
+           "gather_arrays", "initialize", "local_only", "stats"]

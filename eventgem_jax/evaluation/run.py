@@ -267,7 +267,8 @@ def evaluate(cfg: EvalConfig) -> dict:
         "processes": {"count": cluster.count,
                       "split": "independent windows of each traverse in contiguous shares, one share per process; "
                                "a stateful stream (recurrent depth, EventVLAD, E2VID) on one process; re-rank query "
-                               "batches in contiguous shares; stage seconds summed over the processes"}
+                               "batches in contiguous shares; stage seconds summed over the processes",
+                      "coordination_process0": distributed.stats()}
         if cluster.count > 1 else {"count": 1},
     }
     doc["summary"] = summarise(doc)

@@ -10,7 +10,7 @@ import argparse
 import importlib
 import sys
 
-from eventgem_jax import __version__
+from eventgem_jax import __version__, distributed
 from eventgem_jax.errors import EventGemError
 
 COMMANDS = ["info", "represent", "describe", "retrieve", "keypoints", "depth", "reconstruct", "evaluate", "train-gem",
@@ -39,6 +39,7 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     try:
         rc = args.func(args)
+        distributed.finish()  # a run of several processes: leave it together
     except EventGemError as exc:
         print(f"eventgem: error: {exc}", file=sys.stderr)
         return 2

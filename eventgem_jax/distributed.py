@@ -207,6 +207,32 @@ def barrier(name: str) -> None:
     _STATS["barrier_s"] += time.perf_counter() - t0
 
 
+def finish() -> None:
+    """Leaves the run cleanly once this process's work is done (the CLI calls it after a command
+    succeeds). In recoverable mode JAX's shutdown does not wait for the other processes, and a
+    process whose coordinator (process 0) has gone is aborted by the runtime: so every process
+    meets at a barrier, the others disconnect, and process 0 waits until they have before it
+    stops the coordinator."""
+    global _CLUSTER
+    cl = current()
+    if cl.count == 1:
+        return
+    barrier("finish")
+    if cl.index != 0:
+        jax.distributed.shutdown()
+    else:
+        deadline = time.monotonic() + cl.timeout_s
+        while time.monotonic() < deadline:
+            try:
+                if set(_client().get_live_nodes(list(range(cl.count)))) <= {0}:
+                    break
+            except Exception:  # noqa: BLE001 - nothing left to wait for
+                break
+            time.sleep(0.05)
+        jax.distributed.shutdown()
+    _CLUSTER = Cluster(timeout_s=cl.timeout_s)
+
+
 def _allgather_bytes(payload: bytes, what: str) -> list[bytes]:
     try:
         sizes = np.asarray(multihost_utils.process_allgather(np.array([len(payload)], np.int64))).reshape(-1)
@@ -244,4 +270,4 @@ def gather_arrays(arrays: dict, what: str = "gather") -> list[dict]:
 
 
 __all__ = ["Cluster", "DEFAULT_PEER_TIMEOUT_S", "PeerLost", "barrier", "current", "environment_names_a_job",
-           "gather_arrays", "initialize", "local_only", "stats"]
+           "finish", "gather_arrays", "initialize", "local_only", "stats"]

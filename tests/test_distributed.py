@@ -226,3 +226,23 @@ def test_train_gem_data_parallel_over_two_processes(tmp_path):
     ga, gb = (json.loads((tmp_path / d / "gem.json").read_text()) for d in ("one", "two"))
     assert gb["p"] == pytest.approx(ga["p"], abs=1e-5)
     assert not (tmp_path / "two" / "log.jsonl").read_text().count("\n") > 3  # one writer
+
+
+@pytest.mark.slow
+def test_describe_keypoints_and_depth_over_two_processes(tmp_path):
+    from eventgem_jax.events.synthetic import write_uniform_events
+
+    write_uniform_events(tmp_path / "a.npz", 60_000, duration_us=250_000, seed=0)  # 4 whole 50 ms windows
+    w = tmp_path / "w"
+    write_random_weights(w, small=True, models=("ecdpt", "superevent"))
+    write_random_weights(w / "ff", models=("depthanyevent",),
+                         depth_config=DepthAnyEventConfig(input_size_height=28, input_size_width=28))
+    for cmd, weights in (("describe", w / "ecdpt"), ("keypoints", w / "superevent"), ("depth", w / "ff" / "depthanyevent")):
+        argv = [cmd, str(tmp_path / "a.npz"), "--weights", str(weights), "--batch-size", "2", "--quiet"]
+        assert main([*argv, "--out", str(tmp_path / f"{cmd}-one.npz")]) == 0
+        res = _wait(_launch([*argv, "--out", str(tmp_path / f"{cmd}-two.npz")]))
+        assert [r[0] for r in res] == [0, 0], [r[2][-2000:] for r in res]
+        with np.load(tmp_path / f"{cmd}-one.npz") as a, np.load(tmp_path / f"{cmd}-two.npz") as b:
+            assert sorted(a.files) == sorted(b.files) and len(a["t_start_us"]) == 4
+            for k in a.files:
+                np.testing.assert_array_equal(b[k], a[k], err_msg=f"{cmd}: {k}")

@@ -2,10 +2,13 @@
 
 from __future__ import annotations
 
-from eventgem_jax.distributed import DEFAULT_PEER_TIMEOUT_S, Cluster, initialize
+import numpy as np
+
+from eventgem_jax.distributed import DEFAULT_PEER_TIMEOUT_S, Cluster, gather_arrays, initialize
 from eventgem_jax.errors import EventGemError
 from eventgem_jax.events.container import TIME_UNITS
 from eventgem_jax.events.readers import FORMATS, open_events
+from eventgem_jax.frames.build import expected_windows
 from eventgem_jax.frames.windows import DEFAULT_MAX_CAPACITY, load_hot_pixels, parse_size
 
 
@@ -84,3 +87,28 @@ def join_run(args) -> Cluster:
     """Joins the distributed run the options describe (nothing for one process)."""
     return initialize(coordinator=args.coordinator, num_processes=args.num_processes, process_id=args.process_id,
                       auto=args.distributed, timeout_s=args.peer_timeout)
+
+
+def window_share(cluster: Cluster, source, kw: dict) -> dict | None:
+    """This process's windowing options in a distributed run: ``kw`` (from :func:`window_kwargs`)
+    with ``skip_windows`` and a ``max_windows`` cap for its contiguous share (None: an empty
+    share). The last process reads to the end, so the shares tile the windows exactly."""
+    if cluster.count == 1:
+        return kw
+    n = expected_windows(source, window_us=kw.get("window_us"), offset_us=kw.get("offset_us"),
+                         events_per_window=kw.get("events_per_window"), max_windows=kw.get("max_windows"))
+    start, stop = cluster.share(n)
+    if stop == 0:
+        return None
+    cap = kw.get("max_windows")
+    return {**kw, "skip_windows": start,
+            "max_windows": cap if stop is None else (stop if cap is None else min(cap, stop))}
+
+
+def gather_rows(cluster: Cluster, arrays: dict | None, what: str) -> dict | None:
+    """Every process's rows of ``{name: (n, ...) array}`` concatenated in process order (None
+    where no process had any)."""
+    if cluster.count == 1:
+        return arrays
+    parts = [g for g in gather_arrays(arrays or {}, what=what) if g]
+    return {k: np.concatenate([p[k] for p in parts]) for k in parts[0]} if parts else None

@@ -8,7 +8,17 @@ import sys
 import cv2
 import numpy as np
 
-from eventgem_jax.commands import add_source_arguments, add_window_arguments, open_source, window_kwargs
+from eventgem_jax.commands import (
+    add_distributed_arguments,
+    add_source_arguments,
+    add_window_arguments,
+    gather_rows,
+    join_run,
+    open_source,
+    window_kwargs,
+    window_share,
+)
+from eventgem_jax.distributed import Cluster
 from eventgem_jax.errors import EventGemError
 from eventgem_jax.frames.build import RepresentationSpec, build_frames, load_frames, save_npz_atomic
 from eventgem_jax.frames.representations import tencode_depth_input
@@ -40,6 +50,7 @@ def add_arguments(p) -> None:
     p.add_argument("--out", required=True, help="output .npz")
     p.add_argument("--png", metavar="DIR", default=None, help="also write one colour-mapped PNG per window to DIR")
     p.add_argument("--quiet", action="store_true", help="no summary")
+    add_distributed_arguments(p)
 
 
 def _is_frames_file(path) -> bool:
@@ -52,16 +63,24 @@ def _is_frames_file(path) -> bool:
         return False
 
 
-def load_tencode(args):
-    """(frames (n, H, W, 3) as the depth model sees them, t_start_us, t_end_us)."""
-
+def load_tencode(args, cluster: Cluster | None = None):
+    """(frames (n, H, W, 3) as the depth model sees them, t_start_us, t_end_us); with a
+    ``cluster``, this process's contiguous share of the windows only."""
+    cluster = cluster or Cluster()
     if _is_frames_file(args.file):
         if args.compat:
             raise EventGemError("--compat applies when building Tencode from a recording, not to a frames file")
         batch, _ = load_frames(args.file, kinds=("tencode",))
+        start, stop = cluster.share(len(batch.frames))
+        batch = type(batch)(*(a[start:stop] for a in (batch.frames, batch.t_start_us, batch.t_end_us)))
     else:
         spec = RepresentationSpec(kind="tencode", compat=args.compat)
-        batch = build_frames(open_source(args), spec, **window_kwargs(args), batch_size=args.batch_size)
+        source = open_source(args)
+        kw = window_share(cluster, source, window_kwargs(args))
+        if kw is None:  # an empty share
+            h, w = spec.frame_hw(source.height, source.width)
+            return np.zeros((0, h, w, 3), np.float32), np.zeros(0, np.int64), np.zeros(0, np.int64)
+        batch = build_frames(source, spec, **kw, batch_size=args.batch_size)
     frames = np.asarray(tencode_depth_input(batch.frames))
     return frames.astype(np.float32), batch.t_start_us, batch.t_end_us
 
@@ -100,16 +119,26 @@ def depth_to_png(depth: np.ndarray) -> np.ndarray:
 
 
 def run(args) -> int:
-
+    cluster = join_run(args)
     if not args.out.endswith(".npz"):
         raise EventGemError(f"--out must end in .npz, got {args.out!r}")
     if args.batch_size <= 0:
         raise EventGemError(f"--batch-size must be positive, got {args.batch_size}")
     model, _ = depthanyevent.load(args.weights)
-    frames, t0, t1 = load_tencode(args)
-    if len(frames):
-        D.check_frames(frames)
-    depth = run_model(model, frames, args.batch_size)
+    # Several processes: a feed-forward model's windows are shared out; a recurrent model
+    # carries its state through the recording, so process 0 runs it whole.
+    share = cluster if not model.cfg.recurrent else Cluster()
+    mine = share.index == cluster.index if not model.cfg.recurrent else cluster.writer
+    got = None
+    if mine:
+        frames, t0, t1 = load_tencode(args, share)
+        if len(frames):
+            D.check_frames(frames)
+        got = {"depth": run_model(model, frames, args.batch_size), "t0": t0, "t1": t1}
+    got = gather_rows(cluster, got, "depth")
+    if not cluster.writer:
+        return 0
+    depth, t0, t1 = got["depth"], got["t0"], got["t1"]
     save_npz_atomic(args.out, depth=depth.astype(np.float32), t_start_us=t0, t_end_us=t1)
     if args.png:
 

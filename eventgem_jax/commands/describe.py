@@ -10,7 +10,16 @@ import zipfile
 import jax
 import numpy as np
 
-from eventgem_jax.commands import add_source_arguments, add_window_arguments, open_source, window_kwargs
+from eventgem_jax.commands import (
+    add_distributed_arguments,
+    add_source_arguments,
+    add_window_arguments,
+    gather_rows,
+    join_run,
+    open_source,
+    window_kwargs,
+    window_share,
+)
 from eventgem_jax.errors import EventGemError
 from eventgem_jax.frames import representations as R
 from eventgem_jax.frames.build import RepresentationSpec, iter_frames, load_frames, save_npz_atomic
@@ -45,6 +54,7 @@ def add_arguments(p) -> None:
     p.add_argument("--gem", default=None, metavar="RUN_DIR", help="use the p (and whitening) trained by train-gem")
     p.add_argument("--out", required=True, help="output .npz")
     p.add_argument("--quiet", action="store_true", help="no progress bar or summary")
+    add_distributed_arguments(p)
 
 
 def is_frames_file(path) -> bool:
@@ -75,7 +85,7 @@ def frames_from_file(path):
 
 
 def run(args) -> int:
-
+    cluster = join_run(args)  # several processes: each describes its share of the windows
     if not args.out.endswith(".npz"):
         raise EventGemError(f"--out must end in .npz, got {args.out!r}")
     parent = os.path.dirname(os.path.abspath(args.out))
@@ -85,31 +95,38 @@ def run(args) -> int:
         raise EventGemError(f"--batch-size must be positive, got {args.batch_size}")
     model, meta = ecdpt.load(args.weights)
     if getattr(args, "gem", None):
-
         model = apply_gem(model, args.gem)
     extractor = DescriptorExtractor(model, batch_size=args.batch_size, mesh=mesh_for(args.devices))
-    progress = not args.quiet
+    progress = not args.quiet and cluster.writer
     if is_frames_file(args.file):
         if any(v is not None for v in (args.offset_s, args.events_per_window, args.max_windows, args.hot_pixels)):
             raise EventGemError(f"{args.file} is a frames file: window options apply to event recordings only")
         frames, t0, t1 = frames_from_file(args.file)
         if not len(frames):
             raise EventGemError(f"{args.file}: holds no windows")
-        desc = extractor(frames, progress=progress)
+        start, stop = cluster.share(len(frames))
+        mine = slice(start, stop)
+        got = {"d": extractor(frames[mine], progress=progress), "t0": t0[mine], "t1": t1[mine]} \
+            if len(frames[mine]) else None
     else:
         source = open_source(args)
         spec = RepresentationSpec(kind="ecdpt-input", order=args.order)
         parts, t0, t1 = [], [], []
-        for fb in iter_frames(source, spec, **window_kwargs(args), batch_size=args.batch_size, progress=progress):
+        kw = window_share(cluster, source, window_kwargs(args))
+        for fb in (iter_frames(source, spec, **kw, batch_size=args.batch_size, progress=progress) if kw else ()):
             parts.extend(extractor.stream([fb.frames]))
             t0.append(fb.t_start_us)
             t1.append(fb.t_end_us)
-        if not parts:
-            raise EventGemError(f"{args.file}: no windows (is the recording empty or --offset-s past its end?)")
-        desc, t0, t1 = np.concatenate(parts), np.concatenate(t0), np.concatenate(t1)
+        got = {"d": np.concatenate(parts), "t0": np.concatenate(t0), "t1": np.concatenate(t1)} if parts else None
+    got = gather_rows(cluster, got, "descriptors")
+    if got is None:
+        raise EventGemError(f"{args.file}: no windows (is the recording empty or --offset-s past its end?)")
+    if not cluster.writer:
+        return 0
+    desc = got["d"]
     info = {"model": meta.get("model"), "config": meta.get("config"), "source_sha256": meta.get("source_sha256")}
-    save_npz_atomic(args.out, descriptors=desc.astype(np.float32), t_start_us=np.asarray(t0, np.int64),
-                    t_end_us=np.asarray(t1, np.int64), model=np.array(json.dumps(info, sort_keys=True)))
+    save_npz_atomic(args.out, descriptors=desc.astype(np.float32), t_start_us=np.asarray(got["t0"], np.int64),
+                    t_end_us=np.asarray(got["t1"], np.int64), model=np.array(json.dumps(info, sort_keys=True)))
     if not args.quiet:
         print(f"wrote {args.out}: descriptors {desc.shape}", file=sys.stderr)
     return 0

@@ -10,7 +10,18 @@ import zipfile
 import cv2
 import numpy as np
 
-from eventgem_jax.commands import add_source_arguments, add_window_arguments, open_source, parse_sensor, window_kwargs
+from eventgem_jax.commands import (
+    add_distributed_arguments,
+    add_source_arguments,
+    add_window_arguments,
+    gather_rows,
+    join_run,
+    open_source,
+    parse_sensor,
+    window_kwargs,
+    window_share,
+)
+from eventgem_jax.distributed import Cluster
 from eventgem_jax.errors import EventGemError
 from eventgem_jax.frames import representations as R
 from eventgem_jax.frames.build import RepresentationSpec, iter_frames, load_frames, save_npz_atomic
@@ -51,6 +62,7 @@ def add_arguments(p) -> None:
     p.add_argument("--out", required=True, help="output .npz")
     p.add_argument("--png", metavar="DIR", default=None, help="also draw the keypoints over each MCTS into DIR")
     p.add_argument("--quiet", action="store_true", help="no progress or summary")
+    add_distributed_arguments(p)
 
 
 def _npz_members(path) -> set[str]:
@@ -77,15 +89,20 @@ def _center_crop(frames, multiple):
     return frames[:, t:h - b, l:w - r], (t, l)
 
 
-def frame_batches(args, multiple: int):
-    """Yields (frames (b, H, W, C), t_start_us, t_end_us, (top, left)) in file order."""
-
+def frame_batches(args, multiple: int, cluster: Cluster | None = None, first: list | None = None):
+    """Yields (frames (b, H, W, C), t_start_us, t_end_us, (top, left)) in file order; with a
+    ``cluster``, of this process's contiguous share of the windows only (its first window's
+    index goes to ``first[0]``)."""
+    cluster = cluster or Cluster()
+    first = [0] if first is None else first
     path = args.file
     if os.path.isdir(path):
         files = sorted(os.path.join(path, f) for f in os.listdir(path) if f.endswith(".npz"))
         files = [f for f in files if is_time_surface_file(f)]
         if not files:
             raise EventGemError(f"{path}: a folder, but it holds no SuperEvent time-surface .npz files")
+        start, stop = cluster.share(len(files))
+        files, first[0] = files[start:stop], start
         for i in range(0, len(files), args.batch_size):
             frames = np.stack([load_time_surface(f) for f in files[i:i + args.batch_size]])
             frames, off = _center_crop(frames, multiple)
@@ -96,6 +113,8 @@ def frame_batches(args, multiple: int):
         raise EventGemError(f"{path}: no such file")
     members = _npz_members(path) if path.endswith(".npz") else set()
     if is_time_surface_file(path):
+        if not cluster.writer:  # one window: process 0's
+            return
         frames, off = _center_crop(load_time_surface(path)[None], multiple)
         yield frames, np.zeros(1, np.int64), np.zeros(1, np.int64), off
         return
@@ -119,6 +138,9 @@ def frame_batches(args, multiple: int):
                 raise EventGemError(f"{path}: frames are {batch.frames.shape[1]}x{batch.frames.shape[2]}, which a "
                                     f"{args.sensor} sensor with '{kind}' does not give; use --crop-offset")
             off = (t, l)
+        start, stop = cluster.share(len(batch.frames))
+        batch = type(batch)(*(a[start:stop] for a in (batch.frames, batch.t_start_us, batch.t_end_us)))
+        first[0] = start
         for i in range(0, len(batch.frames), args.batch_size):
             s = slice(i, i + args.batch_size)
             yield batch.frames[s], batch.t_start_us[s], batch.t_end_us[s], off
@@ -129,7 +151,11 @@ def frame_batches(args, multiple: int):
     spec = RepresentationSpec(kind="mcts", mcts=mcts)
     source = open_source(args)
     t, l, _, _ = R.crop_offsets(R.mcts_rows(source.height, mcts), source.width, mcts.crop_multiple)
-    for fb in iter_frames(source, spec, **window_kwargs(args), batch_size=args.batch_size):
+    kw = window_share(cluster, source, window_kwargs(args))
+    if kw is None:
+        return
+    first[0] = kw.get("skip_windows", 0)
+    for fb in iter_frames(source, spec, **kw, batch_size=args.batch_size):
         yield fb.frames, fb.t_start_us, fb.t_end_us, (t, l)
 
 
@@ -153,19 +179,22 @@ def write_png(path, frame, keypoints, valid, offset) -> None:
 
 
 def run(args) -> int:
-
+    cluster = join_run(args)  # several processes: each takes its share of the windows
     if not args.out.endswith(".npz"):
         raise EventGemError(f"--out must end in .npz, got {args.out!r}")
     if args.batch_size <= 0:
         raise EventGemError(f"--batch-size must be positive, got {args.batch_size}")
     if args.top_k is not None and args.top_k <= 0:
         raise EventGemError(f"--top-k must be positive, got {args.top_k}")
+    if args.png and cluster.count > 1:
+        raise EventGemError("--png draws each window where it is computed, and only process 0 writes in a run of "
+                            "several processes: draw the pictures in a one-process run")
     model, _ = S.load(args.weights)
     multiple = model.cfg.input_multiple
     if args.png:
         os.makedirs(args.png, exist_ok=True)
-    extractors, parts, ts, te, n = {}, [], [], [], 0
-    for frames, t0, t1, off in frame_batches(args, multiple):
+    extractors, parts, ts, te, n, first = {}, [], [], [], 0, [0]
+    for frames, t0, t1, off in frame_batches(args, multiple, cluster, first):
         if not len(frames):
             continue
         if off not in extractors:
@@ -177,21 +206,27 @@ def run(args) -> int:
         out = {k: v[:b] for k, v in out.items()}
         if args.png:
             for i in range(b):
-                write_png(os.path.join(args.png, f"keypoints_{n + i:06d}.png"), frames[i], out["keypoints"][i],
+                write_png(os.path.join(args.png, f"keypoints_{first[0] + n + i:06d}.png"), frames[i], out["keypoints"][i],
                           out["valid"][i], off)
         parts.append(out)
         ts.append(np.asarray(t0, np.int64))
         te.append(np.asarray(t1, np.int64))
         n += b
-        if not args.quiet:
+        if not args.quiet and cluster.writer:
             print(f"\rkeypoints: {n} windows", end="", file=sys.stderr)
-    if not parts:
+    names = ("keypoints", "scores", "descriptors", "valid")
+    res = {name: np.concatenate([p[name] for p in parts]) for name in names} if parts else None
+    if res is not None:
+        res["t0"], res["t1"] = np.concatenate(ts), np.concatenate(te)
+    res = gather_rows(cluster, res, "keypoints")
+    if res is None:
         raise EventGemError(f"{args.file}: no windows to process")
-    k = parts[0]["scores"].shape[1]
-    res = {name: np.concatenate([p[name] for p in parts]) for name in ("keypoints", "scores", "descriptors", "valid")}
+    if not cluster.writer:
+        return 0
+    n, k = len(res["valid"]), res["scores"].shape[1]
     save_npz_atomic(args.out, keypoints=res["keypoints"].astype(np.float32), scores=res["scores"].astype(np.float32),
                     descriptors=res["descriptors"].astype(np.float32), valid=res["valid"].astype(bool),
-                    t_start_us=np.concatenate(ts), t_end_us=np.concatenate(te))
+                    t_start_us=res["t0"].astype(np.int64), t_end_us=res["t1"].astype(np.int64))
     if not args.quiet:
         print(f"\rwrote {args.out}: {n} windows, k = {k}"
               f"{'' if args.top_k else ' (max(H, W) // 2)'}, mean valid {res['valid'].sum(1).mean():.1f}"

@@ -11,8 +11,9 @@ cores), so the figures are where the time goes:
 * ``coordination``: process 0's seconds in gathers and barriers of the 2-process run, and the bytes
   it received (the seconds include waiting for the slower process).
 * ``transfer``: the loopback gather rate, from gathering 64 MiB payloads between 2 processes.
-* ``windowing_s_per_window``: a pass over a recording cutting windows without building their
-  representations: what a process repeats for the windows of the other processes' shares.
+* ``windowing_s_per_event``: a pass over a recording cutting windows without building their
+  representations (per event: its cost follows the events, not the window count): what a process
+  repeats for the windows of the other processes' shares.
 * ``brisbane``: the coordination overhead extrapolated to a 28,000-window pair (bench_scale.json's
   one-process run) as a fraction of the ideal 2-process run time (one-process time / 2):
   the features' bytes per window x windows / the transfer rate, plus the repeated windowing of the
@@ -42,6 +43,7 @@ from eventgem_jax.frames.build import GLOBAL_SPEC, iter_frames
 
 REPO = pathlib.Path(__file__).resolve().parents[2]
 BRISBANE_WINDOWS = 28_000
+BRISBANE_EVENTS_PER_WINDOW = 20_000  # bench_scale.py's --events default: a 50 ms Brisbane window
 
 
 def _port() -> int:
@@ -78,6 +80,7 @@ def transfer_worker(args) -> None:
     dt = time.perf_counter() - t0
     received = reps * 2 * (64 << 20)
     print(json.dumps({"mib_per_s": received / dt / 2**20, "seconds": dt, "received_mib": received / 2**20}))
+    distributed.finish()
 
 
 def main() -> None:
@@ -113,19 +116,20 @@ def main() -> None:
     t0 = time.perf_counter()
     for _ in iter_frames(src(), GLOBAL_SPEC, window_us=500_000, skip_windows=10**9):  # cut, never built
         pass
-    windowing = (time.perf_counter() - t0) / doc["reference"]["windows"]
+    windowing = (time.perf_counter() - t0) / src().num_events  # per event: windows differ in size
 
     rate = _transfer([str(pathlib.Path(__file__).resolve())])
     scale = json.loads((REPO / "experiments" / "results" / "bench_scale.json").read_text())
+    scale["argv_events_per_window"] = BRISBANE_EVENTS_PER_WINDOW
     one_brisbane = scale["total_hours"] * 3600
     bytes_per_window = coord["gathered_bytes"] / windows
     transfer_s = bytes_per_window * BRISBANE_WINDOWS / (rate["mib_per_s"] * 2**20)
-    windowing_s = windowing * BRISBANE_WINDOWS / 2
+    windowing_s = windowing * scale["argv_events_per_window"] * BRISBANE_WINDOWS / 2
     # the similarity and shortlist run whole on every process: half of it is extra
     ranking_s = 0.5 * (scale["rank"]["similarity_s"] + scale["rank"]["shortlist_s"])
     ideal = one_brisbane / 2
     res = {"machine": f"{os.cpu_count()} CPUs", "windows": windows, "one_process_s": one, "two_processes_s": two,
-           "coordination_process0": coord, "transfer": rate, "windowing_s_per_window": windowing,
+           "coordination_process0": coord, "transfer": rate, "windowing_s_per_event": windowing,
            "brisbane": {"windows": BRISBANE_WINDOWS, "one_process_s": one_brisbane, "ideal_two_process_s": ideal,
                         "gathered_bytes_per_window": bytes_per_window, "transfer_s": transfer_s,
                         "repeated_windowing_s": windowing_s, "repeated_ranking_s": ranking_s,

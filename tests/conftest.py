@@ -23,6 +23,7 @@ import pathlib
 import subprocess
 import sys
 
+import numpy as np
 import pytest
 
 from weights_convert.torch_setup import stub_torchvision_ops
@@ -183,3 +184,15 @@ def uniform_traverse(tmp_path_factory):
     write_uniform_events(d / "a.npz", 60_000, duration_us=250_000, seed=0)
     (d / "a.csv").write_text("t,x,y\n0,0,0\n0.125,50,0\n0.25,100,0\n")
     return d
+
+
+def write_generic_recording(d: pathlib.Path, name: str, seed: int, n_windows: int = 12) -> None:
+    """``d/NAME.npz``: ``n_windows`` 50 ms windows of 3,000 uniform random events each (a DAVIS346
+    sensor), and ``d/NAME.csv``: a straight pose track of 10 m a window (the train-gem tests)."""
+    rng = np.random.default_rng(seed)
+    n = 3000 * n_windows
+    t_end = n_windows * 50_000
+    np.savez(d / f"{name}.npz", x=rng.integers(0, 346, n).astype(np.uint16),
+             y=rng.integers(0, 260, n).astype(np.uint16), t=np.sort(rng.integers(0, t_end, n)).astype(np.int64),
+             p=rng.integers(0, 2, n).astype(np.uint8), sensor_hw=np.array([260, 346]))
+    (d / f"{name}.csv").write_text(f"t,x,y\n0,0,0\n{t_end * 1e-6},{10 * n_windows},0\n")  # 10 m per window

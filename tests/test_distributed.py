@@ -21,6 +21,7 @@ import time
 
 import numpy as np
 import pytest
+from conftest import write_generic_recording
 
 from eventgem_jax.cli import main
 from eventgem_jax.distributed import Cluster
@@ -204,11 +205,9 @@ def test_train_gem_data_parallel_over_two_processes(tmp_path):
     to 1e-5 after 9 Adam steps (measured 1.4e-6; p moves by ~3e-2). Without --whiten: Adam divides
     each gradient entry by its own running magnitude, so the whitening matrix's near-zero entries
     turn reduction-order noise into whole steps (measured 1.5e-5 on p with it)."""
-    from test_gem_training import _generic
-
     write_random_weights(tmp_path / "w", small=True, models=("ecdpt",))
     for i, name in enumerate("abc"):
-        _generic(tmp_path, name, i)
+        write_generic_recording(tmp_path, name, i)
     argv = ["train-gem", "--dataset", "generic", "--reference", str(tmp_path / "a.npz"),
             "--query", str(tmp_path / "b.npz"), "--val-query", str(tmp_path / "c.npz"),
             "--reference-pose", str(tmp_path / "a.csv"), "--query-pose", str(tmp_path / "b.csv"),

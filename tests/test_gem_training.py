@@ -10,6 +10,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from conftest import write_generic_recording
 
 from eventgem_jax.errors import EventGemError
 from eventgem_jax.evaluation.metrics import recall_at_k
@@ -212,16 +213,6 @@ def test_foreign_corrupt_and_mismatched_checkpoint_dirs_are_refused(tmp_path):
 # --------------------------------------------------------------------------- command line
 
 
-def _generic(d, name, seed, n_windows=12):
-    rng = np.random.default_rng(seed)
-    n = 3000 * n_windows
-    t_end = n_windows * 50_000
-    np.savez(d / f"{name}.npz", x=rng.integers(0, 346, n).astype(np.uint16),
-             y=rng.integers(0, 260, n).astype(np.uint16), t=np.sort(rng.integers(0, t_end, n)).astype(np.int64),
-             p=rng.integers(0, 2, n).astype(np.uint8), sensor_hw=np.array([260, 346]))
-    (d / f"{name}.csv").write_text(f"t,x,y\n0,0,0\n{t_end * 1e-6},{10 * n_windows},0\n")  # 10 m per window
-
-
 @pytest.mark.slow
 def test_train_gem_command_end_to_end(tmp_path, capsys):
     from eventgem_jax.cli import main
@@ -230,7 +221,7 @@ def test_train_gem_command_end_to_end(tmp_path, capsys):
 
     write_random_weights(tmp_path / "w", small=True, models=("ecdpt",))
     for i, name in enumerate("abc"):
-        _generic(tmp_path, name, i)
+        write_generic_recording(tmp_path, name, i)
     args = ["train-gem", "--dataset", "generic", "--reference", str(tmp_path / "a.npz"),
             "--query", str(tmp_path / "b.npz"), "--val-query", str(tmp_path / "c.npz"),
             "--reference-pose", str(tmp_path / "a.csv"), "--query-pose", str(tmp_path / "b.csv"),
@@ -386,7 +377,7 @@ def recordings(tmp_path_factory):
     d = tmp_path_factory.mktemp("recordings")
     write_random_weights(d / "w", small=True, models=("ecdpt",))
     for i, name in enumerate("abcd"):
-        _generic(d, name, i, n_windows=6)
+        write_generic_recording(d, name, i, n_windows=6)
     return d
 
 

@@ -31,7 +31,6 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
-import hashlib
 import io
 import os
 import socket
@@ -73,11 +72,6 @@ class Cluster:
             return (0, None) if i == self.count - 1 else (0, 0)
         start = (n * i) // self.count
         return start, None if i == self.count - 1 else (n * (i + 1)) // self.count
-
-    def owner(self, label: str) -> int:
-        """The process that computes a whole, unsplittable stream (a recurrent model's
-        traverse): a stable hash of ``label`` modulo the process count."""
-        return int(hashlib.sha256(label.encode()).hexdigest(), 16) % self.count
 
 
 _CLUSTER = Cluster()

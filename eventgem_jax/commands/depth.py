@@ -127,8 +127,7 @@ def run(args) -> int:
     model, _ = depthanyevent.load(args.weights)
     # Several processes: a feed-forward model's windows are shared out; a recurrent model
     # carries its state through the recording, so process 0 runs it whole.
-    share = cluster if not model.cfg.recurrent else Cluster()
-    mine = share.index == cluster.index if not model.cfg.recurrent else cluster.writer
+    share, mine = (Cluster(), cluster.writer) if model.cfg.recurrent else (cluster, True)
     got = None
     if mine:
         frames, t0, t1 = load_tencode(args, share)

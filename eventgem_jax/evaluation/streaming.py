@@ -14,7 +14,7 @@ recording's time range gives), writes its share's chunks to the shared cache (di
 names, so no two processes write one file), and the shares are gathered in window order on
 every process. A stage that carries state from window to window (a recurrent depth model,
 EventVLAD's triplets, E2VID) is one stream: one process computes the whole traverse
-(:meth:`~eventgem_jax.distributed.Cluster.owner`) and the others receive it. Process 0 writes
+(the k-th such stream of the run goes to process k mod N) and the others receive it. Process 0 writes
 the cache's completion marker once every share is in. A stage the cache holds complete is
 read, not computed, by every process. The features are identical to a one-process run's:
 each window's features depend on its events only (tests/test_distributed.py).

@@ -16,6 +16,7 @@ from conftest import shared_path
 from eventgem_jax.cli import main
 from eventgem_jax.errors import EventGemError
 from eventgem_jax.evaluation.methods import METHODS, RERANK_SUFFIX, MethodResult, register_method, unregister_method
+from eventgem_jax.evaluation.metrics import recall_at_k
 from eventgem_jax.evaluation.pipeline import Timed, keypoint_sets, write_random_weights
 from eventgem_jax.events.readers import open_events
 
@@ -110,6 +111,60 @@ def test_rerank_rows_are_eventgems_rerank(tmp_path, weights, uniform_traverse):
                                                               str(tmp_path / "a")))) == 0
     d2 = np.load(tmp_path / "a" / "a" / "similarity_sad+rerank.npy").astype(np.float64) - sad
     np.testing.assert_allclose(np.diag(d2), 0.5 * n_valid, atol=1e-3)
+
+
+def _lens_traverse(d, n_windows=5):
+    """An event traverse LENS spikes on: per 50 ms window, 250 events at each of 1,920 pixels (30 %)
+    drawn anew in the central 80 x 80 region (LENS's frame; its 8-bit counts wrap at 256), over
+    12,000 uniform background events. LENS needs such bright inputs to spike at all."""
+    rng = np.random.default_rng(3)
+    xs, ys, ts = [], [], []
+    for w in range(n_windows):
+        x = rng.integers(0, 346, 12_000)
+        y = rng.integers(0, 260, 12_000)
+        pix = rng.choice(80 * 80, 1920, replace=False)
+        x = np.concatenate([x, np.repeat(133 + pix % 80, 250)])
+        y = np.concatenate([y, np.repeat(90 + pix // 80, 250)])
+        xs.append(x), ys.append(y), ts.append(w * 50_000 + rng.integers(0, 50_000, len(x)))
+    t = np.concatenate(ts)
+    order = np.argsort(t, kind="stable")
+    np.savez(d / "l.npz", x=np.concatenate(xs)[order].astype(np.uint16), y=np.concatenate(ys)[order].astype(np.uint16),
+             t=t[order].astype(np.int64), p=rng.integers(0, 2, len(t)).astype(np.uint8), sensor_hw=np.array([260, 346]))
+    (d / "l.csv").write_text(f"t,x,y\n0,0,0\n{n_windows * 0.05},{n_windows * 20},0\n")  # 20 m a window
+
+
+@pytest.mark.slow
+def test_lens_rerank_row_end_to_end(tmp_path, weights):
+    # lens+rerank on an event traverse: LENS trained on the reference, its spike counts re-ranked.
+    # Reference for the bonus: sad+rerank in the same run (its bonus is checked against the
+    # inlier count above); a shortlist of every reference makes the bonus of every pair visible,
+    # and it depends on the pair only, not on the base method.
+    _lens_traverse(tmp_path)
+    out = tmp_path / "o"
+    args = ["evaluate", "--dataset", "generic", "--reference", str(tmp_path / "l.npz"), "--query",
+            str(tmp_path / "l.npz"), "--reference-pose", str(tmp_path / "l.csv"), "--query-pose",
+            str(tmp_path / "l.csv"), "--tolerance-m", "5", "--weights", str(weights), "--quiet", "--latency-windows",
+            "0", "--top-k", "5", "--lens-epochs", "2", "--out", str(out)]
+    for m in ("lens", "lens+rerank", "sad", "sad+rerank"):
+        args += ["--method", m]
+    assert main(args) == 0
+    doc = json.loads((out / "results.json").read_text())["queries"]["l"]["methods"]
+    lens = np.load(out / "l" / "similarity_lens.npy")
+    assert lens.shape == (4, 4) and lens.max() > 0  # the last, partial window is dropped; LENS spiked
+    np.testing.assert_array_equal(np.load(out / "l" / "similarity_lens+rerank_before_rerank.npy"), lens)
+    bonus_lens = np.load(out / "l" / "similarity_lens+rerank.npy").astype(np.float64) - lens
+    sad = np.load(out / "l" / "similarity_sad.npy")
+    bonus_sad = np.load(out / "l" / "similarity_sad+rerank.npy").astype(np.float64) - sad
+    assert (np.diag(bonus_sad) > 0.2).all()  # every window matches itself by more than 4 inliers
+    # float32 sums: the rounding of base + bonus at the base's magnitude (spike counts up to max)
+    np.testing.assert_allclose(bonus_lens, bonus_sad, rtol=0, atol=4 * np.finfo(np.float32).eps * lens.max())
+    rec = doc["lens+rerank"]
+    assert rec["info"]["base"] == "lens" and rec["info"]["top_k"] == 5
+    assert set(rec["stages"]) >= {"training", "features", "keypoints", "rerank"}
+    # scored on the window ground truth (gt.npy), not on LENS's sequence-matched, dilated one
+    gt = np.load(out / "l" / "gt.npy")
+    want = recall_at_k(np.load(out / "l" / "similarity_lens+rerank.npy"), gt)["recall_at"]
+    assert {int(k): v for k, v in rec["recall_at"].items()} == {k: want[k] for k in want}
 
 
 def test_method_results_are_shared_within_a_run(tmp_path):

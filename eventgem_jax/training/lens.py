@@ -147,7 +147,8 @@ def training_inputs(frames, dims: int) -> np.ndarray:
         try:
             gamma = math.log(0.5 * 255) / math.log(mean)
             g32 = np.float64(F32(gamma))
-            v = np.clip(np.power(v.astype(np.float64), g32).astype(F32), F32(0), F32(255))
+            with np.errstate(divide="ignore"):  # mean < 1: gamma < 0 and 0 ** gamma = inf, clipped to 255 as torch
+                v = np.clip(np.power(v.astype(np.float64), g32).astype(F32), F32(0), F32(255))
         except (ValueError, ZeroDivisionError):
             pass
         out[n] = v / F32(255)

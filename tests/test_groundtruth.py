@@ -9,6 +9,7 @@ from eventgem_jax.evaluation.groundtruth import (
     Pose,
     eventlab_ground_truth,
     haversine_m,
+    nearest_resize_index,
     radius_ground_truth,
     read_nmea,
     resize_nearest,
@@ -104,6 +105,14 @@ def test_nearest_resize_matches_skimage():
             (np.random.default_rng(1).random((40, 60)) < 0.5, (20, 30))]:  # exact halves: 2 -> 1
         want = skimage.resize(g.astype(np.uint8), shape, order=0, preserve_range=True, anti_aliasing=False)
         np.testing.assert_array_equal(resize_nearest(g, shape), want.astype(bool))
+    # the index every cell reads, for every pair of sizes up to 64 (exact halves, thirds, ...)
+    for n_in in range(1, 65):
+        cells = np.arange(n_in, dtype=float)[:, None]
+        for n_out in range(1, 65):
+            want = skimage.resize(cells, (n_out, 1), order=0, preserve_range=True, anti_aliasing=False)[:, 0]
+            np.testing.assert_array_equal(nearest_resize_index(n_in, n_out), want.astype(np.int64))
+    with pytest.raises(EventGemError, match="cannot resize"):
+        nearest_resize_index(0, 3)
 
 
 def test_per_window_rule_clamps_windows_past_the_track():

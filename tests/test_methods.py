@@ -259,13 +259,14 @@ def test_sparse_event_vpr_is_event_labs(tmp_path, seq_len, rows):
 def test_eventlab_metric_gt_matches_skimage_and_create_gttol():
     from skimage.transform import resize
 
-    from eventgem_jax.evaluation.baselines import dilate_rows, eventlab_metric_gt, nearest_indices
+    from eventgem_jax.evaluation.baselines import dilate_rows, eventlab_metric_gt
+    from eventgem_jax.evaluation.groundtruth import nearest_resize_index
 
     rng = np.random.default_rng(0)
     for n_in, n_out in ((48, 44), (78, 69), (1000, 333), (641, 632), (37, 74)):
         want = resize(np.arange(n_in, dtype=float)[:, None], (n_out, 1), order=0, preserve_range=True,
                       anti_aliasing=False)[:, 0]
-        np.testing.assert_array_equal(nearest_indices(n_in, n_out), want.astype(int))
+        np.testing.assert_array_equal(nearest_resize_index(n_in, n_out), want.astype(int))
     g = rng.random((50, 40)) < 0.05
     for rows in (0, 1, 3, 70):
         ref = np.zeros(g.shape, bool)

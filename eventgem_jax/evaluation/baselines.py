@@ -38,9 +38,9 @@ import functools
 import jax
 import jax.numpy as jnp
 import numpy as np
-from scipy import ndimage
 
 from eventgem_jax.errors import EventGemError
+from eventgem_jax.evaluation.groundtruth import resize_nearest
 from eventgem_jax.frames.resize import area_weights
 
 SPARSE_BURST_CLIP = 10.0
@@ -232,25 +232,13 @@ def dilate_rows(gt, rows: int) -> np.ndarray:
     return (c[np.minimum(i + rows + 1, g.shape[0])] - c[np.maximum(i - rows, 0)]) > 0
 
 
-def nearest_indices(n_in: int, n_out: int) -> np.ndarray:
-    """The input index each of ``n_out`` cells reads under skimage's ``resize(order=0,
-    anti_aliasing=False)`` of ``n_in`` cells: that call's own ``scipy.ndimage.zoom`` (zoom
-    ``1 / (n_in / n_out)``, grid mode, mirror edges) applied to the indices, so exact halves
-    round as skimage rounds them (``floor((i + 0.5) n_in / n_out)`` differs at some of them)."""
-    idx = ndimage.zoom(np.arange(n_in, dtype=np.float64), 1 / (n_in / n_out), order=0, mode="mirror",
-                       grid_mode=True)
-    if idx.shape != (n_out,):
-        raise EventGemError(f"cannot resize {n_in} cells to {n_out}")
-    return idx.astype(np.int64)
-
-
 def eventlab_metric_gt(gt, shape, rows: int) -> np.ndarray:
     """The ground truth Event-LAB's ``run_metrics`` scores a (R', Q') matrix against: the ground
     truth resized nearest-neighbour to (R', Q') when its shape differs (skimage ``resize(order=0)``),
     then dilated by ``rows`` (``create_GTtol(GT, ground_truth_tolerance)``)."""
     g = np.asarray(gt, bool)
     if g.shape != tuple(shape):
-        g = g[nearest_indices(g.shape[0], shape[0])][:, nearest_indices(g.shape[1], shape[1])]
+        g = resize_nearest(g, shape)
     return dilate_rows(g, rows)
 
 

@@ -49,6 +49,7 @@ import pathlib
 
 import numpy as np
 import pynmea2
+from scipy import ndimage
 
 from eventgem_jax.errors import EventGemError
 
@@ -384,9 +385,19 @@ def virtual_frame_centres(pose: Pose, window_s: float) -> np.ndarray:
 
 
 def nearest_resize_index(n_in: int, n_out: int) -> np.ndarray:
-    """(n_out,) input index each output cell of a nearest-neighbour resize reads: skimage
-    ``resize(order=0)`` (scipy ``zoom(grid_mode=True)``): ``floor((i + 0.5) * n_in / n_out)``."""
-    return np.minimum(np.floor((np.arange(n_out) + 0.5) * (n_in / n_out)).astype(np.int64), n_in - 1)
+    """(n_out,) input index each output cell of a nearest-neighbour resize of ``n_in`` cells reads,
+    as skimage's ``resize(order=0, anti_aliasing=False)`` (EventGeM's and Event-LAB's resize)
+    computes it: that call's own ``scipy.ndimage.zoom`` (zoom ``1 / (n_in / n_out)``, grid mode,
+    mirror edges) applied to the indices, so every exact half rounds as skimage rounds it.
+    (``floor((i + 0.5) * n_in / n_out)`` agrees at every pair up to 400 x 400 and 3,000 random
+    pairs up to 40,000 that were tried, but only the zoom is skimage by construction.)"""
+    if n_in < 1 or n_out < 1:
+        raise EventGemError(f"cannot resize {n_in} cells to {n_out}")
+    idx = ndimage.zoom(np.arange(n_in, dtype=np.float64), 1 / (n_in / n_out), order=0, mode="mirror",
+                       grid_mode=True)
+    if idx.shape != (n_out,):
+        raise EventGemError(f"cannot resize {n_in} cells to {n_out}")
+    return idx.astype(np.int64)
 
 
 def resize_nearest(gt: np.ndarray, shape: tuple[int, int]) -> np.ndarray:

@@ -15,6 +15,7 @@ import pathlib
 import subprocess
 import sys
 
+import jax
 import numpy as np
 import pytest
 
@@ -199,6 +200,40 @@ def test_recurrent_depth_resumes_exactly(tmp_path, monkeypatch, data, weights):
     assert not np.array_equal(np.asarray(zero_start), plain[4:])
 
 
+def test_recurrent_depth_continues_from_a_given_state(tmp_path, data, weights):
+    # The authors' prev_states: the query's stream continues the reference's. Reference: one
+    # predict_depth_sequence over the reference's windows followed by the query's.
+    import eventgem_jax.stages.depth as D
+    from eventgem_jax.frames.representations import tencode_depth_input
+
+    ref, qry = _traverse(data, REF), _traverse(data, QRY)
+    final = []
+    d_ref = depth_maps(ref.open_events, weights["depth-rec"], window_kw=_kw(ref, 3), timer=Timed(), batch_size=2,
+                       state_out=final)
+    spec = B.RepresentationSpec(kind="tencode", compat="eventgem-0.1.0")
+    frames = np.concatenate([B.build_frames(ref.open_events(), spec, **_kw(ref, 3)).frames,
+                             B.build_frames(qry.open_events(), spec, **_kw(qry, 4)).frames])
+    model = depthanyevent.load(weights["depth-rec"])[0]
+    want, want_state = D.predict_depth_sequence(model, tencode_depth_input(frames))
+    np.testing.assert_allclose(d_ref, np.asarray(want)[:3], rtol=0, atol=1e-6)
+    cache = StageCache(tmp_path, "depth", {"test": "carried"})
+    d_qry = depth_maps(qry.open_events, weights["depth-rec"], window_kw=_kw(qry, 4), timer=Timed(), batch_size=2,
+                       initial_state=final[0], cache=cache)
+    # batches of 2 windows against one sequence of 7: the same arithmetic (tests/test_depth.py)
+    np.testing.assert_allclose(d_qry, np.asarray(want)[3:], rtol=0, atol=1e-6)
+    assert not np.allclose(d_qry, depth_maps(qry.open_events, weights["depth-rec"], window_kw=_kw(qry, 4),
+                                             timer=Timed(), batch_size=2), atol=1e-6)  # zeros: other depths
+    got = []
+    again = depth_maps(qry.open_events, weights["depth-rec"], window_kw=_kw(qry, 4), timer=Timed(), batch_size=2,
+                       initial_state=final[0], cache=cache, state_out=got)
+    assert cache.status == "hit"
+    np.testing.assert_array_equal(again, d_qry)
+    for a, b in zip(got[0], jax.tree.leaves(want_state)):  # the final state, read back from the cache
+        np.testing.assert_allclose(a, np.asarray(b), rtol=0, atol=1e-5)
+    with pytest.raises(EventGemError, match="recurrent"):
+        depth_maps(qry.open_events, weights["depth-ff"], window_kw=_kw(qry, 2), timer=Timed(), initial_state=final[0])
+
+
 def test_features_do_not_depend_on_batch_size(data, weights):
     tr = _traverse(data)
     a, _ = _global(tr, weights, batch_size=2, max_windows=6)
@@ -259,6 +294,44 @@ def _evaluate(data, weights_root, out, cache, *extra):
                  "--method", "global", "--window-ms", "100", "--max-windows", "6", "--batch-size", "3",
                  "--weights", str(weights_root), "--cache", str(cache), "--out", str(out), "--quiet",
                  "--latency-windows", "0", *extra])
+
+
+def test_evaluate_depth_state_reference_or_fresh(tmp_path, data, weights):
+    # --depth-state: a recurrent model's query stream from the reference's final state (default)
+    # or from zeros; the two are separate cache entries, and the default matches the pipeline's
+    # own carried stream (test above) through the cache.
+    w = tmp_path / "w"
+    w.mkdir()
+    (w / "ecdpt").symlink_to(weights["root"] / "ecdpt")
+    (w / "depthanyevent").symlink_to(weights["depth-rec"])
+    cache = tmp_path / "cache"
+    common = ("--method", "global+depth", "--top-k", "3")
+    for out, extra in (("carried", ()), ("fresh", ("--depth-state", "fresh")), ("again", ())):
+        assert _evaluate(data, w, tmp_path / out, cache, *common, *extra) == 0
+    docs = {o: json.loads((tmp_path / o / "results.json").read_text()) for o in ("carried", "fresh", "again")}
+    rec = {o: d["queries"][QRY]["methods"]["global+depth"] for o, d in docs.items()}
+    assert docs["carried"]["config"]["depth_state"] == "reference"
+    assert rec["carried"]["info"]["depth_initial_state"] == "the reference's final state"
+    assert rec["fresh"]["info"]["depth_initial_state"] == "zeros"
+    keys = {o: {k: v["key"] for k, v in r["features"].items() if k.endswith("depth")} for o, r in rec.items()}
+    assert keys["carried"]["reference/depth"] == keys["fresh"]["reference/depth"]
+    assert keys["carried"]["query/depth"] != keys["fresh"]["query/depth"]
+    assert keys["again"] == keys["carried"] and {v["cache"] for v in rec["again"]["features"].values()} == {"hit"}
+    sims = {o: np.load(tmp_path / o / QRY / "similarity_global+depth.npy") for o in docs}
+    np.testing.assert_array_equal(sims["again"], sims["carried"])
+    assert not np.array_equal(sims["carried"], sims["fresh"])  # the initial state reaches the re-rank
+    # the carried query depths are the pipeline's stream from the reference's final state
+    ref, qry = _traverse(data, REF), _traverse(data, QRY)
+    kw = dict(window_us=WINDOW_US, max_windows=6)
+    final = []
+    depth_maps(ref.open_events, w / "depthanyevent", window_kw={**kw, "offset_us": ref.offset_us,
+                                                                 "hot_pixels": None}, timer=Timed(), state_out=final)
+    want = depth_maps(qry.open_events, w / "depthanyevent", window_kw={**kw, "offset_us": qry.offset_us,
+                                                                       "hot_pixels": None}, timer=Timed(),
+                      initial_state=final[0])
+    got = np.concatenate([np.load(c)["a/depth"] for c in sorted((cache / "depth" / keys["carried"]["query/depth"])
+                                                                 .glob("chunk-*.npz"))])
+    np.testing.assert_array_equal(got, want)
 
 
 def test_evaluate_cache_hits_invalidation_and_stage_stats(tmp_path, monkeypatch, data, weights):

@@ -91,6 +91,9 @@ def add_arguments(p) -> None:
     p.add_argument("--tencode", choices=("eventgem-0.1.0", "paper"), default="eventgem-0.1.0",
                    help="eventgem-d: the Tencode EventGeM 0.1.0 feeds its depth model (default; G is constant) "
                         "or the paper's equation")
+    p.add_argument("--depth-state", choices=("reference", "fresh"), default="reference",
+                   help="a recurrent depth model (RecDAv2): each query starts from the reference traverse's final "
+                        "state, as the authors' prev_states (default), or from zeros")
     p.add_argument("--sad-size", default="32x32", help="SAD: size after downsampling, WxH (default 32x32)")
     p.add_argument("--sparse-pixels", type=int, default=150, help="sparse-event-vpr: pixels (default 150, Event-LAB's)")
     p.add_argument("--sparse-seq-len", type=int, default=10,

@@ -51,6 +51,7 @@ class EvalConfig:
     ransac_hypotheses: int = 1000
     rerank_alpha: float = 0.05
     tencode: str = "eventgem-0.1.0"
+    depth_state: str = "reference"
     sad_size: str = "32x32"
     sparse_pixels: int = 150
     sparse_seq_len: int = 10

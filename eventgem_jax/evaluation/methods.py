@@ -50,10 +50,12 @@ from eventgem_jax.evaluation.baseline_methods import (
     method_sparse,
 )
 from eventgem_jax.evaluation.context import EvalContext, MethodResult, cached_features, needs_events, stage_inputs
+from eventgem_jax.evaluation.feature_cache import cache_key
 from eventgem_jax.evaluation.pipeline import (
     EVENTVLAD_MODELS,
     RankConfig,
     Timed,
+    depth_is_recurrent,
     depth_maps,
     eventgem_rank,
     global_descriptors,
@@ -166,14 +168,40 @@ def keypoint_features(ctx: EvalContext, side: str):
 
 
 def depth_features(ctx: EvalContext, side: str):
-    """Depth AnyEvent depth maps of one side: (n, H, W) metres, :class:`Timed`."""
+    """Depth AnyEvent depth maps of one side: (n, H, W) metres, :class:`Timed`.
+
+    A recurrent model (RecDAv2) runs each traverse as one stream. With ``--depth-state
+    reference`` (the default, the authors' ``prev_states``, set once) a query starts from the
+    reference traverse's final state, so its cache entry is keyed by the reference's too;
+    ``fresh`` starts every traverse from zeros."""
+    maps, timer = _depth_stream(ctx, side)
+    return maps[0], timer
+
+
+def _depth_stream(ctx: EvalContext, side: str):
+    """((depth maps, final state leaves or None), Timed) of one side."""
     td = getattr(ctx, side)
     w = ctx.run.weights["depthanyevent"]
     compat = None if ctx.config.tencode == "paper" else "eventgem-0.1.0"
-    inputs = stage_inputs(ctx, side, ("depthanyevent",), depth_spec(compat), hot_pixels=False)
-    return cached_features(ctx, side, "depth", inputs, lambda timer, cache, progress: depth_maps(
-        td.traverse.open_events, w, window_kw=td.window_kw(hot_pixels=False), timer=timer, compat=compat,
-        mesh=ctx.run.mesh, cache=cache, progress=progress))
+    initial, extra = None, {}
+    if side == "query" and ctx.config.depth_state == "reference" and depth_is_recurrent(w):
+        (_, initial), _ = _depth_stream(ctx, "reference")
+        extra = {"initial_state": "the reference's final state",
+                 "reference_depth": cache_key({"stage": "depth", **_depth_inputs(ctx, "reference", compat, {})})}
+    inputs = _depth_inputs(ctx, side, compat, extra)
+
+    def compute(timer, cache, progress):
+        final = []
+        maps = depth_maps(td.traverse.open_events, w, window_kw=td.window_kw(hot_pixels=False), timer=timer,
+                          compat=compat, mesh=ctx.run.mesh, cache=cache, progress=progress, initial_state=initial,
+                          state_out=final)
+        return maps, final[0]
+
+    return cached_features(ctx, side, "depth", inputs, compute)
+
+
+def _depth_inputs(ctx, side, compat, extra) -> dict:
+    return stage_inputs(ctx, side, ("depthanyevent",), depth_spec(compat), hot_pixels=False, **extra)
 
 
 def rank_config(ctx: EvalContext) -> RankConfig:
@@ -270,6 +298,11 @@ def _model_method(name):
         info = {"top_k": cfg.top_k, "alpha": cfg.alpha, "ransac_hypotheses": cfg.hypotheses,
                 "similarity": "cosine of GeM descriptors; shortlist entries 1 - fused distance",
                 "stages_are": "query side only (the reference bank is built once, offline)"}
+        if dp["depth_ref"] is not None:
+            rec = depth_is_recurrent(ctx.run.weights["depthanyevent"])
+            info["depth_initial_state"] = ("feed-forward model: none" if not rec else
+                                           "the reference's final state" if ctx.config.depth_state == "reference"
+                                           else "zeros")
         if dp["depth_ref"] is not None:
             info["tencode"] = ctx.config.tencode
         examples = {"depth": dp} if dp["depth_ref"] is not None else \

@@ -252,11 +252,20 @@ def keypoint_sets(source_factory, weights_dir, *, height: int, width: int, windo
             out["t_start_us"])
 
 
+def depth_is_recurrent(weights_dir) -> bool:
+    """Whether the converted Depth AnyEvent model in ``weights_dir`` is a recurrent RecDAv2."""
+    return DepthAnyEventConfig.from_json(read_meta(weights_dir).get("config") or {}).recurrent
+
+
 def depth_maps(source_factory, weights_dir, *, window_kw: dict, timer: Timed, compat: str | None = "eventgem-0.1.0",
-               batch_size: int = 8, mesh=None, cache=None, progress: str | None = None) -> np.ndarray:
+               batch_size: int = 8, mesh=None, cache=None, progress: str | None = None, initial_state=None,
+               state_out: list | None = None) -> np.ndarray:
     """(n, H, W) metric depth for every window. Recurrent models carry their state across the
     traverse (one stream, so they run on one device; the cache stores the state after each
-    chunk, so a resume continues exactly); feed-forward models shard each batch over ``mesh``."""
+    chunk, so a resume continues exactly); feed-forward models shard each batch over ``mesh``.
+    Recurrent models only: ``initial_state``, the state's leaves before the first window (e.g.
+    another traverse's final state, as the authors' ``prev_states``; None: zeros), and
+    ``state_out``, a list the leaves of the state after the last window are appended to."""
 
     def make():
         model, _ = depthanyevent.load(weights_dir)
@@ -281,9 +290,11 @@ def depth_maps(source_factory, weights_dir, *, window_kw: dict, timer: Timed, co
             return jax.tree.unflatten(treedef, [jax.numpy.asarray(x) for x in leaves])
         return compute, restore
 
-    recurrent = DepthAnyEventConfig.from_json(read_meta(weights_dir).get("config") or {}).recurrent
+    recurrent = depth_is_recurrent(weights_dir)
+    if not recurrent and initial_state is not None:
+        raise EventGemError("an initial depth state needs a recurrent (RecDAv2) model")
     return run_stage("depth", source_factory, depth_spec(compat), window_kw, timer, batch_size, make, cache=cache,
-                     progress=progress, split=not recurrent)["depth"]
+                     progress=progress, split=not recurrent, initial_state=initial_state, state_out=state_out)["depth"]
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)

@@ -54,10 +54,12 @@ def _cap(window_kw: dict, stop: int | None) -> dict:
 
 
 def _run_range(stage, source_factory, spec, window_kw, timer, batch_size, make_compute, cache, progress,
-               start: int = 0, stop: int | None = None) -> tuple[dict | None, bool]:
+               start: int = 0, stop: int | None = None, initial_state=None,
+               state_out: list | None = None) -> tuple[dict | None, bool]:
     """Windows [start, stop) of the stage (stop None: to the end); (arrays or None if the share
     is empty, whether the cache held the whole stage). A whole run (start 0, stop None) writes
-    the cache's completion marker."""
+    the cache's completion marker. ``initial_state``: the state's leaves before window 0 (None:
+    the model's own); ``state_out`` gets the leaves after the last window appended."""
     parts, done, state, got = [], start, None, None
     whole = start == 0 and stop is None
     if cache is not None:
@@ -68,6 +70,8 @@ def _run_range(stage, source_factory, spec, window_kw, timer, batch_size, make_c
             for k, v in got.tail.items():
                 timer.add(k, float(v["seconds"]), tuple(v["windows"]))
             cache.status = "hit"
+            if state_out is not None:
+                state_out.append(got.state)
             return got.arrays, True
         done = got.windows
         if done > start:
@@ -78,10 +82,13 @@ def _run_range(stage, source_factory, spec, window_kw, timer, batch_size, make_c
     if stop is not None and done >= stop:
         if cache is not None:
             cache.status = "hit"
+        if state_out is not None:
+            state_out.append(got.state)
         return (_concat(parts) if parts else None), False
     compute, restore = make_compute()
-    if got is not None and got.state is not None:
-        state = restore(got.state)
+    leaves = got.state if got is not None and got.state is not None else initial_state if done == 0 else None
+    if leaves is not None:
+        state = restore(leaves)
     source = source_factory()
     it = iter_frames(source, spec, batch_size=batch_size, skip_windows=done, device=True, **_cap(window_kw, stop))
     pos, last = done, (max(done - 1, 0), done)
@@ -116,11 +123,14 @@ def _run_range(stage, source_factory, spec, window_kw, timer, batch_size, make_c
         if whole:
             cache.finish(pos, {"representations": {"seconds": tail, "windows": list(last)}})
         cache.status = "computed" if done == start else f"resumed at window {done}"
+    if state_out is not None:
+        state_out.append(None if state is None else [np.asarray(x) for x in jax.tree.leaves(state)])
     return (_concat(parts) if parts else None), False
 
 
 def run_stage(stage, source_factory, spec, window_kw, timer, batch_size, make_compute, *, cache=None,
-              progress: str | None = None, split: bool = True) -> dict:
+              progress: str | None = None, split: bool = True, initial_state=None,
+              state_out: list | None = None) -> dict:
     """Streams a traverse's windows through ``compute`` batch by batch; returns the
     concatenated arrays (with ``t_start_us``).
 
@@ -132,23 +142,30 @@ def run_stage(stage, source_factory, spec, window_kw, timer, batch_size, make_co
     at its first missing window without building the finished windows' representations
     (``iter_frames(skip_windows=...)``). ``progress``: a progress-bar label (None: silent).
     ``split``: the windows are independent (no state), so a distributed run may share them
-    out (see the module docstring).
+    out (see the module docstring). A stateful stream (``split`` False) may start from
+    ``initial_state`` (the state's leaves; None: the model's own initial state), and appends
+    the leaves of its state after the last window (None for a stateless stage) to
+    ``state_out`` when one is given (on every process of a distributed run). The cache key
+    must then name the initial state: a cache entry stores the states that followed from it.
     """
     cl = distributed.current()
     if cl.count == 1:
-        return _run_range(stage, source_factory, spec, window_kw, timer, batch_size, make_compute, cache, progress)[0]
+        return _run_range(stage, source_factory, spec, window_kw, timer, batch_size, make_compute, cache, progress,
+                          initial_state=initial_state, state_out=state_out)[0]
     return _run_shared(cl, stage, source_factory, spec, window_kw, timer, batch_size, make_compute, cache, progress,
-                       split and not spec.history)
+                       split and not spec.history, initial_state, state_out)
 
 
 _STREAMS = [0]  # unsplittable streams met so far: every process runs the same stages in the same order
 
 
-def _run_shared(cl, stage, source_factory, spec, window_kw, timer, batch_size, make_compute, cache, progress, split):
+def _run_shared(cl, stage, source_factory, spec, window_kw, timer, batch_size, make_compute, cache, progress, split,
+                initial_state=None, state_out=None):
     every = distributed.gather_arrays({"hit": np.bool_(cache is not None and cache.is_complete())},
                                       what=f"{stage} cache check")
     if all(bool(g["hit"]) for g in every):  # read by every process, nothing to share
-        return _run_range(stage, source_factory, spec, window_kw, timer, batch_size, make_compute, cache, None)[0]
+        return _run_range(stage, source_factory, spec, window_kw, timer, batch_size, make_compute, cache, None,
+                          initial_state=initial_state, state_out=state_out)[0]
     n_est = expected_windows(source_factory(), window_us=window_kw.get("window_us"),
                              offset_us=window_kw.get("offset_us"), max_windows=window_kw.get("max_windows")) \
         if split else None
@@ -159,20 +176,28 @@ def _run_shared(cl, stage, source_factory, spec, window_kw, timer, batch_size, m
     else:
         start, stop = cl.share(n_est)
     local = type(timer)()
-    arrays = None
+    arrays, mine = None, []
     if stop != 0:
         arrays, hit = _run_range(stage, source_factory, spec, window_kw, local, batch_size, make_compute, cache,
-                                 progress if cl.writer or owner is not None else None, start, stop)
+                                 progress if cl.writer or owner is not None else None, start, stop,
+                                 initial_state=initial_state if owner is not None else None, state_out=mine)
         if hit:  # this host's cache holds the whole stage, a peer's does not: contribute the share
             arrays, local = {k: v[start:stop] for k, v in arrays.items()}, type(timer)()
     payload = {} if arrays is None else {f"a/{k}": v for k, v in arrays.items()}
     payload.update(local.to_arrays(start))
+    if owner is not None and stop != 0 and mine and mine[0] is not None:  # the stream's final state, to all
+        # ("state/": not a timer key, which Timed.add_arrays reads)
+        payload.update({f"state/{i:04d}": np.asarray(x) for i, x in enumerate(mine[0])})
     got = distributed.gather_arrays(payload, what=f"{stage} features")
-    parts = []
+    parts, final = [], None
     for g in got:
         timer.add_arrays(g)
         if any(k.startswith("a/") for k in g):
             parts.append({k[2:]: v for k, v in g.items() if k.startswith("a/")})
+        if any(k.startswith("state/") for k in g):
+            final = [g[k] for k in sorted(k for k in g if k.startswith("state/"))]
+    if state_out is not None:
+        state_out.append(final)
     if not parts:
         raise EventGemError("the traverse has no windows")
     out = _concat(parts)

@@ -9,7 +9,8 @@
   by skipping the tests it exists to run.
 * Markers (registered in pyproject.toml): ``golden``, ``torch`` (needs torch: such a test
   skips before its fixtures run where torch is not installed, so it may simply ``import torch``),
-  ``slow`` (over ~10 s; ``-m "not slow"`` is the fast subset).
+  ``slow`` (over ~2 s with its fixtures, measured with ``--durations``, or sharing a
+  costly module fixture with such a test; ``-m "not slow"`` is the fast subset, about 2 minutes).
 * torch / timm: the project pins the CPU build torch==2.13.0. PyPI's torchvision (which
   timm imports) fails to import beside it ("operator torchvision::nms does not exist")
   because its compiled ops are missing; timm never calls them, so we define the two ops

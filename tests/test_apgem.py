@@ -244,6 +244,7 @@ def test_safe_pickle_refuses_code(tmp_path, zip_format):
     assert not marker.exists() and not (tmp_path / "out").exists()
 
 
+@pytest.mark.slow
 @pytest.mark.torch
 def test_converter_bad_checkpoints(tmp_path):
     torch = pytest.importorskip("torch")

@@ -52,6 +52,7 @@ def test_policy_follows_the_backend_and_the_override(monkeypatch):
             pass
 
 
+@pytest.mark.slow
 def test_ecdpt_micro_batches_equal_the_batched_graph(weights):
     model, _ = ecdpt.load(weights["ecdpt"])
     frames = np.random.default_rng(0).uniform(-1, 1, (16, 224, 224, 2)).astype(np.float32)
@@ -65,6 +66,7 @@ def test_ecdpt_micro_batches_equal_the_batched_graph(weights):
     np.testing.assert_allclose(cpu, acc, rtol=0, atol=1e-6)  # unit descriptors
 
 
+@pytest.mark.slow
 def test_superevent_pairs_equal_the_batched_graph(weights):
     model, _ = superevent.load(weights["superevent"])
     rng = np.random.default_rng(1)
@@ -76,6 +78,7 @@ def test_superevent_pairs_equal_the_batched_graph(weights):
     np.testing.assert_allclose(cpu["descriptors"], acc["descriptors"], rtol=0, atol=1e-6)
 
 
+@pytest.mark.slow
 def test_depth_pairs_and_query_halves_equal_the_batched_graph(weights):
     model, _ = depthanyevent.load(weights["depthanyevent"])
     frames = np.random.default_rng(2).random((3, 40, 52, 3)).astype(np.float32)

@@ -86,6 +86,7 @@ def _windows(path, window_us=50_000):
     return list(time_windows(open_events(path).chunks(), window_us=window_us))
 
 
+@pytest.mark.slow
 def test_bank_contents(bank, weights, traverse):
     b = load_bank(bank)
     assert b.size == 4 and b.method == "global"  # floor(0.25 s / 50 ms) minus the partial last window
@@ -100,6 +101,7 @@ def test_bank_contents(bank, weights, traverse):
     assert len(man["weights"]["ecdpt"]["params_sha256"]) == 64 and man["eventgem_jax"]
 
 
+@pytest.mark.slow
 def test_bank_refuses_existing_and_leaves_nothing_on_failure(tmp_path, bank, traverse, capsys):
     assert main(["build-bank", str(traverse / "a.npz"), "--weights", str(tmp_path / "none"), "--out",
                  str(tmp_path / "b")]) == 2
@@ -109,6 +111,7 @@ def test_bank_refuses_existing_and_leaves_nothing_on_failure(tmp_path, bank, tra
     assert "already exists" in capsys.readouterr().err
 
 
+@pytest.mark.slow
 def test_artefact_matches_live_pipeline(artefact, bank, traverse):
     art = Artefact(artefact)
     assert art.manifest["platforms"] == ["cpu", "cuda", "tpu"]  # lowered for all three; only cpu runs here
@@ -178,6 +181,7 @@ def _per_window(lines):
     return [r for r in lines if "window" in r and "event" not in r]
 
 
+@pytest.mark.slow
 def test_localize_artefact_and_weights_agree(artefact, bank, weights, traverse, capsys):
     assert main(["localize", "--bank", str(bank), "--artefact", str(artefact), "--source",
                  str(traverse / "a.npz")]) == 0
@@ -210,6 +214,7 @@ def test_localize_artefact_and_weights_agree(artefact, bank, weights, traverse, 
     assert summary["over_budget"] == sum(v > 50.0 for v in e2e)
 
 
+@pytest.mark.slow
 def test_localize_refuses_other_weights(tmp_path, artefact, bank, traverse, capsys):
     write_random_weights(tmp_path / "w2", small=True, models=("ecdpt",), seed=1)
     assert main(["localize", "--bank", str(bank), "--weights", str(tmp_path / "w2"), "--source",
@@ -221,6 +226,7 @@ def test_localize_refuses_other_weights(tmp_path, artefact, bank, traverse, caps
     assert "hot pixels" in capsys.readouterr().err
 
 
+@pytest.mark.slow
 def test_windows_above_the_largest_capacity_keep_their_latest_events(weights, bank, traverse):
     """--weights with a largest bucket below some windows: those are localised on their last
     `cap` events, flagged and counted; none is dropped. Reference: the same query run on a
@@ -252,6 +258,7 @@ def test_windows_above_the_largest_capacity_keep_their_latest_events(weights, ba
         np.testing.assert_allclose(r["score"], want["scores"][0], atol=1e-6)
 
 
+@pytest.mark.slow
 def test_localize_realtime_paces_at_the_recorded_rate(weights, bank, traverse):
     b = load_bank(bank)
     live, _ = live_query(weights, sensor_hw=(260, 346), top_k=K)
@@ -294,6 +301,7 @@ def busy(tmp_path_factory, weights):
     return d
 
 
+@pytest.mark.slow
 def test_capacity_ladder_localises_every_window_as_weights_do(busy, weights, capsys):
     """Windows spanning three exported capacities and one above them: each runs at the smallest
     capacity that holds it and agrees with --weights (which buckets as the offline pipeline
@@ -361,6 +369,7 @@ def test_export_refuses_bad_settings(weights, tmp_path, capsys):
     assert not (tmp_path / "a").exists()
 
 
+@pytest.mark.slow
 def test_eventgem_artefact_matches_pipeline_rerank(tmp_path, weights_all, traverse):
     from eventgem_jax.evaluation.pipeline import RankConfig, eventgem_rank
     from eventgem_jax.frames.windows import pad_window
@@ -391,6 +400,7 @@ def test_eventgem_artefact_matches_pipeline_rerank(tmp_path, weights_all, traver
         assert out["indices"][0] == i and out["scores"][0] > 1.0  # itself, with inliers added
 
 
+@pytest.mark.slow
 def test_eventgem_d_artefact_matches_live_and_offline_pipeline(tmp_path, weights_all, traverse):
     """eventgem-d with a recurrent depth model: the artefact's stage chain, its fused function and
     the live (--weights) chain agree, the localiser threading the depth state; and each window's
@@ -453,6 +463,7 @@ print(sorted(m for m, v in sys.modules.items() if v is not None and m.split(".")
 """
 
 
+@pytest.mark.slow
 def test_artefact_runs_with_jax_only(tmp_path, artefact, bank):
     """Loading and running an artefact needs jax (and numpy) only: in a fresh interpreter where
     flax, optax, orbax, torch, OpenCV, h5py and the model code cannot be imported, it gives the

@@ -88,6 +88,7 @@ def test_network_size_rule():
         D.network_size(0, 346)
 
 
+@pytest.mark.slow
 @pytest.mark.golden
 @pytest.mark.torch
 def test_dav2_parity_layer_by_layer(converted):
@@ -111,6 +112,7 @@ def test_dav2_parity_layer_by_layer(converted):
     np.testing.assert_allclose(np.asarray(depth), np.clip(np.asarray(pred), 0, 80), rtol=0, atol=1e-6)
 
 
+@pytest.mark.slow
 @pytest.mark.golden
 @pytest.mark.torch
 def test_recdav2_parity_two_windows_carried_state(converted):
@@ -150,6 +152,7 @@ def test_recdav2_parity_two_windows_carried_state(converted):
     assert np.abs(np.asarray(cold[0]) - g["pred_w2"][0, 0]).max() > 0.01
 
 
+@pytest.mark.slow
 @pytest.mark.golden
 @pytest.mark.torch
 @pytest.mark.parametrize("name", ["depthanyevent", "depthanyevent_recurrent"])
@@ -176,6 +179,7 @@ def test_batch_equals_windows_one_by_one(converted, name):
     assert np.abs(np.asarray(pred[0]) - np.asarray(pred[2])).max() > 0.01  # the windows differ
 
 
+@pytest.mark.slow
 @pytest.mark.torch
 def test_encoder_matches_timm_dinov2_random_weights():
     import torch
@@ -226,6 +230,7 @@ def _hf_to_ours(hf_key: str) -> str:
     return "depth_head." + k
 
 
+@pytest.mark.slow
 @pytest.mark.torch
 def test_dpt_neck_and_head_against_transformers():
     """transformers' DepthAnything (V2 vits sizes) neck and relative head, random weights.
@@ -287,6 +292,7 @@ def test_dpt_neck_and_head_against_transformers():
     close(got[..., 0], depth, 1e-5, "relative depth")
 
 
+@pytest.mark.slow
 @pytest.mark.golden
 @pytest.mark.torch
 def test_cli_depth_on_recording_matches_golden(converted, tmp_path):
@@ -333,6 +339,7 @@ def dav2_ckpt(converted):
     return torch.load(converted["depthanyevent"][0], weights_only=True)
 
 
+@pytest.mark.slow
 @pytest.mark.golden
 @pytest.mark.torch
 def test_converter_reads_variant_and_encoder_from_config(converted):
@@ -341,6 +348,7 @@ def test_converter_reads_variant_and_encoder_from_config(converted):
     assert meta["config"]["recurrent"] is True and meta["config"]["encoder"] == "vits"
 
 
+@pytest.mark.slow
 @pytest.mark.golden
 @pytest.mark.torch
 def test_converter_unknown_encoder(dav2_ckpt, tmp_path):
@@ -349,6 +357,7 @@ def test_converter_unknown_encoder(dav2_ckpt, tmp_path):
         _run_convert(_save(tmp_path / "a.pth", ck), tmp_path / "o")
 
 
+@pytest.mark.slow
 @pytest.mark.golden
 @pytest.mark.torch
 def test_converter_other_model_and_missing_config(dav2_ckpt, tmp_path):
@@ -367,6 +376,7 @@ def test_converter_other_model_and_missing_config(dav2_ckpt, tmp_path):
         _run_convert(_save(tmp_path / "e.pth", bad), tmp_path / "o")
 
 
+@pytest.mark.slow
 @pytest.mark.golden
 @pytest.mark.torch
 def test_converter_strict_lists_every_problem(dav2_ckpt, tmp_path):
@@ -383,6 +393,7 @@ def test_converter_strict_lists_every_problem(dav2_ckpt, tmp_path):
     assert "pretrained.blocks.3.ls1.gamma" in msg and "depth_head.extra.weight" in msg and "projects.0.bias" in msg
 
 
+@pytest.mark.slow
 @pytest.mark.golden
 @pytest.mark.torch
 def test_converter_variant_mismatch(converted, tmp_path):
@@ -395,6 +406,7 @@ def test_converter_variant_mismatch(converted, tmp_path):
         _run_convert(_save(tmp_path / "g.pth", rec), tmp_path / "o")
 
 
+@pytest.mark.slow
 @pytest.mark.golden
 @pytest.mark.torch
 def test_model_bad_input(converted):
@@ -415,6 +427,7 @@ def test_model_bad_input(converted):
         depthanyevent.load(converted["depthanyevent"][0].parent)[0]  # a folder that is not a weights dir
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("encoder,dim,depth,taps", [("vits", 384, 12, (2, 5, 8, 11)), ("vitb", 768, 12, (2, 5, 8, 11)),
                                                     ("vitl", 1024, 24, (4, 11, 17, 23))])
 def test_encoder_sizes_build_the_reference_tree(encoder, dim, depth, taps):
@@ -449,6 +462,7 @@ def test_softplus_threshold_and_activations():
         DepthAnyEventConfig(activation="gelu")
 
 
+@pytest.mark.slow
 def test_pre_and_postprocess_jit_vs_eager_and_shapes():
     frames = np.random.default_rng(0).random((2, 30, 44, 3)).astype(np.float32)
     net_hw = D.network_size(30, 44, target_hw=(28, 28))

@@ -182,6 +182,7 @@ def test_a_killed_process_ends_the_run_and_a_rerun_resumes(demo, one_process, tm
     assert "hit" in got or any(s.startswith("resumed") for s in got)
 
 
+@pytest.mark.slow
 def test_an_unreachable_coordinator_is_a_clear_error(tmp_path):
     t0 = time.monotonic()
     p = subprocess.run([sys.executable, "-m", "eventgem_jax.cli", "evaluate", "--dataset", "generic", "--reference",

@@ -83,6 +83,7 @@ def test_txt_seconds_and_reader_windows(events, golden):
     np.testing.assert_array_equal([t[-1] for _, t in wins], golden["window_last_t_s"])
 
 
+@pytest.mark.slow
 @pytest.mark.golden
 def test_voxel_grid_golden(events, golden):
     ts = golden["events_t_txt_s"]
@@ -98,6 +99,7 @@ def test_voxel_grid_golden(events, golden):
         np.testing.assert_allclose(norm.transpose(2, 0, 1), golden["voxel_norm"][w], rtol=0, atol=1e-5)
 
 
+@pytest.mark.slow
 def test_voxel_grid_int_us_against_numpy_loop():
     rng = np.random.default_rng(0)
     n, h, w = 300, 6, 7
@@ -211,6 +213,7 @@ def test_reconstruct_stream_grid_mode_and_state_chunks(model, events):
                                   int(events.t[0]) + 30_000 * np.arange(1, n + 1))
 
 
+@pytest.mark.slow
 @pytest.mark.golden
 @pytest.mark.torch
 def test_bad_inputs(model, events):
@@ -232,6 +235,7 @@ def test_bad_inputs(model, events):
         voxel.hot_pixel_mask([[346, 0]], H, W)
 
 
+@pytest.mark.slow
 @pytest.mark.golden
 @pytest.mark.torch
 def test_converter_bad_checkpoints(golden_pth, tmp_path):

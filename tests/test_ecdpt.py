@@ -67,6 +67,7 @@ def golden_weights(tmp_path_factory):
 # --------------------------------------------------------------------------- golden
 
 
+@pytest.mark.slow
 @pytest.mark.golden
 @pytest.mark.torch
 def test_golden_parity(golden, golden_weights):
@@ -88,6 +89,7 @@ def test_golden_parity(golden, golden_weights):
     assert meta["model"] == "ecdpt" and meta["config"]["num_heads"] == 12
 
 
+@pytest.mark.slow
 @pytest.mark.golden
 @pytest.mark.torch
 def test_golden_describe_from_events(golden, golden_weights, tmp_path):
@@ -129,6 +131,7 @@ def _ecdpt_state_dict(tm):
     return {"encoder_q." + k.replace("reg_token", "tokens"): v.detach().numpy() for k, v in tm.state_dict().items()}
 
 
+@pytest.mark.slow
 @pytest.mark.torch
 @pytest.mark.parametrize("batch", [1, 4])
 def test_timm_parity(batch):
@@ -160,6 +163,7 @@ def test_timm_parity(batch):
 # --------------------------------------------------------------------------- GeM
 
 
+@pytest.mark.slow
 def test_gem_reference_and_jit():
     rng = np.random.default_rng(0)
     x = rng.normal(size=(3, 4, 5, 7)).astype(np.float32)
@@ -173,6 +177,7 @@ def test_gem_reference_and_jit():
     np.testing.assert_allclose(np.linalg.norm(v, axis=1), 1.0, rtol=1e-6)
 
 
+@pytest.mark.slow
 def test_gem_p_is_learnable():
     cfg = EcdptConfig(img_size=32, embed_dim=32, depth=1, num_heads=2, mlp_dim=64)
     model = EcdptGeM(cfg)
@@ -193,6 +198,7 @@ def test_gem_p_is_learnable():
     assert np.isfinite(g) and abs(g - fd) < 1e-2 * max(1.0, abs(g)), (g, fd)
 
 
+@pytest.mark.slow
 def test_model_jit_matches_eager():
     cfg = EcdptConfig(img_size=32, embed_dim=32, depth=1, num_heads=4, mlp_dim=64)
     model = EcdptGeM(cfg, rngs=nnx.Rngs(1))
@@ -200,6 +206,7 @@ def test_model_jit_matches_eager():
     np.testing.assert_allclose(np.asarray(jax.jit(model)(x)), np.asarray(model(x)), rtol=0, atol=1e-6)
 
 
+@pytest.mark.slow
 def test_model_rejects_wrong_window_shape():
     model = EcdptGeM(EcdptConfig(embed_dim=32, depth=1, num_heads=2, mlp_dim=64))
     for shape in [(1, 224, 224, 3), (224, 224, 2), (2, 2, 224, 224), (1, 112, 112, 2)]:
@@ -284,6 +291,7 @@ def _params_of(dst):
     return model_params(model), meta
 
 
+@pytest.mark.slow
 @pytest.mark.torch
 def test_converter_accepts_layouts(tmp_path):
     import torch

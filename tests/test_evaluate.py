@@ -12,6 +12,7 @@ from eventgem_jax.cli import main
 from eventgem_jax.evaluation.methods import MethodResult, register_method, unregister_method
 
 
+@pytest.mark.slow
 def test_frames_lens_end_to_end(tmp_path, capsys):
     root = shared_path("data", "lens_speck_example")
     out = tmp_path / "res"
@@ -90,6 +91,7 @@ def _brisbane_traverse(root, name, t0_s, seed):
     (d / f"{name}_hot_pixels.txt").write_text("1, 2\n")
 
 
+@pytest.mark.slow
 def test_brisbane_events_end_to_end_and_bad_input(tmp_path, capsys):
     from eventgem_jax.evaluation.datasets import BRISBANE_OFFSETS_S
 
@@ -122,6 +124,7 @@ def test_brisbane_events_end_to_end_and_bad_input(tmp_path, capsys):
     assert "windows were evaluated" in capsys.readouterr().err and not (tmp_path / "y").exists()
 
 
+@pytest.mark.slow
 def test_generic_and_no_overlap(tmp_path, capsys):
     import cv2
 

@@ -74,6 +74,7 @@ def pipeline(weights):
 # --------------------------------------------------------------------------- frames and preprocessing
 
 
+@pytest.mark.slow
 @pytest.mark.golden
 def test_polarity_frames_are_event_lab_frames(golden, davis_events):
     """Event-LAB's polarity frames are this package's histogram windows; they differ only where

@@ -87,6 +87,7 @@ class Counter:
 # --------------------------------------------------------------------------- building blocks
 
 
+@pytest.mark.slow
 def test_skip_windows_windows_identically(data):
     tr = _traverse(data)
     spec = B.RepresentationSpec(kind="histogram")
@@ -128,6 +129,7 @@ def _global(tr, weights, timer=None, cache=None, batch_size=2, max_windows=8):
                               timer=timer or Timed(), batch_size=batch_size, cache=cache)
 
 
+@pytest.mark.slow
 def test_resume_after_interrupt_and_damaged_chunks(tmp_path, monkeypatch, data, weights):
     tr = _traverse(data)
     plain, starts = _global(tr, weights)  # no cache: the reference
@@ -172,6 +174,7 @@ def test_resume_after_interrupt_and_damaged_chunks(tmp_path, monkeypatch, data, 
         assert calls.n - before == (8 - first_bad) // 2
 
 
+@pytest.mark.slow
 def test_recurrent_depth_resumes_exactly(tmp_path, monkeypatch, data, weights):
     import eventgem_jax.stages.depth as D
 
@@ -200,6 +203,7 @@ def test_recurrent_depth_resumes_exactly(tmp_path, monkeypatch, data, weights):
     assert not np.array_equal(np.asarray(zero_start), plain[4:])
 
 
+@pytest.mark.slow
 def test_recurrent_depth_continues_from_a_given_state(tmp_path, data, weights):
     # The authors' prev_states: the query's stream continues the reference's. Reference: one
     # predict_depth_sequence over the reference's windows followed by the query's.
@@ -234,6 +238,7 @@ def test_recurrent_depth_continues_from_a_given_state(tmp_path, data, weights):
         depth_maps(qry.open_events, weights["depth-ff"], window_kw=_kw(qry, 2), timer=Timed(), initial_state=final[0])
 
 
+@pytest.mark.slow
 def test_features_do_not_depend_on_batch_size(data, weights):
     tr = _traverse(data)
     a, _ = _global(tr, weights, batch_size=2, max_windows=6)
@@ -272,6 +277,7 @@ print(json.dumps({"global": float(np.abs(g1 - g2).max()), "depth": float(np.abs(
 """
 
 
+@pytest.mark.slow
 def test_sharded_equals_single_device(data, weights):
     env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=2", "JAX_PLATFORMS": "cpu",
            "PYTHONPATH": os.pathsep.join([str(REPO), os.environ.get("PYTHONPATH", "")])}
@@ -296,6 +302,7 @@ def _evaluate(data, weights_root, out, cache, *extra):
                  "--latency-windows", "0", *extra])
 
 
+@pytest.mark.slow
 def test_evaluate_depth_state_reference_or_fresh(tmp_path, data, weights):
     # --depth-state: a recurrent model's query stream from the reference's final state (default)
     # or from zeros; the two are separate cache entries, and the default matches the pipeline's
@@ -334,6 +341,7 @@ def test_evaluate_depth_state_reference_or_fresh(tmp_path, data, weights):
     np.testing.assert_array_equal(got, want)
 
 
+@pytest.mark.slow
 def test_evaluate_cache_hits_invalidation_and_stage_stats(tmp_path, monkeypatch, data, weights):
     cache = tmp_path / "cache"
     assert _evaluate(data, weights["root"], tmp_path / "o1", cache) == 0

@@ -95,6 +95,7 @@ def test_value_and_gradients_equal_float64(name, p):
     assert err["value"] <= TOL_VALUE and err["grad_p"] <= TOL_GRAD_P and err["grad_x"] <= TOL_GRAD_X, err
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("p", [6.3, 6.4, 7.5, 20.0, 50.0, 100.0])
 def test_issue_case_channel_negative_everywhere_stays_eps(p):
     """The issue's reproduction: (1, 14, 14, 2), channel 0 all -1, channel 1 all 0.5."""
@@ -124,6 +125,7 @@ def test_jit_equals_eager_and_l2_normalize_has_a_finite_gradient_at_zero():
     assert np.isfinite(np.asarray(g)).all()
 
 
+@pytest.mark.slow
 def test_collapsed_whitening_has_finite_gradients():
     """A whitening that maps descriptors to 0 (W = 0, b = 0): the old ``x / max(||x||, eps)``
     had a NaN gradient there (the norm's gradient at 0)."""

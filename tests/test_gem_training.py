@@ -60,6 +60,7 @@ def _recall_np(ref, val, p):
 # --------------------------------------------------------------------------- gradients and losses
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("p", [1.0, 3.0, 5.0, 10.0])
 def test_gem_grad_wrt_p_equals_finite_difference_float64(p):
     rng = np.random.default_rng(0)
@@ -78,6 +79,7 @@ def test_gem_grad_wrt_p_equals_finite_difference_float64(p):
     np.testing.assert_allclose(float(g), fd, rtol=1e-6, atol=1e-9)
 
 
+@pytest.mark.slow
 def test_ap_loss_equals_exact_average_precision_on_bin_centres():
     bins = 41
     centres = np.linspace(1.0, -1.0, bins)
@@ -140,6 +142,7 @@ def test_bad_inputs_raise_clear_errors():
 # --------------------------------------------------------------------------- learning p
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("loss", ["triplet", "ap"])
 def test_peaky_identity_moves_p_up_and_beats_mean_pooling(loss):
     ref, q, v = synthetic("peaky")
@@ -153,6 +156,7 @@ def test_peaky_identity_moves_p_up_and_beats_mean_pooling(loss):
     assert base[1] <= 0.2 and learned[1] >= base[1] + 0.4, (base, learned)
 
 
+@pytest.mark.slow
 def test_spread_identity_does_not_run_p_away():
     ref, q, v = synthetic("spread")
     cfg = TrainConfig(p_init=3.0, epochs=8, batch_size=10, learning_rate=0.2, patience=8)
@@ -187,6 +191,7 @@ def test_interrupted_run_resumes_to_the_uninterrupted_parameters(tmp_path):
     assert full.params["w"].shape == (C, C) and abs(full.p - 1.0) > 0.1
 
 
+@pytest.mark.slow
 def test_foreign_corrupt_and_mismatched_checkpoint_dirs_are_refused(tmp_path):
     ref, q, v = synthetic("peaky")
     cfg = TrainConfig(epochs=1, batch_size=20, save_every=1, keep=1)
@@ -266,6 +271,7 @@ def test_train_gem_command_end_to_end(tmp_path, capsys):
     assert "not a train-gem run directory" in capsys.readouterr().err
 
 
+@pytest.mark.slow
 def test_early_stopping_keeps_the_best_epoch():
     ref, q, v = synthetic("spread")
     cfg = TrainConfig(p_init=3.0, epochs=12, batch_size=20, learning_rate=0.3, patience=2)
@@ -311,6 +317,7 @@ class _PoisonedGrids:
         return out
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("whiten", [False, True])
 def test_forced_nan_stops_at_the_step_and_keeps_the_best_epoch(tmp_path, whiten):
     from eventgem_jax.checkpoint import TrainCheckpoints
@@ -351,6 +358,7 @@ def test_non_finite_token_grids_are_named_not_trained_on():
         train(ref, q, EYE, NEAR, val_tokens=v, val_gt=EYE, cfg=TrainConfig(epochs=1, batch_size=20))
 
 
+@pytest.mark.slow
 def test_whitening_at_a_high_learning_rate_stays_finite():
     """Whitening with lr 1 (20x the default) on grids with channels at or below eps everywhere
     (the GeM underflow case) and p driven up: every loss, p and parameter stays finite."""

@@ -46,6 +46,7 @@ def _synthetic(seed, n=160, ratio=0.5, noise=0.5):
     return src.astype(np.float32), dst.astype(np.float32), truth
 
 
+@pytest.mark.slow
 def test_4pt_equals_opencv_perspective_transform():
     rng = np.random.default_rng(0)
     for _ in range(5):
@@ -86,6 +87,7 @@ def test_sample_is_good_rejects_degenerate():
     assert not bool(sample_is_good(sq, flipped))
 
 
+@pytest.mark.slow
 def test_sample_indices_distinct_and_uniform():
     mask = np.zeros(30, bool)
     mask[[2, 5, 6, 11, 17, 23, 29]] = True
@@ -98,6 +100,7 @@ def test_sample_indices_distinct_and_uniform():
     np.testing.assert_allclose(freq, 1 / 7, atol=0.01)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("ratio", [0.3, 0.5, 0.8])
 def test_ransac_recovers_known_homography(ratio):
     src, dst, truth = _synthetic(int(ratio * 10), ratio=ratio)
@@ -148,6 +151,7 @@ def test_reprojection_error():
                                [25.0, 0.0], atol=1e-3)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("case", ["empty_mask", "three_points", "collinear", "duplicates", "nan_points"])
 def test_bad_input_gives_zero_inliers(case):
     rng = np.random.default_rng(9)

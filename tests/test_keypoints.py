@@ -80,6 +80,7 @@ def test_threshold_is_strict():
     assert int(valid.sum()) == 1 and tuple(np.asarray(rc)[0]) == (7, 7)
 
 
+@pytest.mark.slow
 @pytest.mark.torch
 def test_descriptor_sampling_equals_torch_upsample_then_lookup():
     """Bilinear taps on the coarse grid == F.interpolate(x8, bilinear) then / (||d|| + 1e-6),
@@ -102,6 +103,7 @@ def test_descriptor_sampling_equals_torch_upsample_then_lookup():
     np.testing.assert_allclose(dense, t[0].numpy().transpose(1, 2, 0), rtol=0, atol=1e-6)
 
 
+@pytest.mark.slow
 def test_extract_offsets_jit_eager_and_vmap():
     from eventgem_jax.stages.keypoints import extract, extract_batch
 
@@ -145,6 +147,7 @@ def _frames_file(path, frames, kind="mcts decay=exp taus_ms=10,20,30,40,50 t_ref
              t_end_us=np.arange(1, n + 1, dtype=np.int64) * 50_000, kind=np.array(kind))
 
 
+@pytest.mark.slow
 @pytest.mark.golden
 @pytest.mark.torch
 def test_cli_frames_file(tmp_path, superevent_weights, superevent_model):
@@ -175,6 +178,7 @@ def test_cli_frames_file(tmp_path, superevent_weights, superevent_model):
     assert sorted(p.name for p in (tmp_path / "png").iterdir()) == [f"keypoints_{i:06d}.png" for i in range(3)]
 
 
+@pytest.mark.slow
 @pytest.mark.golden
 @pytest.mark.torch
 def test_batch_equals_windows_one_by_one(superevent_model):
@@ -193,6 +197,7 @@ def test_batch_equals_windows_one_by_one(superevent_model):
     assert not np.array_equal(batch["keypoints"][0], batch["keypoints"][1])  # the windows differ
 
 
+@pytest.mark.slow
 @pytest.mark.golden
 @pytest.mark.torch
 @pytest.mark.parametrize("shape,match", [((2, 40, 80, 8), "needs 10 input channels"),
@@ -208,6 +213,7 @@ def test_cli_bad_frames(tmp_path, superevent_weights, shape, match, capsys):
     assert not (tmp_path / "kp.npz").exists()
 
 
+@pytest.mark.slow
 def test_cli_bad_weights_dir(tmp_path):
     src = tmp_path / "frames.npz"
     _frames_file(src, np.zeros((1, 40, 80, 10), np.float32))
@@ -215,6 +221,7 @@ def test_cli_bad_weights_dir(tmp_path):
     assert r.returncode == 2 and r.stderr.count("\n") == 1 and "no such weights directory" in r.stderr
 
 
+@pytest.mark.slow
 @pytest.mark.golden
 @pytest.mark.torch
 def test_cli_nan_frames(tmp_path, superevent_weights, capsys):
@@ -228,6 +235,7 @@ def test_cli_nan_frames(tmp_path, superevent_weights, capsys):
     assert "frame 0 holds NaN" in capsys.readouterr().err
 
 
+@pytest.mark.slow
 @pytest.mark.golden
 @pytest.mark.torch
 def test_cli_superevent_time_surface(tmp_path, superevent_weights):
@@ -241,6 +249,7 @@ def test_cli_superevent_time_surface(tmp_path, superevent_weights):
         assert set(map(tuple, d["keypoints"][0].tolist())) == set(map(tuple, g["case0_kpts_xy_full"].tolist()))
 
 
+@pytest.mark.slow
 @pytest.mark.golden
 @pytest.mark.torch
 def test_cli_event_recording(tmp_path, superevent_weights):
@@ -258,6 +267,7 @@ def test_cli_event_recording(tmp_path, superevent_weights):
         assert d["t_start_us"][0] == ev["t"][0] and d["t_end_us"][0] == ev["t"][0] + 50_000
 
 
+@pytest.mark.slow
 @pytest.mark.golden
 @pytest.mark.torch
 def test_frames_file_from_represent_keeps_sensor_coordinates(tmp_path, superevent_weights):

@@ -89,6 +89,7 @@ def test_reset_state_option_changes_counts_as_the_readme_says(golden):
     assert int((np.asarray(out["counts"]) != golden["sim_matrix"]).sum()) == 2395
 
 
+@pytest.mark.slow
 def test_state_carries_across_blocks():
     """Blocks of frames give the same counts as one block: the state flows across calls."""
     rng = np.random.default_rng(0)
@@ -164,6 +165,7 @@ def test_training_inputs_match_within_one_powf_ulp(golden):
     assert ulps.max() <= 3 and (ulps == 0).mean() >= 0.99  # torch's SLEEF powf is 1-ulp accurate
 
 
+@pytest.mark.slow
 @pytest.mark.golden
 def test_init_layer_draws_as_the_authors(golden):
     """Distributions as the authors' (seeded) draw: masks, magnitudes, fire rates, thresholds."""
@@ -243,6 +245,7 @@ def test_bad_inputs_raise_clear_errors():
         L.run(L.Lens(L.LensConfig()), np.zeros((0, 80, 80), np.uint8))
 
 
+@pytest.mark.slow
 @pytest.mark.golden
 def test_converter_real_models(golden, tmp_path):
     pytest.importorskip("torch")
@@ -319,6 +322,7 @@ def _frames_dataset(root, n=8, size=20, seed=0, sizes=None):
     return root
 
 
+@pytest.mark.slow
 @pytest.mark.golden
 def test_evaluate_command_real_data_real_weights(golden, tmp_path):
     pytest.importorskip("torch")
@@ -352,6 +356,7 @@ def test_evaluate_command_real_data_real_weights(golden, tmp_path):
                             out=str(tmp_path / "ev2"), no_cache=True, quiet=True))
 
 
+@pytest.mark.slow
 def test_train_lens_and_evaluate_commands(tmp_path, capsys):
     import json
 

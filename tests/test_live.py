@@ -111,6 +111,7 @@ def _assert_same_windows(got, ref):
     np.testing.assert_array_equal([r["score"] for r in got], [r["score"] for r in ref])
 
 
+@pytest.mark.slow
 def test_reference_run_reports_the_partial_window(reference, recording):
     out, summary = reference
     t = open_events(recording).read_all().t
@@ -126,6 +127,7 @@ def test_reference_run_reports_the_partial_window(reference, recording):
     assert summary["malformed_dropped"] == {"backwards": 0, "out_of_sensor": 0}
 
 
+@pytest.mark.slow
 @pytest.mark.usefixtures("dv_processing")
 def test_loopback_cli_matches_the_file(recording, bank, weights, reference, capsys):
     with Writer(recording) as w:
@@ -141,6 +143,7 @@ def test_loopback_cli_matches_the_file(recording, bank, weights, reference, caps
     assert s["end"] == "disconnected" and s["ended_mid_window"] and s["windows"] == len(_windows(reference[0]))
 
 
+@pytest.mark.slow
 @pytest.mark.usefixtures("dv_processing")
 def test_stall_is_reported_and_the_run_completes(recording, bank, query, reference):
     out = []
@@ -170,6 +173,7 @@ def test_stall_is_reported_and_the_run_completes(recording, bank, query, referen
     assert summary["stalls"] == 1 and summary["end"] == "disconnected"
 
 
+@pytest.mark.slow
 @pytest.mark.usefixtures("dv_processing")
 def test_stall_abort_ends_mid_window(recording, bank, query, reference):
     out = []
@@ -186,6 +190,7 @@ def test_stall_abort_ends_mid_window(recording, bank, query, reference):
     assert out[-1]["event"] == "ended_mid_window" and out[-1]["window"] == 7 and out[-1]["end"] == "stall abort"
 
 
+@pytest.mark.slow
 @pytest.mark.usefixtures("dv_processing")
 def test_malformed_events_are_reported_dropped_and_counted(recording, bank, query, reference):
     out = []
@@ -203,6 +208,7 @@ def test_malformed_events_are_reported_dropped_and_counted(recording, bank, quer
     _assert_same_windows(_windows(out), _windows(reference[0]))  # the state survived: every window matches
 
 
+@pytest.mark.slow
 def test_truncated_file_keeps_its_lines_and_fails(tmp_path, recording, bank, weights, reference, capsys):
     cut = tmp_path / "cut.aedat4"
     cut.write_bytes(recording.read_bytes()[:700_000])
@@ -249,6 +255,7 @@ class FlushRecorder:
         return [json.loads(self.calls[i][1]) for i in writes]
 
 
+@pytest.mark.slow
 @pytest.mark.usefixtures("dv_processing")
 def test_cli_flushes_every_line_and_stall_abort_exits_3(recording, bank, weights, reference, monkeypatch):
     out = FlushRecorder()
@@ -265,6 +272,7 @@ def test_cli_flushes_every_line_and_stall_abort_exits_3(recording, bank, weights
     assert lines[-1]["summary"]["end"] == "stall abort" and lines[-1]["summary"]["stalls"] == 1
 
 
+@pytest.mark.slow
 def test_interrupt_reports_the_window_and_the_summary(recording, bank, query):
     calls = []
 
@@ -286,6 +294,7 @@ def test_interrupt_reports_the_window_and_the_summary(recording, bank, query):
     assert summary["end"] == "interrupted" and summary["windows"] == 2 and not summary["ended_mid_window"]
 
 
+@pytest.mark.slow
 @pytest.mark.usefixtures("dv_processing")
 def test_bad_addresses_fail_clearly(bank, weights, capsys):
     assert parse_tcp_url("tcp://127.0.0.1:7777") == ("127.0.0.1", 7777)

@@ -54,6 +54,7 @@ def test_ratio_test_equals_opencv_bfmatcher_on_real_sets():
         assert all(nn[i] == j for i, j in ref.items())
 
 
+@pytest.mark.slow
 def test_mutual_matches_numpy_loop():
     rng = np.random.default_rng(1)
     dq = rng.normal(size=(30, 16)).astype(np.float32)
@@ -72,6 +73,7 @@ def test_mutual_matches_numpy_loop():
     np.testing.assert_allclose(np.asarray(l2_distances(dq, dr)), d, rtol=1e-5, atol=1e-4)
 
 
+@pytest.mark.slow
 def test_jit_equals_eager():
     rng = np.random.default_rng(2)
     dq, dr = rng.normal(size=(2, 50, 32)).astype(np.float32)
@@ -82,6 +84,7 @@ def test_jit_equals_eager():
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
 
 
+@pytest.mark.slow
 def test_vmap_over_candidates():
     rng = np.random.default_rng(3)
     dq = rng.normal(size=(20, 8)).astype(np.float32)
@@ -95,6 +98,7 @@ def test_vmap_over_candidates():
         np.testing.assert_array_equal(np.asarray(good[c]), np.asarray(b))
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("case", ["all_invalid_query", "all_invalid_ref", "nan_desc", "one_ref"])
 def test_bad_input_is_defined(case):
     rng = np.random.default_rng(4)
@@ -115,6 +119,7 @@ def test_bad_input_is_defined(case):
     assert np.all((np.asarray(nn) >= 0) & (np.asarray(nn) < 10))
 
 
+@pytest.mark.slow
 def test_nan_reference_row_is_skipped():
     rng = np.random.default_rng(5)
     dq = rng.normal(size=(6, 8)).astype(np.float32)
@@ -146,6 +151,7 @@ def _pad_far(desc, n):
     return out, np.arange(n) < len(desc)
 
 
+@pytest.mark.slow
 def test_crosscheck_matches_opencv_bfmatcher_on_real_descriptors():
     sets = _real_descriptor_sets()
     cap = max(len(s) for s in sets) + 5

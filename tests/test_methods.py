@@ -222,6 +222,7 @@ def _eventlab_sparse_recall(ref, qry, pix, seq_len, gt, rows, ks=(1, 5, 10)):
     return out, seq
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("seq_len,rows", [(10, 0), (5, 2)])
 def test_sparse_event_vpr_is_event_labs(tmp_path, seq_len, rows):
     """On the 80x80 Speck frames (150 pixels cannot sit 7 px apart there: the radius shrinks)."""

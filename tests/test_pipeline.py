@@ -23,6 +23,7 @@ def weights(tmp_path_factory):
     return root
 
 
+@pytest.mark.slow
 def test_eventgem_methods_end_to_end(tmp_path, weights, uniform_traverse):
     root = str(weights)
     args = ["evaluate", "--dataset", "generic", "--reference", str(uniform_traverse / "a.npz"), "--query",
@@ -61,6 +62,7 @@ def test_eventgem_methods_end_to_end(tmp_path, weights, uniform_traverse):
         np.testing.assert_array_equal(np.load(tmp_path / "o" / "a" / f), np.load(tmp_path / "o2" / "a" / f))
 
 
+@pytest.mark.slow
 def test_global_descriptors_compile_once_per_model(ecdpt_traces, weights, uniform_traverse):
     """A second call with the same weights (loaded again) reuses the compiled forward."""
     from eventgem_jax.evaluation.pipeline import Timed, global_descriptors
@@ -108,6 +110,7 @@ def _check_figures(out, doc):
         assert sim["eventgem-d"][r, q] - kp_d[r, q] == pytest.approx(bonus, abs=1e-5)
 
 
+@pytest.mark.slow
 def test_rerank_changes_only_the_shortlist():
     rng = np.random.default_rng(1)
     sim = rng.uniform(-1, 1, (30, 5)).astype(np.float32)
@@ -124,6 +127,7 @@ def test_rerank_changes_only_the_shortlist():
             assert out["depth"][q, q] == pytest.approx(sim[q, q] + 0.15, abs=1e-5)
 
 
+@pytest.mark.slow
 def test_depth_rerank_thumbnails_every_map_once(monkeypatch):
     """eventgem_rank area-resizes each reference and each query depth map exactly once (not
     the whole reference set again for every query batch), and ranks exactly as re-ranking

@@ -89,6 +89,7 @@ def _keypoint_db(seed=0, n_ref=9, n_q=6, n=48, d=16):
             rng.uniform(-1, 1, (n_ref, n_q)).astype(np.float32))
 
 
+@pytest.mark.slow
 def test_keypoint_pair_count_equals_the_score():
     kr, kq, sim = _keypoint_db()
     cfg = RankConfig(top_k=4, hypotheses=24, query_batch=3, seed=5)  # 2 query batches: keys differ per batch
@@ -140,6 +141,7 @@ def test_runtime_points_mean_recall_and_latency_first():
     assert placed == [("global", 10.0, pytest.approx(0.41), False), ("eventgem", 5.0, pytest.approx(0.51), True)]
 
 
+@pytest.mark.slow
 def test_runtime_vs_recall_skips_methods_without_hz(tmp_path):
     assert P.plot_runtime_vs_recall(tmp_path / "a.png", _doc()) == ["sad"]
     assert P.plot_runtime_vs_recall(tmp_path / "b.png", _doc(hz_missing=())) == []

@@ -219,6 +219,7 @@ def test_bad_files_give_one_line_errors(tmp_path, case):
 # --------------------------------------------------------------------------- streaming
 
 
+@pytest.mark.slow
 def test_streaming_holds_one_window_not_the_file(tmp_path):
     """A 4M-event recording (52 MB of fields) windowed with bounded memory: tracemalloc
     (numpy reports its buffers to it) must stay far below the file's size."""

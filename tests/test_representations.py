@@ -27,6 +27,7 @@ def golden_window(g, ev, i, capacity=1 << 16):
     return pad_window(Window(i, ts, te, ev[a:b]), capacity), ts, te, (a, b)
 
 
+@pytest.mark.slow
 @pytest.mark.golden
 @pytest.mark.parametrize("i", [0, 1, 2])
 def test_histogram_and_ecdpt_input_match_golden(golden_representations, davis_events, i):
@@ -46,6 +47,7 @@ def test_histogram_and_ecdpt_input_match_golden(golden_representations, davis_ev
     assert float(R.robust_max(r)) == float(g["ecdpt_robust_max"][i])
 
 
+@pytest.mark.slow
 @pytest.mark.golden
 def test_histogram_other_order(golden_representations, davis_events):
     g = golden_representations
@@ -96,6 +98,7 @@ def test_mcts_superevent_window_matches_golden(golden_representations, davis_eve
         assert abs(float(np.asarray(m)[never, 4].mean()) - (1 - t_ref / 0.1)) < 1e-5
 
 
+@pytest.mark.slow
 @pytest.mark.golden
 def test_mcts_superevent_history_matches_golden(golden_representations, davis_events):
     """State carried across windows = a surface fed every event from t0 (events2ts)."""
@@ -112,6 +115,7 @@ def test_mcts_superevent_history_matches_golden(golden_representations, davis_ev
         np.testing.assert_allclose(m, g["mcts_superevent_history_W1W2"][j], rtol=0, atol=1e-6)
 
 
+@pytest.mark.slow
 @pytest.mark.golden
 @pytest.mark.parametrize("i", [0, 1, 2])
 def test_tencode_matches_golden(golden_representations, davis_events, i):
@@ -128,6 +132,7 @@ def test_tencode_matches_golden(golden_representations, davis_events, i):
     np.testing.assert_array_equal(R.tencode_depth_input(compat), g["tencode_depth_input"][i].transpose(1, 2, 0))
 
 
+@pytest.mark.slow
 @pytest.mark.golden
 def test_tencode_tie_rule_matches_golden(golden_representations):
     g = golden_representations
@@ -177,6 +182,7 @@ def test_histogram_against_bincount(seed):
                                   np_histogram(x, y, p, 60, 80))
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("seed", [0, 1])
 def test_mcts_against_numpy_loop(seed):
     pe, (x, y, t, p) = random_window(seed)
@@ -190,6 +196,7 @@ def test_mcts_against_numpy_loop(seed):
     np.testing.assert_allclose(m, ref.reshape(60, 80, 10), rtol=0, atol=1e-6)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("seed", [0, 1])
 def test_tencode_against_numpy_loop(seed):
     pe, (x, y, t, p) = random_window(seed)
@@ -207,6 +214,7 @@ def test_tencode_against_numpy_loop(seed):
     np.testing.assert_array_equal(fast, m)  # the time-ordered fast path picks the same winners
 
 
+@pytest.mark.slow
 def test_empty_window_is_all_zero():
     cap = 1024
     z = np.zeros(cap, np.int32)
@@ -219,6 +227,7 @@ def test_empty_window_is_all_zero():
     np.testing.assert_array_equal(e, -1.0)  # robust max < 1e-6 -> 1, everything maps to -1
 
 
+@pytest.mark.slow
 def test_jit_equals_eager_and_vmap_equals_loop():
     pes = [random_window(s)[0] for s in range(3)]
     batch = tuple(np.stack(f) for f in zip(*pes))

@@ -66,6 +66,7 @@ def _ours(qs, rs, seed=0, num_hypotheses=1000):
 # --------------------------------------------------------------------------- keypoints
 
 
+@pytest.mark.slow
 def test_real_pairs_agree_with_opencv_usac_fast():
     """56 ordered pairs of the 8 real sets: 8 true (same sequence), 48 false."""
     e = _exp()
@@ -86,6 +87,7 @@ def test_real_pairs_agree_with_opencv_usac_fast():
     assert spearmanr(ours, ref).statistic >= 0.95
 
 
+@pytest.mark.slow
 def test_shortlist_rerank_agrees_with_opencv():
     """A small version of experiments/rerank_agreement.py (8 queries x 50 candidates)."""
     e = _exp()
@@ -133,6 +135,7 @@ def _planted_db():
     return KeypointSet(kp, desc, valid), KeypointSet(kp[:4], desc[:4], valid[:4])
 
 
+@pytest.mark.slow
 def test_rerank_keypoints_fuses_and_sorts():
     refs, query = _planted_db()
     idx = np.array([[0, 7, 5, 2], [4, 5, 6, 7], [6, 1, 3, 4], [7, 6, 5, 4]], np.int32)
@@ -153,6 +156,7 @@ def test_rerank_keypoints_fuses_and_sorts():
     np.testing.assert_array_equal(np.asarray(again[0]), np.asarray(new_idx))
 
 
+@pytest.mark.slow
 def test_batched_rerank_equals_per_pair():
     refs, query = _planted_db()
     idx = np.array([[4, 5, 6, 7]] * 4, np.int32)
@@ -178,6 +182,7 @@ def test_fuse_inliers_and_shortlist():
         shortlist(jnp.zeros(4), 2)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("case", ["empty", "all_invalid", "nan_desc", "duplicates", "collinear", "three_kp",
                                   "nan_kp"])
 def test_keypoint_inliers_bad_input(case):
@@ -366,6 +371,7 @@ def test_constant_depth_maps_as_the_authors_normalise_them():
     assert float(depth_ssim(c2, c4, config=DepthRerankConfig(constant="invalid"))[1]) == 1.0
 
 
+@pytest.mark.slow
 def test_rerank_depth_fuses_and_sorts():
     maps = np.stack([_depth_pair(s)[k] for s in range(3) for k in range(2)])
     thumbs_err = []

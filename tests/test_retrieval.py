@@ -54,6 +54,7 @@ def test_topk_chunked_equals_unchunked(ref_chunk, query_chunk):
     np.testing.assert_allclose(similarity_matrix(refs, qs), (qs @ refs.T).T, rtol=0, atol=1e-6)
 
 
+@pytest.mark.slow
 def test_topk_ties_lowest_index_first():
     rng = np.random.default_rng(1)
     a, b, c = _unit(rng, 3)
@@ -93,6 +94,7 @@ def _frames(n, seed=0, size=32):
     return np.random.default_rng(seed).uniform(-1, 1, (n, size, size, 2)).astype(np.float32)
 
 
+@pytest.mark.slow
 def test_extraction_padding_never_leaks():
     model = EcdptGeM(TINY, rngs=nnx.Rngs(0))
     frames = _frames(7)
@@ -115,6 +117,7 @@ def test_extraction_rejects_wrong_shapes():
         DescriptorExtractor(EcdptGeM(TINY), batch_size=0)
 
 
+@pytest.mark.slow
 def test_extractors_of_one_structure_share_the_compiled_forward(ecdpt_traces):
     """A new extractor of an already-seen model structure and batch size neither retraces nor
     recompiles, still uses its own weights, and the shared cache keeps no weights alive."""
@@ -168,6 +171,7 @@ _SHARDED = textwrap.dedent("""
 """)
 
 
+@pytest.mark.slow
 def test_multi_device_equals_one_device(tmp_path):
     rng = np.random.default_rng(3)
     frames, refs, queries = _frames(11, seed=4), _unit(rng, 50), _unit(rng, 37)
@@ -213,6 +217,7 @@ def _fails(argv, capsys, match, out):
     assert not pathlib.Path(out).exists()
 
 
+@pytest.mark.slow
 def test_describe_and_retrieve_cli(tmp_path, tiny_weights, capsys):
     from eventgem_jax.frames import representations as R
     from eventgem_jax.models.ecdpt import load as load_model
@@ -275,6 +280,7 @@ def test_retrieve_bad_input(tmp_path, capsys):
     _fails(["retrieve", "--reference", tmp_path / "x.npz", "--query", q, "--out", out], capsys, "no such", out)
 
 
+@pytest.mark.slow
 def test_runtime_loads_weights_without_torch(tiny_weights):
     """The runtime path (load converted weights, run) never imports torch."""
     code = ("import sys, numpy as np\n"

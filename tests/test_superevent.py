@@ -116,6 +116,7 @@ def test_converter_rejects_bad_checkpoints(torch_sd, case):
     assert "\n" not in str(exc.value)
 
 
+@pytest.mark.slow
 @pytest.mark.golden
 @pytest.mark.torch
 def test_converter_cli_one_line_error(tmp_path, torch_sd):
@@ -153,6 +154,7 @@ def test_load_rejects_wrong_weights_dir(tmp_path, superevent_weights):
 # --------------------------------------------------------------------------- parity, layer by layer
 
 
+@pytest.mark.slow
 @pytest.mark.golden
 @pytest.mark.torch
 def test_backbone_stages(outputs, golden):
@@ -163,12 +165,14 @@ def test_backbone_stages(outputs, golden):
     np.testing.assert_allclose(s3[:1], golden["case0_backbone_s3"], rtol=0, atol=TOL["backbone_s3"])
 
 
+@pytest.mark.slow
 @pytest.mark.golden
 @pytest.mark.torch
 def test_fpn(outputs, golden):
     np.testing.assert_allclose(nchw(outputs["fpn"])[:1], golden["case0_fpn"], rtol=0, atol=TOL["fpn"])
 
 
+@pytest.mark.slow
 @pytest.mark.golden
 @pytest.mark.torch
 @pytest.mark.parametrize("i", [0, 1, 2])
@@ -177,6 +181,7 @@ def test_detector_logits_and_prob(outputs, golden, i):
     np.testing.assert_allclose(outputs["prob"][i:i + 1], golden[f"case{i}_prob"], rtol=0, atol=TOL["prob"])
 
 
+@pytest.mark.slow
 @pytest.mark.golden
 @pytest.mark.torch
 def test_descriptors_raw_and_dense(outputs, golden):
@@ -199,6 +204,7 @@ def golden_keypoints(superevent_model, golden):
     return KeypointExtractor(superevent_model, offset=OFFSET)(x)
 
 
+@pytest.mark.slow
 @pytest.mark.golden
 @pytest.mark.torch
 @pytest.mark.parametrize("i", [0, 1, 2])
@@ -272,6 +278,7 @@ def test_time_surface_loader_refuses_non_arrays(tmp_path, payload, capsys):
     pickle.dumps(payload)  # the payload itself was a valid pickle
 
 
+@pytest.mark.slow
 @pytest.mark.golden
 @pytest.mark.torch
 def test_real_time_surfaces_through_the_port(superevent_model):

@@ -23,6 +23,7 @@ def _meta(root, name):
     return json.loads((root / name / f"{name}_meta.json").read_text())
 
 
+@pytest.mark.slow
 def test_layout_and_nmea(dataset):
     root, summaries = dataset
     for s in summaries:
@@ -42,6 +43,7 @@ def test_layout_and_nmea(dataset):
         assert abs(tr.pose.t[0] - t_first) < 0.01 and tr.pose.t[0] == pytest.approx(s["start_epoch_s"])
 
 
+@pytest.mark.slow
 def test_ground_truth_consistent_with_path(dataset):
     root, summaries = dataset
     scene = S.SceneConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in summaries[0]["scene"].items()})
@@ -79,6 +81,7 @@ def test_ground_truth_consistent_with_path(dataset):
     assert n_qry < n_ref and np.all(np.diff(best) >= 0)
 
 
+@pytest.mark.slow
 def test_event_statistics(dataset):
     root, summaries = dataset
     for s in summaries:
@@ -149,6 +152,7 @@ def test_refractory_period():
     assert len(S.simulate_events(scene, drive, trav, full)[0]) > len(t)  # some crossings were suppressed
 
 
+@pytest.mark.slow
 def test_same_seed_same_bytes(tmp_path):
     for d, seed in (("a", 5), ("b", 5), ("c", 6)):
         S.generate_dataset(tmp_path / d, route_seconds=2.0, seed=seed)

@@ -83,7 +83,7 @@ def _run_range(stage, source_factory, spec, window_kw, timer, batch_size, make_c
         if cache is not None:
             cache.status = "hit"
         if state_out is not None:
-            state_out.append(got.state)
+            state_out.append(None if got is None else got.state)
         return (_concat(parts) if parts else None), False
     compute, restore = make_compute()
     leaves = got.state if got is not None and got.state is not None else initial_state if done == 0 else None

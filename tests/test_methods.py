@@ -70,7 +70,7 @@ def test_rerank_rows_are_eventgems_rerank(tmp_path, weights, uniform_traverse):
     try:
         out = tmp_path / "o"
         assert main(_generic(uniform_traverse, weights, "sad", "sad+rerank", "eventgem", "global-copy-test+rerank", "superevent",
-                             extra=("--top-k", "3", "--out", str(out)))) == 0
+                             extra=("--top-k", "3", "--latency-windows", "2", "--out", str(out)))) == 0
     finally:
         unregister_method("global-copy-test")
     doc = json.loads((out / "results.json").read_text())
@@ -104,6 +104,11 @@ def test_rerank_rows_are_eventgems_rerank(tmp_path, weights, uniform_traverse):
             assert -se[r, q] == pytest.approx(want, abs=1e-5)
     rec = doc["queries"]["a"]["methods"]["sad+rerank"]
     assert rec["info"]["base"] == "sad" and rec["hz_batched"] > 0
+    # batch-1 latency paths: each ranks its 2 sampled windows as the evaluated similarity does
+    for m in ("sad", "sad+rerank", "superevent"):
+        lat = doc["latency"][m]
+        assert lat["windows"] == 2 and lat["hz"] > 0 and lat["top1_as_offline"] == "2 of 2", (m, lat)
+    assert doc["latency"]["global-copy-test+rerank"]["hz"] is None  # no path registered for that copy
     assert set(rec["stages"]) >= {"representations", "features", "matching", "keypoints", "rerank"}
     assert rec["stages"]["features"]["total_s"] == doc["queries"]["a"]["methods"]["sad"]["stages"]["features"]["total_s"]
     # --rerank-alpha scales the bonus (features from the cache).

@@ -41,7 +41,9 @@ def test_eventgem_methods_end_to_end(tmp_path, weights, uniform_traverse):
         assert q["methods"][m]["hz_batched"] > 0
         # the batch-1 deploy chain against this run's reference bank, on 2 windows
         assert doc["latency"][m]["windows"] == 2 and doc["summary"][m]["hz_latency"] > 0
-    assert doc["latency"]["superevent-inliers"]["hz"] is None and doc["latency"]["global+depth"]["hz"] is None
+    for m in ("global", "eventgem", "superevent-inliers"):  # each path ranks its windows as the evaluation
+        assert doc["latency"][m]["top1_as_offline"] == "2 of 2", m
+    assert doc["latency"]["superevent-inliers"]["hz"] > 0 and doc["latency"]["global+depth"]["hz"] is None
     assert set(q["methods"]["eventgem-d"]["stages"]) >= {"representations", "global", "keypoints", "depth",
                                                           "rerank", "depth_rerank"}
     g = np.load(tmp_path / "o" / "a" / "similarity_global.npy")

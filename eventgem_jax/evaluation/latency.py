@@ -19,8 +19,14 @@ The batch-1 paths (:data:`LATENCY`, one per method that has one):
   its features, the distances to every reference and the best one, on the host as the offline
   method computes them (sparse-event-vpr: the single-frame match; its sequence matching over the
   last windows, O(R L) additions, is not timed).
+* ``superevent``, ``superevent-inliers``: the window's MCTS -> SuperEvent keypoints (the offline
+  stage's extractor, batch 1), then cross-checked brute-force distances to every reference's
+  keypoints (``superevent``) or the homography re-rank of every reference (``-inliers``).
+* ``sad+rerank``, ``sparse-event-vpr+rerank``: the base's path to its similarity column, the
+  window's keypoints, the keypoint re-rank of its top-k, the best.
 
-A method without a path reports ``hz`` None and why.
+Each path's best reference is compared with the evaluated similarity's on the same windows
+(``top1_as_offline``). A method without a path reports ``hz`` None and why.
 """
 
 from __future__ import annotations
@@ -38,8 +44,14 @@ from eventgem_jax.evaluation import baselines as B
 from eventgem_jax.evaluation import methods as M
 from eventgem_jax.evaluation.pipeline import weights_dirs
 from eventgem_jax.frames import representations as R
+from eventgem_jax.frames.build import KEYPOINT_SPEC
 from eventgem_jax.frames.representations import tencode_compat_times
 from eventgem_jax.frames.windows import bucket_capacity, pad_window, parse_size, time_windows
+from eventgem_jax.models import superevent
+from eventgem_jax.rerank import fusion as RR
+from eventgem_jax.rerank.fusion import KeypointSet
+from eventgem_jax.rerank.matching import crosscheck_distances
+from eventgem_jax.stages.keypoints import KeypointExtractor
 
 LATENCY = {}  # method name -> make(ctx, res, cfg) -> (prepare(window) -> inputs, run(inputs) -> top-1)
 
@@ -92,14 +104,25 @@ def _baseline(name):
                 return B.pairwise_neg_l1(ref, np.minimum(counts, clip)[pix[:, 0], pix[:, 1]][None])[:, 0]
 
         if frames:
-            return (lambda w, cap: np.asarray(w, np.float32)), (lambda f: int(np.argmax(score(f))))
-        src = ctx.query.traverse.open_events()
-        counts = _counts_fn(src.height, src.width)
+            scores = lambda f: score(f)  # noqa: E731
+            prepare = lambda w, cap: np.asarray(w, np.float32)  # noqa: E731
+        else:
+            src = ctx.query.traverse.open_events()
+            counts = _counts_fn(src.height, src.width)
 
-        def run(ev):
-            return int(np.argmax(score(np.asarray(counts(ev.x, ev.y, ev.p, ev.valid)))))
+            def scores(win):
+                ev = win["events"]
+                return score(np.asarray(counts(ev.x, ev.y, ev.p, ev.valid)))
 
-        return (lambda w, cap: pad_window(w, cap)), run
+            prepare = _event_inputs
+
+        def run(inputs):
+            return int(np.argmax(scores(inputs)))
+
+        run.scores = scores  # the (R,) similarity, for the +rerank row's path
+        if name == "sparse-event-vpr" and res.info.get("seq_len", 1) > 1:
+            run.not_comparable = "the path times the single-frame match; the evaluation's is sequence-matched"
+        return prepare, run
 
     return make
 
@@ -148,10 +171,91 @@ def _network(name):
     return make
 
 
+def _event_inputs(w, cap) -> dict:
+    """One window's padded events and its length: what the event-based paths read."""
+    ev = pad_window(w, cap)
+    return {"events": ev, "t_len": np.int32(w.t_end_us - w.t_start_us)}
+
+
+def _keypoints_fn(ctx):
+    """``fn(inputs) -> KeypointSet`` of (1, k, ...) arrays: one window's SuperEvent keypoints as
+    the offline stage computes them (the KEYPOINT_SPEC MCTS, cropped, -> SuperEvent -> top-k)."""
+    src = ctx.query.traverse.open_events()
+    h, w, cfg = src.height, src.width, KEYPOINT_SPEC.mcts
+    top, left, _, _ = R.crop_offsets(R.mcts_rows(h, cfg), w, cfg.crop_multiple)
+    ex = KeypointExtractor(superevent.load(ctx.run.weights["superevent"])[0], offset=(top, left))
+    mcts = jax.jit(lambda x, y, t, p, valid, t_len: R.mcts(x, y, t, p, valid, t_end=t_len, height=h, width=w,
+                                                            cfg=cfg)[None])
+
+    def keypoints(inputs):
+        ev = inputs["events"]
+        out = ex(mcts(ev.x, ev.y, ev.t, ev.p, ev.valid, inputs["t_len"]))
+        return KeypointSet(out["keypoints"], out["descriptors"], out["valid"])
+
+    return keypoints
+
+
+def _reference_keypoints(ctx) -> KeypointSet:
+    kr, _ = M.keypoint_features(ctx, "reference")
+    return KeypointSet(*(jax.device_put(a) for a in kr))
+
+
+def _rerank_top1(ctx, sim_col, q, refs, top_k) -> int:
+    """The offline keypoint re-rank of one query's column: shortlist, inliers, write-back, best."""
+    rank = M.rank_config(ctx)
+    k = min(top_k, len(sim_col))
+    idx, d = RR.shortlist(1.0 - sim_col[None], k)
+    cfg = RR.KeypointRerankConfig(ratio=rank.ratio, num_hypotheses=rank.hypotheses, threshold=rank.threshold_px,
+                                  alpha=rank.alpha, top_k=k)
+    i2, d2 = RR.rerank_keypoints(jax.random.fold_in(jax.random.key(rank.seed), 0), idx, d, q, refs, config=cfg)
+    col = np.array(sim_col, np.float32)
+    col[np.asarray(i2)[0]] = 1.0 - np.asarray(d2)[0]
+    return int(np.argmax(col))
+
+
+def _superevent(name):
+    def make(ctx, res, cfg):
+        refs, keypoints = _reference_keypoints(ctx), _keypoints_fn(ctx)
+        n_ref = int(refs.valid.shape[0])
+
+        def run(inputs):
+            q = keypoints(inputs)
+            if name == "superevent":  # OpenCV-style cross-checked brute force against every reference
+                d, _ = crosscheck_distances(q.descriptors[0], q.valid[0], refs.descriptors, refs.valid, empty=1.0)
+                return int(np.argmax(-np.asarray(d)))
+            return _rerank_top1(ctx, np.zeros(n_ref, np.float32), q, refs, n_ref)  # inliers, every reference
+
+        return _event_inputs, run
+
+    return make
+
+
+def _rerank(base):
+    def make(ctx, res, cfg):
+        base_res = dataclasses.replace(res, info=res.info.get("base_info") or {})
+        _, base_run = LATENCY[base](ctx, base_res, cfg)
+        if not hasattr(base_run, "scores"):
+            raise KeyError(f"{base} has no similarity path")
+        refs, keypoints = _reference_keypoints(ctx), _keypoints_fn(ctx)
+
+        def run(inputs):
+            return _rerank_top1(ctx, np.asarray(base_run.scores(inputs), np.float32), keypoints(inputs), refs,
+                                cfg.top_k)
+
+        if hasattr(base_run, "not_comparable"):
+            run.not_comparable = base_run.not_comparable
+        return _event_inputs, run
+
+    return make
+
+
 for _name in ("sad", "sparse-event-vpr"):
     LATENCY[_name] = _baseline(_name)
+    LATENCY[_name + "+rerank"] = _rerank(_name)
 for _name in ("global", "eventgem", "eventgem-d"):
     LATENCY[_name] = _network(_name)
+for _name in ("superevent", "superevent-inliers"):
+    LATENCY[_name] = _superevent(_name)
 
 
 def _stats(seconds: np.ndarray) -> dict:
@@ -172,9 +276,13 @@ def measure_one(name: str, runs: list, cfg, *, clock=time.perf_counter) -> dict:
         prepare, run = LATENCY[name](ctx0, res0, cfg)
     except KeyError as exc:  # a method whose definition no longer records what its path needs
         return {"hz": None, "reason": f"the batch-1 path does not fit this method's output ({exc})"}
-    windows = []
-    for ctx, _ in runs:
-        windows += read_windows(ctx.query, sample_indices(ctx.query.n or 0, k))
+    windows, offline = [], []
+    for ctx, res in runs:
+        idx = sample_indices(ctx.query.n or 0, k)
+        got = read_windows(ctx.query, idx)
+        windows += got
+        sim = np.asarray(res.similarity)
+        offline += [int(np.argmax(sim[:, i])) for i in idx[:len(got)]]
     if not windows:
         return {"hz": None, "reason": "no query windows"}
     frames = not hasattr(windows[0], "events")
@@ -182,16 +290,20 @@ def measure_one(name: str, runs: list, cfg, *, clock=time.perf_counter) -> dict:
     run(prepare(windows[0], cap))  # compile once, untimed
     if hasattr(run, "reset"):
         run.reset()
-    e2e = []
+    e2e, top1 = [], []
     for w in windows:
         t0 = clock()
-        run(prepare(w, cap))
+        top1.append(run(prepare(w, cap)))
         e2e.append(clock() - t0)
     e2e = np.asarray(e2e)
     return {"hz": float(len(e2e) / e2e.sum()), "windows": len(e2e),
             "sample": f"{k} per query, evenly spaced, over {len(runs)} queries; batch 1, one compile"
                       + ("" if cap is None else f" at capacity {cap} events"),
-            "end_to_end": _stats(e2e)}
+            "end_to_end": _stats(e2e),
+            # a check of the path: its best reference against the evaluated similarity's (RANSAC
+            # keys and a recurrent state started elsewhere can make a few differ)
+            "top1_as_offline": getattr(run, "not_comparable", None)
+            or f"{sum(a == b for a, b in zip(top1, offline))} of {len(top1)}"}
 
 
 def measure_latency(cfg, contexts: dict) -> dict:

@@ -319,6 +319,10 @@ def test_evaluate_e2vid_apgem_against_the_stages(weights_root, model, tmp_path, 
     sim = np.load(tmp_path / "a" / "sunset1" / "similarity_e2vid-apgem.npy")
     doc = json.loads((tmp_path / "a" / "results.json").read_text())
     assert doc["reference"]["windows"] == 3 and "e2vid-apgem" in doc["queries"]["sunset1"]["methods"]
+    # The batch-1 path on all 3 windows (the default sample of 10 holds them all), in order: the
+    # E2VID state carries as in the evaluation's query pass, so each window ranks as offline.
+    lat = doc["latency"]["e2vid-apgem"]
+    assert lat["windows"] == 3 and lat["hz"] > 0 and lat["top1_as_offline"] == "3 of 3", lat
     # By hand: the same windows (40 ms grid from the first event), E2VID grayscale, AP-GeM.
     m, _ = e2vid.load(weights_root / "e2vid")
     net, white = model
@@ -413,6 +417,8 @@ def test_evaluate_apgem_on_image_folders(tmp_path, capsys):
     assert np.abs(want).max() > 0.05  # not a degenerate (all-zero) similarity
     doc = json.loads((tmp_path / "o" / "results.json").read_text())
     assert doc["queries"]["qry"]["methods"]["apgem"]["stages"]["apgem"]["samples"] == 3  # the query side's images
+    lat = doc["latency"]["apgem"]  # the batch-1 path: each query image as read, ranked as offline
+    assert lat["windows"] == 3 and lat["hz"] > 0 and lat["top1_as_offline"] == "3 of 3", lat
     # The count-frame baselines refuse the mixed sizes; SAD is fine once they agree.
     assert main(base + ["--method", "sad", "--out", str(tmp_path / "s")]) == 2
     assert "different sizes" in capsys.readouterr().err

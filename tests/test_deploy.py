@@ -449,6 +449,45 @@ def test_eventgem_d_artefact_matches_live_and_offline_pipeline(tmp_path, weights
     assert len(runs["stages"]) == 4
 
 
+
+@pytest.mark.slow
+def test_global_depth_artefact_matches_live_and_offline_pipeline(tmp_path, weights_all, traverse):
+    """global+depth (the authors' --rerank_mode depth): a bank of descriptors and depth maps, no
+    keypoints; the artefact (representations -> global -> depth -> rank) and the live chain agree,
+    and each window's ranking equals the offline pipeline's depth re-rank of the global shortlist
+    (eventgem_rank with depth maps and no keypoints)."""
+    from eventgem_jax.evaluation.pipeline import RankConfig, depth_maps, eventgem_rank
+
+    src = lambda: open_events(traverse / "a.npz")
+    arrays, man = build_bank(src, weights_all, method="global+depth", window_kw={"window_us": 50_000}, batch_size=4)
+    assert "depth" in arrays and "keypoints" not in arrays and man["depth_compat"] == "eventgem-0.1.0"
+    save_bank(tmp_path / "bank", arrays, man)
+    b = load_bank(tmp_path / "bank")
+    assert set(bank_inputs(b, 4)) == {"bank", "bank_valid", "bank_depth_thumbs"}
+    files, aman = export_query(weights_all, method="global+depth", sensor_hw=(260, 346), capacities=(CAP,),
+                               bank_size=4, top_k=K, platforms=("cpu",))
+    assert [s["name"] for s in aman["stages"]] == ["representations", "global", "depth", "rank"]
+    assert aman["state"] == list(state_names())
+    save_artefact(tmp_path / "art", files, aman)
+    runs = {}
+    for name, q in (("artefact", Artefact(tmp_path / "art")),
+                    ("live", live_query(weights_all, sensor_hw=(260, 346), top_k=K, method="global+depth")[0])):
+        out = []
+        localize(src(), b, q, window_kw={"window_us": 50_000}, emit=out.append, bank_size=4 if name == "artefact" else None)
+        runs[name] = _per_window(out)
+    dq = depth_maps(src, str(weights_all / "depthanyevent"), window_kw={"window_us": 50_000}, timer=Timed())
+    desc = b.arrays["descriptors"]
+    for i, rec in enumerate(runs["artefact"]):
+        col = eventgem_rank(desc @ desc[i:i + 1].T, depth_ref=b.arrays["depth"], depth_qry=dq[i:i + 1],
+                            config=RankConfig(top_k=K, query_batch=1))["depth"][:, 0]
+        assert rec["place"] == int(np.argmax(col)) == i
+        np.testing.assert_allclose(rec["score"], col.max(), atol=1e-4)
+        # itself: cosine 1 and the full depth bonus (SSIM 1, error 0), so the score is 1.15
+        np.testing.assert_allclose(rec["score"], 1.15, atol=1e-4)
+        assert runs["live"][i]["place"] == rec["place"]
+        np.testing.assert_allclose(runs["live"][i]["score"], rec["score"], atol=1e-5)
+    assert len(runs["artefact"]) == 4
+
 _JAX_ONLY = """
 import sys
 for mod in ("flax", "optax", "orbax", "torch", "cv2", "h5py", "eventgem_jax.models", "eventgem_jax.evaluation.pipeline"):

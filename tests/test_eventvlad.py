@@ -390,17 +390,22 @@ def test_evaluate_eventvlad_excludes_windows_without_a_triplet(tmp_path, small_w
     (tmp_path / "a.csv").write_text("t,x,y\n0,0,0\n0.15,50,0\n0.3,100,0\n")
     cache = tmp_path / "cache"
 
-    def run(out, *methods):
+    def run(out, *methods, latency=0):
         args = ["evaluate", "--dataset", "generic", "--reference", str(tmp_path / "a.npz"), "--query",
                 str(tmp_path / "a.npz"), "--reference-pose", str(tmp_path / "a.csv"), "--query-pose",
                 str(tmp_path / "a.csv"), "--tolerance-m", "5", "--weights", str(small_weights), "--quiet",
-                "--top-k", "3", "--cache", str(cache), "--out", str(out), "--latency-windows", "0"]
+                "--top-k", "3", "--cache", str(cache), "--out", str(out), "--latency-windows", str(latency)]
         for m in methods:
             args += ["--method", m]
         assert main(args) == 0
         return json.loads((out / "results.json").read_text())
 
-    doc = run(tmp_path / "o", "eventvlad", "eventvlad+rerank")
+    doc = run(tmp_path / "o", "eventvlad", "eventvlad+rerank", latency=5)
+    # The batch-1 paths: windows 2, 3, 4 arrive (each after the two it completes a triplet with)
+    # and rank windows 1, 2, 3, the ones with a descriptor, as the evaluated similarity does.
+    for name in ("eventvlad", "eventvlad+rerank"):
+        lat = doc["latency"][name]
+        assert lat["windows"] == 3 and lat["hz"] > 0 and lat["top1_as_offline"] == "3 of 3", (name, lat)
     sim = np.load(tmp_path / "o" / "a" / "similarity_eventvlad.npy")
     assert sim.shape == (5, 5)
     frames = build_frames(open_events(tmp_path / "a.npz"), EVENTVLAD_SPEC, window_us=50_000).frames

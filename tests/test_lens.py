@@ -335,7 +335,7 @@ def test_evaluate_command_real_data_real_weights(golden, tmp_path):
     data = shared_path("data", "lens_speck_example")
     assert eventgem(["evaluate", "--dataset", "frames", "--data-root", str(data), "--reference", "example-reference",
                      "--query", "example-query", "--method", "lens", "--lens-model", str(tmp_path / "m"),
-                     "--no-cache", "--quiet", "--out", str(out)]) == 0
+                     "--no-cache", "--quiet", "--latency-windows", "1000", "--out", str(out)]) == 0
     np.testing.assert_array_equal(np.load(out / "example-query" / "similarity_lens.npy"), golden["sim_matrix"].T)
     np.testing.assert_array_equal(np.load(out / "example-query" / "similarity_lens_sequence_matched.npy"), golden["sim_seq"])
     import json
@@ -344,6 +344,11 @@ def test_evaluate_command_real_data_real_weights(golden, tmp_path):
     r1 = doc["queries"]["example-query"]["methods"]["lens"]["recall_at"]["1"]
     assert 0.535 <= r1 <= 0.697 and abs(r1 - golden["recall_stable_low_index_wins"][0]) < 1e-12
     assert "lower reference index ranks first" in (out / "results.md").read_text()
+    # The batch-1 path, one Speck frame at a time over every query frame in order (the membranes
+    # carried as the authors' code carries them): each frame's best place is the golden matrix's.
+    n_q = golden["sim_matrix"].shape[0]
+    lat = doc["latency"]["lens"]
+    assert lat["windows"] == n_q and lat["hz"] > 0 and lat["top1_as_offline"] == f"{n_q} of {n_q}", lat
     # a model of another size than the data
     assert convert(["lens", str(shared_path("data", "lens_models", "sunset2_LENS_IN49_FN63_DB641.pth")),
                     str(tmp_path / "sun")]) == 0

@@ -149,11 +149,17 @@ def test_lens_rerank_row_end_to_end(tmp_path, weights):
     args = ["evaluate", "--dataset", "generic", "--reference", str(tmp_path / "l.npz"), "--query",
             str(tmp_path / "l.npz"), "--reference-pose", str(tmp_path / "l.csv"), "--query-pose",
             str(tmp_path / "l.csv"), "--tolerance-m", "5", "--weights", str(weights), "--quiet", "--latency-windows",
-            "0", "--top-k", "5", "--lens-epochs", "2", "--out", str(out)]
+            "4", "--top-k", "5", "--lens-epochs", "2", "--out", str(out)]
     for m in ("lens", "lens+rerank", "sad", "sad+rerank"):
         args += ["--method", m]
     assert main(args) == 0
-    doc = json.loads((out / "results.json").read_text())["queries"]["l"]["methods"]
+    full = json.loads((out / "results.json").read_text())
+    doc = full["queries"]["l"]["methods"]
+    # The batch-1 paths on all 4 windows, in order: LENS's membranes then carry from window to
+    # window from zeros exactly as the evaluation's query pass, so every window ranks as offline.
+    for m in ("lens", "lens+rerank", "sad+rerank"):
+        lat = full["latency"][m]
+        assert lat["windows"] == 4 and lat["hz"] > 0 and lat["top1_as_offline"] == "4 of 4", (m, lat)
     lens = np.load(out / "l" / "similarity_lens.npy")
     assert lens.shape == (4, 4) and lens.max() > 0  # the last, partial window is dropped; LENS spiked
     np.testing.assert_array_equal(np.load(out / "l" / "similarity_lens+rerank_before_rerank.npy"), lens)

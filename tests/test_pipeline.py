@@ -36,14 +36,14 @@ def test_eventgem_methods_end_to_end(tmp_path, weights, uniform_traverse):
     assert doc["reference"]["windows"] == 4  # floor(0.25 s / 50 ms) - the partial last window
     _check_figures(tmp_path / "o", doc)
     q = doc["queries"]["a"]
-    for m in ("global", "eventgem", "eventgem-d"):
+    for m in ("global", "eventgem", "eventgem-d", "global+depth"):
         assert q["methods"][m]["recall_at"]["1"] == 1.0  # a traverse against itself
         assert q["methods"][m]["hz_batched"] > 0
         # the batch-1 deploy chain against this run's reference bank, on 2 windows
         assert doc["latency"][m]["windows"] == 2 and doc["summary"][m]["hz_latency"] > 0
-    for m in ("global", "eventgem", "superevent-inliers"):  # each path ranks its windows as the evaluation
+    for m in ("global", "eventgem", "superevent-inliers", "global+depth"):  # each ranks its windows as offline
         assert doc["latency"][m]["top1_as_offline"] == "2 of 2", m
-    assert doc["latency"]["superevent-inliers"]["hz"] > 0 and doc["latency"]["global+depth"]["hz"] is None
+    assert doc["latency"]["superevent-inliers"]["hz"] > 0
     assert set(q["methods"]["eventgem-d"]["stages"]) >= {"representations", "global", "keypoints", "depth",
                                                           "rerank", "depth_rerank"}
     g = np.load(tmp_path / "o" / "a" / "similarity_global.npy")

@@ -32,7 +32,7 @@ def add_arguments(p) -> None:
     p.add_argument("--align", choices=("pose-start", "absolute"), default="pose-start",
                    help="place windows on the pose clock from its first sample (default) or absolutely")
     p.add_argument("--tencode", choices=("eventgem-0.1.0", "paper"), default="eventgem-0.1.0",
-                   help="eventgem-d: Tencode convention for the depth input (default EventGeM 0.1.0's)")
+                   help="eventgem-d, global+depth: Tencode convention for the depth input (default EventGeM 0.1.0's)")
     p.add_argument("--batch-size", type=int, default=32, help="windows per compiled call (default 32)")
     p.add_argument("--out", required=True, metavar="BANK_DIR", help="output bank directory")
     p.add_argument("--overwrite", action="store_true", help="replace an existing BANK_DIR")

@@ -37,8 +37,9 @@ runtime: two rates per method, each named as such.
   Hz (latency, batch 1), results.json latency.NAME: the paper's measure -- one query window at a
     time, its events in memory read once and shared by the stages, timed end to end to the
     final ranking (the file read excluded), compiled once, on --latency-windows windows per query
-    (evenly spaced; the sample is stated); global / eventgem / eventgem-d run the deploy query
-    chain against the reference bank, sad / sparse-event-vpr their own one-window path.
+    (evenly spaced; the sample is stated); global / eventgem / eventgem-d / global+depth run the
+    deploy query chain against the reference bank, every other method its own one-window path
+    (eventvlad: the arriving window completes the triplet of the one before it, which it ranks).
   Hz (batched), queries.QUERY.methods.NAME.hz_batched: offline throughput, query windows / seconds
     of the query-side stages computed in compiled batches (the reference bank is built offline);
     per stage total_s and mean / median / p95 ms over per-window samples (each window's share of

@@ -43,7 +43,8 @@ def add_arguments(p) -> None:
                    help="converted weights root (DIR/ecdpt, DIR/superevent, DIR/depthanyevent as the method needs)")
     p.add_argument("--method", choices=METHODS, default="global",
                    help="query to export: global (descriptor top-k), eventgem (+ keypoint re-rank), "
-                        "eventgem-d (+ depth re-rank) (default global)")
+                        "eventgem-d (+ depth re-rank), global+depth (global + depth re-rank, no keypoints: the authors' "
+                        "--rerank_mode depth) (default global)")
     p.add_argument("--sensor", required=True, metavar="WxH", help="sensor size, e.g. 346x260")
     p.add_argument("--platforms", default="cpu", help="comma-separated lowering targets: cpu,cuda,tpu (default cpu)")
     cap = p.add_mutually_exclusive_group()
@@ -57,7 +58,7 @@ def add_arguments(p) -> None:
                    help="most reference places (default 4096); smaller banks are padded")
     p.add_argument("--top-k", type=int, default=50, help="shortlist / ranked places per window (default 50)")
     p.add_argument("--tencode", choices=("eventgem-0.1.0", "paper"), default="eventgem-0.1.0",
-                   help="eventgem-d: Tencode convention of the depth stage, as build-bank's --tencode "
+                   help="eventgem-d, global+depth: Tencode convention of the depth stage, as build-bank's --tencode "
                         "(default eventgem-0.1.0)")
     p.add_argument("--fused", action="store_true",
                    help="also store the whole query as one function (for localize --timing fused; repeats the weights)")

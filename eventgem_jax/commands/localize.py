@@ -2,18 +2,18 @@
 
 One JSON line per window on stdout, flushed as it is written: ``window``, ``t_start_us``,
 ``place`` (bank index), ``place_t_start_us``, ``position`` (null without a pose track),
-``score`` (cosine similarity for global, 1 - the re-ranked distance for eventgem and
-eventgem-d), ``capacity`` (the event capacity it ran at: the smallest of the artefact's, or of
+``score`` (cosine similarity for global, 1 - the re-ranked distance for eventgem,
+eventgem-d and global+depth), ``capacity`` (the event capacity it ran at: the smallest of the artefact's, or of
 the offline pipeline's buckets for --weights, that holds it), ``latency_ms``; a window above the
 largest capacity C is localised on its latest C events and says so in ``truncated`` ({"events",
 "kept", "rule"}). The last line is ``{"summary": ...}``: per
 stage mean / median / p95 / max in ms, and the windows whose end-to-end time exceeded the
 window length. The stages are read, pad, then with ``--timing stages`` (default) the query's
-own: representations, global, keypoints (eventgem, eventgem-d), depth (eventgem-d), rank, each
+own: representations, global, keypoints (eventgem, eventgem-d), depth (eventgem-d, global+depth), rank, each
 waited for and timed on its own; then query (their sum) and end_to_end. ``--timing fused``
 runs the query as one function (an artefact exported with ``--fused``, or one jit of the whole
 chain with ``--weights``) and reports query only. --weights and --artefact give the same stage
-names. eventgem-d with a recurrent depth model carries its state from window to window,
+names. A depth method with a recurrent depth model carries its state from window to window,
 starting from zeros.
 
 Stream events are lines with an ``event`` key:

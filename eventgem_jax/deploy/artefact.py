@@ -7,7 +7,7 @@ An **artefact** (``eventgem export``, format 3) is a directory::
                                        events, and it holds no weights
     ART/global.jaxexport               the later stages, once each, their weights folded in
     ART/keypoints.jaxexport            as constants: global [-> keypoints [-> depth]] -> rank
-    ART/depth.jaxexport                (keypoints: eventgem, eventgem-d; depth: eventgem-d);
+    ART/depth.jaxexport                (keypoints: eventgem, eventgem-d; depth: eventgem-d, global+depth);
     ART/rank.jaxexport                 their inputs do not depend on the capacity
     ART/query-{C}.jaxexport            with ``--fused`` only: the whole chain as one function
                                        per capacity (each repeats the weights)

@@ -22,7 +22,7 @@ import os
 import numpy as np
 
 from eventgem_jax.checkpoint import weights_fingerprint
-from eventgem_jax.deploy.common import check_method, read_manifest, write_dir_atomic
+from eventgem_jax.deploy.common import DEPTH_METHODS, KEYPOINT_METHODS, check_method, read_manifest, write_dir_atomic
 from eventgem_jax.errors import EventGemError
 from eventgem_jax.evaluation import pipeline as PL
 from eventgem_jax.evaluation.groundtruth import frame_times, positions_at
@@ -71,14 +71,14 @@ def build_bank(source_factory, weights_root, *, method: str = "global", window_k
     arrays = {"descriptors": desc.astype(np.float32), "t_start_us": starts.astype(np.int64),
               "t_end_us": (starts + window_us).astype(np.int64)}
     plain_kw = {**window_kw, "hot_pixels": None}
-    if method in ("eventgem", "eventgem-d"):
+    if method in KEYPOINT_METHODS:
         kps, kstarts = PL.keypoint_sets(source_factory, dirs["superevent"], height=src.height, width=src.width,
                                         window_kw=plain_kw, timer=timer)
         if len(kstarts) != len(starts):
             raise EventGemError(f"{len(kstarts)} keypoint windows but {len(starts)} global windows")
         arrays.update(keypoints=np.asarray(kps.keypoints), kp_descriptors=np.asarray(kps.descriptors),
                       kp_valid=np.asarray(kps.valid))
-    if method == "eventgem-d":
+    if method in DEPTH_METHODS:
         depth = PL.depth_maps(source_factory, dirs["depthanyevent"], window_kw=plain_kw, timer=timer, compat=compat)
         if len(depth) != len(starts):
             raise EventGemError(f"{len(depth)} depth windows but {len(starts)} global windows")
@@ -95,7 +95,7 @@ def build_bank(source_factory, weights_root, *, method: str = "global", window_k
         "window": {"window_us": window_us, "offset_us": window_kw.get("offset_us"),
                    "max_windows": window_kw.get("max_windows"),
                    "hot_pixels": 0 if hp is None else len(hp)},
-        "depth_compat": compat if method == "eventgem-d" else None,
+        "depth_compat": compat if method in DEPTH_METHODS else None,
         "positions": None if pose is None else {"kind": pose.kind, "align": align, "source": pose.source},
         "weights": weights_fingerprint(dirs), "stage_seconds": timer.seconds, **versions(),
     }
@@ -132,10 +132,10 @@ def bank_inputs(bank: Bank, size: int) -> dict:
 
     a = bank.arrays
     out = {"bank": pad(a["descriptors"], np.float32), "bank_valid": np.arange(size) < n}
-    if bank.method in ("eventgem", "eventgem-d"):
+    if bank.method in KEYPOINT_METHODS:
         out.update(bank_keypoints=pad(a["keypoints"], np.float32), bank_kp_descriptors=pad(a["kp_descriptors"], np.float32),
                    bank_kp_valid=pad(a["kp_valid"], bool))
-    if bank.method == "eventgem-d":  # the depth re-rank's reference thumbnails, computed once
+    if bank.method in DEPTH_METHODS:  # the depth re-rank's reference thumbnails, computed once
 
         out["bank_depth_thumbs"] = pad(np.asarray(depth_thumbnails(a["depth"])), np.float32)
     return out
@@ -143,12 +143,12 @@ def bank_inputs(bank: Bank, size: int) -> dict:
 
 def check_compatible(bank: Bank, *, weights: dict, method: str, sensor_hw, what: str,
                      depth_compat: str | None = None) -> None:
-    """Refuses a bank built with other weights, another method, another sensor size or (method
-    eventgem-d) another Tencode convention."""
+    """Refuses a bank built with other weights, another method, another sensor size or (the
+    depth methods) another Tencode convention."""
     m = bank.manifest
     if m["method"] != method:
         raise EventGemError(f"the bank was built for method {m['method']!r} but {what} runs {method!r}")
-    if method == "eventgem-d" and m.get("depth_compat") != depth_compat:
+    if method in DEPTH_METHODS and m.get("depth_compat") != depth_compat:
         raise EventGemError(f"the bank's depth maps use Tencode compat {m.get('depth_compat')!r} but {what} uses "
                             f"{depth_compat!r}; build both with the same --tencode setting")
     if list(m["sensor_hw"]) != list(sensor_hw):

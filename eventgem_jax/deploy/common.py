@@ -14,7 +14,9 @@ from eventgem_jax.errors import EventGemError
 from eventgem_jax.fsutil import atomic_dir, read_json_record
 
 MANIFEST = "manifest.json"
-METHODS = ("global", "eventgem", "eventgem-d")  # the methods a bank and an artefact can serve
+METHODS = ("global", "eventgem", "eventgem-d", "global+depth")  # the methods a bank and an artefact can serve
+KEYPOINT_METHODS = ("eventgem", "eventgem-d")  # those whose bank and query hold SuperEvent keypoints
+DEPTH_METHODS = ("eventgem-d", "global+depth")  # those whose bank and query hold Depth AnyEvent maps
 
 
 def check_method(method: str, allowed=METHODS) -> None:

@@ -3,25 +3,26 @@
 The **query** maps one padded event window and a bank to the window's place ranking:
 
 * window: ``x, y`` int16, ``t`` int32 us since the window start, ``p`` uint8, ``valid`` bool,
-  each ``(capacity,)``; ``t_len`` int32 the window length in us; method eventgem-d with
-  Tencode compat ``eventgem-0.1.0`` (the default) also ``t_norm`` (capacity,) float32, the
+  each ``(capacity,)``; ``t_len`` int32 the window length in us; the depth methods
+  (eventgem-d, global+depth) with Tencode compat ``eventgem-0.1.0`` (the default) also ``t_norm`` (capacity,) float32, the
   events' absolute epoch nanoseconds cast to float32 on the host
   (:func:`eventgem_jax.frames.representations.tencode_compat_times`; 64-bit integers do not fit on
   every device).
-* recurrent state (eventgem-d with a recurrent Depth AnyEvent, RecDAv2): ``depth_state_{i}_h``
+* recurrent state (a depth method with a recurrent Depth AnyEvent, RecDAv2): ``depth_state_{i}_h``
   and ``depth_state_{i}_c``, i = 0..3 (level 4, the coarsest, first), each (1, h', w', 64)
   float32; zeros before the first window; the query returns the next state under the same
   names, and the localiser feeds it back window by window (manifest ``state`` lists them).
 * bank: ``bank`` (N, 384) float32, ``bank_valid`` (N,) bool (rows past the real bank are
   padding and never win); eventgem and eventgem-d also ``bank_keypoints`` (N, k, 2),
-  ``bank_kp_descriptors`` (N, k, 256), ``bank_kp_valid`` (N, k); eventgem-d also
-  ``bank_depth_thumbs`` (N, 28, 28), the bank's depth maps INTER_AREA-resized
+  ``bank_kp_descriptors`` (N, k, 256), ``bank_kp_valid`` (N, k); eventgem-d and
+  global+depth also ``bank_depth_thumbs`` (N, 28, 28), the bank's depth maps INTER_AREA-resized
   (:func:`eventgem_jax.rerank.fusion.depth_thumbnails`), computed once by
   :func:`eventgem_jax.deploy.bank.bank_inputs`.
 * outputs: ``descriptor`` (384,), ``indices`` (top_k,) int32 and ``scores`` (top_k,)
   float32, best first: cosine similarity (``global``, ties to the lowest index as
   ``lax.top_k``) or 1 - the re-ranked distance (``eventgem``: keypoint inliers;
-  ``eventgem-d``: then depth SSIM), as :func:`eventgem_jax.evaluation.pipeline.eventgem_rank` ranks one
+  ``eventgem-d``: then depth SSIM; ``global+depth``: depth SSIM alone, the authors'
+  ``--rerank_mode depth``), as :func:`eventgem_jax.evaluation.pipeline.eventgem_rank` ranks one
   query; plus the next recurrent state.
 
 The stages pass named arrays: ``representations`` (window -> ``ecdpt_input`` (1, 224, 224, 2),
@@ -46,7 +47,7 @@ from flax import nnx
 
 from eventgem_jax.checkpoint import weights_fingerprint
 from eventgem_jax.deploy.artefact import TIMINGS, QueryChain
-from eventgem_jax.deploy.common import check_method
+from eventgem_jax.deploy.common import DEPTH_METHODS, KEYPOINT_METHODS, check_method
 from eventgem_jax.errors import EventGemError
 from eventgem_jax.evaluation import pipeline as PL
 from eventgem_jax.evaluation.methods import method_models
@@ -62,10 +63,12 @@ WINDOW_INPUTS = ("x", "y", "t", "p", "valid", "t_len")
 BANK_INPUTS = {"global": ("bank", "bank_valid"),
                "eventgem": ("bank", "bank_valid", "bank_keypoints", "bank_kp_descriptors", "bank_kp_valid"),
                "eventgem-d": ("bank", "bank_valid", "bank_keypoints", "bank_kp_descriptors", "bank_kp_valid",
-                              "bank_depth_thumbs")}
+                              "bank_depth_thumbs"),
+               "global+depth": ("bank", "bank_valid", "bank_depth_thumbs")}
 STAGES = {"global": ("representations", "global", "rank"),
           "eventgem": ("representations", "global", "keypoints", "rank"),
-          "eventgem-d": ("representations", "global", "keypoints", "depth", "rank")}
+          "eventgem-d": ("representations", "global", "keypoints", "depth", "rank"),
+          "global+depth": ("representations", "global", "depth", "rank")}
 QUERY_OUTPUTS = ("descriptor", "indices", "scores")
 
 
@@ -129,11 +132,11 @@ class QuerySpec:
         for name, shape in zip(self.state_inputs, (s for s in self.state_shapes for _ in "hc")):
             sig[name] = (tuple(shape), "float32")
         sig.update(bank=((bank_size, self.dim), "float32"), bank_valid=((bank_size,), "bool"))
-        if self.method in ("eventgem", "eventgem-d"):
+        if self.method in KEYPOINT_METHODS:
             k, d = self.kp
             sig.update(bank_keypoints=((bank_size, k, 2), "float32"),
                        bank_kp_descriptors=((bank_size, k, d), "float32"), bank_kp_valid=((bank_size, k), "bool"))
-        if self.method == "eventgem-d":
+        if self.method in DEPTH_METHODS:
             s = DEPTH_THUMB
             sig["bank_depth_thumbs"] = ((bank_size, s, s), "float32")
         return sig
@@ -174,8 +177,8 @@ def query_spec(dirs, *, method: str, sensor_hw: tuple[int, int], top_k: int,
     dim = int(e_model.cfg.embed_dim)
     e_def, e_state = nnx.split(e_model)
     window = WINDOW_INPUTS
-    needs_kp = method in ("eventgem", "eventgem-d")
-    needs_depth = method == "eventgem-d"
+    needs_kp = method in KEYPOINT_METHODS
+    needs_depth = method in DEPTH_METHODS
     dspec = depth_spec(compat) if needs_depth else None
     if needs_depth and compat is not None:
         window = window + ("t_norm",)
@@ -248,14 +251,16 @@ def query_spec(dirs, *, method: str, sensor_hw: tuple[int, int], top_k: int,
         sim = jnp.where(bank_valid, sim, -jnp.inf)  # padded bank rows never win
         scores, idx = jax.lax.top_k(sim, top_k)  # the shortlist; ties to the lowest index
         idx = idx.astype(jnp.int32)
-        if not needs_kp:
+        if not (needs_kp or needs_depth):
             return {"indices": idx, "scores": scores}
-        qk, qd, qv, bk, bd, bv = rest[:6]
-        key = jax.random.fold_in(jax.random.key(rank.seed), 0)
-        i2, d2 = RR.rerank_keypoints(key, idx[None], (1.0 - scores)[None], RR.KeypointSet(qk[None], qd[None], qv[None]),
-                                     RR.KeypointSet(bk, bd, bv), config=rcfg)
+        i2, d2 = idx[None], (1.0 - scores)[None]
+        if needs_kp:
+            qk, qd, qv, bk, bd, bv = rest[:6]
+            key = jax.random.fold_in(jax.random.key(rank.seed), 0)
+            i2, d2 = RR.rerank_keypoints(key, i2, d2, RR.KeypointSet(qk[None], qd[None], qv[None]),
+                                         RR.KeypointSet(bk, bd, bv), config=rcfg)
         if needs_depth:
-            dq, thumbs = rest[6:]
+            dq, thumbs = rest[-2:]
             i2, d2 = RR.rerank_depth_thumbs(i2, d2, RR.depth_thumbnails(dq[None], config=dcfg), thumbs, config=dcfg)
         return {"indices": i2[0], "scores": 1.0 - d2[0]}
 

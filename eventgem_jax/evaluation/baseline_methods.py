@@ -170,7 +170,8 @@ def method_e2vid_apgem(ctx: EvalContext) -> MethodResult:
             "e2vid_mode": "grayscale on the evaluation's window grid (see evaluation/reconstruction.py)",
             "stages_are": "query side only"}
     feats = {k: ctx.run.feature_report[k] for k in ("reference/e2vid-apgem", "query/e2vid-apgem")}
-    return MethodResult(sim, query.totals(), per_window=dict(query.per_window), features=feats, info=info)
+    return MethodResult(sim, query.totals(), per_window=dict(query.per_window), features=feats, info=info,
+                        latency={"reference": ref})
 
 
 # e2vid-apgem+rerank comes from register_method's generic NAME+rerank row.
@@ -254,7 +255,8 @@ def method_lens(ctx: EvalContext) -> MethodResult:
     stages = {"representations": t_qry, "features": t_feat, "matching": t_match,
               "reference_representations": t_ref, "training": t_train}
     return MethodResult(counts.T.astype(np.float32), stages, query_stages=("representations", "features", "matching"),
-                        info=info, recall_on=(seq, gt_fn), matrices={"sequence_matched": seq})
+                        info=info, recall_on=(seq, gt_fn), matrices={"sequence_matched": seq},
+                        latency={"model": model})
 
 
 def eventvlad_features(ctx: EvalContext, side: str):
@@ -299,7 +301,8 @@ def method_eventvlad(ctx: EvalContext) -> MethodResult:
             "stages_are": "query side only (the reference bank is built once, offline)"}
     feats = {k: ctx.run.feature_report[k] for k in ("reference/eventvlad", "query/eventvlad")}
     return MethodResult(sim, timer.totals(), per_window=dict(timer.per_window), features=feats, info=info,
-                        excluded_queries=excluded)
+                        excluded_queries=excluded,
+                        latency={"reference": ref["descriptors"], "reference_valid": ref["valid"]})
 
 
 def method_apgem(ctx: EvalContext) -> MethodResult:
@@ -323,4 +326,5 @@ def method_apgem(ctx: EvalContext) -> MethodResult:
     info = {"similarity": "dot product of whitened AP-GeM descriptors of the images",
             "images": "each at its own size (no resize), gray replicated to RGB, alpha dropped",
             "stages_are": "query side only"}
-    return MethodResult(sim, query.totals(), per_window=dict(query.per_window), info=info)
+    return MethodResult(sim, query.totals(), per_window=dict(query.per_window), info=info,
+                        latency={"reference": descs[0]})

@@ -234,6 +234,9 @@ class MethodResult:
       ``gt_fn(gt)``, which returns the derived ground truth or (it, a description recorded in
       results.json). LENS: its sequence-matched matrix against the sliced, dilated ground truth;
       sparse-event-vpr: its own matrix against Event-LAB's metrics-step ground truth.
+    latency: what the method's batch-1 latency path (:mod:`eventgem_jax.evaluation.latency_paths`)
+      needs that the feature cache does not hold (e.g. the reference descriptors, a trained LENS
+      model); not saved.
     """
 
     similarity: np.ndarray
@@ -246,6 +249,7 @@ class MethodResult:
     features: dict = dataclasses.field(default_factory=dict)
     excluded_queries: tuple = ()
     recall_on: tuple | None = None
+    latency: dict = dataclasses.field(default_factory=dict)
 
 
 def needs_events(ctx, name):

@@ -65,7 +65,7 @@ def e2vid_apgem_descriptors(source_factory, e2vid_dir, apgem_dir, *, window_kw: 
     return out["desc"], out["t_start_us"]
 
 
-def _rgb8(image: np.ndarray, where) -> np.ndarray:
+def rgb8(image: np.ndarray, where) -> np.ndarray:
     """(H, W) gray or (H, W, 3) RGB uint8 -> (H, W, 3) uint8 (gray replicated, as ``PIL.convert("RGB")``)."""
     if image.dtype != np.uint8:
         raise EventGemError(f"{where}: a {image.dtype} image; AP-GeM takes 8-bit images (save the frames as "
@@ -90,7 +90,7 @@ def apgem_image_descriptors(images, apgem_dir, *, timer: Timed, batch_size: int 
     if not len(images):
         raise EventGemError("no images to describe: the traverse is empty")
     names = list(files) if len(files) == len(images) else [f"image {i}" for i in range(len(images))]
-    rgb = [_rgb8(im, f) for im, f in zip(images, names)]
+    rgb = [rgb8(im, f) for im, f in zip(images, names)]
     (net, white), _ = apgem.load(apgem_dir)
     groups: dict[tuple, list[int]] = {}
     for i, im in enumerate(rgb):

@@ -23,9 +23,16 @@ What the authors' code does, reproduced here (``shared/golden/lens/README.md``):
 * The trained thresholds (``*.thr``) are kept in the model but unused at inference, as there.
 
 Layout: weights are stored as NNX ``Linear`` kernels (in, out); rasters and currents are
-(steps, neurons). The per-step currents are one matmul over all steps of a block of frames
+(steps, neurons). The per-step currents are one product over all steps of a block of frames
 (the inputs of a layer do not depend on its state), and the three IAF layers are ``lax.scan``
 recurrences over the concatenated steps of the block, so the state flows from frame to frame.
+
+The currents are summed in torch's order (:func:`torch_order_currents`): a spike lands on the
+threshold's side its current's last bit puts it, so spike-exact parity needs the reference's
+float32 sums, not merely close ones. The golden run's GEMM adds the K products of each current
+in order, one rounding each (checked: all 150,000 recorded currents bit-identical), whereas
+XLA:CPU's dot blocks the sum by the machine's vector width (on an AVX2-only CPU 6,698 of them
+differ by an ulp and a spike moves by a step). ``exact_order=False`` uses the dot (faster).
 """
 
 from __future__ import annotations
@@ -43,7 +50,8 @@ from flax import nnx
 from eventgem_jax.errors import EventGemError
 
 __all__ = ["MODEL_NAME", "Lens", "LensConfig", "from_params", "iaf_scan", "input_intensity",
-           "load", "noise_matrix", "param_shapes", "run", "spike_counts", "subsample_index"]
+           "load", "noise_matrix", "param_shapes", "rounded", "run", "spike_counts", "subsample_index",
+           "torch_order_currents"]
 
 MODEL_NAME = "lens"
 THRESHOLD = 1.0   # sinabs IAFSqueeze spike_threshold
@@ -225,8 +233,31 @@ def iaf_scan(currents: jax.Array, v0: jax.Array, reset: jax.Array | None = None)
     return s, v
 
 
-@functools.partial(jax.jit, static_argnames=("reset_state", "with_spikes"))
-def spike_counts(w1, w2, intensity, noise, state, *, reset_state: bool = False, with_spikes: bool = False):
+def rounded(p: jax.Array, zero: jax.Array) -> jax.Array:
+    """``p`` as a stored float32, so that no later add is fused with the multiply that made it.
+
+    XLA:CPU contracts ``a + b * c`` into one FMA (a single rounding), where torch rounds the
+    product first. An OR with a traced zero (opaque to the compiler) leaves the bits unchanged
+    and keeps the product a separate, rounded value.
+    """
+    return jax.lax.bitcast_convert_type(jax.lax.bitcast_convert_type(p, jnp.uint32) | zero, jnp.float32)
+
+
+def torch_order_currents(spikes: jax.Array, wt: jax.Array, zero: jax.Array) -> jax.Array:
+    """``spikes @ wt`` ((m, K) @ (K, n)) summed as the golden run's torch GEMM sums it: for each
+    output, the K products in order, each rounded, each add rounded (a rolled ``lax.scan`` over
+    K, which XLA does not re-associate; ``zero``: a traced uint32 0, see :func:`rounded`)."""
+
+    def step(acc, xs):
+        s_k, w_k = xs
+        return acc + rounded(s_k[:, None] * w_k[None, :], zero), None
+
+    acc, _ = jax.lax.scan(step, jnp.zeros((spikes.shape[0], wt.shape[1]), jnp.float32), (spikes.T, wt))
+    return acc
+
+
+def spike_counts(w1, w2, intensity, noise, state, *, reset_state: bool = False, with_spikes: bool = False,
+                 exact_order: bool = True):
     """LENS on a block of frames, membranes carried through the block.
 
     Args:
@@ -235,6 +266,8 @@ def spike_counts(w1, w2, intensity, noise, state, *, reset_state: bool = False, 
       noise: (T, IN) the shared uniform matrix (:func:`noise_matrix`).
       state: the three membranes before the first frame.
       reset_state: zero the membranes at the start of every frame.
+      exact_order: sum the currents in torch's order (:func:`torch_order_currents`, spike-exact
+        parity on any CPU); False: one dot each (faster, an ulp away on some machines).
       with_spikes: also return the per-step input raster and feature / output spikes and currents.
 
     Returns:
@@ -243,15 +276,27 @@ def spike_counts(w1, w2, intensity, noise, state, *, reset_state: bool = False, 
       ``with_spikes``, ``raster`` (n, T, IN), ``feature_spikes`` (n, T, FN), ``output_spikes``
       (n, T, DB), ``feature_current`` (n, T, FN), ``output_current`` (n, T, DB).
     """
+    return _spike_counts(w1, w2, intensity, noise, state, jnp.zeros((), jnp.uint32), reset_state=reset_state,
+                         with_spikes=with_spikes, exact_order=exact_order)
+
+
+@functools.partial(jax.jit, static_argnames=("reset_state", "with_spikes", "exact_order"))
+def _spike_counts(w1, w2, intensity, noise, state, zero, *, reset_state: bool, with_spikes: bool, exact_order: bool):
     n, n_in = intensity.shape
     t = noise.shape[0]
     raster = (noise[None, :, :] < intensity[:, None, :]).astype(jnp.float32).reshape(n * t, n_in)
     reset = (jnp.arange(n * t) % t == 0) if reset_state else None
     v1, v2, v3 = state
     s1, v1 = iaf_scan(raster, v1, reset)
-    i2 = jnp.dot(s1, w1.T, precision=jax.lax.Precision.HIGHEST)
+
+    def currents(s, w):
+        if exact_order:
+            return torch_order_currents(s, w.T, zero)
+        return jnp.dot(s, w.T, precision=jax.lax.Precision.HIGHEST)
+
+    i2 = currents(s1, w1)
     s2, v2 = iaf_scan(i2, v2, reset)
-    i3 = jnp.dot(s2, w2.T, precision=jax.lax.Precision.HIGHEST)
+    i3 = currents(s2, w2)
     s3, v3 = iaf_scan(i3, v3, reset)
     out = {"counts": s3.reshape(n, t, -1).sum(axis=1), "state": (v1, v2, v3)}
     if with_spikes:

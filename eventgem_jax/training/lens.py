@@ -45,7 +45,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from eventgem_jax.errors import EventGemError
-from eventgem_jax.models.lens import LensConfig, subsample_index
+from eventgem_jax.models.lens import LensConfig, rounded, subsample_index
 
 __all__ = ["LensTrainConfig", "feature_outputs", "init_layer", "layer_consts", "layer_schedule", "params_from_layers",
            "rounded", "run_layer_steps", "sample_orders", "torch_sse_matvec", "train", "training_inputs"]
@@ -76,16 +76,6 @@ class LensTrainConfig:
 
 
 # --------------------------------------------------------------------------- arithmetic
-
-
-def rounded(p: jax.Array, zero: jax.Array) -> jax.Array:
-    """``p`` as a stored float32, so that no later add is fused with the multiply that made it.
-
-    XLA:CPU contracts ``a + b * c`` into one FMA (a single rounding), where torch rounds the
-    product first. An OR with a traced zero (opaque to the compiler) leaves the bits unchanged
-    and keeps the product a separate, rounded value.
-    """
-    return jax.lax.bitcast_convert_type(jax.lax.bitcast_convert_type(p, jnp.uint32) | zero, jnp.float32)
 
 
 def torch_sse_matvec(w: jax.Array, x: jax.Array, zero: jax.Array | None = None) -> jax.Array:

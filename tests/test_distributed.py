@@ -239,10 +239,16 @@ def test_describe_keypoints_and_depth_over_two_processes(tmp_path):
                          depth_config=DepthAnyEventConfig(input_size_height=28, input_size_width=28))
     for cmd, weights in (("describe", w / "ecdpt"), ("keypoints", w / "superevent"), ("depth", w / "ff" / "depthanyevent")):
         argv = [cmd, str(tmp_path / "a.npz"), "--weights", str(weights), "--batch-size", "2", "--quiet"]
-        assert main([*argv, "--out", str(tmp_path / f"{cmd}-one.npz")]) == 0
-        res = _wait(_launch([*argv, "--out", str(tmp_path / f"{cmd}-two.npz")]))
+        png = (lambda run: ["--png", str(tmp_path / f"{cmd}-png-{run}")]) if cmd != "describe" else (lambda run: [])
+        assert main([*argv, *png("one"), "--out", str(tmp_path / f"{cmd}-one.npz")]) == 0
+        res = _wait(_launch([*argv, *png("two"), "--out", str(tmp_path / f"{cmd}-two.npz")]))
         assert [r[0] for r in res] == [0, 0], [r[2][-2000:] for r in res]
         with np.load(tmp_path / f"{cmd}-one.npz") as a, np.load(tmp_path / f"{cmd}-two.npz") as b:
             assert sorted(a.files) == sorted(b.files) and len(a["t_start_us"]) == 4
             for k in a.files:
                 np.testing.assert_array_equal(b[k], a[k], err_msg=f"{cmd}: {k}")
+        if cmd != "describe":  # the pictures: the same 4 files, byte for byte (keypoints: 2 from each process)
+            one, two = (sorted((tmp_path / f"{cmd}-png-{run}").glob("*.png")) for run in ("one", "two"))
+            assert [p.name for p in one] == [p.name for p in two] and len(one) == 4, (one, two)
+            for p, q in zip(one, two):
+                assert p.read_bytes() == q.read_bytes(), p.name

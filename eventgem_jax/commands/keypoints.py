@@ -60,7 +60,8 @@ def add_arguments(p) -> None:
     add_source_arguments(p)
     p.add_argument("--batch-size", type=int, default=16, help="windows per compiled call (default 16)")
     p.add_argument("--out", required=True, help="output .npz")
-    p.add_argument("--png", metavar="DIR", default=None, help="also draw the keypoints over each MCTS into DIR")
+    p.add_argument("--png", metavar="DIR", default=None, help="also draw the keypoints over each MCTS into DIR "
+                   "(keypoints_NNNNNN.png by window; in a run of several processes each writes its own windows')")
     p.add_argument("--quiet", action="store_true", help="no progress or summary")
     add_distributed_arguments(p)
 
@@ -186,12 +187,9 @@ def run(args) -> int:
         raise EventGemError(f"--batch-size must be positive, got {args.batch_size}")
     if args.top_k is not None and args.top_k <= 0:
         raise EventGemError(f"--top-k must be positive, got {args.top_k}")
-    if args.png and cluster.count > 1:
-        raise EventGemError("--png draws each window where it is computed, and only process 0 writes in a run of "
-                            "several processes: draw the pictures in a one-process run")
     model, _ = S.load(args.weights)
     multiple = model.cfg.input_multiple
-    if args.png:
+    if args.png:  # several processes: each draws its own windows (distinct names), as cache chunks are written
         os.makedirs(args.png, exist_ok=True)
     extractors, parts, ts, te, n, first = {}, [], [], [], 0, [0]
     for frames, t0, t1, off in frame_batches(args, multiple, cluster, first):

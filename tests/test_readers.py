@@ -245,3 +245,65 @@ def test_streaming_holds_one_window_not_the_file(tmp_path):
     assert report.events_read == n
     assert peak < file_bytes / 4, f"peak {peak / 1e6:.1f} MB for a {file_bytes / 1e6:.0f} MB stream"
     assert held < 12_000
+
+
+def _gappy(n=6000, seed=1, t0=1_587_452_582_350_000):
+    """Events over 10 windows of 50 ms with no events in windows 3 and 4 (a gap at a share's start)."""
+    d = synthetic(n, seed, t0)
+    d["t"] = np.sort(np.random.default_rng(seed).integers(t0, t0 + 500_000, n)).astype(np.int64)
+    keep = (d["t"] < t0 + 150_000) | (d["t"] >= t0 + 250_000)
+    return {k: v[keep] for k, v in d.items()}
+
+
+@pytest.mark.parametrize("fmt", ["hdf5", "npy"])
+def test_skipped_windows_are_not_read_from_a_seekable_file(tmp_path, fmt):
+    from eventgem_jax.frames.build import RepresentationSpec, iter_frames
+
+    d = _gappy()
+    t_ns = d["t"] * 1000 + 417  # sub-us digits: the seek compares floored microseconds, as the windowing
+    if fmt == "hdf5":
+        path = tmp_path / "a.h5"
+        with h5py.File(path, "w") as f:
+            for k in "xyp":
+                f.create_dataset(f"events/{k}", data=d[k])
+            f.create_dataset("events/t", data=t_ns)
+    else:
+        path = tmp_path / "a.npy"
+        rec = np.zeros(len(d["t"]), dtype=[("t", "<i8"), ("x", "<u2"), ("y", "<u2"), ("p", "u1")])
+        for k in "xyp":
+            rec[k] = d[k]
+        rec["t"] = d["t"]  # npy: microseconds
+        np.save(path, rec)
+    # the reference: the same events in an npz, which is read in order only (cut, not seeked)
+    np.savez(tmp_path / "a.npz", x=d["x"], y=d["y"], t=d["t"], p=d["p"], sensor_hw=np.array([260, 346]))
+    src = open_events(path, sensor_hw=(260, 346))
+    ref = open_events(tmp_path / "a.npz")
+    assert src.seekable and not ref.seekable
+    t_us = d["t"]
+    for target in (t_us[0] - 1, t_us[0], t_us[1000] + 1, d["t"][0] + 200_000, t_us[-1], t_us[-1] + 1):
+        assert src.seek_time(int(target)) == int(np.searchsorted(t_us, target, side="left")), target
+    spec = RepresentationSpec(kind="histogram")
+    hot = np.array([[int(d["x"][0]), int(d["y"][0])]])
+    for skip, max_windows, offset in ((0, None, None), (1, None, None), (3, None, None), (4, 6, None), (5, None, None),
+                                      (6, 6, None), (2, None, int(t_us[0]) - 20_000), (9, None, None), (12, None, None)):
+        kw = dict(window_us=50_000, offset_us=offset, max_windows=max_windows, hot_pixels=hot, batch_size=2,
+                  skip_windows=skip)
+        starts = []
+        orig = src.chunks
+        src.chunks = lambda *a, **k: (starts.append(k.get("start", 0)), orig(*a, **k))[1]
+        try:
+            got = list(iter_frames(src, spec, **kw))
+        finally:
+            src.chunks = orig
+        want = list(iter_frames(ref, spec, **kw))
+        assert [b.t_start_us.tolist() for b in got] == [b.t_start_us.tolist() for b in want], (skip, max_windows)
+        n = 9 if offset is None else 10  # 500 ms of events, the partial last window dropped
+        assert sum(len(b.t_start_us) for b in got) == max(0, min(n, max_windows or n) - skip), (skip, max_windows)
+        for a, b in zip(got, want):
+            np.testing.assert_array_equal(a.frames, b.frames)
+            np.testing.assert_array_equal(a.t_end_us, b.t_end_us)
+        if skip and (max_windows is None or skip < max_windows):
+            origin = t_us[0] if offset is None else offset
+            assert starts == [int(np.searchsorted(t_us, origin + skip * 50_000))], (skip, starts)
+    with pytest.raises(EventGemError, match="read in order only"):
+        next(ref.chunks(100, start=5))

@@ -116,6 +116,7 @@ class EventSource:
 
     format = "?"
     live = False  # a live stream (NetworkSource) is read once, as it arrives
+    seekable = False  # events can be read from any index (HDF5, npy): :meth:`seek_time`, ``chunks(start=...)``
 
     def __init__(self, path, *, sensor_hw=None, time_unit="auto"):
         self.path = os.fspath(path)
@@ -127,9 +128,29 @@ class EventSource:
         self.height = self.width = None
         self.time_unit = None
 
-    # Subclasses implement _raw_chunks(chunk) -> iterator of (x, y, t, p) raw arrays.
-    def _raw_chunks(self, chunk: int):
+    # Subclasses implement _raw_chunks(chunk, start) -> iterator of (x, y, t, p) raw arrays from
+    # event ``start`` on (start > 0 only where seekable), and, where seekable, _t_us_at(i).
+    def _raw_chunks(self, chunk: int, start: int = 0):
         raise NotImplementedError
+
+    def _t_us_at(self, i: int) -> int:
+        raise NotImplementedError
+
+    def seek_time(self, t_us: int) -> int:
+        """The index of the first event at or after ``t_us`` (us), by binary search over the
+        file's timestamps (about log2(n) single reads); only where :attr:`seekable`. The
+        windowing requires time-ordered files, and every event is still read, and its order
+        checked, by whichever window share it falls in."""
+        if not self.seekable:
+            raise EventGemError(f"{self.path}: {self.format} files are read in order only (no seeking)")
+        lo, hi = 0, int(self.num_events or 0)
+        while lo < hi:
+            mid = (lo + hi) // 2
+            if self._t_us_at(mid) < t_us:
+                lo = mid + 1
+            else:
+                hi = mid
+        return lo
 
     def _resolve_sensor(self, from_file):
         hw = self._sensor_hw_arg or from_file
@@ -159,11 +180,14 @@ class EventSource:
         else:
             self.time_unit = detect_time_unit(sample, default_int_unit)
 
-    def chunks(self, chunk_size: int = DEFAULT_CHUNK) -> Iterator[Events]:
-        """Yields the file's events in order, at most ``chunk_size`` per chunk."""
+    def chunks(self, chunk_size: int = DEFAULT_CHUNK, *, start: int = 0) -> Iterator[Events]:
+        """Yields the file's events in order, at most ``chunk_size`` per chunk, from event
+        ``start`` on (``start`` > 0 only where :attr:`seekable`)."""
         if chunk_size <= 0:
             raise EventGemError(f"chunk_size must be positive, got {chunk_size}")
-        for x, y, t, p in self._raw_chunks(chunk_size):
+        if start and not self.seekable:
+            raise EventGemError(f"{self.path}: {self.format} files are read in order only (no seeking)")
+        for x, y, t, p in (self._raw_chunks(chunk_size, start) if start else self._raw_chunks(chunk_size)):
             yield make_events(x, y, t, p, height=self.height, width=self.width, time_unit=self.time_unit)
 
     def time_range(self) -> tuple[int, int] | None:
@@ -277,8 +301,13 @@ class NpySource(EventSource):
         t = self._arr[self._fields["t"]]
         return tuple(int(to_microseconds(np.asarray(t[i:i + 1]), self.time_unit)[0]) for i in (0, len(t) - 1))
 
-    def _raw_chunks(self, chunk):
-        for i in range(0, len(self._arr), chunk):
+    seekable = True
+
+    def _t_us_at(self, i):
+        return int(to_microseconds(np.asarray(self._arr[self._fields["t"]][i:i + 1]), self.time_unit)[0])
+
+    def _raw_chunks(self, chunk, start=0):
+        for i in range(start, len(self._arr), chunk):
             part = self._arr[i:i + chunk]
             yield tuple(np.asarray(part[self._fields[f]]) for f in ("x", "y", "t", "p"))
 
@@ -336,8 +365,13 @@ class Hdf5Source(EventSource):
         return tuple(int(to_microseconds(self._read(t, i, i + 1), self.time_unit)[0])
                      for i in (0, self.num_events - 1))
 
-    def _raw_chunks(self, chunk):
-        for i in range(0, self.num_events, chunk):
+    seekable = True
+
+    def _t_us_at(self, i):
+        return int(to_microseconds(self._read(self._ds["t"], i, i + 1), self.time_unit)[0])
+
+    def _raw_chunks(self, chunk, start=0):
+        for i in range(start, self.num_events, chunk):
             j = min(i + chunk, self.num_events)
             yield tuple(self._read(self._ds[f], i, j) for f in ("x", "y", "t", "p"))
 

@@ -154,9 +154,12 @@ def iter_frames(source, spec: RepresentationSpec, *, window_us: int | None = 50_
     padded to one bucketed capacity (the last batch with empty windows, whose frames are
     dropped) and computed by one compiled call.
 
-    ``skip_windows``: the first N windows are cut from the stream exactly as before (same
-    starts, same filtering, ``max_windows`` still counts them) but no representation is built
-    for them and they are not yielded: the first batch starts at window N (resuming a cache).
+    ``skip_windows``: the first N windows are left out (same starts, same filtering,
+    ``max_windows`` still counts them): no representation is built for them and they are not
+    yielded, so the first batch starts at window N (resuming a cache, or a process's share of
+    a distributed run). A seekable source (HDF5, npy) with time windows starts reading at
+    window N's start time (:meth:`~eventgem_jax.events.readers.EventSource.seek_time`), so
+    the skipped windows' events are not even read; other sources cut them from the stream.
     Refused for the ``history`` MCTS, whose frames depend on every earlier window.
 
     ``device``: keep each batch's frames on the device as a ``jax.Array`` (computed, not
@@ -171,10 +174,22 @@ def iter_frames(source, spec: RepresentationSpec, *, window_us: int | None = 50_
                             "stamps of every earlier window")
     report = report if report is not None else FilterReport()
     height, width = source.height, source.width
-    first_t = []
+    first_t, start_index, first_window = [], 0, 0
+    bar_kw = dict(initial=skip_windows, total_max=max_windows, offset_us=offset_us)
+    seek = bool(skip_windows) and events_per_window is None and getattr(source, "seekable", False) \
+        and bool(source.num_events)
+    if seek:  # read from the first kept window's start: window 0 starts at offset_us or the first event
+        first_t.append(source.time_range()[0])
+        offset_us = first_t[0] if offset_us is None else int(offset_us)
+        start_index = source.seek_time(offset_us + skip_windows * int(window_us))
+        first_window, skip_windows = skip_windows, 0
+        if max_windows is not None:
+            max_windows -= first_window
+            if max_windows <= 0:
+                return
 
     def chunks():
-        for c in source.chunks(chunk_size):
+        for c in source.chunks(chunk_size, start=start_index) if start_index else source.chunks(chunk_size):
             if not first_t and len(c):
                 first_t.append(int(c.t[0]))
             yield c
@@ -184,15 +199,15 @@ def iter_frames(source, spec: RepresentationSpec, *, window_us: int | None = 50_
                                 hot_pixels=hot_pixels, report=report)
     else:
         windows = time_windows(chunks(), window_us=window_us, offset_us=offset_us, max_windows=max_windows,
-                               hot_pixels=hot_pixels, report=report)
+                               hot_pixels=hot_pixels, report=report, first_window=first_window)
     fn = _compiled(spec, height, width)
     stamps = jnp.zeros((R.mcts_rows(height, spec.mcts), width, 2), jnp.float32)
     bar = None
     if progress:
 
-        bar = tqdm(total=expected_windows(source, window_us=window_us, offset_us=offset_us,
-                                          events_per_window=events_per_window, max_windows=max_windows),
-                   initial=skip_windows, unit="win", desc=f"{spec.kind}", leave=False, dynamic_ncols=True)
+        bar = tqdm(total=expected_windows(source, window_us=window_us, offset_us=bar_kw["offset_us"],
+                                          events_per_window=events_per_window, max_windows=bar_kw["total_max"]),
+                   initial=bar_kw["initial"], unit="win", desc=f"{spec.kind}", leave=False, dynamic_ncols=True)
     try:
         batch: list[Window] = []
         skipped = 0

@@ -130,6 +130,7 @@ def time_windows(
     max_windows: int | None = None,
     hot_pixels=None,
     report: FilterReport | None = None,
+    first_window: int = 0,
 ) -> Iterator[Window]:
     """Non-overlapping time windows over a stream of event chunks (Event-LAB convention).
 
@@ -140,19 +141,24 @@ def time_windows(
       max_windows: stop after this many windows.
       hot_pixels: (n, 2) (x, y) pixels whose events are removed (reported).
       report: a :class:`FilterReport` to fill in.
+      first_window: the chunks start at window ``first_window``'s start time (a seeking
+        reader's, ``offset_us`` given): windows are numbered from it, ``max_windows`` counts
+        from it.
     """
     window_us = int(window_us)
     if window_us <= 0:
         raise EventGemError(f"window length must be positive, got {window_us} us")
     if max_windows is not None and max_windows <= 0:
         raise EventGemError(f"max_windows must be positive, got {max_windows}")
+    if first_window and offset_us is None:
+        raise EventGemError("first_window needs offset_us (the start of window 0)")
     report = report if report is not None else FilterReport()
-    windows = _time_windows(chunks, window_us, offset_us, hot_pixels, report)
+    windows = _time_windows(chunks, window_us, offset_us, hot_pixels, report, int(first_window))
     return windows if max_windows is None else itertools.islice(windows, max_windows)
 
 
-def _time_windows(chunks, window_us, start, hot_pixels, report):
-    filt, hw, cur, buf = None, None, 0, []
+def _time_windows(chunks, window_us, start, hot_pixels, report, first=0):
+    filt, hw, cur, buf = None, None, first, []
     report.start_us = start
     try:
         for raw in chunks:

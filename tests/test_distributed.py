@@ -228,6 +228,17 @@ def test_train_gem_data_parallel_over_two_processes(tmp_path):
     assert not (tmp_path / "two" / "log.jsonl").read_text().count("\n") > 3  # one writer
 
 
+def _as_hdf5(npz, out):
+    """The npz recording's events in the Brisbane HDF5 layout (ns timestamps, sensor attributes)."""
+    import h5py
+
+    with np.load(npz) as d, h5py.File(out, "w") as f:
+        for k in "xyp":
+            f.create_dataset(f"events/{k}", data=d[k])
+        f.create_dataset("events/t", data=d["t"].astype(np.int64) * 1000)
+        f["events"].attrs["height"], f["events"].attrs["width"] = int(d["sensor_hw"][0]), int(d["sensor_hw"][1])
+
+
 @pytest.mark.slow
 def test_describe_keypoints_and_depth_over_two_processes(tmp_path):
     from eventgem_jax.events.synthetic import write_uniform_events
@@ -247,6 +258,13 @@ def test_describe_keypoints_and_depth_over_two_processes(tmp_path):
             assert sorted(a.files) == sorted(b.files) and len(a["t_start_us"]) == 4
             for k in a.files:
                 np.testing.assert_array_equal(b[k], a[k], err_msg=f"{cmd}: {k}")
+        if cmd == "describe":  # an HDF5 copy: process 1 seeks to its share's start instead of reading from 0
+            _as_hdf5(tmp_path / "a.npz", tmp_path / "a.h5")
+            res = _wait(_launch([cmd, str(tmp_path / "a.h5"), *argv[2:], "--out", str(tmp_path / "describe-h5.npz")]))
+            assert [r[0] for r in res] == [0, 0], [r[2][-2000:] for r in res]
+            with np.load(tmp_path / "describe-one.npz") as a, np.load(tmp_path / "describe-h5.npz") as b:
+                for k in a.files:
+                    np.testing.assert_array_equal(b[k], a[k], err_msg=f"hdf5: {k}")
         if cmd != "describe":  # the pictures: the same 4 files, byte for byte (keypoints: 2 from each process)
             one, two = (sorted((tmp_path / f"{cmd}-png-{run}").glob("*.png")) for run in ("one", "two"))
             assert [p.name for p in one] == [p.name for p in two] and len(one) == 4, (one, two)

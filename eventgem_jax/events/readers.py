@@ -51,27 +51,12 @@ FIELD_ALIASES = {
     "p": ("p", "ps", "polarity", "polarities", "pol"),
 }
 
-_EXTENSIONS = {
-    ".npz": "npz",
-    ".npy": "npy",
-    ".h5": "hdf5",
-    ".hdf5": "hdf5",
-    ".hdf": "hdf5",
-    ".aedat4": "aedat4",
-    ".raw": "evt2",
-    ".txt": "text",
-}
+_EXTENSIONS = {".npz": "npz", ".npy": "npy", ".h5": "hdf5", ".hdf5": "hdf5", ".hdf": "hdf5", ".aedat4": "aedat4",
+               ".raw": "evt2", ".txt": "text"}
 
 # Prophesee EVT 2.0 headers often omit the geometry; the HAL plugin names the sensor.
-_PROPHESEE_PLUGIN_HW = {
-    "gen3": (480, 640),
-    "gen31": (480, 640),
-    "gen4": (720, 1280),
-    "gen41": (720, 1280),
-    "imx636": (720, 1280),
-    "imx8": (320, 320),
-    "genx320": (320, 320),
-}
+_PROPHESEE_PLUGIN_HW = {"gen3": (480, 640), "gen31": (480, 640), "gen4": (720, 1280), "gen41": (720, 1280),
+                        "imx636": (720, 1280), "imx8": (320, 320), "genx320": (320, 320)}
 
 
 def _fail(path, msg: str) -> EventGemError:

@@ -71,9 +71,10 @@ def main(argv=None):
         import torch
 
         sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", ".."))
-        from transformers import DepthAnythingConfig, DepthAnythingForDepthEstimation, Dinov2Config
+        from weights_convert.torch_setup import stub_torchvision_ops
 
-        import tests.conftest  # noqa: F401 - torchvision stub ops, as in the tests
+        stub_torchvision_ops()  # before transformers imports torchvision (the project's one way)
+        from transformers import DepthAnythingConfig, DepthAnythingForDepthEstimation, Dinov2Config
 
         torch.set_num_threads(args.threads)
         cfg = DepthAnythingConfig(

@@ -1,8 +1,10 @@
-"""The package's shape (issue 15's rules): modules small enough to read in one sitting, and
-every ``__all__`` name defined (``from module import *`` never raises)."""
+"""The package's shape (issue 15's rules): modules small enough to read in one sitting, every
+``__all__`` name defined (``from module import *`` never raises), no import cycle between the
+package's modules, and its imports at the top of the files (optional dependencies excepted)."""
 
 from __future__ import annotations
 
+import ast
 import importlib
 import pathlib
 import pkgutil
@@ -28,3 +30,69 @@ def test_every_all_entry_exists():
         mod = importlib.import_module(info.name)
         missing += [f"{info.name}.{n}" for n in getattr(mod, "__all__", ()) if not hasattr(mod, n)]
     assert not missing
+
+
+# Imported where they are used, because the package does not require them (pyproject extras).
+OPTIONAL = {"pyarrow", "dv_processing", "torch"}
+
+
+def _modules():
+    """{dotted name: parsed module} for every file of the package."""
+    out = {}
+    for p in sorted((ROOT / "eventgem_jax").rglob("*.py")):
+        parts = list(p.relative_to(ROOT).with_suffix("").parts)
+        if parts[-1] == "__init__":
+            parts = parts[:-1]
+        out[".".join(parts)] = (p, ast.parse(p.read_text()))
+    return out
+
+
+def _imported(node, package):
+    """The dotted names an Import / ImportFrom node brings in (relative ones resolved)."""
+    if isinstance(node, ast.Import):
+        return [a.name for a in node.names]
+    base = node.module or ""
+    if node.level:
+        up = package.split(".")[: len(package.split(".")) - node.level + 1]
+        base = ".".join(up + ([node.module] if node.module else []))
+    return [base] + [f"{base}.{a.name}" for a in node.names]
+
+
+def test_no_import_cycle_between_modules():
+    mods = _modules()
+    graph = {}
+    for name, (path, tree) in mods.items():
+        package = name if path.name == "__init__.py" else name.rpartition(".")[0]
+        deps = set()
+        for node in ast.walk(tree):
+            if isinstance(node, (ast.Import, ast.ImportFrom)):
+                deps |= {d for d in _imported(node, package) if d in mods and d != name}
+        graph[name] = deps
+    state, cycles = {}, []
+
+    def visit(u, path):
+        state[u] = "open"
+        for v in sorted(graph[u]):
+            if state.get(v) == "open":
+                cycles.append(path[path.index(v):] + [v])
+            elif v not in state:
+                visit(v, path + [v])
+        state[u] = "done"
+
+    for name in sorted(graph):
+        if name not in state:
+            visit(name, [name])
+    assert not cycles, "import cycles: " + "; ".join(" -> ".join(c) for c in cycles)
+
+
+def test_imports_at_the_top_of_each_module():
+    inner = []
+    for name, (path, tree) in _modules().items():
+        bodies = (ast.FunctionDef, ast.AsyncFunctionDef, ast.ClassDef)
+        top = {id(n) for stmt in tree.body if not isinstance(stmt, bodies) for n in ast.walk(stmt)}
+        for node in ast.walk(tree):
+            if isinstance(node, (ast.Import, ast.ImportFrom)) and id(node) not in top:
+                roots = {n.split(".")[0] for n in _imported(node, name)}
+                if not roots <= OPTIONAL:
+                    inner.append(f"{path.relative_to(ROOT)}:{node.lineno}")
+    assert not inner, f"imports inside functions or classes: {inner}"

@@ -47,6 +47,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import nnx
 
+from eventgem_jax.checkpoint import load_weights, read_meta
 from eventgem_jax.errors import EventGemError
 
 __all__ = ["MODEL_NAME", "Lens", "LensConfig", "from_params", "iaf_scan", "input_intensity",
@@ -141,8 +142,6 @@ def from_params(params: dict, cfg: LensConfig) -> Lens:
 
 def load(directory) -> tuple[Lens, dict]:
     """Loads a LENS model written by ``python -m weights_convert lens`` or ``eventgem train-lens``."""
-    from eventgem_jax.checkpoint import load_weights, read_meta
-
     meta = read_meta(directory)
     if meta.get("model") != MODEL_NAME:
         raise EventGemError(f"{directory}: holds weights for model {meta.get('model')!r}, not {MODEL_NAME!r}")

@@ -20,12 +20,15 @@ everything returned here is refs x queries, as :mod:`eventgem_jax.evaluation.met
 from __future__ import annotations
 
 import functools
+import hashlib
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+from flax import nnx
 from scipy.ndimage import binary_dilation
 
+from eventgem_jax.checkpoint import save_weights
 from eventgem_jax.errors import EventGemError
 from eventgem_jax.models import lens as L
 from eventgem_jax.training import lens as T
@@ -97,8 +100,6 @@ def recall_tie_band(similarity, gt, ks=(1, 5, 10)) -> dict:
 
 
 def frames_sha256(frames) -> str:
-    import hashlib
-
     f = np.ascontiguousarray(frames)
     return hashlib.sha256(str(f.shape).encode() + f.tobytes()).hexdigest()
 
@@ -122,8 +123,6 @@ def train_model(frames, *, seed: int = 0, dims: int = 10, feature_multiplier: fl
     Architecture as the authors' ``main.py`` derives it: ``IN = dims**2``,
     ``FN = int(IN * feature_multiplier)``, ``DB = n``.
     """
-    import jax
-
     frames = np.asarray(frames)
     cfg = L.LensConfig(n_input=dims * dims, n_feature=int(dims * dims * feature_multiplier),
                        n_places=len(frames), timebin=timebin)
@@ -136,11 +135,6 @@ def train_model(frames, *, seed: int = 0, dims: int = 10, feature_multiplier: fl
 def save_model(directory, model: L.Lens, *, source: str, source_sha256: str | None = None,
                overwrite: bool = False) -> None:
     """Writes a model as a weights folder that :func:`eventgem_jax.models.lens.load` reads."""
-    import jax
-    from flax import nnx
-
-    from eventgem_jax.checkpoint import save_weights
-
     params = jax.tree.map(np.asarray, nnx.state(model, nnx.Param).to_pure_dict())
     save_weights(directory, params, model=L.MODEL_NAME, config=model.cfg.to_dict(), source=source,
                  source_sha256=source_sha256, overwrite=overwrite)

@@ -27,6 +27,7 @@ import dataclasses
 import functools
 import math
 
+import cv2
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -211,8 +212,6 @@ def merge_color(gray: np.ndarray, half: np.ndarray) -> np.ndarray:
     dy 1; BGR = [B, addWeighted(G, .5, W, .5), R]; the LAB L plane is replaced by the
     grayscale reconstruction and converted back (OpenCV's 8-bit LAB), as the reference does.
     """
-    import cv2
-
     up = {name: cv2.resize(np.ascontiguousarray(half[i]), dsize=None, fx=2, fy=2, interpolation=cv2.INTER_LINEAR)
           for i, name in enumerate(HALF_SLICES)}
     up["B"] = shift_image(up["B"], 1, 1)

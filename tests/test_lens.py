@@ -90,21 +90,39 @@ def test_reset_state_option_changes_counts_as_the_readme_says(golden):
 
 
 @pytest.mark.slow
-def test_state_carries_across_blocks():
-    """Blocks of frames give the same counts as one block: the state flows across calls."""
-    rng = np.random.default_rng(0)
-    cfg = L.LensConfig(n_input=16, n_feature=24, n_places=8, timebin=20)
-    model = L.Lens(cfg)
+@pytest.mark.parametrize("reset_state", [False, True])
+def test_state_carries_across_blocks(reset_state):
+    """Blocks of frames give the same counts and final membranes as one block, bit for bit: the
+    state flows across calls, and the masked frames that pad a short last block (7 frames in
+    blocks of 3 -> 3, 3, 1 + 2 padding) change nothing. A second traverse continued from the
+    returned state sees it too."""
     import jax.numpy as jnp
     from flax import nnx
 
+    rng = np.random.default_rng(0)
+    cfg = L.LensConfig(n_input=16, n_feature=24, n_places=8, timebin=20, reset_state=reset_state)
+    model = L.Lens(cfg)
     nnx.update(model, {"feature_layer": {"w": {"kernel": jnp.asarray(rng.normal(0, 0.5, (16, 24)), jnp.float32)}},
                        "output_layer": {"w": {"kernel": jnp.asarray(rng.normal(0, 0.5, (24, 8)), jnp.float32)}}})
-    frames = rng.integers(0, 256, (7, 12, 12), dtype=np.uint8)
-    one, _ = L.run(model, frames, block=64)
-    parts, _ = L.run(model, frames, block=3)
-    np.testing.assert_array_equal(one, parts)
+    frames = rng.integers(0, 256, (11, 12, 12), dtype=np.uint8)
+    one, one_state = L.run(model, frames, block=64)
+    for block in (3, 2):
+        parts, state = L.run(model, frames[:7], block=block)
+        rest, rest_state = L.run(model, frames[7:], state=state, block=block)
+        np.testing.assert_array_equal(np.concatenate([parts, rest]), one)
+        for a, b in zip(rest_state, one_state):
+            np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
     assert one.sum() > 0
+    # The padding frames are masked, whatever they hold: here three real, bright frames.
+    x = jnp.asarray(L.input_intensity(frames, cfg.dims))
+    noise = jnp.asarray(L.noise_matrix(cfg.timebin, 12, cfg.dims, cfg.noise_seed))
+    w1, w2 = model.weights()
+    alone = L.spike_counts(w1, w2, x[:4], noise, L.zero_state(cfg), reset_state=reset_state)
+    padded = L.spike_counts(w1, w2, x[:7], noise, L.zero_state(cfg), reset_state=reset_state, n_valid=4)
+    np.testing.assert_array_equal(np.asarray(padded["counts"][:4]), np.asarray(alone["counts"]))
+    assert float(np.abs(np.asarray(padded["counts"][4:])).sum()) == 0.0
+    for a, b in zip(padded["state"], alone["state"]):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
 
 
 @pytest.mark.golden

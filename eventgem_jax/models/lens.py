@@ -209,26 +209,34 @@ def _iaf_step(v, i):
     return v, s
 
 
-def iaf_scan(currents: jax.Array, v0: jax.Array, reset: jax.Array | None = None) -> tuple[jax.Array, jax.Array]:
+def iaf_scan(currents: jax.Array, v0: jax.Array, reset: jax.Array | None = None,
+             keep: jax.Array | None = None) -> tuple[jax.Array, jax.Array]:
     """sinabs IAF (MultiSpike, MembraneSubtract, min_v_mem -1) over steps.
 
     Args:
       currents: (steps, n) input currents.
       v0: (n,) membrane before the first step.
       reset: optional (steps,) bool; where True the membrane is zeroed before that step.
+      keep: optional (steps,) bool; where False the step is padding: the membrane is left as it
+        was and no spike is emitted (a zero-current step is not an identity: the min_v_mem clamp
+        rounds the membrane).
 
     Returns:
       (spikes (steps, n) float32 counts, final membrane (n,)).
     """
-    if reset is None:
+    if reset is None and keep is None:
         v, s = jax.lax.scan(_iaf_step, v0, currents)
         return s, v
+    steps = currents.shape[0]
+    reset = jnp.zeros(steps, bool) if reset is None else reset
+    keep = jnp.ones(steps, bool) if keep is None else keep
 
     def step(v, xs):
-        i, r = xs
-        return _iaf_step(jnp.where(r, jnp.zeros_like(v), v), i)
+        i, r, k = xs
+        v_new, s = _iaf_step(jnp.where(r, jnp.zeros_like(v), v), i)
+        return jnp.where(k, v_new, v), jnp.where(k, s, jnp.zeros_like(s))
 
-    v, s = jax.lax.scan(step, v0, (currents, reset))
+    v, s = jax.lax.scan(step, v0, (currents, reset, keep))
     return s, v
 
 
@@ -256,7 +264,7 @@ def torch_order_currents(spikes: jax.Array, wt: jax.Array, zero: jax.Array) -> j
 
 
 def spike_counts(w1, w2, intensity, noise, state, *, reset_state: bool = False, with_spikes: bool = False,
-                 exact_order: bool = True):
+                 exact_order: bool = True, n_valid: int | None = None):
     """LENS on a block of frames, membranes carried through the block.
 
     Args:
@@ -268,6 +276,8 @@ def spike_counts(w1, w2, intensity, noise, state, *, reset_state: bool = False, 
       exact_order: sum the currents in torch's order (:func:`torch_order_currents`, spike-exact
         parity on any CPU); False: one dot each (faster, an ulp away on some machines).
       with_spikes: also return the per-step input raster and feature / output spikes and currents.
+      n_valid: only the first ``n_valid`` frames are real, the rest pad the block to a shape
+        already compiled: their steps leave the membranes as they were and count no spike.
 
     Returns:
       dict with ``counts`` (n, DB) float32 output spike counts (the similarity row of each frame
@@ -275,18 +285,21 @@ def spike_counts(w1, w2, intensity, noise, state, *, reset_state: bool = False, 
       ``with_spikes``, ``raster`` (n, T, IN), ``feature_spikes`` (n, T, FN), ``output_spikes``
       (n, T, DB), ``feature_current`` (n, T, FN), ``output_current`` (n, T, DB).
     """
-    return _spike_counts(w1, w2, intensity, noise, state, jnp.zeros((), jnp.uint32), reset_state=reset_state,
+    valid = None if n_valid is None else jnp.asarray(n_valid, jnp.int32)
+    return _spike_counts(w1, w2, intensity, noise, state, jnp.zeros((), jnp.uint32), valid, reset_state=reset_state,
                          with_spikes=with_spikes, exact_order=exact_order)
 
 
 @functools.partial(jax.jit, static_argnames=("reset_state", "with_spikes", "exact_order"))
-def _spike_counts(w1, w2, intensity, noise, state, zero, *, reset_state: bool, with_spikes: bool, exact_order: bool):
+def _spike_counts(w1, w2, intensity, noise, state, zero, n_valid, *, reset_state: bool, with_spikes: bool,
+                  exact_order: bool):
     n, n_in = intensity.shape
     t = noise.shape[0]
     raster = (noise[None, :, :] < intensity[:, None, :]).astype(jnp.float32).reshape(n * t, n_in)
     reset = (jnp.arange(n * t) % t == 0) if reset_state else None
+    keep = None if n_valid is None else jnp.arange(n * t) < n_valid * t
     v1, v2, v3 = state
-    s1, v1 = iaf_scan(raster, v1, reset)
+    s1, v1 = iaf_scan(raster, v1, reset, keep)
 
     def currents(s, w):
         if exact_order:
@@ -294,9 +307,9 @@ def _spike_counts(w1, w2, intensity, noise, state, zero, *, reset_state: bool, w
         return jnp.dot(s, w.T, precision=jax.lax.Precision.HIGHEST)
 
     i2 = currents(s1, w1)
-    s2, v2 = iaf_scan(i2, v2, reset)
+    s2, v2 = iaf_scan(i2, v2, reset, keep)
     i3 = currents(s2, w2)
-    s3, v3 = iaf_scan(i3, v3, reset)
+    s3, v3 = iaf_scan(i3, v3, reset, keep)
     out = {"counts": s3.reshape(n, t, -1).sum(axis=1), "state": (v1, v2, v3)}
     if with_spikes:
         out.update(raster=raster.reshape(n, t, n_in), feature_spikes=s2.reshape(n, t, -1),
@@ -308,9 +321,10 @@ def _spike_counts(w1, w2, intensity, noise, state, zero, *, reset_state: bool, w
 def run(model: Lens, frames, *, state=None, block: int = 64, progress=None) -> tuple[np.ndarray, tuple]:
     """Similarity rows of square uint8 frames (n, roi, roi) against the model's places.
 
-    Frames are processed in order, in blocks of ``block`` (the membranes flow across blocks
-    exactly as across frames). Returns ``(counts (n, DB) float32, state)``; pass the state back
-    to continue a traverse.
+    Frames are processed in order, in equal blocks of at most ``block`` frames (the membranes
+    flow across blocks exactly as across frames); a short last block is padded to the others'
+    size with masked frames, so a traverse compiles one block shape. Returns ``(counts (n, DB)
+    float32, state)``; pass the state back to continue a traverse.
     """
     cfg = model.cfg
     frames = np.asarray(frames)
@@ -322,11 +336,17 @@ def run(model: Lens, frames, *, state=None, block: int = 64, progress=None) -> t
     noise = jnp.asarray(noise_matrix(cfg.timebin, frames.shape[1], cfg.dims, cfg.noise_seed))
     w1, w2 = model.weights()
     state = zero_state(cfg) if state is None else state
+    size = math.ceil(len(x) / math.ceil(len(x) / block))  # equal blocks of at most `block`
     rows = []
-    for a in range(0, len(x), block):
-        out = spike_counts(w1, w2, jnp.asarray(x[a:a + block]), noise, state, reset_state=cfg.reset_state)
+    for a in range(0, len(x), size):
+        xb = x[a:a + size]
+        m = len(xb)
+        pad = None if m == size else np.zeros((size - m, xb.shape[1]), xb.dtype)
+        xb = xb if pad is None else np.concatenate([xb, pad])
+        out = spike_counts(w1, w2, jnp.asarray(xb), noise, state, reset_state=cfg.reset_state,
+                           n_valid=None if pad is None else m)
         state = out["state"]
-        rows.append(np.asarray(out["counts"]))
+        rows.append(np.asarray(out["counts"])[:m])
         if progress is not None:
-            progress(len(rows[-1]))
+            progress(m)
     return np.concatenate(rows), state

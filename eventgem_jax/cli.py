@@ -36,7 +36,11 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv=None) -> int:
     parser = build_parser()
+    argv = sys.argv[1:] if argv is None else list(argv)
     args = parser.parse_args(argv)
+    if distributed.wants_supervisor(args):  # one process of several: its work runs in a watched child
+        return distributed.supervise(argv, args)
+    distributed.die_with_parent()
     try:
         rc = args.func(args)
         distributed.finish()  # a run of several processes: leave it together

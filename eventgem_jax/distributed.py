@@ -21,19 +21,25 @@ What the processes share is small and explicit (the rest of the package asks
 Faults: the runtime is started with ``jax_enable_recoverability`` and a heartbeat timeout
 (``--peer-timeout``), so a collective whose peer died raises here instead of aborting the
 process; it becomes :class:`PeerLost`, which names the processes the coordinator no longer
-sees. A process that loses the coordinator (process 0) itself is ended by JAX's runtime
-(its log says the leader died). Either way the run exits non-zero within about the timeout,
-and since only process 0 writes outputs, and only at the end (atomically), nothing
-half-written is left; the feature cache keeps what was finished, so a rerun resumes.
+sees. A process that loses the coordinator (process 0) itself is aborted by JAX's runtime
+from C++ (no exception reaches Python); so each process of a multi-process run works in a child
+that :func:`supervise` watches, and the parent turns that abort into one line naming the lost
+coordinator. Either way the run exits non-zero within about the timeout, and since only
+process 0 writes outputs, and only at the end (atomically), nothing half-written is left; the
+feature cache keeps what was finished, so a rerun resumes.
 """
 
 from __future__ import annotations
 
 import contextlib
+import ctypes
 import dataclasses
 import io
 import os
+import signal
 import socket
+import subprocess
+import sys
 import time
 
 import jax
@@ -44,6 +50,7 @@ from jax.experimental import multihost_utils
 from eventgem_jax.errors import EventGemError
 
 DEFAULT_PEER_TIMEOUT_S = 120
+SUPERVISED_ENV = "EVENTGEM_SUPERVISED"  # set in the child a supervisor runs (see supervise)
 _PIECE = 1 << 26  # bytes per collective in gather_arrays: bounds the extra memory of a gather
 
 
@@ -113,6 +120,74 @@ def environment_names_a_job(environ=os.environ) -> bool:
         or many("OMPI_COMM_WORLD_SIZE")
 
 
+def wants_supervisor(args, environ=os.environ) -> bool:
+    """Whether the parsed command is one process of a multi-process run (complete explicit
+    options, ``--distributed`` or a job in the environment) not yet running under
+    :func:`supervise`. Incomplete options are left to :func:`initialize` to refuse."""
+    if environ.get(SUPERVISED_ENV) or not hasattr(args, "peer_timeout"):
+        return False
+    n = args.num_processes
+    explicit = args.coordinator is not None and n is not None and args.process_id is not None
+    return (explicit and n > 1) or bool(args.distributed) or environment_names_a_job(environ)
+
+
+def supervise(argv: list[str], args) -> int:
+    """Runs this process's part of a multi-process run (``eventgem ARGV``) in a child and waits.
+
+    Why: when the coordinator (process 0) dies, JAX's runtime aborts every other process from
+    C++ (a fatal log, then SIGABRT; ``jax.distributed.initialize`` takes no callback for it).
+    The parent starts no JAX backend; it passes the child's exit status through, and turns a
+    death by signal into one line that names the lost coordinator. The child inherits the
+    terminal (progress bars, logs), dies with its parent (:func:`die_with_parent`), and gets the
+    SIGTERM / SIGHUP a scheduler sends the parent; a terminal's Ctrl-C reaches both, so the
+    parent ignores SIGINT and the child stops as a lone process would.
+    """
+    env = {**os.environ, SUPERVISED_ENV: str(os.getpid())}
+    child = subprocess.Popen([sys.executable, "-m", "eventgem_jax.cli", *argv], env=env)
+    forwarded = []
+
+    def forward(sig, _frame):
+        forwarded.append(sig)
+        child.send_signal(sig)
+
+    saved = {sig: signal.signal(sig, forward) for sig in (signal.SIGTERM, signal.SIGHUP)}
+    saved[signal.SIGINT] = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        rc = child.wait()
+    finally:
+        for sig, handler in saved.items():
+            signal.signal(sig, handler)
+    if rc >= 0:
+        return rc
+    sig = signal.Signals(-rc)
+    if sig in forwarded or sig == signal.SIGINT:
+        return 128 + sig.value  # stopped from outside, as asked
+    who = (f"process {args.process_id} of {args.num_processes}" if args.process_id is not None
+           else "this process of the run")
+    address = args.coordinator or os.environ.get("JAX_COORDINATOR_ADDRESS")
+    if address and args.process_id != 0 and _connect_error(address) is not None:
+        why = f"the coordinator (process 0) at {address} is gone"
+    else:
+        why = "see the log above (JAX's runtime aborts a process it finds in a broken run)"
+    print(f"eventgem: error: {who} stopped ({sig.name}): {why}; no results were written "
+          f"(the feature cache keeps the finished chunks: a rerun resumes)", file=sys.stderr)
+    return 1
+
+
+def die_with_parent(environ=os.environ) -> None:
+    """In a supervised child: be killed when the supervisor dies (Linux ``PR_SET_PDEATHSIG``;
+    elsewhere a no-op), so that killing a run's process ends its work too."""
+    parent = environ.get(SUPERVISED_ENV, "")
+    if not parent.isdigit() or not sys.platform.startswith("linux"):
+        return
+    try:
+        ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGKILL)  # 1: PR_SET_PDEATHSIG
+    except (OSError, AttributeError):
+        return
+    if os.getppid() != int(parent):  # the supervisor died before the line above
+        os._exit(128 + signal.SIGKILL.value)
+
+
 def initialize(*, coordinator: str | None = None, num_processes: int | None = None, process_id: int | None = None,
                auto: bool = False, timeout_s: int = DEFAULT_PEER_TIMEOUT_S) -> Cluster:
     """Joins the run the options or the environment describe (see the module docstring);
@@ -156,17 +231,22 @@ def _wait_for_coordinator(address: str, timeout_s: int) -> None:
     """Waits until ``HOST:PORT`` accepts connections. JAX's client aborts the whole process
     (a fatal log, no exception) when it cannot register with the coordinator, so a process
     other than 0 checks first and fails with a clear error instead."""
-    host, _, port = address.rpartition(":")
     deadline = time.monotonic() + timeout_s
-    while True:
-        try:
-            with socket.create_connection((host.strip("[]"), int(port)), timeout=2):
-                return
-        except (OSError, ValueError) as exc:
-            if time.monotonic() >= deadline:
-                raise EventGemError(f"cannot join the distributed run at {address} within {timeout_s} s: "
-                                    f"the coordinator (process 0) does not answer ({exc})") from None
+    while (refused := _connect_error(address)) is not None:
+        if time.monotonic() >= deadline:
+            raise EventGemError(f"cannot join the distributed run at {address} within {timeout_s} s: "
+                                f"the coordinator (process 0) does not answer ({refused})")
         time.sleep(0.5)
+
+
+def _connect_error(address: str) -> str | None:
+    """None if ``HOST:PORT`` accepts a connection, else why not."""
+    host, _, port = address.rpartition(":")
+    try:
+        with socket.create_connection((host.strip("[]"), int(port)), timeout=2):
+            return None
+    except (OSError, ValueError) as exc:
+        return str(exc) or type(exc).__name__
 
 
 def _client():
@@ -181,9 +261,14 @@ def _lost(what: str, exc: Exception) -> PeerLost:
         live = set(_client().get_live_nodes(list(range(cl.count))))
         dead = [i for i in range(cl.count) if i not in live]
     except Exception:  # noqa: BLE001 - the coordinator itself may be gone
-        dead = []
-    who = (f"process{'es' if len(dead) > 1 else ''} {', '.join(map(str, dead))} of {cl.count} "
-           f"{'are' if len(dead) > 1 else 'is'} gone") if dead else "a peer process died or is unreachable"
+        dead = None
+    if dead is None and cl.index != 0:
+        who = "the coordinator (process 0) does not answer"
+    elif dead:
+        who = (f"process{'es' if len(dead) > 1 else ''} {', '.join(map(str, dead))} of {cl.count} "
+               f"{'are' if len(dead) > 1 else 'is'} gone")
+    else:
+        who = "a peer process died or is unreachable"
     return PeerLost(f"process {cl.index}: {what} failed: {who} ({str(exc).splitlines()[0][:200]})")
 
 

@@ -10,6 +10,7 @@ process whole query batches with the keys one process uses, so results are compa
 
 from __future__ import annotations
 
+import argparse
 import json
 import os
 import pathlib
@@ -24,7 +25,7 @@ import pytest
 from conftest import write_generic_recording
 
 from eventgem_jax.cli import main
-from eventgem_jax.distributed import Cluster
+from eventgem_jax.distributed import Cluster, wants_supervisor
 from eventgem_jax.evaluation.feature_cache import StageCache
 from eventgem_jax.evaluation.pipeline import write_random_weights
 from eventgem_jax.events import synthetic as S
@@ -107,6 +108,34 @@ def test_shares_tile_the_windows():
             assert max(e - s for (s, _), e in zip(shares, ends)) - min(e - s for (s, _), e in zip(shares, ends)) <= 1
 
 
+def test_which_runs_work_under_a_supervisor():
+    def ns(**kw):
+        return argparse.Namespace(**{"coordinator": None, "num_processes": None, "process_id": None,
+                                     "distributed": False, "peer_timeout": 120, **kw})
+
+    assert not wants_supervisor(ns(), environ={})  # one process
+    assert wants_supervisor(ns(coordinator="h:1", num_processes=2, process_id=1), environ={})
+    assert wants_supervisor(ns(coordinator="h:1", num_processes=2, process_id=0), environ={})
+    assert not wants_supervisor(ns(coordinator="h:1", num_processes=1, process_id=0), environ={})
+    assert not wants_supervisor(ns(coordinator="h:1"), environ={})  # incomplete: initialize refuses it
+    assert wants_supervisor(ns(distributed=True), environ={})
+    assert wants_supervisor(ns(), environ={"SLURM_NTASKS": "4"})
+    assert not wants_supervisor(ns(distributed=True), environ={"EVENTGEM_SUPERVISED": "4242"})  # the child
+    assert not wants_supervisor(argparse.Namespace(command="info"), environ={})  # no distributed options
+
+
+def test_the_supervising_parent_starts_no_jax_backend():
+    """The parent of a supervised process parses its command and waits: it must not claim the
+    devices (on a TPU or GPU host the child needs them), so building the parser and deciding
+    to supervise start no backend."""
+    code = ("from eventgem_jax import cli, distributed; from jax._src import xla_bridge as xb; "
+            "a = cli.build_parser().parse_args(['evaluate', '--dataset', 'generic', '--reference', 'a', '--query', 'b', "
+            "'--method', 'sad', '--out', 'o', '--coordinator', 'h:1', '--num-processes', '2', '--process-id', '1']); "
+            "print(distributed.wants_supervisor(a, environ={}), sorted(xb._backends))")
+    p = subprocess.run([sys.executable, "-c", code], cwd=REPO, capture_output=True, text=True, timeout=120)
+    assert p.returncode == 0 and p.stdout.split() == ["True", "[]"], (p.stdout, p.stderr[-2000:])
+
+
 def test_a_share_never_touches_another_share_of_the_cache(tmp_path):
     sc = StageCache(tmp_path, "global", {"x": 1})
     sc.begin()
@@ -180,6 +209,30 @@ def test_a_killed_process_ends_the_run_and_a_rerun_resumes(demo, one_process, tm
     doc = json.loads((out / "results.json").read_text())
     got = {v["cache"] for q in doc["queries"].values() for m in q["methods"].values() for v in m["features"].values()}
     assert "hit" in got or any(s.startswith("resumed") for s in got)
+
+
+@pytest.mark.slow
+def test_a_killed_coordinator_ends_the_others_with_one_clear_line(demo, tmp_path):
+    """Process 0 (the coordinator) killed mid-run: JAX's runtime aborts the other processes from
+    C++; their supervisor (distributed.supervise) reports it as one line naming process 0, and
+    the killed process's worker died with its parent (else the coordinator would still answer)."""
+    out, cache = tmp_path / "res", tmp_path / "cache"
+    procs = _launch(_evaluate_argv(demo, out, cache))
+    deadline = time.monotonic() + 300
+    while time.monotonic() < deadline and procs[0].poll() is None:
+        if list(cache.glob("keypoints/*/chunk-*.npz")):
+            break
+        time.sleep(0.2)
+    assert procs[0].poll() is None, procs[0].communicate()[1][-2000:]
+    procs[0].send_signal(signal.SIGKILL)
+    t0 = time.monotonic()
+    rc, _, err = _wait(procs[1:], timeout=120)[0]
+    procs[0].wait()
+    assert rc != 0 and time.monotonic() - t0 < 90, err[-2000:]
+    last = err.strip().splitlines()[-1]
+    assert last.startswith("eventgem: error: process 1") and "coordinator (process 0)" in last, err[-2000:]
+    assert "is gone" in last or "does not answer" in last, last
+    assert not out.exists() and not list(tmp_path.glob(".res*"))
 
 
 @pytest.mark.slow

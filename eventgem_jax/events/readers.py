@@ -177,8 +177,10 @@ class EventSource:
 
     def time_range(self) -> tuple[int, int] | None:
         """(first, last) timestamp in us when the format can tell without decoding the
-        whole file (HDF5, npy), else None. Used for progress bars."""
-        return None
+        whole file (the seekable ones: HDF5, npy), else None. Used for progress bars and seeks."""
+        if not self.seekable or not self.num_events:
+            return None
+        return self._t_us_at(0), self._t_us_at(self.num_events - 1)
 
     def read_all(self) -> Events:
         """The whole file as one :class:`Events` (for small files and tests)."""
@@ -280,12 +282,6 @@ class NpySource(EventSource):
         self._resolve_time_unit(np.asarray(self._arr[self._fields["t"]][:1]), "us")
         self._resolve_sensor(None)
 
-    def time_range(self):
-        if not self.num_events:
-            return None
-        t = self._arr[self._fields["t"]]
-        return tuple(int(to_microseconds(np.asarray(t[i:i + 1]), self.time_unit)[0]) for i in (0, len(t) - 1))
-
     seekable = True
 
     def _t_us_at(self, i):
@@ -342,13 +338,6 @@ class Hdf5Source(EventSource):
             return ds[i:j]
         except (OSError, RuntimeError, ValueError) as exc:
             raise _fail(self.path, f"cannot read dataset {ds.name} ({exc}); the file may be truncated") from None
-
-    def time_range(self):
-        if not self.num_events:
-            return None
-        t = self._ds["t"]
-        return tuple(int(to_microseconds(self._read(t, i, i + 1), self.time_unit)[0])
-                     for i in (0, self.num_events - 1))
 
     seekable = True
 

@@ -57,6 +57,22 @@ def _counts_fn(height: int, width: int):
     return counts
 
 
+def _ranking(scores):
+    """``run(inputs)``: the best reference by ``scores(inputs)`` (the window's (R,) similarity
+    column), which it keeps as ``run.scores`` for the method's ``+rerank`` row."""
+
+    def run(inputs):
+        return int(np.argmax(scores(inputs)))
+
+    run.scores = scores
+    return run
+
+
+def _sensor_hw(ctx) -> tuple[int, int]:
+    src = ctx.query.traverse.open_events()
+    return src.height, src.width
+
+
 def _baseline(name):
     def make(ctx, res, cfg):
         frames = ctx.query.traverse.frames is not None
@@ -77,8 +93,7 @@ def _baseline(name):
             scores = lambda f: score(f)  # noqa: E731
             prepare = lambda w, cap: np.asarray(w, np.float32)  # noqa: E731
         else:
-            src = ctx.query.traverse.open_events()
-            counts = _counts_fn(src.height, src.width)
+            counts = _counts_fn(*_sensor_hw(ctx))
 
             def scores(win):
                 ev = win["events"]
@@ -86,10 +101,7 @@ def _baseline(name):
 
             prepare = _event_inputs
 
-        def run(inputs):
-            return int(np.argmax(scores(inputs)))
-
-        run.scores = scores  # the (R,) similarity, for the +rerank row's path
+        run = _ranking(scores)
         if name == "sparse-event-vpr" and res.info.get("seq_len", 1) > 1:
             run.not_comparable = "the path times the single-frame match; the evaluation's is sequence-matched"
         return prepare, run
@@ -109,11 +121,10 @@ def _network(name):
             arrays["depth"], _ = M.depth_features(ctx, "reference")
         n_ref = len(ref)
         bank = {k: jax.device_put(v) for k, v in bank_inputs(Bank({"method": name}, arrays), n_ref).items()}
-        src = ctx.query.traverse.open_events()
         compat = None if cfg.tencode == "paper" else "eventgem-0.1.0"
         rank = dataclasses.replace(M.rank_config(ctx), top_k=min(cfg.top_k, n_ref))
         spec = query_spec(weights_dirs(cfg.weights, M.method_models(name)), method=name,
-                          sensor_hw=(src.height, src.width), top_k=rank.top_k, compat=compat, rank=rank)
+                          sensor_hw=_sensor_hw(ctx), top_k=rank.top_k, compat=compat, rank=rank)
         state_sig = {k: (tuple(s), "float32")
                      for k, s in zip(spec.state_inputs, (s for s in spec.state_shapes for _ in "hc"))}
         chain = QueryChain([(s.name, jax.jit(s.fn), s.inputs) for s in spec.stages], method=name,
@@ -150,8 +161,7 @@ def _event_inputs(w, cap) -> dict:
 def _keypoints_fn(ctx):
     """``fn(inputs) -> KeypointSet`` of (1, k, ...) arrays: one window's SuperEvent keypoints as
     the offline stage computes them (the KEYPOINT_SPEC MCTS, cropped, -> SuperEvent -> top-k)."""
-    src = ctx.query.traverse.open_events()
-    h, w, cfg = src.height, src.width, KEYPOINT_SPEC.mcts
+    (h, w), cfg = _sensor_hw(ctx), KEYPOINT_SPEC.mcts
     top, left, _, _ = R.crop_offsets(R.mcts_rows(h, cfg), w, cfg.crop_multiple)
     ex = KeypointExtractor(superevent.load(ctx.run.weights["superevent"])[0], offset=(top, left))
     mcts = jax.jit(lambda x, y, t, p, valid, t_len: R.mcts(x, y, t, p, valid, t_end=t_len, height=h, width=w,
@@ -231,11 +241,6 @@ def _rerank(base):
     return make
 
 
-def _sensor_hw(ctx) -> tuple[int, int]:
-    src = ctx.query.traverse.open_events()
-    return src.height, src.width
-
-
 def _eventvlad(ctx, res, cfg):
     """The arriving window's polarity frame and denoiser input, the triplet it completes (the
     two before it held from their own arrival) through the denoiser, VGG16 and NetVLAD, the dot
@@ -260,10 +265,8 @@ def _eventvlad(ctx, res, cfg):
         col[~ref_valid] = col[ref_valid].min() - 1.0
         return col
 
-    def run(inputs):
-        return int(np.argmax(scores(inputs)))
-
-    run.scores, run.hold, run.history, run.describes = scores, hold, 2, -1
+    run = _ranking(scores)
+    run.hold, run.history, run.describes = hold, 2, -1
     return _event_inputs, run
 
 
@@ -281,10 +284,7 @@ def _e2vid_apgem(ctx, res, cfg):
         out, state[0] = REC.reconstruct_voxels(model, vox(inputs["events"]), state[0])
         return ref @ apgem.describe(net, white, REC.frames_from_outputs(out))[0]
 
-    def run(inputs):
-        return int(np.argmax(scores(inputs)))
-
-    run.scores = scores
+    run = _ranking(scores)
     run.reset = lambda: state.__setitem__(0, REC.initial_state(model, h, w))
     return _event_inputs, run
 
@@ -336,10 +336,7 @@ def _lens(ctx, res, cfg):
         state[0] = out["state"]
         return np.asarray(out["counts"])[0]
 
-    def run(inputs):
-        return int(np.argmax(scores(inputs)))
-
-    run.scores = scores
+    run = _ranking(scores)
     run.reset = lambda: state.__setitem__(0, lens_model.zero_state(mcfg))
     return prepare, run
 

@@ -341,10 +341,10 @@ def run(model: Lens, frames, *, state=None, block: int = 64, progress=None) -> t
     for a in range(0, len(x), size):
         xb = x[a:a + size]
         m = len(xb)
-        pad = None if m == size else np.zeros((size - m, xb.shape[1]), xb.dtype)
-        xb = xb if pad is None else np.concatenate([xb, pad])
+        if m < size:  # the short last block, padded to the compiled shape with masked frames
+            xb = np.concatenate([xb, np.zeros((size - m, xb.shape[1]), xb.dtype)])
         out = spike_counts(w1, w2, jnp.asarray(xb), noise, state, reset_state=cfg.reset_state,
-                           n_valid=None if pad is None else m)
+                           n_valid=m if m < size else None)
         state = out["state"]
         rows.append(np.asarray(out["counts"])[:m])
         if progress is not None:

@@ -48,7 +48,7 @@ from eventgem_jax.errors import EventGemError
 from eventgem_jax.models.lens import LensConfig, rounded, subsample_index
 
 __all__ = ["LensTrainConfig", "feature_outputs", "init_layer", "layer_consts", "layer_schedule", "params_from_layers",
-           "rounded", "run_layer_steps", "sample_orders", "torch_sse_matvec", "train", "training_inputs"]
+           "run_layer_steps", "sample_orders", "torch_sse_matvec", "train", "training_inputs"]
 
 F32 = np.float32
 

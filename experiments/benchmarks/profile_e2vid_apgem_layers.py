@@ -23,11 +23,11 @@ import collections
 import json
 import os
 import platform
-import time
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+from bench_e2vid_apgem import timed  # the sibling benchmark's warm-up-then-time helper
 from flax import nnx
 
 from weights_convert.torch_setup import stub_torchvision_ops
@@ -112,16 +112,6 @@ def torch_op(key, extra, a, b):
                              groups=extra["groups"])), None
 
 
-def best(fn, repeats):
-    fn()
-    out = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        out.append(time.perf_counter() - t0)
-    return min(out)
-
-
 def profile(name, ops, repeats):
     import torch
 
@@ -145,7 +135,7 @@ def profile(name, ops, repeats):
                 if fn is None:
                     continue
                 with torch.inference_mode():
-                    (tj if s == "j" else tt).append(best(fn, 1))
+                    (tj if s == "j" else tt).append(float(timed(fn, 1).min()))
         row = {"op": key[0], "shapes": [list(s) for s in key[1]], "count": count, "gflop": fl / 1e9,
                "jax_ms": 1e3 * min(tj), "torch_ms": None if not tt else 1e3 * min(tt)}
         if key[0] == "conv_general_dilated":

@@ -125,6 +125,28 @@ def test_state_carries_across_blocks(reset_state):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
 
 
+def test_block_graphs_compiled_by_a_traverse(caplog):
+    """Equal blocks compile one graph (6 frames in blocks of at most 4 -> 3, 3). A traverse with
+    a short last block (7 frames in blocks of at most 3 -> 3, 3, 1 + 2 padding) reuses it and
+    adds only the masked graph at the same shape, and a later traverse with that block size
+    reuses both (8 -> 3, 3, 2 + 1). (Shapes no other test uses, so the counts are these
+    traverses' own.)"""
+    import logging
+
+    import jax
+
+    cfg = L.LensConfig(n_input=9, n_feature=11, n_places=5, timebin=13)
+    frames = np.random.default_rng(1).integers(0, 256, (8, 9, 9), dtype=np.uint8)
+    model = L.Lens(cfg)
+    compiled = []
+    for n, block in ((6, 4), (7, 3), (8, 3)):
+        caplog.clear()
+        with caplog.at_level(logging.WARNING), jax.log_compiles():
+            L.run(model, frames[:n], block=block)
+        compiled.append(sum("Compiling jit(_spike_counts)" in r.getMessage() for r in caplog.records))
+    assert compiled == [1, 1, 0]
+
+
 @pytest.mark.golden
 @pytest.mark.slow
 def test_training_snapshots_and_final_weights_exact(golden):

@@ -285,7 +285,7 @@ def spike_counts(w1, w2, intensity, noise, state, *, reset_state: bool = False, 
       ``with_spikes``, ``raster`` (n, T, IN), ``feature_spikes`` (n, T, FN), ``output_spikes``
       (n, T, DB), ``feature_current`` (n, T, FN), ``output_current`` (n, T, DB).
     """
-    valid = None if n_valid is None else jnp.asarray(n_valid, jnp.int32)
+    valid = None if n_valid is None else np.int32(n_valid)  # a host scalar: no device op to convert it
     return _spike_counts(w1, w2, intensity, noise, state, jnp.zeros((), jnp.uint32), valid, reset_state=reset_state,
                          with_spikes=with_spikes, exact_order=exact_order)
 
@@ -323,7 +323,9 @@ def run(model: Lens, frames, *, state=None, block: int = 64, progress=None) -> t
 
     Frames are processed in order, in equal blocks of at most ``block`` frames (the membranes
     flow across blocks exactly as across frames); a short last block is padded to the others'
-    size with masked frames, so a traverse compiles one block shape. Returns ``(counts (n, DB)
+    size with masked frames, so any traverse with the same block size reuses the same two
+    compiled graphs: the block, and the block with masked padding (only the short block runs
+    the masked one: its per-step select would slow every block). Returns ``(counts (n, DB)
     float32, state)``; pass the state back to continue a traverse.
     """
     cfg = model.cfg

@@ -12,6 +12,7 @@ from __future__ import annotations
 import json
 import os
 import pathlib
+import shutil
 import subprocess
 import sys
 
@@ -399,3 +400,30 @@ def test_evaluate_cache_hits_invalidation_and_stage_stats(tmp_path, monkeypatch,
     assert len(list((cache / "global").iterdir())) == n_dirs
     # --devices: a clear error for a bad value.
     assert _evaluate(data, weights["root"], tmp_path / "o8", cache, "--devices", "0") == 2
+
+
+@pytest.mark.slow
+def test_an_edit_anywhere_in_the_package_recomputes(tmp_path, data, weights):
+    # The cache's code key covers the whole package (it once hashed evaluation/ alone, so an
+    # edit to models/ was served features of the old code). Through the CLI, on a copy of the
+    # package: an unchanged tree hits, a one-line edit in models/ recomputes.
+    pkg = tmp_path / "src"
+    shutil.copytree(REPO / "eventgem_jax", pkg / "eventgem_jax", ignore=shutil.ignore_patterns("__pycache__"))
+    env = {**os.environ, "PYTHONPATH": str(pkg), "JAX_PLATFORMS": "cpu"}
+    cache = tmp_path / "cache"
+
+    def statuses(out):
+        cmd = [sys.executable, "-m", "eventgem_jax", "evaluate", "--dataset", "brisbane", "--data-root", str(data),
+               "--reference", REF, "--query", QRY, "--method", "global", "--window-ms", "100", "--max-windows", "3",
+               "--batch-size", "3", "--weights", str(weights["root"]), "--cache", str(cache), "--out", str(out),
+               "--quiet", "--latency-windows", "0"]
+        done = subprocess.run(cmd, env=env, cwd=tmp_path, capture_output=True, text=True, timeout=600)
+        assert done.returncode == 0, done.stderr
+        doc = json.loads((out / "results.json").read_text())
+        return {v["cache"] for v in doc["queries"][QRY]["methods"]["global"]["features"].values()}
+
+    assert statuses(tmp_path / "o1") == {"computed"}
+    assert statuses(tmp_path / "o2") == {"hit"}
+    model = pkg / "eventgem_jax" / "models" / "ecdpt.py"
+    model.write_text(model.read_text() + "\n# an edit outside evaluation/\n")
+    assert statuses(tmp_path / "o3") == {"computed"}

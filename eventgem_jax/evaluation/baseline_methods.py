@@ -27,7 +27,6 @@ from eventgem_jax.evaluation.context import (
     needs_events,
     stage_inputs,
 )
-from eventgem_jax.evaluation.feature_cache import array_sha256
 from eventgem_jax.evaluation.pipeline import (
     EVENTVLAD_MODELS,
     Timed,
@@ -39,6 +38,7 @@ from eventgem_jax.frames.lens_frames import frames_as_uint8, frames_from_counts,
 from eventgem_jax.frames.triplets import DenoiserInputSpec
 from eventgem_jax.frames.windows import parse_size
 from eventgem_jax.models import lens as lens_model
+from eventgem_jax.provenance import cache_record
 from eventgem_jax.stages import lens as lens_stage
 from eventgem_jax.training.lens import LensTrainConfig
 
@@ -207,9 +207,9 @@ def _lens_model(ctx: EvalContext, ref_frames: np.ndarray):
         return model, {"model": str(cfg.lens_model), "source": meta.get("source")}, 0.0
     tcfg = LensTrainConfig(epochs_feature=cfg.lens_epochs, epochs_output=cfg.lens_epochs)
     settings = {"frames_sha256": lens_stage.frames_sha256(ref_frames), "seed": cfg.lens_seed, "timebin": cfg.lens_timebin,
-                "train": tcfg.to_dict(), "dims": 10, "feature_multiplier": 2.0}
+                "train": tcfg.to_dict(), **lens_stage.architecture_defaults()}
     desc = {"model": "trained on the reference traverse", **settings}
-    key = array_sha256(np.frombuffer(repr(sorted(settings.items())).encode(), np.uint8))[:24]
+    key = cache_record("lens-model", settings)[0][:24]
     folder = None if ctx.run.cache_root is None else pathlib.Path(ctx.run.cache_root) / "lens-models" / key
     if folder is not None and folder.is_dir():
         return lens_model.load(folder)[0], {**desc, "cache": str(folder)}, 0.0

@@ -21,9 +21,10 @@ import numpy as np
 
 from eventgem_jax.checkpoint import weights_fingerprint
 from eventgem_jax.errors import EventGemError
-from eventgem_jax.evaluation.feature_cache import StageCache, array_sha256, cache_key, file_identity
+from eventgem_jax.evaluation.feature_cache import StageCache, cache_key
 from eventgem_jax.evaluation.pipeline import Timed
 from eventgem_jax.frames.build import RepresentationSpec, iter_frames
+from eventgem_jax.provenance import array_sha256, file_identity
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)

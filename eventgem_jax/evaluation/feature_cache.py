@@ -11,8 +11,8 @@ Layout: ``ROOT/STAGE/KEY/`` per stage and key, holding
   representation call's time).
 
 The key is the SHA-256 of a canonical JSON (sorted keys) of :meth:`StageCache` inputs: the
-stage, the code (eventgem_jax version, a SHA-256 over the package's ``.py`` files, jax's
-version, :data:`FORMAT`), the weights' SHA-256 (:func:`eventgem_jax.checkpoint.weights_fingerprint`),
+stage, the code (:func:`eventgem_jax.provenance.code_version`: eventgem_jax's version, a SHA-256
+over every ``.py`` file of the whole package, jax's version, the cache format), the weights' SHA-256 (:func:`eventgem_jax.checkpoint.weights_fingerprint`),
 a ``train-gem`` run's SHA-256, the representation (``RepresentationSpec.describe()``), the
 window length / offset / max windows, the hot-pixel list's SHA-256 and the events file's
 identity: resolved path, size and modification time (ns). The events' *content* is not
@@ -33,22 +33,18 @@ loaded. A stage resumes from the end of that prefix.
 from __future__ import annotations
 
 import dataclasses
-import functools
-import hashlib
 import json
 import os
 import pathlib
 import re
 import zipfile
 
-import jax
 import numpy as np
 
-from eventgem_jax import __version__
 from eventgem_jax.errors import EventGemError
 from eventgem_jax.fsutil import atomic_write_file
+from eventgem_jax.provenance import cache_record, digest
 
-FORMAT = 1
 ENV = "EVENTGEM_CACHE"
 META_FILE = "meta.json"
 COMPLETE_FILE = "complete.json"
@@ -61,38 +57,9 @@ def default_root() -> pathlib.Path:
     return pathlib.Path(env) if env else pathlib.Path.home() / ".cache" / "eventgem-jax" / "features"
 
 
-@functools.lru_cache(maxsize=1)
-def code_version() -> dict:
-    """The code the features come from: any edit to the package's sources changes the key."""
-
-
-    pkg = pathlib.Path(__file__).resolve().parent
-    h = hashlib.sha256()
-    for p in sorted(pkg.rglob("*.py")):
-        h.update(p.relative_to(pkg).as_posix().encode() + b"\0" + p.read_bytes())
-    return {"eventgem_jax": __version__, "source_sha256": h.hexdigest(), "jax": jax.__version__, "format": FORMAT}
-
-
-def file_identity(path) -> dict:
-    """Resolved path, size and mtime (ns) of a file: its identity in the key (content is not hashed)."""
-    p = pathlib.Path(path).resolve()
-    try:
-        st = p.stat()
-    except OSError as exc:
-        raise EventGemError(f"{p}: cannot stat the events file ({exc.strerror})") from None
-    return {"path": str(p), "size": int(st.st_size), "mtime_ns": int(st.st_mtime_ns)}
-
-
-def array_sha256(a) -> str | None:
-    """SHA-256 of an array's dtype, shape and bytes (None for None)."""
-    if a is None:
-        return None
-    a = np.ascontiguousarray(a)
-    return hashlib.sha256(f"{a.dtype.str}{a.shape}".encode() + a.tobytes()).hexdigest()
-
-
 def cache_key(inputs: dict) -> str:
-    return hashlib.sha256(json.dumps(inputs, sort_keys=True, separators=(",", ":")).encode()).hexdigest()
+    """The key of a full inputs record (:func:`eventgem_jax.provenance.digest`)."""
+    return digest(inputs)
 
 
 def _write_json_atomic(path: pathlib.Path, doc) -> None:
@@ -132,8 +99,7 @@ class StageCache:
     """
 
     def __init__(self, root, stage: str, inputs: dict):
-        self.inputs = {"stage": stage, "code": code_version(), **inputs}
-        self.key = cache_key(self.inputs)
+        self.key, self.inputs = cache_record(stage, inputs)
         self.stage = stage
         self.dir = pathlib.Path(root) / stage / self.key
         self.status = None  # set by the pipeline: "hit", "resumed at window N" or "computed"

@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import functools
 import hashlib
+import inspect
 
 import jax
 import jax.numpy as jnp
@@ -130,6 +131,14 @@ def train_model(frames, *, seed: int = 0, dims: int = 10, feature_multiplier: fl
     x = T.training_inputs(frames, cfg.dims)
     layers = T.train(x, cfg, tcfg, key=jax.random.key(int(seed)), progress=progress)
     return L.from_params(T.params_from_layers(layers), cfg)
+
+
+def architecture_defaults() -> dict:
+    """:func:`train_model`'s architecture settings and their defaults (``dims``,
+    ``feature_multiplier``), read from its signature so that a cache key of a trained model
+    never repeats them by hand."""
+    params = inspect.signature(train_model).parameters
+    return {k: params[k].default for k in ("dims", "feature_multiplier")}
 
 
 def save_model(directory, model: L.Lens, *, source: str, source_sha256: str | None = None,

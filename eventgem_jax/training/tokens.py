@@ -27,10 +27,10 @@ from flax import nnx
 
 from eventgem_jax.checkpoint import weights_fingerprint
 from eventgem_jax.errors import EventGemError
-from eventgem_jax.evaluation.feature_cache import array_sha256, cache_key, code_version, file_identity
 from eventgem_jax.frames.build import GLOBAL_SPEC, iter_frames
 from eventgem_jax.fsutil import atomic_write_file
 from eventgem_jax.models import ecdpt
+from eventgem_jax.provenance import array_sha256, cache_record, file_identity
 
 STAGE = "train-gem-tokens"
 
@@ -64,8 +64,8 @@ def _forward(graphdef, state, x):
 
 
 def _key_record(inputs: dict) -> dict:
-    full = {"stage": STAGE, "code": code_version(), **inputs}
-    return {"key": cache_key(full), "inputs": full}
+    key, full = cache_record(STAGE, inputs)
+    return {"key": key, "inputs": full}
 
 
 def token_grids(traverse, weights_dir, *, window_us: int, max_windows: int | None = None, hot_pixels=None,

@@ -55,12 +55,15 @@ def test_registering_a_method_adds_its_rerank_row():
 
 
 def test_rerank_row_needs_events(tmp_path, capsys):
+    # The weights folder holds the model the row needs (an empty folder passes weights_dirs), so
+    # the only refusal left is the needs-events check: remove it and this test fails.
     root = shared_path("data", "lens_speck_example")
+    (tmp_path / "w" / "superevent").mkdir(parents=True)
     rc = main(["evaluate", "--dataset", "frames", "--data-root", str(root), "--reference", "example-reference",
-               "--query", "example-query", "--method", "sad+rerank", "--weights", str(tmp_path), "--out",
-               str(tmp_path / "o"), "--quiet"])
+               "--query", "example-query", "--method", "sad+rerank", "--weights", str(tmp_path / "w"), "--out",
+               str(tmp_path / "o"), "--quiet", "--no-cache"])
     err = capsys.readouterr().err
-    assert rc == 2 and ("needs event traverses" in err or "superevent" in err) and not (tmp_path / "o").exists()
+    assert rc == 2 and "--method sad+rerank needs event traverses" in err and not (tmp_path / "o").exists()
 
 
 @pytest.mark.slow

@@ -32,13 +32,13 @@ def main() -> None:
     ap.add_argument("--out", default=None)
     args = ap.parse_args()
 
+    from eventgem_jax.deploy.common import CHAINS
     from eventgem_jax.deploy.export import capacity_ladder, export_query, save_artefact
-    from eventgem_jax.evaluation.methods import method_models
-    from eventgem_jax.evaluation.pipeline import write_random_weights
+    from eventgem_jax.pipeline.runners import write_random_weights
 
     methods = [m.strip() for m in args.methods.split(",") if m.strip()]
     tmp = tempfile.mkdtemp(prefix="artefact-ladder-")
-    models = sorted({x for m in methods for x in method_models(m)})
+    models = sorted({x for m in methods for x in CHAINS[m].models})
     depth = {"recurrent": True, **({"input_size_height": 84, "input_size_width": 112} if args.small else {})}
     write_random_weights(f"{tmp}/w", small=args.small, models=models, depth_config=depth)
     ladder = capacity_ladder(max_capacity=args.max_capacity)

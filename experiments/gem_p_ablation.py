@@ -20,7 +20,7 @@ import sys
 import jax.numpy as jnp
 import numpy as np
 
-from eventgem_jax.evaluation.metrics import recall_at_k
+from eventgem_jax.metrics import recall_at_k
 from eventgem_jax.models.gem import GemHead, load_gem
 
 

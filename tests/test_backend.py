@@ -13,9 +13,9 @@ import pytest
 
 from eventgem_jax import backend
 from eventgem_jax.errors import EventGemError
-from eventgem_jax.evaluation.pipeline import write_random_weights
 from eventgem_jax.models import depthanyevent, ecdpt, superevent
 from eventgem_jax.models.depthanyevent import DepthAnyEventConfig
+from eventgem_jax.pipeline.runners import write_random_weights
 from eventgem_jax.stages.depth import DepthPredictor
 from eventgem_jax.stages.keypoints import KeypointExtractor
 from eventgem_jax.stages.retrieval import DescriptorExtractor

@@ -14,8 +14,8 @@ from eventgem_jax.evaluation.baselines import (
     select_sparse_pixels,
     sparse_event_vpr_similarity,
 )
-from eventgem_jax.evaluation.metrics import recall_at_k
 from eventgem_jax.frames.resize import area_weights
+from eventgem_jax.metrics import recall_at_k
 
 
 @pytest.mark.parametrize("hw,out", [((80, 80), (32, 32)), ((260, 346), (30, 40)), ((7, 9), (7, 9))])

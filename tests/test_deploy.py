@@ -23,8 +23,8 @@ from eventgem_jax.deploy.export import export_query, save_artefact
 from eventgem_jax.deploy.localize import bucket_ladder, latency_summary, localize
 from eventgem_jax.deploy.query import live_query, state_names
 from eventgem_jax.errors import EventGemError
-from eventgem_jax.evaluation.pipeline import Timed, global_descriptors, write_random_weights
 from eventgem_jax.events.readers import open_events
+from eventgem_jax.pipeline.runners import Timed, global_descriptors, write_random_weights
 
 CAP, BANK, K = 16384, 8, 3
 
@@ -371,8 +371,8 @@ def test_export_refuses_bad_settings(weights, tmp_path, capsys):
 
 @pytest.mark.slow
 def test_eventgem_artefact_matches_pipeline_rerank(tmp_path, weights_all, traverse):
-    from eventgem_jax.evaluation.pipeline import RankConfig, eventgem_rank
     from eventgem_jax.frames.windows import pad_window
+    from eventgem_jax.pipeline.runners import RankConfig, eventgem_rank
     from eventgem_jax.rerank.fusion import KeypointSet
 
     root = weights_all
@@ -405,7 +405,7 @@ def test_eventgem_d_artefact_matches_live_and_offline_pipeline(tmp_path, weights
     """eventgem-d with a recurrent depth model: the artefact's stage chain, its fused function and
     the live (--weights) chain agree, the localiser threading the depth state; and each window's
     ranking equals the offline pipeline's (eventgem_rank on depth_maps of the same windows)."""
-    from eventgem_jax.evaluation.pipeline import RankConfig, Timed, depth_maps, eventgem_rank
+    from eventgem_jax.pipeline.runners import RankConfig, Timed, depth_maps, eventgem_rank
     from eventgem_jax.rerank.fusion import KeypointSet
 
     src = lambda: open_events(traverse / "a.npz")
@@ -456,7 +456,7 @@ def test_global_depth_artefact_matches_live_and_offline_pipeline(tmp_path, weigh
     keypoints; the artefact (representations -> global -> depth -> rank) and the live chain agree,
     and each window's ranking equals the offline pipeline's depth re-rank of the global shortlist
     (eventgem_rank with depth maps and no keypoints)."""
-    from eventgem_jax.evaluation.pipeline import RankConfig, depth_maps, eventgem_rank
+    from eventgem_jax.pipeline.runners import RankConfig, depth_maps, eventgem_rank
 
     src = lambda: open_events(traverse / "a.npz")
     arrays, man = build_bank(src, weights_all, method="global+depth", window_kw={"window_us": 50_000}, batch_size=4)
@@ -490,7 +490,7 @@ def test_global_depth_artefact_matches_live_and_offline_pipeline(tmp_path, weigh
 
 _JAX_ONLY = """
 import sys
-for mod in ("flax", "optax", "orbax", "torch", "cv2", "h5py", "eventgem_jax.models", "eventgem_jax.evaluation.pipeline"):
+for mod in ("flax", "optax", "orbax", "torch", "cv2", "h5py", "eventgem_jax.models", "eventgem_jax.pipeline.runners"):
     sys.modules[mod] = None  # any import of these now fails
 import numpy as np
 from eventgem_jax.deploy.artefact import Artefact, resolve_signature

@@ -26,10 +26,10 @@ from conftest import write_generic_recording
 
 from eventgem_jax.cli import main
 from eventgem_jax.distributed import Cluster, wants_supervisor
-from eventgem_jax.evaluation.feature_cache import StageCache
-from eventgem_jax.evaluation.pipeline import write_random_weights
 from eventgem_jax.events import synthetic as S
 from eventgem_jax.models.depthanyevent import DepthAnyEventConfig
+from eventgem_jax.pipeline.feature_cache import StageCache
+from eventgem_jax.pipeline.runners import write_random_weights
 
 REPO = pathlib.Path(__file__).resolve().parents[1]
 METHODS = ("global", "eventgem", "eventgem-d")

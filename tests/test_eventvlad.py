@@ -364,7 +364,7 @@ def test_bad_frames_are_refused():
 @pytest.fixture(scope="module")
 def small_weights(tmp_path_factory):
     """Small random EventVLAD networks (4-channel denoiser, narrow VGG) and SuperEvent."""
-    from eventgem_jax.evaluation.pipeline import write_random_weights
+    from eventgem_jax.pipeline.runners import write_random_weights
 
     root = tmp_path_factory.mktemp("eventvlad_small")
     write_random_weights(root, small=True, models=("eventvlad-denoiser", "eventvlad-netvlad", "superevent"))

@@ -22,11 +22,11 @@ import pytest
 
 from eventgem_jax.cli import main
 from eventgem_jax.errors import EventGemError
-from eventgem_jax.evaluation.feature_cache import StageCache
-from eventgem_jax.evaluation.pipeline import Timed, depth_maps, global_descriptors, keypoint_sets, write_random_weights
 from eventgem_jax.frames import build as B
 from eventgem_jax.frames import representations as R
 from eventgem_jax.models import depthanyevent
+from eventgem_jax.pipeline.feature_cache import StageCache
+from eventgem_jax.pipeline.runners import Timed, depth_maps, global_descriptors, keypoint_sets, write_random_weights
 from eventgem_jax.stages.retrieval import DescriptorExtractor
 
 REPO = pathlib.Path(__file__).resolve().parents[1]
@@ -258,7 +258,7 @@ SHARDED_SCRIPT = r"""
 import json, sys
 import jax, numpy as np
 from eventgem_jax.evaluation.datasets import open_traverse
-from eventgem_jax.evaluation.pipeline import Timed, depth_maps, global_descriptors, keypoint_sets
+from eventgem_jax.pipeline.runners import Timed, depth_maps, global_descriptors, keypoint_sets
 from eventgem_jax.stages.retrieval import make_mesh
 assert len(jax.devices()) == 2, jax.devices()
 data, w_ecdpt, w_se, w_depth = sys.argv[1:5]

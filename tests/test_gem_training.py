@@ -13,7 +13,7 @@ import pytest
 from conftest import write_generic_recording
 
 from eventgem_jax.errors import EventGemError
-from eventgem_jax.evaluation.metrics import recall_at_k
+from eventgem_jax.metrics import recall_at_k
 from eventgem_jax.models.gem import gem
 from eventgem_jax.training.gem import TrainConfig, ap_loss, epoch_plan, mine, train
 
@@ -221,8 +221,8 @@ def test_foreign_corrupt_and_mismatched_checkpoint_dirs_are_refused(tmp_path):
 @pytest.mark.slow
 def test_train_gem_command_end_to_end(tmp_path, capsys):
     from eventgem_jax.cli import main
-    from eventgem_jax.evaluation.pipeline import write_random_weights
     from eventgem_jax.models.gem import load_gem
+    from eventgem_jax.pipeline.runners import write_random_weights
 
     write_random_weights(tmp_path / "w", small=True, models=("ecdpt",))
     for i, name in enumerate("abc"):
@@ -380,7 +380,7 @@ def test_whitening_at_a_high_learning_rate_stays_finite():
 @pytest.fixture(scope="module")
 def recordings(tmp_path_factory):
     """Small random ECDPT weights and four generic recordings a, b, c, d (d: other events)."""
-    from eventgem_jax.evaluation.pipeline import write_random_weights
+    from eventgem_jax.pipeline.runners import write_random_weights
 
     d = tmp_path_factory.mktemp("recordings")
     write_random_weights(d / "w", small=True, models=("ecdpt",))

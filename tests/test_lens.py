@@ -12,8 +12,8 @@ import numpy as np
 import pytest
 
 from eventgem_jax.errors import EventGemError
-from eventgem_jax.evaluation.metrics import recall_at_k
 from eventgem_jax.frames.lens_frames import lens_frame
+from eventgem_jax.metrics import recall_at_k
 from eventgem_jax.models import lens as L
 from eventgem_jax.stages.lens import lens_ground_truth, recall_tie_band, sequence_match
 from eventgem_jax.training import lens as T

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from eventgem_jax.errors import EventGemError
-from eventgem_jax.evaluation.metrics import recall_at_k, top_k_indices
+from eventgem_jax.metrics import recall_at_k, top_k_indices
 
 
 def test_hand_computed_case():

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from eventgem_jax.cli import main
-from eventgem_jax.evaluation.pipeline import RankConfig, eventgem_rank, write_random_weights
+from eventgem_jax.pipeline.runners import RankConfig, eventgem_rank, write_random_weights
 
 
 @pytest.fixture(scope="module")
@@ -67,8 +67,8 @@ def test_eventgem_methods_end_to_end(tmp_path, weights, uniform_traverse):
 @pytest.mark.slow
 def test_global_descriptors_compile_once_per_model(ecdpt_traces, weights, uniform_traverse):
     """A second call with the same weights (loaded again) reuses the compiled forward."""
-    from eventgem_jax.evaluation.pipeline import Timed, global_descriptors
     from eventgem_jax.events.readers import open_events
+    from eventgem_jax.pipeline.runners import Timed, global_descriptors
 
     def run():
         return global_descriptors(lambda: open_events(uniform_traverse / "a.npz"), str(weights / "ecdpt"),

@@ -10,11 +10,11 @@ import pytest
 
 from eventgem_jax.errors import EventGemError
 from eventgem_jax.evaluation import plots as P
-from eventgem_jax.evaluation.pipeline import RankConfig, eventgem_rank, keypoint_pair
 from eventgem_jax.events.readers import open_events
 from eventgem_jax.events.synthetic import write_uniform_events
 from eventgem_jax.frames import representations as R
 from eventgem_jax.frames.build import KEYPOINT_SPEC, RepresentationSpec, build_frames, frames_at
+from eventgem_jax.pipeline.runners import RankConfig, eventgem_rank, keypoint_pair
 from eventgem_jax.rerank.fusion import KeypointMatches, KeypointSet
 
 

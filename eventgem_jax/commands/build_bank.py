@@ -13,10 +13,12 @@ from eventgem_jax.commands import (
     window_kwargs,
 )
 from eventgem_jax.deploy.bank import build_bank, save_bank
-from eventgem_jax.deploy.common import METHODS, check_new_output
+from eventgem_jax.deploy.common import CHAINS, check_new_output
 from eventgem_jax.distributed import barrier
 from eventgem_jax.errors import EventGemError
 from eventgem_jax.evaluation.datasets import read_pose_csv
+from eventgem_jax.evaluation.groundtruth import frame_times, positions_at
+from eventgem_jax.frames.representations import TENCODE_MODES, tencode_compat
 
 NAME = "build-bank"
 HELP = "build a reference bank (descriptors, keypoints, depth, times, positions) for eventgem localize"
@@ -26,12 +28,12 @@ def add_arguments(p) -> None:
     p.add_argument("file", metavar="REF_FILE", help="the reference traverse's event file")
     p.add_argument("--weights", required=True, metavar="DIR",
                    help="converted weights root (DIR/ecdpt, DIR/superevent, DIR/depthanyevent as the method needs)")
-    p.add_argument("--method", choices=METHODS, default="global", help="what to store (default global)")
+    p.add_argument("--method", choices=tuple(CHAINS), default="global", help="what to store (default global)")
     p.add_argument("--pose", metavar="CSV", default=None, help="pose track CSV (time + x,y or lat,lon): store "
                    "each window's position, interpolated at its centre")
     p.add_argument("--align", choices=("pose-start", "absolute"), default="pose-start",
                    help="place windows on the pose clock from its first sample (default) or absolutely")
-    p.add_argument("--tencode", choices=("eventgem-0.1.0", "paper"), default="eventgem-0.1.0",
+    p.add_argument("--tencode", choices=tuple(TENCODE_MODES), default="eventgem-0.1.0",
                    help="eventgem-d, global+depth: Tencode convention for the depth input (default EventGeM 0.1.0's)")
     p.add_argument("--batch-size", type=int, default=32, help="windows per compiled call (default 32)")
     p.add_argument("--out", required=True, metavar="BANK_DIR", help="output bank directory")
@@ -52,13 +54,16 @@ def run(args) -> int:
     if args.batch_size <= 0:
         raise EventGemError(f"--batch-size must be positive, got {args.batch_size}")
     open_source(args)  # a bad file fails here, before any model loads
-    pose = None
+    place = None
     if args.pose:
         pose = read_pose_csv(args.pose)
+
+        def place(n):  # each window's centre time on the pose track
+            centres = frame_times(pose, n, kw["window_us"] / 1e6, align=args.align, origin_s=args.offset_s)
+            return positions_at(pose, centres), {"kind": pose.kind, "align": args.align, "source": pose.source}
+
     arrays, manifest = build_bank(lambda: open_source(args), args.weights, method=args.method, window_kw=kw,
-                                 pose=pose, align=args.align, batch_size=args.batch_size,
-                                 origin_s=None if args.offset_s is None else args.offset_s,
-                                 compat=None if args.tencode == "paper" else "eventgem-0.1.0")
+                                 place=place, batch_size=args.batch_size, compat=tencode_compat(args.tencode))
     barrier("build-bank: every share computed")
     if cluster.writer:
         save_bank(args.out, arrays, manifest, overwrite=args.overwrite)

@@ -26,11 +26,10 @@ import sys
 import time
 
 from eventgem_jax.errors import EventGemError
-from eventgem_jax.evaluation.context import EvalConfig
-from eventgem_jax.evaluation.methods import method_models
-from eventgem_jax.evaluation.pipeline import write_random_weights
+from eventgem_jax.evaluation.methods import METHODS, demo_methods, make_config, method_models
 from eventgem_jax.evaluation.run import evaluate
 from eventgem_jax.events import synthetic as S
+from eventgem_jax.pipeline.runners import write_random_weights
 
 NAME = "demo"
 HELP = "generate a synthetic two-traverse event dataset and evaluate sad/lens/global/eventgem/eventgem-d on it"
@@ -41,7 +40,6 @@ Brisbane-Event-VPR layout), weights/ (random-init, unless --weights), results/ (
 results.md, distance-matrix and Recall@K plots). Re-running reuses data/ and weights/ when the
 settings are unchanged."""
 
-DEFAULT_METHODS = ("sad", "lens", "global", "eventgem", "eventgem-d")
 NOTICE = """
 !!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!
 !!  RANDOM-INIT WEIGHTS: the ECDPT, SuperEvent and Depth AnyEvent networks in this demo have never
@@ -62,9 +60,9 @@ def add_arguments(p) -> None:
                    help="window length (default 2000: keeps the CPU run under 5 minutes; the paper uses 50)")
     p.add_argument("--max-windows", type=int, default=None, help="evaluate only the first N windows of each traverse")
     p.add_argument("--tolerance-m", type=float, default=20.0, help="ground-truth tolerance along the route (default 20)")
-    p.add_argument("--method", action="append", default=None, choices=("sad", "sparse-event-vpr", "lens", "global",
-                                                                       "superevent", "eventgem", "eventgem-d"),
-                   help=f"methods (repeatable; default {', '.join(DEFAULT_METHODS)})")
+    p.add_argument("--method", action="append", default=None,
+                   choices=tuple(n for n, m in METHODS.items() if m.inputs != "images"),  # the demo's data is events
+                   help=f"methods (repeatable; default {', '.join(demo_methods())})")
     p.add_argument("--seed", type=int, default=0, help="dataset seed (default 0)")
     p.add_argument("--fps", type=float, default=120.0, help="rendering rate of the generator (default 120)")
     p.add_argument("--top-k", type=int, default=10,
@@ -129,14 +127,14 @@ def run(args) -> int:
     if out.exists() and not out.is_dir():
         raise EventGemError(f"--out {out} exists and is not a folder")
     out.mkdir(parents=True, exist_ok=True)
-    methods = list(dict.fromkeys(args.method or DEFAULT_METHODS))
+    methods = list(dict.fromkeys(args.method or demo_methods()))
     t_all = time.perf_counter()
     data, ref, qry = _data(args, out)
     weights, random_init = _weights(args, out, methods)
     if random_init:
         print(NOTICE, file=sys.stderr)
     results = out / "results"
-    cfg = EvalConfig(dataset="brisbane", data_root=str(data), reference=ref, query=qry, method=tuple(methods),
+    cfg = make_config(dataset="brisbane", data_root=str(data), reference=ref, query=qry, method=tuple(methods),
                      window_ms=args.window_ms, tolerance_m=args.tolerance_m,
                      ransac_hypotheses=args.ransac_hypotheses, top_k=args.top_k, batch_size=16, out=str(results),
                      overwrite=True, weights=weights, max_windows=args.max_windows, lens_tolerance=0,

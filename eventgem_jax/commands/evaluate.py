@@ -5,8 +5,7 @@ from __future__ import annotations
 import sys
 
 from eventgem_jax.commands import add_distributed_arguments, join_run
-from eventgem_jax.evaluation.context import EvalConfig
-from eventgem_jax.evaluation.methods import METHODS
+from eventgem_jax.evaluation.methods import METHODS, add_option_arguments, config_from_namespace
 from eventgem_jax.evaluation.reports import OUTPUTS, results_markdown
 from eventgem_jax.evaluation.run import evaluate
 
@@ -22,10 +21,10 @@ datasets (--dataset):
   generic    --reference / --query are event files; --reference-pose / --query-pose CSVs
   frames     ROOT/NAME/*.png sorted by name; ground truth ROOT/GT.npy (refs x queries) or --gt
 
-feature cache (global / eventgem / eventgem-d / superevent):
+feature cache (every network method, and lens's trained model):
   features are stored per traverse and stage under --cache (default $EVENTGEM_CACHE, else
   ~/.cache/eventgem-jax/features), one file per compiled batch, keyed by the SHA-256 of: the
-  stage, the code (package version + a hash of its sources, jax version), the weights' SHA-256,
+  stage, the code (package version + a hash of every source file of the package, jax version), the weights' SHA-256,
   the --gem run, the representation settings, window length / offset / --max-windows, the
   hot-pixel list and the events file's path, size and mtime (its content is not hashed: that
   would cost a full read of the recording). Any change recomputes; a rerun of an interrupted
@@ -79,52 +78,13 @@ def add_arguments(p) -> None:
     p.add_argument("--hot-pixels", choices=("dataset", "none"), default="dataset",
                    help="remove the dataset's hot-pixel list (default) or nothing; recorded in results.json")
     p.add_argument("--weights", default=None, metavar="DIR",
-                   help="converted weights: DIR/ecdpt, DIR/superevent, DIR/depthanyevent (as written by "
+                   help="converted weights: DIR/MODEL for each model the methods need (as written by "
                         "'python -m weights_convert MODEL SRC DIR/MODEL')")
     p.add_argument("--gem", default=None, metavar="RUN_DIR",
                    help="global stage: use the p (and whitening) trained by train-gem in RUN_DIR")
-    p.add_argument("--top-k", type=int, default=50, help="shortlist length for the re-ranks (default 50)")
-    p.add_argument("--ransac-hypotheses", type=int, default=1000,
-                   help="homography RANSAC samples per pair (default 1000; the authors' OpenCV call uses 100)")
-    p.add_argument("--rerank-alpha", type=float, default=0.05,
-                   help="keypoint re-rank weight: distance -= alpha * inliers (default 0.05, EventGeM's; the "
-                        "authors' baseline re-rank script eventgem/rerank.py defaults to 0.5 with --top-k 100)")
-    p.add_argument("--tencode", choices=("eventgem-0.1.0", "paper"), default="eventgem-0.1.0",
-                   help="eventgem-d: the Tencode EventGeM 0.1.0 feeds its depth model (default; G is constant) "
-                        "or the paper's equation")
-    p.add_argument("--depth-state", choices=("reference", "fresh"), default="reference",
-                   help="a recurrent depth model (RecDAv2): each query starts from the reference traverse's final "
-                        "state, as the authors' prev_states (default), or from zeros")
-    p.add_argument("--sad-size", default="32x32", help="SAD: size after downsampling, WxH (default 32x32)")
-    p.add_argument("--sparse-pixels", type=int, default=150, help="sparse-event-vpr: pixels (default 150, Event-LAB's)")
-    p.add_argument("--sparse-seq-len", type=int, default=10,
-                   help="sparse-event-vpr: sequence length (default 10, Event-LAB's yaml; 1: single frames)")
-    p.add_argument("--sparse-radius", type=float, default=None,
-                   help="sparse-event-vpr: pixel spacing (default 7 px, less where a small sensor cannot hold "
-                        "--sparse-pixels at 7 px)")
-    p.add_argument("--sparse-gt", choices=("eventlab", "run"), default="eventlab",
-                   help="sparse-event-vpr: score on Event-LAB's metrics-step ground truth (resized to the "
-                        "sequence matrix, dilated by --sparse-gt-rows rows; default) or on the run's, cropped")
-    p.add_argument("--sparse-gt-rows", type=int, default=None,
-                   help="sparse-event-vpr, --sparse-gt eventlab: dilation rows (default: the tolerance number, "
-                        "70 outdoor / 3 indoor, as EventGeM sets Event-LAB's ground_truth_tolerance; 0 with a "
-                        "ground-truth file)")
     p.add_argument("--seed", type=int, default=0,
-                   help="sparse-event-vpr pixel draw seed (default 0; Event-LAB's draw is unseeded)")
-    g = p.add_argument_group("lens")
-    g.add_argument("--lens-model", default=None, metavar="DIR",
-                   help="a converted or train-lens model (default: train one on the reference, cached)")
-    g.add_argument("--lens-frame-size", type=int, default=80,
-                   help="event datasets: side of the square region counted into LENS frames (default 80)")
-    g.add_argument("--lens-origin", default=None, metavar="X,Y",
-                   help="event datasets: top-left pixel of that region (default: centred; the Speck set-up: 23,0)")
-    g.add_argument("--lens-timebin", type=int, default=250, help="simulation steps per frame (default 250)")
-    g.add_argument("--lens-sequence", type=int, default=2, help="sequence-matching length (default 2)")
-    g.add_argument("--lens-tolerance", type=int, default=3, help="ground-truth dilation in frames (default 3)")
-    g.add_argument("--lens-reset-state", action="store_true",
-                   help="reset the membranes for every query frame (the authors carry them across)")
-    g.add_argument("--lens-seed", type=int, default=0, help="seed of LENS's initial state and sample order")
-    g.add_argument("--lens-epochs", type=int, default=128, help="LENS training epochs per layer (default 128)")
+                   help="seed of the sparse-event-vpr pixel draw (Event-LAB's draw is unseeded) and of the "
+                        "keypoint re-ranks' RANSAC (default 0)")
     p.add_argument("--batch-size", type=int, default=64,
                    help="windows per compiled call of the global stage (default 64; keypoints use 16, depth 8)")
     p.add_argument("--latency-windows", type=int, default=10, metavar="N",
@@ -139,12 +99,13 @@ def add_arguments(p) -> None:
     p.add_argument("--out", required=True, help="output folder (refused if it exists, unless --overwrite)")
     p.add_argument("--overwrite", action="store_true", help="replace an existing --out folder")
     p.add_argument("--quiet", action="store_true", help="no summary or progress bars on stderr")
+    add_option_arguments(p)  # every method's option groups, from their declarations
     add_distributed_arguments(p)
 
 
 def run(args) -> int:
     cluster = join_run(args)
-    cfg = EvalConfig.from_namespace(args)
+    cfg = config_from_namespace(args)
     doc = evaluate(cfg)
     if not cfg.quiet and cluster.writer:
         print(results_markdown(doc), file=sys.stderr)

@@ -28,9 +28,10 @@ from __future__ import annotations
 import sys
 
 from eventgem_jax.commands import parse_sensor
-from eventgem_jax.deploy.common import METHODS, check_new_output
+from eventgem_jax.deploy.common import CHAINS, check_new_output
 from eventgem_jax.deploy.export import DEFAULT_MAX_CAPACITY, capacity_ladder, export_query, save_artefact
 from eventgem_jax.errors import EventGemError
+from eventgem_jax.frames.representations import TENCODE_MODES, tencode_compat
 
 NAME = "export"
 HELP = "export the per-window query (events -> representations -> models -> ranked places) with jax.export"
@@ -41,7 +42,7 @@ def add_arguments(p) -> None:
 
     p.add_argument("--weights", required=True, metavar="DIR",
                    help="converted weights root (DIR/ecdpt, DIR/superevent, DIR/depthanyevent as the method needs)")
-    p.add_argument("--method", choices=METHODS, default="global",
+    p.add_argument("--method", choices=tuple(CHAINS), default="global",
                    help="query to export: global (descriptor top-k), eventgem (+ keypoint re-rank), "
                         "eventgem-d (+ depth re-rank), global+depth (global + depth re-rank, no keypoints: the authors' "
                         "--rerank_mode depth) (default global)")
@@ -57,7 +58,7 @@ def add_arguments(p) -> None:
     p.add_argument("--bank-size", type=int, default=4096,
                    help="most reference places (default 4096); smaller banks are padded")
     p.add_argument("--top-k", type=int, default=50, help="shortlist / ranked places per window (default 50)")
-    p.add_argument("--tencode", choices=("eventgem-0.1.0", "paper"), default="eventgem-0.1.0",
+    p.add_argument("--tencode", choices=tuple(TENCODE_MODES), default="eventgem-0.1.0",
                    help="eventgem-d, global+depth: Tencode convention of the depth stage, as build-bank's --tencode "
                         "(default eventgem-0.1.0)")
     p.add_argument("--fused", action="store_true",
@@ -76,7 +77,7 @@ def run(args) -> int:
     caps = _ladder(args)
     files, manifest = export_query(args.weights, method=args.method, sensor_hw=hw, capacities=caps,
                                    bank_size=args.bank_size, top_k=args.top_k, platforms=platforms,
-                                   fused=args.fused, compat=None if args.tencode == "paper" else args.tencode)
+                                   fused=args.fused, compat=tencode_compat(args.tencode))
     save_artefact(args.out, files, manifest, overwrite=args.overwrite)
     size = sum(len(b) for b in files.values())
     rungs = [len(files[f]) for f in manifest["stages"][0]["files"].values()]

@@ -21,8 +21,8 @@ from eventgem_jax.checkpoint import weights_fingerprint
 from eventgem_jax.commands import add_distributed_arguments, join_run
 from eventgem_jax.errors import EventGemError
 from eventgem_jax.evaluation.datasets import generic_traverse, ground_truth, open_traverse
-from eventgem_jax.evaluation.pipeline import weights_dirs
 from eventgem_jax.frames.build import save_npz_atomic
+from eventgem_jax.pipeline.runners import weights_dirs
 from eventgem_jax.training import gem as G
 from eventgem_jax.training.tokens import token_grids, token_inputs
 

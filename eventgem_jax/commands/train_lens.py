@@ -17,9 +17,10 @@ from tqdm import tqdm
 
 from eventgem_jax.errors import EventGemError
 from eventgem_jax.evaluation import datasets as D
-from eventgem_jax.evaluation.baseline_methods import lens_frames_of
 from eventgem_jax.evaluation.context import TraverseData
+from eventgem_jax.evaluation.methods.lens import lens_frames_of
 from eventgem_jax.stages import lens as S
+from eventgem_jax.training import lens as T
 from eventgem_jax.training.lens import LensTrainConfig
 
 NAME = "train-lens"
@@ -65,11 +66,11 @@ def run(args) -> int:
     bar = None
     if not args.quiet:
         bar = tqdm(total=2 * args.epochs * len(frames), unit="step", desc="train-lens", dynamic_ncols=True)
-    model = S.train_model(frames, seed=args.seed, dims=args.dims, feature_multiplier=args.feature_multiplier,
+    model = T.train_model(frames, seed=args.seed, dims=args.dims, feature_multiplier=args.feature_multiplier,
                           tcfg=tcfg, timebin=args.timebin, progress=None if bar is None else bar.update)
     if bar is not None:
         bar.close()
-    S.save_model(args.out, model, source=f"eventgem train-lens --dataset {args.dataset} --reference {args.reference} "
+    T.save_model(args.out, model, source=f"eventgem train-lens --dataset {args.dataset} --reference {args.reference} "
                                          f"--seed {args.seed} --epochs {args.epochs}",
                  source_sha256=S.frames_sha256(frames), overwrite=args.overwrite)
     if not args.quiet:

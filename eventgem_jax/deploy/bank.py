@@ -22,11 +22,9 @@ import os
 import numpy as np
 
 from eventgem_jax.checkpoint import weights_fingerprint
-from eventgem_jax.deploy.common import DEPTH_METHODS, KEYPOINT_METHODS, check_method, read_manifest, write_dir_atomic
+from eventgem_jax.deploy.common import CHAINS, check_method, read_manifest, write_dir_atomic
 from eventgem_jax.errors import EventGemError
-from eventgem_jax.evaluation import pipeline as PL
-from eventgem_jax.evaluation.groundtruth import frame_times, positions_at
-from eventgem_jax.evaluation.methods import method_models
+from eventgem_jax.pipeline import runners as PL
 from eventgem_jax.provenance import versions
 from eventgem_jax.rerank.fusion import depth_thumbnails
 
@@ -50,19 +48,19 @@ class Bank:
         return self.manifest["method"]
 
 
-def build_bank(source_factory, weights_root, *, method: str = "global", window_kw: dict, pose=None,
-               align: str = "pose-start", origin_s: float | None = None, batch_size: int = 32,
-               compat: str | None = "eventgem-0.1.0") -> tuple[dict, dict]:
+def build_bank(source_factory, weights_root, *, method: str = "global", window_kw: dict, place=None,
+               batch_size: int = 32, compat: str | None = "eventgem-0.1.0") -> tuple[dict, dict]:
     """The reference traverse's features for ``method``; returns (arrays, manifest).
 
     ``window_kw``: :func:`eventgem_jax.frames.build.iter_frames` windowing options (``window_us``,
     ``offset_us``, ``max_windows``, ``hot_pixels``, ``max_capacity``); hot pixels apply to the
-    global stage only, as in ``eventgem evaluate``. ``pose``: a
-    :class:`~eventgem_jax.evaluation.groundtruth.Pose` to place every window (centre time) on.
+    global stage only, as in ``eventgem evaluate``. ``place``: ``(n_windows) -> ((n, D)
+    positions, their record for the manifest)``, every window placed on a pose track (the
+    command line places each centre time on a ``--pose`` CSV), or None.
     """
 
-    check_method(method)
-    dirs = PL.weights_dirs(weights_root, method_models(method))
+    chain = check_method(method)
+    dirs = PL.weights_dirs(weights_root, chain.models)
     timer = PL.Timed()
     src = source_factory()
     desc, starts = PL.global_descriptors(source_factory, dirs["ecdpt"], window_kw=window_kw, timer=timer,
@@ -71,22 +69,21 @@ def build_bank(source_factory, weights_root, *, method: str = "global", window_k
     arrays = {"descriptors": desc.astype(np.float32), "t_start_us": starts.astype(np.int64),
               "t_end_us": (starts + window_us).astype(np.int64)}
     plain_kw = {**window_kw, "hot_pixels": None}
-    if method in KEYPOINT_METHODS:
+    if chain.keypoints:
         kps, kstarts = PL.keypoint_sets(source_factory, dirs["superevent"], height=src.height, width=src.width,
                                         window_kw=plain_kw, timer=timer)
         if len(kstarts) != len(starts):
             raise EventGemError(f"{len(kstarts)} keypoint windows but {len(starts)} global windows")
         arrays.update(keypoints=np.asarray(kps.keypoints), kp_descriptors=np.asarray(kps.descriptors),
                       kp_valid=np.asarray(kps.valid))
-    if method in DEPTH_METHODS:
+    if chain.depth:
         depth = PL.depth_maps(source_factory, dirs["depthanyevent"], window_kw=plain_kw, timer=timer, compat=compat)
         if len(depth) != len(starts):
             raise EventGemError(f"{len(depth)} depth windows but {len(starts)} global windows")
         arrays["depth"] = depth.astype(np.float32)
-    if pose is not None:
-
-        centres = frame_times(pose, len(starts), window_us / 1e6, align=align, origin_s=origin_s)
-        arrays["positions"] = positions_at(pose, centres)
+    placed = None
+    if place is not None:
+        arrays["positions"], placed = place(len(starts))
     hp = window_kw.get("hot_pixels")
     manifest = {
         "kind": "bank", "format": BANK_FORMAT, "method": method,
@@ -95,8 +92,8 @@ def build_bank(source_factory, weights_root, *, method: str = "global", window_k
         "window": {"window_us": window_us, "offset_us": window_kw.get("offset_us"),
                    "max_windows": window_kw.get("max_windows"),
                    "hot_pixels": 0 if hp is None else len(hp)},
-        "depth_compat": compat if method in DEPTH_METHODS else None,
-        "positions": None if pose is None else {"kind": pose.kind, "align": align, "source": pose.source},
+        "depth_compat": compat if chain.depth else None,
+        "positions": placed,
         "weights": weights_fingerprint(dirs), "stage_seconds": timer.seconds, **versions(),
     }
     return arrays, manifest
@@ -132,10 +129,10 @@ def bank_inputs(bank: Bank, size: int) -> dict:
 
     a = bank.arrays
     out = {"bank": pad(a["descriptors"], np.float32), "bank_valid": np.arange(size) < n}
-    if bank.method in KEYPOINT_METHODS:
+    if CHAINS[bank.method].keypoints:
         out.update(bank_keypoints=pad(a["keypoints"], np.float32), bank_kp_descriptors=pad(a["kp_descriptors"], np.float32),
                    bank_kp_valid=pad(a["kp_valid"], bool))
-    if bank.method in DEPTH_METHODS:  # the depth re-rank's reference thumbnails, computed once
+    if CHAINS[bank.method].depth:  # the depth re-rank's reference thumbnails, computed once
 
         out["bank_depth_thumbs"] = pad(np.asarray(depth_thumbnails(a["depth"])), np.float32)
     return out
@@ -148,7 +145,7 @@ def check_compatible(bank: Bank, *, weights: dict, method: str, sensor_hw, what:
     m = bank.manifest
     if m["method"] != method:
         raise EventGemError(f"the bank was built for method {m['method']!r} but {what} runs {method!r}")
-    if method in DEPTH_METHODS and m.get("depth_compat") != depth_compat:
+    if CHAINS[method].depth and m.get("depth_compat") != depth_compat:
         raise EventGemError(f"the bank's depth maps use Tencode compat {m.get('depth_compat')!r} but {what} uses "
                             f"{depth_compat!r}; build both with the same --tencode setting")
     if list(m["sensor_hw"]) != list(sensor_hw):

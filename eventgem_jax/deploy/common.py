@@ -1,4 +1,4 @@
-"""What the bank, the artefact and the localiser share: methods, output folders, manifests.
+"""What the bank, the artefact and the localiser share: the chains they serve, output folders, manifests.
 
 Light on purpose (the standard library, the package's errors and file helpers): the
 artefact's runtime imports it, and running an artefact needs jax only.
@@ -6,6 +6,7 @@ artefact's runtime imports it, and running an artefact needs jax only.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import sys
@@ -14,14 +15,36 @@ from eventgem_jax.errors import EventGemError
 from eventgem_jax.fsutil import atomic_dir, read_json_record
 
 MANIFEST = "manifest.json"
-METHODS = ("global", "eventgem", "eventgem-d", "global+depth")  # the methods a bank and an artefact can serve
-KEYPOINT_METHODS = ("eventgem", "eventgem-d")  # those whose bank and query hold SuperEvent keypoints
-DEPTH_METHODS = ("eventgem-d", "global+depth")  # those whose bank and query hold Depth AnyEvent maps
 
 
-def check_method(method: str, allowed=METHODS) -> None:
-    if method not in allowed:
-        raise EventGemError(f"unknown or unsupported method {method!r}; expected one of {', '.join(allowed)}")
+@dataclasses.dataclass(frozen=True)
+class Chain:
+    """What a bank and a query chain of one method hold beside the ECDPT + GeM descriptors:
+    SuperEvent keypoints (the keypoint re-rank) and / or Depth AnyEvent maps (the depth re-rank)."""
+
+    keypoints: bool
+    depth: bool
+
+    @property
+    def models(self) -> tuple[str, ...]:
+        """The converted models the chain runs."""
+        return ("ecdpt",) + ("superevent",) * self.keypoints + ("depthanyevent",) * self.depth
+
+
+# The methods a bank and an artefact can serve; the evaluation's network methods are these chains.
+CHAINS = {
+    "global": Chain(keypoints=False, depth=False),
+    "eventgem": Chain(keypoints=True, depth=False),
+    "eventgem-d": Chain(keypoints=True, depth=True),
+    "global+depth": Chain(keypoints=False, depth=True),
+}
+
+
+def check_method(method: str) -> Chain:
+    """The chain of ``method``, or a one-line error naming the ones a bank can serve."""
+    if method not in CHAINS:
+        raise EventGemError(f"unknown or unsupported method {method!r}; expected one of {', '.join(CHAINS)}")
+    return CHAINS[method]
 
 
 def check_new_output(out, *, overwrite: bool) -> None:

@@ -22,12 +22,11 @@ from eventgem_jax.deploy.artefact import (
     representations_file,
     resolve_signature,
 )
-from eventgem_jax.deploy.common import check_method, flatbuffers, write_dir_atomic
+from eventgem_jax.deploy.common import CHAINS, check_method, flatbuffers, write_dir_atomic
 from eventgem_jax.deploy.query import query_spec
 from eventgem_jax.errors import EventGemError
-from eventgem_jax.evaluation import pipeline as PL
-from eventgem_jax.evaluation.methods import method_models
 from eventgem_jax.frames.windows import MIN_CAPACITY
+from eventgem_jax.pipeline import runners as PL
 from eventgem_jax.provenance import versions
 
 PLATFORMS = ("cpu", "cuda", "tpu", "rocm")
@@ -96,7 +95,7 @@ def export_query(weights_root, *, method: str = "global", sensor_hw: tuple[int, 
     caps = capacity_ladder(capacities=capacities)
     _check_export_settings(method, platforms, caps, bank_size, top_k, sensor_hw)
     h, w = sensor_hw
-    dirs = PL.weights_dirs(weights_root, method_models(method))
+    dirs = PL.weights_dirs(weights_root, CHAINS[method].models)
     spec = query_spec(dirs, method=method, sensor_hw=(h, w), top_k=top_k, compat=compat)
     sig = spec.signature(capacity=CAPACITY, bank_size=bank_size)  # window lengths left as "capacity"
     per_cap = {c: spec.stage_signatures(resolve_signature(sig, c)) for c in caps}

@@ -20,7 +20,6 @@ import numpy as np
 from eventgem_jax.deploy.bank import Bank, bank_inputs
 from eventgem_jax.deploy.common import print_json
 from eventgem_jax.errors import EventGemError
-from eventgem_jax.evaluation.pipeline import latency_stats
 from eventgem_jax.frames.representations import tencode_compat_times
 from eventgem_jax.frames.windows import (
     DEFAULT_MAX_CAPACITY,
@@ -31,6 +30,7 @@ from eventgem_jax.frames.windows import (
     pad_window,
     time_windows,
 )
+from eventgem_jax.pipeline.runners import latency_stats
 
 
 class _Stream:
@@ -362,7 +362,7 @@ def _report_partial_window(stream: _Stream, report: FilterReport, end: str, wind
 
 
 def latency_summary(seconds: dict, *, budget_s: float) -> dict:
-    """Per stage with samples: :func:`~eventgem_jax.evaluation.pipeline.latency_stats` (samples,
+    """Per stage with samples: :func:`~eventgem_jax.pipeline.runners.latency_stats` (samples,
     mean / median / p95 / max in ms); plus windows whose end-to-end time exceeds ``budget_s``
     (the window length) and the rate in Hz."""
     stages = {stage: latency_stats(v) for stage, v in seconds.items() if len(v)}

@@ -22,7 +22,7 @@ The **query** maps one padded event window and a bank to the window's place rank
   float32, best first: cosine similarity (``global``, ties to the lowest index as
   ``lax.top_k``) or 1 - the re-ranked distance (``eventgem``: keypoint inliers;
   ``eventgem-d``: then depth SSIM; ``global+depth``: depth SSIM alone, the authors'
-  ``--rerank_mode depth``), as :func:`eventgem_jax.evaluation.pipeline.eventgem_rank` ranks one
+  ``--rerank_mode depth``), as :func:`eventgem_jax.pipeline.runners.eventgem_rank` ranks one
   query; plus the next recurrent state.
 
 The stages pass named arrays: ``representations`` (window -> ``ecdpt_input`` (1, 224, 224, 2),
@@ -47,14 +47,13 @@ from flax import nnx
 
 from eventgem_jax.checkpoint import weights_fingerprint
 from eventgem_jax.deploy.artefact import TIMINGS, QueryChain
-from eventgem_jax.deploy.common import DEPTH_METHODS, KEYPOINT_METHODS, check_method
+from eventgem_jax.deploy.common import CHAINS, check_method
 from eventgem_jax.errors import EventGemError
-from eventgem_jax.evaluation import pipeline as PL
-from eventgem_jax.evaluation.methods import method_models
-from eventgem_jax.evaluation.pipeline import RankConfig
 from eventgem_jax.frames import representations as R
 from eventgem_jax.frames.build import KEYPOINT_SPEC, depth_spec
 from eventgem_jax.models import depthanyevent, ecdpt, superevent
+from eventgem_jax.pipeline import runners as PL
+from eventgem_jax.pipeline.runners import RankConfig
 from eventgem_jax.rerank import fusion as RR
 from eventgem_jax.stages import depth as DE
 from eventgem_jax.stages import keypoints as KP
@@ -132,11 +131,11 @@ class QuerySpec:
         for name, shape in zip(self.state_inputs, (s for s in self.state_shapes for _ in "hc")):
             sig[name] = (tuple(shape), "float32")
         sig.update(bank=((bank_size, self.dim), "float32"), bank_valid=((bank_size,), "bool"))
-        if self.method in KEYPOINT_METHODS:
+        if CHAINS[self.method].keypoints:
             k, d = self.kp
             sig.update(bank_keypoints=((bank_size, k, 2), "float32"),
                        bank_kp_descriptors=((bank_size, k, d), "float32"), bank_kp_valid=((bank_size, k), "bool"))
-        if self.method in DEPTH_METHODS:
+        if CHAINS[self.method].depth:
             s = DEPTH_THUMB
             sig["bank_depth_thumbs"] = ((bank_size, s, s), "float32")
         return sig
@@ -161,24 +160,23 @@ def query_spec(dirs, *, method: str, sensor_hw: tuple[int, int], top_k: int,
                compat: str | None = "eventgem-0.1.0", rank=None) -> QuerySpec:
     """The query chain of ``method`` with the weights in ``dirs`` (see the module docstring).
 
-    Every stage does what the offline pipeline (:mod:`eventgem_jax.evaluation.pipeline`) does for one
+    Every stage does what the offline pipeline (:mod:`eventgem_jax.pipeline.runners`) does for one
     window in a batch of one: histogram -> ECDPT input -> ECDPT + GeM; the ``eventgem`` MCTS
     -> SuperEvent -> keypoints; Tencode (``compat``; the 8-bit PNG round trip) -> Depth
     AnyEvent (the state carried in and out for a recurrent model) -> metres in [0, 80]; then
-    :func:`~eventgem_jax.evaluation.pipeline.eventgem_rank`'s re-ranks of the global top ``top_k``
+    :func:`~eventgem_jax.pipeline.runners.eventgem_rank`'s re-ranks of the global top ``top_k``
     (keypoint PRNG key ``fold_in(key(seed), 0)``, as a query batch of one starting at 0).
     """
 
 
-    check_method(method)
+    chain = check_method(method)
     rank = rank or RankConfig()
     h, w = sensor_hw
     e_model, _ = ecdpt.load(dirs["ecdpt"])
     dim = int(e_model.cfg.embed_dim)
     e_def, e_state = nnx.split(e_model)
     window = WINDOW_INPUTS
-    needs_kp = method in KEYPOINT_METHODS
-    needs_depth = method in DEPTH_METHODS
+    needs_kp, needs_depth = chain.keypoints, chain.depth
     dspec = depth_spec(compat) if needs_depth else None
     if needs_depth and compat is not None:
         window = window + ("t_norm",)
@@ -240,8 +238,7 @@ def query_spec(dirs, *, method: str, sensor_hw: tuple[int, int], top_k: int,
 
         stages.append(Stage("depth", depth, ("depth_input",) + states))
 
-    rcfg = RR.KeypointRerankConfig(ratio=rank.ratio, num_hypotheses=rank.hypotheses, threshold=rank.threshold_px,
-                                   alpha=rank.alpha, top_k=top_k)
+    rcfg = rank.keypoint_config(top_k)
     dcfg = RR.DepthRerankConfig()
     if dcfg.size != DEPTH_THUMB:
         raise EventGemError(f"depth thumbnails are {dcfg.size} px, the artefact layout expects {DEPTH_THUMB}")
@@ -256,8 +253,7 @@ def query_spec(dirs, *, method: str, sensor_hw: tuple[int, int], top_k: int,
         i2, d2 = idx[None], (1.0 - scores)[None]
         if needs_kp:
             qk, qd, qv, bk, bd, bv = rest[:6]
-            key = jax.random.fold_in(jax.random.key(rank.seed), 0)
-            i2, d2 = RR.rerank_keypoints(key, i2, d2, RR.KeypointSet(qk[None], qd[None], qv[None]),
+            i2, d2 = RR.rerank_keypoints(rank.batch_key(0), i2, d2, RR.KeypointSet(qk[None], qd[None], qv[None]),
                                          RR.KeypointSet(bk, bd, bv), config=rcfg)
         if needs_depth:
             dq, thumbs = rest[-2:]
@@ -284,10 +280,10 @@ def live_query(weights_root, *, sensor_hw: tuple[int, int], top_k: int, method: 
     event-capacity bucket. Returns (:class:`QueryChain`, weights fingerprint)."""
 
 
-    check_method(method)
+    chain = check_method(method)
     if timing not in TIMINGS:
         raise EventGemError(f"unknown timing {timing!r}; expected one of {', '.join(TIMINGS)}")
-    dirs = PL.weights_dirs(weights_root, method_models(method))
+    dirs = PL.weights_dirs(weights_root, chain.models)
     spec = query_spec(dirs, method=method, sensor_hw=sensor_hw, top_k=top_k, compat=compat)
     if timing == "fused":
         stages = [("query", jax.jit(spec.fused()), spec.input_names)]

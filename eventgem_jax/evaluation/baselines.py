@@ -2,7 +2,7 @@
 
 Both return a **similarity** matrix, refs x queries (R, Q), float32, higher = more similar
 (the negated distance), so they rank the same way as the cosine similarity of the learned
-methods and feed :func:`eventgem_jax.evaluation.metrics.recall_at_k` directly.
+methods and feed :func:`eventgem_jax.metrics.recall_at_k` directly.
 
 * :func:`sad_similarity` -- sum of absolute differences (reported as the mean over pixels, a
   constant factor that changes no ranking) of downsampled, normalised frames. Downsampling is

@@ -7,7 +7,7 @@ the weights folders, the device mesh, the feature cache's root, and the features
 far, so that global descriptors computed for ``global`` serve ``eventgem`` too, and the reference's
 serve every query. :func:`cached_features` computes one traverse's features for one stage at
 most once per run (the memo is keyed by what the features depend on, not by the side they are
-on) and keeps them in the on-disk feature cache (:mod:`eventgem_jax.evaluation.feature_cache`).
+on) and keeps them in the on-disk feature cache (:mod:`eventgem_jax.pipeline.feature_cache`).
 """
 
 from __future__ import annotations
@@ -21,9 +21,9 @@ import numpy as np
 
 from eventgem_jax.checkpoint import weights_fingerprint
 from eventgem_jax.errors import EventGemError
-from eventgem_jax.evaluation.feature_cache import StageCache, cache_key
-from eventgem_jax.evaluation.pipeline import Timed
 from eventgem_jax.frames.build import RepresentationSpec, iter_frames
+from eventgem_jax.pipeline.feature_cache import StageCache, cache_key
+from eventgem_jax.pipeline.runners import Timed
 from eventgem_jax.provenance import array_sha256, file_identity
 
 
@@ -48,27 +48,7 @@ class EvalConfig:
     hot_pixels: str = "dataset"
     weights: str | None = None
     gem: str | None = None
-    top_k: int = 50
-    ransac_hypotheses: int = 1000
-    rerank_alpha: float = 0.05
-    tencode: str = "eventgem-0.1.0"
-    depth_state: str = "reference"
-    sad_size: str = "32x32"
-    sparse_pixels: int = 150
-    sparse_seq_len: int = 10
-    sparse_radius: float | None = None
-    sparse_gt: str = "eventlab"
-    sparse_gt_rows: int | None = None
     seed: int = 0
-    lens_model: str | None = None
-    lens_frame_size: int = 80
-    lens_origin: str | None = None
-    lens_timebin: int = 250
-    lens_sequence: int = 2
-    lens_tolerance: int = 3
-    lens_reset_state: bool = False
-    lens_seed: int = 0
-    lens_epochs: int = 128
     batch_size: int = 64
     latency_windows: int = 10
     devices: str = "all"
@@ -76,12 +56,25 @@ class EvalConfig:
     no_cache: bool = False
     overwrite: bool = False
     quiet: bool = False
+    # The methods' option groups: {group: Options instance} (a group not given keeps its
+    # defaults), and per method {method: {group: Options}} overriding them for that method.
+    # :func:`eventgem_jax.evaluation.methods.make_config` builds them from flat keywords.
+    options: dict = dataclasses.field(default_factory=dict)
+    method_options: dict = dataclasses.field(default_factory=dict)
 
     @classmethod
-    def from_namespace(cls, ns) -> "EvalConfig":
-        """The config of an argparse namespace (fields it lacks keep their defaults)."""
-        kw = {f.name: getattr(ns, f.name) for f in dataclasses.fields(cls) if hasattr(ns, f.name)}
-        return cls(**kw)
+    def general_fields(cls, kw: dict) -> dict:
+        """The entries of ``kw`` that are fields of this class (the options live elsewhere)."""
+        names = {f.name for f in dataclasses.fields(cls)}
+        return {k: v for k, v in kw.items() if k in names}
+
+    def record(self) -> dict:
+        """The config as results.json records it (the option groups as their settings)."""
+        out = {k: (list(v) if isinstance(v, tuple) else v) for k, v in vars(self).items()
+               if k not in ("options", "method_options")}
+        out["options"] = {g: o.settings() for g, o in self.options.items()}
+        out["method_options"] = {m: {g: o.settings() for g, o in d.items()} for m, d in self.method_options.items()}
+        return out
 
     def __post_init__(self):
         for name in ("query", "method", "query_pose"):
@@ -97,6 +90,7 @@ class RunContext:
     mesh: object = None  # the device mesh of the network stages (None: no network stage)
     cache_root: pathlib.Path | None = None  # the feature cache (None: --no-cache)
     features: dict = dataclasses.field(default_factory=dict)  # (stage, inputs key) -> (features, Timed, report)
+    results: dict = dataclasses.field(default_factory=dict)  # (method, traverses) -> (MethodResult, window counts)
     feature_report: dict = dataclasses.field(default_factory=dict)  # "side/stage" -> cache report
     fingerprints: dict = dataclasses.field(default_factory=dict)  # model -> weights fingerprint
 
@@ -170,6 +164,14 @@ class EvalContext:
     query: TraverseData
     config: EvalConfig
     run: RunContext
+    method: str = ""
+
+    def options(self, cls):
+        """The method's settings of option group ``cls`` (an
+        :class:`~eventgem_jax.evaluation.methods.options.Options` subclass): its per-method
+        override, else the run's, else the defaults."""
+        own = self.config.method_options.get(self.method, {})
+        return own.get(cls.GROUP) or self.config.options.get(cls.GROUP) or cls()
 
 
 _TIMING_NOTE = {
@@ -228,14 +230,14 @@ class MethodResult:
     examples: what the example figures need, not saved (``keypoints`` / ``depth``, see
       :func:`eventgem_jax.evaluation.plots.write_example_figures`); empty: no example figures.
     per_window: optional ``{stage: per-query-window seconds}`` samples for the stage
-      statistics (:class:`~eventgem_jax.evaluation.pipeline.Timed`); stages without them report totals only.
+      statistics (:class:`~eventgem_jax.pipeline.runners.Timed`); stages without them report totals only.
     features: where each traverse's features came from (the feature cache's report).
     recall_on: optional ``(similarity or None, gt_fn)``: the method's own evaluation protocol;
       Recall@K is computed on ``similarity`` (None: the method's ``similarity``) against
       ``gt_fn(gt)``, which returns the derived ground truth or (it, a description recorded in
       results.json). LENS: its sequence-matched matrix against the sliced, dilated ground truth;
       sparse-event-vpr: its own matrix against Event-LAB's metrics-step ground truth.
-    latency: what the method's batch-1 latency path (:mod:`eventgem_jax.evaluation.latency_paths`)
+    latency: what the method's batch-1 latency path (:class:`eventgem_jax.evaluation.latency_path.LatencyPath`)
       needs that the feature cache does not hold (e.g. the reference descriptors, a trained LENS
       model); not saved.
     """

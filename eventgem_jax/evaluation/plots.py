@@ -28,8 +28,8 @@ import matplotlib.pyplot as plt
 import numpy as np
 
 from eventgem_jax.errors import EventGemError
-from eventgem_jax.evaluation.pipeline import keypoint_pair
 from eventgem_jax.frames.build import KEYPOINT_SPEC, frame_offset, frames_at
+from eventgem_jax.pipeline.runners import keypoint_pair
 from eventgem_jax.rerank import fusion as RR
 
 __all__ = [
@@ -304,7 +304,7 @@ def write_example_figures(out_dir, gt, methods: dict, sources: dict, *, progress
       methods: ``{name: (similarity (R, Q) after all re-ranks, examples)}``; ``examples`` may
         hold ``keypoints``: {``sim`` (the similarity the keypoint re-rank started from),
         ``kp_ref``, ``kp_qry`` (:class:`~eventgem_jax.rerank.fusion.KeypointSet`), ``config``
-        (:class:`~eventgem_jax.evaluation.pipeline.RankConfig`)} and ``depth``: {``depth_ref``,
+        (:class:`~eventgem_jax.pipeline.runners.RankConfig`)} and ``depth``: {``depth_ref``,
         ``depth_qry`` (n, H, W) metres}.
       sources: ``{"reference" | "query": (event source factory, window keywords)}``, the
         keypoint stage's windowing; the example windows' MCTS images are rebuilt from them,

@@ -21,14 +21,14 @@ import numpy as np
 from eventgem_jax import __version__, distributed
 from eventgem_jax.errors import EventGemError
 from eventgem_jax.evaluation import datasets as D
-from eventgem_jax.evaluation.context import EvalConfig, EvalContext, RunContext, TraverseData
-from eventgem_jax.evaluation.feature_cache import default_root
+from eventgem_jax.evaluation.context import EvalConfig, EvalContext, RunContext, TraverseData, needs_events
 from eventgem_jax.evaluation.groundtruth import canonical_rule, check_overlap
 from eventgem_jax.evaluation.latency import measure_latency
-from eventgem_jax.evaluation.methods import METHODS, method_models
-from eventgem_jax.evaluation.metrics import recall_at_k
-from eventgem_jax.evaluation.pipeline import stage_stats, weights_dirs
+from eventgem_jax.evaluation.methods import METHODS, get, method_models, option_groups
 from eventgem_jax.evaluation.reports import write_outputs
+from eventgem_jax.metrics import recall_at_k
+from eventgem_jax.pipeline.feature_cache import default_root
+from eventgem_jax.pipeline.runners import stage_stats, weights_dirs
 from eventgem_jax.provenance import EVALUATION_LIBRARIES, versions
 from eventgem_jax.stages.retrieval import mesh_for
 
@@ -37,9 +37,7 @@ CURVE_KS = (1, 2, 5, 10, 20, 50)  # Recall@K curve; 1, 5, 10 are the reported fi
 
 def check_config(cfg: EvalConfig) -> None:
     """Refuses bad options before any work is done."""
-    for name, v in (("--window-ms", cfg.window_ms), ("--sparse-pixels", cfg.sparse_pixels), ("--top-k", cfg.top_k),
-                    ("--ransac-hypotheses", cfg.ransac_hypotheses), ("--batch-size", cfg.batch_size),
-                    ("--rerank-alpha", cfg.rerank_alpha), ("--sparse-seq-len", cfg.sparse_seq_len)):
+    for name, v in (("--window-ms", cfg.window_ms), ("--batch-size", cfg.batch_size)):
         if not v > 0:
             raise EventGemError(f"{name} must be positive, got {v}")
     if cfg.max_windows is not None and cfg.max_windows <= 0:
@@ -52,6 +50,10 @@ def check_config(cfg: EvalConfig) -> None:
     if unknown or not cfg.method:
         raise EventGemError(f"unknown method {', '.join(unknown) or '(none given)'}; expected one of "
                             f"{', '.join(METHODS)}")
+    for cls in option_groups(cfg.method):  # each method's settings: the run's, and its own overrides
+        for opts in (cfg.options.get(cls.GROUP), *(cfg.method_options.get(m, {}).get(cls.GROUP) for m in cfg.method)):
+            if opts is not None:
+                opts.check()
     if not cfg.query:
         raise EventGemError("give at least one --query")
     canonical_rule(cfg.gt_rule)
@@ -127,12 +129,12 @@ def run_context(cfg: EvalConfig) -> RunContext:
     needed = list(dict.fromkeys(m for name in cfg.method for m in method_models(name)))
     root = None if cfg.no_cache else pathlib.Path(cfg.cache or default_root())
     if not needed:  # a method may still keep what it trains in the cache (lens)
-        return RunContext(cache_root=root if any(METHODS[n].uses_cache for n in cfg.method) else None)
+        return RunContext(cache_root=root if any(get(n).uses_cache for n in cfg.method) else None)
     return RunContext(weights=weights_dirs(cfg.weights, needed),
                       mesh=mesh_for(0 if str(cfg.devices) == "all" else int(cfg.devices)), cache_root=root)
 
 
-def _method_record(res, rec, n_qry: int, wall: float) -> dict:
+def _method_record(res, rec, n_qry: int, wall: float, settings: dict) -> dict:
     qstages = res.query_stages or tuple(res.stages)
     q_seconds = sum(res.stages[s] for s in qstages if s in res.stages)
     # hz_batched: offline throughput, query windows per second of the stages that scale with the
@@ -149,6 +151,7 @@ def _method_record(res, rec, n_qry: int, wall: float) -> dict:
         "stages": {k: {**stage_stats(v, res.per_window.get(k)), "per_query_ms": 1000 * v / n_qry}
                    for k, v in res.stages.items()},
         "wall_s": wall,
+        "settings": settings,
         "info": res.info,
     }
     if res.features:
@@ -173,9 +176,13 @@ def _run_query(cfg: EvalConfig, run: RunContext, ref, qry, window_us: int, frame
     records, matrices, examples, contexts = {}, {}, {}, {}
     gt = gt_info = None
     for name in dict.fromkeys(cfg.method):
-        ctx = EvalContext(reference=_side(cfg, ref, window_us), query=_side(cfg, qry, window_us), config=cfg, run=run)
+        method = get(name)
+        ctx = EvalContext(reference=_side(cfg, ref, window_us), query=_side(cfg, qry, window_us), config=cfg, run=run,
+                          method=name)
+        if method.inputs == "events":
+            needs_events(ctx, name)
         t0 = time.perf_counter()
-        res = METHODS[name].fn(ctx)
+        res = method.compute(ctx)
         wall = time.perf_counter() - t0
         sim = np.asarray(res.similarity, np.float32)
         n_ref, n_qry = ctx.reference.n, ctx.query.n
@@ -196,7 +203,9 @@ def _run_query(cfg: EvalConfig, run: RunContext, ref, qry, window_us: int, frame
         keep = np.ones(s_eval.shape[1], bool)  # excluded_queries index the (R, Q) similarity's queries
         if res.excluded_queries and s_eval is sim:
             keep[list(res.excluded_queries)] = False
-        records[name] = _method_record(res, recall_at_k(s_eval[:, keep], scored[:, keep], ks=CURVE_KS), n_qry, wall)
+        settings = {cls.GROUP: ctx.options(cls).settings() for cls in method.options}
+        records[name] = _method_record(res, recall_at_k(s_eval[:, keep], scored[:, keep], ks=CURVE_KS), n_qry, wall,
+                                       settings)
         if scored_info is not None:
             records[name]["ground_truth"] = scored_info
         if not keep.all():
@@ -242,7 +251,7 @@ def evaluate(cfg: EvalConfig) -> dict:
         "eventgem_jax_version": __version__,
         "python": sys.version.split()[0], "platform": platform.platform(),
         "versions": versions(*EVALUATION_LIBRARIES),
-        "config": {k: (list(v) if isinstance(v, tuple) else v) for k, v in vars(cfg).items()},
+        "config": cfg.record(),
         "reference": _traverse_record(ref, cfg, int(next(iter(per_query.values()))["gt"].shape[0])),
         "queries": {q.name: {"traverse": _traverse_record(q, cfg, int(per_query[q.name]["gt"].shape[1])),
                              "ground_truth": per_query[q.name]["gt_info"], "methods": per_query[q.name]["records"]}

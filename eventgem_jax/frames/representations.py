@@ -327,7 +327,17 @@ def surface_from_stamps(stamps, *, cfg: MCTSConfig):
 
 # --------------------------------------------------------------------------- Tencode
 
-TENCODE_COMPAT = (None, "eventgem-0.1.0")
+# The Tencode settings of the command line (``--tencode``) and the compat mode of each.
+TENCODE_MODES = {"eventgem-0.1.0": "eventgem-0.1.0", "paper": None}
+
+
+def tencode_compat(mode: str) -> str | None:
+    """The representation's compat mode of a ``--tencode`` setting: ``eventgem-0.1.0``
+    (EventGeM 0.1.0's float32 epoch-ns defect, the default) or ``paper`` (the paper's
+    equation, None)."""
+    if mode not in TENCODE_MODES:
+        raise EventGemError(f"--tencode must be one of {', '.join(TENCODE_MODES)}, got {mode!r}")
+    return TENCODE_MODES[mode]
 
 
 def tencode(x, y, t, p, valid, *, height: int, width: int, max_rows: int | str | None = SENSOR_ROWS,

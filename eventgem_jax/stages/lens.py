@@ -1,7 +1,7 @@
 """LENS's evaluation around the network: sequence matching, its ground truth, recall tie bands.
 
 Conventions: the network gives ``counts`` (Q, R), queries x references (the authors' ``out``);
-everything returned here is refs x queries, as :mod:`eventgem_jax.evaluation.metrics` expects.
+everything returned here is refs x queries, as :mod:`eventgem_jax.metrics` expects.
 
 * Sequence matching (``run_model.py``): ``conv2d(out, eye(L)) / L``, transposed:
   ``S[r, q] = sum_l out[q + l, r + l] / L``, shape (R - L + 1, Q - L + 1), float32 (sums of
@@ -21,21 +21,15 @@ from __future__ import annotations
 
 import functools
 import hashlib
-import inspect
 
 import jax
 import jax.numpy as jnp
 import numpy as np
-from flax import nnx
 from scipy.ndimage import binary_dilation
 
-from eventgem_jax.checkpoint import save_weights
 from eventgem_jax.errors import EventGemError
-from eventgem_jax.models import lens as L
-from eventgem_jax.training import lens as T
 
-__all__ = ["check_fits", "frames_sha256", "lens_ground_truth", "recall_tie_band", "save_model", "sequence_match",
-           "train_model"]
+__all__ = ["frames_sha256", "lens_ground_truth", "recall_tie_band", "sequence_match"]
 
 
 @functools.partial(jax.jit, static_argnames=("length",))
@@ -103,47 +97,3 @@ def recall_tie_band(similarity, gt, ks=(1, 5, 10)) -> dict:
 def frames_sha256(frames) -> str:
     f = np.ascontiguousarray(frames)
     return hashlib.sha256(str(f.shape).encode() + f.tobytes()).hexdigest()
-
-
-def check_fits(cfg: L.LensConfig, *, n_reference: int, roi: int, what: str = "LENS model") -> None:
-    """Raises unless the model has one place per reference frame and its input size is what
-    frames of ``roi`` x ``roi`` pixels subsample to."""
-    if cfg.n_places != n_reference:
-        raise EventGemError(f"{what} ({cfg.name}) has {cfg.n_places} places but the reference traverse has "
-                            f"{n_reference} frames: LENS needs a model trained on this reference")
-    k = roi // cfg.dims
-    if k < 1 or (roi - k) // k + 1 != cfg.dims:
-        raise EventGemError(f"{what} ({cfg.name}) takes {cfg.dims}x{cfg.dims} inputs, which {roi}x{roi} frames "
-                            f"do not subsample to")
-
-
-def train_model(frames, *, seed: int = 0, dims: int = 10, feature_multiplier: float = 2.0,
-                tcfg: T.LensTrainConfig = T.LensTrainConfig(), timebin: int = 250, progress=None) -> L.Lens:
-    """A LENS model trained (from a seeded initial state) on reference frames (n, roi, roi) uint8.
-
-    Architecture as the authors' ``main.py`` derives it: ``IN = dims**2``,
-    ``FN = int(IN * feature_multiplier)``, ``DB = n``.
-    """
-    frames = np.asarray(frames)
-    cfg = L.LensConfig(n_input=dims * dims, n_feature=int(dims * dims * feature_multiplier),
-                       n_places=len(frames), timebin=timebin)
-    check_fits(cfg, n_reference=len(frames), roi=frames.shape[1], what="the requested LENS network")
-    x = T.training_inputs(frames, cfg.dims)
-    layers = T.train(x, cfg, tcfg, key=jax.random.key(int(seed)), progress=progress)
-    return L.from_params(T.params_from_layers(layers), cfg)
-
-
-def architecture_defaults() -> dict:
-    """:func:`train_model`'s architecture settings and their defaults (``dims``,
-    ``feature_multiplier``), read from its signature so that a cache key of a trained model
-    never repeats them by hand."""
-    params = inspect.signature(train_model).parameters
-    return {k: params[k].default for k in ("dims", "feature_multiplier")}
-
-
-def save_model(directory, model: L.Lens, *, source: str, source_sha256: str | None = None,
-               overwrite: bool = False) -> None:
-    """Writes a model as a weights folder that :func:`eventgem_jax.models.lens.load` reads."""
-    params = jax.tree.map(np.asarray, nnx.state(model, nnx.Param).to_pure_dict())
-    save_weights(directory, params, model=L.MODEL_NAME, config=model.cfg.to_dict(), source=source,
-                 source_sha256=source_sha256, overwrite=overwrite)

@@ -5,7 +5,7 @@ Conventions (stated once):
 * Token grids are the frozen ECDPT backbone's output, (n, h, w, c) channels-last
   (14 x 14 x 384 for the real model), computed once per traverse and cached on disk as
   float16 by :mod:`eventgem_jax.training.tokens`.
-* Ground truth matrices are refs x queries (R, Q) booleans, as in :mod:`eventgem_jax.evaluation.metrics`.
+* Ground truth matrices are refs x queries (R, Q) booleans, as in :mod:`eventgem_jax.metrics`.
   ``positives`` = references within the tolerance; ``near`` = references within the negative
   margin (default 3x the tolerance); negatives are the references outside ``near``.
 * Descriptor: ``l2(gem(tokens, p))``; with whitening ``l2(l2(gem) @ W + b)`` (W init identity,
@@ -59,8 +59,8 @@ from eventgem_jax import checkpoint as ck
 from eventgem_jax import distributed
 from eventgem_jax.checkpoint import save_tree
 from eventgem_jax.errors import EventGemError
-from eventgem_jax.evaluation.metrics import recall_at_k
 from eventgem_jax.fsutil import atomic_dir, atomic_write_file
+from eventgem_jax.metrics import recall_at_k
 from eventgem_jax.models.gem import RUN_FORMAT, RUN_KIND, GemHead
 
 LOSSES = ("triplet", "contrastive", "ap")

@@ -38,17 +38,21 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import inspect
 import math
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+from flax import nnx
 
+from eventgem_jax.checkpoint import save_weights
 from eventgem_jax.errors import EventGemError
-from eventgem_jax.models.lens import LensConfig, rounded, subsample_index
+from eventgem_jax.models.lens import MODEL_NAME, Lens, LensConfig, from_params, rounded, subsample_index
 
 __all__ = ["LensTrainConfig", "feature_outputs", "init_layer", "layer_consts", "layer_schedule", "params_from_layers",
-           "run_layer_steps", "sample_orders", "torch_sse_matvec", "train", "training_inputs"]
+           "run_layer_steps", "sample_orders", "torch_sse_matvec", "train", "training_inputs", "check_fits",
+           "train_model", "architecture_defaults", "save_model"]
 
 F32 = np.float32
 
@@ -343,3 +347,50 @@ def params_from_layers(layers: dict) -> dict:
     return {name: {"w": {"kernel": np.ascontiguousarray(np.asarray(layers[k]["w"], F32).T)},
                    "thr": np.asarray(layers[k]["thr"], F32).reshape(1, -1)}
             for name, k in (("feature_layer", "feature"), ("output_layer", "output"))}
+
+
+# --------------------------------------------------------------------------- trained models
+
+
+def check_fits(cfg: LensConfig, *, n_reference: int, roi: int, what: str = "LENS model") -> None:
+    """Raises unless the model has one place per reference frame and its input size is what
+    frames of ``roi`` x ``roi`` pixels subsample to."""
+    if cfg.n_places != n_reference:
+        raise EventGemError(f"{what} ({cfg.name}) has {cfg.n_places} places but the reference traverse has "
+                            f"{n_reference} frames: LENS needs a model trained on this reference")
+    k = roi // cfg.dims
+    if k < 1 or (roi - k) // k + 1 != cfg.dims:
+        raise EventGemError(f"{what} ({cfg.name}) takes {cfg.dims}x{cfg.dims} inputs, which {roi}x{roi} frames "
+                            f"do not subsample to")
+
+
+def train_model(frames, *, seed: int = 0, dims: int = 10, feature_multiplier: float = 2.0,
+                tcfg: LensTrainConfig = LensTrainConfig(), timebin: int = 250, progress=None) -> Lens:
+    """A LENS model trained (from a seeded initial state) on reference frames (n, roi, roi) uint8.
+
+    Architecture as the authors' ``main.py`` derives it: ``IN = dims**2``,
+    ``FN = int(IN * feature_multiplier)``, ``DB = n``.
+    """
+    frames = np.asarray(frames)
+    cfg = LensConfig(n_input=dims * dims, n_feature=int(dims * dims * feature_multiplier),
+                     n_places=len(frames), timebin=timebin)
+    check_fits(cfg, n_reference=len(frames), roi=frames.shape[1], what="the requested LENS network")
+    x = training_inputs(frames, cfg.dims)
+    layers = train(x, cfg, tcfg, key=jax.random.key(int(seed)), progress=progress)
+    return from_params(params_from_layers(layers), cfg)
+
+
+def architecture_defaults() -> dict:
+    """:func:`train_model`'s architecture settings and their defaults (``dims``,
+    ``feature_multiplier``), read from its signature so that a cache key of a trained model
+    never repeats them by hand."""
+    params = inspect.signature(train_model).parameters
+    return {k: params[k].default for k in ("dims", "feature_multiplier")}
+
+
+def save_model(directory, model: Lens, *, source: str, source_sha256: str | None = None,
+               overwrite: bool = False) -> None:
+    """Writes a model as a weights folder that :func:`eventgem_jax.models.lens.load` reads."""
+    params = jax.tree.map(np.asarray, nnx.state(model, nnx.Param).to_pure_dict())
+    save_weights(directory, params, model=MODEL_NAME, config=model.cfg.to_dict(), source=source,
+                 source_sha256=source_sha256, overwrite=overwrite)

@@ -6,7 +6,7 @@ on later calls. GeM is computed from them in float32, so training sees float16-r
 features (relative error <= 2^-11).
 
 The cache is keyed exactly as the evaluation feature cache
-(:mod:`eventgem_jax.evaluation.feature_cache`) keys its entries: the code version, the
+(:mod:`eventgem_jax.pipeline.feature_cache`) keys its entries: the code version, the
 weights' SHA-256 (:func:`eventgem_jax.checkpoint.weights_fingerprint`, so a re-conversion
 into the same weights folder invalidates it), the representation, the window length, offset
 and count, the hot-pixel list's SHA-256 and the events file's identity (resolved path, size,

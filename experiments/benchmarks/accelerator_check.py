@@ -31,13 +31,13 @@ import numpy as np
 
 from eventgem_jax import backend
 from eventgem_jax.deploy.query import live_query
-from eventgem_jax.evaluation.pipeline import RankConfig, eventgem_rank, write_random_weights
 from eventgem_jax.events.readers import open_events
 from eventgem_jax.events.synthetic import write_uniform_events
 from eventgem_jax.frames import representations as R
 from eventgem_jax.frames.windows import pad_windows, time_windows
 from eventgem_jax.models import depthanyevent, ecdpt, superevent
 from eventgem_jax.models.depthanyevent import DepthAnyEventConfig
+from eventgem_jax.pipeline.runners import RankConfig, eventgem_rank, write_random_weights
 from eventgem_jax.rerank.fusion import KeypointSet
 from eventgem_jax.stages.depth import DepthPredictor
 from eventgem_jax.stages.keypoints import KeypointExtractor

@@ -154,17 +154,17 @@ def ours_inference(model_dir, frames, repeats=3):
 
 
 def ours_training(frames, epochs, repeats=2):
-    from eventgem_jax.stages import lens as S
+    from eventgem_jax.training import lens as T
     from eventgem_jax.training.lens import LensTrainConfig
 
     tcfg = LensTrainConfig(epochs_feature=epochs, epochs_output=epochs)
     t0 = time.perf_counter()
-    S.train_model(frames, seed=0, tcfg=tcfg)
+    T.train_model(frames, seed=0, tcfg=tcfg)
     first = time.perf_counter() - t0
     warm = []
     for s in range(repeats):
         t0 = time.perf_counter()
-        S.train_model(frames, seed=s + 1, tcfg=tcfg)
+        T.train_model(frames, seed=s + 1, tcfg=tcfg)
         warm.append(time.perf_counter() - t0)
     return first, float(np.median(warm))
 

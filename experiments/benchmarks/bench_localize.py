@@ -13,7 +13,7 @@
   ``artefact_fused``: the same artefact's ``--fused`` function (``--timing fused``).
 * ``jit``: ``eventgem localize --weights`` (the same stage functions jit-compiled from the Python
   model code); ``jit_fused``: the whole chain as one jit.
-* ``pipeline``: the offline :mod:`eventgem_jax.evaluation.pipeline` functions at batch 1, one window at a
+* ``pipeline``: the offline :mod:`eventgem_jax.pipeline.runners` functions at batch 1, one window at a
   time (``global_descriptors`` / ``keypoint_sets`` / ``depth_maps`` with ``batch_size=1``, then
   ``eventgem_rank`` with ``query_batch=1``), its per-stage seconds from ``pipeline.Timed``
   (``rerank`` and ``depth_rerank`` are parts of ``rank``); its Hz counts those stages' seconds
@@ -35,7 +35,7 @@ import time
 
 def _pipeline(method, src, wdir, kw, bank, k):
     """One pass of the offline pipeline at batch 1; returns (Hz, per-stage ms per window)."""
-    from eventgem_jax.evaluation.pipeline import (
+    from eventgem_jax.pipeline.runners import (
         RankConfig,
         Timed,
         depth_maps,
@@ -135,17 +135,16 @@ def main() -> None:
     ap.add_argument("--out", default=None, help="also write the JSON here")
     args = ap.parse_args()
 
-    from eventgem_jax.deploy.common import METHODS
-    from eventgem_jax.evaluation.methods import method_models
-    from eventgem_jax.evaluation.pipeline import write_random_weights
+    from eventgem_jax.deploy.common import CHAINS
     from eventgem_jax.events.synthetic import write_uniform_events
+    from eventgem_jax.pipeline.runners import write_random_weights
 
     methods = [m.strip() for m in args.methods.split(",") if m.strip()]
     for m in methods:
-        if m not in METHODS:
+        if m not in CHAINS:
             raise SystemExit(f"unknown method {m!r}")
     tmp = tempfile.mkdtemp(prefix="bench-localize-")
-    models = sorted({x for m in methods for x in method_models(m)})
+    models = sorted({x for m in methods for x in CHAINS[m].models})
     t0 = time.perf_counter()
     write_random_weights(f"{tmp}/w", small=args.small, models=models, depth_config={"recurrent": True})
     print(f"weights: {time.perf_counter() - t0:.0f} s", flush=True)

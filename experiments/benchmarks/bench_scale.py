@@ -6,7 +6,7 @@
 Two phases, each in its own subprocess so that each peak RSS (``ru_maxrss``) is its own:
 
 * ``extract``: the feature stages exactly as ``eventgem evaluate --method eventgem`` runs them
-  (:func:`eventgem_jax.evaluation.pipeline.global_descriptors` at batch 64, :func:`keypoint_sets` at batch
+  (:func:`eventgem_jax.pipeline.runners.global_descriptors` at batch 64, :func:`keypoint_sets` at batch
   16, full-size random-init ECDPT ViT-S/16 and SuperEvent) on ``--sample-windows`` synthetic
   346x260 windows of ``--events`` uniform events each. The first pass compiles; the second is
   timed. Their cost per window is constant (fixed shapes), so the traverse-size figure is the
@@ -15,7 +15,7 @@ Two phases, each in its own subprocess so that each peak RSS (``ru_maxrss``) is 
   (refs, 384) and (queries, 384) unit descriptors (queries = a reference + noise, so the shortlist
   is not trivial), keypoint sets of 160 keypoints x 256-d for EVERY window of both traverses
   (allocated in full: they dominate the memory), the (refs x queries) similarity, the top-50
-  shortlist, and :func:`eventgem_jax.evaluation.pipeline.eventgem_rank` (ratio test + 1000-hypothesis
+  shortlist, and :func:`eventgem_jax.pipeline.runners.eventgem_rank` (ratio test + 1000-hypothesis
   RANSAC) on the first ``--rerank-queries`` queries (default all). With fewer, the re-rank time
   is scaled by queries / rerank-queries (its cost per query is constant: fixed shapes).
 
@@ -42,9 +42,9 @@ def _peak_rss_gib() -> float:
 
 
 def phase_extract(args) -> dict:
-    from eventgem_jax.evaluation.pipeline import Timed, global_descriptors, keypoint_sets, write_random_weights
     from eventgem_jax.events.readers import open_events
     from eventgem_jax.events.synthetic import write_uniform_events
+    from eventgem_jax.pipeline.runners import Timed, global_descriptors, keypoint_sets, write_random_weights
 
     tmp = tempfile.mkdtemp(prefix="bench-scale-")
     dirs = write_random_weights(f"{tmp}/w", models=("ecdpt", "superevent"))
@@ -73,7 +73,7 @@ def phase_extract(args) -> dict:
 def phase_rank(args) -> dict:
     import jax
 
-    from eventgem_jax.evaluation.pipeline import RankConfig, Timed, eventgem_rank
+    from eventgem_jax.pipeline.runners import RankConfig, Timed, eventgem_rank
     from eventgem_jax.rerank import fusion as RR
 
     R, Q, K, D = args.refs, args.queries, 160, 256

@@ -4,8 +4,8 @@ process or shared among the processes of a distributed run.
 :func:`run_stage` is the one loop every per-window stage of the evaluation uses (global
 descriptors, keypoints, depth, EventVLAD, E2VID + AP-GeM): windows from
 :func:`eventgem_jax.frames.build.iter_frames` in compiled batches, each batch's features
-written to the :class:`~eventgem_jax.evaluation.feature_cache.StageCache` as soon as it is
-done, timings to a :class:`~eventgem_jax.evaluation.pipeline.Timed`.
+written to the :class:`~eventgem_jax.pipeline.feature_cache.StageCache` as soon as it is
+done, timings to a :class:`~eventgem_jax.pipeline.runners.Timed`.
 
 In a distributed run (:mod:`eventgem_jax.distributed`) a stage whose windows are independent
 is split: each process builds the representations and features of its contiguous share of
@@ -137,7 +137,7 @@ def run_stage(stage, source_factory, spec, window_kw, timer, batch_size, make_co
     ``make_compute()`` -> (compute(frames, state) -> (dict of (n, ...) arrays, state),
     restore(state leaves) -> state); it is only called when something must be computed, so
     a cache hit never loads a model. ``cache``: a
-    :class:`~eventgem_jax.evaluation.feature_cache.StageCache`; a hit returns the stored features and
+    :class:`~eventgem_jax.pipeline.feature_cache.StageCache`; a hit returns the stored features and
     charges ``timer`` the seconds measured when they were computed; a partial cache resumes
     at its first missing window without building the finished windows' representations
     (``iter_frames(skip_windows=...)``). ``progress``: a progress-bar label (None: silent).

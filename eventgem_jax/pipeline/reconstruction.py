@@ -24,10 +24,10 @@ import jax
 import numpy as np
 
 from eventgem_jax.errors import EventGemError
-from eventgem_jax.evaluation.pipeline import Timed
-from eventgem_jax.evaluation.streaming import run_stage
 from eventgem_jax.frames.build import RepresentationSpec
 from eventgem_jax.models import apgem, e2vid
+from eventgem_jax.pipeline.runners import Timed
+from eventgem_jax.pipeline.streaming import run_stage
 from eventgem_jax.stages import reconstruct as REC
 
 VOXEL_SPEC = RepresentationSpec(kind="voxel")

@@ -16,7 +16,7 @@ depth      Tencode (240x346), 8-bit PNG round trip      Depth AnyEvent -> metres
 the depth SSIM rule. Entries outside the shortlist never change.
 
 Each stage function takes an optional ``cache``
-(:class:`eventgem_jax.evaluation.feature_cache.StageCache`): features are written chunk by chunk (one
+(:class:`eventgem_jax.pipeline.feature_cache.StageCache`): features are written chunk by chunk (one
 compiled batch per chunk) as they are computed; a complete cache is returned without loading
 a model, a partial one resumes at its first missing window (the finished windows are windowed
 but their representations are not rebuilt). Recurrent depth models store their ConvLSTM state
@@ -45,7 +45,6 @@ from flax import nnx
 from eventgem_jax import distributed
 from eventgem_jax.checkpoint import read_meta, save_weights, str_keys
 from eventgem_jax.errors import EventGemError
-from eventgem_jax.evaluation.streaming import run_stage
 from eventgem_jax.frames import representations as R
 from eventgem_jax.frames.build import (
     EVENTVLAD_SPEC,
@@ -60,6 +59,7 @@ from eventgem_jax.models.eventvlad import EventVLADNet, VladConfig
 from eventgem_jax.models.eventvlad_denoiser import DenoiserConfig, EventDenoiser
 from eventgem_jax.models.gem import apply_gem
 from eventgem_jax.models.superevent import SuperEvent, SuperEventConfig
+from eventgem_jax.pipeline.streaming import run_stage
 from eventgem_jax.rerank import fusion as RR
 from eventgem_jax.rerank.fusion import KeypointSet, keypoint_matches
 from eventgem_jax.stages.depth import DepthPredictor, network_size
@@ -181,7 +181,7 @@ def global_descriptors(source_factory, weights_dir, *, window_kw: dict, timer: T
                        ) -> tuple[np.ndarray, np.ndarray]:
     """(descriptors (n, 384), t_start_us (n,)) for every window of a traverse; ``gem_dir``: a
     ``train-gem`` run whose p (and whitening) replace the weights' GeM. ``cache`` /
-    ``progress``: see :func:`~eventgem_jax.evaluation.streaming.run_stage`."""
+    ``progress``: see :func:`~eventgem_jax.pipeline.streaming.run_stage`."""
 
     def make():
 
@@ -309,6 +309,16 @@ class RankConfig:
     seed: int = 0
     query_batch: int = 16
 
+    def keypoint_config(self, k: int) -> RR.KeypointRerankConfig:
+        """The keypoint re-rank's settings for a shortlist of ``k``."""
+        return RR.KeypointRerankConfig(ratio=self.ratio, num_hypotheses=self.hypotheses, threshold=self.threshold_px,
+                                       alpha=self.alpha, top_k=k)
+
+    def batch_key(self, start: int) -> jax.Array:
+        """The RANSAC key of the query batch starting at query ``start`` in :func:`eventgem_rank`
+        (a batch-1 path re-ranking one query uses ``batch_key(0)``)."""
+        return jax.random.fold_in(jax.random.key(self.seed), start)
+
 
 def _write_back(sim: np.ndarray, idx: np.ndarray, dist: np.ndarray) -> np.ndarray:
     """Similarity (R, Q) with the shortlist entries replaced by 1 - fused distance."""
@@ -341,7 +351,7 @@ def eventgem_rank(sim: np.ndarray, kp_ref=None, kp_qry=None, depth_ref=None, dep
     # Each query batch's seconds are charged to its queries; one-off set-up (the reference
     # keypoints to the device, the reference thumbnails) is spread over all queries.
     if kp_ref is not None:
-        cfg = _keypoint_config(config, k)
+        cfg = config.keypoint_config(k)
         t0 = time.perf_counter()
         # On the device once: converting the whole reference set per query batch costs
         # seconds at Brisbane size (13k x 160 x 256 float32 = 2 GiB).
@@ -353,7 +363,7 @@ def eventgem_rank(sim: np.ndarray, kp_ref=None, kp_qry=None, depth_ref=None, dep
             t0 = time.perf_counter()
             e = min(s + config.query_batch, n_q)
             q = RR.KeypointSet(*(a[s:e] for a in kp_qry))
-            i2, d2 = RR.rerank_keypoints(_batch_key(config, s), idx[s:e], d[s:e], q, kp_ref, config=cfg)
+            i2, d2 = RR.rerank_keypoints(config.batch_key(s), idx[s:e], d[s:e], q, kp_ref, config=cfg)
             new_i.append(np.asarray(i2))
             new_d.append(np.asarray(d2))
             local.add("rerank", time.perf_counter() - t0, (s, e))
@@ -384,17 +394,6 @@ def eventgem_rank(sim: np.ndarray, kp_ref=None, kp_qry=None, depth_ref=None, dep
     if "depth" in got:
         out["depth"] = _write_back(out.get("keypoints", sim), *got["depth"])
     return out
-
-
-def _keypoint_config(config: RankConfig, k: int):
-
-    return RR.KeypointRerankConfig(ratio=config.ratio, num_hypotheses=config.hypotheses,
-                                   threshold=config.threshold_px, alpha=config.alpha, top_k=k)
-
-
-def _batch_key(config: RankConfig, start: int) -> jax.Array:
-    """The key of the query batch starting at query ``start`` in :func:`eventgem_rank`."""
-    return jax.random.fold_in(jax.random.key(config.seed), start)
 
 
 @functools.cache
@@ -436,8 +435,8 @@ def keypoint_pair(sim: np.ndarray, kp_ref, kp_qry, query: int, ref: int, *, conf
         return None
     start = query - query % config.query_batch
     batch = min(start + config.query_batch, n_q) - start
-    key = RR.shortlist_pair_key(_batch_key(config, start), batch, k, query - start, int(where[0]))
-    c = _keypoint_config(config, k)
+    key = RR.shortlist_pair_key(config.batch_key(start), batch, k, query - start, int(where[0]))
+    c = config.keypoint_config(k)
     out = _pair_matches(key, *(jnp.asarray(a[query]) for a in kp_qry), *(jnp.asarray(a[ref]) for a in kp_ref),
                         ratio=c.ratio, threshold=c.threshold, num_hypotheses=c.num_hypotheses,
                         refine_iters=c.refine_iters, mutual=c.mutual, min_keypoints=c.min_keypoints,

@@ -1,0 +1,296 @@
+"""What the EventGeM network methods share: each traverse's ECDPT + GeM descriptors, SuperEvent
+keypoints and Depth AnyEvent maps (computed once per run, through the feature cache), the
+re-rank and depth option groups, the compute of the global / eventgem / eventgem-d /
+global+depth chains and their batch-1 path (the deploy query chain against the run's bank).
+
+The four chains are the ones a reference bank and an exported artefact serve
+(:data:`eventgem_jax.deploy.common.CHAINS`): a method module names its chain, and its models,
+compute and latency path follow from it.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+
+import jax
+import numpy as np
+
+from eventgem_jax.checkpoint import sha256_tree
+from eventgem_jax.deploy.artefact import QueryChain
+from eventgem_jax.deploy.bank import Bank, bank_inputs
+from eventgem_jax.deploy.common import CHAINS
+from eventgem_jax.deploy.query import query_spec
+from eventgem_jax.errors import EventGemError
+from eventgem_jax.evaluation.context import EvalContext, MethodResult, cached_features, stage_inputs
+from eventgem_jax.evaluation.latency_path import LatencyPath, sensor_hw
+from eventgem_jax.evaluation.methods.options import Options, option
+from eventgem_jax.frames.build import GLOBAL_SPEC, KEYPOINT_SPEC, depth_spec
+from eventgem_jax.frames.representations import TENCODE_MODES, tencode_compat, tencode_compat_times
+from eventgem_jax.frames.windows import pad_window
+from eventgem_jax.pipeline.feature_cache import cache_key
+from eventgem_jax.pipeline.runners import (
+    RankConfig,
+    Timed,
+    depth_is_recurrent,
+    depth_maps,
+    eventgem_rank,
+    global_descriptors,
+    keypoint_sets,
+)
+from eventgem_jax.rerank.matching import crosscheck_distances
+
+
+@dataclasses.dataclass(frozen=True)
+class RerankOptions(Options):
+    """The keypoint re-rank of a shortlist (EventGeM's, and every ``+rerank`` row's)."""
+
+    GROUP = "rerank"
+    TITLE = "keypoint re-rank (eventgem, eventgem-d, superevent-inliers, every NAME+rerank row)"
+
+    top_k: int = option(50, "shortlist length for the re-ranks", positive=True)
+    ransac_hypotheses: int = option(1000, "homography RANSAC samples per pair (the authors' OpenCV call uses 100)",
+                                    positive=True)
+    rerank_alpha: float = option(0.05, "keypoint re-rank weight: distance -= alpha * inliers (EventGeM's; the "
+                                       "authors' baseline re-rank script eventgem/rerank.py defaults to 0.5 with "
+                                       "--top-k 100)", positive=True)
+
+
+@dataclasses.dataclass(frozen=True)
+class DepthOptions(Options):
+    """The depth re-rank's input and recurrent state (eventgem-d, global+depth)."""
+
+    GROUP = "depth"
+    TITLE = "depth re-rank (eventgem-d, global+depth)"
+
+    tencode: str = option("eventgem-0.1.0", "the Tencode EventGeM 0.1.0 feeds its depth model (G is constant) or "
+                                            "the paper's equation", choices=tuple(TENCODE_MODES))
+    depth_state: str = option("reference", "a recurrent depth model (RecDAv2): each query starts from the reference "
+                                           "traverse's final state, as the authors' prev_states, or from zeros",
+                              choices=("reference", "fresh"))
+
+
+def rank_config(ctx: EvalContext) -> RankConfig:
+    """The re-rank settings of the method's options and the run's seed."""
+    o = ctx.options(RerankOptions)
+    return RankConfig(top_k=o.top_k, hypotheses=o.ransac_hypotheses, seed=ctx.config.seed, alpha=o.rerank_alpha)
+
+
+# --------------------------------------------------------------------------- per-traverse features
+
+
+def global_features(ctx: EvalContext, side: str):
+    """ECDPT + GeM descriptors of one side: (n, 384), :class:`Timed`."""
+    td = getattr(ctx, side)
+    w = ctx.run.weights["ecdpt"]
+    gem = ctx.config.gem
+    inputs = stage_inputs(ctx, side, ("ecdpt",), GLOBAL_SPEC, hot_pixels=True,
+                          gem_run_sha256=None if gem is None else sha256_tree(gem))
+    (desc, starts), timer = cached_features(ctx, side, "global", inputs, lambda timer, cache, progress: global_descriptors(
+        td.traverse.open_events, w, window_kw=td.window_kw(hot_pixels=True), timer=timer,
+        batch_size=ctx.config.batch_size, gem_dir=gem, mesh=ctx.run.mesh, cache=cache, progress=progress))
+    td.n, td.t_start_us = len(desc), starts
+    return desc, timer
+
+
+def keypoint_features(ctx: EvalContext, side: str):
+    """SuperEvent keypoint sets of one side: :class:`~eventgem_jax.rerank.fusion.KeypointSet`, :class:`Timed`."""
+    td = getattr(ctx, side)
+    w = ctx.run.weights["superevent"]
+    src = td.traverse.open_events()
+    inputs = stage_inputs(ctx, side, ("superevent",), KEYPOINT_SPEC, hot_pixels=False,
+                          source_hw=[src.height, src.width])
+    (kps, starts), timer = cached_features(ctx, side, "keypoints", inputs, lambda timer, cache, progress: keypoint_sets(
+        td.traverse.open_events, w, height=src.height, width=src.width,
+        window_kw=td.window_kw(hot_pixels=False), timer=timer, mesh=ctx.run.mesh, cache=cache,
+        progress=progress))
+    td.n, td.t_start_us = len(kps.valid), starts
+    return kps, timer
+
+
+def depth_features(ctx: EvalContext, side: str):
+    """Depth AnyEvent depth maps of one side: (n, H, W) metres, :class:`Timed`.
+
+    A recurrent model (RecDAv2) runs each traverse as one stream. With ``--depth-state
+    reference`` (the default, the authors' ``prev_states``, set once) a query starts from the
+    reference traverse's final state, so its cache entry is keyed by the reference's too;
+    ``fresh`` starts every traverse from zeros."""
+    maps, timer = _depth_stream(ctx, side)
+    return maps[0], timer
+
+
+def _depth_stream(ctx: EvalContext, side: str):
+    """((depth maps, final state leaves or None), Timed) of one side."""
+    td = getattr(ctx, side)
+    w = ctx.run.weights["depthanyevent"]
+    opts = ctx.options(DepthOptions)
+    compat = tencode_compat(opts.tencode)
+    initial, extra = None, {}
+    if side == "query" and opts.depth_state == "reference" and depth_is_recurrent(w):
+        (_, initial), _ = _depth_stream(ctx, "reference")
+        extra = {"initial_state": "the reference's final state",
+                 "reference_depth": cache_key({"stage": "depth", **_depth_inputs(ctx, "reference", compat, {})})}
+    inputs = _depth_inputs(ctx, side, compat, extra)
+
+    def compute(timer, cache, progress):
+        final = []
+        maps = depth_maps(td.traverse.open_events, w, window_kw=td.window_kw(hot_pixels=False), timer=timer,
+                          compat=compat, mesh=ctx.run.mesh, cache=cache, progress=progress, initial_state=initial,
+                          state_out=final)
+        return maps, final[0]
+
+    return cached_features(ctx, side, "depth", inputs, compute)
+
+
+def _depth_inputs(ctx, side, compat, extra) -> dict:
+    return stage_inputs(ctx, side, ("depthanyevent",), depth_spec(compat), hot_pixels=False, **extra)
+
+
+def check_same_count(name, a, b, what):
+    if len(a) != len(b):
+        raise EventGemError(f"--method {name}: {len(a)} {what} windows but {len(b)} global windows; "
+                            f"the representations disagree on the window count")
+
+
+def bf_distance_matrix(kp_ref, kp_qry, *, timer: Timed | None = None, empty: float = 1.0) -> np.ndarray:
+    """(R, Q) SuperEvent-alone distances: :func:`~eventgem_jax.rerank.matching.crosscheck_distances`
+    of every query against every reference (the references on the device once); each query's
+    seconds go to ``timer``'s ``matching`` stage."""
+    t0 = time.perf_counter()
+    dr, vr = jax.device_put(kp_ref.descriptors), jax.device_put(kp_ref.valid)
+    jax.block_until_ready((dr, vr))
+    n_q = len(kp_qry.valid)
+    if timer is not None:
+        timer.add("matching", time.perf_counter() - t0, (0, n_q))
+    out = np.empty((len(kp_ref.valid), n_q), np.float32)
+    for j in range(n_q):
+        t0 = time.perf_counter()
+        out[:, j] = np.asarray(crosscheck_distances(kp_qry.descriptors[j], kp_qry.valid[j], dr, vr, empty=empty)[0])
+        if timer is not None:
+            timer.add("matching", time.perf_counter() - t0, (j, j + 1))
+    return out
+
+
+class QueryTimer:
+    """The query side's stage seconds of a method (what Hz and the stage statistics measure),
+    and the feature-cache reports of the stages it used."""
+
+    def __init__(self, ctx: EvalContext):
+        self.ctx, self.timer, self.used = ctx, Timed(), []
+
+    def add(self, timer: Timed, stage: str) -> None:
+        self.timer.merge(timer)
+        self.used.append(stage)
+
+    def result(self, sim, **kw) -> MethodResult:
+        report = self.ctx.run.feature_report
+        feats = {k: report[k] for s in dict.fromkeys(self.used) for k in (f"reference/{s}", f"query/{s}")}
+        return MethodResult(sim, self.timer.totals(), per_window=dict(self.timer.per_window), features=feats, **kw)
+
+
+# --------------------------------------------------------------------------- the chains
+
+
+def chain_compute(name: str):
+    """The compute of the network method ``name`` (one of :data:`~eventgem_jax.deploy.common.CHAINS`):
+    cosine of the GeM descriptors, then the keypoint re-rank and / or the depth re-rank of the
+    top-k that its chain holds."""
+    chain = CHAINS[name]
+
+    def compute(ctx: EvalContext) -> MethodResult:
+        q = QueryTimer(ctx)
+        cfg = rank_config(ctx)
+        ref, _ = global_features(ctx, "reference")
+        qry, qt = global_features(ctx, "query")
+        q.add(qt, "global")
+        sim = (ref @ qry.T).astype(np.float32)
+        kp = dict(kp_ref=None, kp_qry=None)
+        if chain.keypoints:
+            kr, _ = keypoint_features(ctx, "reference")
+            kq, qt = keypoint_features(ctx, "query")
+            check_same_count(name, kr.valid, ref, "keypoint")
+            check_same_count(name, kq.valid, qry, "keypoint")
+            q.add(qt, "keypoints")
+            kp = dict(kp_ref=kr, kp_qry=kq)
+        dp = dict(depth_ref=None, depth_qry=None)
+        if chain.depth:
+            dr, _ = depth_features(ctx, "reference")
+            dq, qt = depth_features(ctx, "query")
+            check_same_count(name, dr, ref, "depth")
+            check_same_count(name, dq, qry, "depth")
+            q.add(qt, "depth")
+            dp = dict(depth_ref=dr, depth_qry=dq)
+        out = eventgem_rank(sim, **kp, **dp, config=cfg, timer=q.timer)
+        final = out.get("depth", out.get("keypoints", out["global"]))
+        extra = {k: v for k, v in (("before_rerank", out["global"]),
+                                   ("after_keypoint_rerank", out.get("keypoints"))) if v is not None and v is not final}
+        info = {"top_k": cfg.top_k, "alpha": cfg.alpha, "ransac_hypotheses": cfg.hypotheses,
+                "similarity": "cosine of GeM descriptors; shortlist entries 1 - fused distance",
+                "stages_are": "query side only (the reference bank is built once, offline)"}
+        examples = {}
+        if chain.depth:
+            rec = depth_is_recurrent(ctx.run.weights["depthanyevent"])
+            opts = ctx.options(DepthOptions)
+            info["depth_initial_state"] = ("feed-forward model: none" if not rec else
+                                           "the reference's final state" if opts.depth_state == "reference"
+                                           else "zeros")
+            info["tencode"] = opts.tencode
+            examples = {"depth": dp}
+        elif chain.keypoints:
+            examples = {"keypoints": dict(sim=sim, **kp, config=cfg)}
+        return q.result(final, matrices=extra, info=info, examples=examples)
+
+    return compute
+
+
+def chain_latency(name: str):
+    """The batch-1 path of the network method ``name``: the deploy query chain
+    (:func:`eventgem_jax.deploy.query.query_spec`) against the reference bank this run computed."""
+    chain = CHAINS[name]
+
+    def make(ctx: EvalContext, res: MethodResult) -> LatencyPath:
+        ref, _ = global_features(ctx, "reference")
+        arrays = {"descriptors": np.asarray(ref, np.float32)}
+        if chain.keypoints:
+            kr, _ = keypoint_features(ctx, "reference")
+            arrays.update(keypoints=np.asarray(kr.keypoints), kp_descriptors=np.asarray(kr.descriptors),
+                          kp_valid=np.asarray(kr.valid))
+        if chain.depth:
+            arrays["depth"], _ = depth_features(ctx, "reference")
+        n_ref = len(ref)
+        bank = {k: jax.device_put(v) for k, v in bank_inputs(Bank({"method": name}, arrays), n_ref).items()}
+        compat = tencode_compat(ctx.options(DepthOptions).tencode)
+        rank = dataclasses.replace(rank_config(ctx), top_k=min(rank_config(ctx).top_k, n_ref))
+        spec = query_spec({m: ctx.run.weights[m] for m in chain.models}, method=name, sensor_hw=sensor_hw(ctx),
+                          top_k=rank.top_k, compat=compat, rank=rank)
+        state_sig = {k: (tuple(s), "float32")
+                     for k, s in zip(spec.state_inputs, (s for s in spec.state_shapes for _ in "hc"))}
+        qc = QueryChain([(s.name, jax.jit(s.fn), s.inputs) for s in spec.stages], method=name,
+                        output_names=spec.output_names, state_signature=state_sig, what="latency",
+                        depth_compat=spec.depth_compat)
+        state = [qc.initial_state()]
+
+        def prepare(w, cap):
+            ev = pad_window(w, cap)
+            win = {"x": ev.x, "y": ev.y, "t": ev.t, "p": ev.p, "valid": ev.valid,
+                   "t_len": np.int32(w.t_end_us - w.t_start_us)}
+            if qc.needs_t_norm:  # Tencode compat: float32 epoch ns, formed on the host as the localiser does
+                win["t_norm"] = np.zeros(cap, np.float32)
+                win["t_norm"][:len(w.events)] = tencode_compat_times(w.events.t)
+            return win
+
+        def rank_one(win):
+            out = qc(**win, **state[0], **bank)
+            state[0] = {k: out[k] for k in state[0]}
+            return int(out["indices"][0])
+
+        return LatencyPath(prepare=prepare, rank=rank_one,
+                           reset=lambda: state.__setitem__(0, qc.initial_state()))
+
+    return make
+
+
+def chain_options(name: str) -> tuple:
+    """The option groups the chain ``name`` reads."""
+    chain = CHAINS[name]
+    return ((RerankOptions,) if chain.keypoints or chain.depth else ()) + ((DepthOptions,) if chain.depth else ())

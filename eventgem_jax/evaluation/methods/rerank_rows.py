@@ -1,0 +1,117 @@
+"""The derived ``NAME+rerank`` rows: the paper re-ranks every baseline's top-k with SuperEvent
+keypoints and RANSAC, as EventGeM re-ranks its global shortlist.
+
+A method registered with ``rerank=True`` gets a ``NAME+rerank`` row
+(:func:`eventgem_jax.evaluation.methods.registry.register`): it runs NAME (once per run: its
+result is memoised in ``RunContext.results``, so ``NAME`` and ``NAME+rerank`` in one run share
+it), takes distance = 1 - similarity and applies :func:`~eventgem_jax.pipeline.runners.eventgem_rank`'s
+keypoint re-rank to each query's ``--top-k`` shortlist (``distance - --rerank-alpha * inliers``;
+the SuperEvent keypoint sets are the ones ``eventgem`` uses, shared through the same memo).
+Its stages are NAME's plus the query side's keypoints and re-rank; it saves NAME's similarity as
+``before_rerank``. Its batch-1 path is NAME's path to its similarity column, the window's
+keypoints and the re-rank of its top-k.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+
+from eventgem_jax.errors import EventGemError
+from eventgem_jax.evaluation.context import EvalContext, MethodResult
+from eventgem_jax.evaluation.latency_path import LatencyPath, device_keypoints, keypoints_fn, rerank_top1
+from eventgem_jax.evaluation.methods.network import RerankOptions, keypoint_features, rank_config
+from eventgem_jax.pipeline.runners import Timed, eventgem_rank
+
+RERANK_SUFFIX = "+rerank"
+
+
+def _add_stages(res: MethodResult, timer: Timed) -> tuple[dict, dict]:
+    """``res``'s stages plus ``timer``'s (summed per stage), and the per-window samples of
+    both; a stage that ``res`` times as a whole keeps totals only (no partial samples)."""
+    stages = dict(res.stages)
+    for k, v in timer.totals().items():
+        stages[k] = stages.get(k, 0.0) + v
+    per_window = {k: list(v) for k, v in res.per_window.items()}
+    for k, row in timer.per_window.items():
+        if k in res.stages and k not in res.per_window:
+            continue
+        old = per_window.get(k, [])
+        n = max(len(old), len(row))
+        per_window[k] = [(old[i] if i < len(old) else 0.0) + (row[i] if i < len(row) else 0.0) for i in range(n)]
+    return stages, per_window
+
+
+def _compute(base):
+    name = base.name + RERANK_SUFFIX
+
+    def compute(ctx: EvalContext) -> MethodResult:
+        res = base.compute(dataclasses.replace(ctx, method=base.name))
+        sim = np.asarray(res.similarity, np.float32)
+        kr, _ = keypoint_features(ctx, "reference")
+        kq, qt = keypoint_features(ctx, "query")
+        if sim.shape != (len(kr.valid), len(kq.valid)):
+            raise EventGemError(f"--method {name}: {base.name} gave a {sim.shape} similarity but the traverses have "
+                                f"{len(kr.valid)} x {len(kq.valid)} keypoint windows")
+        cfg = rank_config(ctx)
+        timer = Timed()
+        timer.merge(qt)
+        out = eventgem_rank(sim, kr, kq, config=cfg, timer=timer)
+        stages, per_window = _add_stages(res, timer)
+        report = ctx.run.feature_report
+        feats = {**res.features, **{k: report[k] for k in ("reference/keypoints", "query/keypoints")}}
+        query_stages = None if res.query_stages is None else tuple(dict.fromkeys((*res.query_stages, *timer.seconds)))
+        info = {"base": base.name, "base_info": res.info, "top_k": cfg.top_k, "alpha": cfg.alpha,
+                "ransac_hypotheses": cfg.hypotheses,
+                "similarity": f"{base.name}'s similarity; shortlist entries 1 - (1 - similarity - alpha * inliers)"}
+        return MethodResult(out["keypoints"], stages, query_stages=query_stages, matrices={"before_rerank": sim},
+                            info=info, per_window=per_window, features=feats,
+                            recall_on=res.recall_on if res.recall_on and res.recall_on[0] is None else None,
+                            examples={"keypoints": dict(sim=sim, kp_ref=kr, kp_qry=kq, config=cfg)},
+                            excluded_queries=res.excluded_queries, latency=res.latency)
+
+    return compute
+
+
+def _latency(base):
+    def make(ctx: EvalContext, res: MethodResult) -> LatencyPath:
+        base_ctx = dataclasses.replace(ctx, method=base.name)
+        path = base.latency(base_ctx, dataclasses.replace(res, info=res.info.get("base_info") or {}))
+        if path.scores is None:
+            raise EventGemError(f"{base.name}'s batch-1 path ranks without a similarity column: its +rerank row "
+                                f"has no batch-1 path")
+        refs, keypoints = device_keypoints(keypoint_features(ctx, "reference")[0]), keypoints_fn(ctx)
+        rank = rank_config(ctx)
+        lag = -path.describes  # EventVLAD ranks the window before the arriving one
+        held = [None]
+
+        def rank_one(inputs):
+            col = np.asarray(path.scores(inputs), np.float32)
+            q = keypoints(inputs)  # the arriving window's: this window's re-rank, or (lag 1) the next one's
+            if lag:
+                q, held[0] = held[0], q
+            return rerank_top1(rank, col, q, refs)
+
+        hold = None
+        if path.hold is not None:
+            def hold(prev):
+                path.hold(prev)
+                if lag:  # the window the base ranks, its keypoints computed when it arrived
+                    held[0] = keypoints(prev[-1])
+
+        return dataclasses.replace(path, rank=rank_one, scores=None, hold=hold)
+
+    return make
+
+
+def rerank_row(base):
+    """The :class:`~eventgem_jax.evaluation.methods.registry.Method` ``BASE+rerank`` of a
+    registered method ``base`` (module docstring)."""
+    return dataclasses.replace(
+        base, name=base.name + RERANK_SUFFIX, label=f"{base.label} + Re-rank",
+        help=f"{base.name}, its top --top-k re-ranked with SuperEvent keypoint inliers",
+        compute=_compute(base), models=tuple(dict.fromkeys((*base.models, "superevent"))),
+        options=tuple(dict.fromkeys((*base.options, RerankOptions))),
+        latency=None if base.latency is None else _latency(base), inputs="events", rerank=False, demo=False,
+        base=base.name)

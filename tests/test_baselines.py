@@ -8,12 +8,10 @@ import pytest
 from conftest import shared_path
 
 from eventgem_jax.errors import EventGemError
-from eventgem_jax.evaluation.baselines import (
-    sad_similarity,
-    saliency_probabilities,
-    select_sparse_pixels,
-    sparse_event_vpr_similarity,
-)
+from eventgem_jax.evaluation.baselines import saliency_probabilities, select_sparse_pixels
+from eventgem_jax.evaluation.context import EvalContext, RunContext, TraverseData
+from eventgem_jax.evaluation.datasets import Traverse
+from eventgem_jax.evaluation.methods import METHODS, make_config
 from eventgem_jax.frames.resize import area_weights
 from eventgem_jax.metrics import recall_at_k
 
@@ -37,18 +35,24 @@ def _numpy_sad(ref, qry, size):
     return -np.abs(a[:, None, :] - b[None, :, :]).mean(-1)
 
 
-def test_sad_matches_numpy_and_is_chunk_independent():
+def _run(method, ref, qry, *, batch_size=64, **options):
+    """``method``'s production compute (the registry's) on two frames traverses of count frames."""
+    sides = [TraverseData(traverse=Traverse(dataset="frames", name=n, frames=np.asarray(f, np.float32)),
+                          window_us=50_000, max_windows=None, hot_pixels=None, batch_size=batch_size)
+             for n, f in (("r", ref), ("q", qry))]
+    cfg = make_config(dataset="frames", reference="r", query="q", method=(method,), out="unused", **options)
+    return METHODS[method].compute(EvalContext(*sides, config=cfg, run=RunContext(), method=method))
+
+
+def test_sad_matches_numpy_and_is_batch_independent():
     rng = np.random.default_rng(2)
     ref = rng.poisson(2.0, (9, 40, 48)).astype(np.float32)
     qry = rng.poisson(2.0, (7, 40, 48)).astype(np.float32)
     want = _numpy_sad(ref, qry, (10, 12))
-    got = sad_similarity(ref, qry, size=(10, 12))
+    got = _run("sad", ref, qry, sad_size="12x10").similarity
     np.testing.assert_allclose(got, want, atol=1e-4)
-    tiny = sad_similarity(ref, qry, size=(10, 12), memory_bytes=1)  # one query per chunk
-    np.testing.assert_allclose(tiny, got, atol=1e-6)
-    # Channels are summed: (N, H, W, 2) gives the same as the summed frames.
-    two = np.stack([ref, np.zeros_like(ref)], -1)
-    np.testing.assert_allclose(sad_similarity(two, qry, size=(10, 12)), got, atol=1e-6)
+    small = _run("sad", ref, qry, batch_size=2, sad_size="12x10").similarity  # count frames two at a time
+    np.testing.assert_allclose(small, got, atol=1e-6)
 
 
 def test_sparse_event_vpr_matches_numpy():
@@ -56,8 +60,8 @@ def test_sparse_event_vpr_matches_numpy():
     ref = rng.poisson(3.0, (12, 60, 80)).astype(np.float32)
     ref[:, 5, 5] = 50  # a hot pixel: above mean + 2 std -> weight 0.01, and clipped at 10
     qry = rng.poisson(3.0, (8, 60, 80)).astype(np.float32)
-    sim, info = sparse_event_vpr_similarity(ref, qry, num_pixels=20, seed=4)
-    pix = info["pixels_yx"]
+    res = _run("sparse-event-vpr", ref, qry, sparse_pixels=20, sparse_seq_len=1, seed=4)
+    sim, pix = res.similarity, np.asarray(res.info["pixels_yx"])
     assert pix.shape == (20, 2) and len({tuple(p) for p in pix}) == 20
     d = np.hypot(*(pix[:, None, :] - pix[None, :, :]).transpose(2, 0, 1))
     assert (d[~np.eye(20, dtype=bool)] > 7).all()
@@ -71,22 +75,23 @@ def test_sparse_event_vpr_matches_numpy():
     np.testing.assert_allclose(p, adj / adj.sum(), rtol=1e-6)  # float32 frames, float64 sums
     assert adj[5, 5] == 0.01
     # Same seed -> same pixels (deterministic).
-    np.testing.assert_array_equal(sparse_event_vpr_similarity(ref, qry, num_pixels=20, seed=4)[1]["pixels_yx"], pix)
+    again = _run("sparse-event-vpr", ref, qry, sparse_pixels=20, sparse_seq_len=1, seed=4)
+    np.testing.assert_array_equal(np.asarray(again.info["pixels_yx"]), pix)
 
 
 def test_bad_input():
-    with pytest.raises(EventGemError, match="no frames"):
-        sad_similarity(np.zeros((0, 8, 8)), np.zeros((2, 8, 8)))
+    with pytest.raises(EventGemError, match="no windows"):
+        _run("sad", np.zeros((0, 8, 8)), np.zeros((2, 8, 8)), sad_size="4x4")
     with pytest.raises(EventGemError, match="larger than the frames"):
-        sad_similarity(np.zeros((2, 8, 8)), np.zeros((2, 8, 8)), size=(16, 16))
+        _run("sad", np.zeros((2, 8, 8)), np.zeros((2, 8, 8)), sad_size="16x16")
     with pytest.raises(EventGemError, match="NaN"):
-        sad_similarity(np.full((2, 8, 8), np.nan), np.zeros((2, 8, 8)), size=(4, 4))
+        _run("sad", np.full((2, 8, 8), np.nan), np.zeros((2, 8, 8)), sad_size="4x4")
     with pytest.raises(EventGemError, match="no events"):
-        sparse_event_vpr_similarity(np.zeros((3, 20, 20)), np.zeros((3, 20, 20)))
+        _run("sparse-event-vpr", np.zeros((3, 20, 20)), np.zeros((3, 20, 20)), sparse_seq_len=1)
     with pytest.raises(EventGemError, match="could not place"):
         select_sparse_pixels(None, shape=(10, 10), num_pixels=50, radius=7)
     with pytest.raises(EventGemError, match="query frames"):
-        sparse_event_vpr_similarity(np.ones((3, 20, 20)), np.ones((3, 21, 20)))
+        _run("sparse-event-vpr", np.ones((3, 20, 20)), np.ones((3, 21, 20)), sparse_seq_len=1)
 
 
 def _read_pngs(folder):
@@ -102,7 +107,7 @@ def test_lens_speck_sad_recall_matches_independent_numpy():
     assert ref.shape == qry.shape == (100, 80, 80) and gt.shape == (100, 100)
     from eventgem_jax.evaluation.datasets import load_frames_traverse_pair
     pair = load_frames_traverse_pair(root, reference="example-reference", query="example-query")
-    sim = sad_similarity(pair.reference.frames, pair.query.frames, size=(32, 32))
+    sim = _run("sad", pair.reference.frames, pair.query.frames, sad_size="32x32").similarity
     got = recall_at_k(sim, pair.gt)
     # Independent: OpenCV area resize + numpy standardisation + numpy L1 + a python stable ranking.
     want_sim = _numpy_sad(ref, qry, (32, 32))

@@ -9,7 +9,8 @@ import pytest
 from conftest import shared_path
 
 from eventgem_jax.cli import main
-from eventgem_jax.evaluation.methods import MethodResult, register_method, unregister_method
+from eventgem_jax.evaluation.context import MethodResult
+from eventgem_jax.evaluation.methods import Method, register, unregister
 
 
 @pytest.mark.slow
@@ -57,7 +58,7 @@ def test_registered_method_is_used(tmp_path):
         m = sum(len(b) for b in ctx.query.count_batches())
         return MethodResult(np.eye(n, m, dtype=np.float32), {"matching": 0.01})
 
-    register_method("oracle-test", oracle, help="test only")
+    register(Method(name="oracle-test", label="oracle", help="test only", compute=oracle, inputs="any"))
     try:
         import argparse
 
@@ -71,9 +72,9 @@ def test_registered_method_is_used(tmp_path):
         doc = json.loads((tmp_path / "o" / "results.json").read_text())
         r = doc["queries"]["example-query"]["methods"]["oracle-test"]
         assert r["recall_at"]["1"] == 1.0 and r["hz_batched"] == pytest.approx(100 / 0.01)
-        assert doc["latency"]["oracle-test"] == {"hz": None, "reason": "no batch-1 path for this method yet"}
+        assert doc["latency"]["oracle-test"] == {"hz": None, "reason": "the method declares no batch-1 path"}
     finally:
-        unregister_method("oracle-test")
+        unregister("oracle-test")
 
 
 def _brisbane_traverse(root, name, t0_s, seed):

@@ -15,7 +15,8 @@ from conftest import write_generic_recording
 from eventgem_jax.errors import EventGemError
 from eventgem_jax.metrics import recall_at_k
 from eventgem_jax.models.gem import gem
-from eventgem_jax.training.gem import TrainConfig, ap_loss, epoch_plan, mine, train
+from eventgem_jax.training.gem import TrainConfig, train
+from eventgem_jax.training.gem_losses import ap_loss, epoch_plan, mine
 
 N, H, W, C = 40, 7, 7, 32
 EYE = np.eye(N, dtype=bool)
@@ -285,7 +286,7 @@ def test_early_stopping_keeps_the_best_epoch():
 
 
 def test_pair_losses_equal_their_numpy_formulas():
-    from eventgem_jax.training.gem import contrastive_loss, triplet_loss
+    from eventgem_jax.training.gem_losses import contrastive_loss, triplet_loss
 
     rng = np.random.default_rng(3)
     sp, sn = rng.uniform(-1, 1, 6), rng.uniform(-1, 1, (6, 4))

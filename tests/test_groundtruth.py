@@ -8,7 +8,6 @@ from eventgem_jax.errors import EventGemError
 from eventgem_jax.evaluation.groundtruth import (
     Pose,
     eventlab_ground_truth,
-    haversine_m,
     nearest_resize_index,
     radius_ground_truth,
     read_nmea,
@@ -16,6 +15,7 @@ from eventgem_jax.evaluation.groundtruth import (
     route_length_m,
     route_percentage,
 )
+from eventgem_jax.geodesy import haversine_m
 
 
 def _line_pose(n=101, speed=1.0, t0=0.0):

@@ -85,6 +85,60 @@ def test_no_import_cycle_between_modules():
     assert not cycles, "import cycles: " + "; ".join(" -> ".join(c) for c in cycles)
 
 
+def _layer(module: str) -> str:
+    """A module's node in the subpackage graph: its subpackage (``eventgem_jax.evaluation.run`` ->
+    ``evaluation``), a root module itself (``eventgem_jax.checkpoint`` -> ``checkpoint``), or the
+    package's ``__init__`` (``eventgem_jax``)."""
+    parts = module.split(".")
+    return parts[1] if len(parts) > 1 else parts[0]
+
+
+def _graph(edges):
+    out = {}
+    for a, b, where in edges:
+        out.setdefault(a, {}).setdefault(b, where)
+    return out
+
+
+def test_no_import_cycle_between_subpackages():
+    # The data flow's layers: events -> frames -> models -> stages / rerank / training -> pipeline
+    # -> deploy -> evaluation -> commands; a subpackage never imports one that imports it back.
+    mods = _modules()
+    edges = []
+    for name, (path, tree) in mods.items():
+        package = name if path.name == "__init__.py" else name.rpartition(".")[0]
+        for node in ast.walk(tree):
+            if isinstance(node, (ast.Import, ast.ImportFrom)):
+                for d in _imported(node, package):
+                    if d in mods and _layer(d) != _layer(name):
+                        edges.append((_layer(name), _layer(d), f"{path.relative_to(ROOT)}:{node.lineno}"))
+    graph = _graph(edges)
+    cycles = []
+    for a, deps in graph.items():
+        for b, where in deps.items():
+            seen, stack = set(), [b]
+            while stack:
+                u = stack.pop()
+                for v in graph.get(u, {}):
+                    if v not in seen:
+                        seen.add(v)
+                        stack.append(v)
+            if a in seen:
+                cycles.append(f"{a} -> {b} ({where})")
+    assert not cycles, "subpackage import cycles: " + "; ".join(sorted(cycles))
+
+
+def test_no_function_over_100_lines():
+    long = []
+    for name, (path, tree) in _modules().items():
+        for node in ast.walk(tree):
+            if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)):
+                n = node.end_lineno - node.lineno + 1
+                if n > 100:
+                    long.append(f"{path.relative_to(ROOT)}:{node.lineno} {node.name} ({n} lines)")
+    assert not long, f"functions over 100 lines: {long}"
+
+
 def test_imports_at_the_top_of_each_module():
     inner = []
     for name, (path, tree) in _modules().items():

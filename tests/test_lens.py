@@ -393,10 +393,10 @@ def test_evaluate_command_real_data_real_weights(golden, tmp_path):
     assert convert(["lens", str(shared_path("data", "lens_models", "sunset2_LENS_IN49_FN63_DB641.pth")),
                     str(tmp_path / "sun")]) == 0
     with pytest.raises(EventGemError, match="641 places but the reference traverse has 100 frames"):
-        from eventgem_jax.evaluation.context import EvalConfig
+        from eventgem_jax.evaluation.methods import make_config
         from eventgem_jax.evaluation.run import evaluate
 
-        evaluate(EvalConfig(dataset="frames", data_root=str(data), reference="example-reference",
+        evaluate(make_config(dataset="frames", data_root=str(data), reference="example-reference",
                             query="example-query", method=("lens",), lens_model=str(tmp_path / "sun"),
                             out=str(tmp_path / "ev2"), no_cache=True, quiet=True))
 

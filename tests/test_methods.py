@@ -7,6 +7,7 @@ matches itself, the homography is the identity, so inliers = valid keypoints).
 
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import numpy as np
@@ -15,7 +16,10 @@ from conftest import shared_path
 
 from eventgem_jax.cli import main
 from eventgem_jax.errors import EventGemError
-from eventgem_jax.evaluation.methods import METHODS, RERANK_SUFFIX, MethodResult, register_method, unregister_method
+from eventgem_jax.evaluation.context import MethodResult
+from eventgem_jax.evaluation.latency_path import ranked
+from eventgem_jax.evaluation.methods import METHODS, RERANK_SUFFIX, Method, register, unregister
+from eventgem_jax.evaluation.methods.options import Options, option
 from eventgem_jax.events.readers import open_events
 from eventgem_jax.metrics import recall_at_k
 from eventgem_jax.pipeline.runners import Timed, keypoint_sets, write_random_weights
@@ -42,16 +46,18 @@ def test_registering_a_method_adds_its_rerank_row():
     assert METHODS["sad+rerank"].models == ("superevent",) and METHODS["sad+rerank"].base == "sad"
     assert METHODS["sparse-event-vpr+rerank"].models == ("superevent",)
     assert not any(f"{m}{RERANK_SUFFIX}" in METHODS for m in ("global", "eventgem", "eventgem-d", "superevent"))
-    register_method("toy-test", lambda ctx: None, help="test only", models=("ecdpt",))
+    toy = Method(name="toy-test", label="toy", help="test only", compute=lambda ctx: None, models=("ecdpt",))
+    register(toy)
     try:
         assert METHODS["toy-test+rerank"].models == ("ecdpt", "superevent")
-        register_method("toy-test", lambda ctx: None, rerank=False)  # replacing it drops the row
+        assert METHODS["toy-test+rerank"].label == "toy + Re-rank"
+        register(dataclasses.replace(toy, rerank=False))  # replacing it drops the row
         assert "toy-test+rerank" not in METHODS
     finally:
-        unregister_method("toy-test")
+        unregister("toy-test")
     assert "toy-test" not in METHODS
     with pytest.raises(EventGemError, match="may not end in"):
-        register_method("x+rerank", lambda ctx: None)
+        register(dataclasses.replace(toy, name="x+rerank"))
 
 
 def test_rerank_row_needs_events(tmp_path, capsys):
@@ -69,13 +75,13 @@ def test_rerank_row_needs_events(tmp_path, capsys):
 @pytest.mark.slow
 def test_rerank_rows_are_eventgems_rerank(tmp_path, weights, uniform_traverse):
     # A copy of `global` gets a +rerank row: it must be `eventgem`, bit for bit.
-    register_method("global-copy-test", METHODS["global"].fn, models=("ecdpt",))
+    register(dataclasses.replace(METHODS["global"], name="global-copy-test", rerank=True))
     try:
         out = tmp_path / "o"
         assert main(_generic(uniform_traverse, weights, "sad", "sad+rerank", "eventgem", "global-copy-test+rerank", "superevent",
                              extra=("--top-k", "3", "--latency-windows", "2", "--out", str(out)))) == 0
     finally:
-        unregister_method("global-copy-test")
+        unregister("global-copy-test")
     doc = json.loads((out / "results.json").read_text())
     np.testing.assert_array_equal(np.load(out / "a" / "similarity_global-copy-test+rerank.npy"),
                                   np.load(out / "a" / "similarity_eventgem.npy"))
@@ -191,15 +197,15 @@ def test_method_results_are_shared_within_a_run(tmp_path):
         m = sum(len(b) for b in ctx.query.count_batches())
         return MethodResult(np.eye(n, m, dtype=np.float32), {"matching": 0.01})
 
-    register_method("counted-test", counted)
-    register_method("counted-copy-test", METHODS["counted-test"].fn)
+    register(Method(name="counted-test", label="counted", help="test only", compute=counted, inputs="any"))
+    register(dataclasses.replace(METHODS["counted-test"], name="counted-copy-test"))
     try:
         assert main(["evaluate", "--dataset", "frames", "--data-root", str(root), "--reference", "example-reference",
                      "--query", "example-query", "--method", "counted-test", "--method", "counted-copy-test",
                      "--out", str(tmp_path / "o"), "--quiet"]) == 0
     finally:
-        unregister_method("counted-test")
-        unregister_method("counted-copy-test")
+        unregister("counted-test")
+        unregister("counted-copy-test")
     assert len(calls) == 1
     doc = json.loads((tmp_path / "o" / "results.json").read_text())
     assert doc["queries"]["example-query"]["methods"]["counted-copy-test"]["recall_at"]["1"] == 1.0
@@ -292,3 +298,70 @@ def test_eventlab_metric_gt_matches_skimage_and_create_gttol():
     got = eventlab_metric_gt(g, (41, 31), 2)
     sk = resize(g.astype(float), (41, 31), order=0, preserve_range=True, anti_aliasing=False) > 0.5
     np.testing.assert_array_equal(got, dilate_rows(sk, 2))
+
+
+# --------------------------------------------------------------------------- a method defined here alone
+
+
+@dataclasses.dataclass(frozen=True)
+class ToyOptions(Options):
+    GROUP, PREFIX, TITLE = "toy", "toy-", "toy (tests only)"
+
+    shift: int = option(0, "rows the similarity is rolled by", minimum=0)
+
+
+def _toy_frames(td):
+    return np.concatenate(list(td.count_batches())).reshape(-1, 1, *td.traverse.frames.shape[1:]).astype(np.float64)
+
+
+def _toy_compute(ctx):
+    ref, qry = _toy_frames(ctx.reference)[:, 0], _toy_frames(ctx.query)[:, 0]
+    sim = -np.abs(ref[:, None] - qry[None]).mean(axis=(2, 3))
+    return MethodResult(np.roll(sim, ctx.options(ToyOptions).shift, axis=0).astype(np.float32), {"matching": 0.01})
+
+
+def _toy_latency(ctx, res):
+    ref = _toy_frames(ctx.reference)[:, 0]
+    shift = ctx.options(ToyOptions).shift
+    return ranked(lambda frame, cap: np.asarray(frame, np.float64),
+                  lambda f: np.roll(-np.abs(ref - f[None]).mean(axis=(1, 2)), shift), reads="frames")
+
+
+def test_a_method_defined_in_one_place_runs_everywhere(tmp_path, capsys):
+    # One declaration: the method, its option group (flag, default, check, recorded settings) and
+    # its batch-1 path; evaluate and its --help pick everything up from it.
+    root = shared_path("data", "lens_speck_example")
+    register(Method(name="toy-test", label="Toy", help="test only: -mean |r - q| of the frames, rolled",
+                    compute=_toy_compute, options=(ToyOptions,), latency=_toy_latency, inputs="any", rerank=False))
+    try:
+        with pytest.raises(SystemExit):
+            main(["evaluate", "--help"])
+        help_text = capsys.readouterr().out
+        assert "toy-test" in help_text and "--toy-shift" in help_text and "rows the similarity is rolled by" in help_text
+        argv = ["evaluate", "--dataset", "frames", "--data-root", str(root), "--reference", "example-reference",
+                "--query", "example-query", "--method", "toy-test", "--quiet", "--no-cache"]
+        assert main(argv + ["--toy-shift", "-1", "--out", str(tmp_path / "bad")]) == 2
+        assert "--toy-shift must be >= 0, got -1" in capsys.readouterr().err
+        assert main(argv + ["--toy-shift", "2", "--latency-windows", "4", "--out", str(tmp_path / "o")]) == 0
+    finally:
+        unregister("toy-test")
+    doc = json.loads((tmp_path / "o" / "results.json").read_text())
+    rec = doc["queries"]["example-query"]["methods"]["toy-test"]
+    assert rec["settings"] == {"toy": {"shift": 2}}
+    # The saved similarity against numpy on the raw frames, and Recall@1 against recall_at_k.
+    ref = np.stack([np.asarray(f, np.float64) for f in _frames_of(root, "example-reference")])
+    qry = np.stack([np.asarray(f, np.float64) for f in _frames_of(root, "example-query")])
+    want = np.roll(-np.abs(ref[:, None] - qry[None]).mean(axis=(2, 3)), 2, axis=0).astype(np.float32)
+    got = np.load(tmp_path / "o" / "example-query" / "similarity_toy-test.npy")
+    np.testing.assert_allclose(got, want, rtol=1e-6, atol=1e-6)
+    gt = np.load(tmp_path / "o" / "example-query" / "gt.npy")
+    assert rec["recall_at"]["1"] == pytest.approx(recall_at_k(want, gt)["recall_at"][1], abs=1e-12)
+    lat = doc["latency"]["toy-test"]
+    assert lat["windows"] == 4 and lat["hz"] > 0 and lat["top1_as_offline"] == "4 of 4"
+    assert "toy-test" not in METHODS
+
+
+def _frames_of(root, name):
+    import cv2
+
+    return [cv2.imread(str(p), cv2.IMREAD_UNCHANGED) for p in sorted((root / name).glob("*.png"))]

@@ -26,7 +26,7 @@ def three_traverses(tmp_path_factory):
 @pytest.mark.slow
 def test_two_queries_one_reference(three_traverses, tmp_path, monkeypatch):
     root, ref, (q1, q2) = three_traverses
-    from eventgem_jax.evaluation import methods
+    from eventgem_jax.evaluation.methods import network as methods
 
     calls = []
     real = methods.global_descriptors

@@ -198,46 +198,64 @@ def query_spec(dirs, *, method: str, sensor_hw: tuple[int, int], top_k: int,
         return {"descriptor": nnx.merge(e_def, e_state)(ecdpt_input)[0]}
 
     stages = [Stage("representations", representations, window), Stage("global", global_stage, ("ecdpt_input",))]
-    kp = (0, 0)
+    kp, states, shapes = (0, 0), (), ()
     if needs_kp:
-
-        se, _ = superevent.load(dirs["superevent"])
-        se_def, se_state = nnx.split(se)
-        se_cfg = se.cfg
-        top, left, _, _ = R.crop_offsets(R.mcts_rows(h, cfg), w, cfg.crop_multiple)
-        k_kp = KP.default_top_k(*R.mcts_output_hw(h, w, cfg))
-        kp = (k_kp, int(se_cfg.descriptor_size))
-
-        def keypoints(mcts):
-            out = nnx.merge(se_def, se_state)(mcts)
-            q = KP.extract(out["prob"][0], out["descriptors_raw"][0], k=k_kp, offset=(top, left),
-                           grid=se_cfg.grid_size, eps=se_cfg.descriptor_eps)
-            return {"q_keypoints": q["keypoints"], "q_kp_descriptors": q["descriptors"], "q_kp_valid": q["valid"]}
-
-        stages.append(Stage("keypoints", keypoints, ("mcts",)))
-    states, shapes = (), ()
+        stage, kp = _keypoint_stage(dirs["superevent"], h, w)
+        stages.append(stage)
     if needs_depth:
+        stage, states, shapes = _depth_stage(dirs["depthanyevent"], dspec.frame_hw(h, w))
+        stages.append(stage)
+    stages.append(_rank_stage(rank, top_k, needs_kp=needs_kp, needs_depth=needs_depth))
+    assert tuple(s.name for s in stages) == STAGES[method]
+    return QuerySpec(method=method, stages=tuple(stages), window_inputs=window, state_inputs=states,
+                     bank_inputs=BANK_INPUTS[method], kp=kp, dim=dim, depth_compat=compat if needs_depth else None,
+                     state_shapes=shapes)
 
-        dmodel, _ = depthanyevent.load(dirs["depthanyevent"])
-        d_def, d_state = nnx.split(dmodel)
-        frame_hw = dspec.frame_hw(h, w)
-        net_hw = DE.network_size(*frame_hw, target_hw=(dmodel.cfg.input_size_height, dmodel.cfg.input_size_width))
-        recurrent = dmodel.cfg.recurrent
+
+def _keypoint_stage(weights_dir, h: int, w: int):
+    """The ``keypoints`` stage (the ``eventgem`` MCTS -> SuperEvent -> top-k keypoints, as the
+    offline stage) and its (k, descriptor size)."""
+    cfg = KEYPOINT_SPEC.mcts
+    se, _ = superevent.load(weights_dir)
+    se_def, se_state = nnx.split(se)
+    se_cfg = se.cfg
+    top, left, _, _ = R.crop_offsets(R.mcts_rows(h, cfg), w, cfg.crop_multiple)
+    k_kp = KP.default_top_k(*R.mcts_output_hw(h, w, cfg))
+
+    def keypoints(mcts):
+        out = nnx.merge(se_def, se_state)(mcts)
+        q = KP.extract(out["prob"][0], out["descriptors_raw"][0], k=k_kp, offset=(top, left),
+                       grid=se_cfg.grid_size, eps=se_cfg.descriptor_eps)
+        return {"q_keypoints": q["keypoints"], "q_kp_descriptors": q["descriptors"], "q_kp_valid": q["valid"]}
+
+    return Stage("keypoints", keypoints, ("mcts",)), (k_kp, int(se_cfg.descriptor_size))
+
+
+def _depth_stage(weights_dir, frame_hw):
+    """The ``depth`` stage (Depth AnyEvent on the Tencode input, metres; a recurrent model's
+    state carried in and out), its state input names and shapes."""
+    dmodel, _ = depthanyevent.load(weights_dir)
+    d_def, d_state = nnx.split(dmodel)
+    net_hw = DE.network_size(*frame_hw, target_hw=(dmodel.cfg.input_size_height, dmodel.cfg.input_size_width))
+    recurrent = dmodel.cfg.recurrent
+    shapes = tuple(dmodel.state_shapes(1, net_hw)) if recurrent else ()
+    states = state_names(len(shapes)) if recurrent else ()
+
+    def depth(depth_input, *state):
+        x = DE.preprocess(depth_input, net_hw)
+        pairs = tuple((state[2 * i], state[2 * i + 1]) for i in range(len(state) // 2)) if recurrent else None
+        d, new = nnx.merge(d_def, d_state)(x, pairs)
+        out = {"depth": DE.postprocess(d, frame_hw)[0]}
         if recurrent:
-            shapes = tuple(dmodel.state_shapes(1, net_hw))
-            states = state_names(len(shapes))
+            out.update(zip(states, (a for pair in new for a in pair)))
+        return out
 
-        def depth(depth_input, *state):
-            x = DE.preprocess(depth_input, net_hw)
-            pairs = tuple((state[2 * i], state[2 * i + 1]) for i in range(len(state) // 2)) if recurrent else None
-            d, new = nnx.merge(d_def, d_state)(x, pairs)
-            out = {"depth": DE.postprocess(d, frame_hw)[0]}
-            if recurrent:
-                out.update(zip(states, (a for pair in new for a in pair)))
-            return out
+    return Stage("depth", depth, ("depth_input",) + states), states, shapes
 
-        stages.append(Stage("depth", depth, ("depth_input",) + states))
 
+def _rank_stage(rank, top_k: int, *, needs_kp: bool, needs_depth: bool):
+    """The ``rank`` stage: the bank's cosine top ``top_k``, then the keypoint and / or depth
+    re-ranks of :func:`~eventgem_jax.pipeline.runners.eventgem_rank` for a query batch of one."""
     rcfg = rank.keypoint_config(top_k)
     dcfg = RR.DepthRerankConfig()
     if dcfg.size != DEPTH_THUMB:
@@ -266,11 +284,7 @@ def query_spec(dirs, *, method: str, sensor_hw: tuple[int, int], top_k: int,
                     "bank_kp_valid")
     if needs_depth:
         rank_in += ("depth", "bank_depth_thumbs")
-    stages.append(Stage("rank", rank_stage, rank_in))
-    assert tuple(s.name for s in stages) == STAGES[method]
-    return QuerySpec(method=method, stages=tuple(stages), window_inputs=window, state_inputs=states,
-                     bank_inputs=BANK_INPUTS[method], kp=kp, dim=dim, depth_compat=compat if needs_depth else None,
-                     state_shapes=shapes)
+    return Stage("rank", rank_stage, rank_in)
 
 
 def live_query(weights_root, *, sensor_hw: tuple[int, int], top_k: int, method: str = "global",

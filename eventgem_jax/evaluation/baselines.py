@@ -1,15 +1,15 @@
-"""Classic place-recognition baselines that need no learned weights.
+"""The numerics of the classic place-recognition baselines that need no learned weights, which
+the methods ``sad`` and ``sparse-event-vpr`` (:mod:`eventgem_jax.evaluation.methods`) compose
+into a **similarity** matrix, refs x queries (R, Q), float32, higher = more similar (the
+negated distance), so they rank the same way as the cosine similarity of the learned methods.
 
-Both return a **similarity** matrix, refs x queries (R, Q), float32, higher = more similar
-(the negated distance), so they rank the same way as the cosine similarity of the learned
-methods and feed :func:`eventgem_jax.metrics.recall_at_k` directly.
-
-* :func:`sad_similarity` -- sum of absolute differences (reported as the mean over pixels, a
+* SAD (:func:`sad_features`, :func:`pairwise_neg_l1` with ``mean``) -- sum of absolute differences (reported as the mean over pixels, a
   constant factor that changes no ranking) of downsampled, normalised frames. Downsampling is
   area averaging (OpenCV's ``INTER_AREA`` for shrinking: two small matrix products with
   :func:`eventgem_jax.frames.resize.area_weights`); normalisation is per frame: subtract the mean, divide by the standard deviation
   (+1e-8), the usual SeqSLAM-style whole-image normalisation.
-* :func:`sparse_event_vpr_similarity` -- Fischer & Milford 2022, "How Many Events Do You Need?",
+* Sparse-Event-VPR (:func:`saliency_probabilities`, :func:`choose_sparse_pixels`,
+  :func:`pairwise_neg_l1`) -- Fischer & Milford 2022, "How Many Events Do You Need?",
   single-frame: event-count frames (both polarities summed), bursts clipped at 10 events per
   pixel; pixels chosen once, on the reference traverse, by sampling with probability
   proportional to the pixel's mean clipped count over the reference frames (pixels above mean +
@@ -139,20 +139,6 @@ def sad_features(frames, *, size=(32, 32), batch: int = 256) -> np.ndarray:
     return np.concatenate(out)
 
 
-def sad_similarity(ref_frames, qry_frames, *, size=(32, 32), memory_bytes: int = DEFAULT_MEMORY_BYTES) -> np.ndarray:
-    """SAD baseline, refs x queries similarity = -mean |a - b| over the downsampled pixels.
-
-    Args:
-      ref_frames, qry_frames: (N, H, W) or (N, H, W, C) frames (channels summed), same H, W.
-      size: (h, w) after area downsampling.
-    Returns:
-      (R, Q) float32, higher = more similar.
-    """
-    r = sad_features(ref_frames, size=size)
-    q = sad_features(qry_frames, size=size)
-    return pairwise_neg_l1(r, q, mean=True, memory_bytes=memory_bytes)
-
-
 # --------------------------------------------------------------------------- sparse-event-vpr
 
 
@@ -240,29 +226,3 @@ def eventlab_metric_gt(gt, shape, rows: int) -> np.ndarray:
     if g.shape != tuple(shape):
         g = resize_nearest(g, shape)
     return dilate_rows(g, rows)
-
-
-def sparse_event_vpr_similarity(ref_counts, qry_counts, *, num_pixels: int = SPARSE_NUM_PIXELS,
-                                radius: float = SPARSE_SUPPRESSION_RADIUS, clip: float = SPARSE_BURST_CLIP,
-                                saliency: bool = True, seed: int = 0,
-                                memory_bytes: int = DEFAULT_MEMORY_BYTES) -> tuple[np.ndarray, dict]:
-    """Sparse-event-vpr baseline (module docstring), refs x queries similarity = -L1 over the pixels.
-
-    Args:
-      ref_counts, qry_counts: event-count frames (N, H, W) or (N, H, W, 2) (polarities summed).
-      num_pixels, radius, clip, saliency, seed: the published parameters (100, 7 px, 10, True);
-        ``seed`` makes the random pixel draw reproducible.
-    Returns:
-      (similarity (R, Q) float32, info with the chosen ``pixels_yx``).
-    """
-    r = np.minimum(_as_frames(ref_counts, "reference"), clip)
-    q = np.minimum(_as_frames(qry_counts, "query"), clip)
-    if r.shape[1:] != q.shape[1:]:
-        raise EventGemError(f"reference frames are {r.shape[1:]} but query frames {q.shape[1:]}")
-    prob = saliency_probabilities(r) if saliency else None
-    pix = select_sparse_pixels(prob, shape=r.shape[1:], num_pixels=num_pixels, radius=radius, seed=seed)
-    rv = r[:, pix[:, 0], pix[:, 1]]
-    qv = q[:, pix[:, 0], pix[:, 1]]
-    sim = pairwise_neg_l1(rv, qv, memory_bytes=memory_bytes)
-    return sim, {"pixels_yx": pix, "num_pixels": num_pixels, "radius": radius, "clip": clip,
-                 "saliency": saliency, "seed": seed}

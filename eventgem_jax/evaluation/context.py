@@ -19,6 +19,7 @@ from typing import Iterator
 
 import numpy as np
 
+from eventgem_jax import distributed
 from eventgem_jax.checkpoint import weights_fingerprint
 from eventgem_jax.errors import EventGemError
 from eventgem_jax.frames.build import RepresentationSpec, iter_frames
@@ -93,6 +94,7 @@ class RunContext:
     results: dict = dataclasses.field(default_factory=dict)  # (method, traverses) -> (MethodResult, window counts)
     feature_report: dict = dataclasses.field(default_factory=dict)  # "side/stage" -> cache report
     fingerprints: dict = dataclasses.field(default_factory=dict)  # model -> weights fingerprint
+    cluster: distributed.Cluster = dataclasses.field(default_factory=distributed.Cluster)  # the run's processes
 
     def fingerprint(self, models) -> dict:
         for m in models:

@@ -52,8 +52,8 @@ import pynmea2
 from scipy import ndimage
 
 from eventgem_jax.errors import EventGemError
+from eventgem_jax.geodesy import haversine_m
 
-EARTH_RADIUS_M = 6371000.0
 TOLERANCE_M = {"outdoor": 70.0, "indoor": 3.0}
 DEFAULT_MAX_EXTRAPOLATION_S = 5.0
 RULES = ("eventgem-0.1.0", "per-window", "radius")
@@ -183,14 +183,6 @@ def read_nmea(path) -> Pose:
 
 
 # --------------------------------------------------------------------------- route geometry
-
-
-def haversine_m(lat1, lon1, lat2, lon2):
-    """Great-circle distance in metres (R = 6371 km), elementwise, in Event-LAB's operation order."""
-    lat1, lon1, lat2, lon2 = (np.radians(np.asarray(v, np.float64)) for v in (lat1, lon1, lat2, lon2))
-    a = np.sin((lat2 - lat1) / 2.0) ** 2 + np.cos(lat1) * np.cos(lat2) * np.sin((lon2 - lon1) / 2.0) ** 2
-    c = 2.0 * np.arctan2(np.sqrt(a), np.sqrt(1.0 - a))
-    return 6371.0 * c * 1000.0
 
 
 def cumulative_distance_m(pose: Pose) -> np.ndarray:

@@ -128,10 +128,12 @@ def run_context(cfg: EvalConfig) -> RunContext:
     mesh and the feature cache's root (none of them when no method needs a network)."""
     needed = list(dict.fromkeys(m for name in cfg.method for m in method_models(name)))
     root = None if cfg.no_cache else pathlib.Path(cfg.cache or default_root())
+    cluster = distributed.current()
     if not needed:  # a method may still keep what it trains in the cache (lens)
-        return RunContext(cache_root=root if any(get(n).uses_cache for n in cfg.method) else None)
+        return RunContext(cache_root=root if any(get(n).uses_cache for n in cfg.method) else None, cluster=cluster)
     return RunContext(weights=weights_dirs(cfg.weights, needed),
-                      mesh=mesh_for(0 if str(cfg.devices) == "all" else int(cfg.devices)), cache_root=root)
+                      mesh=mesh_for(0 if str(cfg.devices) == "all" else int(cfg.devices)), cache_root=root,
+                      cluster=cluster)
 
 
 def _method_record(res, rec, n_qry: int, wall: float, settings: dict) -> dict:

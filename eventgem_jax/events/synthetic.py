@@ -51,9 +51,9 @@ import numpy as np
 from tqdm import tqdm
 
 from eventgem_jax.errors import EventGemError
-from eventgem_jax.evaluation.groundtruth import EARTH_RADIUS_M
 from eventgem_jax.events.scene import SENSOR_HW, Scene, SceneConfig, build_scene
 from eventgem_jax.fsutil import atomic_dir
+from eventgem_jax.geodesy import EARTH_RADIUS_M
 
 GENERATOR_VERSION = 1  # bump when the output for a given seed changes
 

@@ -27,7 +27,7 @@ from eventgem_jax.errors import EventGemError
 from eventgem_jax.frames.build import RepresentationSpec
 from eventgem_jax.models import apgem, e2vid
 from eventgem_jax.pipeline.runners import Timed
-from eventgem_jax.pipeline.streaming import run_stage
+from eventgem_jax.pipeline.streaming import run_stage, state_from_leaves
 from eventgem_jax.stages import reconstruct as REC
 
 VOXEL_SPEC = RepresentationSpec(kind="voxel")
@@ -52,11 +52,7 @@ def e2vid_apgem_descriptors(source_factory, e2vid_dir, apgem_dir, *, window_kw: 
 
         def restore(leaves):
             src = source_factory()
-            like = REC.initial_state(model, src.height, src.width)
-            treedef = jax.tree.structure(like)
-            if treedef.num_leaves != len(leaves):
-                raise EventGemError(f"the cached E2VID state has {len(leaves)} arrays, the model's {treedef.num_leaves}")
-            return jax.tree.unflatten(treedef, [jax.numpy.asarray(x) for x in leaves])
+            return state_from_leaves(REC.initial_state(model, src.height, src.width), leaves, what="E2VID")
 
         return compute, restore
 

@@ -59,7 +59,7 @@ from eventgem_jax.models.eventvlad import EventVLADNet, VladConfig
 from eventgem_jax.models.eventvlad_denoiser import DenoiserConfig, EventDenoiser
 from eventgem_jax.models.gem import apply_gem
 from eventgem_jax.models.superevent import SuperEvent, SuperEventConfig
-from eventgem_jax.pipeline.streaming import run_stage
+from eventgem_jax.pipeline.streaming import run_stage, state_from_leaves
 from eventgem_jax.rerank import fusion as RR
 from eventgem_jax.rerank.fusion import KeypointSet, keypoint_matches
 from eventgem_jax.stages.depth import DepthPredictor, network_size
@@ -284,10 +284,7 @@ def depth_maps(source_factory, weights_dir, *, window_kw: dict, timer: Timed, co
             h, w = depth_spec(compat).frame_hw(src.height, src.width)
             like = model.init_state(1, network_size(h, w, target_hw=(model.cfg.input_size_height,
                                                                      model.cfg.input_size_width)))
-            treedef = jax.tree.structure(like)
-            if treedef.num_leaves != len(leaves):
-                raise EventGemError(f"the cached depth state has {len(leaves)} arrays, the model's {treedef.num_leaves}")
-            return jax.tree.unflatten(treedef, [jax.numpy.asarray(x) for x in leaves])
+            return state_from_leaves(like, leaves, what="depth")
         return compute, restore
 
     recurrent = depth_is_recurrent(weights_dir)
@@ -329,9 +326,12 @@ def _write_back(sim: np.ndarray, idx: np.ndarray, dist: np.ndarray) -> np.ndarra
 
 
 def eventgem_rank(sim: np.ndarray, kp_ref=None, kp_qry=None, depth_ref=None, depth_qry=None, *,
-                  config: RankConfig = RankConfig(), timer: Timed | None = None) -> dict:
+                  config: RankConfig = RankConfig(), timer: Timed | None = None,
+                  cluster: distributed.Cluster | None = None) -> dict:
     """Applies EventGeM's re-ranks to a (R, Q) similarity. Returns a dict of (R, Q) matrices:
-    ``global``, and ``keypoints`` / ``depth`` after each re-rank that ran."""
+    ``global``, and ``keypoints`` / ``depth`` after each re-rank that ran. ``cluster``: the
+    processes of a distributed run that share the query batches and gather the shortlists
+    (None: this process alone re-ranks every query)."""
 
     timer = timer or Timed()
     n_ref, n_q = sim.shape
@@ -342,7 +342,7 @@ def eventgem_rank(sim: np.ndarray, kp_ref=None, kp_qry=None, depth_ref=None, dep
     idx, d = np.asarray(idx), np.asarray(d)
     # A distributed run re-ranks each process's share of the query batches (the same batches,
     # and so the same RANSAC keys, as one process) and gathers the shortlists.
-    cl = distributed.current()
+    cl = cluster or distributed.Cluster()
     n_batches = -(-n_q // config.query_batch)
     b0, b1 = cl.share(n_batches)
     lo, hi = b0 * config.query_batch, n_q if b1 is None else min(b1 * config.query_batch, n_q)

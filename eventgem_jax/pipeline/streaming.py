@@ -22,7 +22,9 @@ each window's features depend on its events only (tests/test_distributed.py).
 
 from __future__ import annotations
 
+import json
 import time
+import zlib
 
 import jax
 import numpy as np
@@ -156,7 +158,23 @@ def run_stage(stage, source_factory, spec, window_kw, timer, batch_size, make_co
                        split and not spec.history, initial_state, state_out)
 
 
-_STREAMS = [0]  # unsplittable streams met so far: every process runs the same stages in the same order
+def state_from_leaves(like, leaves, *, what: str):
+    """A recurrent state of ``like``'s structure from the leaves a cache chunk stored
+    (``s/I``); a one-line error when the counts disagree (the cache of another model)."""
+    treedef = jax.tree.structure(like)
+    if treedef.num_leaves != len(leaves):
+        raise EventGemError(f"the cached {what} state has {len(leaves)} arrays, the model's {treedef.num_leaves}")
+    return jax.tree.unflatten(treedef, [jax.numpy.asarray(x) for x in leaves])
+
+
+def stream_owner(stage: str, source, window_kw: dict, count: int) -> int:
+    """The process that runs an unsplittable stream (a recurrent model's traverse): a function of
+    the stream alone (stage, recording, windowing), the same on every process, so streams of
+    different traverses spread over the processes without any state kept between calls."""
+    what = json.dumps([stage, str(getattr(source, "path", source)),
+                       {k: (None if v is None else np.asarray(v).tolist()) for k, v in sorted(window_kw.items())}],
+                      sort_keys=True)
+    return zlib.crc32(what.encode()) % count
 
 
 def _run_shared(cl, stage, source_factory, spec, window_kw, timer, batch_size, make_compute, cache, progress, split,
@@ -171,7 +189,7 @@ def _run_shared(cl, stage, source_factory, spec, window_kw, timer, batch_size, m
         if split else None
     owner = None
     if n_est is None:
-        owner, _STREAMS[0] = _STREAMS[0] % cl.count, _STREAMS[0] + 1
+        owner = stream_owner(stage, source_factory(), window_kw, cl.count)
         start, stop = (0, None) if cl.index == owner else (0, 0)
     else:
         start, stop = cl.share(n_est)

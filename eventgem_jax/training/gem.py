@@ -62,6 +62,7 @@ from eventgem_jax.errors import EventGemError
 from eventgem_jax.fsutil import atomic_dir, atomic_write_file
 from eventgem_jax.metrics import recall_at_k
 from eventgem_jax.models.gem import RUN_FORMAT, RUN_KIND, GemHead
+from eventgem_jax.training.gem_losses import ap_loss, check_ground_truth, contrastive_loss, epoch_plan, triplet_loss
 
 LOSSES = ("triplet", "contrastive", "ap")
 
@@ -101,104 +102,6 @@ class TrainConfig:
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
-
-
-# --------------------------------------------------------------------------- losses (pure)
-
-
-def triplet_loss(s_pos: jax.Array, s_neg: jax.Array, *, margin: float) -> jax.Array:
-    """Mean hinge ``max(0, margin - s_pos + s_neg)`` over (B,) positives and (B, k) negatives."""
-    return jnp.mean(jax.nn.relu(margin - s_pos[:, None] + s_neg))
-
-
-def contrastive_loss(s_pos: jax.Array, s_neg: jax.Array, *, margin: float) -> jax.Array:
-    """Contrastive loss on cosine similarity: ``(1 - s_pos)^2/2 + relu(s_neg - margin)^2/2``."""
-    return 0.5 * jnp.mean((1.0 - s_pos) ** 2) + 0.5 * jnp.mean(jax.nn.relu(s_neg - margin) ** 2)
-
-
-def ap_loss(sims: jax.Array, labels: jax.Array, valid: jax.Array, *, bins: int) -> jax.Array:
-    """``1 - mean AP`` with AP quantised by triangular histogram binning (Revaud et al. 2019, eq. 5-7).
-
-    Args:
-      sims: (B, L) similarities of each query to its list, in [-1, 1].
-      labels: (B, L) 1 for a positive, 0 for a negative.
-      valid: (B, L) 1 for list entries that exist (padding 0).
-      bins: number of bin centres spread over [-1, 1], highest first.
-    """
-    centres = jnp.linspace(1.0, -1.0, bins)
-    delta = 2.0 / (bins - 1)
-    w = jax.nn.relu(1.0 - jnp.abs(sims[..., None] - centres) / delta) * valid[..., None]  # (B, L, M)
-    pos = jnp.sum(w * labels[..., None], axis=1)  # (B, M)
-    allb = jnp.sum(w, axis=1)
-    prec = jnp.cumsum(pos, axis=1) / jnp.maximum(jnp.cumsum(allb, axis=1), 1e-9)
-    rec = pos / jnp.maximum(jnp.sum(labels * valid, axis=1, keepdims=True), 1e-9)
-    return 1.0 - jnp.mean(jnp.sum(prec * rec, axis=1))
-
-
-# --------------------------------------------------------------------------- pairs and mining
-
-
-def check_ground_truth(positives, near) -> tuple[np.ndarray, np.ndarray]:
-    pos = np.asarray(positives, bool)
-    nr = np.asarray(near, bool)
-    if pos.ndim != 2 or pos.shape != nr.shape:
-        raise EventGemError(f"positives {pos.shape} and near {nr.shape} must be refs x queries of one shape")
-    if (pos & ~nr).any():
-        raise EventGemError("every positive must lie inside the negative margin (near must contain positives)")
-    return pos, nr
-
-
-def _top(scores: np.ndarray, k: int) -> np.ndarray:
-    """Indices of the k largest entries of each row, largest first (ties: lower index first)."""
-    k = min(k, scores.shape[1])
-    part = np.argpartition(-scores, k - 1, axis=1)[:, :k] if k < scores.shape[1] else np.tile(
-        np.arange(scores.shape[1]), (len(scores), 1))
-    vals = np.take_along_axis(scores, part, axis=1)
-    order = np.lexsort((part, -vals), axis=1)
-    return np.take_along_axis(part, order, axis=1)
-
-
-def mine(sim: np.ndarray, positives: np.ndarray, near: np.ndarray, *, n_neg: int, n_pos: int,
-         chunk: int = 1024):
-    """Per query: best positives and hardest negatives from a refs x queries similarity.
-
-    Processed ``chunk`` queries at a time (memory O(R x chunk)). Returns (queries (m,),
-    pos (m, n_pos), pos_valid (m, n_pos), neg (m, n_neg)) for the m queries that have a
-    positive and at least ``n_neg`` negatives; indices are references.
-    """
-    keep = positives.any(axis=0) & ((~near).sum(axis=0) >= n_neg)
-    q = np.flatnonzero(keep)
-    if len(q) == 0:
-        raise EventGemError(f"no query has both a positive and {n_neg} negatives outside the margin")
-    kp = min(n_pos, sim.shape[0])
-    pos = np.zeros((len(q), kp), np.int32)
-    pos_valid = np.zeros((len(q), kp), bool)
-    neg = np.zeros((len(q), n_neg), np.int32)
-    for a in range(0, len(q), chunk):
-        qq = q[a:a + chunk]
-        s = np.asarray(sim[:, qq], np.float32).T  # (m, R)
-        sp = np.where(positives[:, qq].T, s, -np.inf)
-        top = _top(sp, kp)
-        pos[a:a + chunk] = top
-        pos_valid[a:a + chunk] = np.isfinite(np.take_along_axis(sp, top, axis=1))
-        neg[a:a + chunk] = _top(np.where(~near[:, qq].T, s, -np.inf), n_neg)
-    return q, pos, pos_valid, neg
-
-
-def epoch_plan(sim, positives, near, *, cfg: TrainConfig, epoch: int) -> dict:
-    """The epoch's batches: a seeded permutation of the mined queries, padded to whole batches."""
-    # the list losses use several positives; the pair losses only the most similar one
-    q, pos, pos_valid, neg = mine(sim, positives, near, n_neg=cfg.n_neg, n_pos=cfg.n_pos if cfg.loss == "ap" else 1)
-    rng = np.random.default_rng([cfg.seed, epoch])
-    order = rng.permutation(len(q))
-    n_steps = -(-len(q) // cfg.batch_size)
-    pad = n_steps * cfg.batch_size - len(q)
-    order = np.concatenate([order, rng.choice(len(q), pad, replace=True)]) if pad else order
-    return {"query": q[order].astype(np.int32), "pos": pos[order], "pos_valid": pos_valid[order],
-            "neg": neg[order], "epoch": np.int32(epoch)}
-
-
-# --------------------------------------------------------------------------- jit pieces
 
 
 def make_describe(graphdef, rest, *, batch_size: int = 256):
@@ -332,6 +235,61 @@ def train(ref_tokens, qry_tokens, positives, near, *, val_tokens, val_gt, cfg: T
         finite (nothing is applied or saved from that step on).
     """
 
+    positives, near, shape = _check_inputs(ref_tokens, qry_tokens, positives, near, val_tokens, val_gt)
+    R, Q = positives.shape
+    head = GemHead(shape[-1], p=cfg.p_init, whiten=cfg.whiten, eps=cfg.gem_eps)
+    graphdef, params_state, rest = nnx.split(head, nnx.Param, ...)
+    params = _pure(params_state)
+    tx = optax.adam(cfg.learning_rate)
+    opt_state = jax.tree.map(np.asarray, tx.init(params))  # host copies: the checkpoint template
+    step_fn = make_train_step(graphdef, rest, tx, cfg=cfg)
+    dp = _DataParallel(cfg.batch_size) if distributed.current().count > 1 else None
+    desc = _Descriptors(make_describe(graphdef, rest), lambda pure: _rebuild(params_state, pure),
+                        ref_tokens, qry_tokens, val_tokens, np.asarray(val_gt, bool))
+    state = {"params": params, "opt_state": opt_state, "step": np.int64(0), "epoch": np.int32(0),
+             "best_params": params, "best_r1": np.float64(-1.0), "best_epoch": np.int32(-1),
+             "bad_epochs": np.int32(0), "plan": None}
+
+    def first_plan():  # the checkpoint template's plan
+        plan = epoch_plan(np.zeros((R, Q), np.float32), positives, near, cfg=cfg, epoch=0)
+        plan["start_step"] = np.int64(0)
+        return plan
+
+    state, history, mgr = _resume(run_dir, cfg, shape, data, state, first_plan)
+    if dp is not None and run_dir is not None:  # process 0's checkpoint (or a fresh start) for all
+        state, history = dp.share_state(state, history, like=dict(state, plan=first_plan()))
+    # the train state lives on the device from here on; best_params stays a host copy
+    # (copies: a donated buffer must never alias a host array still in use)
+    to_device = dp.replicate if dp is not None else (lambda a: jnp.array(a, copy=True))
+    state["params"] = jax.tree.map(to_device, state["params"])
+    state["opt_state"] = jax.tree.map(to_device, state["opt_state"])
+    loop = _Loop(cfg=cfg, step_fn=step_fn, dp=dp, ref_tokens=ref_tokens, qry_tokens=qry_tokens, mgr=mgr,
+                 history=history, max_steps=max_steps,
+                 bar=tqdm(total=None, unit="step", desc="train-gem", initial=int(state["step"])) if progress else None)
+    stopped = int(state["bad_epochs"]) >= cfg.patience  # a resumed run that had already stopped early
+    try:
+        while int(state["epoch"]) < cfg.epochs and not stopped:
+            epoch = int(state["epoch"])
+            plan = state["plan"]
+            if plan is None or int(plan["epoch"]) != epoch:
+                plan = epoch_plan(desc.similarity(state["params"]), positives, near, cfg=cfg, epoch=epoch)
+                plan["start_step"] = np.int64(state["step"])
+                state["plan"] = plan
+            t0 = time.perf_counter()
+            losses, stopped = loop.steps(state, plan, epoch)
+            if stopped:
+                break
+            stopped = loop.end_epoch(state, desc, epoch, losses, t0, log=log, run_dir=run_dir)
+    finally:
+        if loop.bar is not None:
+            loop.bar.close()
+        if mgr is not None:
+            mgr.close()
+    return _result(state, history)
+
+
+def _check_inputs(ref_tokens, qry_tokens, positives, near, val_tokens, val_gt):
+    """(positives, near, grid shape), or a one-line error for inputs that do not fit together."""
     positives, near = check_ground_truth(positives, near)
     R, Q = positives.shape
     if len(ref_tokens) != R or len(qry_tokens) != Q:
@@ -344,21 +302,21 @@ def train(ref_tokens, qry_tokens, positives, near, *, val_tokens, val_gt, cfg: T
     if len(shape) != 3 or tuple(qry_tokens.shape[1:]) != shape or tuple(val_tokens.shape[1:]) != shape:
         raise EventGemError(f"token grids must all be (n, h, w, c) of one grid shape, got {ref_tokens.shape}, "
                             f"{qry_tokens.shape}, {val_tokens.shape}")
+    return positives, near, shape
 
-    head = GemHead(shape[-1], p=cfg.p_init, whiten=cfg.whiten, eps=cfg.gem_eps)
-    graphdef, params_state, rest = nnx.split(head, nnx.Param, ...)
-    params = _pure(params_state)
-    tx = optax.adam(cfg.learning_rate)
-    opt_state = jax.tree.map(np.asarray, tx.init(params))  # host copies: the checkpoint template
-    rebuild = lambda pure: _rebuild(params_state, pure)
-    describe = make_describe(graphdef, rest)
-    step_fn = make_train_step(graphdef, rest, tx, cfg=cfg)
-    dp = _DataParallel(cfg.batch_size) if distributed.current().count > 1 else None
 
-    memo = {}
+class _Descriptors:
+    """The descriptors :func:`train` mines and validates with, checked finite; the references'
+    are computed once per parameter value (mining at the start of epoch e uses the parameters
+    validated at the end of e - 1)."""
 
-    def checked(p_pure, tokens, what):
-        d = describe(rebuild(jax.device_get(p_pure)), tokens)
+    def __init__(self, describe, rebuild, ref_tokens, qry_tokens, val_tokens, val_gt):
+        self.describe, self.rebuild = describe, rebuild
+        self.ref_tokens, self.qry_tokens, self.val_tokens, self.val_gt = ref_tokens, qry_tokens, val_tokens, val_gt
+        self.memo = {}
+
+    def checked(self, p_pure, tokens, what):
+        d = self.describe(self.rebuild(jax.device_get(p_pure)), tokens)
         bad = np.flatnonzero(~np.isfinite(d).all(axis=1))
         if len(bad):
             raise EventGemError(f"the {what} token grids give non-finite descriptors at windows "
@@ -366,124 +324,114 @@ def train(ref_tokens, qry_tokens, positives, near, *, val_tokens, val_gt, cfg: T
                                 f"the token cache holds NaN or infinite values; delete it to recompute")
         return d
 
-    def ref_descriptors(p_pure):
-        # mining at the start of epoch e uses the parameters validated at the end of e - 1
+    def references(self, p_pure):
         key = b"".join(np.asarray(v).tobytes() for v in jax.tree.leaves(p_pure))
-        if memo.get("key") != key:
-            memo["key"], memo["desc"] = key, checked(p_pure, ref_tokens, "reference")
-        return memo["desc"]
+        if self.memo.get("key") != key:
+            self.memo["key"], self.memo["desc"] = key, self.checked(p_pure, self.ref_tokens, "reference")
+        return self.memo["desc"]
 
-    def evaluate(p_pure):
-        dv = checked(p_pure, val_tokens, "validation")
-        return recall_at_k(ref_descriptors(p_pure) @ dv.T, val_gt)["recall_at"]
+    def validation_recall(self, p_pure):
+        dv = self.checked(p_pure, self.val_tokens, "validation")
+        return recall_at_k(self.references(p_pure) @ dv.T, self.val_gt)["recall_at"]
 
-    def similarity(p_pure):
-        return ref_descriptors(p_pure) @ checked(p_pure, qry_tokens, "training query").T
+    def similarity(self, p_pure):
+        return self.references(p_pure) @ self.checked(p_pure, self.qry_tokens, "training query").T
 
-    state = {"params": params, "opt_state": opt_state, "step": np.int64(0), "epoch": np.int32(0),
-             "best_params": params, "best_r1": np.float64(-1.0), "best_epoch": np.int32(-1),
-             "bad_epochs": np.int32(0), "plan": None}
-    mgr = None
-    history = []
-    writer = distributed.current().writer
-    if run_dir is not None and writer:
-        meta = {"kind": RUN_KIND, "format": RUN_FORMAT, "config": cfg.to_dict(), "grid": list(shape)}
-        if data is not None:
-            meta["data"] = data
-        mgr = ck.TrainCheckpoints(os.path.join(os.fspath(run_dir), "checkpoints"), keep=cfg.keep, meta=meta)
-        if mgr.latest_step() is not None:
-            first_plan = epoch_plan(np.zeros((R, Q), np.float32), positives, near, cfg=cfg, epoch=0)
-            first_plan["start_step"] = np.int64(0)
-            like = dict(state, plan=first_plan)
-            state = mgr.restore(like)
-        hist_path = os.path.join(os.fspath(run_dir), "history.json")
-        if os.path.isfile(hist_path) and int(state["step"]) > 0:
-            with open(hist_path, encoding="utf-8") as f:
-                history = [h for h in json.load(f) if h["epoch"] < int(state["epoch"])]
-    if dp is not None and run_dir is not None:  # process 0's checkpoint (or a fresh start) for all
-        state, history = dp.share_state(state, history, like=dict(state, plan=epoch_plan(
-            np.zeros((R, Q), np.float32), positives, near, cfg=cfg, epoch=0) | {"start_step": np.int64(0)}))
-    # the train state lives on the device from here on; best_params stays a host copy
-    # (copies: a donated buffer must never alias a host array still in use)
-    to_device = dp.replicate if dp is not None else (lambda a: jnp.array(a, copy=True))
-    state["params"] = jax.tree.map(to_device, state["params"])
-    state["opt_state"] = jax.tree.map(to_device, state["opt_state"])
 
-    bar = None
-    if progress:
+def _resume(run_dir, cfg, shape, data, state, first_plan):
+    """(state, history, checkpoint manager or None): a run directory's latest checkpoint and
+    history (process 0 only), or the fresh ``state``."""
+    mgr, history = None, []
+    if run_dir is None or not distributed.current().writer:
+        return state, history, mgr
+    meta = {"kind": RUN_KIND, "format": RUN_FORMAT, "config": cfg.to_dict(), "grid": list(shape)}
+    if data is not None:
+        meta["data"] = data
+    mgr = ck.TrainCheckpoints(os.path.join(os.fspath(run_dir), "checkpoints"), keep=cfg.keep, meta=meta)
+    if mgr.latest_step() is not None:
+        state = mgr.restore(dict(state, plan=first_plan()))
+    hist_path = os.path.join(os.fspath(run_dir), "history.json")
+    if os.path.isfile(hist_path) and int(state["step"]) > 0:
+        with open(hist_path, encoding="utf-8") as f:
+            history = [h for h in json.load(f) if h["epoch"] < int(state["epoch"])]
+    return state, history, mgr
 
-        bar = tqdm(total=None, unit="step", desc="train-gem", initial=int(state["step"]))
-    stopped = int(state["bad_epochs"]) >= cfg.patience  # a resumed run that had already stopped early
-    try:
-        while int(state["epoch"]) < cfg.epochs and not stopped:
-            epoch = int(state["epoch"])
-            plan = state["plan"]
-            if plan is None or int(plan["epoch"]) != epoch:
-                plan = epoch_plan(similarity(state["params"]), positives, near, cfg=cfg, epoch=epoch)
-                plan["start_step"] = np.int64(state["step"])
-                state["plan"] = plan
-            n_steps = len(plan["query"]) // cfg.batch_size
-            done = min(int(state["step"]) - int(plan["start_step"]), n_steps)
-            t0 = time.perf_counter()
-            losses = []
-            for i in range(done, n_steps):
-                if max_steps is not None and int(state["step"]) >= max_steps:
-                    stopped = True
-                    break
-                sl = slice(i * cfg.batch_size, (i + 1) * cfg.batch_size)
-                rows = plan["query"][sl], plan["pos"][sl], plan["neg"][sl], plan["pos_valid"][sl]
-                if dp is not None:  # this process's rows of the batch only
-                    rows = tuple(r[dp.rows] for r in rows)
-                q, pos, neg = _gather(qry_tokens, rows[0]), _gather(ref_tokens, rows[1]), _gather(ref_tokens, rows[2])
-                pos_valid = rows[3]
-                if dp is not None:
-                    q, pos, neg, pos_valid = (dp.batch(a) for a in (q, pos, neg, pos_valid))
-                state["params"], state["opt_state"], loss, finite = step_fn(
-                    state["params"], state["opt_state"], q, pos, pos_valid, neg)
-                loss, finite = jax.device_get((loss, finite))
-                if not all(jax.tree.leaves(finite)):
-                    result = _result(state, history)
-                    raise TrainingDiverged(_diverged_message(int(state["step"]) + 1, epoch, i + 1, n_steps,
-                                                             float(loss), finite, state["params"]), result)
-                state["step"] = np.int64(int(state["step"]) + 1)
-                losses.append(float(loss))
-                if bar is not None:
-                    bar.update(1)
-                    bar.set_postfix(epoch=epoch, loss=f"{float(loss):.4f}", p=f"{float(state['params']['p']):.3f}")
-                if mgr is not None and int(state["step"]) % cfg.save_every == 0:
-                    mgr.save(int(state["step"]), state)
-            if stopped:
-                break
-            rec = evaluate(state["params"])
-            r1 = float(rec[1])
-            improved = r1 > float(state["best_r1"])
-            if improved:
-                state["best_params"] = jax.device_get(state["params"])  # a host copy: the device ones are donated
-                state["best_r1"] = np.float64(r1)
-                state["best_epoch"] = np.int32(epoch)
-                state["bad_epochs"] = np.int32(0)
-            else:
-                state["bad_epochs"] = np.int32(int(state["bad_epochs"]) + 1)
-            record = {"epoch": epoch, "step": int(state["step"]), "loss": float(np.mean(losses)) if losses else None,
-                      "p": float(state["params"]["p"]), "val_recall": {str(k): float(v) for k, v in rec.items()},
-                      "best": bool(improved), "seconds": time.perf_counter() - t0,
-                      "steps": int(state["step"]) - int(plan["start_step"])}
-            history.append(record)
-            if log is not None:
-                log(record)
-            state["epoch"] = np.int32(epoch + 1)
-            if int(state["bad_epochs"]) >= cfg.patience:
-                stopped = True
-            if mgr is not None:
-                _write_json(os.path.join(os.fspath(run_dir), "history.json"), history)
-                if improved or int(state["step"]) % cfg.save_every == 0 or stopped or epoch + 1 == cfg.epochs:
-                    mgr.save(int(state["step"]), state, overwrite=True)
-    finally:
-        if bar is not None:
-            bar.close()
-        if mgr is not None:
-            mgr.close()
-    return _result(state, history)
+
+@dataclasses.dataclass
+class _Loop:
+    """One epoch's optimisation steps and its end (validation, best, log, checkpoints) in :func:`train`."""
+
+    cfg: TrainConfig
+    step_fn: object
+    dp: object
+    ref_tokens: object
+    qry_tokens: object
+    mgr: object
+    history: list
+    max_steps: int | None
+    bar: object
+
+    def steps(self, state, plan, epoch) -> tuple[list, bool]:
+        """The epoch's remaining steps; (losses, stopped at max_steps)."""
+        cfg, dp = self.cfg, self.dp
+        n_steps = len(plan["query"]) // cfg.batch_size
+        done = min(int(state["step"]) - int(plan["start_step"]), n_steps)
+        losses = []
+        for i in range(done, n_steps):
+            if self.max_steps is not None and int(state["step"]) >= self.max_steps:
+                return losses, True
+            sl = slice(i * cfg.batch_size, (i + 1) * cfg.batch_size)
+            rows = plan["query"][sl], plan["pos"][sl], plan["neg"][sl], plan["pos_valid"][sl]
+            if dp is not None:  # this process's rows of the batch only
+                rows = tuple(r[dp.rows] for r in rows)
+            q, pos, neg = (_gather(self.qry_tokens, rows[0]), _gather(self.ref_tokens, rows[1]),
+                           _gather(self.ref_tokens, rows[2]))
+            pos_valid = rows[3]
+            if dp is not None:
+                q, pos, neg, pos_valid = (dp.batch(a) for a in (q, pos, neg, pos_valid))
+            state["params"], state["opt_state"], loss, finite = self.step_fn(
+                state["params"], state["opt_state"], q, pos, pos_valid, neg)
+            loss, finite = jax.device_get((loss, finite))
+            if not all(jax.tree.leaves(finite)):
+                result = _result(state, self.history)
+                raise TrainingDiverged(_diverged_message(int(state["step"]) + 1, epoch, i + 1, n_steps,
+                                                         float(loss), finite, state["params"]), result)
+            state["step"] = np.int64(int(state["step"]) + 1)
+            losses.append(float(loss))
+            if self.bar is not None:
+                self.bar.update(1)
+                self.bar.set_postfix(epoch=epoch, loss=f"{float(loss):.4f}", p=f"{float(state['params']['p']):.3f}")
+            if self.mgr is not None and int(state["step"]) % cfg.save_every == 0:
+                self.mgr.save(int(state["step"]), state)
+        return losses, False
+
+    def end_epoch(self, state, desc: _Descriptors, epoch: int, losses: list, t0: float, *, log, run_dir) -> bool:
+        """Validation, the best parameters, the epoch's record and checkpoint; True when early stopping."""
+        cfg, plan = self.cfg, state["plan"]
+        rec = desc.validation_recall(state["params"])
+        r1 = float(rec[1])
+        improved = r1 > float(state["best_r1"])
+        if improved:
+            state["best_params"] = jax.device_get(state["params"])  # a host copy: the device ones are donated
+            state["best_r1"] = np.float64(r1)
+            state["best_epoch"] = np.int32(epoch)
+            state["bad_epochs"] = np.int32(0)
+        else:
+            state["bad_epochs"] = np.int32(int(state["bad_epochs"]) + 1)
+        record = {"epoch": epoch, "step": int(state["step"]), "loss": float(np.mean(losses)) if losses else None,
+                  "p": float(state["params"]["p"]), "val_recall": {str(k): float(v) for k, v in rec.items()},
+                  "best": bool(improved), "seconds": time.perf_counter() - t0,
+                  "steps": int(state["step"]) - int(plan["start_step"])}
+        self.history.append(record)
+        if log is not None:
+            log(record)
+        state["epoch"] = np.int32(epoch + 1)
+        stopped = int(state["bad_epochs"]) >= cfg.patience
+        if self.mgr is not None:
+            _write_json(os.path.join(os.fspath(run_dir), "history.json"), self.history)
+            if improved or int(state["step"]) % cfg.save_every == 0 or stopped or epoch + 1 == cfg.epochs:
+                self.mgr.save(int(state["step"]), state, overwrite=True)
+        return stopped
 
 
 class _DataParallel:

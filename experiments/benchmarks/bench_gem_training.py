@@ -41,11 +41,11 @@ from eventgem_jax.models.gem import GemHead
 from eventgem_jax.training.gem import (
     TrainConfig,
     _gather,
-    epoch_plan,
     make_describe,
     make_train_step,
     train,
 )
+from eventgem_jax.training.gem_losses import epoch_plan
 
 
 def _grids(path, n, rng, shape=(14, 14, 384)):

@@ -220,7 +220,7 @@ def chain_compute(name: str):
             check_same_count(name, dq, qry, "depth")
             q.add(qt, "depth")
             dp = dict(depth_ref=dr, depth_qry=dq)
-        out = eventgem_rank(sim, **kp, **dp, config=cfg, timer=q.timer)
+        out = eventgem_rank(sim, **kp, **dp, config=cfg, timer=q.timer, cluster=ctx.run.cluster)
         final = out.get("depth", out.get("keypoints", out["global"]))
         extra = {k: v for k, v in (("before_rerank", out["global"]),
                                    ("after_keypoint_rerank", out.get("keypoints"))) if v is not None and v is not final}

@@ -57,7 +57,7 @@ def _compute(base):
         cfg = rank_config(ctx)
         timer = Timed()
         timer.merge(qt)
-        out = eventgem_rank(sim, kr, kq, config=cfg, timer=timer)
+        out = eventgem_rank(sim, kr, kq, config=cfg, timer=timer, cluster=ctx.run.cluster)
         stages, per_window = _add_stages(res, timer)
         report = ctx.run.feature_report
         feats = {**res.features, **{k: report[k] for k in ("reference/keypoints", "query/keypoints")}}

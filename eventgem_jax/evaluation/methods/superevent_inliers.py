@@ -22,7 +22,7 @@ def compute(ctx: EvalContext) -> MethodResult:
     q.add(qt, "keypoints")
     sim0 = np.zeros((len(kr.valid), len(kq.valid)), np.float32)
     cfg = dataclasses.replace(rank_config(ctx), top_k=len(kr.valid))
-    out = eventgem_rank(sim0, kr, kq, config=cfg, timer=q.timer)
+    out = eventgem_rank(sim0, kr, kq, config=cfg, timer=q.timer, cluster=ctx.run.cluster)
     return q.result(out["keypoints"], info={"similarity": "alpha * homography inliers (all pairs)",
                                             "alpha": cfg.alpha, "ransac_hypotheses": cfg.hypotheses},
                     examples={"keypoints": dict(sim=sim0, kp_ref=kr, kp_qry=kq, config=cfg)})

@@ -300,7 +300,7 @@ def test_evaluate_e2vid_apgem_against_the_stages(weights_root, model, tmp_path, 
     from eventgem_jax.evaluation.datasets import BRISBANE_OFFSETS_S
     from eventgem_jax.events.readers import open_events
     from eventgem_jax.models import apgem, e2vid
-    from eventgem_jax.stages import reconstruct as R
+    from eventgem_jax.stages import e2vid as R
 
     with np.load(shared_path("data", "events", "davis346_events.npz")) as e:
         ev = {k: e[k] for k in ("x", "y", "t", "p")}

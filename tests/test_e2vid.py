@@ -21,7 +21,7 @@ from eventgem_jax.errors import EventGemError
 from eventgem_jax.events import Events
 from eventgem_jax.frames import voxel
 from eventgem_jax.frames.windows import PaddedEvents
-from eventgem_jax.stages import reconstruct as R
+from eventgem_jax.stages import e2vid as R
 
 N_EXPORTED = 89_711
 H, W = 260, 346

@@ -365,3 +365,43 @@ def _frames_of(root, name):
     import cv2
 
     return [cv2.imread(str(p), cv2.IMREAD_UNCHANGED) for p in sorted((root / name).glob("*.png"))]
+
+
+def test_the_readme_example_method_runs(tmp_path):
+    # The "Adding a method" block of the README, as a module of its own: it registers, runs through
+    # evaluate with its option, and its similarity is the pooled-frame distance computed here.
+    import importlib.util
+    import re
+    from pathlib import Path
+
+    readme = (Path(__file__).resolve().parents[1] / "README.md").read_text()
+    section = readme.split("## Adding a method", 1)[1]
+    code = re.search(r"```python\n(.*?)```", section, re.S).group(1)
+    (tmp_path / "mean_frame_example.py").write_text(code)
+    spec = importlib.util.spec_from_file_location("mean_frame_example", tmp_path / "mean_frame_example.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    root = shared_path("data", "lens_speck_example")
+    register(module.METHOD)
+    try:
+        assert main(["evaluate", "--dataset", "frames", "--data-root", str(root), "--reference", "example-reference",
+                     "--query", "example-query", "--method", "mean-frame", "--mean-frame-cells", "2", "--quiet",
+                     "--no-cache", "--latency-windows", "2", "--out", str(tmp_path / "o")]) == 0
+    finally:
+        unregister("mean-frame")
+    doc = json.loads((tmp_path / "o" / "results.json").read_text())
+    assert doc["queries"]["example-query"]["methods"]["mean-frame"]["settings"] == {"mean-frame": {"cells": 2}}
+
+    def pooled(name):   # 2 x 2 cells of each frame's mean, by plain numpy slicing
+        out = []
+        for f in _frames_of(root, name):
+            f = np.asarray(f, np.float64)
+            h, w = f.shape[0] // 2, f.shape[1] // 2
+            out.append([f[i * h:(i + 1) * h, j * w:(j + 1) * w].mean() for i in range(2) for j in range(2)])
+        return np.asarray(out)
+
+    ref, qry = pooled("example-reference"), pooled("example-query")
+    want = -np.abs(ref[:, None] - qry[None]).sum(-1)
+    got = np.load(tmp_path / "o" / "example-query" / "similarity_mean-frame.npy")
+    np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-3)
+    assert doc["latency"]["mean-frame"]["top1_as_offline"] == "2 of 2"

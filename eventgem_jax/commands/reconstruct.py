@@ -15,7 +15,7 @@ from eventgem_jax.errors import EventGemError
 from eventgem_jax.frames.build import save_npz_atomic
 from eventgem_jax.frames.windows import load_hot_pixels
 from eventgem_jax.models import e2vid
-from eventgem_jax.stages import reconstruct as R
+from eventgem_jax.stages import e2vid as R
 
 NAME = "reconstruct"
 HELP = "E2VID image reconstructions (8-bit) for every window of a recording"

@@ -162,7 +162,7 @@ def bench_e2vid(batches, repeats):
     import torch.nn.functional as F
 
     from eventgem_jax.models import e2vid as E
-    from eventgem_jax.stages import reconstruct as R
+    from eventgem_jax.stages import e2vid as R
     from weights_convert import e2vid as conv
 
     cfg = E.E2VIDConfig()
@@ -289,7 +289,7 @@ def bench_hz(windows, repeats, bank=1000, events_per_window=20_000):
     from eventgem_jax.frames.windows import time_windows
     from eventgem_jax.models import apgem as A
     from eventgem_jax.models import e2vid as E
-    from eventgem_jax.stages import reconstruct as R
+    from eventgem_jax.stages import e2vid as R
 
     rng = np.random.default_rng(0)
     n = events_per_window * (windows + 1)

@@ -165,7 +165,7 @@ def main():
     torch.set_num_threads(os.cpu_count())
     from eventgem_jax.models import apgem as A
     from eventgem_jax.models import e2vid as E
-    from eventgem_jax.stages import reconstruct as RC
+    from eventgem_jax.stages import e2vid as RC
 
     report = {"machine": f"{platform.machine()}, {os.cpu_count()} cores", "jax": jax.__version__,
               "torch": torch.__version__, "load_average_1min": os.getloadavg()[0], "networks": {}}

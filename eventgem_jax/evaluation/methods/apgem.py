@@ -12,7 +12,7 @@ from eventgem_jax.evaluation.context import EvalContext, MethodResult
 from eventgem_jax.evaluation.latency_path import LatencyPath
 from eventgem_jax.evaluation.methods.registry import Method
 from eventgem_jax.models import apgem
-from eventgem_jax.pipeline.reconstruction import apgem_image_descriptors, rgb8
+from eventgem_jax.pipeline.e2vid_apgem import apgem_image_descriptors, rgb8
 from eventgem_jax.pipeline.runners import Timed
 
 

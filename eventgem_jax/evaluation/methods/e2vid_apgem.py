@@ -12,9 +12,9 @@ from eventgem_jax.evaluation.latency_path import LatencyPath, event_inputs, rank
 from eventgem_jax.evaluation.methods.registry import Method
 from eventgem_jax.frames import voxel as V
 from eventgem_jax.models import apgem, e2vid
-from eventgem_jax.pipeline.reconstruction import VOXEL_SPEC, e2vid_apgem_descriptors
+from eventgem_jax.pipeline.e2vid_apgem import VOXEL_SPEC, e2vid_apgem_descriptors
 from eventgem_jax.pipeline.runners import Timed
-from eventgem_jax.stages import reconstruct as REC
+from eventgem_jax.stages import e2vid as REC
 
 
 def features(ctx: EvalContext, side: str):
@@ -37,7 +37,7 @@ def compute(ctx: EvalContext) -> MethodResult:
     query.merge(qt)
     sim = (ref @ qry.T).astype(np.float32)
     info = {"similarity": "dot product of whitened AP-GeM descriptors of E2VID frames",
-            "e2vid_mode": "grayscale on the evaluation's window grid (see pipeline/reconstruction.py)",
+            "e2vid_mode": "grayscale on the evaluation's window grid (see pipeline/e2vid_apgem.py)",
             "stages_are": "query side only"}
     feats = {k: ctx.run.feature_report[k] for k in ("reference/e2vid-apgem", "query/e2vid-apgem")}
     return MethodResult(sim, query.totals(), per_window=dict(query.per_window), features=feats, info=info,

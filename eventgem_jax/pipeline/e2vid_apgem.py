@@ -28,7 +28,7 @@ from eventgem_jax.frames.build import RepresentationSpec
 from eventgem_jax.models import apgem, e2vid
 from eventgem_jax.pipeline.runners import Timed
 from eventgem_jax.pipeline.streaming import run_stage, state_from_leaves
-from eventgem_jax.stages import reconstruct as REC
+from eventgem_jax.stages import e2vid as REC
 
 VOXEL_SPEC = RepresentationSpec(kind="voxel")
 

@@ -1,4 +1,5 @@
-"""Every orbax call of the package lives here, so an orbax API change touches one file.
+"""Every orbax call of the package lives here, so an orbax API change touches one file; and
+:class:`ModelSpec`, the one loader every network's weights go through.
 
 A converted-weights directory holds::
 
@@ -12,9 +13,12 @@ conversion never leaves a half-written directory behind.
 
 from __future__ import annotations
 
+import dataclasses
+import functools
 import hashlib
 import json
 import os
+from collections.abc import Callable
 
 import jax
 import jax.numpy as jnp
@@ -211,22 +215,156 @@ def fill_model(abstract, params: dict):
     return nnx.merge(graphdef, state)
 
 
-def load_model(directory, *, model: str, build, convert: str):
-    """The shared body of every model module's ``load(dir) -> (model, meta)``.
+def model_params(model) -> dict:
+    """``model``'s weights as a string-keyed nested dict of numpy arrays: what :func:`save_weights` takes."""
+    return jax.tree.map(np.asarray, model_tree(model))
 
-    Args:
-      directory: a folder written by ``python -m weights_convert``.
-      model: the model tag it must carry.
-      build: ``config dict -> abstract model`` (``nnx.eval_shape`` of the module).
-      convert: the converter command to name when the folder holds another model.
+
+# --------------------------------------------------------------------------- model declarations
+#
+# Each model module declares one ModelSpec: its tag, its config (a ModelConfig), its random init
+# (the module class), a small test config and its converter command. Everything a weights folder
+# needs (abstract model, parameter shapes, loading, saving, random init) is derived here, once.
+
+
+def _to_json(v):
+    return [_to_json(x) for x in v] if isinstance(v, (tuple, list)) else v
+
+
+def _from_json(v):
+    return tuple(_from_json(x) for x in v) if isinstance(v, list) else v
+
+
+class ModelConfig:
+    """The one JSON form of every model config (a frozen dataclass that inherits this): a dict
+    of its fields, tuples as lists; :meth:`from_dict` turns lists back into tuples and refuses
+    unknown entries. A folder's ``config`` record keeps this form (the converter's format 1)."""
+
+    def to_dict(self) -> dict:
+        return {f.name: _to_json(getattr(self, f.name)) for f in dataclasses.fields(self)}
+
+    @classmethod
+    def from_dict(cls, d: dict):
+        if not isinstance(d, dict):
+            raise EventGemError(f"a {cls.__name__} record must be a dict, got {type(d).__name__}")
+        unknown = sorted(set(d) - {f.name for f in dataclasses.fields(cls)})
+        if unknown:
+            raise EventGemError(f"unknown {cls.__name__} entries {unknown}")
+        return cls(**{k: _from_json(v) for k, v in d.items()})
+
+
+@dataclasses.dataclass(frozen=True)
+class HostArrays:
+    """Arrays a weights folder keeps beside its parameter tree, in their own dtype on the host
+    (AP-GeM's float64 PCA, which jax without x64 would round to float32): one ``.npz`` file.
+
+    ``shapes(cfg)``: ``{key: shape}`` the file must hold; ``attach(model, arrays)``: hands them
+    to the loaded model; ``random(cfg, rng)``: valid random arrays for random-init folders."""
+
+    file: str
+    shapes: Callable
+    attach: Callable
+    random: Callable
+
+
+@functools.lru_cache(maxsize=32)
+def _abstract_split(build, cfg):
+    # Tracing every initialiser takes seconds for the larger models: once per (model, config).
+    return nnx.split(nnx.eval_shape(lambda: build(cfg, rngs=nnx.Rngs(0))))
+
+
+@dataclasses.dataclass(frozen=True)
+class ModelSpec:
+    """One network as a weights folder holds it.
+
+    Attributes:
+      name: the folder's model tag (``eventgem_weights.json`` ``model``).
+      config: its :class:`ModelConfig` dataclass (every field has a default).
+      build: ``build(cfg, rngs=nnx.Rngs)`` -> the module: the random init.
+      small: a small config for tests and demos (where the default is small already, it).
+      label: the network's name in messages.
+      convert: the command that writes such a folder, named when a folder holds another model.
+      host: arrays kept beside the tree (:class:`HostArrays`), or None.
     """
-    meta = read_meta(directory)
-    if meta.get("model") != model:
-        raise EventGemError(f"{os.fspath(directory)}: holds weights for model {meta.get('model')!r}, not {model!r} "
-                            f"(convert with '{convert}')")
-    abstract = build(meta.get("config") or {})
-    params, meta = load_weights(directory, model=model, expected=model_tree(abstract))
-    return fill_model(abstract, params), meta
+
+    name: str
+    config: type
+    build: Callable
+    small: ModelConfig
+    label: str
+    convert: str
+    host: HostArrays | None = None
+
+    def _cfg(self, cfg):
+        return self.config() if cfg is None else cfg
+
+    def abstract(self, cfg=None):
+        """The model with ShapeDtypeStructs in place of arrays (a fresh copy each call; no initialiser runs)."""
+        graphdef, state = _abstract_split(self.build, self._cfg(cfg))
+        return nnx.merge(graphdef, jax.tree.map(lambda a: a, state))
+
+    def param_shapes(self, cfg=None) -> dict:
+        """Every array the model holds, as a string-keyed nested dict (as saved) of ShapeDtypeStructs."""
+        return model_tree(self.abstract(cfg))
+
+    def from_params(self, params: dict, cfg=None):
+        """A model holding ``params`` (the tree a converter writes), every leaf's shape checked."""
+        params = str_keys(params)  # a converter's tree may have int keys for list slots
+        check_tree(params, self.param_shapes(cfg), what=f"{self.label} weights")
+        return fill_model(self.abstract(cfg), params)
+
+    def random_params(self, cfg=None, *, seed: int = 0) -> dict:
+        """Random-init weights (numpy, as saved), initialised under jit: op by op, the larger
+        models take tens of seconds on a CPU."""
+        cfg = self._cfg(cfg)
+        tree = jax.jit(lambda: nnx.to_pure_dict(nnx.state(self.build(cfg, rngs=nnx.Rngs(seed)))))()
+        return jax.tree.map(np.asarray, str_keys(tree))
+
+    def read_config(self, directory):
+        """The config a folder of this model records; refuses a folder holding another model."""
+        meta = read_meta(directory)
+        if meta.get("model") != self.name:
+            raise EventGemError(f"{os.fspath(directory)}: holds weights for model {meta.get('model')!r}, "
+                                f"not {self.name!r} (convert with '{self.convert}')")
+        try:
+            return self.config.from_dict(meta.get("config") or {})
+        except (TypeError, EventGemError) as exc:
+            raise EventGemError(f"{os.fspath(directory)}: bad {self.label} config ({exc})") from None
+
+    def load(self, directory):
+        """(model, meta) from a folder written by the converter, :meth:`save` or :meth:`write_random`.
+
+        Refuses a folder converted for another model and any tree that does not fit its recorded config."""
+        abstract = self.abstract(self.read_config(directory))
+        params, meta = load_weights(directory, model=self.name, expected=model_tree(abstract))
+        model = fill_model(abstract, params)
+        if self.host is not None:
+            arrays = load_extra(directory, self.host.file, keys=tuple(self.host.shapes(model.cfg)))
+            for k, shape in self.host.shapes(model.cfg).items():
+                if arrays[k].shape != tuple(shape):
+                    raise EventGemError(f"{os.fspath(directory)}: {self.host.file} {k} has shape {arrays[k].shape}, "
+                                        f"expected {tuple(shape)}")
+            self.host.attach(model, arrays)
+        return model, meta
+
+    def save(self, directory, params: dict, cfg, *, source: str | None, source_sha256: str | None = None,
+             host: dict | None = None, overwrite: bool = False) -> None:
+        """Writes ``params`` (checked against ``cfg``'s tree) as a folder :meth:`load` reads;
+        ``host``: the :class:`HostArrays` arrays, which a model with ``host`` must be given."""
+        params = str_keys(params)  # a converter's tree may have int keys for list slots
+        check_tree(params, self.param_shapes(cfg), what=f"{self.label} weights")
+        if (host is None) != (self.host is None):
+            raise EventGemError(f"{self.label}: host arrays {'missing' if host is None else 'not expected'}")
+        save_weights(directory, params, model=self.name, config=cfg.to_dict(), source=source,
+                     source_sha256=source_sha256, overwrite=overwrite,
+                     extra=None if host is None else {self.host.file: host})
+
+    def write_random(self, directory, cfg=None, *, seed: int = 0, overwrite: bool = False) -> None:
+        """A random-init folder (demos and tests only: it carries no knowledge of places)."""
+        cfg = self._cfg(cfg)
+        host = None if self.host is None else self.host.random(cfg, np.random.default_rng(seed))
+        self.save(directory, self.random_params(cfg, seed=seed), cfg, source="random-init (no trained weights)",
+                  host=host, overwrite=overwrite)
 
 
 # --------------------------------------------------------------------------- training runs

@@ -34,13 +34,13 @@ def main() -> None:
 
     from eventgem_jax.deploy.export import capacity_ladder, export_query, save_artefact
     from eventgem_jax.evaluation.methods import method_models
-    from eventgem_jax.evaluation.pipeline import write_random_weights
+    from eventgem_jax.models.registry import write_random_weights
 
     methods = [m.strip() for m in args.methods.split(",") if m.strip()]
     tmp = tempfile.mkdtemp(prefix="artefact-ladder-")
     models = sorted({x for m in methods for x in method_models(m)})
     depth = {"recurrent": True, **({"input_size_height": 84, "input_size_width": 112} if args.small else {})}
-    write_random_weights(f"{tmp}/w", small=args.small, models=models, depth_config=depth)
+    write_random_weights(f"{tmp}/w", small=args.small, models=models, configs={"depthanyevent": depth})
     ladder = capacity_ladder(max_capacity=args.max_capacity)
     res = {"small": args.small, "ladder": list(ladder), "methods": {}}
     for m in methods:

@@ -101,6 +101,7 @@ def port_outputs(args, z):
     import jax.numpy as jnp
     from flax import nnx
 
+    from eventgem_jax.models import eventvlad as V
     from eventgem_jax.models import eventvlad_denoiser as Dn
     from eventgem_jax.stages.eventvlad import EventVLAD, distance_matrix
 
@@ -108,7 +109,7 @@ def port_outputs(args, z):
     g, s = nnx.split(den)
     full = jax.jit(lambda s, x: nnx.merge(g, s)(x))
     steps = jax.jit(lambda s, x: nnx.merge(g, s).ReconNet(x, all_steps=True))
-    ev = EventVLAD.load(args.denoiser_weights, args.netvlad_weights)
+    ev = EventVLAD(den, V.load(args.netvlad_weights)[0])
     out = {}
     for n in ("ref", "qry"):
         x = jnp.asarray(z[f"{n}_denoiser_input"].transpose(0, 2, 3, 1))

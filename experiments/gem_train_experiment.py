@@ -41,9 +41,9 @@ import numpy as np
 
 from eventgem_jax.evaluation.datasets import ground_truth, open_traverse
 from eventgem_jax.evaluation.metrics import recall_at_k
-from eventgem_jax.evaluation.pipeline import write_random_weights
 from eventgem_jax.events import synthetic as S
 from eventgem_jax.models.gem import GemHead
+from eventgem_jax.models.registry import write_random_weights
 from eventgem_jax.training.gem import TrainConfig, train
 from eventgem_jax.training.tokens import token_grids
 

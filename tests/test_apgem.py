@@ -124,8 +124,8 @@ def weights_root(golden_pt, tmp_path_factory):
 def model(weights_root):
     from eventgem_jax.models import apgem
 
-    (net, white), meta = apgem.load(weights_root / "apgem")
-    return net, white
+    net, meta = apgem.load(weights_root / "apgem")
+    return net, net.whitening
 
 
 @pytest.mark.torch
@@ -155,7 +155,7 @@ def test_apgem_golden(model, golden):
         descs[pre] = white(out)
         np.testing.assert_allclose(descs[pre], golden[f"{pre}_whitened_f64"], rtol=0, atol=1e-6)
         np.testing.assert_allclose(descs[pre], golden[f"{pre}_desc"], rtol=0, atol=1e-6)
-        np.testing.assert_allclose(apgem.describe(net, white, batches[0]), descs[pre][:len(batches[0])],
+        np.testing.assert_allclose(apgem.describe(net, batches[0]), descs[pre][:len(batches[0])],
                                    rtol=0, atol=1e-6)
     db, q = descs["db"], descs["query"]
     np.testing.assert_allclose(db @ q.T, golden["sim_db_query"], rtol=0, atol=1e-6)
@@ -248,7 +248,7 @@ def test_safe_pickle_refuses_code(tmp_path, zip_format):
 @pytest.mark.torch
 def test_converter_bad_checkpoints(tmp_path):
     torch = pytest.importorskip("torch")
-    from eventgem_jax.models.apgem import param_shapes
+    from eventgem_jax.models.apgem import SPEC
     from weights_convert import apgem as conv
 
     # The other model's checkpoint (E2VID's layout).
@@ -258,7 +258,7 @@ def test_converter_bad_checkpoints(tmp_path):
     with pytest.raises(ConversionError, match="not an AP-GeM checkpoint"):
         conv.run(argparse.Namespace(src=str(other), dst=str(tmp_path / "o"), overwrite=False, whiten="Landmarks_clean"))
     # A full-shaped state dict (zeros) with one key missing / one wrong shape / no PCA.
-    table, expected = conv.build_table(param_shapes())
+    table, expected = conv.build_table(SPEC.param_shapes())
     sd = {}
     for path, (key, rule) in table.items():
         shape = expected[path]
@@ -328,7 +328,7 @@ def test_evaluate_e2vid_apgem_against_the_stages(weights_root, model, tmp_path, 
     net, white = model
     src = open_events(tmp_path / "sunset1" / "sunset1.hdf5")
     frames = np.concatenate([f for f, _, _ in R.reconstruct_stream(m, src.chunks(), window_ms=40)])
-    want = apgem.describe(net, white, frames)
+    want = apgem.describe(net, frames)
     assert frames.shape == (3, 260, 346)
     # Both traverses hold the same events (shifted in time): refs x queries = want @ want.T.
     np.testing.assert_allclose(sim, want @ want.T, rtol=0, atol=1e-6)
@@ -341,41 +341,6 @@ def test_evaluate_e2vid_apgem_against_the_stages(weights_root, model, tmp_path, 
 # --------------------------------------------------------------------------- eventgem evaluate --method apgem
 
 
-def _small_apgem_weights(root):
-    """A --weights folder holding apgem/: a one-block-a-stage ResNet, 16-d FC, random PCA."""
-    from flax import nnx
-
-    from eventgem_jax.checkpoint import model_tree, save_weights
-    from eventgem_jax.models import apgem
-
-    cfg = apgem.APGeMConfig(layers=(1, 1, 1, 1), out_dim=16)
-    net = apgem.APGeM(cfg, rngs=nnx.Rngs(0))
-    rng = np.random.default_rng(3)
-    white = {"mean": rng.normal(0, 0.1, 16), "components": np.linalg.qr(rng.normal(size=(16, 16)))[0],
-             "explained_variance": rng.uniform(0.5, 2.0, 16)}
-    params = {k: np.asarray(v) for k, v in _flat(model_tree(net)).items()}
-    save_weights(root / "apgem", _unflat(params), model="apgem", config=cfg.to_dict(),
-                 extra={apgem.WHITEN_FILE: white})
-    return root
-
-
-def _flat(tree, prefix=()):
-    out = {}
-    for k, v in tree.items():
-        out.update(_flat(v, prefix + (k,)) if isinstance(v, dict) else {prefix + (k,): v})
-    return out
-
-
-def _unflat(flat):
-    out = {}
-    for path, v in flat.items():
-        d = out
-        for k in path[:-1]:
-            d = d.setdefault(k, {})
-        d[path[-1]] = v
-    return out
-
-
 @pytest.mark.slow
 def test_evaluate_apgem_on_image_folders(tmp_path, capsys):
     """``--method apgem`` on RGB and gray PNG folders of mixed sizes = AP-GeM run by hand, one
@@ -386,6 +351,7 @@ def test_evaluate_apgem_on_image_folders(tmp_path, capsys):
 
     from eventgem_jax.cli import main
     from eventgem_jax.models import apgem
+    from eventgem_jax.models.registry import write_random_weights
 
     rng = np.random.default_rng(0)
     data = tmp_path / "data"
@@ -398,17 +364,18 @@ def test_evaluate_apgem_on_image_folders(tmp_path, capsys):
     for i in range(3):
         cv2.imwrite(str(data / "qry" / f"{i:03d}.png"), rng.integers(0, 256, (56, 72), dtype=np.uint8))
     np.save(data / "GT.npy", np.eye(4, 3, dtype=bool))
-    weights = _small_apgem_weights(tmp_path / "w")
+    weights = tmp_path / "w"  # a one-block-a-stage ResNet, 16-d FC, random PCA
+    write_random_weights(weights, models=("apgem",), small=True)
     base = ["evaluate", "--dataset", "frames", "--data-root", str(data), "--reference", "ref", "--query", "qry",
             "--weights", str(weights), "--quiet", "--no-cache"]
     assert main(base + ["--method", "apgem", "--out", str(tmp_path / "o")]) == 0
     got = np.load(tmp_path / "o" / "qry" / "similarity_apgem.npy")
 
-    (net, white), _ = apgem.load(weights / "apgem")
+    net, _ = apgem.load(weights / "apgem")
 
     def by_hand(folder):
         files = sorted((data / folder).glob("*.png"))
-        return np.concatenate([apgem.describe(net, white, np.asarray(Image.open(f).convert("RGB"))[None])
+        return np.concatenate([apgem.describe(net, np.asarray(Image.open(f).convert("RGB"))[None])
                                for f in files])
 
     want = by_hand("ref") @ by_hand("qry").T

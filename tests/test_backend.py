@@ -13,9 +13,9 @@ import pytest
 
 from eventgem_jax import backend
 from eventgem_jax.errors import EventGemError
-from eventgem_jax.evaluation.pipeline import write_random_weights
 from eventgem_jax.models import depthanyevent, ecdpt, superevent
 from eventgem_jax.models.depthanyevent import DepthAnyEventConfig
+from eventgem_jax.models.registry import write_random_weights
 from eventgem_jax.stages.depth import DepthPredictor
 from eventgem_jax.stages.keypoints import KeypointExtractor
 from eventgem_jax.stages.retrieval import DescriptorExtractor
@@ -25,8 +25,8 @@ from eventgem_jax.stages.retrieval import DescriptorExtractor
 def weights(tmp_path_factory):
     root = tmp_path_factory.mktemp("weights")
     out = write_random_weights(root, small=True, models=("ecdpt", "superevent"))
-    out.update(write_random_weights(root / "d", models=("depthanyevent",),
-                                    depth_config=DepthAnyEventConfig(input_size_height=42, input_size_width=56)))
+    small_input = DepthAnyEventConfig(input_size_height=42, input_size_width=56)
+    out.update(write_random_weights(root / "d", models=("depthanyevent",), configs={"depthanyevent": small_input}))
     return out
 
 

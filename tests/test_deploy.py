@@ -23,8 +23,9 @@ from eventgem_jax.deploy.export import export_query, save_artefact
 from eventgem_jax.deploy.localize import bucket_ladder, latency_summary, localize
 from eventgem_jax.deploy.query import live_query, state_names
 from eventgem_jax.errors import EventGemError
-from eventgem_jax.evaluation.pipeline import Timed, global_descriptors, write_random_weights
+from eventgem_jax.evaluation.pipeline import Timed, global_descriptors
 from eventgem_jax.events.readers import open_events
+from eventgem_jax.models.registry import write_random_weights
 
 CAP, BANK, K = 16384, 8, 3
 
@@ -75,7 +76,8 @@ DEPTH_CFG = {"recurrent": True, "input_size_height": 84, "input_size_width": 112
 def weights_all(tmp_path_factory, weights):
     """ecdpt (the 2-block one above), SuperEvent and a recurrent Depth AnyEvent."""
     root = tmp_path_factory.mktemp("wall")
-    write_random_weights(root, small=True, models=("superevent", "depthanyevent"), depth_config=DEPTH_CFG)
+    write_random_weights(root, small=True, models=("superevent", "depthanyevent"),
+                         configs={"depthanyevent": DEPTH_CFG})
     (root / "ecdpt").symlink_to(weights / "ecdpt")
     return root
 

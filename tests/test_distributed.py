@@ -27,9 +27,9 @@ from conftest import write_generic_recording
 from eventgem_jax.cli import main
 from eventgem_jax.distributed import Cluster, wants_supervisor
 from eventgem_jax.evaluation.feature_cache import StageCache
-from eventgem_jax.evaluation.pipeline import write_random_weights
 from eventgem_jax.events import synthetic as S
 from eventgem_jax.models.depthanyevent import DepthAnyEventConfig
+from eventgem_jax.models.registry import write_random_weights
 
 REPO = pathlib.Path(__file__).resolve().parents[1]
 METHODS = ("global", "eventgem", "eventgem-d")
@@ -65,7 +65,8 @@ def demo(tmp_path_factory):
     S.generate_dataset(root / "data", route_seconds=4.0, fps=60.0)
     write_random_weights(root / "weights", small=True, models=("ecdpt", "superevent"))
     write_random_weights(root / "weights", models=("depthanyevent",),  # recurrent: one stream per traverse
-                         depth_config=DepthAnyEventConfig(recurrent=True, input_size_height=70, input_size_width=70))
+                         configs={"depthanyevent": DepthAnyEventConfig(recurrent=True, input_size_height=70,
+                                                                       input_size_width=70)})
     return root
 
 
@@ -300,7 +301,8 @@ def test_describe_keypoints_and_depth_over_two_processes(tmp_path):
     w = tmp_path / "w"
     write_random_weights(w, small=True, models=("ecdpt", "superevent"))
     write_random_weights(w / "ff", models=("depthanyevent",),
-                         depth_config=DepthAnyEventConfig(input_size_height=28, input_size_width=28))
+                         configs={"depthanyevent": DepthAnyEventConfig(input_size_height=28,
+                                                                       input_size_width=28)})
     for cmd, weights in (("describe", w / "ecdpt"), ("keypoints", w / "superevent"), ("depth", w / "ff" / "depthanyevent")):
         argv = [cmd, str(tmp_path / "a.npz"), "--weights", str(weights), "--batch-size", "2", "--quiet"]
         png = (lambda run: ["--png", str(tmp_path / f"{cmd}-png-{run}")]) if cmd != "describe" else (lambda run: [])

@@ -20,15 +20,9 @@ import pytest
 from conftest import materialize_golden, shared_path
 from flax import nnx
 
-from eventgem_jax.checkpoint import save_weights
+from eventgem_jax.checkpoint import model_params, save_weights
 from eventgem_jax.errors import EventGemError
-from eventgem_jax.models.ecdpt import (
-    EcdptConfig,
-    EcdptGeM,
-    Fixed,
-    model_from_params,
-    model_params,
-)
+from eventgem_jax.models.ecdpt import SPEC, EcdptConfig, EcdptGeM, Fixed
 from eventgem_jax.models.ecdpt import load as load_model
 from eventgem_jax.models.gem import gem, l2_normalize
 from weights_convert import __main__ as wc_main
@@ -140,7 +134,7 @@ def test_timm_parity(batch):
     tm = _timm_model()
     params, cfg = convert_state_dict(_ecdpt_state_dict(tm), num_heads=12)
     assert cfg == EcdptConfig(depth=2)
-    model = model_from_params(cfg, params)
+    model = SPEC.from_params(params, cfg)
     x = np.random.default_rng(batch).uniform(-1, 1, (batch, 224, 224, 2)).astype(np.float32)
     with torch.inference_mode():
         xt = torch.from_numpy(x.transpose(0, 3, 1, 2).copy())

@@ -66,9 +66,11 @@ def weights(checkpoints, tmp_path_factory):
 
 @pytest.fixture(scope="session")
 def pipeline(weights):
+    from eventgem_jax.models import eventvlad as V
+    from eventgem_jax.models import eventvlad_denoiser as Dn
     from eventgem_jax.stages.eventvlad import EventVLAD
 
-    return EventVLAD.load(weights["denoiser"], weights["netvlad"], batch_size=2)
+    return EventVLAD(Dn.load(weights["denoiser"])[0], V.load(weights["netvlad"])[0], batch_size=2)
 
 
 # --------------------------------------------------------------------------- frames and preprocessing
@@ -278,14 +280,14 @@ def _zeros_state_dict(shapes, rename):
 
 
 def _denoiser_sd():
-    from eventgem_jax.models.eventvlad_denoiser import param_shapes
+    from eventgem_jax.models.eventvlad_denoiser import SPEC
 
     def name(keys):
         if keys[:2] == ["ErrorNet", "mid_layer"]:
             keys = keys[:2] + [str(2 * int(keys[2]))] + keys[3:]
         return "module." + ".".join(keys)
 
-    return _zeros_state_dict(param_shapes(), name)
+    return _zeros_state_dict(SPEC.param_shapes(), name)
 
 
 def test_denoiser_converter_is_strict():
@@ -347,7 +349,7 @@ def test_bad_frames_are_refused():
     from eventgem_jax.models import eventvlad_denoiser as Dn
     from eventgem_jax.stages.eventvlad import EventVLAD
 
-    ev = EventVLAD(Dn.abstract_model(), V.abstract_model())
+    ev = EventVLAD(Dn.SPEC.abstract(), V.SPEC.abstract())
     with pytest.raises(EventGemError, match="at least 3 windows"):
         ev.describe(np.zeros((2, 260, 346, 2), np.float32))
     with pytest.raises(EventGemError, match=r"polarity frames \(n, H, W, 2\)"):
@@ -364,7 +366,7 @@ def test_bad_frames_are_refused():
 @pytest.fixture(scope="module")
 def small_weights(tmp_path_factory):
     """Small random EventVLAD networks (4-channel denoiser, narrow VGG) and SuperEvent."""
-    from eventgem_jax.evaluation.pipeline import write_random_weights
+    from eventgem_jax.models.registry import write_random_weights
 
     root = tmp_path_factory.mktemp("eventvlad_small")
     write_random_weights(root, small=True, models=("eventvlad-denoiser", "eventvlad-netvlad", "superevent"))
@@ -383,6 +385,8 @@ def test_evaluate_eventvlad_excludes_windows_without_a_triplet(tmp_path, small_w
     from eventgem_jax.events.readers import open_events
     from eventgem_jax.events.synthetic import write_uniform_events
     from eventgem_jax.frames.build import EVENTVLAD_SPEC, build_frames
+    from eventgem_jax.models import eventvlad as V
+    from eventgem_jax.models import eventvlad_denoiser as Dn
     from eventgem_jax.stages.eventvlad import EventVLAD
 
     # 300 ms: the last event just before 0.3 s, so 5 whole 50 ms windows (the partial 6th is dropped)
@@ -409,7 +413,7 @@ def test_evaluate_eventvlad_excludes_windows_without_a_triplet(tmp_path, small_w
     sim = np.load(tmp_path / "o" / "a" / "similarity_eventvlad.npy")
     assert sim.shape == (5, 5)
     frames = build_frames(open_events(tmp_path / "a.npz"), EVENTVLAD_SPEC, window_us=50_000).frames
-    ev = EventVLAD.load(small_weights / "eventvlad-denoiser", small_weights / "eventvlad-netvlad")
+    ev = EventVLAD(Dn.load(small_weights / "eventvlad-denoiser")[0], V.load(small_weights / "eventvlad-netvlad")[0])
     d = ev.describe(frames).descriptors
     np.testing.assert_allclose(sim[1:4, 1:4], d @ d.T, rtol=0, atol=1e-6)
     assert sim[[0, 4]].max() < sim[1:4, 1:4].min()

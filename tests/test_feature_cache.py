@@ -23,10 +23,11 @@ import pytest
 from eventgem_jax.cli import main
 from eventgem_jax.errors import EventGemError
 from eventgem_jax.evaluation.feature_cache import StageCache
-from eventgem_jax.evaluation.pipeline import Timed, depth_maps, global_descriptors, keypoint_sets, write_random_weights
+from eventgem_jax.evaluation.pipeline import Timed, depth_maps, global_descriptors, keypoint_sets
 from eventgem_jax.frames import build as B
 from eventgem_jax.frames import representations as R
 from eventgem_jax.models import depthanyevent
+from eventgem_jax.models.registry import write_random_weights
 from eventgem_jax.stages.retrieval import DescriptorExtractor
 
 REPO = pathlib.Path(__file__).resolve().parents[1]
@@ -49,12 +50,12 @@ def weights(tmp_path_factory):
 
     root = tmp_path_factory.mktemp("weights")
     out = write_random_weights(root, small=True, models=("ecdpt", "superevent"))
+    ff = DepthAnyEventConfig(input_size_height=28, input_size_width=28)
+    rec = DepthAnyEventConfig(recurrent=True, input_size_height=70, input_size_width=70)
     out["depth-ff"] = write_random_weights(root / "ff", models=("depthanyevent",),
-                                           depth_config=DepthAnyEventConfig(input_size_height=28,
-                                                                            input_size_width=28))["depthanyevent"]
+                                           configs={"depthanyevent": ff})["depthanyevent"]
     out["depth-rec"] = write_random_weights(root / "rec", models=("depthanyevent",),
-                                            depth_config=DepthAnyEventConfig(recurrent=True, input_size_height=70,
-                                                                             input_size_width=70))["depthanyevent"]
+                                            configs={"depthanyevent": rec})["depthanyevent"]
     out["root"] = root
     return out
 

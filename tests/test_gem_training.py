@@ -221,8 +221,8 @@ def test_foreign_corrupt_and_mismatched_checkpoint_dirs_are_refused(tmp_path):
 @pytest.mark.slow
 def test_train_gem_command_end_to_end(tmp_path, capsys):
     from eventgem_jax.cli import main
-    from eventgem_jax.evaluation.pipeline import write_random_weights
     from eventgem_jax.models.gem import load_gem
+    from eventgem_jax.models.registry import write_random_weights
 
     write_random_weights(tmp_path / "w", small=True, models=("ecdpt",))
     for i, name in enumerate("abc"):
@@ -380,7 +380,7 @@ def test_whitening_at_a_high_learning_rate_stays_finite():
 @pytest.fixture(scope="module")
 def recordings(tmp_path_factory):
     """Small random ECDPT weights and four generic recordings a, b, c, d (d: other events)."""
-    from eventgem_jax.evaluation.pipeline import write_random_weights
+    from eventgem_jax.models.registry import write_random_weights
 
     d = tmp_path_factory.mktemp("recordings")
     write_random_weights(d / "w", small=True, models=("ecdpt",))

@@ -24,9 +24,9 @@ from eventgem_jax.deploy.bank import load_bank
 from eventgem_jax.deploy.localize import localize
 from eventgem_jax.deploy.query import live_query
 from eventgem_jax.errors import EventGemError
-from eventgem_jax.evaluation.pipeline import write_random_weights
 from eventgem_jax.events.live import open_network, parse_tcp_url
 from eventgem_jax.events.readers import open_events
+from eventgem_jax.models.registry import write_random_weights
 
 REPLAY = pathlib.Path(__file__).with_name("dv_replay.py")
 WINDOW_US, K = 10_000, 3

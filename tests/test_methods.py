@@ -17,8 +17,9 @@ from eventgem_jax.cli import main
 from eventgem_jax.errors import EventGemError
 from eventgem_jax.evaluation.methods import METHODS, RERANK_SUFFIX, MethodResult, register_method, unregister_method
 from eventgem_jax.evaluation.metrics import recall_at_k
-from eventgem_jax.evaluation.pipeline import Timed, keypoint_sets, write_random_weights
+from eventgem_jax.evaluation.pipeline import Timed, keypoint_sets
 from eventgem_jax.events.readers import open_events
+from eventgem_jax.models.registry import write_random_weights
 
 
 @pytest.fixture(scope="module")

@@ -8,8 +8,8 @@ import pytest
 
 from eventgem_jax.cli import main
 from eventgem_jax.evaluation import reports
-from eventgem_jax.evaluation.pipeline import write_random_weights
 from eventgem_jax.events import synthetic as S
+from eventgem_jax.models.registry import write_random_weights
 
 
 @pytest.fixture(scope="module")

@@ -13,13 +13,14 @@ import numpy as np
 import pytest
 
 from eventgem_jax.cli import main
-from eventgem_jax.evaluation.pipeline import RankConfig, eventgem_rank, write_random_weights
+from eventgem_jax.evaluation.pipeline import MODELS, RankConfig, eventgem_rank
+from eventgem_jax.models.registry import write_random_weights
 
 
 @pytest.fixture(scope="module")
 def weights(tmp_path_factory):
     root = tmp_path_factory.mktemp("weights")
-    write_random_weights(root, small=True)
+    write_random_weights(root, small=True, models=MODELS)
     return root
 
 

@@ -14,11 +14,11 @@ import numpy as np
 import pytest
 from flax import nnx
 
-from eventgem_jax.checkpoint import save_weights
+from eventgem_jax.checkpoint import model_params, save_weights
 from eventgem_jax.cli import main
 from eventgem_jax.errors import EventGemError
 from eventgem_jax.frames.build import save_npz_atomic
-from eventgem_jax.models.ecdpt import EcdptConfig, EcdptGeM, model_params
+from eventgem_jax.models.ecdpt import EcdptConfig, EcdptGeM
 from eventgem_jax.stages.retrieval import DescriptorExtractor, similarity_matrix, top_k
 
 REPO = pathlib.Path(__file__).resolve().parents[1]

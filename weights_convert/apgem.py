@@ -87,7 +87,7 @@ def read_whitening(obj, name: str, what) -> dict[str, np.ndarray]:
 
 def convert_checkpoint(obj, cfg=None, *, whiten: str = DEFAULT_WHITEN, what: str = "checkpoint"):
     """Loaded checkpoint -> (params nested dict of float32, whitening dict of float64)."""
-    from eventgem_jax.models.apgem import APGeMConfig, param_shapes
+    from eventgem_jax.models.apgem import SPEC, APGeMConfig
 
     cfg = cfg or APGeMConfig()
     sd = _state_dict(obj, what)
@@ -95,7 +95,7 @@ def convert_checkpoint(obj, cfg=None, *, whiten: str = DEFAULT_WHITEN, what: str
         raise ConversionError(f"{what}: not an AP-GeM checkpoint (no 'layer4.*' / 'adpool.p' keys; "
                               f"first keys {sorted(sd)[:4]})")
     check_options(obj, what)
-    table, expected = build_table(param_shapes(cfg))
+    table, expected = build_table(SPEC.param_shapes(cfg))
     nested = convert(sd, table, expected, ignore=IGNORE, what=what)
     white = read_whitening(obj, whiten, what)
     d = cfg.out_dim
@@ -111,15 +111,14 @@ def add_arguments(p) -> None:
 
 
 def run(args) -> None:
-    from eventgem_jax.checkpoint import save_weights
-    from eventgem_jax.models.apgem import MODEL_NAME, WHITEN_FILE, APGeMConfig
+    from eventgem_jax.models.apgem import SPEC, APGeMConfig
 
     cfg = APGeMConfig()
     obj = safe_pickle.load(args.src)
     params, white = convert_checkpoint(obj, cfg, whiten=args.whiten, what=args.src)
     p = float(np.asarray(params["adpool"]["p"]).ravel()[0])
-    save_weights(args.dst, params, model=MODEL_NAME, config=cfg.to_dict(), source=str(args.src),
-                 source_sha256=sha256_file(args.src), overwrite=args.overwrite, extra={WHITEN_FILE: white})
+    SPEC.save(args.dst, params, cfg, source=str(args.src), source_sha256=sha256_file(args.src), host=white,
+              overwrite=args.overwrite)
     n = sum(int(np.prod(a.shape)) for a in jax.tree.leaves(params))
     print(f"wrote {args.dst}: AP-GeM, {len(jax.tree.leaves(params))} arrays, {n:,} values, GeM p = {p:.6g}, "
           f"whitening {args.whiten!r}")

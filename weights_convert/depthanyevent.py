@@ -49,11 +49,9 @@ def _module_kinds(model) -> dict:
 
 def build_table(cfg):
     """(table flax path -> (torch key, rule), expected flax path -> shape) for ``cfg``."""
-    from flax import nnx
+    from eventgem_jax.models.depthanyevent import SPEC
 
-    from eventgem_jax.models.depthanyevent import DepthAnyEvent
-
-    return table_for(nnx.eval_shape(lambda: DepthAnyEvent(cfg, rngs=nnx.Rngs(0))))
+    return table_for(SPEC.abstract(cfg))
 
 
 def table_for(model):
@@ -106,10 +104,10 @@ def convert_file(src):
 
 
 def run(args) -> None:
-    from eventgem_jax.checkpoint import save_weights
+    from eventgem_jax.models.depthanyevent import SPEC
 
     params, cfg = convert_file(args.src)
-    save_weights(args.dst, params, model=NAME, config=cfg.to_json(), source=os.path.abspath(args.src),
-                 source_sha256=sha256_file(args.src), overwrite=args.overwrite)
+    SPEC.save(args.dst, params, cfg, source=os.path.abspath(args.src), source_sha256=sha256_file(args.src),
+              overwrite=args.overwrite)
     variant = "RecDAv2" if cfg.recurrent else "DAv2"
     print(f"wrote {args.dst}: Depth AnyEvent {variant} ({cfg.encoder}, {cfg.activation})")

@@ -78,12 +78,12 @@ def read_config(obj, what: str):
 
 def convert_state_dict(sd: dict, cfg, *, what: str = "checkpoint") -> dict:
     """Torch state dict (numpy arrays) -> nested dict of float32 arrays for the NNX model."""
-    from eventgem_jax.models.e2vid import param_shapes
+    from eventgem_jax.models.e2vid import SPEC
 
     if not any(k.startswith("unetrecurrent.") for k in sd):
         raise ConversionError(f"{what}: not an E2VID checkpoint (no 'unetrecurrent.*' keys; "
                               f"first keys {sorted(sd)[:4]})")
-    table, expected = build_table(param_shapes(cfg))
+    table, expected = build_table(SPEC.param_shapes(cfg))
     nested = convert(sd, table, expected, ignore=IGNORE, what=what)
     return jax.tree.map(lambda a: a.astype(np.float32), nested)
 
@@ -93,14 +93,13 @@ def add_arguments(p) -> None:
 
 
 def run(args) -> None:
-    from eventgem_jax.checkpoint import save_weights
-    from eventgem_jax.models.e2vid import MODEL_NAME
+    from eventgem_jax.models.e2vid import SPEC
 
     obj = load_torch_checkpoint(args.src)
     cfg = read_config(obj, args.src)
     sd = to_numpy_state_dict(obj["state_dict"], args.src, containers=())
     params = convert_state_dict(sd, cfg, what=args.src)
-    save_weights(args.dst, params, model=MODEL_NAME, config=cfg.to_dict(), source=str(args.src),
-                 source_sha256=sha256_file(args.src), overwrite=args.overwrite)
+    SPEC.save(args.dst, params, cfg, source=str(args.src), source_sha256=sha256_file(args.src),
+              overwrite=args.overwrite)
     n = sum(int(np.prod(a.shape)) for a in jax.tree.leaves(params))
     print(f"wrote {args.dst}: E2VID {cfg.to_dict()}, {len(jax.tree.leaves(params))} arrays, {n:,} values")

@@ -18,6 +18,7 @@ from __future__ import annotations
 import math
 import re
 
+import jax
 import numpy as np
 
 from weights_convert.core import (
@@ -106,11 +107,13 @@ def table(cfg) -> dict[tuple, tuple[str, str]]:
 
 def convert_state_dict(sd: dict[str, np.ndarray], *, num_heads: int = 12, what: str = "checkpoint"):
     """(params, config) from a raw ECDPT state dict (prefixes not yet stripped)."""
-    from eventgem_jax.models.ecdpt import param_paths
+    from eventgem_jax.models.ecdpt import SPEC
 
     sd = strip_prefixes(sd, PREFIXES)
     cfg = infer_config(sd, num_heads=num_heads, what=what)
-    expected = {k: v for k, v in param_paths(cfg).items() if k[0] == "backbone"}
+    expected = {tuple(k.key for k in path): tuple(leaf.shape)
+                for path, leaf in jax.tree_util.tree_flatten_with_path(SPEC.param_shapes(cfg))[0]
+                if path[0].key == "backbone"}
     params = convert({k: v.astype(np.float32) if v.dtype.kind == "f" else v for k, v in sd.items()},
                      table(cfg), expected, ignore=IGNORE, what=what)
     params["gem"] = {"p": np.asarray(cfg.gem_p, np.float32)}
@@ -118,14 +121,13 @@ def convert_state_dict(sd: dict[str, np.ndarray], *, num_heads: int = 12, what: 
 
 
 def run(args) -> None:
-    from eventgem_jax.checkpoint import save_weights
-    from eventgem_jax.models.ecdpt import MODEL_NAME
+    from eventgem_jax.models.ecdpt import SPEC
 
     obj = load_torch_checkpoint(args.src)
     sd = to_numpy_state_dict(obj, args.src, CONTAINERS)
     params, cfg = convert_state_dict(sd, num_heads=args.num_heads, what=args.src)
-    save_weights(args.dst, params, model=MODEL_NAME, config=cfg.to_dict(), source=str(args.src),
-                 source_sha256=sha256_file(args.src), overwrite=args.overwrite)
+    SPEC.save(args.dst, params, cfg, source=str(args.src), source_sha256=sha256_file(args.src),
+              overwrite=args.overwrite)
     n = sum(int(np.size(a)) for a in _leaves(params))
     print(f"wrote {args.dst}: ECDPT depth {cfg.depth}, width {cfg.embed_dim}, {cfg.num_heads} heads, "
           f"{n:,} parameters")

@@ -74,7 +74,7 @@ def _dncnn_names(keys):
 
 def convert_denoiser_state_dict(sd: dict, *, what: str = "checkpoint") -> tuple[dict, object]:
     """Torch state dict (numpy arrays) -> (nested float32 params, DenoiserConfig)."""
-    from eventgem_jax.models.eventvlad_denoiser import DenoiserConfig, param_shapes
+    from eventgem_jax.models.eventvlad_denoiser import SPEC, DenoiserConfig
 
     sd = strip_prefixes(sd, ("module.",))
     if any(k.startswith(VLAD_ROOTS) for k in sd):
@@ -84,19 +84,18 @@ def convert_denoiser_state_dict(sd: dict, *, what: str = "checkpoint") -> tuple[
         raise ConversionError(f"{what}: not an EventVLAD denoiser checkpoint (no 'ReconNet.*' / 'ErrorNet.*' keys; "
                               f"key roots: {_kinds(sd)})")
     cfg = DenoiserConfig()
-    table, expected = _table(param_shapes(cfg), _dncnn_names)
+    table, expected = _table(SPEC.param_shapes(cfg), _dncnn_names)
     nested = convert(sd, table, expected, what=f"{what} (EventVLAD denoiser)")
     return jax.tree.map(lambda a: a.astype(np.float32), nested), cfg
 
 
 def run_denoiser(args) -> None:
-    from eventgem_jax.checkpoint import save_weights
-    from eventgem_jax.models.eventvlad_denoiser import MODEL_NAME
+    from eventgem_jax.models.eventvlad_denoiser import SPEC
 
     sd = to_numpy_state_dict(load_torch_checkpoint(args.src), args.src, containers=("state_dict",))
     params, cfg = convert_denoiser_state_dict(sd, what=args.src)
-    save_weights(args.dst, params, model=MODEL_NAME, config=cfg.to_dict(), source=str(args.src),
-                 source_sha256=sha256_file(args.src), overwrite=args.overwrite)
+    SPEC.save(args.dst, params, cfg, source=str(args.src), source_sha256=sha256_file(args.src),
+              overwrite=args.overwrite)
     n = sum(int(np.prod(a.shape)) for a in jax.tree.leaves(params))
     print(f"wrote {args.dst}: EventVLAD denoiser, {len(jax.tree.leaves(params))} arrays, {n:,} values")
 
@@ -106,7 +105,7 @@ def run_denoiser(args) -> None:
 
 def convert_vlad_state_dict(sd: dict, *, what: str = "checkpoint") -> tuple[dict, object]:
     """Torch state dict (numpy arrays) -> (nested float32 params, VladConfig)."""
-    from eventgem_jax.models.eventvlad import VladConfig, param_shapes
+    from eventgem_jax.models.eventvlad import SPEC, VladConfig
 
     sd = strip_prefixes(sd, ("module.",))
     renamed = {}
@@ -131,20 +130,19 @@ def convert_vlad_state_dict(sd: dict, *, what: str = "checkpoint") -> tuple[dict
     cfg = VladConfig(num_clusters=int(cent.shape[0]), dim=int(cent.shape[1]))
     if CONV_BIAS not in sd:  # Event-LAB's loader synthesises the same zero bias
         sd = {**sd, CONV_BIAS: np.zeros(cfg.num_clusters, np.float32)}
-    table, expected = _table(param_shapes(cfg))
+    table, expected = _table(SPEC.param_shapes(cfg))
     nested = convert(sd, table, expected, what=f"{what} (EventVLAD VGG16 + NetVLAD)")
     return jax.tree.map(lambda a: a.astype(np.float32), nested), cfg
 
 
 def run_vlad(args) -> None:
-    from eventgem_jax.checkpoint import save_weights
-    from eventgem_jax.models.eventvlad import MODEL_NAME
+    from eventgem_jax.models.eventvlad import SPEC
 
     obj = load_torch_checkpoint(args.src)
     sd = to_numpy_state_dict(obj, args.src, containers=("state_dict", "model_state_dict"))
     params, cfg = convert_vlad_state_dict(sd, what=args.src)
-    save_weights(args.dst, params, model=MODEL_NAME, config=cfg.to_dict(), source=str(args.src),
-                 source_sha256=sha256_file(args.src), overwrite=args.overwrite)
+    SPEC.save(args.dst, params, cfg, source=str(args.src), source_sha256=sha256_file(args.src),
+              overwrite=args.overwrite)
     n = sum(int(np.prod(a.shape)) for a in jax.tree.leaves(params))
     print(f"wrote {args.dst}: EventVLAD VGG16 + NetVLAD (K={cfg.num_clusters}, D={cfg.dim}), "
           f"{len(jax.tree.leaves(params))} arrays, {n:,} values")

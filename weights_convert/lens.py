@@ -48,10 +48,10 @@ def config_from(sd: dict, name: str, **kw):
 
 
 def convert_state_dict(sd: dict, cfg, *, what: str = "checkpoint") -> dict:
-    from eventgem_jax.models.lens import param_shapes
+    from eventgem_jax.models.lens import SPEC
 
     expected = {tuple(p.key for p in path): tuple(leaf.shape)
-                for path, leaf in jax.tree_util.tree_flatten_with_path(param_shapes(cfg))[0]}
+                for path, leaf in jax.tree_util.tree_flatten_with_path(SPEC.param_shapes(cfg))[0]}
     nested = convert(sd, TABLE, expected, what=f"{what} ({cfg.name})")
     return jax.tree.map(lambda a: a.astype(np.float32), nested)
 
@@ -61,13 +61,12 @@ def add_arguments(p) -> None:
 
 
 def run(args) -> None:
-    from eventgem_jax.checkpoint import save_weights
-    from eventgem_jax.models.lens import MODEL_NAME
+    from eventgem_jax.models.lens import SPEC
 
     obj = load_torch_checkpoint(args.src)
     sd = to_numpy_state_dict(obj, args.src, containers=("state_dict",))
     cfg = config_from(sd, os.path.basename(os.fspath(args.src)), timebin=args.timebin)
     params = convert_state_dict(sd, cfg, what=os.fspath(args.src))
-    save_weights(args.dst, params, model=MODEL_NAME, config=cfg.to_dict(), source=str(args.src),
-                 source_sha256=sha256_file(args.src), overwrite=args.overwrite)
+    SPEC.save(args.dst, params, cfg, source=str(args.src), source_sha256=sha256_file(args.src),
+              overwrite=args.overwrite)
     print(f"wrote {args.dst}: LENS {cfg.name}")

@@ -47,14 +47,14 @@ def check_dustbin(sd: dict, n_channels: int, what: str) -> None:
 
 def convert_state_dict(sd: dict, cfg=None, *, what: str = "checkpoint") -> dict:
     """Torch state dict (numpy arrays) -> nested dict of float32 arrays for the NNX model."""
-    from eventgem_jax.models.superevent import SuperEventConfig, param_shapes
+    from eventgem_jax.models.superevent import SPEC, SuperEventConfig
 
     cfg = cfg or SuperEventConfig()
     if not any(k.startswith("backbone.stages.") for k in sd):
         raise ConversionError(f"{what}: not a SuperEvent checkpoint (no 'backbone.stages.*' keys; "
                               f"first keys {sorted(sd)[:4]})")
     check_dustbin(sd, cfg.grid_size ** 2 + 1, what)
-    table, expected = build_table(param_shapes(cfg))
+    table, expected = build_table(SPEC.param_shapes(cfg))
     nested = convert(sd, table, expected, ignore=IGNORE, what=what)
     return jax.tree.map(lambda a: a.astype(np.float32), nested)
 
@@ -64,15 +64,14 @@ def add_arguments(p) -> None:
 
 
 def run(args) -> None:
-    from eventgem_jax.checkpoint import save_weights
-    from eventgem_jax.models.superevent import MODEL_NAME, SuperEventConfig
+    from eventgem_jax.models.superevent import SPEC, SuperEventConfig
 
     cfg = SuperEventConfig()
     obj = load_torch_checkpoint(args.src)
     # EventGeM unwraps a "model" / "state_dict" entry if present; the real file is bare.
     sd = to_numpy_state_dict(obj, args.src, containers=("state_dict", "model"))
     params = convert_state_dict(sd, cfg, what=args.src)
-    save_weights(args.dst, params, model=MODEL_NAME, config=cfg.to_dict(), source=str(args.src),
-                 source_sha256=sha256_file(args.src), overwrite=args.overwrite)
+    SPEC.save(args.dst, params, cfg, source=str(args.src), source_sha256=sha256_file(args.src),
+              overwrite=args.overwrite)
     n = sum(int(np.prod(a.shape)) for a in jax.tree.leaves(params))
     print(f"wrote {args.dst}: SuperEvent, {len(jax.tree.leaves(params))} arrays, {n:,} values")

@@ -28,9 +28,9 @@ import time
 from eventgem_jax.errors import EventGemError
 from eventgem_jax.evaluation.context import EvalConfig
 from eventgem_jax.evaluation.methods import method_models
-from eventgem_jax.evaluation.pipeline import write_random_weights
 from eventgem_jax.evaluation.run import evaluate
 from eventgem_jax.events import synthetic as S
+from eventgem_jax.models.registry import write_random_weights
 
 NAME = "demo"
 HELP = "generate a synthetic two-traverse event dataset and evaluate sad/lens/global/eventgem/eventgem-d on it"
@@ -71,7 +71,8 @@ def add_arguments(p) -> None:
                    help="re-rank shortlist (default 10: the paper's 50 is most of a 60-window demo route)")
     p.add_argument("--ransac-hypotheses", type=int, default=1000, help="per pair (default 1000)")
     p.add_argument("--small-weights", action="store_true",
-                   help="random weights with a 2-block ECDPT (faster; for tests)")
+                   help="random weights at each model's small test config (a 2-block ECDPT, a narrow EventVLAD; "
+                        "faster; for tests)")
 
 
 def _data(args, out: pathlib.Path):

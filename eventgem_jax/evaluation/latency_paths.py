@@ -35,7 +35,7 @@ from eventgem_jax.frames.build import EVENTVLAD_SPEC, KEYPOINT_SPEC
 from eventgem_jax.frames.lens_frames import frames_as_uint8, lens_frame, parse_origin
 from eventgem_jax.frames.representations import tencode_compat_times
 from eventgem_jax.frames.windows import pad_window, parse_size
-from eventgem_jax.models import apgem, e2vid, superevent
+from eventgem_jax.models import apgem, e2vid, eventvlad, eventvlad_denoiser, superevent
 from eventgem_jax.models import lens as lens_model
 from eventgem_jax.rerank import fusion as RR
 from eventgem_jax.rerank.fusion import KeypointSet
@@ -247,7 +247,9 @@ def _eventvlad(ctx, res, cfg):
     with every reference (those without a descriptor below every real one, as offline), the best.
     The triplet describes its centre, the window before the arriving one."""
     ref, ref_valid = res.latency["reference"], res.latency["reference_valid"]
-    ev = EventVLAD.load(ctx.run.weights["eventvlad-denoiser"], ctx.run.weights["eventvlad-netvlad"], batch_size=1)
+    w = ctx.run.weights
+    ev = EventVLAD(eventvlad_denoiser.load(w["eventvlad-denoiser"])[0], eventvlad.load(w["eventvlad-netvlad"])[0],
+                   batch_size=1)
     h, w = _sensor_hw(ctx)
     hist = jax.jit(lambda x, y, p, valid: R.histogram(x[None], y[None], p[None], valid[None], height=h, width=w,
                                                        order=EVENTVLAD_SPEC.order))
@@ -275,14 +277,14 @@ def _e2vid_apgem(ctx, res, cfg):
     to sampled window, from zeros), the frame's AP-GeM descriptor, the dot with every reference."""
     ref = res.latency["reference"]
     model, _ = e2vid.load(ctx.run.weights["e2vid"])
-    (net, white), _ = apgem.load(ctx.run.weights["apgem"])
+    net, _ = apgem.load(ctx.run.weights["apgem"])
     h, w = _sensor_hw(ctx)
     vox = jax.jit(lambda e: V.voxel_grid(e, height=h, width=w)[None])
     state = [REC.initial_state(model, h, w)]
 
     def scores(inputs):
         out, state[0] = REC.reconstruct_voxels(model, vox(inputs["events"]), state[0])
-        return ref @ apgem.describe(net, white, REC.frames_from_outputs(out))[0]
+        return ref @ apgem.describe(net, REC.frames_from_outputs(out))[0]
 
     run = _ranking(scores)
     run.reset = lambda: state.__setitem__(0, REC.initial_state(model, h, w))
@@ -293,10 +295,10 @@ def _apgem(ctx, res, cfg):
     """A frames traverse's image (at its own size, as offline), its AP-GeM descriptor, the dot
     with every reference."""
     ref = res.latency["reference"]
-    (net, white), _ = apgem.load(ctx.run.weights["apgem"])
+    net, _ = apgem.load(ctx.run.weights["apgem"])
 
     def run(image):
-        return int(np.argmax(ref @ apgem.describe(net, white, image[None])[0]))
+        return int(np.argmax(ref @ apgem.describe(net, image[None])[0]))
 
     run.reads = "images"
     return lambda image, cap: rgb8(np.asarray(image), "a query image"), run

@@ -26,8 +26,8 @@ each batch's windows over devices (recurrent depth: one stream, one device). Tim
 
 Weights are the directories ``python -m weights_convert MODEL SRC DIR`` writes;
 :func:`weights_dirs` finds them under one root (``ROOT/ecdpt``, ``ROOT/superevent``,
-``ROOT/depthanyevent``). :func:`write_random_weights` writes random-init directories in
-the same format, for demos and tests only.
+``ROOT/depthanyevent``). :func:`eventgem_jax.models.registry.write_random_weights` writes
+random-init directories in the same format, for demos and tests only.
 """
 
 from __future__ import annotations
@@ -40,10 +40,8 @@ import time
 import jax
 import jax.numpy as jnp
 import numpy as np
-from flax import nnx
 
 from eventgem_jax import distributed
-from eventgem_jax.checkpoint import read_meta, save_weights, str_keys
 from eventgem_jax.errors import EventGemError
 from eventgem_jax.evaluation.streaming import run_stage
 from eventgem_jax.frames import representations as R
@@ -53,13 +51,8 @@ from eventgem_jax.frames.build import (
     KEYPOINT_SPEC,
     depth_spec,
 )
-from eventgem_jax.models import depthanyevent, ecdpt, superevent
-from eventgem_jax.models.depthanyevent import DepthAnyEvent, DepthAnyEventConfig
-from eventgem_jax.models.ecdpt import EcdptConfig, EcdptGeM
-from eventgem_jax.models.eventvlad import EventVLADNet, VladConfig
-from eventgem_jax.models.eventvlad_denoiser import DenoiserConfig, EventDenoiser
+from eventgem_jax.models import depthanyevent, ecdpt, eventvlad, eventvlad_denoiser, superevent
 from eventgem_jax.models.gem import apply_gem
-from eventgem_jax.models.superevent import SuperEvent, SuperEventConfig
 from eventgem_jax.rerank import fusion as RR
 from eventgem_jax.rerank.fusion import KeypointSet, keypoint_matches
 from eventgem_jax.stages.depth import DepthPredictor, network_size
@@ -208,7 +201,7 @@ def eventvlad_descriptors(source_factory, denoiser_dir, netvlad_dir, *, window_k
     """
 
     def make():
-        ev = EventVLAD.load(denoiser_dir, netvlad_dir, batch_size=batch_size)
+        ev = EventVLAD(eventvlad_denoiser.load(denoiser_dir)[0], eventvlad.load(netvlad_dir)[0], batch_size=batch_size)
 
         def compute(frames, state):
             imgs = ev.images(frames)
@@ -254,7 +247,7 @@ def keypoint_sets(source_factory, weights_dir, *, height: int, width: int, windo
 
 def depth_is_recurrent(weights_dir) -> bool:
     """Whether the converted Depth AnyEvent model in ``weights_dir`` is a recurrent RecDAv2."""
-    return DepthAnyEventConfig.from_json(read_meta(weights_dir).get("config") or {}).recurrent
+    return depthanyevent.SPEC.read_config(weights_dir).recurrent
 
 
 def depth_maps(source_factory, weights_dir, *, window_kw: dict, timer: Timed, compat: str | None = "eventgem-0.1.0",
@@ -443,48 +436,3 @@ def keypoint_pair(sim: np.ndarray, kp_ref, kp_qry, query: int, ref: int, *, conf
                         refine_iters=c.refine_iters, mutual=c.mutual, min_keypoints=c.min_keypoints,
                         min_matches=c.min_matches)
     return RR.KeypointMatches(*(np.asarray(a) for a in out))
-
-
-# --------------------------------------------------------------------------- random weights
-
-
-def write_random_weights(root, *, seed: int = 0, models=MODELS, small: bool = False, overwrite: bool = False,
-                         depth_config=None) -> dict:
-    """Random-init weight directories in the converted format (for demos and tests only:
-    they carry no knowledge of places). ``small`` shrinks the ECDPT ViT to 2 blocks so
-    tests compile quickly. ``depth_config``: a
-    :class:`~eventgem_jax.models.depthanyevent.DepthAnyEventConfig`, or a dict of its fields to
-    override (e.g. ``{"recurrent": True}`` for a RecDAv2, or a small ``input_size_height`` /
-    ``input_size_width`` so the depth network runs on few tokens). Returns ``{model: dir}``."""
-
-
-    def pure(make):
-        # Initialise under jit: op-by-op random init of these models takes tens of seconds on CPU.
-        return jax.tree.map(np.asarray, str_keys(jax.jit(lambda: nnx.to_pure_dict(nnx.state(make())))()))
-
-    out = {}
-    for m in models:
-        d = os.path.join(os.fspath(root), m)
-        if m == "ecdpt":
-            cfg = EcdptConfig(depth=2) if small else EcdptConfig()
-            params, conf = pure(lambda: EcdptGeM(cfg, rngs=nnx.Rngs(seed))), cfg.to_dict()
-        elif m == "superevent":
-            cfg = SuperEventConfig()
-            params, conf = pure(lambda: SuperEvent(cfg, rngs=nnx.Rngs(seed))), cfg.to_dict()
-        elif m == "eventvlad-denoiser":
-            cfg = DenoiserConfig(base_channels=4, dncnn_filters=8) if small else DenoiserConfig()
-            params, conf = pure(lambda: EventDenoiser(cfg, rngs=nnx.Rngs(seed))), cfg.to_dict()
-        elif m == "eventvlad-netvlad":
-            cfg = VladConfig(num_clusters=8, dim=32, vgg_widths=(4, 8, 8, 16, 16), fc_width=32) if small \
-                else VladConfig()
-            params, conf = pure(lambda: EventVLADNet(cfg, rngs=nnx.Rngs(seed))), cfg.to_dict()
-        elif m == "depthanyevent":
-            cfg = depth_config if isinstance(depth_config, DepthAnyEventConfig) \
-                else DepthAnyEventConfig(**(depth_config or {}))
-            params, conf = pure(lambda: DepthAnyEvent(cfg, rngs=nnx.Rngs(seed))), cfg.to_json()
-        else:
-            raise EventGemError(f"unknown model {m!r}; expected one of {MODELS + EVENTVLAD_MODELS}")
-        save_weights(d, params, model=m, config=conf, source="random-init (no trained weights)",
-                     overwrite=overwrite)
-        out[m] = d
-    return out

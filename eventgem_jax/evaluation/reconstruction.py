@@ -39,7 +39,7 @@ def e2vid_apgem_descriptors(source_factory, e2vid_dir, apgem_dir, *, window_kw: 
 
     def make():
         model, _ = e2vid.load(e2vid_dir)
-        (net, white), _ = apgem.load(apgem_dir)
+        net, _ = apgem.load(apgem_dir)
 
         def compute(vox, state):
             empty = np.flatnonzero(~np.asarray(jax.numpy.any(vox != 0, axis=(1, 2, 3))))
@@ -48,7 +48,7 @@ def e2vid_apgem_descriptors(source_factory, e2vid_dir, apgem_dir, *, window_kw: 
                                     "use longer windows")
             out, state = REC.reconstruct_voxels(model, vox, state)
             frames = REC.frames_from_outputs(out)
-            return {"desc": apgem.describe(net, white, frames)}, state
+            return {"desc": apgem.describe(net, frames)}, state
 
         def restore(leaves):
             src = source_factory()
@@ -91,7 +91,7 @@ def apgem_image_descriptors(images, apgem_dir, *, timer: Timed, batch_size: int 
         raise EventGemError("no images to describe: the traverse is empty")
     names = list(files) if len(files) == len(images) else [f"image {i}" for i in range(len(images))]
     rgb = [rgb8(im, f) for im, f in zip(images, names)]
-    (net, white), _ = apgem.load(apgem_dir)
+    net, _ = apgem.load(apgem_dir)
     groups: dict[tuple, list[int]] = {}
     for i, im in enumerate(rgb):
         groups.setdefault(im.shape, []).append(i)
@@ -100,7 +100,7 @@ def apgem_image_descriptors(images, apgem_dir, *, timer: Timed, batch_size: int 
         for s in range(0, len(idx), batch_size):
             chunk = idx[s:s + batch_size]
             t0 = time.perf_counter()
-            out[chunk] = apgem.describe(net, white, np.stack([rgb[i] for i in chunk]))
+            out[chunk] = apgem.describe(net, np.stack([rgb[i] for i in chunk]))
             share = (time.perf_counter() - t0) / len(chunk)
             for i in chunk:
                 timer.add_per_window("apgem", i, [share])

@@ -13,26 +13,27 @@ Input preparation (``test_dataset.py``): RGB uint8 (a grayscale image replicated
 channels, as ``PIL.convert("RGB")`` does), ``/ 255``, ImageNet mean / std, **no resize**:
 images go in at their own size. Batches are of equal-size images.
 
-Conventions: NHWC. :func:`describe` is the batched, jit-compiled entry point.
+Conventions: NHWC. :func:`describe` is the batched, jit-compiled entry point. A loaded model
+carries its folder's PCA as ``model.whitening`` (:data:`SPEC` reads it beside the weights).
 """
 
 from __future__ import annotations
 
 import dataclasses
 import functools
+import hashlib
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 from flax import nnx
 
-from eventgem_jax.checkpoint import check_tree, fill_model, load_extra, load_model, model_tree
+from eventgem_jax.checkpoint import HostArrays, ModelConfig, ModelSpec
 from eventgem_jax.errors import EventGemError
 from eventgem_jax.frames.representations import exact_div
 from eventgem_jax.models.resnet import ResNet
 
-__all__ = ["MODEL_NAME", "APGeM", "APGeMConfig", "Whitening", "abstract_model", "describe", "from_params", "load",
-           "param_shapes", "prepare_images"]
+__all__ = ["MODEL_NAME", "SPEC", "APGeM", "APGeMConfig", "Whitening", "describe", "forward", "load", "prepare_images"]
 
 MODEL_NAME = "apgem"
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
@@ -42,7 +43,7 @@ MIN_SIDE = 32  # one layer4 cell
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
-class APGeMConfig:
+class APGeMConfig(ModelConfig):
     """``resnet101_rmac`` with GeM pooling, as ``Resnet-101-AP-GeM.pt``'s ``model_options`` build it."""
 
     layers: tuple[int, ...] = (3, 4, 23, 3)
@@ -51,17 +52,6 @@ class APGeMConfig:
     bn_eps: float = 1e-5
     whitenp: float = 0.25  # VPR-methods-evaluation's whiten_features(whitenp=0.25, whitenv=None, whitenm=1.0)
     whitenm: float = 1.0
-
-    def to_dict(self) -> dict:
-        return {k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(self).items()}
-
-    @classmethod
-    def from_dict(cls, d: dict) -> APGeMConfig:
-        names = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(d) - names)
-        if unknown:
-            raise EventGemError(f"unknown AP-GeM config entries {unknown}")
-        return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in d.items()})
 
 
 def gem(x, p, eps: float = 1e-6):
@@ -89,6 +79,7 @@ class APGeM(ResNet):
         self.cfg = cfg
         self.adpool = GeMP()
         self.fc = nnx.Linear(self.out_channels, cfg.out_dim, rngs=rngs)
+        self.whitening: Whitening | None = None  # the folder's PCA, set by SPEC.load (not a parameter)
 
     def __call__(self, x, *, intermediates: bool = False):
         """(B, H, W, 3) normalised RGB -> (B, out_dim) L2-normalised descriptors (before whitening)."""
@@ -103,13 +94,29 @@ class APGeM(ResNet):
 
 @dataclasses.dataclass(frozen=True, eq=False)
 class Whitening:
-    """The checkpoint's PCA (float64): ``mean`` (D,), ``components`` (D, D), ``explained_variance`` (D,)."""
+    """The checkpoint's PCA (float64): ``mean`` (D,), ``components`` (D, D), ``explained_variance`` (D,).
+
+    A static attribute of the loaded model, so it is part of the model's graph definition: it
+    compares by a digest of its arrays, so two loads of one folder share their compiled graphs."""
 
     mean: np.ndarray
     components: np.ndarray
     explained_variance: np.ndarray
     whitenp: float = 0.25
     whitenm: float = 1.0
+    digest: str = dataclasses.field(init=False, repr=False)
+
+    def __post_init__(self):
+        h = hashlib.sha256(repr((self.whitenp, self.whitenm)).encode())
+        for a in (self.mean, self.components, self.explained_variance):
+            h.update(np.ascontiguousarray(a, np.float64).tobytes())
+        object.__setattr__(self, "digest", h.hexdigest())
+
+    def __eq__(self, other):
+        return isinstance(other, Whitening) and other.digest == self.digest
+
+    def __hash__(self):
+        return hash(self.digest)
 
     def __call__(self, x) -> np.ndarray:
         """(N, D) net outputs -> (N, D) float32 whitened, L2-normalised descriptors (float64 inside)."""
@@ -153,45 +160,36 @@ def forward(model: APGeM, images, *, intermediates: bool = False):
     return _jitted(graphdef, intermediates)(state, images)
 
 
-def describe(model: APGeM, whitening: Whitening, images) -> np.ndarray:
-    """(B, H, W, 3) RGB or (B, H, W) gray uint8 -> (B, 2048) float32 final descriptors."""
-    return whitening(np.asarray(forward(model, images)))
+def describe(model: APGeM, images) -> np.ndarray:
+    """(B, H, W, 3) RGB or (B, H, W) gray uint8 -> (B, 2048) float32 final descriptors, whitened
+    with ``model.whitening``."""
+    if model.whitening is None:
+        raise EventGemError("this AP-GeM has no PCA whitening: load it from a weights folder (apgem.load)")
+    return model.whitening(np.asarray(forward(model, images)))
 
 
 # --------------------------------------------------------------------------- weights
 
 
-@functools.lru_cache(maxsize=4)
-def _abstract_split(cfg: APGeMConfig):
-    return nnx.split(nnx.eval_shape(lambda: APGeM(cfg, rngs=nnx.Rngs(0))))
-
-
-def abstract_model(cfg: APGeMConfig = APGeMConfig()) -> APGeM:
-    """The network with ShapeDtypeStructs in place of arrays (a fresh copy each call)."""
-    graphdef, state = _abstract_split(cfg)
-    return nnx.merge(graphdef, jax.tree.map(lambda a: a, state))
-
-
-def param_shapes(cfg: APGeMConfig = APGeMConfig()) -> dict:
-    """Every array the network holds, as a nested dict (string keys, as saved) of ShapeDtypeStructs."""
-    return model_tree(abstract_model(cfg))
-
-
-def from_params(params: dict, cfg: APGeMConfig = APGeMConfig()) -> APGeM:
-    check_tree(params, param_shapes(cfg), what="AP-GeM weights")
-    return fill_model(abstract_model(cfg), params)
-
-
-def load(directory) -> tuple[tuple[APGeM, Whitening], dict]:
-    """Loads ``python -m weights_convert apgem`` output: ((network, whitening), meta)."""
-    net, meta = load_model(directory, model=MODEL_NAME, build=lambda c: abstract_model(APGeMConfig.from_dict(c)),
-                           convert="python -m weights_convert apgem SRC DIR")
-    cfg = net.cfg
-    w = load_extra(directory, WHITEN_FILE, keys=("mean", "components", "explained_variance"))
+def _whitening_shapes(cfg: APGeMConfig) -> dict:
     d = cfg.out_dim
-    for k, shape in (("mean", (d,)), ("components", (d, d)), ("explained_variance", (d,))):
-        if w[k].shape != shape:
-            raise EventGemError(f"{directory}: whitening {k} has shape {w[k].shape}, expected {shape}")
-    whitening = Whitening(w["mean"].astype(np.float64), w["components"].astype(np.float64),
-                          w["explained_variance"].astype(np.float64), cfg.whitenp, cfg.whitenm)
-    return (net, whitening), meta
+    return {"mean": (d,), "components": (d, d), "explained_variance": (d,)}
+
+
+def _attach_whitening(model: APGeM, w: dict) -> None:
+    model.whitening = Whitening(*(np.asarray(w[k], np.float64) for k in ("mean", "components", "explained_variance")),
+                                model.cfg.whitenp, model.cfg.whitenm)
+
+
+def _random_whitening(cfg: APGeMConfig, rng: np.random.Generator) -> dict:
+    """A valid random PCA: orthonormal components, positive variances (random-init folders only)."""
+    d = cfg.out_dim
+    return {"mean": rng.normal(0, 0.1, d), "components": np.linalg.qr(rng.normal(size=(d, d)))[0],
+            "explained_variance": rng.uniform(0.5, 2.0, d)}
+
+
+SPEC = ModelSpec(name=MODEL_NAME, config=APGeMConfig, build=APGeM, label="AP-GeM",
+                 small=APGeMConfig(layers=(1, 1, 1, 1), out_dim=16),
+                 convert="python -m weights_convert apgem SRC DIR",
+                 host=HostArrays(WHITEN_FILE, _whitening_shapes, _attach_whitening, _random_whitening))
+load = SPEC.load  # (model carrying its whitening, meta) from ``python -m weights_convert apgem`` output

@@ -23,7 +23,7 @@ import jax.numpy as jnp
 from flax import nnx
 
 from eventgem_jax.backend import map_pairs, policy
-from eventgem_jax.checkpoint import load_model
+from eventgem_jax.checkpoint import ModelConfig, ModelSpec
 from eventgem_jax.errors import EventGemError
 from eventgem_jax.frames.resize import resize_bilinear
 from eventgem_jax.models.dinov2 import DINOv2Config, DinoVisionTransformer
@@ -48,7 +48,7 @@ MODEL_NAME = "depthanyevent"  # the weights directory's model tag (weights_conve
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
-class DepthAnyEventConfig:
+class DepthAnyEventConfig(ModelConfig):
     """One Depth AnyEvent model; defaults are EventGeM 0.1.0's checkpoint (ViT-S, softplus)."""
 
     encoder: str = "vits"
@@ -114,21 +114,6 @@ class DepthAnyEventConfig:
             input_size_height=int(model.get("input_size_height", 518)),
             **extra,
         )
-
-    def to_json(self) -> dict:
-        return dataclasses.asdict(self)
-
-    @classmethod
-    def from_json(cls, d: dict) -> DepthAnyEventConfig:
-        d = dict(d)
-        for key in ("out_channels", "taps"):
-            if key in d:
-                d[key] = tuple(d[key])
-        names = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(d) - names)
-        if unknown:
-            raise EventGemError(f"depth model config has unknown keys {unknown}")
-        return cls(**d)
 
     @property
     def dinov2(self) -> DINOv2Config:
@@ -415,12 +400,7 @@ def scan_windows(model: DepthAnyEvent, frames: jax.Array, state: State) -> tuple
     return ys, final
 
 
-def abstract_model(cfg: DepthAnyEventConfig) -> DepthAnyEvent:
-    """The model with ShapeDtypeStructs in place of arrays (no initialiser runs)."""
-    return nnx.eval_shape(lambda: DepthAnyEvent(cfg, rngs=nnx.Rngs(0)))
-
-
-def load(directory) -> tuple[DepthAnyEvent, dict]:
-    """Loads weights converted by ``python -m weights_convert depthanyevent``; returns (model, metadata)."""
-    return load_model(directory, model=MODEL_NAME, build=lambda c: abstract_model(DepthAnyEventConfig.from_json(c)),
-                      convert="python -m weights_convert depthanyevent SRC DIR")
+# ``small``: the default (no DINOv2 smaller than ViT-S exists); a test shrinks the input size instead.
+SPEC = ModelSpec(name=MODEL_NAME, config=DepthAnyEventConfig, build=DepthAnyEvent, small=DepthAnyEventConfig(),
+                 label="Depth AnyEvent", convert="python -m weights_convert depthanyevent SRC DIR")
+load = SPEC.load  # (model, meta) from a folder written by ``python -m weights_convert depthanyevent``

@@ -20,22 +20,21 @@ table is names plus the kernel / scale / mean / var renames.
 from __future__ import annotations
 
 import dataclasses
-import functools
 
 import jax
 import jax.numpy as jnp
 from flax import nnx
 
-from eventgem_jax.checkpoint import check_tree, fill_model, load_model, model_tree
+from eventgem_jax.checkpoint import ModelConfig, ModelSpec
 from eventgem_jax.errors import EventGemError
 
-__all__ = ["MODEL_NAME", "E2VID", "E2VIDConfig", "abstract_model", "from_params", "load", "param_shapes"]
+__all__ = ["MODEL_NAME", "SPEC", "E2VID", "E2VIDConfig", "load"]
 
 MODEL_NAME = "e2vid"
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
-class E2VIDConfig:
+class E2VIDConfig(ModelConfig):
     """``E2VIDRecurrent`` options (the checkpoint's ``model`` dict); defaults are
     E2VID_lightweight's as far as they are known (``norm`` is inferred, see the converter)."""
 
@@ -69,16 +68,6 @@ class E2VIDConfig:
         """H and W of the network input must be multiples of this."""
         return 2 ** self.num_encoders
 
-    def to_dict(self) -> dict:
-        return dataclasses.asdict(self)
-
-    @classmethod
-    def from_dict(cls, d: dict) -> E2VIDConfig:
-        names = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(d) - names)
-        if unknown:
-            raise EventGemError(f"unknown E2VID config entries {unknown}")
-        return cls(**d)
 
 
 def _conv(cin, cout, k, stride, pad, *, bias, rngs):
@@ -251,29 +240,7 @@ def init_state(cfg: E2VIDConfig, batch: int, hw: tuple[int, int]):
 # --------------------------------------------------------------------------- weights
 
 
-@functools.lru_cache(maxsize=8)
-def _abstract_split(cfg: E2VIDConfig):
-    return nnx.split(nnx.eval_shape(lambda: E2VID(cfg, rngs=nnx.Rngs(0))))
-
-
-def abstract_model(cfg: E2VIDConfig = E2VIDConfig()) -> E2VID:
-    """The model with ShapeDtypeStructs in place of arrays (a fresh copy each call)."""
-    graphdef, state = _abstract_split(cfg)
-    return nnx.merge(graphdef, jax.tree.map(lambda a: a, state))
-
-
-def param_shapes(cfg: E2VIDConfig = E2VIDConfig()) -> dict:
-    """Every array the model holds, as a nested dict (string keys, as saved) of ShapeDtypeStructs."""
-    return model_tree(abstract_model(cfg))
-
-
-def from_params(params: dict, cfg: E2VIDConfig = E2VIDConfig()) -> E2VID:
-    """A model holding ``params`` (the nested dict the converter writes)."""
-    check_tree(params, param_shapes(cfg), what="E2VID weights")
-    return fill_model(abstract_model(cfg), params)
-
-
-def load(directory) -> tuple[E2VID, dict]:
-    """Loads weights converted by ``python -m weights_convert e2vid``; returns (model, meta)."""
-    return load_model(directory, model=MODEL_NAME, build=lambda c: abstract_model(E2VIDConfig.from_dict(c)),
-                      convert="python -m weights_convert e2vid SRC DIR")
+SPEC = ModelSpec(name=MODEL_NAME, config=E2VIDConfig, build=E2VID, label="E2VID",
+                 small=E2VIDConfig(base_num_channels=4, num_encoders=2, num_residual_blocks=1),
+                 convert="python -m weights_convert e2vid SRC DIR")
+load = SPEC.load  # (model, meta) from a folder written by ``python -m weights_convert e2vid``

@@ -27,10 +27,9 @@ import dataclasses
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 from flax import nnx
 
-from eventgem_jax.checkpoint import fill_model, load_model, model_tree
+from eventgem_jax.checkpoint import ModelConfig, ModelSpec
 from eventgem_jax.errors import EventGemError
 from eventgem_jax.models.gem import GeM, l2_normalize
 from eventgem_jax.models.layers import Attention, gelu
@@ -39,7 +38,7 @@ MODEL_NAME = "ecdpt"
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
-class EcdptConfig:
+class EcdptConfig(ModelConfig):
     """The ECDPT ViT + GeM configuration; defaults are EventGeM 0.1.0's numerics.
 
     Hashable (frozen), so it can be a static jit argument.
@@ -82,17 +81,6 @@ class EcdptConfig:
     @property
     def head_dim(self) -> int:
         return self.embed_dim // self.num_heads
-
-    def to_dict(self) -> dict:
-        return dataclasses.asdict(self)
-
-    @classmethod
-    def from_dict(cls, d: dict) -> EcdptConfig:
-        names = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(d) - names)
-        if unknown:
-            raise EventGemError(f"unknown ECDPT config field(s) {unknown}")
-        return cls(**d)
 
 
 class Fixed(nnx.Variable):
@@ -214,42 +202,9 @@ class EcdptGeM(nnx.Module):
 # --------------------------------------------------------------------------- weights
 
 
-def abstract_model(cfg: EcdptConfig) -> EcdptGeM:
-    """The model with ShapeDtypeStructs in place of arrays (no initialiser runs)."""
-    return nnx.eval_shape(lambda: EcdptGeM(cfg, rngs=nnx.Rngs(0)))
-
-
-def abstract_params(cfg: EcdptConfig) -> dict:
-    """The weight tree (string keys, ShapeDtypeStructs) a converted directory must hold."""
-    return model_tree(abstract_model(cfg))
-
-
-def param_paths(cfg: EcdptConfig) -> dict[tuple, tuple]:
-    """Flat ``{path: shape}`` of every weight (what the converter must fill)."""
-    out = {}
-    for path, leaf in jax.tree_util.tree_flatten_with_path(abstract_params(cfg))[0]:
-        out[tuple(k.key for k in path)] = tuple(leaf.shape)
-    return out
-
-
-def model_from_params(cfg: EcdptConfig, params: dict) -> EcdptGeM:
-    """Builds the model with ``params`` (a string-keyed tree from :func:`abstract_params`'s layout)."""
-    return fill_model(abstract_model(cfg), params)
-
-
-def model_params(model: EcdptGeM) -> dict:
-    """The model's weights as a string-keyed nested dict of numpy arrays (for saving)."""
-    return jax.tree.map(np.asarray, model_tree(model))
-
-
-def load(directory) -> tuple[EcdptGeM, dict]:
-    """Loads a directory written by ``python -m weights_convert ecdpt`` (no torch needed).
-
-    Refuses a directory converted for another model and any tree that does not fit the
-    recorded config. Returns (model, metadata).
-    """
-    return load_model(directory, model=MODEL_NAME, build=lambda c: abstract_model(EcdptConfig.from_dict(c)),
-                      convert="python -m weights_convert ecdpt SRC DIR")
+SPEC = ModelSpec(name=MODEL_NAME, config=EcdptConfig, build=EcdptGeM, small=EcdptConfig(depth=2), label="ECDPT",
+                 convert="python -m weights_convert ecdpt SRC DIR")
+load = SPEC.load  # (model, meta) from a folder written by ``python -m weights_convert ecdpt`` (no torch needed)
 
 
 def flops_per_window(cfg: EcdptConfig) -> float:
@@ -266,11 +221,7 @@ __all__ = [
     "EcdptConfig",
     "EcdptGeM",
     "EcdptViT",
-    "abstract_params",
+    "SPEC",
     "flops_per_window",
-    "abstract_model",
     "load",
-    "model_from_params",
-    "model_params",
-    "param_paths",
 ]

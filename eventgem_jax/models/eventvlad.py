@@ -22,18 +22,16 @@ Conventions: NHWC float32. Attribute names mirror the checkpoint's keys (``encod
 from __future__ import annotations
 
 import dataclasses
-import functools
 
 import jax
 import jax.numpy as jnp
 from flax import nnx
 
-from eventgem_jax.checkpoint import check_tree, fill_model, load_model, model_tree
+from eventgem_jax.checkpoint import ModelConfig, ModelSpec
 from eventgem_jax.errors import EventGemError
 from eventgem_jax.frames.representations import exact_div
 
-__all__ = ["MODEL_NAME", "VGG_MEAN_RGB", "EventVLADNet", "NetVLAD", "VGG16", "VladConfig", "abstract_model",
-           "from_params", "load", "param_shapes"]
+__all__ = ["MODEL_NAME", "SPEC", "VGG_MEAN_RGB", "EventVLADNet", "NetVLAD", "VGG16", "VladConfig", "load"]
 
 MODEL_NAME = "eventvlad-netvlad"
 # Imagenet_matconvnet_vgg_verydeep_16_dag.meta['mean'] as Event-LAB's preprocessing writes it (RGB).
@@ -42,7 +40,7 @@ VGG_DEPTHS = (2, 2, 3, 3, 3)  # 3x3 convs per stage, a max-pool after each stage
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
-class VladConfig:
+class VladConfig(ModelConfig):
     """VGG16 + NetVLAD settings; (num_clusters, dim) come from the checkpoint's centroids."""
 
     num_clusters: int = 64
@@ -54,15 +52,6 @@ class VladConfig:
     vgg_widths: tuple[int, ...] = (64, 128, 256, 512, 512)  # conv channels per stage (smaller only in tests)
     fc_width: int = 4096  # fc6 / fc7
 
-    def to_dict(self) -> dict:
-        return {k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(self).items()}
-
-    @classmethod
-    def from_dict(cls, d: dict) -> VladConfig:
-        unknown = sorted(set(d) - {f.name for f in dataclasses.fields(cls)})
-        if unknown:
-            raise EventGemError(f"unknown EventVLAD NetVLAD config entries {unknown}")
-        return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in d.items()})
 
 
 def max_pool2(x):
@@ -161,28 +150,7 @@ class EventVLADNet(nnx.Module):
 # --------------------------------------------------------------------------- weights
 
 
-@functools.lru_cache(maxsize=4)
-def _abstract_split(cfg: VladConfig):
-    return nnx.split(nnx.eval_shape(lambda: EventVLADNet(cfg, rngs=nnx.Rngs(0))))
-
-
-def abstract_model(cfg: VladConfig = VladConfig()) -> EventVLADNet:
-    graphdef, state = _abstract_split(cfg)
-    return nnx.merge(graphdef, jax.tree.map(lambda a: a, state))
-
-
-def param_shapes(cfg: VladConfig = VladConfig()) -> dict:
-    """Every parameter as a nested dict (string keys, as saved) of ShapeDtypeStructs."""
-    return model_tree(abstract_model(cfg))
-
-
-def from_params(params: dict, cfg: VladConfig = VladConfig()) -> EventVLADNet:
-    """A model holding ``params`` (the nested dict the converter writes), shapes checked."""
-    check_tree(params, param_shapes(cfg), what="EventVLAD VGG16 + NetVLAD weights")
-    return fill_model(abstract_model(cfg), params)
-
-
-def load(directory) -> tuple[EventVLADNet, dict]:
-    """Weights converted by ``python -m weights_convert eventvlad-netvlad``: (model, meta)."""
-    return load_model(directory, model=MODEL_NAME, build=lambda c: abstract_model(VladConfig.from_dict(c)),
-                      convert="python -m weights_convert eventvlad-netvlad SRC DIR")
+SPEC = ModelSpec(name=MODEL_NAME, config=VladConfig, build=EventVLADNet, label="EventVLAD VGG16 + NetVLAD",
+                 small=VladConfig(num_clusters=8, dim=32, vgg_widths=(4, 8, 8, 16, 16), fc_width=32),
+                 convert="python -m weights_convert eventvlad-netvlad SRC DIR")
+load = SPEC.load  # (model, meta) from a folder written by ``python -m weights_convert eventvlad-netvlad``

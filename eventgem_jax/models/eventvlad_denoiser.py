@@ -28,23 +28,21 @@ identity on names plus the kernel layout rule.
 from __future__ import annotations
 
 import dataclasses
-import functools
 
 import jax
 import jax.numpy as jnp
 from flax import nnx
 
-from eventgem_jax.checkpoint import check_tree, fill_model, load_model, model_tree
+from eventgem_jax.checkpoint import ModelConfig, ModelSpec
 from eventgem_jax.errors import EventGemError
 
-__all__ = ["MODEL_NAME", "DenoiserConfig", "EventDenoiser", "abstract_model", "from_params", "load",
-           "param_shapes", "upsample2_bilinear"]
+__all__ = ["MODEL_NAME", "SPEC", "DenoiserConfig", "EventDenoiser", "load", "upsample2_bilinear"]
 
 MODEL_NAME = "eventvlad-denoiser"
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
-class DenoiserConfig:
+class DenoiserConfig(ModelConfig):
     """The network's hyper-parameters (Event-LAB's defaults; ``dep_U`` has no effect on it)."""
 
     num_bins: int = 3
@@ -62,15 +60,6 @@ class DenoiserConfig:
         """H and W must be multiples of this (one factor 2 per encoder)."""
         return 2 ** self.num_encoders
 
-    def to_dict(self) -> dict:
-        return dataclasses.asdict(self)
-
-    @classmethod
-    def from_dict(cls, d: dict) -> DenoiserConfig:
-        unknown = sorted(set(d) - {f.name for f in dataclasses.fields(cls)})
-        if unknown:
-            raise EventGemError(f"unknown EventVLAD denoiser config entries {unknown}")
-        return cls(**d)
 
 
 def _conv(cin: int, cout: int, k: int, *, stride: int = 1, rngs: nnx.Rngs) -> nnx.Conv:
@@ -281,29 +270,7 @@ class EventDenoiser(nnx.Module):
 # --------------------------------------------------------------------------- weights
 
 
-@functools.lru_cache(maxsize=4)
-def _abstract_split(cfg: DenoiserConfig):
-    return nnx.split(nnx.eval_shape(lambda: EventDenoiser(cfg, rngs=nnx.Rngs(0))))
-
-
-def abstract_model(cfg: DenoiserConfig = DenoiserConfig()) -> EventDenoiser:
-    """The model with ShapeDtypeStructs in place of arrays (a fresh copy each call)."""
-    graphdef, state = _abstract_split(cfg)
-    return nnx.merge(graphdef, jax.tree.map(lambda a: a, state))
-
-
-def param_shapes(cfg: DenoiserConfig = DenoiserConfig()) -> dict:
-    """Every parameter as a nested dict (string keys, as saved) of ShapeDtypeStructs."""
-    return model_tree(abstract_model(cfg))
-
-
-def from_params(params: dict, cfg: DenoiserConfig = DenoiserConfig()) -> EventDenoiser:
-    """A model holding ``params`` (the nested dict the converter writes), shapes checked."""
-    check_tree(params, param_shapes(cfg), what="EventVLAD denoiser weights")
-    return fill_model(abstract_model(cfg), params)
-
-
-def load(directory) -> tuple[EventDenoiser, dict]:
-    """Weights converted by ``python -m weights_convert eventvlad-denoiser``: (model, meta)."""
-    return load_model(directory, model=MODEL_NAME, build=lambda c: abstract_model(DenoiserConfig.from_dict(c)),
-                      convert="python -m weights_convert eventvlad-denoiser SRC DIR")
+SPEC = ModelSpec(name=MODEL_NAME, config=DenoiserConfig, build=EventDenoiser, label="EventVLAD denoiser",
+                 small=DenoiserConfig(base_channels=4, dncnn_filters=8),
+                 convert="python -m weights_convert eventvlad-denoiser SRC DIR")
+load = SPEC.load  # (model, meta) from a folder written by ``python -m weights_convert eventvlad-denoiser``

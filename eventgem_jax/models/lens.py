@@ -47,12 +47,11 @@ import jax.numpy as jnp
 import numpy as np
 from flax import nnx
 
-from eventgem_jax.checkpoint import load_weights, read_meta
+from eventgem_jax.checkpoint import ModelConfig, ModelSpec
 from eventgem_jax.errors import EventGemError
 
-__all__ = ["MODEL_NAME", "Lens", "LensConfig", "from_params", "iaf_scan", "input_intensity",
-           "load", "noise_matrix", "param_shapes", "rounded", "run", "spike_counts", "subsample_index",
-           "torch_order_currents"]
+__all__ = ["MODEL_NAME", "SPEC", "Lens", "LensConfig", "iaf_scan", "input_intensity", "load", "noise_matrix",
+           "rounded", "run", "spike_counts", "subsample_index", "torch_order_currents"]
 
 MODEL_NAME = "lens"
 THRESHOLD = 1.0   # sinabs IAFSqueeze spike_threshold
@@ -61,7 +60,7 @@ _NAME_RE = re.compile(r"IN(\d+)_FN(\d+)_DB(\d+)")
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
-class LensConfig:
+class LensConfig(ModelConfig):
     """LENS network and inference settings; defaults are the authors' ``main.py`` defaults
     (dims 10, feature_multiplier 2, 100 places, timebin 250, torch seed 50)."""
 
@@ -96,17 +95,6 @@ class LensConfig:
             raise EventGemError(f"{name}: no LENS architecture tag INxx_FNxx_DBxx in the name")
         return cls(n_input=int(m[1]), n_feature=int(m[2]), n_places=int(m[3]), **kw)
 
-    def to_dict(self) -> dict:
-        return dataclasses.asdict(self)
-
-    @classmethod
-    def from_dict(cls, d: dict) -> LensConfig:
-        names = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(d) - names)
-        if unknown:
-            raise EventGemError(f"unknown LENS config entries {unknown}")
-        return cls(**d)
-
 
 class LensLayer(nnx.Module):
     """One trained layer: ``w`` (bias-free Linear, torch ``w.weight`` transposed) and ``thr``."""
@@ -130,24 +118,10 @@ class Lens(nnx.Module):
         return self.feature_layer.w.kernel[...].T, self.output_layer.w.kernel[...].T
 
 
-def param_shapes(cfg: LensConfig) -> dict:
-    return nnx.state(nnx.eval_shape(lambda: Lens(cfg)), nnx.Param).to_pure_dict()
-
-
-def from_params(params: dict, cfg: LensConfig) -> Lens:
-    model = Lens(cfg)
-    nnx.update(model, jax.tree.map(lambda a: jnp.asarray(a, jnp.float32), params))
-    return model
-
-
-def load(directory) -> tuple[Lens, dict]:
-    """Loads a LENS model written by ``python -m weights_convert lens`` or ``eventgem train-lens``."""
-    meta = read_meta(directory)
-    if meta.get("model") != MODEL_NAME:
-        raise EventGemError(f"{directory}: holds weights for model {meta.get('model')!r}, not {MODEL_NAME!r}")
-    cfg = LensConfig.from_dict(meta.get("config") or {})
-    params, meta = load_weights(directory, model=MODEL_NAME, expected=param_shapes(cfg))
-    return from_params(params, cfg), meta
+SPEC = ModelSpec(name=MODEL_NAME, config=LensConfig, build=Lens, label="LENS",
+                 small=LensConfig(n_input=16, n_feature=32, n_places=8, timebin=20),
+                 convert="python -m weights_convert lens SRC DIR' or 'eventgem train-lens")
+load = SPEC.load  # (model, meta) from ``python -m weights_convert lens`` or ``eventgem train-lens`` output
 
 
 # --------------------------------------------------------------------------- input side

@@ -25,18 +25,18 @@ import jax
 import jax.numpy as jnp
 from flax import nnx
 
-from eventgem_jax.checkpoint import check_tree, fill_model, load_model, model_tree
+from eventgem_jax.checkpoint import ModelConfig, ModelSpec
 from eventgem_jax.errors import EventGemError
 from eventgem_jax.models.layers import gelu
 
-__all__ = ["MODEL_NAME", "SuperEvent", "SuperEventConfig", "check_input_shape", "count_params", "forward",
-           "from_params", "load", "param_shapes"]
+__all__ = ["MODEL_NAME", "SPEC", "SuperEvent", "SuperEventConfig", "check_input_shape", "count_params", "forward",
+           "load"]
 
 MODEL_NAME = "superevent"
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
-class SuperEventConfig:
+class SuperEventConfig(ModelConfig):
     """SuperEvent hyper-parameters; defaults are config/super_event.yaml + backbones/maxvit.yaml
     merged as EventGeM 0.1.0 does (input_channels 10)."""
 
@@ -66,16 +66,6 @@ class SuperEventConfig:
         """H and W must be multiples of this: total stride times the partition size."""
         return self.patch_size * 2 ** (len(self.num_blocks) - 1) * self.partition_size
 
-    def to_dict(self) -> dict:
-        return {k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(self).items()}
-
-    @classmethod
-    def from_dict(cls, d: dict) -> SuperEventConfig:
-        names = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(d) - names)
-        if unknown:
-            raise EventGemError(f"unknown SuperEvent config entries {unknown}")
-        return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in d.items()})
 
 
 def check_input_shape(shape, cfg: SuperEventConfig) -> None:
@@ -400,40 +390,15 @@ class SuperEvent(nnx.Module):
 # --------------------------------------------------------------------------- weights
 
 
-@functools.lru_cache(maxsize=4)
-def _abstract_split(cfg: SuperEventConfig):
-    # Tracing ~300 initialisers takes seconds on a loaded CPU: do it once per config.
-    return nnx.split(nnx.eval_shape(lambda: SuperEvent(cfg, rngs=nnx.Rngs(0))))
-
-
-def abstract_model(cfg: SuperEventConfig = SuperEventConfig()) -> SuperEvent:
-    """The model with ShapeDtypeStructs in place of arrays (a fresh copy each call)."""
-    graphdef, state = _abstract_split(cfg)
-    return nnx.merge(graphdef, jax.tree.map(lambda a: a, state))
-
-
-def param_shapes(cfg: SuperEventConfig = SuperEventConfig()) -> dict:
-    """Every array the model holds as a nested dict (string keys, as saved) of ShapeDtypeStructs."""
-    return model_tree(abstract_model(cfg))
+SPEC = ModelSpec(name=MODEL_NAME, config=SuperEventConfig, build=SuperEvent, small=SuperEventConfig(),  # 1.5M already
+                 label="SuperEvent", convert="python -m weights_convert superevent SRC DIR")
+load = SPEC.load  # (model, meta) from a folder written by ``python -m weights_convert superevent``
 
 
 def count_params(cfg: SuperEventConfig = SuperEventConfig()) -> int:
     """Learnable parameters (BatchNorm running statistics excluded)."""
-    leaves = jax.tree.leaves(nnx.to_pure_dict(nnx.state(abstract_model(cfg), nnx.Param)))
+    leaves = jax.tree.leaves(nnx.to_pure_dict(nnx.state(SPEC.abstract(cfg), nnx.Param)))
     return int(sum(math.prod(a.shape) for a in leaves))
-
-
-def from_params(params: dict, cfg: SuperEventConfig = SuperEventConfig()) -> SuperEvent:
-    """A model holding ``params`` (the nested dict the converter writes)."""
-
-    check_tree(params, param_shapes(cfg), what="SuperEvent weights")
-    return fill_model(abstract_model(cfg), params)
-
-
-def load(directory) -> tuple[SuperEvent, dict]:
-    """Loads weights converted by ``python -m weights_convert superevent``; returns (model, metadata)."""
-    return load_model(directory, model=MODEL_NAME, build=lambda c: abstract_model(SuperEventConfig.from_dict(c)),
-                      convert="python -m weights_convert superevent SRC DIR")
 
 
 @functools.lru_cache(maxsize=8)

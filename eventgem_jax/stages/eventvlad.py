@@ -141,8 +141,9 @@ class EventVLAD:
     """EventVLAD over polarity frames: the denoiser and VGG16 + NetVLAD under one jit.
 
     Args:
-        denoiser: an :class:`~eventgem_jax.models.eventvlad_denoiser.EventDenoiser`.
-        net: an :class:`~eventgem_jax.models.eventvlad.EventVLADNet`.
+        denoiser: an :class:`~eventgem_jax.models.eventvlad_denoiser.EventDenoiser` (from its
+            weights folder: ``eventvlad_denoiser.load(dir)[0]``, as every network loads).
+        net: an :class:`~eventgem_jax.models.eventvlad.EventVLADNet` (``eventvlad.load(dir)[0]``).
         spec: the denoiser's input options (Event-LAB's defaults).
         batch_size: triplets per compiled call (the last batch is padded, so one compile
             serves a traverse).
@@ -159,13 +160,6 @@ class EventVLAD:
         self._den = nnx.split(denoiser)
         self._net = nnx.split(net)
         self.dim = net.cfg.dim
-
-    @classmethod
-    def load(cls, denoiser_dir, netvlad_dir, **kw) -> EventVLAD:
-        """From the two converted weights directories (``weights_convert eventvlad-*``)."""
-        den, _ = Dn.load(denoiser_dir)
-        net, _ = V.load(netvlad_dir)
-        return cls(den, net, **kw)
 
     def images(self, frames) -> jax.Array:
         """(n, H, W, 2) polarity frames -> (n, 256, 256) denoiser images."""

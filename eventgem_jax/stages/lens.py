@@ -26,10 +26,9 @@ import inspect
 import jax
 import jax.numpy as jnp
 import numpy as np
-from flax import nnx
 from scipy.ndimage import binary_dilation
 
-from eventgem_jax.checkpoint import save_weights
+from eventgem_jax.checkpoint import model_params
 from eventgem_jax.errors import EventGemError
 from eventgem_jax.models import lens as L
 from eventgem_jax.training import lens as T
@@ -130,7 +129,7 @@ def train_model(frames, *, seed: int = 0, dims: int = 10, feature_multiplier: fl
     check_fits(cfg, n_reference=len(frames), roi=frames.shape[1], what="the requested LENS network")
     x = T.training_inputs(frames, cfg.dims)
     layers = T.train(x, cfg, tcfg, key=jax.random.key(int(seed)), progress=progress)
-    return L.from_params(T.params_from_layers(layers), cfg)
+    return L.SPEC.from_params(T.params_from_layers(layers), cfg)
 
 
 def architecture_defaults() -> dict:
@@ -144,6 +143,5 @@ def architecture_defaults() -> dict:
 def save_model(directory, model: L.Lens, *, source: str, source_sha256: str | None = None,
                overwrite: bool = False) -> None:
     """Writes a model as a weights folder that :func:`eventgem_jax.models.lens.load` reads."""
-    params = jax.tree.map(np.asarray, nnx.state(model, nnx.Param).to_pure_dict())
-    save_weights(directory, params, model=L.MODEL_NAME, config=model.cfg.to_dict(), source=source,
-                 source_sha256=source_sha256, overwrite=overwrite)
+    L.SPEC.save(directory, model_params(model), model.cfg, source=source, source_sha256=source_sha256,
+                overwrite=overwrite)

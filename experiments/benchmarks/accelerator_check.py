@@ -31,13 +31,14 @@ import numpy as np
 
 from eventgem_jax import backend
 from eventgem_jax.deploy.query import live_query
-from eventgem_jax.evaluation.pipeline import RankConfig, eventgem_rank, write_random_weights
+from eventgem_jax.evaluation.pipeline import RankConfig, eventgem_rank
 from eventgem_jax.events.readers import open_events
 from eventgem_jax.events.synthetic import write_uniform_events
 from eventgem_jax.frames import representations as R
 from eventgem_jax.frames.windows import pad_windows, time_windows
 from eventgem_jax.models import depthanyevent, ecdpt, superevent
 from eventgem_jax.models.depthanyevent import DepthAnyEventConfig
+from eventgem_jax.models.registry import write_random_weights
 from eventgem_jax.rerank.fusion import KeypointSet
 from eventgem_jax.stages.depth import DepthPredictor
 from eventgem_jax.stages.keypoints import KeypointExtractor
@@ -113,7 +114,8 @@ def main(argv=None) -> int:
     events = 2_000 if args.small else 20_000
     tmp = tempfile.mkdtemp(prefix="accelerator-check-")
     depth_cfg = DepthAnyEventConfig(input_size_height=70, input_size_width=98) if args.small else DepthAnyEventConfig()
-    w = write_random_weights(f"{tmp}/w", small=args.small, depth_config=depth_cfg)
+    w = write_random_weights(f"{tmp}/w", models=("ecdpt", "superevent", "depthanyevent"), small=args.small,
+                             configs={"depthanyevent": depth_cfg})
     write_uniform_events(f"{tmp}/ev.npz", events * (big + 1), duration_us=(big + 1) * 50_000, sensor_hw=SENSOR_HW)
     padded = _windows(f"{tmp}/ev.npz", big, events)
     h, wd = SENSOR_HW

@@ -36,10 +36,10 @@ import time
 import numpy as np
 
 from eventgem_jax import distributed
-from eventgem_jax.evaluation.pipeline import write_random_weights
 from eventgem_jax.events import synthetic as S
 from eventgem_jax.events.readers import open_events
 from eventgem_jax.frames.build import GLOBAL_SPEC, iter_frames
+from eventgem_jax.models.registry import write_random_weights
 
 REPO = pathlib.Path(__file__).resolve().parents[2]
 BRISBANE_WINDOWS = 28_000

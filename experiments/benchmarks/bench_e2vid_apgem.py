@@ -168,7 +168,7 @@ def bench_e2vid(batches, repeats):
     cfg = E.E2VIDConfig()
     tm = torch_e2vid(cfg)
     sd = {k: v.detach().numpy() for k, v in tm.state_dict().items()}
-    jm = E.from_params(conv.convert_state_dict(sd, cfg), cfg)
+    jm = E.SPEC.from_params(conv.convert_state_dict(sd, cfg), cfg)
     kern = torch.from_numpy(R.gkern())[None, None]
     pad = torch.nn.ReflectionPad2d((3, 3, 2, 2))
     rows = []
@@ -253,7 +253,7 @@ def bench_apgem(batches, repeats):
     pca.__setstate__({"mean_": np.zeros(2048), "components_": np.eye(2048), "explained_variance_": np.ones(2048),
                       "whiten": True})
     params, _ = conv.convert_checkpoint({"state_dict": sd, "pca": {"Landmarks_clean": pca}})
-    jm = A.from_params(params)
+    jm = A.SPEC.from_params(params)
     mean = torch.tensor(A.IMAGENET_MEAN).view(1, 3, 1, 1)
     std = torch.tensor(A.IMAGENET_STD).view(1, 3, 1, 1)
     rows = []

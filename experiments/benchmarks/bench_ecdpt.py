@@ -47,7 +47,7 @@ def model_bench(args) -> dict:
     import timm.models.vision_transformer as vt
     import torch
 
-    from eventgem_jax.models.ecdpt import flops_per_window, model_from_params
+    from eventgem_jax.models.ecdpt import SPEC, flops_per_window
     from eventgem_jax.stages.retrieval import DescriptorExtractor
     from weights_convert.ecdpt import convert_state_dict
 
@@ -58,7 +58,7 @@ def model_bench(args) -> dict:
                               num_classes=0).eval()
     sd = {k.replace("reg_token", "tokens"): v.detach().numpy() for k, v in tm.state_dict().items()}
     params, cfg = convert_state_dict(sd)
-    model = model_from_params(cfg, params)
+    model = SPEC.from_params(params, cfg)
     flops = flops_per_window(cfg)
 
     def torch_desc(x):

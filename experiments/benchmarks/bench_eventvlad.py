@@ -131,9 +131,9 @@ def main():
     net_t = EmbedNet(Imagenet_vgg(), NetVLAD(64, 1000, normalize_input=True)).eval()
     sd = {("encoder." + k[len("base_model."):] if k.startswith("base_model.") else "pool." + k[len("net_vlad."):]): v
           for k, v in numpy_sd(net_t).items()}
-    den_j = Dn.from_params(convert_denoiser_state_dict(numpy_sd(den_t))[0])
+    den_j = Dn.SPEC.from_params(convert_denoiser_state_dict(numpy_sd(den_t))[0])
     vp, vcfg = convert_vlad_state_dict(sd)
-    net_j = V.from_params(vp, vcfg)
+    net_j = V.SPEC.from_params(vp, vcfg)
     ev = EventVLAD(den_j, net_j, batch_size=1)
 
     dg, ds = nnx.split(den_j)

@@ -137,8 +137,8 @@ def main() -> None:
 
     from eventgem_jax.deploy.common import METHODS
     from eventgem_jax.evaluation.methods import method_models
-    from eventgem_jax.evaluation.pipeline import write_random_weights
     from eventgem_jax.events.synthetic import write_uniform_events
+    from eventgem_jax.models.registry import write_random_weights
 
     methods = [m.strip() for m in args.methods.split(",") if m.strip()]
     for m in methods:
@@ -147,7 +147,8 @@ def main() -> None:
     tmp = tempfile.mkdtemp(prefix="bench-localize-")
     models = sorted({x for m in methods for x in method_models(m)})
     t0 = time.perf_counter()
-    write_random_weights(f"{tmp}/w", small=args.small, models=models, depth_config={"recurrent": True})
+    write_random_weights(f"{tmp}/w", small=args.small, models=models,
+                         configs={"depthanyevent": {"recurrent": True}})
     print(f"weights: {time.perf_counter() - t0:.0f} s", flush=True)
     write_uniform_events(f"{tmp}/a.npz", args.windows * args.events + args.events // 2,
                          duration_us=(args.windows + 1) * 50_000, seed=0)

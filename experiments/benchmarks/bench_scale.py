@@ -42,9 +42,10 @@ def _peak_rss_gib() -> float:
 
 
 def phase_extract(args) -> dict:
-    from eventgem_jax.evaluation.pipeline import Timed, global_descriptors, keypoint_sets, write_random_weights
+    from eventgem_jax.evaluation.pipeline import Timed, global_descriptors, keypoint_sets
     from eventgem_jax.events.readers import open_events
     from eventgem_jax.events.synthetic import write_uniform_events
+    from eventgem_jax.models.registry import write_random_weights
 
     tmp = tempfile.mkdtemp(prefix="bench-scale-")
     dirs = write_random_weights(f"{tmp}/w", models=("ecdpt", "superevent"))

@@ -36,7 +36,7 @@ H, W = 240, 320
 
 def random_model(seed=0):
     rng = np.random.default_rng(seed)
-    shapes = S.param_shapes()
+    shapes = S.SPEC.param_shapes()
 
     def fill(path, a):
         name = path[-1].key
@@ -48,7 +48,7 @@ def random_model(seed=0):
         std = 1 / np.sqrt(fan_in) if name == "kernel" else 0.02
         return (std * rng.standard_normal(a.shape)).astype(np.float32)
 
-    return S.from_params(jax.tree_util.tree_map_with_path(fill, shapes))
+    return S.SPEC.from_params(jax.tree_util.tree_map_with_path(fill, shapes))
 
 
 def timed(fn, repeats, cpu=None):

@@ -43,7 +43,7 @@ from eventgem_jax.evaluation.datasets import ground_truth, open_traverse
 from eventgem_jax.events import synthetic as S
 from eventgem_jax.metrics import recall_at_k
 from eventgem_jax.models.gem import GemHead
-from eventgem_jax.pipeline.runners import write_random_weights
+from eventgem_jax.models.registry import write_random_weights
 from eventgem_jax.training.gem import TrainConfig, train
 from eventgem_jax.training.tokens import token_grids
 

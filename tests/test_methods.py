@@ -22,7 +22,8 @@ from eventgem_jax.evaluation.methods import METHODS, RERANK_SUFFIX, Method, regi
 from eventgem_jax.evaluation.methods.options import Options, option
 from eventgem_jax.events.readers import open_events
 from eventgem_jax.metrics import recall_at_k
-from eventgem_jax.pipeline.runners import Timed, keypoint_sets, write_random_weights
+from eventgem_jax.models.registry import write_random_weights
+from eventgem_jax.pipeline.runners import Timed, keypoint_sets
 
 
 @pytest.fixture(scope="module")

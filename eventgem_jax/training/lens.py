@@ -44,11 +44,10 @@ import math
 import jax
 import jax.numpy as jnp
 import numpy as np
-from flax import nnx
 
-from eventgem_jax.checkpoint import save_weights
+from eventgem_jax.checkpoint import model_params
 from eventgem_jax.errors import EventGemError
-from eventgem_jax.models.lens import MODEL_NAME, Lens, LensConfig, from_params, rounded, subsample_index
+from eventgem_jax.models.lens import SPEC, Lens, LensConfig, rounded, subsample_index
 
 __all__ = ["LensTrainConfig", "feature_outputs", "init_layer", "layer_consts", "layer_schedule", "params_from_layers",
            "run_layer_steps", "sample_orders", "torch_sse_matvec", "train", "training_inputs", "check_fits",
@@ -377,7 +376,7 @@ def train_model(frames, *, seed: int = 0, dims: int = 10, feature_multiplier: fl
     check_fits(cfg, n_reference=len(frames), roi=frames.shape[1], what="the requested LENS network")
     x = training_inputs(frames, cfg.dims)
     layers = train(x, cfg, tcfg, key=jax.random.key(int(seed)), progress=progress)
-    return from_params(params_from_layers(layers), cfg)
+    return SPEC.from_params(params_from_layers(layers), cfg)
 
 
 def architecture_defaults() -> dict:
@@ -391,6 +390,5 @@ def architecture_defaults() -> dict:
 def save_model(directory, model: Lens, *, source: str, source_sha256: str | None = None,
                overwrite: bool = False) -> None:
     """Writes a model as a weights folder that :func:`eventgem_jax.models.lens.load` reads."""
-    params = jax.tree.map(np.asarray, nnx.state(model, nnx.Param).to_pure_dict())
-    save_weights(directory, params, model=MODEL_NAME, config=model.cfg.to_dict(), source=source,
-                 source_sha256=source_sha256, overwrite=overwrite)
+    SPEC.save(directory, model_params(model), model.cfg, source=source, source_sha256=source_sha256,
+              overwrite=overwrite)

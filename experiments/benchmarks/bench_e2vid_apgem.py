@@ -168,7 +168,7 @@ def bench_e2vid(batches, repeats):
     cfg = E.E2VIDConfig()
     tm = torch_e2vid(cfg)
     sd = {k: v.detach().numpy() for k, v in tm.state_dict().items()}
-    jm = E.from_params(conv.convert_state_dict(sd, cfg), cfg)
+    jm = E.SPEC.from_params(conv.convert_state_dict(sd, cfg), cfg)
     kern = torch.from_numpy(R.gkern())[None, None]
     pad = torch.nn.ReflectionPad2d((3, 3, 2, 2))
     rows = []
@@ -253,7 +253,7 @@ def bench_apgem(batches, repeats):
     pca.__setstate__({"mean_": np.zeros(2048), "components_": np.eye(2048), "explained_variance_": np.ones(2048),
                       "whiten": True})
     params, _ = conv.convert_checkpoint({"state_dict": sd, "pca": {"Landmarks_clean": pca}})
-    jm = A.from_params(params)
+    jm = A.SPEC.from_params(params)
     mean = torch.tensor(A.IMAGENET_MEAN).view(1, 3, 1, 1)
     std = torch.tensor(A.IMAGENET_STD).view(1, 3, 1, 1)
     rows = []
@@ -299,7 +299,7 @@ def bench_hz(windows, repeats, bank=1000, events_per_window=20_000):
     wins = list(time_windows([ev], window_us=50_000, offset_us=0))[:windows + 1]
     model = E.E2VID(E.E2VIDConfig(), rngs=nnx.Rngs(0))
     net = A.APGeM(A.APGeMConfig(), rngs=nnx.Rngs(1))
-    white = A.Whitening(np.zeros(2048), np.linalg.qr(rng.normal(size=(2048, 2048)))[0], np.ones(2048))
+    net.whitening = A.Whitening(np.zeros(2048), np.linalg.qr(rng.normal(size=(2048, 2048)))[0], np.ones(2048))
     ref = rng.normal(size=(bank, 2048)).astype(np.float32)
     ref /= np.linalg.norm(ref, axis=1, keepdims=True)
     mask = jnp.asarray(voxel.hot_pixel_mask(None, H, W))
@@ -309,7 +309,7 @@ def bench_hz(windows, repeats, bank=1000, events_per_window=20_000):
         nonlocal state
         vox = R._voxels_grid([w], mask, (H, W), model.cfg.num_bins)
         out, state = R.reconstruct_voxels(model, vox, state)
-        desc = A.describe(net, white, R.frames_from_outputs(out))
+        desc = A.describe(net, R.frames_from_outputs(out))
         return np.argsort(-(ref @ desc[0]))
 
     query(wins[0])  # compile

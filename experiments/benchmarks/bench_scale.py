@@ -44,7 +44,8 @@ def _peak_rss_gib() -> float:
 def phase_extract(args) -> dict:
     from eventgem_jax.events.readers import open_events
     from eventgem_jax.events.synthetic import write_uniform_events
-    from eventgem_jax.pipeline.runners import Timed, global_descriptors, keypoint_sets, write_random_weights
+    from eventgem_jax.models.registry import write_random_weights
+    from eventgem_jax.pipeline.runners import Timed, global_descriptors, keypoint_sets
 
     tmp = tempfile.mkdtemp(prefix="bench-scale-")
     dirs = write_random_weights(f"{tmp}/w", models=("ecdpt", "superevent"))

@@ -44,10 +44,10 @@ def latency(ctx: EvalContext, res: MethodResult) -> LatencyPath:
     """A frames traverse's image (at its own size, as offline), its AP-GeM descriptor, the dot
     with every reference."""
     ref = res.latency["reference"]
-    (net, white), _ = apgem.load(ctx.run.weights["apgem"])
+    net, _ = apgem.load(ctx.run.weights["apgem"])
 
     def rank(image):
-        return int(np.argmax(ref @ apgem.describe(net, white, image[None])[0]))
+        return int(np.argmax(ref @ apgem.describe(net, image[None])[0]))
 
     return LatencyPath(prepare=lambda image, cap: rgb8(np.asarray(image), "a query image"), rank=rank,
                        reads="images")

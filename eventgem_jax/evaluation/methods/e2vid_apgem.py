@@ -49,14 +49,14 @@ def latency(ctx: EvalContext, res: MethodResult) -> LatencyPath:
     to sampled window, from zeros), the frame's AP-GeM descriptor, the dot with every reference."""
     ref = res.latency["reference"]
     model, _ = e2vid.load(ctx.run.weights["e2vid"])
-    (net, white), _ = apgem.load(ctx.run.weights["apgem"])
+    net, _ = apgem.load(ctx.run.weights["apgem"])
     h, w = sensor_hw(ctx)
     vox = jax.jit(lambda e: V.voxel_grid(e, height=h, width=w)[None])
     state = [REC.initial_state(model, h, w)]
 
     def scores(inputs):
         out, state[0] = REC.reconstruct_voxels(model, vox(inputs["events"]), state[0])
-        return ref @ apgem.describe(net, white, REC.frames_from_outputs(out))[0]
+        return ref @ apgem.describe(net, REC.frames_from_outputs(out))[0]
 
     return ranked(event_inputs, scores, reset=lambda: state.__setitem__(0, REC.initial_state(model, h, w)))
 

@@ -21,6 +21,7 @@ from eventgem_jax.evaluation.methods.registry import Method
 from eventgem_jax.frames import representations as R
 from eventgem_jax.frames.build import EVENTVLAD_SPEC
 from eventgem_jax.frames.triplets import DenoiserInputSpec
+from eventgem_jax.models import eventvlad, eventvlad_denoiser
 from eventgem_jax.pipeline.runners import EVENTVLAD_MODELS, Timed, eventvlad_descriptors
 from eventgem_jax.stages.eventvlad import EventVLAD
 
@@ -72,7 +73,9 @@ def latency(ctx: EvalContext, res: MethodResult) -> LatencyPath:
     with every reference (those without a descriptor below every real one, as offline), the best.
     The triplet describes its centre, the window before the arriving one."""
     ref, ref_valid = res.latency["reference"], res.latency["reference_valid"]
-    ev = EventVLAD.load(ctx.run.weights["eventvlad-denoiser"], ctx.run.weights["eventvlad-netvlad"], batch_size=1)
+    weights = ctx.run.weights
+    ev = EventVLAD(eventvlad_denoiser.load(weights["eventvlad-denoiser"])[0],
+                   eventvlad.load(weights["eventvlad-netvlad"])[0], batch_size=1)
     h, w = sensor_hw(ctx)
     hist = jax.jit(lambda x, y, p, valid: R.histogram(x[None], y[None], p[None], valid[None], height=h, width=w,
                                                        order=EVENTVLAD_SPEC.order))

@@ -177,6 +177,7 @@ def test_to_uint8_rounds_as_numpy():
     np.testing.assert_array_equal(np.asarray(to_uint8(y)), want)
 
 
+@pytest.mark.torch
 def test_upsample2_matches_torch():
     torch = pytest.importorskip("torch")
     from eventgem_jax.models.eventvlad_denoiser import upsample2_bilinear

@@ -285,6 +285,7 @@ def test_bad_inputs_raise_clear_errors():
         L.run(L.Lens(L.LensConfig()), np.zeros((0, 80, 80), np.uint8))
 
 
+@pytest.mark.torch
 @pytest.mark.slow
 @pytest.mark.golden
 def test_converter_real_models(golden, tmp_path):
@@ -322,6 +323,7 @@ def test_converter_real_models(golden, tmp_path):
         C.convert_state_dict({k: v.numpy() for k, v in sd.items()}, L.LensConfig())
 
 
+@pytest.mark.torch
 @pytest.mark.golden
 def test_real_data_real_weights(golden, tmp_path):
     """The converted shipped model on the real Speck query frames reproduces the authors' matrix."""
@@ -362,6 +364,7 @@ def _frames_dataset(root, n=8, size=20, seed=0, sizes=None):
     return root
 
 
+@pytest.mark.torch
 @pytest.mark.slow
 @pytest.mark.golden
 def test_evaluate_command_real_data_real_weights(golden, tmp_path):

@@ -243,6 +243,7 @@ def _eventlab_sparse_recall(ref, qry, pix, seq_len, gt, rows, ks=(1, 5, 10)):
     return out, seq
 
 
+@pytest.mark.torch
 @pytest.mark.slow
 @pytest.mark.parametrize("seq_len,rows", [(10, 0), (5, 2)])
 def test_sparse_event_vpr_is_event_labs(tmp_path, seq_len, rows):
@@ -328,6 +329,7 @@ def _toy_latency(ctx, res):
                   lambda f: np.roll(-np.abs(ref - f[None]).mean(axis=(1, 2)), shift), reads="frames")
 
 
+@pytest.mark.slow
 def test_a_method_defined_in_one_place_runs_everywhere(tmp_path, capsys):
     # One declaration: the method, its option group (flag, default, check, recorded settings) and
     # its batch-1 path; evaluate and its --help pick everything up from it.
@@ -368,6 +370,7 @@ def _frames_of(root, name):
     return [cv2.imread(str(p), cv2.IMREAD_UNCHANGED) for p in sorted((root / name).glob("*.png"))]
 
 
+@pytest.mark.slow
 def test_the_readme_example_method_runs(tmp_path):
     # The "Adding a method" block of the README, as a module of its own: it registers, runs through
     # evaluate with its option, and its similarity is the pooled-frame distance computed here.

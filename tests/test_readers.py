@@ -171,7 +171,7 @@ def test_sensor_size_inferred_when_absent(tmp_path):
 
 
 @pytest.mark.parametrize("case", ["missing", "unknown", "truncated_npz", "truncated_aedat", "truncated_h5",
-                                  "truncated_evt2", "wrong_fields", "nan_t", "bad_text", "evt3_header"])
+                                  "truncated_evt2", "wrong_fields", "nan_t", "bad_text", "evt4_header"])
 def test_bad_files_give_one_line_errors(tmp_path, case):
     d = synthetic()
     if case == "missing":
@@ -207,8 +207,8 @@ def test_bad_files_give_one_line_errors(tmp_path, case):
         path, match = tmp_path / "b.txt", "line 3: expected 4 columns"
         path.write_text("346 260\n0.1 1 2 1\n0.2 1 2\n")
     else:
-        path, match = tmp_path / "e3.raw", "not an EVT 2.0"
-        path.write_bytes(b"% evt 3.0\n% geometry 640x480\n" + b"\x00" * 16)
+        path, match = tmp_path / "e4.raw", "not an EVT 2.0 RAW file \\(header says 4.0\\)"  # EVT 3.0: test_evt3
+        path.write_bytes(b"% evt 4.0\n% geometry 640x480\n" + b"\x00" * 16)
     with pytest.raises(EventGemError, match=match) as exc:
         src = open_events(path)
         for _ in src.chunks(100):

@@ -13,6 +13,9 @@ hdf5       ``.h5``/``.hdf5``: an ``events`` group or the root,     ns (Brisbane-
            datasets x, y, t, p (aliases below)                     Event-LAB); s if float
 aedat4     AEDAT 4.0 (DV), decoded by the ``aedat`` package        us
 evt2       Prophesee EVT 2.0 ``.raw``                              us
+evt3       Prophesee EVT 3.0 ``.raw`` (:mod:`.evt3`)               us
+rosbag     ROS 1 ``.bag``, ROS 2 bag folder / ``.db3`` / ``.mcap``  us (the events' own times)
+           (:mod:`.bags`, read with ``rosbags``)
 text       ``.txt``: one ``t x y p`` per line, ``#`` comments,     s if the column has a '.',
            optional first line ``width height``                    else us
 =========  =====================================================  ===========================
@@ -29,6 +32,7 @@ it can be read once only, so :func:`open_events` refuses it.
 
 from __future__ import annotations
 
+import importlib
 import os
 import re
 import zipfile
@@ -42,7 +46,7 @@ from eventgem_jax.errors import EventGemError
 from eventgem_jax.events.container import TIME_UNITS, Events, detect_time_unit, make_events, to_microseconds
 
 DEFAULT_CHUNK = 1_000_000
-FORMATS = ("auto", "npz", "npy", "hdf5", "aedat4", "evt2", "text")
+FORMATS = ("auto", "npz", "npy", "hdf5", "aedat4", "evt2", "evt3", "rosbag", "text")
 
 FIELD_ALIASES = {
     "x": ("x", "xs", "x_coordinates"),   # x_coordinates / y_coordinates: NSAVP's layout
@@ -52,7 +56,7 @@ FIELD_ALIASES = {
 }
 
 _EXTENSIONS = {".npz": "npz", ".npy": "npy", ".h5": "hdf5", ".hdf5": "hdf5", ".hdf": "hdf5", ".aedat4": "aedat4",
-               ".raw": "evt2", ".txt": "text"}
+               ".raw": "evt2", ".txt": "text", ".bag": "rosbag", ".db3": "rosbag", ".mcap": "rosbag"}
 
 # Prophesee EVT 2.0 headers often omit the geometry; the HAL plugin names the sensor.
 _PROPHESEE_PLUGIN_HW = {"gen3": (480, 640), "gen31": (480, 640), "gen4": (720, 1280), "gen41": (720, 1280),
@@ -63,13 +67,24 @@ def _fail(path, msg: str) -> EventGemError:
     return EventGemError(f"{os.fspath(path)}: {msg}")
 
 
+def _raw_version(path) -> str:
+    """``evt3`` for a Prophesee RAW whose header says EVT 3.0, else ``evt2`` (checked there)."""
+    with open(path, "rb") as f:
+        head = f.read(8192).decode("latin-1")
+    return "evt3" if re.search(r"^% evt 3\.0\b|^% format EVT3\b", head, re.M | re.I) else "evt2"
+
+
 def detect_format(path) -> str:
-    """Format from the extension, else from the file's first bytes."""
+    """Format from the extension, else from the file's first bytes (a folder: a ROS 2 bag)."""
+    if os.path.isdir(path):
+        return "rosbag"
     ext = os.path.splitext(os.fspath(path))[1].lower()
     if ext in _EXTENSIONS:
-        return _EXTENSIONS[ext]
+        return _raw_version(path) if _EXTENSIONS[ext] == "evt2" else _EXTENSIONS[ext]
     with open(path, "rb") as f:
         head = f.read(16)
+    if head.startswith(b"#ROSBAG V2.0"):
+        return "rosbag"
     if head.startswith(b"\x89HDF\r\n\x1a\n"):
         return "hdf5"
     if head.startswith(b"#!AER-DAT4"):
@@ -79,9 +94,10 @@ def detect_format(path) -> str:
     if head.startswith(b"\x93NUMPY"):
         return "npy"
     if head.startswith(b"% "):
-        return "evt2"
-    raise _fail(path, f"unknown event file format (extension {ext or 'none'!r}); "
-                f"supported: .npz .npy .h5/.hdf5 .aedat4 .raw (EVT 2.0) .txt, or pass format=")
+        return _raw_version(path)
+    raise _fail(path, f"unknown event file format (extension {ext or 'none'!r}); supported: .npz .npy "
+                f".h5/.hdf5 .aedat4 .raw (EVT 2.0 / 3.0) .txt .bag, a ROS 2 bag (folder, .db3, .mcap), "
+                f"or pass format=")
 
 
 def _pick(names, field, path) -> str:
@@ -545,17 +561,30 @@ class TextSource(EventSource):
                 yield convert(rows, lineno)
 
 
+# The plugin table: a format's source class, or "module:Class" for the sources that live in
+# their own modules (they subclass EventSource, so they are imported when first opened).
 _SOURCES = {
     "npz": NpzSource,
     "npy": NpySource,
     "hdf5": Hdf5Source,
     "aedat4": Aedat4Source,
     "evt2": Evt2Source,
+    "evt3": "eventgem_jax.events.evt3:Evt3Source",
+    "rosbag": "eventgem_jax.events.bags:BagSource",
     "text": TextSource,
 }
 
 
-def open_events(path, *, format: str = "auto", sensor_hw=None, time_unit: str = "auto") -> EventSource:
+def source_class(fmt: str) -> type:
+    cls = _SOURCES[fmt]
+    if isinstance(cls, str):
+        module, name = cls.split(":")
+        cls = getattr(importlib.import_module(module), name)
+    return cls
+
+
+def open_events(path, *, format: str = "auto", sensor_hw=None, time_unit: str = "auto",
+                topic: str | None = None) -> EventSource:
     """Opens an event recording for streaming.
 
     Args:
@@ -564,6 +593,7 @@ def open_events(path, *, format: str = "auto", sensor_hw=None, time_unit: str = 
       sensor_hw: (height, width) to use instead of what the file declares; when neither
         gives it, one streaming pass infers it from the largest coordinates.
       time_unit: the raw timestamp unit (``auto``, ``ns``, ``us``, ``ms``, ``s``).
+      topic: the event topic of a bag (default: its one event topic).
     """
     path = os.fspath(path)
     if path.startswith("tcp://"):
@@ -571,11 +601,15 @@ def open_events(path, *, format: str = "auto", sensor_hw=None, time_unit: str = 
                             f"(other commands need a recording file)")
     if not os.path.exists(path):
         raise EventGemError(f"{path}: no such file")
-    if not os.path.isfile(path):
+    if not os.path.isfile(path) and not (os.path.isdir(path) and format in ("auto", "rosbag")):
         raise EventGemError(f"{path}: not a file")
     if not os.access(path, os.R_OK):
         raise EventGemError(f"{path}: permission denied")
     if format not in FORMATS:
         raise EventGemError(f"unknown format {format!r}; expected one of {', '.join(FORMATS)}")
     fmt = detect_format(path) if format == "auto" else format
-    return _SOURCES[fmt](path, sensor_hw=sensor_hw, time_unit=time_unit)
+    if fmt == "rosbag":
+        return source_class(fmt)(path, sensor_hw=sensor_hw, time_unit=time_unit, topic=topic)
+    if topic is not None:
+        raise EventGemError(f"{path}: --topic applies to ROS bags only, not to {fmt} files")
+    return source_class(fmt)(path, sensor_hw=sensor_hw, time_unit=time_unit)

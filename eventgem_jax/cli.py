@@ -13,7 +13,7 @@ import sys
 from eventgem_jax import __version__, distributed
 from eventgem_jax.errors import EventGemError
 
-COMMANDS = ["info", "represent", "describe", "retrieve", "keypoints", "depth", "reconstruct", "evaluate", "train-gem",
+COMMANDS = ["info", "convert", "represent", "describe", "retrieve", "keypoints", "depth", "reconstruct", "evaluate", "train-gem",
             "train-lens", "build-bank",
             "export", "localize", "demo"]
 

@@ -18,6 +18,8 @@ def add_source_arguments(p) -> None:
     p.add_argument("--sensor", metavar="WxH", help="sensor size, e.g. 346x260 (default: from the file)")
     p.add_argument("--time-unit", choices=TIME_UNITS, default="auto",
                    help="raw timestamp unit (default: per format; see README)")
+    p.add_argument("--topic", metavar="NAME", default=None,
+                   help="ROS bag: the event topic to read (default: the bag's one event topic)")
 
 
 def parse_sensor(text):
@@ -25,7 +27,8 @@ def parse_sensor(text):
 
 
 def open_source(args):
-    return open_events(args.file, format=args.format, sensor_hw=parse_sensor(args.sensor), time_unit=args.time_unit)
+    return open_events(args.file, format=args.format, sensor_hw=parse_sensor(args.sensor), time_unit=args.time_unit,
+                       topic=getattr(args, "topic", None))
 
 
 def add_window_arguments(p) -> None:

@@ -9,7 +9,9 @@ Event-LAB, ``datasets/*.yaml``, ``datasets/dataloader.py``, ``datasets/groundtru
     Event-LAB layout ``ROOT/NAME/NAME.hdf5`` (``events/{x,y,t,p}``), ``ROOT/NAME/NAME_ground_truth.nmea``,
     ``ROOT/NAME/NAME_hot_pixels.txt``; the release names are accepted too:
     ``ROOT/dvs_vpr_<date>.hdf5``, ``dvs_vpr_<date>.nmea`` or ``<yyyymmdd_hhmmss>-NAME_concat.nmea``,
-    ``dvs_vpr_<date>_hot_pixels.txt``. Window offsets: :data:`BRISBANE_OFFSETS_S`.
+    ``dvs_vpr_<date>_hot_pixels.txt``, and the release's own ROS 1 bags ``dvs_vpr_<date>.bag``
+    (``dvs_msgs/EventArray`` on ``/dvs/events``, read directly by :mod:`eventgem_jax.events.bags`).
+    Window offsets: :data:`BRISBANE_OFFSETS_S`.
 ``nsavp`` (NSAVP, DVXplorer 640x480, TAI ns)
     ``ROOT/[NAME/]NAME_dvxplorer_{left,right}.h5`` with group ``events`` holding ``x_coordinates``,
     ``y_coordinates``, ``timestamps`` (ns), ``polarities``; pose ``NAME_applanix.h5``, group
@@ -271,13 +273,17 @@ def brisbane_traverse(root, name: str) -> Traverse:
     root = _root(root)
     stem = BRISBANE_STEMS.get(name, name)
     events = _first([root / name / f"{name}.hdf5", root / name / f"{name}.h5", root / f"{stem}.hdf5",
-                     root / f"{stem}.h5", root / f"{name}.hdf5"], "HDF5 events", name, root)
+                     root / f"{stem}.h5", root / f"{name}.hdf5",
+                     # the release as published: ROS 1 bags, dvs_msgs/EventArray on /dvs/events
+                     root / f"{stem}.bag", root / name / f"{stem}.bag", root / name / f"{name}.bag"],
+                    "HDF5 events or release bag", name, root)
     nmea = _first([root / name / f"{name}_ground_truth.nmea", root / f"{stem}.nmea",
                    root / f"*-{name}_concat.nmea", root / f"{name}.nmea", root / name / "*.nmea"],
                   "NMEA GPS track", name, root)
     hot = _first([root / name / f"{name}_hot_pixels.txt", root / f"{stem}_hot_pixels.txt",
                   root / f"{name}_hot_pixels.txt"], "hot-pixel list", name, root, required=False)
-    return Traverse(dataset="brisbane", name=name, events_path=events, time_unit="ns", sensor_hw=(260, 346),
+    unit = "us" if events.suffix == ".bag" else "ns"  # a bag's events carry (sec, nsec): read in us
+    return Traverse(dataset="brisbane", name=name, events_path=events, time_unit=unit, sensor_hw=(260, 346),
                     offset_s=BRISBANE_OFFSETS_S.get(name), hot_pixels_path=hot, pose=read_nmea(nmea),
                     environment="outdoor")
 

@@ -157,7 +157,7 @@ def iter_frames(source, spec: RepresentationSpec, *, window_us: int | None = 50_
     ``skip_windows``: the first N windows are left out (same starts, same filtering,
     ``max_windows`` still counts them): no representation is built for them and they are not
     yielded, so the first batch starts at window N (resuming a cache, or a process's share of
-    a distributed run). A seekable source (HDF5, npy) with time windows starts reading at
+    a distributed run). A seekable source (HDF5, npy, a bag) with time windows starts reading at
     window N's start time (:meth:`~eventgem_jax.events.readers.EventSource.seek_time`), so
     the skipped windows' events are not even read; other sources cut them from the stream.
     Refused for the ``history`` MCTS, whose frames depend on every earlier window.
@@ -177,7 +177,7 @@ def iter_frames(source, spec: RepresentationSpec, *, window_us: int | None = 50_
     first_t, start_index, first_window = [], 0, 0
     bar_kw = dict(initial=skip_windows, total_max=max_windows, offset_us=offset_us)
     seek = bool(skip_windows) and events_per_window is None and getattr(source, "seekable", False) \
-        and bool(source.num_events)
+        and source.time_range() is not None  # an empty file has none (a bag's num_events is unknown)
     if seek:  # read from the first kept window's start: window 0 starts at offset_us or the first event
         first_t.append(source.time_range()[0])
         offset_us = first_t[0] if offset_us is None else int(offset_us)

@@ -148,18 +148,37 @@ class BagSource(EventSource):
     def _messages(self, start_ns=None, decoder=None, reader=None):
         """(height, width, (x, y, t_us, p)) per message of the topic, from receive time ``start_ns``
         (in ``reader`` if given, else in a reader opened for this pass)."""
-        try:
-            if reader is None:
-                with self._open() as reader:
-                    yield from self._messages(start_ns, decoder, reader)
+        if reader is None:
+            try:
+                opened = self._open()
+                opened.open()
+            except Exception as exc:  # noqa: BLE001 - rosbags raises its own errors for each layout
+                raise self._corrupt(exc) from None
+            try:
+                yield from self._messages(start_ns, decoder, opened)
+            finally:
+                opened.close()
+            return
+        conns = [c for c in reader.connections if c.topic == self.topic]
+        it = reader.messages(connections=conns, start=start_ns)
+        while True:
+            try:
+                conn, _, raw = next(it)
+            except StopIteration:
                 return
-            conns = [c for c in reader.connections if c.topic == self.topic]
-            for conn, _, raw in reader.messages(connections=conns, start=start_ns):
-                yield self._decode(reader, conn, raw, decoder)
-        except EventGemError:
-            raise
-        except Exception as exc:  # noqa: BLE001 - rosbags raises its own errors for each layout
-            raise _fail(self.path, f"corrupt ROS bag ({type(exc).__name__}: {exc})".replace("\n", " ")) from None
+            except Exception as exc:  # noqa: BLE001
+                raise self._corrupt(exc) from None
+            yield self._decode(reader, conn, raw, decoder)
+
+    def _corrupt(self, exc):
+        return _fail(self.path, f"corrupt ROS bag ({type(exc).__name__}: {exc})".replace("\n", " "))
+
+    def _deserialize(self, reader, raw, msgtype):
+        try:
+            return reader.deserialize(raw, msgtype)
+        except Exception as exc:  # noqa: BLE001 - rosbags' deserialisers raise several types
+            raise _fail(self.path, f"topic {self.topic}: corrupt {_norm(msgtype)} message "
+                        f"({type(exc).__name__}: {exc})".replace("\n", " ")) from None
 
     def _decode(self, reader, conn, raw, decoder):
         mtype = _norm(conn.msgtype)
@@ -167,14 +186,14 @@ class BagSource(EventSource):
             if self._paths[0].suffix.lower() == ".bag":
                 h, w, ev = _ros1_array(raw, self.path)
                 return h, w, (ev["x"], ev["y"], _us(ev["sec"], ev["nsec"]), ev["p"])
-            msg = reader.deserialize(raw, conn.msgtype)
+            msg = self._deserialize(reader, raw, conn.msgtype)
             ev = msg.events
             sec = np.fromiter((e.ts.sec for e in ev), np.int64, len(ev))
             nsec = np.fromiter((e.ts.nanosec for e in ev), np.int64, len(ev))
             return msg.height, msg.width, (np.fromiter((e.x for e in ev), np.int32, len(ev)),
                                            np.fromiter((e.y for e in ev), np.int32, len(ev)), _us(sec, nsec),
                                            np.fromiter((e.polarity for e in ev), np.uint8, len(ev)))
-        msg = reader.deserialize(raw, conn.msgtype)
+        msg = self._deserialize(reader, raw, conn.msgtype)
         enc = str(msg.encoding)
         if enc not in ENCODINGS:
             raise _fail(self.path, f"topic {self.topic}: unknown event encoding {enc!r} (read: {', '.join(ENCODINGS)})")

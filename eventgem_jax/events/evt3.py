@@ -115,8 +115,8 @@ class Evt3Decoder:
             head = typ[:cut]
             self.skipped += int(np.count_nonzero((head == 0x2) | (head == 0x4) | (head == 0x5)))
             words, typ = words[cut:], typ[cut:]
-            if not words.size:
-                return _empty()
+        if not words.size:
+            return _empty()
         d = words & np.uint16(0x0FFF)
         is_th, is_tl = typ == 0x8, typ == 0x6
         is_time = is_th | is_tl

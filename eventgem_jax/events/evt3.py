@@ -44,7 +44,8 @@ import re
 
 import numpy as np
 
-from eventgem_jax.events.readers import DEFAULT_CHUNK, EventSource, Evt2Source, _fail
+from eventgem_jax.events.evt2 import raw_header_hw, read_raw_header
+from eventgem_jax.events.readers import DEFAULT_CHUNK, EventSource, _fail
 
 TIME_LOOP_US = 1 << 24
 _MAX_TIME_BASE = ((1 << 12) - 1) << 12
@@ -215,18 +216,15 @@ class Evt3Source(EventSource):
     which the windowing rejects); :meth:`read_triggers` returns the triggers themselves."""
 
     format = "evt3"
-    _read_header = Evt2Source._read_header
-    _header_hw = Evt2Source._header_hw
-
     def __init__(self, path, **kw):
         super().__init__(path, **kw)
-        header, self._data_start = self._read_header()
+        header, self._data_start = read_raw_header(self.path)
         if not is_evt3_header(header):
             fmt = re.search(r"^% (?:evt|format) (\S+)", header, re.M)
             raise _fail(self.path, f"not an EVT 3.0 RAW file (header says {fmt.group(1) if fmt else 'nothing'})")
         self.triggers = self.backward_steps = self.skipped_words = None
         self._resolve_time_unit(np.zeros(1, np.int64), "us")
-        hw = self._header_hw(header)
+        hw = raw_header_hw(header)
         if hw is None and self._sensor_hw_arg is None:
             raise _fail(self.path, "the EVT 3.0 header gives no sensor size (no '% format ...;height=;width=', "
                         "'% geometry' or known plugin name); pass --sensor WxH")

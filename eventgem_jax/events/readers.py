@@ -12,7 +12,7 @@ npy        ``.npy`` structured array with fields x, y, t, p        as npz
 hdf5       ``.h5``/``.hdf5``: an ``events`` group or the root,     ns (Brisbane-Event-VPR /
            datasets x, y, t, p (aliases below)                     Event-LAB); s if float
 aedat4     AEDAT 4.0 (DV), decoded by the ``aedat`` package        us
-evt2       Prophesee EVT 2.0 ``.raw``                              us
+evt2       Prophesee EVT 2.0 ``.raw`` (:mod:`.evt2`)               us
 evt3       Prophesee EVT 3.0 ``.raw`` (:mod:`.evt3`)               us
 rosbag     ROS 1 ``.bag``, ROS 2 bag folder / ``.db3`` / ``.mcap``  us (the events' own times)
            (:mod:`.bags`, read with ``rosbags``)
@@ -57,10 +57,6 @@ FIELD_ALIASES = {
 
 _EXTENSIONS = {".npz": "npz", ".npy": "npy", ".h5": "hdf5", ".hdf5": "hdf5", ".hdf": "hdf5", ".aedat4": "aedat4",
                ".raw": "evt2", ".txt": "text", ".bag": "rosbag", ".db3": "rosbag", ".mcap": "rosbag"}
-
-# Prophesee EVT 2.0 headers often omit the geometry; the HAL plugin names the sensor.
-_PROPHESEE_PLUGIN_HW = {"gen3": (480, 640), "gen31": (480, 640), "gen4": (720, 1280), "gen41": (720, 1280),
-                        "imx636": (720, 1280), "imx8": (320, 320), "genx320": (320, 320)}
 
 
 def _fail(path, msg: str) -> EventGemError:
@@ -415,89 +411,6 @@ class Aedat4Source(EventSource):
             yield allev["x"], allev["y"], allev["t"], allev["on"]
 
 
-# --------------------------------------------------------------------------- Prophesee EVT 2.0
-
-
-class Evt2Source(EventSource):
-    """Prophesee EVT 2.0 RAW, decoded here with numpy.
-
-    Written by hand because the only Python reader (expelliarmus, GPL-2.0, last release
-    2023) cannot be a dependency of an MIT package; the tests check this decoder against
-    it. Words are 32-bit little-endian: type = bits 31..28; CD_OFF (0x0) / CD_ON (0x1)
-    carry timestamp bits 5..0 (27..22), x (21..11), y (10..0); EVT_TIME_HIGH (0x8)
-    carries timestamp bits 33..6 (27..0); other types (triggers, vendor) are skipped.
-    A decreasing time-high (34-bit wrap after ~4.8 h) adds 2^34 us.
-    """
-
-    format = "evt2"
-
-    def __init__(self, path, **kw):
-        super().__init__(path, **kw)
-        header, self._data_start = self._read_header()
-        if not re.search(r"^% evt 2\.0\b|format EVT2", header, re.M | re.I):
-            fmt = re.search(r"^% (?:evt|format) (\S+)", header, re.M)
-            raise _fail(self.path, f"not an EVT 2.0 RAW file (header says {fmt.group(1) if fmt else 'nothing'})")
-        nbytes = os.path.getsize(self.path) - self._data_start
-        if nbytes % 4:
-            raise _fail(self.path, f"EVT 2.0 data is {nbytes} bytes, not a whole number of 32-bit words: truncated")
-        self._nwords = nbytes // 4
-        self._resolve_time_unit(np.zeros(1, np.int64), "us")
-        self._resolve_sensor(self._header_hw(header))
-
-    def _read_header(self):
-        lines, pos = [], 0
-        with open(self.path, "rb") as f:
-            while True:
-                line = f.readline()
-                if not line.startswith(b"% "):
-                    break
-                pos += len(line)
-                lines.append(line.decode("latin-1").rstrip("\r\n"))
-                if line.startswith(b"% end"):
-                    break
-        if not lines:
-            raise _fail(self.path, "no Prophesee RAW header ('% ...' lines)")
-        return "\n".join(lines), pos
-
-    def _header_hw(self, header):
-        m = re.search(r"^% geometry (\d+)x(\d+)", header, re.M)
-        if m:
-            return (int(m.group(2)), int(m.group(1)))
-        m_h, m_w = re.search(r"height=(\d+)", header), re.search(r"width=(\d+)", header)
-        if m_h and m_w:
-            return (int(m_h.group(1)), int(m_w.group(1)))
-        m = re.search(r"^% plugin_name hal_plugin_([a-z0-9]+?)(?:_|$)", header, re.M)
-        if m and m.group(1) in _PROPHESEE_PLUGIN_HW:
-            return _PROPHESEE_PLUGIN_HW[m.group(1)]
-        return None
-
-    def _raw_chunks(self, chunk):
-        time_high, wraps = 0, 0
-        with open(self.path, "rb") as f:
-            f.seek(self._data_start)
-            while True:
-                words = np.fromfile(f, dtype="<u4", count=chunk)
-                if not words.size:
-                    break
-                kind = words >> 28
-                is_th = kind == 0x8
-                th = (words & 0x0FFFFFFF).astype(np.int64)
-                # time-high in force at every word: the last TIME_HIGH at or before it.
-                idx = np.where(is_th, np.arange(words.size), -1)
-                np.maximum.accumulate(idx, out=idx)
-                th_at = np.where(idx >= 0, th[np.maximum(idx, 0)], time_high)
-                # wrap-around: each decrease of time-high adds 2^28 (of the high part).
-                seq = np.concatenate([[time_high], th[is_th]])
-                dec = np.cumsum(np.diff(seq) < 0)
-                wrap_at = np.where(idx >= 0, dec[np.maximum(np.cumsum(is_th) - 1, 0)], 0) + wraps
-                if is_th.any():
-                    time_high, wraps = int(th[is_th][-1]), wraps + int(dec[-1])
-                cd = (kind == 0x0) | (kind == 0x1)
-                w = words[cd]
-                t = ((th_at[cd] + (wrap_at[cd] << 28)) << 6) | ((w >> 22) & 0x3F).astype(np.int64)
-                yield ((w >> 11) & 0x7FF).astype(np.int32), (w & 0x7FF).astype(np.int32), t, (kind[cd]).astype(np.uint8)
-
-
 # --------------------------------------------------------------------------- text
 
 
@@ -568,7 +481,7 @@ _SOURCES = {
     "npy": NpySource,
     "hdf5": Hdf5Source,
     "aedat4": Aedat4Source,
-    "evt2": Evt2Source,
+    "evt2": "eventgem_jax.events.evt2:Evt2Source",
     "evt3": "eventgem_jax.events.evt3:Evt3Source",
     "rosbag": "eventgem_jax.events.bags:BagSource",
     "text": TextSource,

@@ -104,7 +104,7 @@ def _write_npz(chunks, tmp, hw, spill_dir):
             np.lib.format.write_array(out, np.asarray(hw, np.int64))
 
 
-def _write_hdf5(chunks, tmp, hw, t_unit):
+def _write_hdf5(chunks, tmp, hw, t_unit, label):
     with h5py.File(tmp, "w") as h5:
         g = h5.create_group("events")
         g.attrs["height"], g.attrs["width"] = int(hw[0]), int(hw[1])
@@ -115,7 +115,8 @@ def _write_hdf5(chunks, tmp, hw, t_unit):
         n = 0
         for c in chunks:
             if (c.t < 0).any():
-                raise EventGemError("negative timestamps cannot be written as HDF5 uint64 times")
+                raise EventGemError(f"{label}: negative timestamps cannot be written as HDF5 uint64 times "
+                                    f"(write .npz, whose t is int64)")
             m = n + len(c)
             for k in ("x", "y", "t", "p"):
                 ds[k].resize((m,))
@@ -151,7 +152,7 @@ def convert(source, out_path, *, t_start_us=None, t_end_us=None, t_unit="ns", ch
             with tempfile.TemporaryDirectory(prefix=".convert.", dir=parent) as spill:
                 atomic_write_file(out_path, lambda tmp: _write_npz(chunks, tmp, hw, spill), suffix=".npz")
         else:
-            atomic_write_file(out_path, lambda tmp: _write_hdf5(chunks, tmp, hw, t_unit), suffix=ext)
+            atomic_write_file(out_path, lambda tmp: _write_hdf5(chunks, tmp, hw, t_unit, out_path), suffix=ext)
     except OSError as exc:
         raise EventGemError(f"{out_path}: cannot write ({exc.strerror or exc})") from None
     finally:

@@ -180,3 +180,48 @@ def test_info_lists_a_bags_topics(tmp_path, capsys):
     assert f"/dvs/events  dvs_msgs/msg/EventArray  {n_msgs} messages  500 events  sensor 346x260" in out
     assert f"time {ev['t'][0] / 1e6:.6f} s .. {ev['t'][-1] / 1e6:.6f} s" in out
     assert "/rosout_like  std_msgs/msg/String" in out and "/dvs_right/events" in out
+
+
+@pytest.mark.slow
+def test_brisbane_release_bags_give_the_same_similarity_as_their_hdf5_conversion(tmp_path, capsys):
+    """--dataset brisbane on the release as published (dvs_vpr_<date>.bag with dvs_msgs on
+    /dvs/events, the release's NMEA names) against the Event-LAB layout written by `eventgem
+    convert` from those bags: the same windows, ground truth and similarity."""
+    import json
+    import shutil
+
+    from conftest import shared_path
+
+    from eventgem_jax.evaluation.datasets import BRISBANE_OFFSETS_S, BRISBANE_STEMS, open_traverse
+
+    release, eventlab = tmp_path / "release", tmp_path / "eventlab"
+    nmea = {"sunset1": "20200421_170039-sunset1_concat.nmea", "sunset2": "20200422_172431-sunset2_concat.nmea"}
+    for i, name in enumerate(("sunset1", "sunset2")):
+        ev = events(4000, seed=20 + i, t0=int(BRISBANE_OFFSETS_S[name] * 1e6) + 1000, span=1_000_000)
+        release.mkdir(exist_ok=True)
+        bag = release / f"{BRISBANE_STEMS[name]}.bag"
+        write_array_bag(bag, ev, seed=i)
+        shutil.copy(shared_path("data", "brisbane_gps", f"{name}.nmea"), release / nmea[name])
+        (eventlab / name).mkdir(parents=True)
+        assert main(["convert", str(bag), str(eventlab / name / f"{name}.hdf5"), "--quiet"]) == 0
+        shutil.copy(shared_path("data", "brisbane_gps", f"{name}.nmea"), eventlab / name / f"{name}_ground_truth.nmea")
+    tr = open_traverse("brisbane", release, "sunset1")
+    assert tr.events_path.suffix == ".bag" and tr.time_unit == "us" and tr.offset_s == BRISBANE_OFFSETS_S["sunset1"]
+    assert open_traverse("brisbane", eventlab, "sunset1").time_unit == "ns"
+
+    def evaluate(root):
+        out = tmp_path / f"out_{root.name}"
+        argv = ["evaluate", "--dataset", "brisbane", "--data-root", str(root), "--reference", "sunset2", "--query",
+                "sunset1", "--method", "sad", "--window-ms", "100", "--out", str(out), "--quiet"]
+        assert main(argv) == 0, capsys.readouterr().err
+        doc = json.loads((out / "results.json").read_text())
+        return doc, np.load(out / "sunset1" / "similarity_sad.npy"), np.load(out / "sunset1" / "gt.npy")
+
+    (doc_b, sim_b, gt_b), (doc_h, sim_h, gt_h) = evaluate(release), evaluate(eventlab)
+    # events over [offset + 1 ms, offset + 1.001 s): floor(span / 100 ms) windows from the offset
+    n = doc_b["reference"]["windows"]
+    assert n == doc_h["reference"]["windows"] == doc_b["queries"]["sunset1"]["traverse"]["windows"] in (9, 10)
+    assert sim_b.shape == (n, n) and np.ptp(sim_b) > 0
+    np.testing.assert_array_equal(sim_b, sim_h)
+    np.testing.assert_array_equal(gt_b, gt_h)
+    assert doc_b["queries"]["sunset1"]["ground_truth"] == doc_h["queries"]["sunset1"]["ground_truth"]

@@ -52,7 +52,14 @@ _MAX_TIME_BASE = ((1 << 12) - 1) << 12
 _LOOP_THRESHOLD = 10 << 12
 _UNDEFINED = np.zeros(16, bool)
 _UNDEFINED[[0x1, 0x9, 0xB, 0xC, 0xD]] = True
-_BIT = np.arange(12, dtype=np.uint16)
+_UNDEFINED_BITS = sum(1 << int(k) for k in np.flatnonzero(_UNDEFINED))
+# _BITPOS[m * 12 + k]: the bit position of the k-th set bit of the 12-bit mask m
+_BITS = (np.arange(4096)[:, None] >> np.arange(12)) & 1
+_rows, _cols = np.nonzero(_BITS)
+_BITPOS = np.zeros((4096, 12), np.int32)
+_BITPOS[_rows, np.cumsum(_BITS, axis=1)[_rows, _cols] - 1] = _cols
+_BITPOS = _BITPOS.ravel()
+del _BITS, _rows, _cols
 TRIGGER_DTYPE = np.dtype([("t", "<i8"), ("id", "u1"), ("value", "u1")])
 
 
@@ -99,12 +106,47 @@ class Evt3Decoder:
         words = np.asarray(words, dtype=np.uint16)
         typ = words >> 12
         bad_at = None
-        if np.bincount(typ, minlength=16)[_UNDEFINED].any():
+        # the set of word types present, one bit each: two passes instead of a histogram
+        if words.size and int(np.bitwise_or.reduce(np.left_shift(np.uint16(1), typ))) & _UNDEFINED_BITS:
             bad_at = int(np.argmax(_UNDEFINED[typ]))
             words, typ = words[:bad_at], typ[:bad_at]
         out = self._decode(words, typ)
         self.words += words.size
         return out, bad_at
+
+    def _times(self, d, typ, is_time):
+        """The time in force after each time setter (TIME_HIGH sets the base, unwrapped, and the
+        time to it; TIME_LOW the time to the base + its low bits), the carried time first."""
+        ts_idx = np.flatnonzero(is_time)
+        ts_th = typ[ts_idx] == 0x8
+        raw_th = d[ts_idx[ts_th]].astype(np.int64) << 12
+        first = self.raw_base if self.seen_th else (raw_th[0] if raw_th.size else 0)
+        prev = np.concatenate([[first], raw_th[:-1]])
+        loops = self.loops + np.cumsum((prev - raw_th) >= _MAX_TIME_BASE - _LOOP_THRESHOLD)
+        th_base = np.concatenate([[self.base], raw_th + loops * TIME_LOOP_US])
+        base_at = th_base[np.cumsum(ts_th)]
+        ts_val = np.concatenate([[self.time], np.where(ts_th, base_at, base_at + d[ts_idx])])
+        if raw_th.size:
+            self.raw_base, self.loops, self.seen_th = int(raw_th[-1]), int(loops[-1]), True
+            self.base = int(th_base[-1])
+        self.time = int(ts_val[-1])
+        return ts_val
+
+    def _vectors(self, d, typ, is_vec):
+        """Base x and polarity of each vector word: the last VECT_BASE_X's, its x advanced by the
+        12s and 8s of the vector words since."""
+        vb_pos = np.flatnonzero(typ == 0x3)
+        vb_vals = d[vb_pos]
+        vw = np.flatnonzero(is_vec)
+        cum = np.concatenate([[0], np.cumsum(np.where(typ[vw] == 0x4, 12, 8))])  # increments before word j
+        kv = np.searchsorted(vb_pos, vw, side="right")       # 1 + its VECT_BASE_X among vb_pos, 0: carried
+        bx0 = np.concatenate([[self.bx], vb_vals & 0x7FF])
+        vp_vals = np.concatenate([[self.vp], vb_vals >> 11])
+        cum_at_vb = np.concatenate([[0], cum[np.searchsorted(vw, vb_pos)]])
+        bx_v = bx0[kv] + cum[:-1] - cum_at_vb[kv]
+        k = vb_pos.size
+        self.bx, self.vp = int(bx0[k] + cum[-1] - cum_at_vb[k]), int(vp_vals[k])
+        return bx_v, vp_vals[kv]
 
     def _decode(self, words, typ):
         # Every value in force at a word (y, time, base x, vector polarity) is the value of the
@@ -119,48 +161,13 @@ class Evt3Decoder:
         if not words.size:
             return _empty()
         d = words & np.uint16(0x0FFF)
-        is_th, is_tl = typ == 0x8, typ == 0x6
-        is_time = is_th | is_tl
-
-        # time setters, in order: a TIME_HIGH sets the base (unwrapped) and the time to it; a
-        # TIME_LOW sets the time to the base in force + its low bits.
-        ts_idx = np.flatnonzero(is_time)
-        ts_th = is_th[ts_idx]
-        raw_th = d[ts_idx[ts_th]].astype(np.int64) << 12
-        first = self.raw_base if self.seen_th else (raw_th[0] if raw_th.size else 0)
-        prev = np.concatenate([[first], raw_th[:-1]])
-        loops = self.loops + np.cumsum((prev - raw_th) >= _MAX_TIME_BASE - _LOOP_THRESHOLD)
-        th_base = np.concatenate([[self.base], raw_th + loops * TIME_LOOP_US])
-        base_at = th_base[np.cumsum(ts_th)]
-        ts_val = np.concatenate([[self.time], np.where(ts_th, base_at, base_at + d[ts_idx])])
-
-        is_y, is_vb = typ == 0x0, typ == 0x3
-        is_x, is_v12, is_v8 = typ == 0x2, typ == 0x4, typ == 0x5
-        is_vec = is_v12 | is_v8
-        wi = np.flatnonzero(is_x | is_vec)                   # the words that carry events
+        is_time, is_y = (typ == 0x8) | (typ == 0x6), typ == 0x0
+        is_vec = (typ - np.uint16(4)) < 2                    # VECT_12, VECT_8 (uint16 wraps below 4)
+        ts_val = self._times(d, typ, is_time)
+        bx_v, vp_v = self._vectors(d, typ, is_vec)
+        y_vals = np.concatenate([[self.y], d[is_y] & 0x7FF]).astype(np.int32)
+        self.y = int(y_vals[-1])
         k_time, k_y = _last(is_time), _last(is_y)
-        y_vals = np.concatenate([[self.y], d[is_y] & 0x7FF])
-        vb_pos = np.flatnonzero(is_vb)
-        vb_vals = d[vb_pos]
-        vp_vals = np.concatenate([[self.vp], vb_vals >> 11])
-        # base x of each vector word: the last VECT_BASE_X + the 12s and 8s of the vector words since.
-        vw = np.flatnonzero(is_vec)
-        inc = np.where(is_v12[vw], 12, 8)
-        cum = np.concatenate([[0], np.cumsum(inc)])          # increments before vector word j
-        k_vb = _last(is_vb)
-        kv = k_vb[vw]
-        bx0 = np.concatenate([[self.bx], vb_vals & 0x7FF])
-        cum_at_vb = np.concatenate([[0], cum[np.searchsorted(vw, vb_pos)]])
-        bx_v = bx0[kv] + cum[:-1] - cum_at_vb[kv]
-
-        # new state
-        if raw_th.size:
-            self.raw_base, self.loops, self.seen_th = int(raw_th[-1]), int(loops[-1]), True
-        self.base, self.time = int(th_base[-1]) if raw_th.size else self.base, int(ts_val[-1])
-        self.y, self.vp = int(y_vals[-1]), int(vp_vals[-1])
-        k_last = int(k_vb[-1])
-        self.bx = int(bx0[k_last] + cum[-1] - cum_at_vb[k_last])
-
         is_trig = typ == 0xA
         if is_trig.any():
             ti = np.flatnonzero(is_trig)
@@ -169,32 +176,32 @@ class Evt3Decoder:
                 tr = np.zeros(ti.size, TRIGGER_DTYPE)
                 tr["t"], tr["id"], tr["value"] = ts_val[k_time[ti]], (d[ti] >> 8) & 0xF, d[ti] & 1
                 self._trig.append(tr)
-
-        # events: one per EVT_ADDR_X, one per set mask bit of a vector word, in stream order.
+        wi = np.flatnonzero((typ == 0x2) | is_vec)            # the words that carry events
         if not wi.size:
             return _empty()
-        dw = d[wi]
-        single = is_x[wi]
-        mask = np.where(single, np.uint16(1), np.where(is_v12[wi], dw, dw & np.uint16(0xFF)))
+        return self._events(d[wi], typ[wi] == 0x2, typ[wi] == 0x4, bx_v, vp_v, y_vals[k_y[wi]], ts_val[k_time[wi]])
+
+    def _events(self, dw, single, v12, bx_v, vp_v, yw, tw):
+        """One event per EVT_ADDR_X, one per set mask bit of a vector word (at base x + the
+        bit), in stream order, from the event words' payloads and the values in force there."""
+        xw = (dw & 0x7FF).astype(np.int32)
+        pw = (dw >> 11).astype(np.uint8)
+        mask = np.where(single, np.uint16(1), np.where(v12, dw, dw & np.uint16(0xFF)))
+        vsel = ~single
+        xw[vsel], pw[vsel] = bx_v, vp_v
         counts = np.bitwise_count(mask)
+        if (counts == 1).all():                              # one event per word: no expansion
+            self.events += counts.size
+            return xw + _BITPOS[mask.astype(np.int32) * 12], yw, tw, pw  # a one-bit vector: its bit
         start = np.cumsum(counts, dtype=np.int64) - counts
         total = int(start[-1] + counts[-1])
-        x = np.empty(total, np.int32)
-        p = np.empty(total, np.uint8)
-        x[start[single]] = dw[single] & 0x7FF
-        p[start[single]] = dw[single] >> 11
-        if vw.size:
-            vsel = ~single
-            rows, cols = np.nonzero((mask[vsel, None] >> _BIT) & 1)
-            vcounts = counts[vsel]
-            vstart = np.cumsum(vcounts, dtype=np.int64) - vcounts
-            pos = start[vsel][rows] + (np.arange(rows.size) - vstart[rows])
-            x[pos] = bx_v[rows] + cols
-            p[pos] = vp_vals[kv][rows]
-        y = np.repeat(y_vals[k_y[wi]], counts).astype(np.int32)
-        t = np.repeat(ts_val[k_time[wi]], counts)
+        # the word of each event: +1 at each word's first event (words of empty masks share
+        # their successor's start, so the count jumps over them)
+        src = np.cumsum(np.bincount(start[1:], minlength=total + 1)[:total], dtype=np.int32)
+        rank = np.arange(total, dtype=np.int64) - start[src]  # its place among its word's set bits
+        x = xw[src] + _BITPOS[mask[src].astype(np.int64) * 12 + rank]
         self.events += total
-        return x, y, t, p
+        return x, yw[src], tw[src], pw[src]
 
 
 def _empty():

@@ -160,6 +160,32 @@ def test_bad_bags_give_one_line_errors(tmp_path, capsys):
     assert err.count("\n") == 1 and "Traceback" not in err
 
 
+def test_bad_packets_give_one_line_errors(tmp_path):
+    """An evt3 packet with an undefined word type (the events before it are read), a mono
+    packet that is not whole 64-bit words, and a message that does not deserialise."""
+    from bag_writers import TS2
+    from rosbags.rosbag2 import Writer
+
+    good = np.array([0x8001, 0x0010, 0x2005, 0x2006], "<u2").tobytes()
+    write_packet_bag(tmp_path / "e3", [good, np.array([0x2007, 0x9123, 0x2008], "<u2").tobytes()], encoding="evt3")
+    got = []
+    with pytest.raises(EventGemError, match=r"topic /event_camera/events: corrupt EVT 3\.0 packet \(undefined word "
+                       r"type 0x9; the 3 events before it were read\)") as e1:
+        for c in open_events(tmp_path / "e3").chunks(1):
+            got.append(int(c.x[0]))
+    assert got == [5, 6, 7]
+    write_packet_bag(tmp_path / "mono", [b"\x00" * 12], encoding="mono")
+    with pytest.raises(EventGemError, match="a mono packet of 12 bytes") as e2:
+        open_events(tmp_path / "mono")
+    with Writer(tmp_path / "junk", version=9) as w:
+        conn = w.add_connection("/event_camera/events", "event_camera_msgs/msg/EventPacket", typestore=TS2)
+        w.write(conn, 1, b"\x00\x01\x00\x00" + b"\xff" * 9)
+    with pytest.raises(EventGemError, match="corrupt event_camera_msgs/msg/EventPacket message") as e3:
+        open_events(tmp_path / "junk")
+    for e, name in ((e1, "e3"), (e2, "mono"), (e3, "junk")):
+        assert "\n" not in str(e.value) and str(e.value).startswith(str(tmp_path / name))
+
+
 def test_backward_timestamps_are_counted_and_rejected_by_windowing(tmp_path):
     ev = events(1000, seed=7)
     ev["t"][[100, 500, 501]] -= 50_000  # three steps back (events 100, 500)

@@ -215,33 +215,37 @@ class BagSource(EventSource):
         if data.size % 2:
             raise _fail(self.path, f"topic {self.topic}: an evt3 packet of {data.size} bytes (not 16-bit words)")
         out, bad = decoder.decode(data.view("<u2"))
-        if bad is not None:
-            raise _fail(self.path, f"topic {self.topic}: corrupt EVT 3.0 packet (undefined word type "
-                        f"0x{int(data.view('<u2')[bad]) >> 12:X}; the {decoder.events:,} events before it were read)")
+        if bad is not None:  # raised by _raw_chunks once the events before the bad word are out
+            self._cut = _fail(self.path, f"topic {self.topic}: corrupt EVT 3.0 packet (undefined word type "
+                              f"0x{int(data.view('<u2')[bad]) >> 12:X}; the {decoder.events:,} events before "
+                              f"it were read)")
         return msg.height, msg.width, out
 
     def _raw_chunks(self, chunk, start=0):
         start_ns, t_from = (None, None) if not start else divmod(int(start), 1 << 64)
         buf, n, last_t, backward = [], 0, None, 0
         decoder = Evt3Decoder() if self.encoding == "evt3" else None
+        self._cut = None
         for _, _, ev in self._messages(start_ns, decoder):
-            if not len(ev) or not len(ev[2]):
-                continue
-            x, y, t, p = ev
-            if t_from is not None:  # the seek: the first event at or after t_from, then everything
-                i = int(np.argmax(t >= t_from)) if (t >= t_from).any() else len(t)
-                x, y, t, p = x[i:], y[i:], t[i:], p[i:]
-                if not len(t):
-                    continue
-                t_from = None
-            backward += int(np.count_nonzero(np.diff(t) < 0)) + int(last_t is not None and t[0] < last_t)
-            last_t = int(t[-1])
-            buf.append((x, y, t, p))
-            n += len(t)
-            while n >= chunk:
+            if len(ev) and len(ev[2]):
+                x, y, t, p = ev
+                if t_from is not None:  # the seek: the first event at or after t_from, then everything
+                    i = int(np.argmax(t >= t_from)) if (t >= t_from).any() else len(t)
+                    x, y, t, p = x[i:], y[i:], t[i:], p[i:]
+                    t_from = None if len(t) else t_from
+                if len(t):
+                    backward += int(np.count_nonzero(np.diff(t) < 0)) + int(last_t is not None and t[0] < last_t)
+                    last_t = int(t[-1])
+                    buf.append((x, y, t, p))
+                    n += len(t)
+            if n >= chunk or (self._cut is not None and n):
                 cat = [np.concatenate([b[k] for b in buf]) for k in range(4)]
-                yield tuple(a[:chunk] for a in cat)
-                buf, n = [tuple(a[chunk:] for a in cat)], n - chunk
+                whole = n if self._cut is not None else n // chunk * chunk
+                for i in range(0, whole, chunk):
+                    yield tuple(a[i:min(i + chunk, whole)] for a in cat)
+                buf, n = [tuple(a[whole:] for a in cat)], n - whole
+            if self._cut is not None:
+                raise self._cut
         if n:
             yield tuple(np.concatenate([b[k] for b in buf]) for k in range(4))
         if not start:

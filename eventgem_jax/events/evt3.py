@@ -193,13 +193,15 @@ class Evt3Decoder:
         if (counts == 1).all():                              # one event per word: no expansion
             self.events += counts.size
             return xw + _BITPOS[mask.astype(np.int32) * 12], yw, tw, pw  # a one-bit vector: its bit
-        start = np.cumsum(counts, dtype=np.int64) - counts
+        start = np.cumsum(counts, dtype=np.int32) - counts  # int32: a chunk is far below 2^31 events
         total = int(start[-1] + counts[-1])
         # the word of each event: +1 at each word's first event (words of empty masks share
         # their successor's start, so the count jumps over them)
         src = np.cumsum(np.bincount(start[1:], minlength=total + 1)[:total], dtype=np.int32)
-        rank = np.arange(total, dtype=np.int64) - start[src]  # its place among its word's set bits
-        x = xw[src] + _BITPOS[mask[src].astype(np.int64) * 12 + rank]
+        # the table row of each event's mask, plus its place among the set bits of its word
+        row = (mask.astype(np.int32) * 12 - start)[src]
+        row += np.arange(total, dtype=np.int32)
+        x = xw[src] + _BITPOS[row]
         self.events += total
         return x, yw[src], tw[src], pw[src]
 

@@ -1,4 +1,6 @@
-"""Recall@K for place recognition, with the semantics of VPR_Tutorial's ``recallAtK``.
+"""Recall@K for place recognition, with the semantics of VPR_Tutorial's ``recallAtK``, and the
+precision-recall metrics the field reports beside it (AUC-PR, recall at 100 % precision, extended
+precision; :data:`PR_DEFINITIONS`).
 
 Conventions (stated once):
 
@@ -110,3 +112,122 @@ def top_k_indices(similarity, k: int) -> np.ndarray:
     k = min(int(k), sim.shape[0])
     order = np.argsort(-sim, axis=0, kind="stable")
     return order[:k]
+
+
+# --------------------------------------------------------------------------- precision-recall
+
+# The definitions, written once: the README and results.json's notes quote them.
+PR_DEFINITIONS = {
+    "prediction": "each query with at least one true reference contributes one prediction: its best reference "
+                  "(highest similarity; among equals the lower reference index, as Recall@K breaks ties), with "
+                  "that similarity as its confidence; correct when that reference is a true one. Queries without "
+                  "a true reference are left out, as in Recall@K",
+    "curve": "a threshold swept over the distinct confidences, high to low, equal confidences admitted together: "
+             "precision = correct / predicted, recall = correct / (queries with a true reference); at the lowest "
+             "threshold recall = Recall@1",
+    "auc_pr": "sum over the distinct thresholds of (R_n - R_(n-1)) * P_n, from R_0 = 0 (scikit-learn's average "
+              "precision, whose recall divides by the correct predictions instead, times correct / evaluated)",
+    "recall_at_100_precision": "the largest recall at a threshold where precision is 1 (0 if the most confident "
+                               "prediction is wrong)",
+    "extended_precision": "(P_R0 + R_P100) / 2 (Ferrarini et al. 2020, as VPR-Bench defines it): P_R0 the precision "
+                          "at the lowest recall (the highest threshold), R_P100 the recall at 100 % precision",
+    "summary": "summary.METHOD.*_mean: the mean over the queries, as for Recall@K",
+}
+
+
+def best_predictions(similarity, gt, *, chunk: int = 4096) -> dict:
+    """Each evaluated query's best reference, its similarity and whether it is a true one.
+
+    The best reference is the first maximum of the query's column (``np.argmax``): among equal
+    similarities the lower reference index, the tie rule of :func:`recall_at_k`, so ``correct``
+    is exactly the queries counted as hits at K = 1.
+
+    Returns:
+      dict with ``query`` (n,) indices of the queries with a true reference, ``reference`` (n,)
+      their best references, ``confidence`` (n,) float the best similarities, ``correct`` (n,)
+      bool, ``num_queries`` (Q).
+    """
+    sim, g = _check(similarity, gt)
+    cols = np.flatnonzero(g.any(axis=0))
+    if not len(cols):
+        raise EventGemError("no query has a true reference in the ground truth (the traverses do not overlap?)")
+    best = np.empty(len(cols), np.int64)
+    for i in range(0, len(cols), chunk):
+        best[i:i + chunk] = np.argmax(sim[:, cols[i:i + chunk]], axis=0)
+    return {"query": cols, "reference": best, "confidence": sim[best, cols], "correct": g[best, cols],
+            "num_queries": sim.shape[1]}
+
+
+def pr_from_predictions(confidence, correct, num_evaluated: int | None = None) -> dict:
+    """The precision-recall sweep of :data:`PR_DEFINITIONS` over given predictions.
+
+    Args:
+      confidence: (n,) one confidence per prediction (higher = more confident).
+      correct: (n,) bool, the prediction is a true one.
+      num_evaluated: the recall's denominator (default n: every query with a true reference
+        made one prediction).
+
+    Returns:
+      dict with ``auc_pr``, ``recall_at_100_precision``, ``extended_precision``,
+      ``precision_at_lowest_recall`` (floats) and the curve: ``thresholds`` (m,) distinct
+      confidences, high to low, with ``precision`` (m,) and ``recall`` (m,) at each.
+    """
+    conf = np.asarray(confidence)
+    ok = np.asarray(correct, bool)
+    if conf.ndim != 1 or ok.shape != conf.shape or not len(conf):
+        raise EventGemError(f"confidence {conf.shape} and correct {ok.shape} must be the same non-empty (n,) shape")
+    if not np.isfinite(conf).all():
+        raise EventGemError("confidences have NaN or infinite entries")
+    n = len(conf) if num_evaluated is None else int(num_evaluated)
+    if n < len(conf):
+        raise EventGemError(f"{len(conf)} predictions but only {n} evaluated queries")
+    order = np.argsort(-conf, kind="stable")
+    c, k = conf[order], ok[order]
+    last = np.flatnonzero(np.r_[c[1:] != c[:-1], True])  # the last prediction of each group of equal confidence
+    tp = np.cumsum(k)[last]
+    predicted = last + 1
+    precision = tp / predicted
+    recall = tp / n
+    auc = float(np.sum(np.diff(np.r_[0.0, recall]) * precision))
+    perfect = tp == predicted  # a prefix of the sweep: exact integer test, no float comparison
+    r100 = float(recall[perfect].max()) if perfect.any() else 0.0
+    p0 = float(precision[0])
+    return {"auc_pr": auc, "recall_at_100_precision": r100, "extended_precision": (p0 + r100) / 2,
+            "precision_at_lowest_recall": p0, "thresholds": c[last], "precision": precision, "recall": recall}
+
+
+def precision_recall(similarity, gt, *, chunk: int = 4096) -> dict:
+    """AUC-PR, recall at 100 % precision and extended precision of a (R, Q) similarity
+    (:data:`PR_DEFINITIONS`), with the curve and the predictions they were computed from.
+
+    Returns:
+      :func:`pr_from_predictions`'s dict plus ``predictions`` (:func:`best_predictions`),
+      ``num_queries``, ``num_evaluated``, ``num_dropped`` and ``num_correct``.
+    """
+    pred = best_predictions(similarity, gt, chunk=chunk)
+    out = pr_from_predictions(pred["confidence"], pred["correct"])
+    n = len(pred["query"])
+    return {**out, "predictions": pred, "num_queries": pred["num_queries"], "num_evaluated": n,
+            "num_dropped": pred["num_queries"] - n, "num_correct": int(pred["correct"].sum())}
+
+
+# The figures --summary-metric may put on runtime_vs_recall.png and results.md's mean column:
+# name -> (label, key path into results.json's summary.METHOD).
+SUMMARY_METRICS = {
+    "recall@1": ("Recall@1", ("recall_at_mean", "1")),
+    "recall@5": ("Recall@5", ("recall_at_mean", "5")),
+    "recall@10": ("Recall@10", ("recall_at_mean", "10")),
+    "auc_pr": ("AUC-PR", ("auc_pr_mean",)),
+    "recall_at_100_precision": ("R@100%P", ("recall_at_100_precision_mean",)),
+    "extended_precision": ("EP", ("extended_precision_mean",)),
+}
+
+
+def summary_value(summary: dict, metric: str) -> float:
+    """One method's ``summary`` entry (results.json) read at :data:`SUMMARY_METRICS` ``metric``."""
+    if metric not in SUMMARY_METRICS:
+        raise EventGemError(f"unknown summary metric {metric!r}; expected one of {', '.join(SUMMARY_METRICS)}")
+    v = summary
+    for k in SUMMARY_METRICS[metric][1]:
+        v = v[k]
+    return float(v)

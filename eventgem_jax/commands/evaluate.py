@@ -8,10 +8,20 @@ from eventgem_jax.commands import add_distributed_arguments, join_run
 from eventgem_jax.evaluation.methods import METHODS, add_option_arguments, config_from_namespace
 from eventgem_jax.evaluation.reports import OUTPUTS, results_markdown
 from eventgem_jax.evaluation.run import evaluate
+from eventgem_jax.metrics import SUMMARY_METRICS
 
 NAME = "evaluate"
-HELP = "evaluate place recognition: a reference vs one or more query traverses, Recall@1/5/10, Hz, plots"
+HELP = ("evaluate place recognition: a reference vs one or more query traverses, Recall@1/5/10, AUC-PR, "
+        "Hz, plots")
 DESCRIPTION = HELP + """
+
+precision-recall (results.json notes.precision_recall; queries without a true reference left out):
+  each query's best reference (ties to the lower index, as Recall@K) is its prediction, its
+  similarity the confidence; a threshold swept over the distinct confidences gives precision =
+  correct / predicted and recall = correct / queries with a true reference. auc_pr = sum of
+  (R_n - R_n-1) * P_n from R_0 = 0; recall_at_100_precision = the largest recall at precision 1
+  (0 if the most confident prediction is wrong); extended_precision = (P at the lowest recall +
+  R at 100 % precision) / 2 (VPR-Bench). The summary averages each over the queries.
 
 datasets (--dataset):
   brisbane   Brisbane-Event-VPR (ROOT/NAME/NAME.hdf5 + NAME_ground_truth.nmea + NAME_hot_pixels.txt,
@@ -93,6 +103,17 @@ def add_arguments(p) -> None:
     p.add_argument("--devices", default="all", metavar="all|N",
                    help="shard each batch's windows over all (default) or the first N devices (a 1-D mesh); "
                         "a recurrent depth model runs on one device")
+    g = p.add_argument_group("per-query outputs")
+    g.add_argument("--save-top", type=int, default=10, metavar="N",
+                   help="QUERY/predictions_METHOD.csv lists each query's N best references (default 10)")
+    g.add_argument("--save-wrong-only", action="store_true",
+                   help="predictions_METHOD.csv keeps only the evaluated queries whose top-1 is wrong")
+    g.add_argument("--save-descriptors", action="store_true",
+                   help="save each traverse's global descriptors (float32, L2-normalised, one row per window, with "
+                        "the window times) as .npz beside the results; methods without one say so in results.json")
+    g.add_argument("--summary-metric", choices=tuple(SUMMARY_METRICS), default="recall@1",
+                   help="the mean over the queries that runtime_vs_recall.png plots and results.md's mean column "
+                        "shows (default recall@1; auc_pr for AUC-PR)")
     p.add_argument("--cache", default=None, metavar="DIR",
                    help="feature cache folder (default $EVENTGEM_CACHE, else ~/.cache/eventgem-jax/features)")
     p.add_argument("--no-cache", action="store_true", help="neither read nor write the feature cache")

@@ -52,6 +52,10 @@ class EvalConfig:
     seed: int = 0
     batch_size: int = 64
     latency_windows: int = 10
+    save_top: int = 10
+    save_wrong_only: bool = False
+    save_descriptors: bool = False
+    summary_metric: str = "recall@1"
     devices: str = "all"
     cache: str | None = None
     no_cache: bool = False
@@ -242,6 +246,11 @@ class MethodResult:
     latency: what the method's batch-1 latency path (:class:`eventgem_jax.evaluation.latency_path.LatencyPath`)
       needs that the feature cache does not hold (e.g. the reference descriptors, a trained LENS
       model); not saved.
+    descriptors: optional global descriptors of both sides, for ``--save-descriptors``:
+      ``{"kind": a name shared by the methods computing the same ones (e.g. "ecdpt-gem"),
+      "reference": (R, D), "query": (Q, D), optionally "reference_valid" / "query_valid" (n,)
+      bool}`` (:mod:`eventgem_jax.evaluation.predictions` normalises and saves them); empty:
+      the method has no global descriptor.
     """
 
     similarity: np.ndarray
@@ -255,6 +264,7 @@ class MethodResult:
     excluded_queries: tuple = ()
     recall_on: tuple | None = None
     latency: dict = dataclasses.field(default_factory=dict)
+    descriptors: dict = dataclasses.field(default_factory=dict)
 
 
 def needs_events(ctx, name):

@@ -2,8 +2,9 @@
 
 * :func:`plot_distance_matrix`: one method's refs x queries distance with the ground truth.
 * :func:`plot_recall_curves`: Recall@K against K for every method, one panel per query.
-* :func:`plot_runtime_vs_recall`: per-query Hz (log) against R@1 averaged over the queries (the
-  paper's runtime figure).
+* :func:`plot_runtime_vs_recall`: per-query Hz (log) against R@1 (or ``--summary-metric``)
+  averaged over the queries (the paper's runtime figure).
+* :func:`plot_pr_curves`: every method's precision-recall curve, one panel per query.
 * :func:`plot_keypoint_matches`: example query / top-1 reference pairs with the keypoint re-rank's
   ratio-test matches drawn, RANSAC inliers green, outliers red.
 * :func:`plot_depth_examples`: example pairs' depth maps and the 28x28 thumbnails SSIM compares.
@@ -29,6 +30,7 @@ import numpy as np
 
 from eventgem_jax.errors import EventGemError
 from eventgem_jax.frames.build import KEYPOINT_SPEC, frame_offset, frames_at
+from eventgem_jax.metrics import SUMMARY_METRICS, summary_value
 from eventgem_jax.pipeline.runners import keypoint_pair
 from eventgem_jax.rerank import fusion as RR
 
@@ -38,6 +40,7 @@ __all__ = [
     "plot_depth_examples",
     "plot_distance_matrix",
     "plot_keypoint_matches",
+    "plot_pr_curves",
     "plot_recall_curves",
     "plot_runtime_vs_recall",
     "runtime_points",
@@ -110,10 +113,16 @@ def plot_recall_curves(path, doc) -> None:
     _save(fig, path)
 
 
+def _summary_metric(doc) -> str:
+    return doc.get("config", {}).get("summary_metric", "recall@1")
+
+
 def runtime_points(doc) -> tuple[list[tuple[str, float, float, bool]], list[str]]:
     """The runtime figure's points: ``(method, Hz, mean R@1 over the queries, latency?)`` and the
     methods without any rate. Hz is the latency Hz (batch 1, the paper's measure) where it was
-    measured, else the mean batched Hz (``latency?`` False)."""
+    measured, else the mean batched Hz (``latency?`` False). ``doc["config"]["summary_metric"]``
+    (:data:`~eventgem_jax.evaluation.metrics.SUMMARY_METRICS`) puts another mean in R@1's place."""
+    metric = _summary_metric(doc)
     placed, missing = [], []
     for name, r in doc["summary"].items():
         lat, bat = r.get("hz_latency"), r.get("hz_batched_mean")
@@ -121,13 +130,13 @@ def runtime_points(doc) -> tuple[list[tuple[str, float, float, bool]], list[str]
         if hz is None or not np.isfinite(hz) or hz <= 0:
             missing.append(name)
             continue
-        placed.append((name, float(hz), float(r["recall_at_mean"]["1"]), is_lat))
+        placed.append((name, float(hz), summary_value(r, metric), is_lat))
     return placed, missing
 
 
 def plot_runtime_vs_recall(path, doc) -> list[str]:
-    """The paper's runtime figure: per-query Hz (log x) against Recall@1 averaged over the
-    queries, one labelled point per method (:func:`runtime_points`; hollow: batched Hz, no
+    """The paper's runtime figure: per-query Hz (log x) against Recall@1 (or the summary metric)
+    averaged over the queries, one labelled point per method (:func:`runtime_points`; hollow: batched Hz, no
     latency measured). Methods without a rate are named in a note; returns their names."""
     plt = _pyplot()
     fig, ax = plt.subplots(figsize=(5.5, 4))
@@ -145,15 +154,38 @@ def plot_runtime_vs_recall(path, doc) -> list[str]:
         ax.set_xlim(lo / 3, hi * 3)
     ax.set_ylim(0, 1.1)
     ax.set_xlabel("per-query Hz (latency, batch 1; log scale)")
-    ax.set_ylabel(f"Recall@1, mean over {len(doc['queries'])} queries")
+    label = SUMMARY_METRICS[_summary_metric(doc)][0]
+    ax.set_ylabel(f"{label}, mean over {len(doc['queries'])} queries")
     ax.grid(alpha=0.3, which="both")
-    ax.set_title("runtime against Recall@1")
+    ax.set_title(f"runtime against {label}")
     if missing:
         ax.text(0.02, 0.02, "no rate measured, not shown: " + ", ".join(missing), transform=ax.transAxes,
                 fontsize=7, color="0.3", va="bottom")
     fig.tight_layout()
     _save(fig, path)
     return missing
+
+
+def plot_pr_curves(path, curves: dict) -> None:
+    """Precision against recall, one panel per query, every method a line with its AUC-PR in the
+    legend. ``curves``: ``{query: {method: dict with recall, precision (m,) and auc_pr}}``
+    (:func:`~eventgem_jax.evaluation.metrics.precision_recall`). Drawn as the step function whose
+    area is the AUC: precision P_n from R_(n-1) to R_n, starting at recall 0."""
+    plt = _pyplot()
+    fig, axes = plt.subplots(1, len(curves), figsize=(4.6 * len(curves), 3.8), squeeze=False)
+    for ax, (q, methods) in zip(axes[0], curves.items()):
+        for name, c in methods.items():
+            r, p = np.asarray(c["recall"]), np.asarray(c["precision"])
+            ax.plot(np.r_[0.0, r], np.r_[p[:1], p], drawstyle="steps-pre", label=f"{name} (AUC {c['auc_pr']:.3f})")
+        ax.set_xlim(0, 1.02)
+        ax.set_ylim(0, 1.02)
+        ax.set_xlabel("recall")
+        ax.set_ylabel("precision")
+        ax.set_title(f"query {q}", fontsize=9)
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7, loc="best")
+    fig.tight_layout()
+    _save(fig, path)
 
 
 # --------------------------------------------------------------------------- examples

@@ -25,8 +25,10 @@ from eventgem_jax.evaluation.context import EvalConfig, EvalContext, RunContext,
 from eventgem_jax.evaluation.groundtruth import canonical_rule, check_overlap
 from eventgem_jax.evaluation.latency import measure_latency
 from eventgem_jax.evaluation.methods import METHODS, get, method_models, option_groups
+from eventgem_jax.evaluation.predictions import NOTES as PREDICTION_NOTES
+from eventgem_jax.evaluation.predictions import traverse_positions
 from eventgem_jax.evaluation.reports import write_outputs
-from eventgem_jax.metrics import recall_at_k
+from eventgem_jax.metrics import PR_DEFINITIONS, SUMMARY_METRICS, precision_recall, recall_at_k
 from eventgem_jax.pipeline.feature_cache import default_root
 from eventgem_jax.pipeline.runners import stage_stats, weights_dirs
 from eventgem_jax.provenance import EVALUATION_LIBRARIES, versions
@@ -42,6 +44,11 @@ def check_config(cfg: EvalConfig) -> None:
             raise EventGemError(f"{name} must be positive, got {v}")
     if cfg.max_windows is not None and cfg.max_windows <= 0:
         raise EventGemError(f"--max-windows must be positive, got {cfg.max_windows}")
+    if cfg.save_top < 1:
+        raise EventGemError(f"--save-top must be positive, got {cfg.save_top}")
+    if cfg.summary_metric not in SUMMARY_METRICS:
+        raise EventGemError(f"unknown --summary-metric {cfg.summary_metric!r}; expected one of "
+                            f"{', '.join(SUMMARY_METRICS)}")
     if cfg.latency_windows < 0:
         raise EventGemError(f"--latency-windows must be >= 0, got {cfg.latency_windows}")
     if str(cfg.devices) != "all" and not (str(cfg.devices).isdigit() and int(cfg.devices) > 0):
@@ -136,7 +143,7 @@ def run_context(cfg: EvalConfig) -> RunContext:
                       cluster=cluster)
 
 
-def _method_record(res, rec, n_qry: int, wall: float, settings: dict) -> dict:
+def _method_record(res, rec, pr, n_qry: int, wall: float, settings: dict) -> dict:
     qstages = res.query_stages or tuple(res.stages)
     q_seconds = sum(res.stages[s] for s in qstages if s in res.stages)
     # hz_batched: offline throughput, query windows per second of the stages that scale with the
@@ -149,6 +156,7 @@ def _method_record(res, rec, n_qry: int, wall: float, settings: dict) -> dict:
         "ties_at_k": {str(k): rec["ties_at_k"][k] for k in (1, 5, 10)},
         "num_queries": rec["num_queries"], "num_evaluated": rec["num_evaluated"],
         "num_dropped": rec["num_dropped"],
+        **{k: pr[k] for k in ("auc_pr", "recall_at_100_precision", "extended_precision", "precision_at_lowest_recall")},
         "hz_batched": (n_qry / q_seconds) if q_seconds > 0 else None,
         "stages": {k: {**stage_stats(v, res.per_window.get(k)), "per_query_ms": 1000 * v / n_qry}
                    for k, v in res.stages.items()},
@@ -176,7 +184,8 @@ def _side(cfg: EvalConfig, t, window_us: int) -> TraverseData:
 def _run_query(cfg: EvalConfig, run: RunContext, ref, qry, window_us: int, frames_gt) -> dict:
     """Every method on one query: its records, matrices, examples, ground truth and contexts."""
     records, matrices, examples, contexts = {}, {}, {}, {}
-    gt = gt_info = None
+    curves, scored_on, descriptors = {}, {}, {}
+    gt = gt_info = positions = None
     for name in dict.fromkeys(cfg.method):
         method = get(name)
         ctx = EvalContext(reference=_side(cfg, ref, window_us), query=_side(cfg, qry, window_us), config=cfg, run=run,
@@ -194,6 +203,7 @@ def _run_query(cfg: EvalConfig, run: RunContext, ref, qry, window_us: int, frame
             r0 = int(ctx.reference.t_start_us[0]) if ctx.reference.t_start_us is not None and n_ref else 0
             q0 = int(ctx.query.t_start_us[0]) if ctx.query.t_start_us is not None and n_qry else 0
             gt, gt_info = ground_truth(cfg, ref, qry, n_ref, n_qry, r0, q0, frames_gt)
+            positions = traverse_positions(cfg, ref, qry, n_ref, n_qry, r0, q0)
         elif gt.shape != sim.shape:
             raise EventGemError(f"method {name} evaluated {sim.shape} windows but an earlier method {gt.shape}")
         s_eval, scored, scored_info = sim, gt, None
@@ -206,8 +216,11 @@ def _run_query(cfg: EvalConfig, run: RunContext, ref, qry, window_us: int, frame
         if res.excluded_queries and s_eval is sim:
             keep[list(res.excluded_queries)] = False
         settings = {cls.GROUP: ctx.options(cls).settings() for cls in method.options}
-        records[name] = _method_record(res, recall_at_k(s_eval[:, keep], scored[:, keep], ks=CURVE_KS), n_qry, wall,
-                                       settings)
+        curves[name] = pr = precision_recall(s_eval[:, keep], scored[:, keep])
+        records[name] = _method_record(res, recall_at_k(s_eval[:, keep], scored[:, keep], ks=CURVE_KS), pr, n_qry,
+                                       wall, settings)
+        scored_on[name] = (s_eval, scored, keep)
+        descriptors[name] = res.descriptors and {**res.descriptors, "sides": (ctx.reference, ctx.query)}
         if scored_info is not None:
             records[name]["ground_truth"] = scored_info
         if not keep.all():
@@ -218,17 +231,22 @@ def _run_query(cfg: EvalConfig, run: RunContext, ref, qry, window_us: int, frame
         matrices[name] = (sim, res.matrices)
         examples[name] = (sim, res.examples)
         contexts[name] = (ctx, res)
-    return dict(records=records, matrices=matrices, examples=examples, gt=gt, gt_info=gt_info, contexts=contexts)
+    return dict(records=records, matrices=matrices, examples=examples, gt=gt, gt_info=gt_info, contexts=contexts,
+                curves=curves, scored=scored_on, descriptors=descriptors, positions=positions,
+                windows=next(iter(contexts.values()))[0].query)
 
 
 def summarise(doc: dict) -> dict:
-    """Per method over the queries: mean Recall@1/5/10, mean batched Hz and the latency Hz."""
+    """Per method over the queries: mean Recall@1/5/10, AUC-PR, recall at 100 % precision and
+    extended precision, mean batched Hz and the latency Hz."""
     out = {}
     for name in doc["config"]["method"]:
         recs = [q["methods"][name] for q in doc["queries"].values() if name in q["methods"]]
         hz = [r["hz_batched"] for r in recs if r["hz_batched"]]
         lat = doc["latency"].get(name) or {}
         out[name] = {"recall_at_mean": {k: float(np.mean([r["recall_at"][k] for r in recs])) for k in ("1", "5", "10")},
+                     **{f"{k}_mean": float(np.mean([r[k] for r in recs]))
+                        for k in ("auc_pr", "recall_at_100_precision", "extended_precision")},
                      "hz_batched_mean": float(np.mean(hz)) if hz else None, "hz_latency": lat.get("hz")}
     return out
 
@@ -261,6 +279,9 @@ def evaluate(cfg: EvalConfig) -> dict:
         "ground_truth_rule": next(iter(per_query.values()))["gt_info"].get("rule"),
         "recall_tie_rule": "stable descending sort: among equal similarities the lower reference index ranks first",
         "similarity_convention": "refs x queries, higher = more similar",
+        "notes": {"precision_recall": PR_DEFINITIONS, **PREDICTION_NOTES,
+                  "summary_metric": f"runtime_vs_recall.png and results.md's mean column: "
+                                    f"{SUMMARY_METRICS[cfg.summary_metric][0]} (--summary-metric)"},
         "hz": {"latency": "the paper's Hz: one query window at a time (batch 1, compiled once), its events in "
                           "memory read once and shared by the stages, timed end to end to the final ranking "
                           "(the file read excluded), on a sample of query windows (latency.METHOD)",
@@ -288,7 +309,8 @@ def evaluate(cfg: EvalConfig) -> dict:
                   for q in queries}}
     distributed.barrier("evaluate: every process done")  # outputs only once all of them have finished
     if cluster.writer:
-        write_outputs(out, doc, {name: {k: r[k] for k in ("gt", "matrices", "examples")}
+        write_outputs(out, doc, {name: {k: r[k] for k in ("gt", "matrices", "examples", "curves", "scored",
+                                                          "descriptors", "positions", "windows")}
                                  for name, r in per_query.items()},
                       overwrite=cfg.overwrite, sources=sources, progress=not cfg.quiet)
     return doc

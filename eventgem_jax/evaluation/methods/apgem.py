@@ -37,7 +37,8 @@ def compute(ctx: EvalContext) -> MethodResult:
             "images": "each at its own size (no resize), gray replicated to RGB, alpha dropped",
             "stages_are": "query side only"}
     return MethodResult(sim, query.totals(), per_window=dict(query.per_window), info=info,
-                        latency={"reference": descs[0]})
+                        latency={"reference": descs[0]},
+                        descriptors={"kind": "apgem", "reference": descs[0], "query": descs[1]})
 
 
 def latency(ctx: EvalContext, res: MethodResult) -> LatencyPath:

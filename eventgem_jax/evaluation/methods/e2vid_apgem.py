@@ -41,7 +41,8 @@ def compute(ctx: EvalContext) -> MethodResult:
             "stages_are": "query side only"}
     feats = {k: ctx.run.feature_report[k] for k in ("reference/e2vid-apgem", "query/e2vid-apgem")}
     return MethodResult(sim, query.totals(), per_window=dict(query.per_window), features=feats, info=info,
-                        latency={"reference": ref})
+                        latency={"reference": ref},
+                        descriptors={"kind": "e2vid-apgem", "reference": ref, "query": qry})
 
 
 def latency(ctx: EvalContext, res: MethodResult) -> LatencyPath:

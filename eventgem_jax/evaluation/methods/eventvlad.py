@@ -64,7 +64,9 @@ def compute(ctx: EvalContext) -> MethodResult:
     feats = {k: ctx.run.feature_report[k] for k in ("reference/eventvlad", "query/eventvlad")}
     return MethodResult(sim, timer.totals(), per_window=dict(timer.per_window), features=feats, info=info,
                         excluded_queries=excluded,
-                        latency={"reference": ref["descriptors"], "reference_valid": ref["valid"]})
+                        latency={"reference": ref["descriptors"], "reference_valid": ref["valid"]},
+                        descriptors={"kind": "eventvlad", "reference": ref["descriptors"], "query": qry["descriptors"],
+                                     "reference_valid": ref["valid"], "query_valid": qry["valid"]})
 
 
 def latency(ctx: EvalContext, res: MethodResult) -> LatencyPath:

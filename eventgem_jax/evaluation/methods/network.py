@@ -238,7 +238,8 @@ def chain_compute(name: str):
             examples = {"depth": dp}
         elif chain.keypoints:
             examples = {"keypoints": dict(sim=sim, **kp, config=cfg)}
-        return q.result(final, matrices=extra, info=info, examples=examples)
+        return q.result(final, matrices=extra, info=info, examples=examples,
+                        descriptors={"kind": "ecdpt-gem", "reference": ref, "query": qry})
 
     return compute
 

@@ -69,7 +69,8 @@ def _compute(base):
                             info=info, per_window=per_window, features=feats,
                             recall_on=res.recall_on if res.recall_on and res.recall_on[0] is None else None,
                             examples={"keypoints": dict(sim=sim, kp_ref=kr, kp_qry=kq, config=cfg)},
-                            excluded_queries=res.excluded_queries, latency=res.latency)
+                            excluded_queries=res.excluded_queries, latency=res.latency,
+                            descriptors=res.descriptors)
 
     return compute
 

@@ -70,20 +70,35 @@ def test_two_queries_one_reference(three_traverses, tmp_path, monkeypatch):
     assert (out / "runtime_vs_recall.png").stat().st_size > 1000 and (out / "recall_at_k.png").stat().st_size > 1000
 
 
-def _doc(values):
-    """A results.json holding R@1 = values[m] on one query (R@5, R@10 = 1)."""
-    methods = {m: {"recall_at": {"1": v, "5": 1.0, "10": 1.0}, "ties_at_k": {"1": 0, "5": 0, "10": 0}}
+def _doc(values, metric="recall@1"):
+    """A results.json holding R@1 = values[m] on one query (R@5, R@10 = 1), AUC-PR = R@1 / 2,
+    R@100%P = R@1 / 4 and EP = 1 - R@1."""
+    methods = {m: {"recall_at": {"1": v, "5": 1.0, "10": 1.0}, "ties_at_k": {"1": 0, "5": 0, "10": 0},
+                   "auc_pr": v / 2, "recall_at_100_precision": v / 4, "extended_precision": 1 - v}
                for m, v in values.items()}
-    return {"reference": {"name": "r", "windows": 5}, "recall_tie_rule": "stable",
+    return {"reference": {"name": "r", "windows": 5}, "recall_tie_rule": "stable", "config": {"summary_metric": metric},
             "queries": {"q": {"traverse": {"windows": 5}, "ground_truth": {"rule": "eventgem-0.1.0", "tolerance_m": 70.0},
                               "methods": methods}},
-            "summary": {m: {"hz_latency": 10.0 * (i + 1), "hz_batched_mean": None} for i, m in enumerate(values)},
+            "summary": {m: {"hz_latency": 10.0 * (i + 1), "hz_batched_mean": None,
+                            "recall_at_mean": {"1": v, "5": 1.0, "10": 1.0}, "auc_pr_mean": v / 2}
+                        for i, (m, v) in enumerate(values.items())},
             "latency": {}}
 
 
+def _rows(md):
+    return {line.split(" | ")[0][2:]: line.split(" | ")[1:] for line in md.splitlines() if line.startswith("| ")}
+
+
 def test_table_marks_best_bold_and_second_underlined():
-    md = reports.results_markdown(_doc({"a": 0.5, "b": 0.9, "c": 0.7, "d": 0.9}))
-    rows = {line.split(" | ")[0][2:]: line.split(" | ")[1:] for line in md.splitlines() if line.startswith("| ")}
+    values = {"a": 0.5, "b": 0.9, "c": 0.7, "d": 0.9}
+    md = reports.results_markdown(_doc(values))
+    assert "| Method | q R@1 | q R@5 | q R@10 | q AUC-PR | q R@100%P | q EP | mean Recall@1 | Hz (latency, batch 1) |" in md
+    rows = _rows(md)
     assert rows["b"][0] == rows["d"][0] == "**0.900**" and rows["c"][0] == "<u>0.700</u>" and rows["a"][0] == "0.500"
     assert rows["a"][1] == "**1.000**"  # all equal: all best
-    assert rows["d"][3] == "**40.00**" and rows["c"][3] == "<u>30.00</u>" and rows["a"][4].startswith("-")
+    assert rows["b"][3] == "**0.450**" and rows["c"][4] == "<u>0.175</u>" and rows["a"][5] == "**0.500**"
+    assert rows["c"][6] == "<u>0.700</u>"  # the summary column: mean R@1
+    assert rows["d"][7] == "**40.00**" and rows["c"][7] == "<u>30.00</u>" and rows["a"][8].startswith("-")
+    # --summary-metric auc_pr: the mean column is AUC-PR's.
+    md = reports.results_markdown(_doc(values, "auc_pr"))
+    assert "| mean AUC-PR |" in md and _rows(md)["c"][6] == "<u>0.350</u>"

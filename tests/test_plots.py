@@ -141,6 +141,32 @@ def test_runtime_points_mean_recall_and_latency_first():
     assert placed == [("global", 10.0, pytest.approx(0.41), False), ("eventgem", 5.0, pytest.approx(0.51), True)]
 
 
+def test_runtime_points_summary_metric():
+    doc = _doc()
+    for i, name in enumerate(doc["summary"]):
+        doc["summary"][name]["auc_pr_mean"] = 0.1 * (i + 1)
+    doc["config"] = {"summary_metric": "auc_pr"}
+    placed, _ = P.runtime_points(doc)
+    assert [(p[0], p[2]) for p in placed] == [("global", pytest.approx(0.2)), ("eventgem", pytest.approx(0.3))]
+
+
+@pytest.mark.slow
+def test_pr_curves_figure(tmp_path):
+    from eventgem_jax.evaluation.metrics import precision_recall
+
+    rng = np.random.default_rng(0)
+    curves = {}
+    for q in ("q1", "q2"):
+        gt = rng.random((20, 50)) < 0.2
+        curves[q] = {m: precision_recall(rng.random((20, 50)) + 2.0 * gt * (i + 1), gt) for i, m in
+                     enumerate(("sad", "global"))}
+    P.plot_pr_curves(tmp_path / "pr.png", curves)
+    img = check_png(tmp_path / "pr.png", min_hw=(300, 700))  # two panels side by side
+    one = {"q1": curves["q1"]}
+    P.plot_pr_curves(tmp_path / "one.png", one)
+    assert check_png(tmp_path / "one.png").shape[1] < img.shape[1]
+
+
 @pytest.mark.slow
 def test_runtime_vs_recall_skips_methods_without_hz(tmp_path):
     assert P.plot_runtime_vs_recall(tmp_path / "a.png", _doc()) == ["sad"]

@@ -23,6 +23,26 @@ def three_traverses(tmp_path_factory):
     return root, ref.name, (qry.name, q2.name)
 
 
+def _brute_force_pr(sim, gt):
+    """The issue's definitions evaluated threshold by threshold: each query with a true reference
+    predicts its first-maximum reference; at each distinct confidence t (high to low) the
+    predictions with confidence >= t are admitted."""
+    ev = np.flatnonzero(gt.any(axis=0))
+    best = sim[:, ev].argmax(axis=0)
+    conf, ok = sim[best, ev], gt[best, ev]
+    auc, r_prev, r100, p0 = 0.0, 0.0, 0.0, None
+    for t in sorted(set(conf.tolist()), reverse=True):
+        admitted = conf >= t
+        p, r = ok[admitted].sum() / admitted.sum(), ok[admitted].sum() / len(ev)
+        auc += (r - r_prev) * p
+        r_prev = r
+        p0 = p if p0 is None else p0
+        if ok[admitted].all():
+            r100 = r
+    return {"auc_pr": auc, "recall_at_100_precision": r100, "extended_precision": (p0 + r100) / 2,
+            "precision_at_lowest_recall": p0}
+
+
 @pytest.mark.slow
 def test_two_queries_one_reference(three_traverses, tmp_path, monkeypatch):
     root, ref, (q1, q2) = three_traverses
@@ -39,7 +59,7 @@ def test_two_queries_one_reference(three_traverses, tmp_path, monkeypatch):
     out = tmp_path / "res"
     argv = ["evaluate", "--dataset", "brisbane", "--data-root", str(root / "data"), "--reference", ref,
             "--query", q1, "--query", q2, "--method", "sad", "--method", "global", "--window-ms", "500",
-            "--tolerance-m", "6",
+            "--tolerance-m", "2",
             "--latency-windows", "2", "--weights", str(root / "weights"), "--no-cache", "--out", str(out), "--quiet"]
     assert main(argv) == 0
     # The reference's global descriptors once for both queries, each query's once.
@@ -56,6 +76,9 @@ def test_two_queries_one_reference(three_traverses, tmp_path, monkeypatch):
             assert sim.shape == (doc["reference"]["windows"], n_q)
             assert (out / q / f"distance_matrix_{m}.png").stat().st_size > 1000
             assert d["methods"][m]["hz_batched"] > 0
+    # +-2 m (1-2 true references a query): the queries' AUC-PR differ, so their mean is a real mean.
+    sad = [doc["queries"][q]["methods"]["sad"]["auc_pr"] for q in (q1, q2)]
+    assert sad[0] != sad[1] and 0 < min(sad) < 1
     # Summary: R@1 averaged over the two queries; the latency Hz measured on 2 windows per query.
     for m in ("sad", "global"):
         s = doc["summary"][m]
@@ -64,6 +87,19 @@ def test_two_queries_one_reference(three_traverses, tmp_path, monkeypatch):
         lat = doc["latency"][m]
         assert lat["windows"] == 4 and s["hz_latency"] == lat["hz"] > 0
         assert lat["hz"] == pytest.approx(1e3 / lat["end_to_end"]["mean_ms"])
+    # AUC-PR, R@100%P and EP: each query's record is a brute-force recomputation from its saved
+    # matrices, and the summary their mean over the two queries, as for Recall@K.
+    for m in ("sad", "global"):
+        per_q = {q: _brute_force_pr(np.load(out / q / f"similarity_{m}.npy"), np.load(out / q / "gt.npy"))
+                 for q in (q1, q2)}
+        for q in (q1, q2):
+            rec = doc["queries"][q]["methods"][m]
+            for key, v in per_q[q].items():
+                assert rec[key] == pytest.approx(v, abs=1e-12), (m, q, key)
+        for key in ("auc_pr", "recall_at_100_precision", "extended_precision"):
+            assert doc["summary"][m][f"{key}_mean"] == pytest.approx(np.mean([per_q[q][key] for q in (q1, q2)]),
+                                                                   abs=1e-12)
+    assert (out / "pr_curves.png").stat().st_size > 1000
     md = (out / "results.md").read_text()
     assert f"| Method | {q1} R@1 | {q1} R@5 | {q1} R@10 | {q2} R@1 |" in md
     assert "Hz (latency, batch 1) | Hz (batched) |" in md

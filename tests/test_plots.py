@@ -14,6 +14,7 @@ from eventgem_jax.events.readers import open_events
 from eventgem_jax.events.synthetic import write_uniform_events
 from eventgem_jax.frames import representations as R
 from eventgem_jax.frames.build import KEYPOINT_SPEC, RepresentationSpec, build_frames, frames_at
+from eventgem_jax.metrics import precision_recall
 from eventgem_jax.pipeline.runners import RankConfig, eventgem_rank, keypoint_pair
 from eventgem_jax.rerank.fusion import KeypointMatches, KeypointSet
 
@@ -152,7 +153,6 @@ def test_runtime_points_summary_metric():
 
 @pytest.mark.slow
 def test_pr_curves_figure(tmp_path):
-    from eventgem_jax.evaluation.metrics import precision_recall
 
     rng = np.random.default_rng(0)
     curves = {}

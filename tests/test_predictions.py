@@ -11,9 +11,10 @@ from sklearn.metrics import average_precision_score, precision_recall_curve
 
 from eventgem_jax.cli import main
 from eventgem_jax.errors import EventGemError
-from eventgem_jax.evaluation.methods import MethodResult, register_method, unregister_method
-from eventgem_jax.evaluation.pipeline import write_random_weights
+from eventgem_jax.evaluation.context import MethodResult
+from eventgem_jax.evaluation.methods import Method, register, unregister
 from eventgem_jax.evaluation.predictions import normalised, prediction_table
+from eventgem_jax.models.registry import write_random_weights
 
 
 def _csv(path):
@@ -48,14 +49,15 @@ def _random_descriptor_method(ctx):
 def test_lens_speck_pr_predictions_and_descriptors(tmp_path):
     root = shared_path("data", "lens_speck_example")
     out = tmp_path / "res"
-    register_method("random-desc-test", _random_descriptor_method, help="test only", rerank=False)
+    register(Method(name="random-desc-test", label="random", help="test only", compute=_random_descriptor_method,
+                    inputs="any", rerank=False))
     try:
         assert main(["evaluate", "--dataset", "frames", "--data-root", str(root), "--reference", "example-reference",
                      "--query", "example-query", "--method", "sad", "--method", "random-desc-test", "--save-top", "3",
                      "--save-descriptors", "--summary-metric", "auc_pr", "--latency-windows", "0", "--out", str(out),
                      "--quiet"]) == 0
     finally:
-        unregister_method("random-desc-test")
+        unregister("random-desc-test")
     doc = json.loads((out / "results.json").read_text())
     q = out / "example-query"
     sim, gt = np.load(q / "similarity_sad.npy"), np.load(q / "gt.npy")
@@ -111,7 +113,7 @@ def test_lens_speck_pr_predictions_and_descriptors(tmp_path):
 
 @pytest.mark.slow
 def test_generic_global_positions_and_descriptors(tmp_path):
-    # Two 12-window recordings on straight tracks of 10 m a window (window i's centre at
+    # Two 12-window (600 ms) recordings on straight tracks of 10 m a window (window i's centre at
     # x = 10 (i + 0.5) m), random small ECDPT weights: the CSV's positions and distances, and the
     # saved ECDPT descriptors, whose cosine is global's similarity.
     write_generic_recording(tmp_path, "r", seed=0)
@@ -125,7 +127,9 @@ def test_generic_global_positions_and_descriptors(tmp_path):
                  "--save-descriptors", "--out", str(out), "--quiet"]) == 0
     doc = json.loads((out / "results.json").read_text())
     rows = _csv(out / "q" / "predictions_global.csv")
-    assert len(rows) == 12 and doc["queries"]["q"]["methods"]["global"]["predictions"]["positions"]
+    # 11 windows: they start at the first event (15 us), so the twelfth would run past the last event.
+    assert doc["queries"]["q"]["traverse"]["windows"] == 11
+    assert len(rows) == 11 and doc["queries"]["q"]["methods"]["global"]["predictions"]["positions"]
     for j, r in enumerate(rows):
         top1 = int(r["ref_1"])
         assert float(r["query_x_m"]) == pytest.approx(10 * (j + 0.5), abs=1e-6)
@@ -137,7 +141,7 @@ def test_generic_global_positions_and_descriptors(tmp_path):
     np.testing.assert_allclose(np.diff(t), 0.05, atol=1e-6)
     ref_d = np.load(out / "reference_descriptors_ecdpt-gem.npz")
     qry_d = np.load(out / "q" / "descriptors_ecdpt-gem.npz")
-    assert ref_d["descriptors"].shape == (12, 384) and ref_d["descriptors"].dtype == np.float32
+    assert ref_d["descriptors"].shape == (11, 384) and ref_d["descriptors"].dtype == np.float32
     np.testing.assert_allclose(ref_d["descriptors"] @ qry_d["descriptors"].T, np.load(out / "q" / "similarity_global.npy"),
                                atol=1e-5)
     np.testing.assert_allclose(qry_d["t_start_us"] / 1e6, t, atol=1e-6)

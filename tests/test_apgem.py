@@ -332,8 +332,12 @@ def test_evaluate_e2vid_apgem_against_the_stages(weights_root, model, tmp_path, 
     assert frames.shape == (3, 260, 346)
     # Both traverses hold the same events (shifted in time): refs x queries = want @ want.T.
     np.testing.assert_allclose(sim, want @ want.T, rtol=0, atol=1e-6)
-    assert main(cli + ["--out", str(tmp_path / "b")]) == 0
+    assert main(cli + ["--out", str(tmp_path / "b"), "--save-descriptors"]) == 0
     doc_b = json.loads((tmp_path / "b" / "results.json").read_text())
+    # --save-descriptors: the by-hand descriptors L2-normalised (both sides hold the same events).
+    for f in ("reference_descriptors_e2vid-apgem.npz", "sunset1/descriptors_e2vid-apgem.npz"):
+        saved = np.load(tmp_path / "b" / f)
+        np.testing.assert_allclose(saved["descriptors"], want / np.linalg.norm(want, axis=1, keepdims=True), atol=1e-5)
     assert doc_b["queries"]["sunset1"]["methods"]["e2vid-apgem"]["recall_at"] == doc["queries"]["sunset1"]["methods"]["e2vid-apgem"]["recall_at"]
     assert "hit" in json.dumps(doc_b)
 
@@ -368,7 +372,7 @@ def test_evaluate_apgem_on_image_folders(tmp_path, capsys):
     write_random_weights(weights, models=("apgem",), small=True)
     base = ["evaluate", "--dataset", "frames", "--data-root", str(data), "--reference", "ref", "--query", "qry",
             "--weights", str(weights), "--quiet", "--no-cache"]
-    assert main(base + ["--method", "apgem", "--out", str(tmp_path / "o")]) == 0
+    assert main(base + ["--method", "apgem", "--save-descriptors", "--out", str(tmp_path / "o")]) == 0
     got = np.load(tmp_path / "o" / "qry" / "similarity_apgem.npy")
 
     net, _ = apgem.load(weights / "apgem")
@@ -382,6 +386,12 @@ def test_evaluate_apgem_on_image_folders(tmp_path, capsys):
     assert got.shape == (4, 3)
     np.testing.assert_allclose(got, want, atol=1e-5)  # float32 batch-of-2 vs batch-of-1 rounding
     assert np.abs(want).max() > 0.05  # not a degenerate (all-zero) similarity
+    # --save-descriptors: the images' descriptors L2-normalised, with their file names.
+    for f, folder in (("reference_descriptors_apgem.npz", "ref"), ("qry/descriptors_apgem.npz", "qry")):
+        saved = np.load(tmp_path / "o" / f)
+        d = by_hand(folder)
+        np.testing.assert_allclose(saved["descriptors"], d / np.linalg.norm(d, axis=1, keepdims=True), atol=1e-5)
+        assert saved["frame_files"].tolist() == [p.name for p in sorted((data / folder).glob("*.png"))]
     doc = json.loads((tmp_path / "o" / "results.json").read_text())
     assert doc["queries"]["qry"]["methods"]["apgem"]["stages"]["apgem"]["samples"] == 3  # the query side's images
     lat = doc["latency"]["apgem"]  # the batch-1 path: each query image as read, ranked as offline

@@ -394,13 +394,15 @@ def test_evaluate_eventvlad_excludes_windows_without_a_triplet(tmp_path, small_w
     (tmp_path / "a.csv").write_text("t,x,y\n0,0,0\n0.15,50,0\n0.3,100,0\n")
     cache = tmp_path / "cache"
 
-    def run(out, *methods, latency=0):
+    def run(out, *methods, latency=0, save_descriptors=False):
         args = ["evaluate", "--dataset", "generic", "--reference", str(tmp_path / "a.npz"), "--query",
                 str(tmp_path / "a.npz"), "--reference-pose", str(tmp_path / "a.csv"), "--query-pose",
                 str(tmp_path / "a.csv"), "--tolerance-m", "5", "--weights", str(small_weights), "--quiet",
                 "--top-k", "3", "--cache", str(cache), "--out", str(out), "--latency-windows", str(latency)]
         for m in methods:
             args += ["--method", m]
+        if save_descriptors:
+            args.append("--save-descriptors")
         assert main(args) == 0
         return json.loads((out / "results.json").read_text())
 
@@ -424,6 +426,15 @@ def test_evaluate_eventvlad_excludes_windows_without_a_triplet(tmp_path, small_w
     # reference and query are one recording: its features are computed once and serve both sides
     assert feats["reference/eventvlad"]["cache"] == feats["query/eventvlad"]["cache"] == "computed"
     np.testing.assert_array_equal(np.load(tmp_path / "o" / "a" / "similarity_eventvlad+rerank_before_rerank.npy"), sim)
-    again = run(tmp_path / "o2", "eventvlad")
+    again = run(tmp_path / "o2", "eventvlad", save_descriptors=True)
     assert again["queries"]["a"]["methods"]["eventvlad"]["features"]["query/eventvlad"]["cache"] == "hit"
     np.testing.assert_array_equal(np.load(tmp_path / "o2" / "a" / "similarity_eventvlad.npy"), sim)
+    # --save-descriptors: the stage's descriptors L2-normalised on windows 1..3; the windows
+    # without a triplet zero rows, marked invalid.
+    assert again["queries"]["a"]["methods"]["eventvlad"]["descriptors"]["kind"] == "eventvlad"
+    for f in (tmp_path / "o2" / "reference_descriptors_eventvlad.npz", tmp_path / "o2" / "a" / "descriptors_eventvlad.npz"):
+        saved = np.load(f)
+        assert saved["valid"].tolist() == [False, True, True, True, False] and saved["descriptors"].dtype == np.float32
+        np.testing.assert_allclose(saved["descriptors"][1:4], d / np.linalg.norm(d, axis=1, keepdims=True), atol=1e-6)
+        assert not saved["descriptors"][[0, 4]].any()
+        np.testing.assert_array_equal(np.diff(saved["t_start_us"]), 50_000)

@@ -14,6 +14,7 @@ from eventgem_jax.events.readers import open_events
 from eventgem_jax.events.synthetic import write_uniform_events
 from eventgem_jax.frames import representations as R
 from eventgem_jax.frames.build import KEYPOINT_SPEC, RepresentationSpec, build_frames, frames_at
+from eventgem_jax.metrics import precision_recall
 from eventgem_jax.pipeline.runners import RankConfig, eventgem_rank, keypoint_pair
 from eventgem_jax.rerank.fusion import KeypointMatches, KeypointSet
 
@@ -139,6 +140,31 @@ def test_runtime_points_mean_recall_and_latency_first():
     assert missing == ["sad"]
     # global: batched Hz (no latency), eventgem: latency Hz; R@1 the mean over the two queries.
     assert placed == [("global", 10.0, pytest.approx(0.41), False), ("eventgem", 5.0, pytest.approx(0.51), True)]
+
+
+def test_runtime_points_summary_metric():
+    doc = _doc()
+    for i, name in enumerate(doc["summary"]):
+        doc["summary"][name]["auc_pr_mean"] = 0.1 * (i + 1)
+    doc["config"] = {"summary_metric": "auc_pr"}
+    placed, _ = P.runtime_points(doc)
+    assert [(p[0], p[2]) for p in placed] == [("global", pytest.approx(0.2)), ("eventgem", pytest.approx(0.3))]
+
+
+@pytest.mark.slow
+def test_pr_curves_figure(tmp_path):
+
+    rng = np.random.default_rng(0)
+    curves = {}
+    for q in ("q1", "q2"):
+        gt = rng.random((20, 50)) < 0.2
+        curves[q] = {m: precision_recall(rng.random((20, 50)) + 2.0 * gt * (i + 1), gt) for i, m in
+                     enumerate(("sad", "global"))}
+    P.plot_pr_curves(tmp_path / "pr.png", curves)
+    img = check_png(tmp_path / "pr.png", min_hw=(300, 700))  # two panels side by side
+    one = {"q1": curves["q1"]}
+    P.plot_pr_curves(tmp_path / "one.png", one)
+    assert check_png(tmp_path / "one.png").shape[1] < img.shape[1]
 
 
 @pytest.mark.slow

@@ -289,10 +289,12 @@ def depth_maps(source_factory, weights_dir, *, window_kw: dict, timer: Timed, co
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
 class RankConfig:
-    """EventGeM's re-ranking settings (paper: k = 50, alpha = 0.05, eps = 5 px)."""
+    """EventGeM's re-ranking settings (paper: k = 50, alpha = 0.05, eps = 5 px); ``match_filter``:
+    "ratio" (0.1.0's Lowe test) or "mutual" (HEAD 0611d85's mutual nearest neighbours)."""
 
     top_k: int = 50
     alpha: float = 0.05
+    match_filter: str = "ratio"
     ratio: float = 0.8
     hypotheses: int = 1000
     threshold_px: float = 5.0
@@ -301,8 +303,9 @@ class RankConfig:
 
     def keypoint_config(self, k: int) -> RR.KeypointRerankConfig:
         """The keypoint re-rank's settings for a shortlist of ``k``."""
-        return RR.KeypointRerankConfig(ratio=self.ratio, num_hypotheses=self.hypotheses, threshold=self.threshold_px,
-                                       alpha=self.alpha, top_k=k)
+        return RR.KeypointRerankConfig(match_filter=self.match_filter, ratio=self.ratio,
+                                       num_hypotheses=self.hypotheses, threshold=self.threshold_px, alpha=self.alpha,
+                                       top_k=k)
 
     def batch_key(self, start: int) -> jax.Array:
         """The RANSAC key of the query batch starting at query ``start`` in :func:`eventgem_rank`
@@ -393,7 +396,7 @@ def eventgem_rank(sim: np.ndarray, kp_ref=None, kp_qry=None, depth_ref=None, dep
 def _pair_matches_jit():
 
     return jax.jit(keypoint_matches, static_argnames=("ratio", "threshold", "num_hypotheses", "refine_iters",
-                                                      "mutual", "min_keypoints", "min_matches"))
+                                                      "mutual", "min_keypoints", "min_matches", "match_filter"))
 
 
 def _pair_matches(*args, **kw):
@@ -433,5 +436,5 @@ def keypoint_pair(sim: np.ndarray, kp_ref, kp_qry, query: int, ref: int, *, conf
     out = _pair_matches(key, *(jnp.asarray(a[query]) for a in kp_qry), *(jnp.asarray(a[ref]) for a in kp_ref),
                         ratio=c.ratio, threshold=c.threshold, num_hypotheses=c.num_hypotheses,
                         refine_iters=c.refine_iters, mutual=c.mutual, min_keypoints=c.min_keypoints,
-                        min_matches=c.min_matches)
+                        min_matches=c.min_matches, match_filter=c.match_filter)
     return RR.KeypointMatches(*(np.asarray(a) for a in out))

@@ -28,7 +28,7 @@ import numpy as np
 from eventgem_jax.errors import EventGemError
 from eventgem_jax.frames.resize import area_resize
 from eventgem_jax.rerank.homography import ransac_homography
-from eventgem_jax.rerank.matching import clean_valid, ratio_test_matches
+from eventgem_jax.rerank.matching import MATCH_FILTERS, clean_valid, filtered_matches
 
 __all__ = [
     "AUTHORS_BUDGET",
@@ -69,7 +69,10 @@ class KeypointSet(NamedTuple):
 class KeypointRerankConfig:
     """Keypoint re-rank settings (hashable, a static jit argument). Defaults are EventGeM's.
 
-    ratio: Lowe ratio. mutual: also require mutual nearest neighbours (not in EventGeM).
+    match_filter: "ratio" (EventGeM 0.1.0: Lowe's test) or "mutual" (EventGeM HEAD 0611d85: mutual
+      nearest neighbours by inner product, no ratio test; :func:`~eventgem_jax.rerank.matching.mutual_nn_matches`).
+    ratio: Lowe ratio. mutual: with the ratio filter, also require mutual nearest neighbours
+      (not in EventGeM).
     threshold: RANSAC reprojection threshold, px (query -> reference).
     num_hypotheses: RANSAC 4-point samples per pair. 1000 is the default (see
       ``experiments/rerank_agreement.py``: it recovers low-inlier-ratio true pairs that
@@ -79,6 +82,7 @@ class KeypointRerankConfig:
     alpha: distance -= alpha * inliers when inliers > 0. top_k: shortlist length.
     """
 
+    match_filter: str = "ratio"
     ratio: float = 0.8
     mutual: bool = False
     threshold: float = 5.0
@@ -89,6 +93,10 @@ class KeypointRerankConfig:
     alpha: float = 0.05
     top_k: int = 50
 
+    def __post_init__(self):
+        if self.match_filter not in MATCH_FILTERS:
+            raise EventGemError(f"unknown match filter {self.match_filter!r}; expected one of {', '.join(MATCH_FILTERS)}")
+
 
 # The authors' RANSAC budget (cv2.findHomography maxIters=100), everything else default.
 AUTHORS_BUDGET = KeypointRerankConfig(num_hypotheses=100)
@@ -98,7 +106,7 @@ class KeypointMatches(NamedTuple):
     """One (query, reference) pair as the keypoint re-rank sees it (:func:`keypoint_matches`).
 
     nn: (nq,) int32 nearest valid reference keypoint of each query keypoint.
-    good: (nq,) bool ratio-test matches (query keypoint i -> reference keypoint nn[i]).
+    good: (nq,) bool matches under the match filter (query keypoint i -> reference keypoint nn[i]).
     inliers: (nq,) bool the good matches that are inliers of the best homography.
     count: () int32 the inlier count the re-rank scores (0 when the pair has too few
       keypoints or matches; ``inliers`` is then all False).
@@ -128,10 +136,12 @@ def keypoint_matches(
     mutual: bool = False,
     min_keypoints: int = 4,
     min_matches: int = 4,
+    match_filter: str = "ratio",
 ) -> KeypointMatches:
     """The matches and homography inliers of one (query, reference) pair, as EventGeM scores it.
 
-    Ratio-test matches query -> reference, then RANSAC on (query xy, matched reference xy).
+    Matches query -> reference (``match_filter``: the ratio test or mutual nearest neighbours),
+    then RANSAC on (query xy, matched reference xy).
     A keypoint with a non-finite coordinate or descriptor counts as invalid.
     :func:`keypoint_inliers` (what the re-rank uses) is this function's ``count``.
 
@@ -140,7 +150,7 @@ def keypoint_matches(
         :func:`shortlist_pair_key`).
       kp_q, desc_q, valid_q: query keypoints (nq, 2) xy, descriptors (nq, d), validity (nq,).
       kp_r, desc_r, valid_r: reference keypoints (nr, 2), descriptors (nr, d), validity (nr,).
-      ratio, mutual: matching options (:func:`eventgem_jax.rerank.matching.ratio_test_matches`).
+      match_filter, ratio, mutual: matching options (:func:`eventgem_jax.rerank.matching.filtered_matches`).
       threshold, num_hypotheses, refine_iters: RANSAC options
         (:func:`eventgem_jax.rerank.homography.ransac_homography`).
       min_keypoints, min_matches: fewer valid keypoints on a side, or fewer good matches,
@@ -155,7 +165,7 @@ def keypoint_matches(
         return KeypointMatches(jnp.zeros((nq,), jnp.int32), none, none, jnp.int32(0), jnp.eye(3, dtype=jnp.float32))
     vq = clean_valid(desc_q, valid_q) & jnp.all(jnp.isfinite(kp_q), -1)
     vr = clean_valid(desc_r, valid_r) & jnp.all(jnp.isfinite(kp_r), -1)
-    nn, good = ratio_test_matches(desc_q, vq, desc_r, vr, ratio=ratio, mutual=mutual)
+    nn, good = filtered_matches(desc_q, vq, desc_r, vr, match_filter=match_filter, ratio=ratio, mutual=mutual)
     dst = kp_r[nn]
     enough = (jnp.sum(vq) >= min_keypoints) & (jnp.sum(vr) >= min_keypoints)
     enough = enough & (jnp.sum(good) >= min_matches)
@@ -198,10 +208,22 @@ def _pair_keys(key, num_queries: int, k: int) -> jax.Array:
     return jax.vmap(lambda qk: jax.random.split(qk, k))(jax.random.split(key, num_queries))
 
 
-def fuse_inliers(distances: jax.Array, inliers: jax.Array, *, alpha: float = 0.05) -> jax.Array:
-    """distance - alpha * inliers where inliers > 0 (EventGeM's fusion; the paper's C + alpha |I|)."""
+def fuse_inliers(distances: jax.Array, inliers: jax.Array, *, alpha: float = 0.05,
+                 max_count: int | None = None) -> jax.Array:
+    """distance - alpha * inliers where inliers > 0 (EventGeM's fusion; the paper's C + alpha |I|).
+
+    ``max_count`` (static, the most inliers a pair can have: its keypoint count): the product
+    is then the float32 rounding of the exact ``inliers * alpha``, read from a table, as the
+    authors' numpy forms it (a Python float, cast once by the float32 subtraction under NumPy
+    2's NEP 50), so the fused distance equals theirs bit for bit; None: ``float32(alpha) *
+    inliers`` in float32, which differs from it by an ulp for some counts (9, 13, 18, ...)."""
     inl = inliers.astype(distances.dtype)
-    return jnp.where(inliers > 0, distances - jnp.asarray(alpha, distances.dtype) * inl, distances)
+    if max_count is None:
+        bonus = jnp.asarray(alpha, distances.dtype) * inl
+    else:
+        table = np.float32(np.arange(int(max_count) + 1, dtype=np.float64) * float(alpha))
+        bonus = jnp.asarray(table, distances.dtype)[jnp.clip(inliers, 0, int(max_count))]
+    return jnp.where(inliers > 0, distances - bonus, distances)
 
 
 def shortlist(distances: jax.Array, k: int) -> tuple[jax.Array, jax.Array]:
@@ -255,7 +277,7 @@ def _check_keypoint_set(name: str, s: KeypointSet, batch: int | None = None) -> 
 @functools.partial(jax.jit, static_argnames=("config",))
 def _rerank_keypoints(key, indices, distances, query: KeypointSet, refs: KeypointSet, config):
     opts = dict(ratio=config.ratio, threshold=config.threshold, num_hypotheses=config.num_hypotheses,
-                refine_iters=config.refine_iters, mutual=config.mutual,
+                refine_iters=config.refine_iters, mutual=config.mutual, match_filter=config.match_filter,
                 min_keypoints=config.min_keypoints, min_matches=config.min_matches)
 
     def one_query(keys, idx, kq, dq, vq):
@@ -264,7 +286,7 @@ def _rerank_keypoints(key, indices, distances, query: KeypointSet, refs: Keypoin
             keys, kq, dq, vq, refs.keypoints[idx], refs.descriptors[idx], refs.valid[idx])
 
     inliers = jax.vmap(one_query)(_pair_keys(key, *indices.shape), indices, *query)
-    new = fuse_inliers(distances, inliers, alpha=config.alpha)
+    new = fuse_inliers(distances, inliers, alpha=config.alpha, max_count=query.keypoints.shape[-2])
     idx, dist = _sort_shortlist(indices, new)
     return idx, dist, inliers
 

@@ -26,8 +26,12 @@ import functools
 import jax
 import jax.numpy as jnp
 
-__all__ = ["clean_valid", "crosscheck_distance", "crosscheck_distances", "crosscheck_matches", "l2_distances",
-           "ratio_test_matches"]
+from eventgem_jax.errors import EventGemError
+
+__all__ = ["MATCH_FILTERS", "clean_valid", "crosscheck_distance", "crosscheck_distances", "crosscheck_matches",
+           "filtered_matches", "l2_distances", "mutual_nn_matches", "ratio_test_matches"]
+
+MATCH_FILTERS = ("ratio", "mutual")  # --match-filter: Lowe's ratio test (EventGeM 0.1.0), mutual NN (HEAD 0611d85)
 
 
 def clean_valid(desc: jax.Array, valid: jax.Array) -> jax.Array:
@@ -87,6 +91,54 @@ def ratio_test_matches(
         back = jnp.argmin(dq, axis=0)
         good = good & (back[nn] == jnp.arange(d.shape[0]))
     return nn, good
+
+
+def mutual_nn_matches(
+    desc_q: jax.Array,
+    valid_q: jax.Array,
+    desc_r: jax.Array,
+    valid_r: jax.Array,
+) -> tuple[jax.Array, jax.Array]:
+    """Mutual nearest neighbours by inner product, as EventGeM HEAD 0611d85's ``_rerank_mutual``.
+
+    The authors' descriptors are L2-normalised, so they rank by ``s = desc_q @ desc_r.T``
+    (float32): ``fwd = argmax(s, 1)``, ``back = argmax(s, 0)`` (numpy's argmax: the first
+    index on ties, as ``jnp.argmax``), and query keypoint i matches ``fwd[i]`` when
+    ``back[fwd[i]] == i``. Invalid keypoints (padding, non-finite rows) take no part: the
+    authors slice each store to its count.
+
+    Args:
+      desc_q, valid_q: query descriptors (nq, d) and validity (nq,).
+      desc_r, valid_r: reference descriptors (nr, d) and validity (nr,).
+
+    Returns:
+      nn (nq,) int32 the reference keypoint of largest inner product (0 where none is valid), and
+      good (nq,) bool the mutual matches (ascending query index, as the authors' ``flatnonzero``).
+    """
+    valid_q = clean_valid(desc_q, valid_q)
+    valid_r = clean_valid(desc_r, valid_r)
+    q = jnp.where(valid_q[:, None], desc_q, 0.0).astype(jnp.float32)
+    r = jnp.where(valid_r[:, None], desc_r, 0.0).astype(jnp.float32)
+    s = jnp.matmul(q, r.T, precision=jax.lax.Precision.HIGHEST)
+    ok = valid_q[:, None] & valid_r[None, :]
+    s = jnp.where(ok, s, -jnp.inf)
+    nn = jnp.argmax(s, axis=1).astype(jnp.int32)
+    back = jnp.argmax(s, axis=0).astype(jnp.int32)
+    rows = jnp.arange(s.shape[0], dtype=jnp.int32)
+    good = valid_q & valid_r[nn] & (back[nn] == rows)
+    return nn, good
+
+
+def filtered_matches(desc_q, valid_q, desc_r, valid_r, *, match_filter: str = "ratio", ratio: float = 0.8,
+                     mutual: bool = False) -> tuple[jax.Array, jax.Array]:
+    """The keypoint re-rank's matches under ``match_filter`` (:data:`MATCH_FILTERS`): ``"ratio"``,
+    :func:`ratio_test_matches` (``ratio``, ``mutual``: EventGeM 0.1.0's Lowe test, optionally
+    also mutual), or ``"mutual"``, :func:`mutual_nn_matches` (EventGeM HEAD 0611d85's default)."""
+    if match_filter == "ratio":
+        return ratio_test_matches(desc_q, valid_q, desc_r, valid_r, ratio=ratio, mutual=mutual)
+    if match_filter == "mutual":
+        return mutual_nn_matches(desc_q, valid_q, desc_r, valid_r)
+    raise EventGemError(f"unknown match filter {match_filter!r}; expected one of {', '.join(MATCH_FILTERS)}")
 
 
 def crosscheck_matches(

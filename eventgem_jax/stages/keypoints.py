@@ -30,11 +30,12 @@ from jax.sharding import PartitionSpec as P
 
 from eventgem_jax.backend import map_pairs, policy
 from eventgem_jax.errors import EventGemError
+from eventgem_jax.models.gem import gem
 from eventgem_jax.models.superevent import check_input_shape
 from eventgem_jax.stages.retrieval import AXIS, pad_to_devices
 
-__all__ = ["KeypointExtractor", "default_top_k", "dense_descriptors", "extract", "extract_batch", "nms_mask",
-           "sample_descriptors", "top_k_keypoints"]
+__all__ = ["GEM_EPS", "KeypointExtractor", "default_top_k", "dense_descriptors", "extract", "extract_batch",
+           "forward_window", "nms_mask", "sample_descriptors", "top_k_keypoints"]
 
 NMS_BOX = 5
 THRESHOLD = 1e-6
@@ -149,16 +150,32 @@ def extract_batch(prob: jax.Array, desc_raw: jax.Array, *, k: int, offset: tuple
 # --------------------------------------------------------------------------- model + extraction
 
 
+GEM_EPS = 1e-6  # the GeM clamp of EventGeM HEAD 0611d85's SuperEvent global descriptor
+
+
+def forward_window(model, x: jax.Array, *, k: int, offset: tuple[int, int] = (0, 0), grid: int = 8,
+                   eps: float = 1e-6, gem_p: float | None = None) -> dict:
+    """One (H, W, C) window through SuperEvent and :func:`extract` (the per-window body of every
+    compiled keypoint stage: offline, deployed, latency); ``gem_p``: also ``gem`` (C_fpn,), GeM
+    (p, clamp 1e-6) over the FPN feature map both heads read, from the same forward."""
+    out = model(x[None], intermediates=gem_p is not None)
+    res = extract(out["prob"][0], out["descriptors_raw"][0], k=k, offset=offset, grid=grid, eps=eps)
+    if gem_p is not None:
+        res["gem"] = gem(out["fpn"], gem_p, GEM_EPS)[0]
+    return res
+
+
 @functools.lru_cache(maxsize=16)
-def _forward_extract(graphdef, *, k, offset, grid, eps, chunk, mesh=None):
+def _forward_extract(graphdef, *, k, offset, grid, eps, chunk, mesh=None, gem_p=None):
     """The compiled network + extraction for one model structure and setting (cached, so
     every extractor of the same model shares compilations; the graph is closed over rather
     than a static argument, so a call does not hash it). ``mesh``: each device runs the same
-    per-window program on its share of the batch (``shard_map`` over the batch axis)."""
+    per-window program on its share of the batch (``shard_map`` over the batch axis).
+    ``gem_p``: also ``gem``, GeM (p, clamp 1e-6) over the FPN map the heads read, from the
+    same forward (:mod:`eventgem_jax.stages.superevent_global`)."""
 
     def one(state, x):  # (H, W, C) -> per-window outputs
-        out = nnx.merge(graphdef, state)(x[None])
-        return extract(out["prob"][0], out["descriptors_raw"][0], k=k, offset=offset, grid=grid, eps=eps)
+        return forward_window(nnx.merge(graphdef, state), x, k=k, offset=offset, grid=grid, eps=eps, gem_p=gem_p)
 
     # ``chunk`` windows a network call (lax.map); at chunk None the backend policy decides: two
     # windows a step as independent graphs on CPU (a whole batch of 240x320 activations
@@ -188,11 +205,14 @@ class KeypointExtractor:
         backend policy (:mod:`eventgem_jax.backend`) says.
       mesh: shard each batch's windows over this 1-D mesh (``eventgem_jax.stages.retrieval.make_mesh``);
         a batch is padded with empty frames to a multiple of the devices, the padding dropped.
+      gem_p: also return ``gem`` (B, 128), GeM with this exponent over the FPN feature map, in
+        the same compiled graph (:mod:`eventgem_jax.stages.superevent_global`); None: keypoints only.
     """
 
     def __init__(self, model, *, k: int | None = None, offset: tuple[int, int] = (0, 0), chunk: int | None = None,
-                 mesh=None):
+                 mesh=None, gem_p: float | None = None):
         self.mesh = mesh
+        self.gem_p = None if gem_p is None else float(gem_p)
         self.chunk = None if chunk is None else int(chunk)
         self.cfg = model.cfg
         self.k = k
@@ -215,7 +235,8 @@ class KeypointExtractor:
         k = self.k if self.k is not None else default_top_k(*frames.shape[1:3])
         if k not in self._fns:
             self._fns[k] = _forward_extract(self._graphdef, k=k, offset=self.offset, grid=self.cfg.grid_size,
-                                            eps=self.cfg.descriptor_eps, chunk=self.chunk, mesh=self.mesh)
+                                            eps=self.cfg.descriptor_eps, chunk=self.chunk, mesh=self.mesh,
+                                            gem_p=self.gem_p)
         if self.mesh is None:
             return jax.tree.map(np.asarray, self._fns[k](self._state, jnp.asarray(frames, jnp.float32)))
 

@@ -35,6 +35,9 @@ def add_arguments(p) -> None:
                    help="place windows on the pose clock from its first sample (default) or absolutely")
     p.add_argument("--tencode", choices=tuple(TENCODE_MODES), default="eventgem-0.1.0",
                    help="eventgem-d, global+depth: Tencode convention for the depth input (default EventGeM 0.1.0's)")
+    p.add_argument("--no-whiten", action="store_true",
+                   help="superevent-gem, eventgem-se: store no PCA whitening (the identity; the authors' "
+                        "--gem-whiten); by default it is fitted on this bank's GeM descriptors and stored with it")
     p.add_argument("--batch-size", type=int, default=32, help="windows per compiled call (default 32)")
     p.add_argument("--out", required=True, metavar="BANK_DIR", help="output bank directory")
     p.add_argument("--overwrite", action="store_true", help="replace an existing BANK_DIR")
@@ -63,7 +66,11 @@ def run(args) -> int:
             return positions_at(pose, centres), {"kind": pose.kind, "align": args.align, "source": pose.source}
 
     arrays, manifest = build_bank(lambda: open_source(args), args.weights, method=args.method, window_kw=kw,
-                                 place=place, batch_size=args.batch_size, compat=tencode_compat(args.tencode))
+                                 place=place, batch_size=args.batch_size, compat=tencode_compat(args.tencode),
+                                 whiten=not args.no_whiten)
+    if cluster.writer and (manifest.get("whitening") or {}).get("warning"):
+        print(f"eventgem: warning: build-bank --method {args.method}: {manifest['whitening']['warning']}",
+              file=sys.stderr)
     barrier("build-bank: every share computed")
     if cluster.writer:
         save_bank(args.out, arrays, manifest, overwrite=args.overwrite)

@@ -45,7 +45,9 @@ def add_arguments(p) -> None:
     p.add_argument("--method", choices=tuple(CHAINS), default="global",
                    help="query to export: global (descriptor top-k), eventgem (+ keypoint re-rank), "
                         "eventgem-d (+ depth re-rank), global+depth (global + depth re-rank, no keypoints: the authors' "
-                        "--rerank_mode depth) (default global)")
+                        "--rerank_mode depth), superevent-gem (SuperEvent GeM whitened by the bank's transform, a bank "
+                        "input) or eventgem-se (+ mutual-NN keypoint re-rank from the same SuperEvent forward: "
+                        "EventGeM HEAD 0611d85) (default global)")
     p.add_argument("--sensor", required=True, metavar="WxH", help="sensor size, e.g. 346x260")
     p.add_argument("--platforms", default="cpu", help="comma-separated lowering targets: cpu,cuda,tpu (default cpu)")
     cap = p.add_mutually_exclusive_group()

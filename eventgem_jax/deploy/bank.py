@@ -2,10 +2,12 @@
 
 A **bank** (``eventgem build-bank``) is a directory::
 
-    BANK/bank.npz        descriptors (n, 384) float32, t_start_us / t_end_us (n,) int64,
+    BANK/bank.npz        descriptors (n, 384) float32 (superevent-gem, eventgem-se: (n, 128), the
+                         SuperEvent GeM before whitening), t_start_us / t_end_us (n,) int64,
                          positions (n, D) float64 when a pose track was given, and as the
                          method needs keypoints (n, k, 2) / kp_descriptors (n, k, 256) / kp_valid
-                         (n, k), depth (n, H, W)
+                         (n, k), depth (n, H, W), whiten_mean (1, 128) / whiten_components
+                         (k, 128) / whiten_scale (k,) (the PCA whitening fitted on the bank)
     BANK/manifest.json   format, method, sensor (h, w), window settings, per model the weights
                          fingerprint, eventgem_jax and jax versions
 
@@ -27,6 +29,8 @@ from eventgem_jax.errors import EventGemError
 from eventgem_jax.pipeline import runners as PL
 from eventgem_jax.provenance import versions
 from eventgem_jax.rerank.fusion import depth_thumbnails
+from eventgem_jax.rerank.whitening import Whitening, fit_whitening, small_bank_warning
+from eventgem_jax.rerank.whitening import whiten as whiten_descriptors
 
 BANK_FORMAT = 1
 BANK_FILE = "bank.npz"
@@ -49,27 +53,41 @@ class Bank:
 
 
 def build_bank(source_factory, weights_root, *, method: str = "global", window_kw: dict, place=None,
-               batch_size: int = 32, compat: str | None = "eventgem-0.1.0") -> tuple[dict, dict]:
+               batch_size: int = 32, compat: str | None = "eventgem-0.1.0", whiten: bool = True) -> tuple[dict, dict]:
     """The reference traverse's features for ``method``; returns (arrays, manifest).
 
     ``window_kw``: :func:`eventgem_jax.frames.build.iter_frames` windowing options (``window_us``,
     ``offset_us``, ``max_windows``, ``hot_pixels``, ``max_capacity``); hot pixels apply to the
     global stage only, as in ``eventgem evaluate``. ``place``: ``(n_windows) -> ((n, D)
     positions, their record for the manifest)``, every window placed on a pose track (the
-    command line places each centre time on a ``--pose`` CSV), or None.
+    command line places each centre time on a ``--pose`` CSV), or None. ``whiten``
+    (superevent-gem, eventgem-se): fit the PCA whitening on the bank's GeM descriptors, as the
+    authors do on the reference (False: store the identity transform, the authors' ``--gem-whiten``).
     """
 
     chain = check_method(method)
     dirs = PL.weights_dirs(weights_root, chain.models)
     timer = PL.Timed()
     src = source_factory()
-    desc, starts = PL.global_descriptors(source_factory, dirs["ecdpt"], window_kw=window_kw, timer=timer,
-                                         batch_size=batch_size)
+    plain_kw = {**window_kw, "hot_pixels": None}
     window_us = window_kw.get("window_us") or 0
+    whitening = None
+    if chain.whitened:  # one SuperEvent forward: the GeM descriptors and the keypoints
+        se = PL.superevent_sets(source_factory, dirs["superevent"], height=src.height, width=src.width,
+                                window_kw=plain_kw, timer=timer)
+        desc, starts, kps = se["gem"], se["t_start_us"], se["keypoints"]
+        w, whitening = _whitening(desc, whiten)
+    else:
+        desc, starts = PL.global_descriptors(source_factory, dirs["ecdpt"], window_kw=window_kw, timer=timer,
+                                             batch_size=batch_size)
     arrays = {"descriptors": desc.astype(np.float32), "t_start_us": starts.astype(np.int64),
               "t_end_us": (starts + window_us).astype(np.int64)}
-    plain_kw = {**window_kw, "hot_pixels": None}
-    if chain.keypoints:
+    if chain.whitened:
+        arrays.update(w.arrays())
+        if chain.keypoints:
+            arrays.update(keypoints=np.asarray(kps.keypoints), kp_descriptors=np.asarray(kps.descriptors),
+                          kp_valid=np.asarray(kps.valid))
+    elif chain.keypoints:
         kps, kstarts = PL.keypoint_sets(source_factory, dirs["superevent"], height=src.height, width=src.width,
                                         window_kw=plain_kw, timer=timer)
         if len(kstarts) != len(starts):
@@ -92,11 +110,22 @@ def build_bank(source_factory, weights_root, *, method: str = "global", window_k
         "window": {"window_us": window_us, "offset_us": window_kw.get("offset_us"),
                    "max_windows": window_kw.get("max_windows"),
                    "hot_pixels": 0 if hp is None else len(hp)},
-        "depth_compat": compat if chain.depth else None,
+        "depth_compat": compat if chain.depth else None, "whitening": whitening,
         "positions": placed,
         "weights": weights_fingerprint(dirs), "stage_seconds": timer.seconds, **versions(),
     }
     return arrays, manifest
+
+
+def _whitening(desc, whiten: bool):
+    """(the bank's :class:`~eventgem_jax.rerank.whitening.Whitening`, its manifest record): fitted
+    on the bank's own descriptors, or the identity (``whiten`` False)."""
+    if not whiten:
+        return Whitening.identity(desc.shape[1]), {"fitted": False, "components": int(desc.shape[1]),
+                                                    "note": "off: cosine of the L2-normalised GeM descriptors"}
+    w = fit_whitening(desc, warn=False)
+    return w, {"fitted": True, "fitted_on": "this bank's descriptors", "windows": int(desc.shape[0]),
+               "components": w.dim, "warning": small_bank_warning(*desc.shape)}
 
 
 def save_bank(out, arrays: dict, manifest: dict, *, overwrite: bool = False) -> None:
@@ -128,7 +157,14 @@ def bank_inputs(bank: Bank, size: int) -> dict:
         return out
 
     a = bank.arrays
-    out = {"bank": pad(a["descriptors"], np.float32), "bank_valid": np.arange(size) < n}
+    if CHAINS[bank.method].whitened:  # the bank whitened once, the transform padded to one shape
+        w = Whitening.from_arrays(a, what=f"the {bank.method} bank")
+        dim = a["descriptors"].shape[1]
+        white = np.zeros((n, dim), np.float32)
+        white[:, :w.dim] = np.asarray(whiten_descriptors(a["descriptors"], w))
+        out = {"bank": pad(white, np.float32), "bank_valid": np.arange(size) < n, **w.padded(dim)}
+    else:
+        out = {"bank": pad(a["descriptors"], np.float32), "bank_valid": np.arange(size) < n}
     if CHAINS[bank.method].keypoints:
         out.update(bank_keypoints=pad(a["keypoints"], np.float32), bank_kp_descriptors=pad(a["kp_descriptors"], np.float32),
                    bank_kp_valid=pad(a["kp_valid"], bool))

@@ -19,16 +19,31 @@ MANIFEST = "manifest.json"
 
 @dataclasses.dataclass(frozen=True)
 class Chain:
-    """What a bank and a query chain of one method hold beside the ECDPT + GeM descriptors:
-    SuperEvent keypoints (the keypoint re-rank) and / or Depth AnyEvent maps (the depth re-rank)."""
+    """What a bank and a query chain of one method hold beside its global descriptors: SuperEvent
+    keypoints (the keypoint re-rank) and / or Depth AnyEvent maps (the depth re-rank).
+
+    descriptor: ``"ecdpt"``, ECDPT + GeM (384-d, EventGeM 0.1.0), or ``"superevent"``, GeM over
+      SuperEvent's FPN map from the keypoints' own forward (128-d), PCA-whitened by a transform
+      fitted on the reference bank and stored with it (EventGeM HEAD 0611d85).
+    match_filter: the keypoint re-rank's default match filter (``"ratio"``: Lowe's test, EventGeM
+      0.1.0; ``"mutual"``: mutual nearest neighbours, HEAD 0611d85).
+    """
 
     keypoints: bool
     depth: bool
+    descriptor: str = "ecdpt"
+    match_filter: str = "ratio"
 
     @property
     def models(self) -> tuple[str, ...]:
         """The converted models the chain runs."""
-        return ("ecdpt",) + ("superevent",) * self.keypoints + ("depthanyevent",) * self.depth
+        se = self.keypoints or self.descriptor == "superevent"
+        return ("ecdpt",) * (self.descriptor == "ecdpt") + ("superevent",) * se + ("depthanyevent",) * self.depth
+
+    @property
+    def whitened(self) -> bool:
+        """Whether the bank stores a whitening (``whiten_mean``, ``whiten_components``, ``whiten_scale``)."""
+        return self.descriptor == "superevent"
 
 
 # The methods a bank and an artefact can serve; the evaluation's network methods are these chains.
@@ -37,6 +52,8 @@ CHAINS = {
     "eventgem": Chain(keypoints=True, depth=False),
     "eventgem-d": Chain(keypoints=True, depth=True),
     "global+depth": Chain(keypoints=False, depth=True),
+    "superevent-gem": Chain(keypoints=False, depth=False, descriptor="superevent"),
+    "eventgem-se": Chain(keypoints=True, depth=False, descriptor="superevent", match_filter="mutual"),
 }
 
 

@@ -17,7 +17,11 @@ The **query** maps one padded event window and a bank to the window's place rank
   ``bank_kp_descriptors`` (N, k, 256), ``bank_kp_valid`` (N, k); eventgem-d and
   global+depth also ``bank_depth_thumbs`` (N, 28, 28), the bank's depth maps INTER_AREA-resized
   (:func:`eventgem_jax.rerank.fusion.depth_thumbnails`), computed once by
-  :func:`eventgem_jax.deploy.bank.bank_inputs`.
+  :func:`eventgem_jax.deploy.bank.bank_inputs`. superevent-gem and eventgem-se (EventGeM HEAD
+  0611d85): ``bank`` (N, 128) is the bank's SuperEvent GeM whitened and L2-normalised once, and
+  the whitening fitted on it comes as ``whiten_mean`` (1, 128), ``whiten_components`` (128, 128)
+  and ``whiten_scale`` (128,), padded with zero rows past its k components
+  (:meth:`~eventgem_jax.rerank.whitening.Whitening.padded`); eventgem-se also the keypoints.
 * outputs: ``descriptor`` (384,), ``indices`` (top_k,) int32 and ``scores`` (top_k,)
   float32, best first: cosine similarity (``global``, ties to the lowest index as
   ``lax.top_k``) or 1 - the re-ranked distance (``eventgem``: keypoint inliers;
@@ -27,7 +31,9 @@ The **query** maps one padded event window and a bank to the window's place rank
 
 The stages pass named arrays: ``representations`` (window -> ``ecdpt_input`` (1, 224, 224, 2),
 ``mcts`` (1, 240, 320, 10), ``depth_input`` (1, 240, 346, 3), the Tencode after EventGeM's
-8-bit PNG round trip), ``global`` (-> ``descriptor``), ``keypoints`` (-> ``q_keypoints``,
+8-bit PNG round trip), ``global`` (-> ``descriptor``; superevent-gem / eventgem-se: after a
+``superevent`` stage, mcts -> ``gem`` (128,) and the keypoints of the same forward, the bank's
+whitening of ``gem``), ``keypoints`` (-> ``q_keypoints``,
 ``q_kp_descriptors``, ``q_kp_valid``), ``depth`` (-> ``depth`` (240, 346) metres, the next
 state), ``rank`` (-> ``indices``, ``scores``). Only ``representations`` sees the event
 capacity; every later stage has fixed shapes. Each stage's outputs stay on the device as the
@@ -55,19 +61,27 @@ from eventgem_jax.models import depthanyevent, ecdpt, superevent
 from eventgem_jax.pipeline import runners as PL
 from eventgem_jax.pipeline.runners import RankConfig
 from eventgem_jax.rerank import fusion as RR
+from eventgem_jax.rerank.whitening import apply_whitening
 from eventgem_jax.stages import depth as DE
 from eventgem_jax.stages import keypoints as KP
+from eventgem_jax.stages.superevent_global import GEM_P
 
 WINDOW_INPUTS = ("x", "y", "t", "p", "valid", "t_len")
 BANK_INPUTS = {"global": ("bank", "bank_valid"),
                "eventgem": ("bank", "bank_valid", "bank_keypoints", "bank_kp_descriptors", "bank_kp_valid"),
                "eventgem-d": ("bank", "bank_valid", "bank_keypoints", "bank_kp_descriptors", "bank_kp_valid",
                               "bank_depth_thumbs"),
-               "global+depth": ("bank", "bank_valid", "bank_depth_thumbs")}
+               "global+depth": ("bank", "bank_valid", "bank_depth_thumbs"),
+               "superevent-gem": ("bank", "bank_valid", "whiten_mean", "whiten_components", "whiten_scale"),
+               "eventgem-se": ("bank", "bank_valid", "whiten_mean", "whiten_components", "whiten_scale",
+                               "bank_keypoints", "bank_kp_descriptors", "bank_kp_valid")}
 STAGES = {"global": ("representations", "global", "rank"),
           "eventgem": ("representations", "global", "keypoints", "rank"),
           "eventgem-d": ("representations", "global", "keypoints", "depth", "rank"),
-          "global+depth": ("representations", "global", "depth", "rank")}
+          "global+depth": ("representations", "global", "depth", "rank"),
+          "superevent-gem": ("representations", "superevent", "global", "rank"),
+          "eventgem-se": ("representations", "superevent", "global", "rank")}
+WHITEN_INPUTS = ("whiten_mean", "whiten_components", "whiten_scale")
 QUERY_OUTPUTS = ("descriptor", "indices", "scores")
 
 
@@ -131,6 +145,9 @@ class QuerySpec:
         for name, shape in zip(self.state_inputs, (s for s in self.state_shapes for _ in "hc")):
             sig[name] = (tuple(shape), "float32")
         sig.update(bank=((bank_size, self.dim), "float32"), bank_valid=((bank_size,), "bool"))
+        if CHAINS[self.method].whitened:  # padded to dim components (Whitening.padded)
+            sig.update(whiten_mean=((1, self.dim), "float32"), whiten_components=((self.dim, self.dim), "float32"),
+                       whiten_scale=((self.dim,), "float32"))
         if CHAINS[self.method].keypoints:
             k, d = self.kp
             sig.update(bank_keypoints=((bank_size, k, 2), "float32"),
@@ -170,7 +187,9 @@ def query_spec(dirs, *, method: str, sensor_hw: tuple[int, int], top_k: int,
 
 
     chain = check_method(method)
-    rank = rank or RankConfig()
+    rank = rank or RankConfig(match_filter=chain.match_filter)
+    if chain.descriptor == "superevent":
+        return _superevent_spec(dirs, method=method, sensor_hw=sensor_hw, top_k=top_k, rank=rank)
     h, w = sensor_hw
     e_model, _ = ecdpt.load(dirs["ecdpt"])
     dim = int(e_model.cfg.embed_dim)
@@ -210,6 +229,44 @@ def query_spec(dirs, *, method: str, sensor_hw: tuple[int, int], top_k: int,
     return QuerySpec(method=method, stages=tuple(stages), window_inputs=window, state_inputs=states,
                      bank_inputs=BANK_INPUTS[method], kp=kp, dim=dim, depth_compat=compat if needs_depth else None,
                      state_shapes=shapes)
+
+
+def _superevent_spec(dirs, *, method: str, sensor_hw: tuple[int, int], top_k: int, rank) -> QuerySpec:
+    """The query chain of ``superevent-gem`` / ``eventgem-se`` (EventGeM HEAD 0611d85): the
+    ``eventgem`` MCTS; one SuperEvent forward (``superevent``: the GeM of its FPN map, ``gem``
+    (128,), and for eventgem-se the keypoints of the same forward); ``global``: the bank's
+    whitening applied to ``gem`` (:func:`~eventgem_jax.rerank.whitening.apply_whitening`, the
+    function the offline similarity compiles) -> ``descriptor``; then the rank stage (cosine
+    top-k, eventgem-se: the keypoint re-rank, mutual nearest neighbours by default)."""
+    chain = CHAINS[method]
+    h, w = sensor_hw
+    cfg = KEYPOINT_SPEC.mcts
+    se, _ = superevent.load(dirs["superevent"])
+    se_def, se_state = nnx.split(se)
+    top, left, _, _ = R.crop_offsets(R.mcts_rows(h, cfg), w, cfg.crop_multiple)
+    k_kp = KP.default_top_k(*R.mcts_output_hw(h, w, cfg))
+    dim = int(se.cfg.backbone_output_channels)
+
+    def representations(x, y, t, p, valid, t_len):
+        return {"mcts": R.mcts(x, y, t, p, valid, t_end=t_len, height=h, width=w, cfg=cfg)[None]}
+
+    def forward(mcts):  # the offline stage's per-window body (KP.forward_window), batch of one
+        q = KP.forward_window(nnx.merge(se_def, se_state), mcts[0], k=k_kp, offset=(top, left),
+                              grid=se.cfg.grid_size, eps=se.cfg.descriptor_eps, gem_p=GEM_P)
+        out = {"gem": q["gem"]}
+        if chain.keypoints:
+            out.update(q_keypoints=q["keypoints"], q_kp_descriptors=q["descriptors"], q_kp_valid=q["valid"])
+        return out
+
+    def global_stage(gem, whiten_mean, whiten_components, whiten_scale):
+        return {"descriptor": apply_whitening(gem[None], whiten_mean, whiten_components, whiten_scale)[0]}
+
+    stages = (Stage("representations", representations, WINDOW_INPUTS), Stage("superevent", forward, ("mcts",)),
+              Stage("global", global_stage, ("gem",) + WHITEN_INPUTS),
+              _rank_stage(rank, top_k, needs_kp=chain.keypoints, needs_depth=False))
+    kp = (k_kp, int(se.cfg.descriptor_size)) if chain.keypoints else (0, 0)
+    return QuerySpec(method=method, stages=stages, window_inputs=WINDOW_INPUTS, state_inputs=(),
+                     bank_inputs=BANK_INPUTS[method], kp=kp, dim=dim, depth_compat=None)
 
 
 def _keypoint_stage(weights_dir, h: int, w: int):

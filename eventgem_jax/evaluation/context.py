@@ -239,6 +239,8 @@ class MethodResult:
       ``gt_fn(gt)``, which returns the derived ground truth or (it, a description recorded in
       results.json). LENS: its sequence-matched matrix against the sliced, dilated ground truth;
       sparse-event-vpr: its own matrix against Event-LAB's metrics-step ground truth.
+    arrays: named arrays of any shape the method's result depends on (superevent-gem / eventgem-se:
+      the whitening fitted on the reference), saved as ``QUERY/arrays_METHOD.npz``.
     latency: what the method's batch-1 latency path (:class:`eventgem_jax.evaluation.latency_path.LatencyPath`)
       needs that the feature cache does not hold (e.g. the reference descriptors, a trained LENS
       model); not saved.
@@ -255,6 +257,7 @@ class MethodResult:
     excluded_queries: tuple = ()
     recall_on: tuple | None = None
     latency: dict = dataclasses.field(default_factory=dict)
+    arrays: dict = dataclasses.field(default_factory=dict)
 
 
 def needs_events(ctx, name):

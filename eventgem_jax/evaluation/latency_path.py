@@ -21,6 +21,7 @@ from eventgem_jax.models import superevent
 from eventgem_jax.rerank import fusion as RR
 from eventgem_jax.rerank.fusion import KeypointSet
 from eventgem_jax.stages.keypoints import KeypointExtractor
+from eventgem_jax.stages.superevent_global import SuperEventGlobal
 
 
 @dataclasses.dataclass
@@ -45,6 +46,9 @@ class LatencyPath:
       (eventgem, eventgem-d, global+depth) reads one event set, shared by its stages as the
       authors' stream mode does: hot pixels removed, so its keypoint and depth stages see a few
       events fewer than offline (``top1_as_offline`` counts any difference this makes).
+    keypoints: ``inputs -> KeypointSet`` of the window ``scores`` last ran on, from the same
+      network forward (superevent-gem: its GeM and the keypoints are one SuperEvent pass), for
+      the ``+rerank`` row; None: the row runs :func:`keypoints_fn`.
     """
 
     prepare: Callable
@@ -57,6 +61,7 @@ class LatencyPath:
     reads: str = "events"
     not_comparable: str | None = None
     hot_pixels: bool = True
+    keypoints: Callable | None = None
 
 
 def ranked(prepare, scores, **kw) -> LatencyPath:
@@ -85,18 +90,31 @@ def event_inputs(w, cap) -> dict:
     return {"events": ev, "t_len": np.int32(w.t_end_us - w.t_start_us)}
 
 
-def keypoints_fn(ctx):
-    """``fn(inputs) -> KeypointSet`` of (1, k, ...) arrays: one window's SuperEvent keypoints as
-    the offline stage computes them (the KEYPOINT_SPEC MCTS, cropped, -> SuperEvent -> top-k)."""
+def superevent_fn(ctx, *, gem: bool = False):
+    """``fn(inputs) -> dict``: one window's SuperEvent forward as the offline stage runs it (the
+    KEYPOINT_SPEC MCTS, cropped, -> SuperEvent -> top-k keypoints; ``gem``: also the GeM of the
+    FPN map, :class:`~eventgem_jax.stages.superevent_global.SuperEventGlobal`), (1, ...) arrays."""
     (h, w), cfg = sensor_hw(ctx), KEYPOINT_SPEC.mcts
     top, left, _, _ = R.crop_offsets(R.mcts_rows(h, cfg), w, cfg.crop_multiple)
-    ex = KeypointExtractor(superevent.load(ctx.run.weights["superevent"])[0], offset=(top, left))
+    model = superevent.load(ctx.run.weights["superevent"])[0]
+    ex = SuperEventGlobal(model, offset=(top, left)) if gem else KeypointExtractor(model, offset=(top, left))
     mcts = jax.jit(lambda x, y, t, p, valid, t_len: R.mcts(x, y, t, p, valid, t_end=t_len, height=h, width=w,
                                                             cfg=cfg)[None])
 
-    def keypoints(inputs):
+    def forward(inputs):
         ev = inputs["events"]
-        out = ex(mcts(ev.x, ev.y, ev.t, ev.p, ev.valid, inputs["t_len"]))
+        return ex(mcts(ev.x, ev.y, ev.t, ev.p, ev.valid, inputs["t_len"]))
+
+    return forward
+
+
+def keypoints_fn(ctx):
+    """``fn(inputs) -> KeypointSet`` of (1, k, ...) arrays: one window's SuperEvent keypoints as
+    the offline stage computes them (:func:`superevent_fn`)."""
+    forward = superevent_fn(ctx)
+
+    def keypoints(inputs):
+        out = forward(inputs)
         return KeypointSet(out["keypoints"], out["descriptors"], out["valid"])
 
     return keypoints

@@ -35,6 +35,8 @@ outputs (in --out; results.json's "outputs" lists the files of the run with what
   QUERY/gt.npy                       (R, Q) bool ground truth, refs x queries
   QUERY/similarity_METHOD.npy        (R, Q) float32 similarity, higher = more similar
   QUERY/similarity_METHOD_STAGE.npy  eventgem / eventgem-d: the similarity before_rerank, after_keypoint_rerank
+  QUERY/arrays_METHOD.npz            superevent-gem / eventgem-se: the whitening fitted on the reference
+                                     (whiten_mean (1, 128), whiten_components (k, 128), whiten_scale (k,))
   QUERY/distance_matrix_METHOD.png   distance image, ground truth in white, top-1 matches green / red
   QUERY/matches_METHOD.png           superevent-inliers / eventgem / NAME+rerank: example queries (the first 2
                                      with a correct and the first 2 with a wrong top-1) beside their top-1
@@ -135,6 +137,9 @@ def write_outputs(out: pathlib.Path, doc, per_query: dict, *, overwrite: bool, s
                 plot_distance_matrix(tmp / sub / f"distance_matrix_{name}.png", sim, gt, f"{q}: {name}")
                 outputs[f"{sub}/distance_matrix_{name}.png"] = (f"{q}, {name}: distance (-similarity) image, ground "
                                                                 f"truth in white, top-1 matches green / red")
+            for name, named in (data.get("arrays") or {}).items():
+                np.savez(tmp / sub / f"arrays_{name}.npz", **named)
+                outputs[f"{sub}/arrays_{name}.npz"] = f"{q}, {name}: {', '.join(named)}"
             examples = data.get("examples") or {}
             if examples and any(ex for _, ex in examples.values()):
                 src = {"reference": sources["reference"], "query": sources[f"query:{q}"]}

@@ -175,7 +175,7 @@ def _side(cfg: EvalConfig, t, window_us: int) -> TraverseData:
 
 def _run_query(cfg: EvalConfig, run: RunContext, ref, qry, window_us: int, frames_gt) -> dict:
     """Every method on one query: its records, matrices, examples, ground truth and contexts."""
-    records, matrices, examples, contexts = {}, {}, {}, {}
+    records, matrices, examples, contexts, arrays = {}, {}, {}, {}, {}
     gt = gt_info = None
     for name in dict.fromkeys(cfg.method):
         method = get(name)
@@ -216,9 +216,12 @@ def _run_query(cfg: EvalConfig, run: RunContext, ref, qry, window_us: int, frame
                 "why": "the method has no feature for these query windows; left out of Recall@K (num_queries "
                        "counts the others)"}
         matrices[name] = (sim, res.matrices)
+        if res.arrays:
+            arrays[name] = res.arrays
         examples[name] = (sim, res.examples)
         contexts[name] = (ctx, res)
-    return dict(records=records, matrices=matrices, examples=examples, gt=gt, gt_info=gt_info, contexts=contexts)
+    return dict(records=records, matrices=matrices, examples=examples, gt=gt, gt_info=gt_info, contexts=contexts,
+                arrays=arrays)
 
 
 def summarise(doc: dict) -> dict:
@@ -288,7 +291,7 @@ def evaluate(cfg: EvalConfig) -> dict:
                   for q in queries}}
     distributed.barrier("evaluate: every process done")  # outputs only once all of them have finished
     if cluster.writer:
-        write_outputs(out, doc, {name: {k: r[k] for k in ("gt", "matrices", "examples")}
+        write_outputs(out, doc, {name: {k: r[k] for k in ("gt", "matrices", "examples", "arrays")}
                                  for name, r in per_query.items()},
                       overwrite=cfg.overwrite, sources=sources, progress=not cfg.quiet)
     return doc

@@ -7,7 +7,8 @@ the representation EventGeM 0.1.0 uses for it, batched under jit:
 stage      representation                               network
 =========  ===========================================  ==================================
 global     histogram -> ECDPT input (224x224x2)         ECDPT ViT-S/16 + GeM -> 384-d
-keypoints  MCTS, ``eventgem`` preset (240x320 crop)     SuperEvent -> k keypoints, 256-d
+keypoints  MCTS, ``eventgem`` preset (240x320 crop)     SuperEvent -> k keypoints, 256-d, and
+                                                       GeM of its FPN map -> 128-d (one forward)
 depth      Tencode (240x346), 8-bit PNG round trip      Depth AnyEvent -> metres
 =========  ===========================================  ==================================
 
@@ -57,8 +58,8 @@ from eventgem_jax.rerank import fusion as RR
 from eventgem_jax.rerank.fusion import KeypointSet, keypoint_matches
 from eventgem_jax.stages.depth import DepthPredictor, network_size
 from eventgem_jax.stages.eventvlad import EventVLAD
-from eventgem_jax.stages.keypoints import KeypointExtractor
 from eventgem_jax.stages.retrieval import DescriptorExtractor
+from eventgem_jax.stages.superevent_global import SuperEventGlobal
 
 MODELS = ("ecdpt", "superevent", "depthanyevent")
 EVENTVLAD_MODELS = ("eventvlad-denoiser", "eventvlad-netvlad")  # not in MODELS: written only when asked for
@@ -223,26 +224,38 @@ def eventvlad_descriptors(source_factory, denoiser_dir, netvlad_dir, *, window_k
     return {"descriptors": desc, "valid": valid, "t_start_us": out["t_start_us"]}
 
 
-def keypoint_sets(source_factory, weights_dir, *, height: int, width: int, window_kw: dict, timer: Timed,
-                  batch_size: int = 16, mesh=None, cache=None, progress: str | None = None):
-    """(:class:`~eventgem_jax.rerank.fusion.KeypointSet` of (n, k, ...) arrays, t_start_us (n,)).
-    ``mesh``: shard each batch's windows over it."""
+def superevent_sets(source_factory, weights_dir, *, height: int, width: int, window_kw: dict, timer: Timed,
+                    batch_size: int = 16, mesh=None, cache=None, progress: str | None = None) -> dict:
+    """One SuperEvent forward per window and both of its outputs: ``keypoints`` (a
+    :class:`~eventgem_jax.rerank.fusion.KeypointSet` of (n, k, ...) arrays), ``gem`` (n, 128)
+    float32 (GeM p = 5, clamp 1e-6, over the FPN map both heads read: EventGeM HEAD 0611d85's
+    global descriptor before whitening, :mod:`eventgem_jax.stages.superevent_global`) and
+    ``t_start_us`` (n,). The ``keypoints`` stage of the feature cache stores both, so
+    ``eventgem``'s keypoints and ``eventgem-se``'s global descriptors come from one compiled
+    graph and one forward. ``mesh``: shard each batch's windows over it."""
 
     def make():
 
         rows = R.mcts_rows(height, KEYPOINT_SPEC.mcts)
         top, left, _, _ = R.crop_offsets(rows, width, KEYPOINT_SPEC.mcts.crop_multiple)
-        ex = KeypointExtractor(superevent.load(weights_dir)[0], offset=(top, left), mesh=mesh)
+        ex = SuperEventGlobal(superevent.load(weights_dir)[0], offset=(top, left), mesh=mesh)
 
         def compute(frames, state):
             r = ex(frames)
-            return {k: r[k] for k in ("keypoints", "descriptors", "valid")}, None
+            return {k: r[k] for k in ("keypoints", "descriptors", "valid", "gem")}, None
         return compute, None
 
     out = run_stage("keypoints", source_factory, KEYPOINT_SPEC, window_kw, timer, batch_size, make, cache=cache,
                     progress=progress)
-    return (KeypointSet(keypoints=out["keypoints"], descriptors=out["descriptors"], valid=out["valid"]),
-            out["t_start_us"])
+    return {"keypoints": KeypointSet(keypoints=out["keypoints"], descriptors=out["descriptors"], valid=out["valid"]),
+            "gem": out["gem"], "t_start_us": out["t_start_us"]}
+
+
+def keypoint_sets(source_factory, weights_dir, **kw):
+    """(:class:`~eventgem_jax.rerank.fusion.KeypointSet` of (n, k, ...) arrays, t_start_us (n,)):
+    :func:`superevent_sets`' keypoints (same arguments)."""
+    out = superevent_sets(source_factory, weights_dir, **kw)
+    return out["keypoints"], out["t_start_us"]
 
 
 def depth_is_recurrent(weights_dir) -> bool:

@@ -34,8 +34,8 @@ import numpy as np
 from eventgem_jax.errors import EventGemError
 from eventgem_jax.models.gem import l2_normalize
 
-__all__ = ["EIGEN_EPS", "Whitening", "WhiteningWarning", "fit_whitening", "small_bank_warning", "whiten",
-           "whitened_similarity"]
+__all__ = ["EIGEN_EPS", "Whitening", "WhiteningWarning", "apply_whitening", "fit_whitening", "small_bank_warning",
+           "whiten", "whitened_similarity"]
 
 EIGEN_EPS = 1e-8  # fit_whitening's clamp on S^2 / (N - 1)
 
@@ -63,6 +63,27 @@ class Whitening:
         """The transform as named arrays (``whiten_mean``, ``whiten_components``, ``whiten_scale``),
         as ``describe --whiten-on``, a results folder and a reference bank store it."""
         return {f"{prefix}mean": self.mean, f"{prefix}components": self.components, f"{prefix}scale": self.scale}
+
+    def padded(self, rows: int | None = None) -> dict:
+        """:meth:`arrays` with ``components`` and ``scale`` padded by zero rows to ``rows``
+        (default D), so that a bank of any size gives a transform of one shape: the padded
+        directions contribute exact zeros to a whitened descriptor and its norm."""
+        rows = self.mean.shape[1] if rows is None else int(rows)
+        if rows < self.dim:
+            raise EventGemError(f"cannot pad a whitening of {self.dim} components to {rows}")
+        comp = np.zeros((rows, self.components.shape[1]), np.float32)
+        comp[:self.dim] = self.components
+        scale = np.zeros(rows, np.float32)
+        scale[:self.dim] = self.scale
+        return {"whiten_mean": self.mean, "whiten_components": comp, "whiten_scale": scale}
+
+    @classmethod
+    def identity(cls, dim: int) -> Whitening:
+        """The transform that leaves a descriptor as it is (mean 0, the identity rotation, scale 1):
+        whitening off (``--no-whiten``) as a bank stores it; :func:`whiten` then is exactly L2
+        normalisation (products by 1 and sums of zeros are exact in float32)."""
+        return cls(np.zeros((1, dim), np.float32), np.eye(dim, dtype=np.float32), np.ones(dim, np.float32),
+                   np.zeros(0, np.float32), 0)
 
     @classmethod
     def from_arrays(cls, arrays: dict, *, prefix: str = "whiten_", what: str = "whitening") -> Whitening:
@@ -118,10 +139,15 @@ def fit_whitening(bank, *, warn: bool = True) -> Whitening:
     return Whitening(mean.astype(np.float32), vh.astype(np.float32), scale, s.astype(np.float32), n)
 
 
-@jax.jit
-def _whiten(x, mean, components, scale):
+def apply_whitening(x, mean, components, scale):
+    """``l2_normalize(((x - mean) @ components.T) * scale)``: the transform as pure jax (the one
+    function :func:`whiten` compiles and a deployed query chain runs). Zero rows of
+    ``components`` with zero ``scale`` (:meth:`Whitening.padded`) add exact zeros."""
     y = jnp.matmul(x - mean, components.T, precision=jax.lax.Precision.HIGHEST) * scale
     return l2_normalize(y)
+
+
+_whiten = jax.jit(apply_whitening)
 
 
 def whiten(x, w: Whitening):

@@ -11,6 +11,7 @@ compute and latency path follow from it.
 from __future__ import annotations
 
 import dataclasses
+import sys
 import time
 
 import jax
@@ -36,9 +37,11 @@ from eventgem_jax.pipeline.runners import (
     depth_maps,
     eventgem_rank,
     global_descriptors,
-    keypoint_sets,
+    superevent_sets,
 )
-from eventgem_jax.rerank.matching import crosscheck_distances
+from eventgem_jax.rerank.matching import MATCH_FILTERS, crosscheck_distances
+from eventgem_jax.rerank.whitening import Whitening, fit_whitening, small_bank_warning, whitened_similarity
+from eventgem_jax.stages.superevent_global import GEM_P
 
 
 @dataclasses.dataclass(frozen=True)
@@ -54,6 +57,22 @@ class RerankOptions(Options):
     rerank_alpha: float = option(0.05, "keypoint re-rank weight: distance -= alpha * inliers (EventGeM's; the "
                                        "authors' baseline re-rank script eventgem/rerank.py defaults to 0.5 with "
                                        "--top-k 100)", positive=True)
+    match_filter: str | None = option(None, "keypoint matches of every re-rank: ratio, Lowe's test 0.8 (EventGeM "
+                                            "0.1.0), or mutual, mutual nearest neighbours of the L2-normalised "
+                                            "descriptors (EventGeM HEAD 0611d85); default: each method's own "
+                                            "(eventgem-se mutual, every other ratio)", choices=MATCH_FILTERS)
+
+
+@dataclasses.dataclass(frozen=True)
+class WhiteningOptions(Options):
+    """The PCA whitening of the SuperEvent GeM descriptors (superevent-gem, eventgem-se)."""
+
+    GROUP = "whitening"
+    TITLE = "SuperEvent GeM whitening (superevent-gem, eventgem-se)"
+
+    no_whiten: bool = option(False, "cosine of the raw L2-normalised GeM descriptors, no PCA whitening (the "
+                                    "authors' --gem-whiten flag; by default the whitening is fitted on the "
+                                    "reference only and stored with the run)", flag="--no-whiten")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -70,10 +89,12 @@ class DepthOptions(Options):
                               choices=("reference", "fresh"))
 
 
-def rank_config(ctx: EvalContext) -> RankConfig:
-    """The re-rank settings of the method's options and the run's seed."""
+def rank_config(ctx: EvalContext, match_filter: str = "ratio") -> RankConfig:
+    """The re-rank settings of the method's options and the run's seed; ``match_filter``: the
+    method's own default, used unless ``--match-filter`` is given."""
     o = ctx.options(RerankOptions)
-    return RankConfig(top_k=o.top_k, hypotheses=o.ransac_hypotheses, seed=ctx.config.seed, alpha=o.rerank_alpha)
+    return RankConfig(top_k=o.top_k, hypotheses=o.ransac_hypotheses, seed=ctx.config.seed, alpha=o.rerank_alpha,
+                      match_filter=o.match_filter or match_filter)
 
 
 # --------------------------------------------------------------------------- per-traverse features
@@ -93,19 +114,53 @@ def global_features(ctx: EvalContext, side: str):
     return desc, timer
 
 
-def keypoint_features(ctx: EvalContext, side: str):
-    """SuperEvent keypoint sets of one side: :class:`~eventgem_jax.rerank.fusion.KeypointSet`, :class:`Timed`."""
+def superevent_features(ctx: EvalContext, side: str):
+    """One SuperEvent forward per window of one side and both its outputs
+    (:func:`~eventgem_jax.pipeline.runners.superevent_sets`: ``keypoints``, ``gem``), :class:`Timed`.
+    The ``keypoints`` stage of the feature cache: eventgem's keypoints and superevent-gem's GeM
+    come from the same forward, computed once per run."""
     td = getattr(ctx, side)
     w = ctx.run.weights["superevent"]
     src = td.traverse.open_events()
     inputs = stage_inputs(ctx, side, ("superevent",), KEYPOINT_SPEC, hot_pixels=False,
                           source_hw=[src.height, src.width])
-    (kps, starts), timer = cached_features(ctx, side, "keypoints", inputs, lambda timer, cache, progress: keypoint_sets(
+    out, timer = cached_features(ctx, side, "keypoints", inputs, lambda timer, cache, progress: superevent_sets(
         td.traverse.open_events, w, height=src.height, width=src.width,
         window_kw=td.window_kw(hot_pixels=False), timer=timer, mesh=ctx.run.mesh, cache=cache,
         progress=progress))
-    td.n, td.t_start_us = len(kps.valid), starts
-    return kps, timer
+    td.n, td.t_start_us = len(out["gem"]), out["t_start_us"]
+    return out, timer
+
+
+def keypoint_features(ctx: EvalContext, side: str):
+    """SuperEvent keypoint sets of one side: :class:`~eventgem_jax.rerank.fusion.KeypointSet`, :class:`Timed`."""
+    out, timer = superevent_features(ctx, side)
+    return out["keypoints"], timer
+
+
+def superevent_whitening(ctx: EvalContext) -> Whitening | None:
+    """The whitening of the reference's SuperEvent GeM descriptors (fitted on the reference only,
+    never on queries; None with ``--no-whiten``), fitted once per run; warns on stderr (unless
+    ``--quiet``) when the reference has <= 128 windows."""
+    if ctx.options(WhiteningOptions).no_whiten:
+        return None
+    ref, _ = superevent_features(ctx, "reference")
+    key = ("whitening", id(ref["gem"]))
+    if key not in ctx.run.results:
+        ctx.run.results[key] = fit_whitening(ref["gem"], warn=False)
+        msg = small_bank_warning(*ref["gem"].shape)
+        if msg is not None and not ctx.config.quiet:
+            print(f"eventgem: warning: --method {ctx.method}: {msg}", file=sys.stderr)
+    return ctx.run.results[key]
+
+
+def whitening_info(w: Whitening | None, n_ref: int) -> dict:
+    """results.json's record of a whitening (its arrays are saved as ``arrays_METHOD.npz``)."""
+    if w is None:
+        return {"whitening": "off (--no-whiten): cosine of the L2-normalised GeM descriptors"}
+    return {"whitening": {"fitted_on": "the reference traverse only", "windows": n_ref, "components": w.dim,
+                          "warning": small_bank_warning(n_ref, w.mean.shape[1]),
+                          "arrays": "arrays_METHOD.npz: whiten_mean, whiten_components, whiten_scale"}}
 
 
 def depth_features(ctx: EvalContext, side: str):
@@ -199,18 +254,22 @@ def chain_compute(name: str):
 
     def compute(ctx: EvalContext) -> MethodResult:
         q = QueryTimer(ctx)
-        cfg = rank_config(ctx)
-        ref, _ = global_features(ctx, "reference")
-        qry, qt = global_features(ctx, "query")
-        q.add(qt, "global")
-        sim = (ref @ qry.T).astype(np.float32)
+        cfg = rank_config(ctx, chain.match_filter)
+        if chain.whitened:
+            sim, whitening = _superevent_similarity(ctx, q)
+        else:
+            ref, _ = global_features(ctx, "reference")
+            qry, qt = global_features(ctx, "query")
+            q.add(qt, "global")
+            sim = (ref @ qry.T).astype(np.float32)
         kp = dict(kp_ref=None, kp_qry=None)
         if chain.keypoints:
             kr, _ = keypoint_features(ctx, "reference")
             kq, qt = keypoint_features(ctx, "query")
-            check_same_count(name, kr.valid, ref, "keypoint")
-            check_same_count(name, kq.valid, qry, "keypoint")
-            q.add(qt, "keypoints")
+            if not chain.whitened:  # superevent-gem's forward gave these keypoints (charged once)
+                check_same_count(name, kr.valid, ref, "keypoint")
+                check_same_count(name, kq.valid, qry, "keypoint")
+                q.add(qt, "keypoints")
             kp = dict(kp_ref=kr, kp_qry=kq)
         dp = dict(depth_ref=None, depth_qry=None)
         if chain.depth:
@@ -227,6 +286,15 @@ def chain_compute(name: str):
         info = {"top_k": cfg.top_k, "alpha": cfg.alpha, "ransac_hypotheses": cfg.hypotheses,
                 "similarity": "cosine of GeM descriptors; shortlist entries 1 - fused distance",
                 "stages_are": "query side only (the reference bank is built once, offline)"}
+        if chain.keypoints:
+            info["match_filter"] = cfg.match_filter
+        extra_res = {}
+        if chain.whitened:
+            info.update(_SE_INFO, **whitening_info(whitening, sim.shape[0]))
+            if not chain.keypoints:
+                info = {k: v for k, v in info.items() if k not in ("top_k", "alpha", "ransac_hypotheses")}
+            extra_res = dict(arrays={} if whitening is None else whitening.arrays(),
+                             latency={"whitening": whitening})
         examples = {}
         if chain.depth:
             rec = depth_is_recurrent(ctx.run.weights["depthanyevent"])
@@ -238,9 +306,29 @@ def chain_compute(name: str):
             examples = {"depth": dp}
         elif chain.keypoints:
             examples = {"keypoints": dict(sim=sim, **kp, config=cfg)}
-        return q.result(final, matrices=extra, info=info, examples=examples)
+        return q.result(final, matrices=extra, info=info, examples=examples, **extra_res)
 
     return compute
+
+
+_SE_INFO = {"similarity": f"cosine of SuperEvent GeM (p {GEM_P:g}, clamp 1e-6, over the FPN map) descriptors, "
+                          f"PCA-whitened (fitted on the reference) and L2-normalised; shortlist entries 1 - fused "
+                          f"distance",
+            "stages_are": "query side only; 'keypoints' is the one SuperEvent forward (GeM and keypoints), "
+                          "'global' the queries' whitening and the cosine"}
+
+
+def _superevent_similarity(ctx: EvalContext, q: QueryTimer):
+    """(similarity (R, Q) of the whitened SuperEvent GeM descriptors, the whitening or None); the
+    query side's SuperEvent forward and its whitening + cosine charged to ``q``."""
+    ref, _ = superevent_features(ctx, "reference")
+    qry, qt = superevent_features(ctx, "query")
+    q.add(qt, "keypoints")
+    w = superevent_whitening(ctx)  # fitted on the reference: offline, no query-side cost
+    t0 = time.perf_counter()
+    sim = whitened_similarity(ref["gem"], qry["gem"], w)
+    q.timer.add("global", time.perf_counter() - t0, (0, sim.shape[1]))
+    return sim, w
 
 
 def chain_latency(name: str):
@@ -249,8 +337,13 @@ def chain_latency(name: str):
     chain = CHAINS[name]
 
     def make(ctx: EvalContext, res: MethodResult) -> LatencyPath:
-        ref, _ = global_features(ctx, "reference")
-        arrays = {"descriptors": np.asarray(ref, np.float32)}
+        if chain.whitened:  # the bank as build-bank stores it: the raw GeM and the run's whitening
+            ref = superevent_features(ctx, "reference")[0]["gem"]
+            w = superevent_whitening(ctx) or Whitening.identity(ref.shape[1])
+            arrays = {"descriptors": np.asarray(ref, np.float32), **w.arrays()}
+        else:
+            ref, _ = global_features(ctx, "reference")
+            arrays = {"descriptors": np.asarray(ref, np.float32)}
         if chain.keypoints:
             kr, _ = keypoint_features(ctx, "reference")
             arrays.update(keypoints=np.asarray(kr.keypoints), kp_descriptors=np.asarray(kr.descriptors),
@@ -260,7 +353,8 @@ def chain_latency(name: str):
         n_ref = len(ref)
         bank = {k: jax.device_put(v) for k, v in bank_inputs(Bank({"method": name}, arrays), n_ref).items()}
         compat = tencode_compat(ctx.options(DepthOptions).tencode)
-        rank = dataclasses.replace(rank_config(ctx), top_k=min(rank_config(ctx).top_k, n_ref))
+        rank = rank_config(ctx, chain.match_filter)
+        rank = dataclasses.replace(rank, top_k=min(rank.top_k, n_ref))
         spec = query_spec({m: ctx.run.weights[m] for m in chain.models}, method=name, sensor_hw=sensor_hw(ctx),
                           top_k=rank.top_k, compat=compat, rank=rank)
         state_sig = {k: (tuple(s), "float32")
@@ -284,8 +378,8 @@ def chain_latency(name: str):
             state[0] = {k: out[k] for k in state[0]}
             return int(out["indices"][0])
 
-        return LatencyPath(prepare=prepare, rank=rank_one,
-                           reset=lambda: state.__setitem__(0, qc.initial_state()))
+        return LatencyPath(prepare=prepare, rank=rank_one, reset=lambda: state.__setitem__(0, qc.initial_state()),
+                           hot_pixels=not chain.whitened)  # SuperEvent alone reads the events as offline
 
     return make
 
@@ -293,4 +387,5 @@ def chain_latency(name: str):
 def chain_options(name: str) -> tuple:
     """The option groups the chain ``name`` reads."""
     chain = CHAINS[name]
-    return ((RerankOptions,) if chain.keypoints or chain.depth else ()) + ((DepthOptions,) if chain.depth else ())
+    return (((WhiteningOptions,) if chain.whitened else ()) + ((RerankOptions,) if chain.keypoints or chain.depth
+                                                              else ()) + ((DepthOptions,) if chain.depth else ()))

@@ -56,7 +56,8 @@ def _compute(base):
                                 f"{len(kr.valid)} x {len(kq.valid)} keypoint windows")
         cfg = rank_config(ctx)
         timer = Timed()
-        timer.merge(qt)
+        if "query/keypoints" not in res.features:  # a base on the same forward (superevent-gem) charged it
+            timer.merge(qt)
         out = eventgem_rank(sim, kr, kq, config=cfg, timer=timer, cluster=ctx.run.cluster)
         stages, per_window = _add_stages(res, timer)
         report = ctx.run.feature_report
@@ -81,7 +82,8 @@ def _latency(base):
         if path.scores is None:
             raise EventGemError(f"{base.name}'s batch-1 path ranks without a similarity column: its +rerank row "
                                 f"has no batch-1 path")
-        refs, keypoints = device_keypoints(keypoint_features(ctx, "reference")[0]), keypoints_fn(ctx)
+        refs = device_keypoints(keypoint_features(ctx, "reference")[0])
+        keypoints = path.keypoints or keypoints_fn(ctx)  # the base's own forward's keypoints where it has them
         rank = rank_config(ctx)
         lag = -path.describes  # EventVLAD ranks the window before the arriving one
         held = [None]
@@ -100,7 +102,7 @@ def _latency(base):
                 if lag:  # the window the base ranks, its keypoints computed when it arrived
                     held[0] = keypoints(prev[-1])
 
-        return dataclasses.replace(path, rank=rank_one, scores=None, hold=hold)
+        return dataclasses.replace(path, rank=rank_one, scores=None, hold=hold, keypoints=None)
 
     return make
 

@@ -33,9 +33,18 @@ import numpy as np
 import pytest
 from conftest import shared_path
 
+from eventgem_jax.deploy.bank import Bank, bank_inputs
+from eventgem_jax.models.gem import l2_normalize
 from eventgem_jax.rerank import fusion as RR
 from eventgem_jax.rerank.matching import mutual_nn_matches
-from eventgem_jax.rerank.whitening import Whitening, WhiteningWarning, fit_whitening, whiten, whitened_similarity
+from eventgem_jax.rerank.whitening import (
+    Whitening,
+    WhiteningWarning,
+    apply_whitening,
+    fit_whitening,
+    whiten,
+    whitened_similarity,
+)
 
 OFFSET = (10, 13)  # meta_crop_offsets_top_left
 CROP = (slice(10, 250), slice(13, 333))
@@ -105,6 +114,34 @@ def test_whitening_round_trips_through_arrays(golden):
     back = Whitening.from_arrays(w.arrays())
     np.testing.assert_array_equal(np.asarray(whiten(golden["bank_query_gem"], back)),
                                   np.asarray(whiten(golden["bank_query_gem"], w)))
+
+
+def test_deployed_whitening_is_the_authors(golden):
+    """A bank as build-bank stores it (raw GeM + the fitted whitening) through bank_inputs (the
+    bank whitened once, the transform padded to 128 components) and a query window's global
+    stage (apply_whitening of the padded transform): the authors' bank similarity within its
+    5e-5, and equal to the offline whitened similarity to 1e-6; with whitening off (the identity
+    stored) exactly the L2-normalised descriptors."""
+    g_ref, g_q = golden["bank_ref_gem"], golden["bank_query_gem"]
+    w = _fit(golden, "bank")
+    size = len(g_ref) + 3  # padded bank rows never count
+    inp = bank_inputs(Bank({"method": "superevent-gem"}, {"descriptors": g_ref, **w.arrays()}), size)
+    assert inp["whiten_components"].shape == (128, 128) and inp["bank"].shape == (size, 128)
+    q = np.asarray(apply_whitening(jnp.asarray(g_q), *(jnp.asarray(inp[k]) for k in
+                                                      ("whiten_mean", "whiten_components", "whiten_scale"))))
+    sim = (inp["bank"] @ q.T)[:len(g_ref)]
+    np.testing.assert_allclose(sim, golden["bank_sim"], rtol=0, atol=5e-5)
+    np.testing.assert_allclose(sim, whitened_similarity(g_ref, g_q, w), rtol=0, atol=1e-6)
+    pw = _fit(golden, "pair")  # 10 components padded with 118 zero rows: exact zeros past them
+    pad = pw.padded()
+    got = np.asarray(apply_whitening(jnp.asarray(g_q), *(jnp.asarray(pad[k]) for k in
+                                                        ("whiten_mean", "whiten_components", "whiten_scale"))))
+    assert not got[:, pw.dim:].any()
+    ident = Whitening.identity(128)
+    plain = np.asarray(g_q, np.float32) / np.linalg.norm(np.asarray(g_q, np.float64), axis=1, keepdims=True)
+    np.testing.assert_allclose(np.asarray(whiten(g_q, ident)), plain, rtol=0, atol=1e-7)
+    # bit for bit the compiled L2 normalisation of offline --no-whiten (whitened_similarity's)
+    np.testing.assert_array_equal(np.asarray(whiten(g_q, ident)), np.asarray(jax.jit(l2_normalize)(jnp.asarray(g_q))))
 
 
 @pytest.mark.parametrize("bad,match", [(np.zeros((1, 128)), r"\(N >= 2, D\)"), (np.zeros(5), r"\(N >= 2, D\)"),

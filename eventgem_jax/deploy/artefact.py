@@ -9,6 +9,8 @@ An **artefact** (``eventgem export``, format 3) is a directory::
     ART/keypoints.jaxexport            as constants: global [-> keypoints [-> depth]] -> rank
     ART/depth.jaxexport                (keypoints: eventgem, eventgem-d; depth: eventgem-d, global+depth);
     ART/rank.jaxexport                 their inputs do not depend on the capacity
+    ART/superevent.jaxexport           superevent-gem, eventgem-se: superevent -> global -> rank instead
+                                       (one SuperEvent forward, then the bank's whitening, a bank input)
     ART/query-{C}.jaxexport            with ``--fused`` only: the whole chain as one function
                                        per capacity (each repeats the weights)
     ART/manifest.json                  format, method, sensor, capacities, bank size, top-k,

@@ -80,8 +80,9 @@ class Whitening:
     @classmethod
     def identity(cls, dim: int) -> Whitening:
         """The transform that leaves a descriptor as it is (mean 0, the identity rotation, scale 1):
-        whitening off (``--no-whiten``) as a bank stores it; :func:`whiten` then is exactly L2
-        normalisation (products by 1 and sums of zeros are exact in float32)."""
+        whitening off (``--no-whiten``) as a bank stores it; :func:`whiten` then gives exactly the
+        compiled L2 normalisation :func:`whitened_similarity` applies without a whitening (products
+        by 1 and sums of zeros are exact in float32)."""
         return cls(np.zeros((1, dim), np.float32), np.eye(dim, dtype=np.float32), np.ones(dim, np.float32),
                    np.zeros(0, np.float32), 0)
 
@@ -148,6 +149,7 @@ def apply_whitening(x, mean, components, scale):
 
 
 _whiten = jax.jit(apply_whitening)
+_normalize = jax.jit(l2_normalize)  # compiled as _whiten is: the identity whitening gives these bits
 
 
 def whiten(x, w: Whitening):
@@ -163,7 +165,7 @@ def whitened_similarity(ref, qry, w: Whitening | None) -> np.ndarray:
     """(R, Q) float32 cosine similarity of whitened, L2-normalised descriptors (``w`` None: of the
     L2-normalised descriptors unwhitened, the authors' ``--gem-whiten`` off)."""
     if w is None:
-        r, q = l2_normalize(jnp.asarray(ref, jnp.float32)), l2_normalize(jnp.asarray(qry, jnp.float32))
+        r, q = _normalize(jnp.asarray(ref, jnp.float32)), _normalize(jnp.asarray(qry, jnp.float32))
     else:
         r, q = whiten(ref, w), whiten(qry, w)
     return np.asarray(jnp.matmul(r, q.T, precision=jax.lax.Precision.HIGHEST), np.float32)

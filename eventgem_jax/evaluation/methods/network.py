@@ -1,9 +1,11 @@
 """What the EventGeM network methods share: each traverse's ECDPT + GeM descriptors, SuperEvent
-keypoints and Depth AnyEvent maps (computed once per run, through the feature cache), the
-re-rank and depth option groups, the compute of the global / eventgem / eventgem-d /
-global+depth chains and their batch-1 path (the deploy query chain against the run's bank).
+keypoints and GeM (one forward) and Depth AnyEvent maps (computed once per run, through the
+feature cache), the reference's whitening of the SuperEvent GeM, the re-rank, whitening and
+depth option groups, the compute of the global / eventgem / eventgem-d / global+depth /
+superevent-gem / eventgem-se chains and their batch-1 path (the deploy query chain against the
+run's bank).
 
-The four chains are the ones a reference bank and an exported artefact serve
+The chains are the ones a reference bank and an exported artefact serve
 (:data:`eventgem_jax.deploy.common.CHAINS`): a method module names its chain, and its models,
 compute and latency path follow from it.
 """
@@ -49,7 +51,7 @@ class RerankOptions(Options):
     """The keypoint re-rank of a shortlist (EventGeM's, and every ``+rerank`` row's)."""
 
     GROUP = "rerank"
-    TITLE = "keypoint re-rank (eventgem, eventgem-d, superevent-inliers, every NAME+rerank row)"
+    TITLE = "keypoint re-rank (eventgem, eventgem-d, eventgem-se, superevent-inliers, every NAME+rerank row)"
 
     top_k: int = option(50, "shortlist length for the re-ranks", positive=True)
     ransac_hypotheses: int = option(1000, "homography RANSAC samples per pair (the authors' OpenCV call uses 100)",
@@ -145,7 +147,7 @@ def superevent_whitening(ctx: EvalContext) -> Whitening | None:
     if ctx.options(WhiteningOptions).no_whiten:
         return None
     ref, _ = superevent_features(ctx, "reference")
-    key = ("whitening", id(ref["gem"]))
+    key = ("whitening", id(ref["gem"]))  # the run's feature memo keeps that array alive: its id names it
     if key not in ctx.run.results:
         ctx.run.results[key] = fit_whitening(ref["gem"], warn=False)
         msg = small_bank_warning(*ref["gem"].shape)

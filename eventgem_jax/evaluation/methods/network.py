@@ -295,8 +295,7 @@ def chain_compute(name: str):
             info.update(_SE_INFO, **whitening_info(whitening, sim.shape[0]))
             if not chain.keypoints:
                 info = {k: v for k, v in info.items() if k not in ("top_k", "alpha", "ransac_hypotheses")}
-            extra_res = dict(arrays={} if whitening is None else whitening.arrays(),
-                             latency={"whitening": whitening})
+            extra_res = dict(arrays={} if whitening is None else whitening.arrays())
         examples = {}
         if chain.depth:
             rec = depth_is_recurrent(ctx.run.weights["depthanyevent"])

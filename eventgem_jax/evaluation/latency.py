@@ -11,7 +11,7 @@ window, then each window timed from its events to the ranking's top index.
 Each method declares its batch-1 path in its own module
 (:class:`~eventgem_jax.evaluation.latency_path.LatencyPath`; the ``NAME+rerank`` rows derive
 theirs: NAME's path to its similarity column, the window's keypoints, the keypoint re-rank of
-its top-k). ``global``, ``eventgem``, ``eventgem-d`` and ``global+depth`` run the deploy query
+its top-k). ``global``, ``eventgem``, ``eventgem-d``, ``global+depth`` and ``eventgem-se`` run the deploy query
 chain against the reference bank the run computed; the others their own one-window path.
 
 Each path's best reference is compared with the evaluated similarity's on the same windows

@@ -118,7 +118,9 @@ def test_rerank_rows_are_eventgems_rerank(tmp_path, weights, uniform_traverse):
     for m in ("sad", "sad+rerank", "superevent"):
         lat = doc["latency"][m]
         assert lat["windows"] == 2 and lat["hz"] > 0 and lat["top1_as_offline"] == "2 of 2", (m, lat)
-    assert doc["latency"]["global-copy-test+rerank"]["hz"] is None  # no path registered for that copy
+    # global's batch-1 path is the deploy chain, which ranks without a similarity column to re-rank
+    lat = doc["latency"]["global-copy-test+rerank"]
+    assert lat["hz"] is None and "ranks without a similarity column" in lat["reason"]
     assert set(rec["stages"]) >= {"representations", "features", "matching", "keypoints", "rerank"}
     assert rec["stages"]["features"]["total_s"] == doc["queries"]["a"]["methods"]["sad"]["stages"]["features"]["total_s"]
     # --rerank-alpha scales the bonus (features from the cache).

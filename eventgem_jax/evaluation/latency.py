@@ -11,7 +11,7 @@ window, then each window timed from its events to the ranking's top index.
 Each method declares its batch-1 path in its own module
 (:class:`~eventgem_jax.evaluation.latency_path.LatencyPath`; the ``NAME+rerank`` rows derive
 theirs: NAME's path to its similarity column, the window's keypoints, the keypoint re-rank of
-its top-k). ``global``, ``eventgem``, ``eventgem-d`` and ``global+depth`` run the deploy query
+its top-k). ``global``, ``eventgem``, ``eventgem-d``, ``global+depth`` and ``eventgem-se`` run the deploy query
 chain against the reference bank the run computed; the others their own one-window path.
 
 Each path's best reference is compared with the evaluated similarity's on the same windows
@@ -26,6 +26,7 @@ import time
 
 import numpy as np
 
+from eventgem_jax.evaluation.latency_path import NoBatchPath
 from eventgem_jax.evaluation.methods import get
 from eventgem_jax.frames.windows import bucket_capacity, time_windows
 
@@ -70,7 +71,10 @@ def measure_one(name: str, runs: list, cfg, *, clock=time.perf_counter) -> dict:
     if method.latency is None:
         return {"hz": None, "reason": "the method declares no batch-1 path"}
     ctx0, res0 = runs[0]
-    path = method.latency(ctx0, res0)
+    try:
+        path = method.latency(ctx0, res0)
+    except NoBatchPath as exc:
+        return {"hz": None, "reason": str(exc)}
     hist, off = path.history, path.describes
     samples, offline = [], []  # ([the held windows before], the timed window), the window it ranks
     for ctx, res in runs:

@@ -183,7 +183,7 @@ def _side(cfg: EvalConfig, t, window_us: int) -> TraverseData:
 
 def _run_query(cfg: EvalConfig, run: RunContext, ref, qry, window_us: int, frames_gt) -> dict:
     """Every method on one query: its records, matrices, examples, ground truth and contexts."""
-    records, matrices, examples, contexts = {}, {}, {}, {}
+    records, matrices, examples, contexts, arrays = {}, {}, {}, {}, {}
     curves, scored_on, descriptors = {}, {}, {}
     gt = gt_info = positions = None
     for name in dict.fromkeys(cfg.method):
@@ -229,11 +229,13 @@ def _run_query(cfg: EvalConfig, run: RunContext, ref, qry, window_us: int, frame
                 "why": "the method has no feature for these query windows; left out of Recall@K (num_queries "
                        "counts the others)"}
         matrices[name] = (sim, res.matrices)
+        if res.arrays:
+            arrays[name] = res.arrays
         examples[name] = (sim, res.examples)
         contexts[name] = (ctx, res)
     return dict(records=records, matrices=matrices, examples=examples, gt=gt, gt_info=gt_info, contexts=contexts,
                 curves=curves, scored=scored_on, descriptors=descriptors, positions=positions,
-                windows=next(iter(contexts.values()))[0].query)
+                windows=next(iter(contexts.values()))[0].query, arrays=arrays)
 
 
 def summarise(doc: dict) -> dict:
@@ -310,7 +312,7 @@ def evaluate(cfg: EvalConfig) -> dict:
     distributed.barrier("evaluate: every process done")  # outputs only once all of them have finished
     if cluster.writer:
         write_outputs(out, doc, {name: {k: r[k] for k in ("gt", "matrices", "examples", "curves", "scored",
-                                                          "descriptors", "positions", "windows")}
+                                                          "descriptors", "positions", "windows", "arrays")}
                                  for name, r in per_query.items()},
                       overwrite=cfg.overwrite, sources=sources, progress=not cfg.quiet)
     return doc

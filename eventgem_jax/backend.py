@@ -12,6 +12,19 @@ TPUs get :data:`ACCELERATOR`. The measurements behind each choice are in
 :func:`policy` picks by ``jax.default_backend()``; the environment variable
 ``EVENTGEM_BACKEND_POLICY`` (``cpu`` or ``accelerator``) or :func:`use_policy` overrides it,
 e.g. to check on CPU that the accelerator policy gives the same results.
+
+Matmul precision, on every backend: importing the package sets JAX's default matmul precision
+to :data:`MATMUL_PRECISION` (``"float32"``, i.e. ``Precision.HIGHEST``), so a float32 matmul or
+convolution is a float32 one on a GPU (not TF32) and a TPU (not bfloat16 passes), as on the
+CPU, and the golden parity holds there too. The setting is read when a function is traced and
+written into each ``dot_general`` / ``conv_general_dilated`` of the graph (tests/test_precision.py
+reads it back from the lowered StableHLO), so it covers every compiled graph of the package,
+the models, the representations' and re-ranks' matmuls and any op added later, where per-op
+``precision=`` arguments would have to be repeated at each op (and Flax's layers) and a
+forgotten one would silently run TF32. The cost: it is process-wide, so it also applies to
+the embedding program's own JAX code once the package is imported (set it back with
+``jax.config.update("jax_default_matmul_precision", ...)`` after the import to opt out).
+The bfloat16 mode (:mod:`eventgem_jax.precision`) is a cast of the operands, not this setting.
 """
 
 from __future__ import annotations
@@ -26,6 +39,15 @@ import jax.numpy as jnp
 from eventgem_jax.errors import EventGemError
 
 ENV = "EVENTGEM_BACKEND_POLICY"
+MATMUL_PRECISION = "float32"  # jax_default_matmul_precision: full float32 (HIGHEST) on every backend
+
+
+def pin_matmul_precision() -> None:
+    """Sets JAX's default matmul precision to :data:`MATMUL_PRECISION` (see the module docstring)."""
+    jax.config.update("jax_default_matmul_precision", MATMUL_PRECISION)
+
+
+pin_matmul_precision()
 
 
 @dataclasses.dataclass(frozen=True)

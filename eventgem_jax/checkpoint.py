@@ -26,7 +26,7 @@ import numpy as np
 import orbax.checkpoint as ocp
 from flax import nnx
 
-from eventgem_jax import __version__
+from eventgem_jax import __version__, precision
 from eventgem_jax.errors import EventGemError
 from eventgem_jax.fsutil import atomic_dir, read_json_record
 
@@ -334,10 +334,13 @@ class ModelSpec:
     def load(self, directory):
         """(model, meta) from a folder written by the converter, :meth:`save` or :meth:`write_random`.
 
-        Refuses a folder converted for another model and any tree that does not fit its recorded config."""
+        Refuses a folder converted for another model and any tree that does not fit its recorded config.
+        The model computes at the precision in force (:func:`eventgem_jax.precision.current`)."""
         abstract = self.abstract(self.read_config(directory))
         params, meta = load_weights(directory, model=self.name, expected=model_tree(abstract))
-        model = fill_model(abstract, params)
+        # The compute precision in force (eventgem_jax.precision: float32 unless --precision says
+        # otherwise), applied here, the one loader path, before the host arrays are attached.
+        model = precision.current().apply(fill_model(abstract, params), self.name)
         if self.host is not None:
             arrays = load_extra(directory, self.host.file, keys=tuple(self.host.shapes(model.cfg)))
             for k, shape in self.host.shapes(model.cfg).items():

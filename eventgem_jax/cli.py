@@ -10,7 +10,7 @@ import argparse
 import importlib
 import sys
 
-from eventgem_jax import __version__, distributed
+from eventgem_jax import __version__, distributed, precision
 from eventgem_jax.errors import EventGemError
 
 COMMANDS = ["info", "represent", "describe", "retrieve", "keypoints", "depth", "reconstruct", "evaluate", "train-gem",
@@ -42,7 +42,8 @@ def main(argv=None) -> int:
         return distributed.supervise(argv, args)
     distributed.die_with_parent()
     try:
-        rc = args.func(args)
+        with precision.use(getattr(args, "precision", None) or precision.DEFAULT):  # --precision (commands/__init__)
+            rc = args.func(args)
         distributed.finish()  # a run of several processes: leave it together
     except EventGemError as exc:
         print(f"eventgem: error: {exc}", file=sys.stderr)

@@ -20,7 +20,7 @@ import pathlib
 import jax
 import numpy as np
 
-from eventgem_jax import __version__
+from eventgem_jax import __version__, precision
 from eventgem_jax.errors import EventGemError
 
 # The package root: this module sits at its top.
@@ -62,8 +62,10 @@ def digest(doc) -> str:
 
 def cache_record(kind: str, inputs: dict) -> tuple[str, dict]:
     """(key, full inputs) of a cache entry: ``inputs`` plus ``{"stage": kind, "code":
-    code_version()}``, keyed by :func:`digest`. Every cache of the package keys itself so."""
-    full = {"stage": kind, "code": code_version(), **inputs}
+    code_version(), "precision": ...}``, keyed by :func:`digest`. Every cache of the package keys
+    itself so. The networks' compute precision (:func:`eventgem_jax.precision.current`) is in
+    every key: a bfloat16 run never reads float32 features, nor the reverse."""
+    full = {"stage": kind, "code": code_version(), "precision": precision.current().record(), **inputs}
     return digest(full), full
 
 

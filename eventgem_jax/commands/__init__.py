@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from eventgem_jax import precision
 from eventgem_jax.distributed import DEFAULT_PEER_TIMEOUT_S, Cluster, gather_arrays, initialize
 from eventgem_jax.errors import EventGemError
 from eventgem_jax.events.container import TIME_UNITS
@@ -26,6 +27,20 @@ def parse_sensor(text):
 
 def open_source(args):
     return open_events(args.file, format=args.format, sensor_hw=parse_sensor(args.sensor), time_unit=args.time_unit)
+
+
+def add_precision_argument(p, *, default: str | None = precision.DEFAULT, note: str = "") -> None:
+    """``--precision float32|bfloat16``: the networks' compute precision (:mod:`eventgem_jax.precision`).
+
+    The CLI puts the chosen precision in force around the command (``eventgem_jax.cli``), so every
+    model the command loads computes at it; ``default`` None leaves the choice to the command
+    (``localize``: the artefact's own)."""
+    p.add_argument("--precision", choices=precision.NAMES, default=default,
+                   help="the networks' compute precision: float32 (full float32 on every backend, the golden "
+                        "parity) or bfloat16 (convolution / attention / MLP matmuls in bfloat16 with float32 "
+                        "parameters; norms, softmax, GeM, normalisation, keypoint scores and recurrent states stay "
+                        "float32; for GPUs / TPUs, emulated and slower on CPU; measured cost: "
+                        "experiments/results/precision.md)" + (f" (default {default})" if default else "") + note)
 
 
 def add_window_arguments(p) -> None:

@@ -6,6 +6,7 @@ import sys
 
 from eventgem_jax.commands import (
     add_distributed_arguments,
+    add_precision_argument,
     add_source_arguments,
     add_window_arguments,
     join_run,
@@ -40,6 +41,7 @@ def add_arguments(p) -> None:
     p.add_argument("--overwrite", action="store_true", help="replace an existing BANK_DIR")
     add_source_arguments(p)
     add_window_arguments(p)
+    add_precision_argument(p)
     add_distributed_arguments(p)
 
 

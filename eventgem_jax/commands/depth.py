@@ -10,6 +10,7 @@ import numpy as np
 
 from eventgem_jax.commands import (
     add_distributed_arguments,
+    add_precision_argument,
     add_source_arguments,
     add_window_arguments,
     gather_rows,
@@ -50,6 +51,7 @@ def add_arguments(p) -> None:
     p.add_argument("--out", required=True, help="output .npz")
     p.add_argument("--png", metavar="DIR", default=None, help="also write one colour-mapped PNG per window to DIR")
     p.add_argument("--quiet", action="store_true", help="no summary")
+    add_precision_argument(p)
     add_distributed_arguments(p)
 
 

@@ -12,6 +12,7 @@ import numpy as np
 
 from eventgem_jax.commands import (
     add_distributed_arguments,
+    add_precision_argument,
     add_source_arguments,
     add_window_arguments,
     gather_rows,
@@ -54,6 +55,7 @@ def add_arguments(p) -> None:
     p.add_argument("--gem", default=None, metavar="RUN_DIR", help="use the p (and whitening) trained by train-gem")
     p.add_argument("--out", required=True, help="output .npz")
     p.add_argument("--quiet", action="store_true", help="no progress bar or summary")
+    add_precision_argument(p)
     add_distributed_arguments(p)
 
 

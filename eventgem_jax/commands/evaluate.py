@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import sys
 
-from eventgem_jax.commands import add_distributed_arguments, join_run
+from eventgem_jax.commands import add_distributed_arguments, add_precision_argument, join_run
 from eventgem_jax.evaluation.methods import METHODS, add_option_arguments, config_from_namespace
 from eventgem_jax.evaluation.reports import OUTPUTS, results_markdown
 from eventgem_jax.evaluation.run import evaluate
@@ -100,6 +100,7 @@ def add_arguments(p) -> None:
     p.add_argument("--overwrite", action="store_true", help="replace an existing --out folder")
     p.add_argument("--quiet", action="store_true", help="no summary or progress bars on stderr")
     add_option_arguments(p)  # every method's option groups, from their declarations
+    add_precision_argument(p)
     add_distributed_arguments(p)
 
 

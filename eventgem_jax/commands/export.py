@@ -27,7 +27,7 @@ from __future__ import annotations
 
 import sys
 
-from eventgem_jax.commands import parse_sensor
+from eventgem_jax.commands import add_precision_argument, parse_sensor
 from eventgem_jax.deploy.common import CHAINS, check_new_output
 from eventgem_jax.deploy.export import DEFAULT_MAX_CAPACITY, capacity_ladder, export_query, save_artefact
 from eventgem_jax.errors import EventGemError
@@ -65,6 +65,7 @@ def add_arguments(p) -> None:
                    help="also store the whole query as one function (for localize --timing fused; repeats the weights)")
     p.add_argument("--out", required=True, metavar="ARTEFACT", help="output artefact directory")
     p.add_argument("--overwrite", action="store_true", help="replace an existing ARTEFACT")
+    add_precision_argument(p, note="; recorded in the manifest, the artefact computes at it")
 
 
 def run(args) -> int:

@@ -12,6 +12,7 @@ import numpy as np
 
 from eventgem_jax.commands import (
     add_distributed_arguments,
+    add_precision_argument,
     add_source_arguments,
     add_window_arguments,
     gather_rows,
@@ -63,6 +64,7 @@ def add_arguments(p) -> None:
     p.add_argument("--png", metavar="DIR", default=None, help="also draw the keypoints over each MCTS into DIR "
                    "(keypoints_NNNNNN.png by window; in a run of several processes each writes its own windows')")
     p.add_argument("--quiet", action="store_true", help="no progress or summary")
+    add_precision_argument(p)
     add_distributed_arguments(p)
 
 

@@ -55,7 +55,7 @@ from __future__ import annotations
 import json
 import sys
 
-from eventgem_jax.commands import add_source_arguments, open_source, parse_sensor
+from eventgem_jax.commands import add_precision_argument, add_source_arguments, open_source, parse_sensor
 from eventgem_jax.deploy.artefact import Artefact
 from eventgem_jax.deploy.bank import check_compatible, load_bank
 from eventgem_jax.deploy.localize import localize
@@ -92,6 +92,8 @@ def add_arguments(p) -> None:
     p.add_argument("--hot-pixels", metavar="FILE", default=None,
                    help="hot-pixel list to remove (the bank records how many it removed; they must agree)")
     add_source_arguments(p)
+    add_precision_argument(p, default=None, note=" (default: float32 with --weights; an --artefact computes at the "
+                                                 "precision it was exported at, which --precision may only repeat)")
 
 
 def run(args) -> int:
@@ -123,8 +125,12 @@ def run(args) -> int:
         if list(man["sensor_hw"]) != list(hw):
             raise EventGemError(f"the artefact is for a {man['sensor_hw'][1]}x{man['sensor_hw'][0]} sensor, the "
                                 f"source is {hw[1]}x{hw[0]}")
+        exported = (man.get("precision") or {}).get("name", "float32")
+        if args.precision is not None and args.precision != exported:
+            raise EventGemError(f"the artefact was exported at precision {exported}, not {args.precision}: --precision "
+                                f"applies to --weights (re-export with eventgem export --precision {args.precision})")
         check_compatible(bank, weights=man["weights"], method=man["method"], sensor_hw=hw, what="the artefact",
-                         depth_compat=man["depth_compat"])
+                         depth_compat=man["depth_compat"], precision_name=exported)
         query, bank_size = art, man["bank_size"]
     else:
         if args.top_k <= 0:
@@ -132,7 +138,8 @@ def run(args) -> int:
         compat = bank.manifest.get("depth_compat")
         query, fp = live_query(args.weights, sensor_hw=hw, top_k=min(args.top_k, bank.size), method=bank.method,
                                timing=args.timing, compat=compat)
-        check_compatible(bank, weights=fp, method=bank.method, sensor_hw=hw, what="--weights", depth_compat=compat)
+        check_compatible(bank, weights=fp, method=bank.method, sensor_hw=hw, what="--weights", depth_compat=compat,
+                         precision_name=args.precision or "float32")
         bank_size = None
     w = bank.manifest["window"]
     hot = None if args.hot_pixels is None else load_hot_pixels(args.hot_pixels)

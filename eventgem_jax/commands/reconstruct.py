@@ -10,7 +10,7 @@ import numpy as np
 from tqdm import tqdm
 
 from eventgem_jax.checkpoint import META_FILE
-from eventgem_jax.commands import add_source_arguments, open_source
+from eventgem_jax.commands import add_precision_argument, add_source_arguments, open_source
 from eventgem_jax.errors import EventGemError
 from eventgem_jax.frames.build import save_npz_atomic
 from eventgem_jax.frames.windows import load_hot_pixels
@@ -45,6 +45,7 @@ def add_arguments(p) -> None:
                    help="hot-pixel list ('x, y' per line): zeroed in every voxel grid, as E2VID does")
     p.add_argument("--batch-size", type=int, default=8, help="windows per compiled call (default 8)")
     add_source_arguments(p)
+    add_precision_argument(p)
     p.add_argument("--quiet", action="store_true", help="no progress bar or summary")
 
 

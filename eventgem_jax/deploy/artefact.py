@@ -18,7 +18,8 @@ An **artefact** (``eventgem export``, format 3) is a directory::
                                        its file (``files`` per capacity for representations),
                                        input order and input / output signature, the fused
                                        files, every file's size in bytes, the weights
-                                       fingerprint, versions
+                                       fingerprint, versions (jax's among them), the compute
+                                       precision and the jax.export calling convention
 
 (the query's inputs and outputs: :mod:`eventgem_jax.deploy.query`; writing one:
 :mod:`eventgem_jax.deploy.export`). :class:`QueryChain` runs a chain of stage calls, timing each;
@@ -30,6 +31,7 @@ neither flax nor the model code.
 
 from __future__ import annotations
 
+import itertools
 import os
 import time
 
@@ -138,6 +140,39 @@ class QueryChain:
         return {k: (env[k] if k in self.state_signature else np.asarray(env[k])) for k in self.output_names}
 
 
+def _release(version: str) -> tuple[int, ...]:
+    """``"0.10.2"`` -> (0, 10, 2); a suffix (``"0.10.2.dev1"``, ``"0.10.2rc1"``) is dropped."""
+    out = []
+    for part in str(version).split("."):
+        digits = "".join(itertools.takewhile(str.isdigit, part))
+        if not digits:
+            break
+        out.append(int(digits))
+        if len(digits) < len(part):
+            break
+    return tuple(out)
+
+
+def check_jax(manifest: dict, what: str) -> None:
+    """Refuses an artefact this jax cannot be trusted to run, in one line naming both versions:
+    one exported by a newer jax (``jax.export`` keeps backward compatibility only: an old jax
+    may misread a newer serialization), or one whose calling convention this jax no longer (or
+    does not yet) supports (``jax.export``'s supported range, e.g. an artefact older than its
+    backward-compatibility window)."""
+    theirs, ours = manifest.get("jax"), jax.__version__
+    if theirs is None:
+        raise EventGemError(f"{what}: the manifest does not say which jax exported it; re-export it with this "
+                            f"jax {ours}")
+    if _release(theirs) > _release(ours):
+        raise EventGemError(f"{what}: exported with jax {theirs}, newer than this jax {ours} (jax.export is only "
+                            f"backward compatible): upgrade jax to {theirs} or re-export with jax {ours}")
+    cc = manifest.get("jax_export_calling_convention")
+    lo, hi = jax.export.minimum_supported_calling_convention_version, jax.export.maximum_supported_calling_convention_version
+    if cc is not None and not lo <= int(cc) <= hi:
+        raise EventGemError(f"{what}: exported with jax {theirs} (jax.export calling convention {cc}), which this jax "
+                            f"{ours} cannot run (it supports {lo}..{hi}): re-export with jax {ours}")
+
+
 class _ByCapacity:
     """One exported function per capacity; a call runs the one for its first input's length
     (the window's ``x``), each compiled on its first call."""
@@ -162,6 +197,7 @@ class Artefact(QueryChain):
         man = read_manifest(directory, "artefact", ARTEFACT_FORMAT)
         self.manifest = man
         self.directory = os.fspath(directory)
+        check_jax(man, self.directory)
         backend = jax.default_backend()
         if backend not in man["platforms"]:
             raise EventGemError(f"{self.directory}: exported for {', '.join(man['platforms'])}, "
@@ -199,4 +235,4 @@ class Artefact(QueryChain):
             raise EventGemError(f"{path}: unreadable exported function ({exc})") from None
 
 
-__all__ = ["ARTEFACT_FORMAT", "CAPACITY", "Artefact", "QueryChain", "check_inputs", "resolve_signature"]
+__all__ = ["ARTEFACT_FORMAT", "CAPACITY", "Artefact", "QueryChain", "check_inputs", "check_jax", "resolve_signature"]

@@ -21,6 +21,7 @@ import os
 
 import numpy as np
 
+from eventgem_jax import precision
 from eventgem_jax.checkpoint import weights_fingerprint
 from eventgem_jax.deploy.common import CHAINS, check_method, read_manifest, write_dir_atomic
 from eventgem_jax.errors import EventGemError
@@ -95,6 +96,7 @@ def build_bank(source_factory, weights_root, *, method: str = "global", window_k
         "depth_compat": compat if chain.depth else None,
         "positions": placed,
         "weights": weights_fingerprint(dirs), "stage_seconds": timer.seconds, **versions(),
+        "precision": precision.current().record(),  # the networks' compute precision (eventgem_jax.precision)
     }
     return arrays, manifest
 
@@ -138,11 +140,19 @@ def bank_inputs(bank: Bank, size: int) -> dict:
     return out
 
 
+def bank_precision(bank: Bank) -> str:
+    """The compute precision the bank's features were made at (a bank from before it was recorded: float32)."""
+    return (bank.manifest.get("precision") or {}).get("name", "float32")
+
+
 def check_compatible(bank: Bank, *, weights: dict, method: str, sensor_hw, what: str,
-                     depth_compat: str | None = None) -> None:
-    """Refuses a bank built with other weights, another method, another sensor size or (the
-    depth methods) another Tencode convention."""
+                     depth_compat: str | None = None, precision_name: str | None = None) -> None:
+    """Refuses a bank built with other weights, another method, another sensor size, (the
+    depth methods) another Tencode convention or (``precision_name`` given) another compute precision."""
     m = bank.manifest
+    if precision_name is not None and bank_precision(bank) != precision_name:
+        raise EventGemError(f"the bank was built at precision {bank_precision(bank)} but {what} computes at "
+                            f"{precision_name}; build the bank and run the query with the same --precision")
     if m["method"] != method:
         raise EventGemError(f"the bank was built for method {m['method']!r} but {what} runs {method!r}")
     if CHAINS[method].depth and m.get("depth_compat") != depth_compat:

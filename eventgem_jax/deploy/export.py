@@ -14,6 +14,7 @@ from __future__ import annotations
 import jax
 import numpy as np
 
+from eventgem_jax import precision
 from eventgem_jax.checkpoint import weights_fingerprint
 from eventgem_jax.deploy.artefact import (
     ARTEFACT_FORMAT,
@@ -136,6 +137,9 @@ def export_query(weights_root, *, method: str = "global", sensor_hw: tuple[int, 
         "outputs": {k: out_sig[k] for k in spec.output_names}, "state": list(spec.state_inputs),
         "stages": stages, "fused": fused_files, "bytes": {k: len(v) for k, v in files.items()},
         "weights": weights_fingerprint(dirs), **versions(),
+        # the networks' compute precision (eventgem_jax.precision) and the jax.export calling
+        # convention the functions were serialized with (localize checks both against its jax)
+        "precision": precision.current().record(), "jax_export_calling_convention": int(exp.calling_convention_version),
     }
     return files, manifest
 

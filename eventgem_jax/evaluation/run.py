@@ -18,7 +18,7 @@ import time
 
 import numpy as np
 
-from eventgem_jax import __version__, distributed
+from eventgem_jax import __version__, distributed, precision
 from eventgem_jax.errors import EventGemError
 from eventgem_jax.evaluation import datasets as D
 from eventgem_jax.evaluation.context import EvalConfig, EvalContext, RunContext, TraverseData, needs_events
@@ -282,6 +282,7 @@ def evaluate(cfg: EvalConfig) -> dict:
                       "coordination_process0": distributed.stats()}
         if cluster.count > 1 else {"count": 1},
     }
+    doc["info"] = {"precision": precision.current().record()}  # the networks' compute precision (--precision)
     doc["summary"] = summarise(doc)
     sources = {"reference": (ref.open_events, _side(cfg, ref, window_us).window_kw(hot_pixels=False)),
                **{f"query:{q.name}": (q.open_events, _side(cfg, q, window_us).window_kw(hot_pixels=False))

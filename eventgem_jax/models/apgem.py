@@ -32,6 +32,7 @@ from eventgem_jax.checkpoint import HostArrays, ModelConfig, ModelSpec
 from eventgem_jax.errors import EventGemError
 from eventgem_jax.frames.representations import exact_div
 from eventgem_jax.models.resnet import ResNet
+from eventgem_jax.precision import full
 
 __all__ = ["MODEL_NAME", "SPEC", "APGeM", "APGeMConfig", "Whitening", "describe", "forward", "load", "prepare_images"]
 
@@ -84,8 +85,8 @@ class APGeM(ResNet):
     def __call__(self, x, *, intermediates: bool = False):
         """(B, H, W, 3) normalised RGB -> (B, out_dim) L2-normalised descriptors (before whitening)."""
         feats = self.features(x)
-        pooled = gem(feats, self.adpool.p[...], self.cfg.gem_eps)
-        fc = self.fc(pooled)
+        pooled = gem(full(feats), self.adpool.p[...], self.cfg.gem_eps)  # GeM and the L2 in float32
+        fc = full(self.fc(pooled))
         out = l2_normalize(fc)
         if intermediates:
             return out, {"backbone": feats, "gem": pooled, "fc": fc}

@@ -28,6 +28,7 @@ from eventgem_jax.errors import EventGemError
 from eventgem_jax.frames.resize import resize_bilinear
 from eventgem_jax.models.dinov2 import DINOv2Config, DinoVisionTransformer
 from eventgem_jax.models.layers import PointwiseConv
+from eventgem_jax.precision import CastAtUse, at_use, full
 
 # encoder -> (DPT features, DPT out_channels, encoder taps), Depth-Anything-V2's model_configs.
 HEAD_CONFIGS = {
@@ -139,7 +140,7 @@ class Identity(nnx.Module):
         return x if self.fn is None else self.fn(x)
 
 
-class ConvTranspose(nnx.Module):
+class ConvTranspose(CastAtUse, nnx.Module):
     """``nn.ConvTranspose2d(k, stride=k, padding=0)``: each input pixel paints a k x k block.
 
     ``kernel`` is (k, k, in, out): torch's (in, out, k, k) transposed, not flipped.
@@ -152,8 +153,9 @@ class ConvTranspose(nnx.Module):
 
     def __call__(self, x):
         b, h, w, _ = x.shape
-        y = jnp.einsum("bhwc,ijco->bhiwjo", x, self.kernel[...])
-        return y.reshape(b, h * self.k, w * self.k, -1) + self.bias[...]
+        x, kernel, bias = at_use(self.dtype, x, self.kernel[...], self.bias[...])
+        y = jnp.einsum("bhwc,ijco->bhiwjo", x, kernel)
+        return y.reshape(b, h * self.k, w * self.k, -1) + bias
 
 
 class ResidualConvUnit(nnx.Module):
@@ -216,7 +218,7 @@ class ConvLSTM(nnx.Module):
 
     def __call__(self, x, state):
         h_prev, c_prev = state
-        gates = self.Gates(jnp.concatenate([x, h_prev], axis=-1))
+        gates = full(self.Gates(jnp.concatenate([x, h_prev], axis=-1)))  # the state update in float32
         i, f, o, g = jnp.split(gates, 4, axis=-1)
         c = jax.nn.sigmoid(f) * c_prev + jax.nn.sigmoid(i) * jnp.tanh(g)
         h = jax.nn.sigmoid(o) * jnp.tanh(c)
@@ -277,6 +279,7 @@ class DPTHead(nnx.Module):
         out = resize_bilinear(out, (gh * 14, gw * 14), align_corners=self.cfg.head_align_corners)
         for layer in s.output_conv2:
             out = layer(out)
+        out = full(out)  # the activation (and its 1 / (y + 1e-6) inversion) in float32
         if trace is not None:
             trace.update(path4=path4, path1=path1, logits=out)
         return final_activation(out, self.cfg), new_state

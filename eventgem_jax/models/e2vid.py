@@ -27,6 +27,7 @@ from flax import nnx
 
 from eventgem_jax.checkpoint import ModelConfig, ModelSpec
 from eventgem_jax.errors import EventGemError
+from eventgem_jax.precision import CastAtUse, at_use, full
 
 __all__ = ["MODEL_NAME", "SPEC", "E2VID", "E2VIDConfig", "load"]
 
@@ -93,7 +94,7 @@ class ConvLayer(nnx.Module):
         return jax.nn.relu(x) if self.relu else x
 
 
-class TransposedConv(nnx.Module):
+class TransposedConv(CastAtUse, nnx.Module):
     """torch ``ConvTranspose2d(5, stride=2, padding=2, output_padding=1)``, HWIO kernel (5, 5, I, O).
 
     Computed as its sub-pixel form: output pixel (2m + a, 2n + b) only meets kernel taps of
@@ -116,11 +117,11 @@ class TransposedConv(nnx.Module):
         cin, cout = w.shape[2], w.shape[3]
         rows = [jnp.take(w, jnp.array(t), axis=0) for t in self._TAPS]
         phases = [jnp.take(r, jnp.array(t), axis=1) for r in rows for t in self._TAPS]  # (a, b) row-major
-        k = jnp.stack(phases, axis=3).reshape(3, 3, cin, 4 * cout)
+        x, k = at_use(self.dtype, x, jnp.stack(phases, axis=3).reshape(3, 3, cin, 4 * cout))
         y = jax.lax.conv_general_dilated(x, k, (1, 1), ((1, 1), (1, 1)), dimension_numbers=("NHWC", "HWIO", "NHWC"))
         b, h, wd, _ = y.shape
         y = y.reshape(b, h, wd, 2, 2, cout).transpose(0, 1, 3, 2, 4, 5).reshape(b, 2 * h, 2 * wd, cout)
-        return y + self.bias[...] if self.bias is not None else y
+        return y + self.bias[...].astype(y.dtype) if self.bias is not None else y
 
 
 class TransposedConvLayer(nnx.Module):
@@ -143,7 +144,7 @@ class ConvLSTM(nnx.Module):
 
     def __call__(self, x, state):
         h, c = state
-        g = self.Gates(jnp.concatenate([x, h], axis=-1))
+        g = full(self.Gates(jnp.concatenate([x, h], axis=-1)))  # the state update in float32
         i, f, o, cell = jnp.split(g, 4, axis=-1)
         c = jax.nn.sigmoid(f) * c + jax.nn.sigmoid(i) * jnp.tanh(cell)
         h = jax.nn.sigmoid(o) * jnp.tanh(c)
@@ -204,7 +205,7 @@ class UNetRecurrent(nnx.Module):
             x = rb(x)
         for i, dec in enumerate(self.decoders):
             x = dec(self._skip(x, blocks[-1 - i]))
-        img = jax.nn.sigmoid(self.pred(self._skip(x, head)))
+        img = jax.nn.sigmoid(full(self.pred(self._skip(x, head))))
         if intermediates:
             return img, tuple(new_states), {"head": head, "enc0_h": blocks[0]}
         return img, tuple(new_states)

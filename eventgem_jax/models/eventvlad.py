@@ -30,6 +30,7 @@ from flax import nnx
 from eventgem_jax.checkpoint import ModelConfig, ModelSpec
 from eventgem_jax.errors import EventGemError
 from eventgem_jax.frames.representations import exact_div
+from eventgem_jax.precision import Float32Only, at_use, full
 
 __all__ = ["MODEL_NAME", "SPEC", "VGG_MEAN_RGB", "EventVLADNet", "NetVLAD", "VGG16", "VladConfig", "load"]
 
@@ -95,7 +96,8 @@ class VGG16(nnx.Module):
             raise EventGemError(f"VGG16's fc6 needs a {k.shape[0]}x{k.shape[1]} pool5 map (a 224x224 input), "
                                 f"got {x.shape[1]}x{x.shape[2]}")
         # A valid 7x7 conv on a 7x7 map is one dot product per output: HWC flatten order.
-        x = jax.nn.relu(x.reshape(x.shape[0], -1) @ k.reshape(-1, k.shape[-1]) + self.fc6.bias[...])
+        x, k, b = at_use(self.fc6.dtype, x.reshape(x.shape[0], -1), k.reshape(-1, k.shape[-1]), self.fc6.bias[...])
+        x = jax.nn.relu(x @ k + b)
         if trace is not None:
             trace["fc6_relu"] = x
         x = jax.nn.relu(self.fc7(x))
@@ -104,8 +106,9 @@ class VGG16(nnx.Module):
         return self.fc8(x)
 
 
-class NetVLAD(nnx.Module):
-    """EventVLAD's ``NetVLAD`` on one descriptor per image (a 1x1 map)."""
+class NetVLAD(Float32Only, nnx.Module):
+    """EventVLAD's ``NetVLAD`` on one descriptor per image (a 1x1 map); float32 under every precision
+    (its soft assignment, normalisations and aggregation are the descriptor's)."""
 
     def __init__(self, cfg: VladConfig, *, rngs: nnx.Rngs):
         self.cfg = cfg
@@ -116,6 +119,7 @@ class NetVLAD(nnx.Module):
     def __call__(self, x, trace: dict | None = None):
         """(B, D) -> (B, D) descriptors (not unit length)."""
         eps = self.cfg.eps
+        x = full(x)
         if self.cfg.normalize_input:
             x = l2_normalize(x, -1, eps)
         logits = x @ self.conv.kernel[...][0, 0] + self.conv.bias[...]

@@ -35,6 +35,7 @@ from flax import nnx
 
 from eventgem_jax.checkpoint import ModelConfig, ModelSpec
 from eventgem_jax.errors import EventGemError
+from eventgem_jax.precision import at_use, full
 
 __all__ = ["MODEL_NAME", "SPEC", "DenoiserConfig", "EventDenoiser", "load", "upsample2_bilinear"]
 
@@ -67,8 +68,10 @@ def _conv(cin: int, cout: int, k: int, *, stride: int = 1, rngs: nnx.Rngs) -> nn
     return nnx.Conv(cin, cout, (k, k), strides=(stride, stride), padding=((p, p), (p, p)), rngs=rngs)
 
 
-def _conv_with(x, kernel, bias, stride: int = 1):
-    """A conv with a kernel assembled from parts of the stored ones (zero padding k // 2)."""
+def _conv_with(x, kernel, bias, stride: int = 1, *, dtype=None):
+    """A conv with a kernel assembled from parts of the stored ones (zero padding k // 2), in
+    ``dtype`` (the stored convs' compute dtype, :mod:`eventgem_jax.precision`)."""
+    x, kernel, bias = at_use(dtype, x, kernel, bias)
     p = kernel.shape[0] // 2
     y = jax.lax.conv_general_dilated(x, kernel, (stride, stride), [(p, p), (p, p)],
                                      dimension_numbers=("NHWC", "HWIO", "NHWC"))
@@ -124,15 +127,19 @@ class ConvGRU(nnx.Module):
         c = self.channels
         wu, wr, wo = (g.kernel[...] for g in (self.update_gate, self.reset_gate, self.out_gate))
         bu, br, bo = (g.bias[...] for g in (self.update_gate, self.reset_gate, self.out_gate))
+        dt = self.update_gate.dtype
+        # The gates leave their convs as float32 (full): the state and its update stay float32.
         if state is None:
             # Zero state: the reset gate multiplies zeros and the state halves of the kernels
             # see zeros, so one conv of the input gives the update and output gates.
-            g = _conv_with(x, jnp.concatenate([wu[:, :, :c], wo[:, :, :c]], -1), jnp.concatenate([bu, bo]))
+            g = full(_conv_with(x, jnp.concatenate([wu[:, :, :c], wo[:, :, :c]], -1), jnp.concatenate([bu, bo]),
+                                dtype=dt))
             return jnp.tanh(g[..., c:]) * jax.nn.sigmoid(g[..., :c])
         # update and reset read the same [x, state]: one conv with both kernels.
-        g = _conv_with(jnp.concatenate([x, state], -1), jnp.concatenate([wu, wr], -1), jnp.concatenate([bu, br]))
+        g = full(_conv_with(jnp.concatenate([x, state], -1), jnp.concatenate([wu, wr], -1), jnp.concatenate([bu, br]),
+                            dtype=dt))
         update, reset = jax.nn.sigmoid(g[..., :c]), jax.nn.sigmoid(g[..., c:])
-        out = jnp.tanh(self.out_gate(jnp.concatenate([x, state * reset], -1)))
+        out = jnp.tanh(full(self.out_gate(jnp.concatenate([x, state * reset], -1))))
         return state * (1 - update) + out * update
 
 
@@ -191,7 +198,7 @@ class UNetRecurrent(nnx.Module):
             y = res(y)
         for i, dec in enumerate(self.decoders):
             y = dec(y + blocks[len(blocks) - 1 - i])
-        return self.pred(y + head)
+        return full(self.pred(y + head))
 
 
 class RecurrUNet(nnx.Module):
@@ -264,7 +271,7 @@ class EventDenoiser(nnx.Module):
     def __call__(self, x: jax.Array) -> jax.Array:
         """The reference's full output (B, H, W, 2): [reconstruction, error estimate]."""
         self.check_input(x.shape)
-        return jnp.concatenate([self.ReconNet(x), self.ErrorNet(x)], -1)
+        return jnp.concatenate([self.ReconNet(x), full(self.ErrorNet(x))], -1)
 
 
 # --------------------------------------------------------------------------- weights

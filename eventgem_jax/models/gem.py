@@ -18,6 +18,7 @@ from flax import nnx
 
 from eventgem_jax.checkpoint import read_json_record, restore_tree
 from eventgem_jax.errors import EventGemError
+from eventgem_jax.precision import full
 
 RUN_FORMAT = 1
 RUN_KIND = "eventgem-gem-training"
@@ -71,7 +72,7 @@ class GeM(nnx.Module):
         self.eps = eps
 
     def __call__(self, x: jax.Array) -> jax.Array:
-        return gem(x, self.p[...], self.eps)
+        return gem(full(x), self.p[...], self.eps)  # clamp and power in float32 under every precision
 
 
 class GemHead(nnx.Module):

@@ -8,6 +8,7 @@ import numpy as np
 from flax import nnx
 
 from eventgem_jax.backend import policy
+from eventgem_jax.precision import at_use, full
 
 
 def gelu(x, approximate: bool = False):
@@ -41,9 +42,9 @@ def attention(q, k, v, *, query_chunks: int = 1):
         n = q.shape[-2]
         step = -(-n // query_chunks)
         return jnp.concatenate([attention(q[..., i:i + step, :], k, v) for i in range(0, n, step)], axis=-2)
-    s = (q * q.shape[-1] ** -0.5) @ jnp.swapaxes(k, -1, -2)
+    s = full((q * q.shape[-1] ** -0.5) @ jnp.swapaxes(k, -1, -2))  # the softmax in float32 (eventgem_jax.precision)
     e = jnp.exp(s - jnp.max(s, axis=-1, keepdims=True))
-    return (e @ v) / jnp.sum(e, axis=-1, keepdims=True)
+    return (e.astype(v.dtype) @ v) / jnp.sum(e, axis=-1, keepdims=True)
 
 
 class Attention(nnx.Module):
@@ -69,7 +70,8 @@ class Attention(nnx.Module):
 
 class PointwiseConv(nnx.Conv):
     """``nn.Conv2d(i, o, 1)``: an ``nnx.Conv`` with a 1x1 kernel (same parameters, ``kernel``
-    (1, 1, i, o) and ``bias``), computed as a matmul over the channel axis.
+    (1, 1, i, o) and ``bias``), computed as a matmul over the channel axis (in its compute ``dtype``,
+    as ``nnx.Conv`` would, :mod:`eventgem_jax.precision`).
 
     XLA:CPU runs a 1x1 convolution through its convolution kernel well below its matmul
     speed (figures in ``experiments/results/design_measurements.md``). Same result bit for
@@ -80,5 +82,8 @@ class PointwiseConv(nnx.Conv):
         super().__init__(i, o, (1, 1), padding="VALID", use_bias=use_bias, rngs=rngs)
 
     def __call__(self, x):
-        y = x @ self.kernel[...][0, 0]
-        return y if self.bias is None else y + self.bias[...]
+        if self.bias is None:
+            x, k = at_use(self.dtype, x, self.kernel[...][0, 0])
+            return x @ k
+        x, k, b = at_use(self.dtype, x, self.kernel[...][0, 0], self.bias[...])
+        return x @ k + b

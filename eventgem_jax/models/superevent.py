@@ -28,6 +28,7 @@ from flax import nnx
 from eventgem_jax.checkpoint import ModelConfig, ModelSpec
 from eventgem_jax.errors import EventGemError
 from eventgem_jax.models.layers import gelu
+from eventgem_jax.precision import full
 
 __all__ = ["MODEL_NAME", "SPEC", "SuperEvent", "SuperEventConfig", "check_input_shape", "count_params", "forward",
            "load"]
@@ -183,9 +184,9 @@ class SelfAttention(nnx.Module):
         hw = x.shape[1:3]
         qkv = to_heads(self.qkv(x), partition, self.num_heads, grid=grid)  # (B', heads, N, 3 * dh)
         q, k, v = jnp.split(qkv, 3, axis=-1)
-        attn = jnp.einsum("bhqd,bhkd->bhqk", q, k) * (self.dim_head ** -0.5)
+        attn = full(jnp.einsum("bhqd,bhkd->bhqk", q, k)) * (self.dim_head ** -0.5)  # softmax in float32
         attn = jax.nn.softmax(attn, axis=-1)
-        out = jnp.einsum("bhqk,bhkd->bhqd", attn, v)
+        out = jnp.einsum("bhqk,bhkd->bhqd", attn.astype(v.dtype), v)
         return self.proj(from_heads(out, partition, hw, grid=grid))
 
 
@@ -376,11 +377,11 @@ class SuperEvent(nnx.Module):
 
     def __call__(self, x: jax.Array, *, intermediates: bool = False) -> dict:
         feats = self.features(x)
-        logits = self.detector(feats["fpn"])
+        logits = full(self.detector(feats["fpn"]))  # the cell softmax and the NMS scores in float32
         out = {
             "logits": logits,
             "prob": pixel_shuffle_prob(logits, self.cfg.grid_size),
-            "descriptors_raw": self.descriptor(feats["fpn"]),
+            "descriptors_raw": full(self.descriptor(feats["fpn"])),
         }
         if intermediates:
             out.update(feats)

@@ -12,7 +12,8 @@ Layout: ``ROOT/STAGE/KEY/`` per stage and key, holding
 
 The key is the SHA-256 of a canonical JSON (sorted keys) of :meth:`StageCache` inputs: the
 stage, the code (:func:`eventgem_jax.provenance.code_version`: eventgem_jax's version, a SHA-256
-over every ``.py`` file of the whole package, jax's version, the cache format), the weights' SHA-256 (:func:`eventgem_jax.checkpoint.weights_fingerprint`),
+over every ``.py`` file of the whole package, jax's version, the cache format), the networks'
+compute precision (:mod:`eventgem_jax.precision`: a bfloat16 run never reads float32 features), the weights' SHA-256 (:func:`eventgem_jax.checkpoint.weights_fingerprint`),
 a ``train-gem`` run's SHA-256, the representation (``RepresentationSpec.describe()``), the
 window length / offset / max windows, the hot-pixel list's SHA-256 and the events file's
 identity: resolved path, size and modification time (ns). The events' *content* is not

@@ -1,0 +1,391 @@
+"""What ``--precision bfloat16`` costs: every network's bfloat16 outputs against float32, and Recall@K.
+
+    python experiments/precision_report.py                  # ~30-60 min on a loaded 2-core CPU
+    python experiments/precision_report.py --route-seconds 30 --window-ms 2000   # quicker demo part
+
+Writes ``experiments/results/precision.md`` (and ``precision.json``):
+
+1. Per network, bfloat16 against float32 on the golden inputs of ``../shared/golden`` (the weights
+   materialised from each golden spec and converted, as the parity tests do): ECDPT+GeM descriptor
+   cosine per window; SuperEvent keypoint-set Jaccard (pixel positions) and the cosine of the
+   descriptors at the common keypoints; Depth AnyEvent (feed-forward and RecDAv2, two windows,
+   the state carried) depth error and the change of the depth re-rank's SSIM score of the golden
+   window pair; E2VID frame difference (three windows, the state carried); EventVLAD and AP-GeM
+   descriptor cosine. Every network is forced to bfloat16 here (``Precision("bfloat16")``), so a
+   network kept float32 by :data:`eventgem_jax.precision.KEPT_FLOAT32` is measured too.
+2. Recall@1/5/10 of ``global``, ``eventgem``, ``eventgem-d`` on the demo's generated data
+   (:mod:`eventgem_jax.events.synthetic` as ``eventgem demo`` builds it, random-init weights with a
+   2-block ECDPT) and of the LENS-free baselines on the real Speck pair
+   (``../shared/data/lens_speck_example``: ``sad``, ``sparse-event-vpr``, and ``apgem`` with the
+   golden-spec AP-GeM weights), each run twice through ``evaluate``, under ``precision.use``
+   float32 and bfloat16 (what ``--precision`` does), with separate feature caches.
+
+Targets (issue 30): ECDPT+GeM cosine >= 0.995 on every window, SuperEvent Jaccard >= 0.8, demo
+R@1 within 0.02 of float32 per method. On CPU bfloat16 is emulated (slower): no speed column
+here; ``experiments/benchmarks/accelerator_check.py`` measures it on a GPU.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib.util
+import json
+import pathlib
+import subprocess
+import sys
+import tempfile
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "tests"))  # test_apgem's fake-PCA checkpoint helpers
+
+from eventgem_jax import precision  # noqa: E402
+from eventgem_jax.evaluation.context import EvalConfig  # noqa: E402
+from eventgem_jax.evaluation.pipeline import write_random_weights  # noqa: E402
+from eventgem_jax.evaluation.run import evaluate  # noqa: E402
+from eventgem_jax.events import synthetic as S  # noqa: E402
+from eventgem_jax.models import apgem, depthanyevent, e2vid, ecdpt, superevent  # noqa: E402
+from eventgem_jax.rerank.fusion import depth_ssim  # noqa: E402
+from eventgem_jax.stages import reconstruct as RC  # noqa: E402
+from eventgem_jax.stages.depth import predict_depth, predict_depth_sequence  # noqa: E402
+from eventgem_jax.stages.eventvlad import EventVLAD  # noqa: E402
+from eventgem_jax.stages.keypoints import KeypointExtractor  # noqa: E402
+from weights_convert.__main__ import main as convert  # noqa: E402
+
+SHARED = ROOT.parent / "shared"
+GOLDEN = SHARED / "golden"
+BF16 = precision.Precision("bfloat16")  # every network in bfloat16, the kept-float32 list ignored
+TARGETS = {"ecdpt_cosine_min": 0.995, "superevent_jaccard_min": 0.8, "demo_r1_max_drop": 0.02}
+
+
+def _golden(name):
+    with np.load(GOLDEN / name / "cases.npz", allow_pickle=False) as d:
+        return {k: d[k] for k in d.files}
+
+
+def _materialize(spec, out):
+    subprocess.run([sys.executable, str(GOLDEN / "materialize.py"), str(spec), str(out)], check=True)
+    return out
+
+
+def _cos(a, b):
+    a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
+    return np.sum(a * b, -1) / np.maximum(np.linalg.norm(a, axis=-1) * np.linalg.norm(b, axis=-1), 1e-30)
+
+
+def golden_weights(tmp: pathlib.Path) -> dict:
+    """Each golden spec materialised and converted with the CLI's converters: {network: dir}."""
+    out = {}
+    for name, tag in (("ecdpt", "ecdpt"), ("superevent", "superevent"), ("depthanyevent", "depthanyevent"),
+                      ("depthanyevent_recurrent", "depthanyevent")):
+        pth = _materialize(GOLDEN / name / "spec.json", tmp / f"{name}.pth")
+        assert convert([tag, str(pth), str(tmp / name)]) == 0
+        pth.unlink()
+        out[name] = tmp / name
+    e2 = _materialize(GOLDEN / "e2vid" / "spec.json", tmp / "E2VID_lightweight.pth.tar")
+    assert convert(["e2vid", str(e2), str(tmp / "e2vid")]) == 0
+    out["e2vid"] = tmp / "e2vid"
+    for name, spec, tag in (("denoiser", "denoiser_spec.json", "eventvlad-denoiser"),
+                            ("netvlad", "vgg16_eventvlad_spec.json", "eventvlad-netvlad")):
+        src = _materialize(GOLDEN / "eventvlad" / spec, tmp / f"eventvlad_{name}")
+        assert convert([tag, str(src), str(tmp / f"eventvlad-{name}")]) == 0
+        out[f"eventvlad-{name}"] = tmp / f"eventvlad-{name}"
+    out["apgem"] = _apgem_weights(tmp)
+    return out
+
+
+def _apgem_weights(tmp):
+    """The AP-GeM golden checkpoint as tests/test_apgem.py builds it (materialize.py + the PCA)."""
+    import torch
+
+    import test_apgem as TA
+
+    spec = json.loads((GOLDEN / "apgem" / "spec.json").read_text())
+    m = importlib.util.spec_from_file_location("materialize", GOLDEN / "materialize.py")
+    mat = importlib.util.module_from_spec(m)
+    m.loader.exec_module(mat)
+    ckpt = mat.build_checkpoint(spec)
+    pca_sd = mat.build_state_dict({"seed": spec["pca"]["seed"], "tensors": spec["pca"]["tensors"]})
+    fields = {k: v.numpy().astype(np.float64) for k, v in pca_sd.items()}
+    fields.update(n_components_=2048, n_features_in_=2048)
+    ckpt["pca"] = {"Landmarks_clean": TA._make_pca("sklearn.decomposition._pca", fields)}
+    src = tmp / "Resnet-101-AP-GeM.pt"
+    TA._save(torch, ckpt, src)
+    root = tmp / "apgem-root"
+    assert convert(["apgem", str(src), str(root / "apgem"), "--whiten", "Landmarks_clean"]) == 0
+    return root / "apgem"
+
+
+# --------------------------------------------------------------------------- 1. the golden inputs
+
+
+def networks(w: dict) -> dict:
+    out = {}
+    t0 = time.perf_counter()
+    g = _golden("ecdpt")
+    x = jnp.asarray(g["inputs"].transpose(0, 2, 3, 1))
+    m32, _ = ecdpt.load(w["ecdpt"])
+    d32, d16 = np.asarray(m32(x)), np.asarray(BF16.apply(m32, "ecdpt")(x))
+    out["ecdpt"] = {"windows": len(x), "descriptor_cosine": _cos(d32, d16).tolist(),
+                    "max_abs_diff": float(np.max(np.abs(d32 - d16)))}
+    print(f"ecdpt: cosine {out['ecdpt']['descriptor_cosine']} ({time.perf_counter() - t0:.0f} s)", flush=True)
+
+    t0 = time.perf_counter()
+    g = _golden("superevent")
+    x = np.concatenate([g[f"case{i}_input"] for i in range(3)]).transpose(0, 2, 3, 1)
+    s32, _ = superevent.load(w["superevent"])
+    k32 = KeypointExtractor(s32, offset=(10, 13))(x)
+    k16 = KeypointExtractor(BF16.apply(s32, "superevent"), offset=(10, 13))(x)
+    jac, cos = [], []
+    for i in range(len(x)):
+        a = {tuple(p): j for j, p in enumerate(np.asarray(k32["keypoints"][i])[np.asarray(k32["valid"][i])])}
+        b = {tuple(p): j for j, p in enumerate(np.asarray(k16["keypoints"][i])[np.asarray(k16["valid"][i])])}
+        common = sorted(set(a) & set(b))
+        jac.append(len(common) / max(len(set(a) | set(b)), 1))
+        da = np.asarray(k32["descriptors"][i])[[a[p] for p in common]]
+        db = np.asarray(k16["descriptors"][i])[[b[p] for p in common]]
+        cos.append(float(np.min(_cos(da, db))) if common else None)
+    out["superevent"] = {"windows": len(x), "keypoint_jaccard": jac, "min_descriptor_cosine_common": cos,
+                         "keypoints_per_window": int(np.asarray(k32["valid"]).sum(-1).max())}
+    print(f"superevent: jaccard {jac}, min desc cosine {cos} ({time.perf_counter() - t0:.0f} s)", flush=True)
+
+    for name in ("depthanyevent", "depthanyevent_recurrent"):
+        t0 = time.perf_counter()
+        g = _golden(name)
+        frames = np.concatenate([g["tencode_w1"], g["tencode_w2"]]).transpose(0, 2, 3, 1)
+        m32, _ = depthanyevent.load(w[name])
+        m16 = BF16.apply(m32, "depthanyevent")
+        if m32.cfg.recurrent:
+            z32, _ = predict_depth_sequence(m32, frames)
+            z16, _ = predict_depth_sequence(m16, frames)
+        else:
+            z32, z16 = predict_depth(m32, frames), predict_depth(m16, frames)
+        z32, z16 = np.asarray(z32), np.asarray(z16)
+        s32 = [float(v) for v in depth_ssim(jnp.asarray(z32[0]), jnp.asarray(z32[1]))]
+        s16 = [float(v) for v in depth_ssim(jnp.asarray(z16[0]), jnp.asarray(z16[1]))]
+        self_ssim = [float(depth_ssim(jnp.asarray(z32[i]), jnp.asarray(z16[i]))[0]) for i in range(2)]
+        rel = np.abs(z16 - z32) / np.maximum(np.abs(z32), 1e-6)
+        out[name] = {"windows": 2, "max_abs_depth_error_m": float(np.max(np.abs(z16 - z32))),
+                     "mean_abs_depth_error_m": float(np.mean(np.abs(z16 - z32))),
+                     "median_rel_error": float(np.median(rel)), "depth_range_m": [float(z32.min()), float(z32.max())],
+                     "pair_ssim_float32": s32[0], "pair_ssim_bfloat16": s16[0],
+                     "pair_ssim_change": s16[0] - s32[0], "ssim_bf16_vs_f32_same_window": self_ssim}
+        print(f"{name}: {out[name]} ({time.perf_counter() - t0:.0f} s)", flush=True)
+
+    t0 = time.perf_counter()
+    g = _golden("e2vid")
+    vox = jnp.asarray(g["voxel_norm"].transpose(0, 2, 3, 1))
+    em, _ = e2vid.load(w["e2vid"])
+    h, wd = vox.shape[1:3]
+    crop = RC.Crop(h, wd, em.cfg.num_encoders)
+    imgs = {}
+    for tag, model in (("float32", em), ("bfloat16", BF16.apply(em, "e2vid"))):
+        st, seq = RC.initial_state(model, h, wd)["gray"], []
+        for i in range(len(vox)):
+            img, st = model(crop.pad(vox[i][None]), st)
+            seq.append(np.asarray(img[0, ..., 0]))
+        imgs[tag] = np.stack(seq)
+    diff = np.abs(imgs["bfloat16"] - imgs["float32"])
+    out["e2vid"] = {"windows": len(vox), "max_abs_frame_diff": float(diff.max()), "mean_abs_frame_diff": float(diff.mean()),
+                    "max_abs_frame_diff_u8_levels": float(diff.max() * 255),
+                    "per_window_max": [float(d.max()) for d in diff]}
+    print(f"e2vid: {out['e2vid']} ({time.perf_counter() - t0:.0f} s)", flush=True)
+
+    t0 = time.perf_counter()
+    g = _golden("eventvlad")
+    ev32 = EventVLAD.load(w["eventvlad-denoiser"], w["eventvlad-netvlad"], batch_size=2)
+    with precision.use(BF16):
+        ev16 = EventVLAD.load(w["eventvlad-denoiser"], w["eventvlad-netvlad"], batch_size=2)
+    cos, u8 = [], []
+    for side in ("ref", "qry"):
+        a, b = ev32.describe(g[f"{side}_frames"], keep_u8=True), ev16.describe(g[f"{side}_frames"], keep_u8=True)
+        cos += _cos(a.descriptors, b.descriptors).tolist()
+        u8.append(float(np.max(np.abs(a.denoised_u8.astype(int) - b.denoised_u8.astype(int)))))
+    out["eventvlad"] = {"windows": len(cos), "descriptor_cosine": cos, "denoised_png_max_level_diff": max(u8)}
+    print(f"eventvlad: {out['eventvlad']} ({time.perf_counter() - t0:.0f} s)", flush=True)
+
+    t0 = time.perf_counter()
+    g = _golden("apgem")
+    (net, white), _ = apgem.load(w["apgem"])
+    net16 = BF16.apply(net, "apgem")
+    cos = []
+    for key in ("db_images_rgb", "query_images_rgb"):
+        for img in g[key]:
+            a = apgem.describe(net, white, img[None])
+            b = apgem.describe(net16, white, img[None])
+            cos.append(float(_cos(a, b)[0]))
+    out["apgem"] = {"images": len(cos), "descriptor_cosine": cos}
+    print(f"apgem: {out['apgem']} ({time.perf_counter() - t0:.0f} s)", flush=True)
+    return out
+
+
+# --------------------------------------------------------------------------- 2. Recall@K
+
+
+def _recall(cfg_kw: dict, tmp: pathlib.Path, tag: str) -> dict:
+    out = {}
+    for name in ("float32", "bfloat16"):
+        t0 = time.perf_counter()
+        with precision.use(name):
+            doc = evaluate(EvalConfig(**cfg_kw, out=str(tmp / f"{tag}-{name}"), cache=str(tmp / f"cache-{tag}"),
+                                      overwrite=True, quiet=True, latency_windows=1))
+        q = next(iter(doc["queries"].values()))
+        out[name] = {"recall_at": {m: r["recall_at"] for m, r in q["methods"].items()},
+                     "num_queries": {m: r["num_evaluated"] for m, r in q["methods"].items()},
+                     "info_precision": doc["info"]["precision"]["name"], "wall_s": time.perf_counter() - t0}
+        print(f"{tag} {name}: {out[name]}", flush=True)
+    return out
+
+
+def demo_recall(tmp: pathlib.Path, route_seconds: float, window_ms: float) -> dict:
+    data = tmp / "demo-data"
+    S.generate_dataset(data, route_seconds=route_seconds, seed=0, fps=120.0, progress=False)
+    ref, qry = S.default_traverses(0)
+    w = write_random_weights(tmp / "demo-weights", seed=0, models=("ecdpt", "superevent", "depthanyevent"), small=True)
+    kw = dict(dataset="brisbane", data_root=str(data), reference=ref.name, query=(qry.name,),
+              method=("global", "eventgem", "eventgem-d"), window_ms=window_ms, tolerance_m=20.0, top_k=10,
+              ransac_hypotheses=1000, batch_size=16, weights=str(pathlib.Path(w["ecdpt"]).parent))
+    res = _recall(kw, tmp, "demo")
+    res["settings"] = {"route_seconds": route_seconds, "window_ms": window_ms, "top_k": 10, "tolerance_m": 20.0,
+                       "weights": "random-init (ECDPT 2 blocks, SuperEvent and Depth AnyEvent full size)"}
+    return res
+
+
+def speck_recall(tmp: pathlib.Path, apgem_dir: pathlib.Path) -> dict:
+    kw = dict(dataset="frames", data_root=str(SHARED / "data" / "lens_speck_example"), reference="example-reference",
+              query=("example-query",), method=("sad", "sparse-event-vpr", "apgem"),
+              weights=str(pathlib.Path(apgem_dir).parent))
+    res = _recall(kw, tmp, "speck")
+    res["settings"] = {"methods": list(kw["method"]), "apgem_weights": "golden-spec (seeded random) AP-GeM"}
+    return res
+
+
+# --------------------------------------------------------------------------- report
+
+
+def _fmt(v, p=4):
+    return "-" if v is None else f"{v:.{p}f}"
+
+
+def write_report(doc: dict, md: pathlib.Path) -> None:
+    n = doc["networks"]
+    lines = [
+        "# bfloat16 against float32: what `--precision bfloat16` costs",
+        "",
+        f"`python experiments/precision_report.py` ({doc['settings']}), jax {doc['jax']}, on the shared 2-core CPU "
+        f"(loaded by other sessions; bfloat16 is emulated there, so no speed figure here: see 'Speed' below). "
+        f"{doc['wall_s'] / 60:.0f} minutes.",
+        "",
+        "## Per network, on the golden inputs (`../shared/golden`, the golden-spec weights)",
+        "",
+        "Every network forced to bfloat16 (parameters float32, cast at use; the parts "
+        "`eventgem_jax/precision.py` lists in float32).",
+        "",
+        "| network | inputs | measure | bfloat16 vs float32 | target | met |",
+        "|---|---|---|---|---|---|",
+    ]
+    e = n["ecdpt"]
+    ok_e = min(e["descriptor_cosine"]) >= TARGETS["ecdpt_cosine_min"]
+    lines.append(f"| ECDPT + GeM | {e['windows']} windows | descriptor cosine (min / per window) | "
+                 f"{min(e['descriptor_cosine']):.5f} / {', '.join(f'{c:.5f}' for c in e['descriptor_cosine'])} | "
+                 f">= 0.995 every window | {'yes' if ok_e else 'NO'} |")
+    s = n["superevent"]
+    ok_s = min(s["keypoint_jaccard"]) >= TARGETS["superevent_jaccard_min"]
+    lines.append(f"| SuperEvent | {s['windows']} MCTS, {s['keypoints_per_window']} keypoints each | keypoint-set "
+                 f"Jaccard (per window) | {', '.join(f'{j:.3f}' for j in s['keypoint_jaccard'])} | >= 0.8 | "
+                 f"{'yes' if ok_s else 'NO'} |")
+    lines.append(f"| SuperEvent | common keypoints | min descriptor cosine (per window) | "
+                 f"{', '.join(_fmt(c, 5) for c in s['min_descriptor_cosine_common'])} | - | - |")
+    for name, label in (("depthanyevent", "Depth AnyEvent (DAv2)"), ("depthanyevent_recurrent", "RecDAv2")):
+        d = n[name]
+        lines.append(f"| {label} | 2 windows{' (state carried)' if 'rec' in name else ''} | depth error: max / mean "
+                     f"abs (m), median relative; depth {d['depth_range_m'][0]:.2f}-{d['depth_range_m'][1]:.2f} m | "
+                     f"{d['max_abs_depth_error_m']:.4f} / {d['mean_abs_depth_error_m']:.5f}, "
+                     f"{d['median_rel_error']:.2e} | - | - |")
+        lines.append(f"| {label} | window pair | depth re-rank SSIM score, float32 -> bfloat16 (change); SSIM of "
+                     f"each window's bf16 map to its f32 map | {d['pair_ssim_float32']:.4f} -> "
+                     f"{d['pair_ssim_bfloat16']:.4f} ({d['pair_ssim_change']:+.4f}); "
+                     f"{', '.join(f'{v:.4f}' for v in d['ssim_bf16_vs_f32_same_window'])} | - | - |")
+    v = n["e2vid"]
+    lines.append(f"| E2VID | {v['windows']} voxel grids (state carried) | frame difference: max / mean abs in "
+                 f"[0, 1] (max in 8-bit levels) | {v['max_abs_frame_diff']:.4f} / {v['mean_abs_frame_diff']:.5f} "
+                 f"({v['max_abs_frame_diff_u8_levels']:.1f}) | - | - |")
+    v = n["eventvlad"]
+    lines.append(f"| EventVLAD | {v['windows']} triplets | descriptor cosine (min); denoised PNG max level diff | "
+                 f"{min(v['descriptor_cosine']):.5f}; {v['denoised_png_max_level_diff']:.0f} | - | - |")
+    v = n["apgem"]
+    lines.append(f"| AP-GeM | {v['images']} images | whitened descriptor cosine (min) | "
+                 f"{min(v['descriptor_cosine']):.5f} | - | - |")
+    lines += ["", "## Recall@K, float32 -> bfloat16", ""]
+    ok_demo = True
+    for key, title in (("demo", "the demo's generated data"), ("speck", "the real Speck pair (LENS-free baselines)")):
+        r = doc[key]
+        lines += [f"{title}: {r['settings']}", "",
+                  "| method | queries | R@1 | R@5 | R@10 | R@1 change |", "|---|---|---|---|---|---|"]
+        for m, rec in r["float32"]["recall_at"].items():
+            b = r["bfloat16"]["recall_at"][m]
+            d1 = b["1"] - rec["1"]
+            if key == "demo" and abs(d1) > TARGETS["demo_r1_max_drop"]:
+                ok_demo = False
+            lines.append(f"| {m} | {r['float32']['num_queries'][m]} | {rec['1']:.3f} -> {b['1']:.3f} | "
+                         f"{rec['5']:.3f} -> {b['5']:.3f} | {rec['10']:.3f} -> {b['10']:.3f} | {d1:+.3f} |")
+        lines.append("")
+    kept = doc["kept_float32"]
+    lines += [
+        "## Targets and what `--precision bfloat16` runs",
+        "",
+        f"- ECDPT+GeM cosine >= 0.995 on every window: {'met' if ok_e else 'MISSED'}.",
+        f"- SuperEvent keypoint Jaccard >= 0.8: {'met' if ok_s else 'MISSED'}.",
+        f"- Demo Recall@1 within 0.02 of float32 for every method: {'met' if ok_demo else 'MISSED'}.",
+        f"- Networks kept float32 under `--precision bfloat16` (`eventgem_jax.precision.KEPT_FLOAT32`): "
+        f"{', '.join(f'{k} ({v})' for k, v in kept.items()) if kept else 'none'}.",
+        "",
+        "The demo and golden weights are random-init / seeded random (no trained weights may ship), so the "
+        "recall rows show how far bfloat16 moves a ranking, not EventGeM's accuracy; sad and sparse-event-vpr "
+        "run no network, so their rows are equal by construction.",
+        "",
+        "## Speed",
+        "",
+        "Not measured: no GPU was lent to this session, and on CPU bfloat16 is emulated (slower than float32, "
+        "which is why the backend policy keeps float32 unless `--precision bfloat16` is asked for). To fill the "
+        "column on a GPU host: `python experiments/benchmarks/accelerator_check.py --out "
+        "experiments/results/accelerator_check.json` (its table gains `bf16 ms/window` and `bf16 speed-up` columns "
+        "and checks that float32 is pinned to HIGHEST in the compiled graphs).",
+        "",
+    ]
+    md.write_text("\n".join(lines))
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--route-seconds", type=float, default=60.0, help="demo route (default 60, as eventgem demo)")
+    ap.add_argument("--window-ms", type=float, default=1000.0,
+                    help="demo windows (default 1000: ~50 queries, so one flipped query moves R@1 by ~0.02)")
+    ap.add_argument("--out", default=str(ROOT / "experiments" / "results" / "precision.md"))
+    ap.add_argument("--skip-recall", action="store_true", help="the golden part only")
+    args = ap.parse_args(argv)
+    t_all = time.perf_counter()
+    tmp = pathlib.Path(tempfile.mkdtemp(prefix="precision-report-"))
+    w = golden_weights(tmp)
+    doc = {"jax": jax.__version__, "kept_float32": dict(precision.KEPT_FLOAT32), "targets": TARGETS,
+           "settings": {"route_seconds": args.route_seconds, "window_ms": args.window_ms},
+           "networks": networks(w)}
+    if not args.skip_recall:
+        doc["speck"] = speck_recall(tmp, w["apgem"])
+        doc["demo"] = demo_recall(tmp, args.route_seconds, args.window_ms)
+    doc["wall_s"] = time.perf_counter() - t_all
+    out = pathlib.Path(args.out)
+    out.with_suffix(".json").write_text(json.dumps(doc, indent=2))
+    if not args.skip_recall:
+        write_report(doc, out)
+    print(f"wrote {out.with_suffix('.json')}" + ("" if args.skip_recall else f" and {out}"))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

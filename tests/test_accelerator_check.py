@@ -1,6 +1,9 @@
 """experiments/benchmarks/accelerator_check.py runs on CPU at small sizes: every stage is
 measured at batch 1 and the large batch, and the candidate (here the CPU under the
-accelerator policy) agrees with the CPU policy within each stage's stated tolerance."""
+accelerator policy) agrees with the CPU policy within each stage's stated tolerance. The
+network stages and the localiser also run at bfloat16: it really ran (outputs differ from
+float32) and ECDPT's descriptors keep cosine >= 0.99 to float32 (random-init 2-block ECDPT on
+uniform events; the golden windows' figure is in experiments/results/precision.md)."""
 
 from __future__ import annotations
 
@@ -29,3 +32,8 @@ def test_accelerator_check_small_on_cpu(tmp_path):
     for r in doc["rows"]:
         assert r["max_abs_diff"] <= r["tolerance"], r
         assert r["candidate_ms_per_window"] > 0 and r["cpu_ms_per_window"] > 0
+        if r["stage"] in ("ecdpt+gem", "superevent", "depth", "localiser"):
+            assert r["bf16_ms_per_window"] > 0 and r["bf16_max_abs_diff"] > 0, r
+        else:
+            assert "bf16_ms_per_window" not in r
+    assert all(r["bf16_min_cosine"] >= 0.99 for r in doc["rows"] if r["stage"] == "ecdpt+gem")

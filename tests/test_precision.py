@@ -13,11 +13,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from conftest import shared_path
 from flax import nnx
 
 import eventgem_jax  # noqa: F401 - the import pins the matmul precision (backend.py)
 from eventgem_jax import backend, precision
-from eventgem_jax.cli import COMMANDS, build_parser
+from eventgem_jax.cli import COMMANDS, build_parser, main
 from eventgem_jax.deploy.artefact import Artefact, check_jax
 from eventgem_jax.deploy.bank import Bank, check_compatible
 from eventgem_jax.errors import EventGemError
@@ -235,6 +236,21 @@ def test_every_network_command_shares_the_precision_flag():
         act = next(a for a in sub[name]._actions if "--precision" in a.option_strings)
         assert tuple(act.choices) == precision.NAMES
         assert act.default == ("float32" if name != "localize" else None)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("flag", ["float32", "bfloat16"])
+def test_results_json_records_the_precision(tmp_path, flag):
+    """``evaluate --precision`` is recorded in results.json's info (SAD on the real Speck pair:
+    no network, so only the record changes)."""
+    root = shared_path("data", "lens_speck_example")
+    out = tmp_path / "res"
+    assert main(["evaluate", "--dataset", "frames", "--data-root", str(root), "--reference", "example-reference",
+                 "--query", "example-query", "--method", "sad", "--precision", flag, "--out", str(out),
+                 "--quiet", "--no-cache"]) == 0
+    info = json.loads((out / "results.json").read_text())["info"]["precision"]
+    assert info == precision.named(flag).record()
+    assert set(info["networks"].values()) == {flag}  # no network is kept float32 (KEPT_FLOAT32 empty)
 
 
 def test_feature_cache_key_separates_precisions(tmp_path):

@@ -14,7 +14,16 @@ both, the largest difference, the tolerance (the golden parity tolerances of
 devices may differ by) and whether it holds. On a CPU-only host the candidate is the CPU
 under the accelerator policy (the batched graphs), so the script checks that the CPU-only
 batching tricks change no result. Matmuls run at ``highest`` precision (no TF32 on GPUs), as
-parity needs; the exit status is 1 when any tolerance fails.
+parity needs: importing the package pins it (:mod:`eventgem_jax.backend`), and the script
+refuses to run if it is not in force. The exit status is 1 when any tolerance fails.
+
+The bfloat16 columns (``--precision bfloat16``, :mod:`eventgem_jax.precision`): each network
+stage (ECDPT + GeM, SuperEvent, Depth AnyEvent) and the localiser run a third time on the
+candidate with the networks loaded at bfloat16: ms per window, the speed-up over the
+candidate's float32, and the largest difference to the candidate's float32 output (for ECDPT
+also the smallest descriptor cosine). The bfloat16 figures are not checked against a tolerance
+here (their targets, on the golden inputs, are in ``experiments/precision_report.py``); on a
+CPU bfloat16 is emulated, so its speed-up there is below 1 and says nothing of a GPU's.
 """
 
 from __future__ import annotations
@@ -29,7 +38,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from eventgem_jax import backend
+from eventgem_jax import backend, precision
 from eventgem_jax.deploy.query import live_query
 from eventgem_jax.events.readers import open_events
 from eventgem_jax.events.synthetic import write_uniform_events
@@ -67,6 +76,11 @@ def _max_diff(a, b) -> float:
                for x, y in zip(la, lb))
 
 
+def _min_cosine(a, b) -> float:
+    a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
+    return float(np.min(np.sum(a * b, -1) / (np.linalg.norm(a, axis=-1) * np.linalg.norm(b, axis=-1))))
+
+
 class Check:
     """Runs stage functions on the candidate and the reference device; collects the table."""
 
@@ -77,21 +91,32 @@ class Check:
         self.cand_policy = backend.policy().name if self.candidate.platform != "cpu" else "accelerator"
         self.rows = []
 
-    def run(self, stage: str, batch: int, make):
+    def run(self, stage: str, batch: int, make, bf16=None):
         """``make()`` -> a zero-argument function computing the stage (built inside the device
-        and policy context, so its inputs and compilations land there)."""
+        and policy context, so its inputs and compilations land there). ``bf16``: the same at
+        bfloat16 (called with ``--precision bfloat16`` in force), run on the candidate only."""
         res = {}
-        for side, device, pol in (("candidate", self.candidate, self.cand_policy), ("cpu", self.cpu, "cpu")):
-            with jax.default_device(device), backend.use_policy(pol):
-                out, sec = _timed(make(), self.repeats)
+        sides = [("candidate", self.candidate, self.cand_policy, make, "float32"), ("cpu", self.cpu, "cpu", make, "float32")]
+        if bf16 is not None:
+            sides.append(("bf16", self.candidate, self.cand_policy, bf16, "bfloat16"))
+        for side, device, pol, fn, prec in sides:
+            with jax.default_device(device), backend.use_policy(pol), precision.use(prec):
+                out, sec = _timed(fn(), self.repeats)
                 res[side] = (jax.tree.map(np.asarray, out), sec)
         diff = _max_diff(res["candidate"][0], res["cpu"][0])
         row = {"stage": stage, "batch": batch, "candidate_ms_per_window": 1e3 * res["candidate"][1] / batch,
                "cpu_ms_per_window": 1e3 * res["cpu"][1] / batch, "max_abs_diff": diff,
                "tolerance": TOLERANCE[stage], "ok": diff <= TOLERANCE[stage]}
+        if bf16 is not None:
+            row.update(bf16_ms_per_window=1e3 * res["bf16"][1] / batch, bf16_speedup=res["candidate"][1] / res["bf16"][1],
+                       bf16_max_abs_diff=_max_diff(res["bf16"][0], res["candidate"][0]))
+            if stage == "ecdpt+gem":
+                row["bf16_min_cosine"] = _min_cosine(res["bf16"][0], res["candidate"][0])
         self.rows.append(row)
+        extra = (f"; bf16 {row['bf16_ms_per_window']:9.2f} ms/window (x{row['bf16_speedup']:.2f}), "
+                 f"diff {row['bf16_max_abs_diff']:.2e}") if bf16 is not None else ""
         print(f"  {stage:<16} batch {batch:>3}: {row['candidate_ms_per_window']:9.2f} ms/window "
-              f"(cpu {row['cpu_ms_per_window']:9.2f}), max diff {diff:.2e} {'ok' if row['ok'] else 'FAIL'}",
+              f"(cpu {row['cpu_ms_per_window']:9.2f}), max diff {diff:.2e} {'ok' if row['ok'] else 'FAIL'}{extra}",
               flush=True)
 
 
@@ -110,7 +135,9 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     big = args.batch or (4 if args.small else 32)
     check = Check(args.repeats or (1 if args.small else 5))
-    jax.config.update("jax_default_matmul_precision", "highest")
+    if jax.config.jax_default_matmul_precision != backend.MATMUL_PRECISION:
+        raise SystemExit(f"jax_default_matmul_precision is {jax.config.jax_default_matmul_precision!r}, not the "
+                         f"package's pinned {backend.MATMUL_PRECISION!r}: float32 would not be float32 here")
     events = 2_000 if args.small else 20_000
     tmp = tempfile.mkdtemp(prefix="accelerator-check-")
     depth_cfg = DepthAnyEventConfig(input_size_height=70, input_size_width=98) if args.small else DepthAnyEventConfig()
@@ -123,6 +150,8 @@ def main(argv=None) -> int:
     e_model, _ = ecdpt.load(w["ecdpt"])
     s_model, _ = superevent.load(w["superevent"])
     d_model, _ = depthanyevent.load(w["depthanyevent"])
+    with precision.use("bfloat16"):  # as --precision bfloat16 loads them
+        e16, s16, d16 = (m.load(w[m.MODEL_NAME])[0] for m in (ecdpt, superevent, depthanyevent))
     print(f"candidate: {check.candidate.platform} ({check.candidate.device_kind}), policy {check.cand_policy}; "
           f"reference: cpu, policy cpu; large batch {big}", flush=True)
 
@@ -144,15 +173,16 @@ def main(argv=None) -> int:
         check.run("representations", b, lambda b=b: reps(b))
     with jax.default_device(check.cpu):
         ecdpt_in, mcts, depth_in = (np.asarray(a) for a in reps(big)())
-    for b in (1, big):
-        check.run("ecdpt+gem", b, lambda b=b: (lambda ex=DescriptorExtractor(e_model, batch_size=b):
-                                               lambda: ex(ecdpt_in[:b]))())
     top, left, _, _ = R.crop_offsets(R.mcts_rows(h, mcfg), wd, mcfg.crop_multiple)
-    for b in (1, big):
-        check.run("superevent", b, lambda b=b: (lambda ex=KeypointExtractor(s_model, offset=(top, left)):
-                                                lambda: ex(mcts[:b]))())
-    for b in (1, big):
-        check.run("depth", b, lambda b=b: (lambda dp=DepthPredictor(d_model): lambda: dp(depth_in[:b]))())
+    stages = {"ecdpt+gem": (e_model, e16, lambda m, b: DescriptorExtractor(m, batch_size=b), ecdpt_in),
+              "superevent": (s_model, s16, lambda m, b: KeypointExtractor(m, offset=(top, left)), mcts),
+              "depth": (d_model, d16, lambda m, b: DepthPredictor(m), depth_in)}
+    for stage, (m32, m16, build, x) in stages.items():
+        for b in (1, big):
+            def make(m, b=b, build=build, x=x):
+                ex = build(m, b)
+                return lambda: ex(x[:b])
+            check.run(stage, b, lambda m=m32, make=make: make(m), bf16=lambda m=m16, make=make: make(m))
 
     # Re-ranks: the large batch of queries against as many references (their own features).
     with jax.default_device(check.cpu):
@@ -173,14 +203,18 @@ def main(argv=None) -> int:
                   "t_len": np.int32(50_000)}
         return lambda: chain(**window, **bank)["scores"]
 
-    check.run("localiser", 1, localiser)
+    check.run("localiser", 1, localiser, bf16=localiser)  # bf16: live_query loads at the precision in force
     ok = all(r["ok"] for r in check.rows)
     print(f"\n| stage | batch | {check.candidate.platform} ({check.cand_policy} policy) ms/window | "
-          f"cpu (cpu policy) ms/window | max diff | tolerance | ok |")
-    print("|---|---|---|---|---|---|---|")
+          f"cpu (cpu policy) ms/window | max diff | tolerance | ok | bf16 ms/window | bf16 speed-up | "
+          f"bf16 max diff to f32 |")
+    print("|---|---|---|---|---|---|---|---|---|---|")
     for r in check.rows:
+        bf = (f"{r['bf16_ms_per_window']:.2f} | x{r['bf16_speedup']:.2f} | {r['bf16_max_abs_diff']:.2e}"
+              + (f" (cosine >= {r['bf16_min_cosine']:.4f})" if "bf16_min_cosine" in r else "")
+              if "bf16_ms_per_window" in r else "- | - | -")
         print(f"| {r['stage']} | {r['batch']} | {r['candidate_ms_per_window']:.2f} | {r['cpu_ms_per_window']:.2f} | "
-              f"{r['max_abs_diff']:.2e} | {r['tolerance']:.0e} | {'yes' if r['ok'] else 'NO'} |")
+              f"{r['max_abs_diff']:.2e} | {r['tolerance']:.0e} | {'yes' if r['ok'] else 'NO'} | {bf} |")
     if args.out:
         doc = {"candidate": {"platform": check.candidate.platform, "device_kind": check.candidate.device_kind,
                              "policy": check.cand_policy}, "small": args.small, "large_batch": big, "rows": check.rows,

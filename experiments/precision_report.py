@@ -1,7 +1,7 @@
 """What ``--precision bfloat16`` costs: every network's bfloat16 outputs against float32, and Recall@K.
 
-    python experiments/precision_report.py                  # ~30-60 min on a loaded 2-core CPU
-    python experiments/precision_report.py --route-seconds 30 --window-ms 2000   # quicker demo part
+    python experiments/precision_report.py                       # all three parts (see the report for times)
+    python experiments/precision_report.py --parts demo --reuse experiments/results/precision.json
 
 Writes ``experiments/results/precision.md`` (and ``precision.json``):
 
@@ -39,19 +39,22 @@ import time
 import jax
 import jax.numpy as jnp
 import numpy as np
+import torch
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "tests"))  # test_apgem's fake-PCA checkpoint helpers
 
+import test_apgem as TA  # noqa: E402
+
 from eventgem_jax import precision  # noqa: E402
-from eventgem_jax.evaluation.context import EvalConfig  # noqa: E402
-from eventgem_jax.evaluation.pipeline import write_random_weights  # noqa: E402
+from eventgem_jax.evaluation.methods import make_config  # noqa: E402
 from eventgem_jax.evaluation.run import evaluate  # noqa: E402
 from eventgem_jax.events import synthetic as S  # noqa: E402
-from eventgem_jax.models import apgem, depthanyevent, e2vid, ecdpt, superevent  # noqa: E402
+from eventgem_jax.models import apgem, depthanyevent, e2vid, ecdpt, eventvlad, eventvlad_denoiser, superevent  # noqa: E402
+from eventgem_jax.models.registry import write_random_weights  # noqa: E402
 from eventgem_jax.rerank.fusion import depth_ssim  # noqa: E402
-from eventgem_jax.stages import reconstruct as RC  # noqa: E402
+from eventgem_jax.stages import e2vid as RC  # noqa: E402
 from eventgem_jax.stages.depth import predict_depth, predict_depth_sequence  # noqa: E402
 from eventgem_jax.stages.eventvlad import EventVLAD  # noqa: E402
 from eventgem_jax.stages.keypoints import KeypointExtractor  # noqa: E402
@@ -101,10 +104,6 @@ def golden_weights(tmp: pathlib.Path) -> dict:
 
 def _apgem_weights(tmp):
     """The AP-GeM golden checkpoint as tests/test_apgem.py builds it (materialize.py + the PCA)."""
-    import torch
-
-    import test_apgem as TA
-
     spec = json.loads((GOLDEN / "apgem" / "spec.json").read_text())
     m = importlib.util.spec_from_file_location("materialize", GOLDEN / "materialize.py")
     mat = importlib.util.module_from_spec(m)
@@ -124,23 +123,37 @@ def _apgem_weights(tmp):
 # --------------------------------------------------------------------------- 1. the golden inputs
 
 
-def networks(w: dict) -> dict:
-    out = {}
+def _both(module, directory):
+    """(float32 model, bfloat16 model) of one weights folder, both through the loader
+    (``ModelSpec.load`` applies the precision in force, as ``--precision`` does)."""
+    m32, _ = module.load(directory)
+    with precision.use(BF16):
+        m16, _ = module.load(directory)
+    return m32, m16
+
+
+def _timed(name, fn, *args):
     t0 = time.perf_counter()
+    out = fn(*args)
+    print(f"{name}: {out} ({time.perf_counter() - t0:.0f} s)", flush=True)
+    return out
+
+
+def ecdpt_part(w):
     g = _golden("ecdpt")
     x = jnp.asarray(g["inputs"].transpose(0, 2, 3, 1))
-    m32, _ = ecdpt.load(w["ecdpt"])
-    d32, d16 = np.asarray(m32(x)), np.asarray(BF16.apply(m32, "ecdpt")(x))
-    out["ecdpt"] = {"windows": len(x), "descriptor_cosine": _cos(d32, d16).tolist(),
-                    "max_abs_diff": float(np.max(np.abs(d32 - d16)))}
-    print(f"ecdpt: cosine {out['ecdpt']['descriptor_cosine']} ({time.perf_counter() - t0:.0f} s)", flush=True)
+    m32, m16 = _both(ecdpt, w["ecdpt"])
+    d32, d16 = np.asarray(m32(x)), np.asarray(m16(x))
+    return {"windows": len(x), "descriptor_cosine": _cos(d32, d16).tolist(),
+            "max_abs_diff": float(np.max(np.abs(d32 - d16)))}
 
-    t0 = time.perf_counter()
+
+def superevent_part(w):
     g = _golden("superevent")
     x = np.concatenate([g[f"case{i}_input"] for i in range(3)]).transpose(0, 2, 3, 1)
-    s32, _ = superevent.load(w["superevent"])
+    s32, s16 = _both(superevent, w["superevent"])
     k32 = KeypointExtractor(s32, offset=(10, 13))(x)
-    k16 = KeypointExtractor(BF16.apply(s32, "superevent"), offset=(10, 13))(x)
+    k16 = KeypointExtractor(s16, offset=(10, 13))(x)
     jac, cos = [], []
     for i in range(len(x)):
         a = {tuple(p): j for j, p in enumerate(np.asarray(k32["keypoints"][i])[np.asarray(k32["valid"][i])])}
@@ -150,77 +163,77 @@ def networks(w: dict) -> dict:
         da = np.asarray(k32["descriptors"][i])[[a[p] for p in common]]
         db = np.asarray(k16["descriptors"][i])[[b[p] for p in common]]
         cos.append(float(np.min(_cos(da, db))) if common else None)
-    out["superevent"] = {"windows": len(x), "keypoint_jaccard": jac, "min_descriptor_cosine_common": cos,
-                         "keypoints_per_window": int(np.asarray(k32["valid"]).sum(-1).max())}
-    print(f"superevent: jaccard {jac}, min desc cosine {cos} ({time.perf_counter() - t0:.0f} s)", flush=True)
+    return {"windows": len(x), "keypoint_jaccard": jac, "min_descriptor_cosine_common": cos,
+            "keypoints_per_window": int(np.asarray(k32["valid"]).sum(-1).max())}
 
-    for name in ("depthanyevent", "depthanyevent_recurrent"):
-        t0 = time.perf_counter()
-        g = _golden(name)
-        frames = np.concatenate([g["tencode_w1"], g["tencode_w2"]]).transpose(0, 2, 3, 1)
-        m32, _ = depthanyevent.load(w[name])
-        m16 = BF16.apply(m32, "depthanyevent")
-        if m32.cfg.recurrent:
-            z32, _ = predict_depth_sequence(m32, frames)
-            z16, _ = predict_depth_sequence(m16, frames)
-        else:
-            z32, z16 = predict_depth(m32, frames), predict_depth(m16, frames)
-        z32, z16 = np.asarray(z32), np.asarray(z16)
-        s32 = [float(v) for v in depth_ssim(jnp.asarray(z32[0]), jnp.asarray(z32[1]))]
-        s16 = [float(v) for v in depth_ssim(jnp.asarray(z16[0]), jnp.asarray(z16[1]))]
-        self_ssim = [float(depth_ssim(jnp.asarray(z32[i]), jnp.asarray(z16[i]))[0]) for i in range(2)]
-        rel = np.abs(z16 - z32) / np.maximum(np.abs(z32), 1e-6)
-        out[name] = {"windows": 2, "max_abs_depth_error_m": float(np.max(np.abs(z16 - z32))),
-                     "mean_abs_depth_error_m": float(np.mean(np.abs(z16 - z32))),
-                     "median_rel_error": float(np.median(rel)), "depth_range_m": [float(z32.min()), float(z32.max())],
-                     "pair_ssim_float32": s32[0], "pair_ssim_bfloat16": s16[0],
-                     "pair_ssim_change": s16[0] - s32[0], "ssim_bf16_vs_f32_same_window": self_ssim}
-        print(f"{name}: {out[name]} ({time.perf_counter() - t0:.0f} s)", flush=True)
 
-    t0 = time.perf_counter()
+def depth_part(w, name):
+    g = _golden(name)
+    frames = np.concatenate([g["tencode_w1"], g["tencode_w2"]]).transpose(0, 2, 3, 1)
+    m32, m16 = _both(depthanyevent, w[name])
+    if m32.cfg.recurrent:
+        z32, z16 = predict_depth_sequence(m32, frames)[0], predict_depth_sequence(m16, frames)[0]
+    else:
+        z32, z16 = predict_depth(m32, frames), predict_depth(m16, frames)
+    z32, z16 = np.asarray(z32), np.asarray(z16)
+    s32 = float(depth_ssim(jnp.asarray(z32[0]), jnp.asarray(z32[1]))[0])
+    s16 = float(depth_ssim(jnp.asarray(z16[0]), jnp.asarray(z16[1]))[0])
+    self_ssim = [float(depth_ssim(jnp.asarray(z32[i]), jnp.asarray(z16[i]))[0]) for i in range(2)]
+    rel = np.abs(z16 - z32) / np.maximum(np.abs(z32), 1e-6)
+    return {"windows": 2, "max_abs_depth_error_m": float(np.max(np.abs(z16 - z32))),
+            "mean_abs_depth_error_m": float(np.mean(np.abs(z16 - z32))),
+            "median_rel_error": float(np.median(rel)), "depth_range_m": [float(z32.min()), float(z32.max())],
+            "pair_ssim_float32": s32, "pair_ssim_bfloat16": s16, "pair_ssim_change": s16 - s32,
+            "ssim_bf16_vs_f32_same_window": self_ssim}
+
+
+def e2vid_part(w):
     g = _golden("e2vid")
     vox = jnp.asarray(g["voxel_norm"].transpose(0, 2, 3, 1))
-    em, _ = e2vid.load(w["e2vid"])
     h, wd = vox.shape[1:3]
-    crop = RC.Crop(h, wd, em.cfg.num_encoders)
     imgs = {}
-    for tag, model in (("float32", em), ("bfloat16", BF16.apply(em, "e2vid"))):
+    for tag, model in zip(("float32", "bfloat16"), _both(e2vid, w["e2vid"]), strict=True):
+        crop = RC.Crop(h, wd, model.cfg.num_encoders)
         st, seq = RC.initial_state(model, h, wd)["gray"], []
         for i in range(len(vox)):
             img, st = model(crop.pad(vox[i][None]), st)
             seq.append(np.asarray(img[0, ..., 0]))
         imgs[tag] = np.stack(seq)
     diff = np.abs(imgs["bfloat16"] - imgs["float32"])
-    out["e2vid"] = {"windows": len(vox), "max_abs_frame_diff": float(diff.max()), "mean_abs_frame_diff": float(diff.mean()),
-                    "max_abs_frame_diff_u8_levels": float(diff.max() * 255),
-                    "per_window_max": [float(d.max()) for d in diff]}
-    print(f"e2vid: {out['e2vid']} ({time.perf_counter() - t0:.0f} s)", flush=True)
+    return {"windows": len(vox), "max_abs_frame_diff": float(diff.max()), "mean_abs_frame_diff": float(diff.mean()),
+            "max_abs_frame_diff_u8_levels": float(diff.max() * 255), "per_window_max": [float(d.max()) for d in diff]}
 
-    t0 = time.perf_counter()
+
+def eventvlad_part(w):
     g = _golden("eventvlad")
-    ev32 = EventVLAD.load(w["eventvlad-denoiser"], w["eventvlad-netvlad"], batch_size=2)
-    with precision.use(BF16):
-        ev16 = EventVLAD.load(w["eventvlad-denoiser"], w["eventvlad-netvlad"], batch_size=2)
+    dens = _both(eventvlad_denoiser, w["eventvlad-denoiser"])
+    nets = _both(eventvlad, w["eventvlad-netvlad"])
+    ev32, ev16 = (EventVLAD(d, n, batch_size=2) for d, n in zip(dens, nets, strict=True))
     cos, u8 = [], []
     for side in ("ref", "qry"):
         a, b = ev32.describe(g[f"{side}_frames"], keep_u8=True), ev16.describe(g[f"{side}_frames"], keep_u8=True)
         cos += _cos(a.descriptors, b.descriptors).tolist()
         u8.append(float(np.max(np.abs(a.denoised_u8.astype(int) - b.denoised_u8.astype(int)))))
-    out["eventvlad"] = {"windows": len(cos), "descriptor_cosine": cos, "denoised_png_max_level_diff": max(u8)}
-    print(f"eventvlad: {out['eventvlad']} ({time.perf_counter() - t0:.0f} s)", flush=True)
+    return {"windows": len(cos), "descriptor_cosine": cos, "denoised_png_max_level_diff": max(u8)}
 
-    t0 = time.perf_counter()
+
+def apgem_part(w):
     g = _golden("apgem")
-    (net, white), _ = apgem.load(w["apgem"])
-    net16 = BF16.apply(net, "apgem")
+    net, net16 = _both(apgem, w["apgem"])
     cos = []
     for key in ("db_images_rgb", "query_images_rgb"):
         for img in g[key]:
-            a = apgem.describe(net, white, img[None])
-            b = apgem.describe(net16, white, img[None])
-            cos.append(float(_cos(a, b)[0]))
-    out["apgem"] = {"images": len(cos), "descriptor_cosine": cos}
-    print(f"apgem: {out['apgem']} ({time.perf_counter() - t0:.0f} s)", flush=True)
+            cos.append(float(_cos(apgem.describe(net, img[None]), apgem.describe(net16, img[None]))[0]))
+    return {"images": len(cos), "descriptor_cosine": cos}
+
+
+def networks(w: dict) -> dict:
+    """Every network's bfloat16 outputs against float32 on its golden inputs."""
+    out = {"ecdpt": _timed("ecdpt", ecdpt_part, w), "superevent": _timed("superevent", superevent_part, w)}
+    for name in ("depthanyevent", "depthanyevent_recurrent"):
+        out[name] = _timed(name, depth_part, w, name)
+    for name, fn in (("e2vid", e2vid_part), ("eventvlad", eventvlad_part), ("apgem", apgem_part)):
+        out[name] = _timed(name, fn, w)
     return out
 
 
@@ -232,8 +245,8 @@ def _recall(cfg_kw: dict, tmp: pathlib.Path, tag: str) -> dict:
     for name in ("float32", "bfloat16"):
         t0 = time.perf_counter()
         with precision.use(name):
-            doc = evaluate(EvalConfig(**cfg_kw, out=str(tmp / f"{tag}-{name}"), cache=str(tmp / f"cache-{tag}"),
-                                      overwrite=True, quiet=True, latency_windows=1))
+            doc = evaluate(make_config(**cfg_kw, out=str(tmp / f"{tag}-{name}"), cache=str(tmp / f"cache-{tag}"),
+                                      overwrite=True, quiet=True, latency_windows=0))  # no Hz column: recall only
         q = next(iter(doc["queries"].values()))
         out[name] = {"recall_at": {m: r["recall_at"] for m, r in q["methods"].items()},
                      "num_queries": {m: r["num_evaluated"] for m, r in q["methods"].items()},
@@ -277,10 +290,23 @@ def write_report(doc: dict, md: pathlib.Path) -> None:
     lines = [
         "# bfloat16 against float32: what `--precision bfloat16` costs",
         "",
-        f"`python experiments/precision_report.py` ({doc['settings']}), jax {doc['jax']}, on the shared 2-core CPU "
-        f"(loaded by other sessions; bfloat16 is emulated there, so no speed figure here: see 'Speed' below). "
-        f"{doc['wall_s'] / 60:.0f} minutes.",
+        f"`python experiments/precision_report.py` (demo route {doc['settings']['route_seconds']:g} s, "
+        f"{doc['settings']['window_ms']:g} ms windows), jax {doc['jax']}, on the shared 2-core CPU (loaded by other "
+        f"sessions; bfloat16 is emulated there, so no speed figure here: see 'Speed' below). Wall time per part: "
+        + ", ".join(f"{k} {doc['wall_s_parts'][k] / 60:.1f} min" if k in doc["wall_s_parts"] else f"{k} not recorded"
+                    for k in ("golden", "speck", "demo"))
+        + (f" ({', '.join(doc['reused'])} from an earlier run of the same script, `--reuse`)" if doc["reused"] else "")
+        + ".",
         "",
+        "Sizes: the golden inputs as stored (ECDPT 3 windows, SuperEvent 3 MCTS windows, Depth AnyEvent 2 "
+        "windows each, E2VID 3 voxel grids, EventVLAD 7 frames = 3 triplets, AP-GeM 5 images); the Speck pair "
+        "100 reference x 100 query frames (80x80); the demo's generator (`eventgem demo`'s, seed 0) on a "
+        f"{doc['settings']['route_seconds']:g} s route in {doc['settings']['window_ms']:g} ms windows "
+        f"({next(iter(doc['demo']['float32']['num_queries'].values()))} queries: one query ranked differently "
+        f"moves R@1 by {1 / next(iter(doc['demo']['float32']['num_queries'].values())):.2f}, so the 0.02 target "
+        "asks for the same top-1 on every query).",
+        "",
+    ] + [f"Note: {n}" for n in doc.get("notes", [])] + ([""] if doc.get("notes") else []) + [
         "## Per network, on the golden inputs (`../shared/golden`, the golden-spec weights)",
         "",
         "Every network forced to bfloat16 (parameters float32, cast at use; the parts "
@@ -291,8 +317,9 @@ def write_report(doc: dict, md: pathlib.Path) -> None:
     ]
     e = n["ecdpt"]
     ok_e = min(e["descriptor_cosine"]) >= TARGETS["ecdpt_cosine_min"]
-    lines.append(f"| ECDPT + GeM | {e['windows']} windows | descriptor cosine (min / per window) | "
-                 f"{min(e['descriptor_cosine']):.5f} / {', '.join(f'{c:.5f}' for c in e['descriptor_cosine'])} | "
+    lines.append(f"| ECDPT + GeM | {e['windows']} windows | descriptor cosine: min (1 - cosine per window); "
+                 f"max abs difference | {min(e['descriptor_cosine']):.7f} "
+                 f"({', '.join(f'{1 - c:.1e}' for c in e['descriptor_cosine'])}); {e['max_abs_diff']:.1e} | "
                  f">= 0.995 every window | {'yes' if ok_e else 'NO'} |")
     s = n["superevent"]
     ok_s = min(s["keypoint_jaccard"]) >= TARGETS["superevent_jaccard_min"]
@@ -325,7 +352,7 @@ def write_report(doc: dict, md: pathlib.Path) -> None:
     ok_demo = True
     for key, title in (("demo", "the demo's generated data"), ("speck", "the real Speck pair (LENS-free baselines)")):
         r = doc[key]
-        lines += [f"{title}: {r['settings']}", "",
+        lines += [f"{title}: " + "; ".join(f"{k.replace('_', ' ')} {v}" for k, v in r["settings"].items()) + ".", "",
                   "| method | queries | R@1 | R@5 | R@10 | R@1 change |", "|---|---|---|---|---|---|"]
         for m, rec in r["float32"]["recall_at"].items():
             b = r["bfloat16"]["recall_at"][m]
@@ -354,8 +381,9 @@ def write_report(doc: dict, md: pathlib.Path) -> None:
         "Not measured: no GPU was lent to this session, and on CPU bfloat16 is emulated (slower than float32, "
         "which is why the backend policy keeps float32 unless `--precision bfloat16` is asked for). To fill the "
         "column on a GPU host: `python experiments/benchmarks/accelerator_check.py --out "
-        "experiments/results/accelerator_check.json` (its table gains `bf16 ms/window` and `bf16 speed-up` columns "
-        "and checks that float32 is pinned to HIGHEST in the compiled graphs).",
+        "experiments/results/accelerator_check.json` (its table has `bf16 ms/window`, `bf16 speed-up` and the "
+        "bfloat16 difference to float32 per network stage; it refuses to run unless the package's float32 pin is in "
+        "force, and `tests/test_precision.py` reads HIGHEST back from the compiled graphs).",
         "",
     ]
     md.write_text("\n".join(lines))
@@ -363,27 +391,42 @@ def write_report(doc: dict, md: pathlib.Path) -> None:
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--route-seconds", type=float, default=60.0, help="demo route (default 60, as eventgem demo)")
+    ap.add_argument("--route-seconds", type=float, default=30.0,
+                    help="demo route (default 30: half of eventgem demo's, to halve the generation time)")
     ap.add_argument("--window-ms", type=float, default=1000.0,
-                    help="demo windows (default 1000: ~50 queries, so one flipped query moves R@1 by ~0.02)")
+                    help="demo windows (default 1000: as many windows as eventgem demo's 60 s route in 2000 ms "
+                         "windows; one flipped query moves R@1 by 1 / queries)")
     ap.add_argument("--out", default=str(ROOT / "experiments" / "results" / "precision.md"))
-    ap.add_argument("--skip-recall", action="store_true", help="the golden part only")
+    ap.add_argument("--parts", default="golden,speck,demo",
+                    help="comma-separated parts to run (default all three; the report needs all)")
+    ap.add_argument("--reuse", default=None, metavar="JSON",
+                    help="take the parts not run from an earlier run's precision.json (the report says so)")
     args = ap.parse_args(argv)
+    parts = set(args.parts.split(","))
     t_all = time.perf_counter()
     tmp = pathlib.Path(tempfile.mkdtemp(prefix="precision-report-"))
-    w = golden_weights(tmp)
-    doc = {"jax": jax.__version__, "kept_float32": dict(precision.KEPT_FLOAT32), "targets": TARGETS,
-           "settings": {"route_seconds": args.route_seconds, "window_ms": args.window_ms},
-           "networks": networks(w)}
-    if not args.skip_recall:
-        doc["speck"] = speck_recall(tmp, w["apgem"])
-        doc["demo"] = demo_recall(tmp, args.route_seconds, args.window_ms)
+    doc = json.loads(pathlib.Path(args.reuse).read_text()) if args.reuse else {}
+    doc.update({"jax": jax.__version__, "kept_float32": dict(precision.KEPT_FLOAT32), "targets": TARGETS,
+                "settings": {"route_seconds": args.route_seconds, "window_ms": args.window_ms}})
+    doc.setdefault("wall_s_parts", {})
+    doc["reused"] = sorted({"golden", "speck", "demo"} - parts) if args.reuse else []
+    if "golden" in parts:
+        w = golden_weights(tmp)
+    elif "speck" in parts:
+        w = {"apgem": _apgem_weights(tmp)}
+    for part, fn in (("golden", lambda: networks(w)), ("speck", lambda: speck_recall(tmp, w["apgem"])),
+                     ("demo", lambda: demo_recall(tmp, args.route_seconds, args.window_ms))):
+        if part in parts:
+            t0 = time.perf_counter()
+            doc["networks" if part == "golden" else part] = fn()
+            doc["wall_s_parts"][part] = time.perf_counter() - t0
     doc["wall_s"] = time.perf_counter() - t_all
     out = pathlib.Path(args.out)
     out.with_suffix(".json").write_text(json.dumps(doc, indent=2))
-    if not args.skip_recall:
+    complete = all(k in doc for k in ("networks", "speck", "demo"))
+    if complete:
         write_report(doc, out)
-    print(f"wrote {out.with_suffix('.json')}" + ("" if args.skip_recall else f" and {out}"))
+    print(f"wrote {out.with_suffix('.json')}" + (f" and {out}" if complete else ""))
     return 0
 
 

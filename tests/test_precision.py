@@ -149,6 +149,27 @@ def test_bfloat16_superevent_scores_and_descriptors_float32():
     assert out["prob"].dtype == out["descriptors_raw"].dtype == out["logits"].dtype == jnp.float32
 
 
+
+@pytest.mark.slow
+def test_bfloat16_superevent_gem_float32(monkeypatch):
+    # eventgem-se's global descriptor: GeM (clamp 1e-6, p = 5) over the FPN map from the keypoint
+    # forward, whose convolutions run in bfloat16 (the test above): the clamp and the power see
+    # the map in float32 (the FPN's last norm promotes it; forward_window casts it all the same).
+    from eventgem_jax.stages import keypoints as K
+
+    seen, original = [], K.gem
+
+    def recording_gem(x, p, eps):
+        seen.append(x.dtype)
+        return original(x, p, eps)
+
+    model = BF16.apply(superevent.SPEC.abstract(), "superevent")
+    graphdef, state = nnx.split(model)
+    monkeypatch.setattr(K, "gem", recording_gem)
+    out = jax.eval_shape(lambda s, x: K.forward_window(nnx.merge(graphdef, s), x, k=8, gem_p=5.0)["gem"], state,
+                         jax.ShapeDtypeStruct((40, 40, 10), jnp.float32))
+    assert seen == [jnp.float32] and out.dtype == jnp.float32
+
 def test_bfloat16_e2vid_recurrent_state_float32():
     cfg = E2VIDConfig(base_num_channels=4, num_encoders=2, num_residual_blocks=1)
     model = nnx.eval_shape(lambda: E2VID(cfg, rngs=nnx.Rngs(0)))

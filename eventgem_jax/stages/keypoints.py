@@ -32,6 +32,7 @@ from eventgem_jax.backend import map_pairs, policy
 from eventgem_jax.errors import EventGemError
 from eventgem_jax.models.gem import gem
 from eventgem_jax.models.superevent import check_input_shape
+from eventgem_jax.precision import full
 from eventgem_jax.stages.retrieval import AXIS, pad_to_devices
 
 __all__ = ["GEM_EPS", "KeypointExtractor", "default_top_k", "dense_descriptors", "extract", "extract_batch",
@@ -161,7 +162,7 @@ def forward_window(model, x: jax.Array, *, k: int, offset: tuple[int, int] = (0,
     out = model(x[None], intermediates=gem_p is not None)
     res = extract(out["prob"][0], out["descriptors_raw"][0], k=k, offset=offset, grid=grid, eps=eps)
     if gem_p is not None:
-        res["gem"] = gem(out["fpn"], gem_p, GEM_EPS)[0]
+        res["gem"] = gem(full(out["fpn"]), gem_p, GEM_EPS)[0]  # clamp and power in float32 under any precision
     return res
 
 

@@ -60,12 +60,16 @@ def digest(doc) -> str:
     return hashlib.sha256(json.dumps(doc, sort_keys=True, separators=(",", ":")).encode()).hexdigest()
 
 
-def cache_record(kind: str, inputs: dict) -> tuple[str, dict]:
+def cache_record(kind: str, inputs: dict, *, networks: bool = True) -> tuple[str, dict]:
     """(key, full inputs) of a cache entry: ``inputs`` plus ``{"stage": kind, "code":
     code_version(), "precision": ...}``, keyed by :func:`digest`. Every cache of the package keys
     itself so. The networks' compute precision (:func:`eventgem_jax.precision.current`) is in
-    every key: a bfloat16 run never reads float32 features, nor the reverse."""
-    full = {"stage": kind, "code": code_version(), "precision": precision.current().record(), **inputs}
+    the key of every entry the networks compute: a bfloat16 run never reads float32 features, nor
+    the reverse. ``networks=False``: an entry no ``--precision`` network computes (a trained
+    LENS model), which both precisions share."""
+    full = {"stage": kind, "code": code_version(), **inputs}
+    if networks:
+        full["precision"] = precision.current().record()
     return digest(full), full
 
 

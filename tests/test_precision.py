@@ -30,6 +30,7 @@ from eventgem_jax.models.eventvlad import EventVLADNet, VladConfig
 from eventgem_jax.models.eventvlad_denoiser import DenoiserConfig, EventDenoiser
 from eventgem_jax.models.registry import write_random_weights
 from eventgem_jax.pipeline.feature_cache import StageCache
+from eventgem_jax.provenance import cache_record
 
 BF16 = precision.named("bfloat16")
 
@@ -282,6 +283,11 @@ def test_feature_cache_key_separates_precisions(tmp_path):
     again = StageCache(tmp_path, "global", inputs)
     assert f32.key == again.key and bf.key != f32.key and bf.dir != f32.dir
     assert bf.inputs["precision"]["name"] == "bfloat16" and f32.inputs["precision"]["name"] == "float32"
+    # A trained LENS model (no --precision network computes it) is shared by both precisions.
+    lens_f32 = cache_record("lens-model", inputs, networks=False)
+    with precision.use("bfloat16"):
+        assert cache_record("lens-model", inputs, networks=False) == lens_f32
+    assert "precision" not in lens_f32[1]
 
 
 def test_bank_refuses_another_precision():

@@ -78,7 +78,7 @@ def _model(ctx: EvalContext, ref_frames: np.ndarray):
     settings = {"frames_sha256": lens_stage.frames_sha256(ref_frames), "seed": o.seed, "timebin": o.timebin,
                 "train": tcfg.to_dict(), **lens_training.architecture_defaults()}
     desc = {"model": "trained on the reference traverse", **settings}
-    key = cache_record("lens-model", settings)[0][:24]
+    key = cache_record("lens-model", settings, networks=False)[0][:24]  # LENS has no --precision
     folder = None if ctx.run.cache_root is None else pathlib.Path(ctx.run.cache_root) / "lens-models" / key
     if folder is not None and folder.is_dir():
         return lens_model.load(folder)[0], {**desc, "cache": str(folder)}, 0.0

@@ -398,7 +398,7 @@ def test_evaluate_eventvlad_excludes_windows_without_a_triplet(tmp_path, small_w
         args = ["evaluate", "--dataset", "generic", "--reference", str(tmp_path / "a.npz"), "--query",
                 str(tmp_path / "a.npz"), "--reference-pose", str(tmp_path / "a.csv"), "--query-pose",
                 str(tmp_path / "a.csv"), "--tolerance-m", "5", "--weights", str(small_weights), "--quiet",
-                "--top-k", "3", "--cache", str(cache), "--out", str(out), "--latency-windows", str(latency)]
+                "--baseline-rerank-top-k", "3", "--cache", str(cache), "--out", str(out), "--latency-windows", str(latency)]
         for m in methods:
             args += ["--method", m]
         assert main(args) == 0

@@ -33,6 +33,12 @@ def weights(tmp_path_factory):
     return root
 
 
+# EventGeM's re-rank settings (--top-k 3, --rerank-alpha 0.05, USAC_FAST, 1000 samples) for the
+# derived +rerank rows, whose own defaults are the authors' baseline script's.
+SAME_AS_EVENTGEM = ("--baseline-rerank-top-k", "3", "--baseline-rerank-alpha", "0.05", "--baseline-rerank-ransac",
+                    "usac-fast", "--baseline-rerank-hypotheses", "1000")
+
+
 def _generic(uniform_traverse, weights, *methods, extra=()):
     args = ["evaluate", "--dataset", "generic", "--reference", str(uniform_traverse / "a.npz"), "--query",
             str(uniform_traverse / "a.npz"), "--reference-pose", str(uniform_traverse / "a.csv"), "--query-pose",
@@ -75,12 +81,13 @@ def test_rerank_row_needs_events(tmp_path, capsys):
 
 @pytest.mark.slow
 def test_rerank_rows_are_eventgems_rerank(tmp_path, weights, uniform_traverse):
-    # A copy of `global` gets a +rerank row: it must be `eventgem`, bit for bit.
+    # A copy of `global` gets a +rerank row: with EventGeM's settings given to the +rerank rows
+    # (--baseline-rerank-*), it must be `eventgem`, bit for bit.
     register(dataclasses.replace(METHODS["global"], name="global-copy-test", rerank=True))
     try:
         out = tmp_path / "o"
         assert main(_generic(uniform_traverse, weights, "sad", "sad+rerank", "eventgem", "global-copy-test+rerank", "superevent",
-                             extra=("--top-k", "3", "--latency-windows", "2", "--out", str(out)))) == 0
+                             extra=("--top-k", "3", *SAME_AS_EVENTGEM, "--latency-windows", "2", "--out", str(out)))) == 0
     finally:
         unregister("global-copy-test")
     doc = json.loads((out / "results.json").read_text())
@@ -121,11 +128,51 @@ def test_rerank_rows_are_eventgems_rerank(tmp_path, weights, uniform_traverse):
     assert doc["latency"]["global-copy-test+rerank"]["hz"] is None  # no path registered for that copy
     assert set(rec["stages"]) >= {"representations", "features", "matching", "keypoints", "rerank"}
     assert rec["stages"]["features"]["total_s"] == doc["queries"]["a"]["methods"]["sad"]["stages"]["features"]["total_s"]
-    # --rerank-alpha scales the bonus (features from the cache).
-    assert main(_generic(uniform_traverse, weights, "sad+rerank", extra=("--top-k", "3", "--rerank-alpha", "0.5", "--out",
-                                                              str(tmp_path / "a")))) == 0
+    # --baseline-rerank-alpha scales the bonus (features from the cache).
+    assert main(_generic(uniform_traverse, weights, "sad+rerank", extra=(*SAME_AS_EVENTGEM, "--baseline-rerank-alpha",
+                                                                         "0.5", "--out", str(tmp_path / "a")))) == 0
     d2 = np.load(tmp_path / "a" / "a" / "similarity_sad+rerank.npy").astype(np.float64) - sad
     np.testing.assert_allclose(np.diag(d2), 0.5 * n_valid, atol=1e-3)
+
+
+@pytest.mark.slow
+def test_rerank_rows_take_the_baseline_protocol_in_the_same_run(tmp_path, weights, uniform_traverse):
+    # One run, each row its own protocol: sad+rerank and sparse-event-vpr+rerank with the authors'
+    # baseline script's defaults (top-k 100, weight 0.5, plain RANSAC, 2000 samples, ground truth
+    # resized, not dilated), eventgem with its own (--top-k 2, 0.05, USAC_FAST). Reference for the
+    # bonus: a window matched with itself has every valid keypoint as an inlier (identity).
+    from skimage.transform import resize
+
+    out = tmp_path / "o"
+    assert main(_generic(uniform_traverse, weights, "sad", "sad+rerank", "sparse-event-vpr", "sparse-event-vpr+rerank",
+                         "eventgem", extra=("--top-k", "2", "--sparse-seq-len", "2", "--sparse-pixels", "20",
+                                            "--out", str(out)))) == 0
+    doc = json.loads((out / "results.json").read_text())["queries"]["a"]["methods"]
+    want = {"top_k": 100, "alpha": 0.5, "ransac": "ransac", "hypotheses": 2000, "gt": "resized"}
+    for m in ("sad+rerank", "sparse-event-vpr+rerank"):
+        assert doc[m]["settings"]["baseline_rerank"] == want, m
+        assert "rerank" not in doc[m]["settings"], m
+        assert doc[m]["info"]["top_k"] == 100 and doc[m]["info"]["alpha"] == 0.5, m
+    assert doc["eventgem"]["settings"]["rerank"]["top_k"] == 2 and doc["eventgem"]["info"]["top_k"] == 2
+    assert doc["eventgem"]["settings"]["rerank"]["ransac"] == "usac-fast" and doc["eventgem"]["info"]["alpha"] == 0.05
+    kps, _ = keypoint_sets(lambda: open_events(uniform_traverse / "a.npz"), str(weights / "superevent"), height=260,
+                           width=346, window_kw={"window_us": 50_000}, timer=Timed())
+    n_valid = kps.valid.sum(1)
+    sad = np.load(out / "a" / "similarity_sad.npy")
+    diff = np.load(out / "a" / "similarity_sad+rerank.npy").astype(np.float64) - sad
+    np.testing.assert_allclose(np.diag(diff), 0.5 * n_valid, atol=1e-3)  # shortlist 100 >= 5: every pair
+    # sparse-event-vpr scores on the row-dilated metric-step ground truth, its +rerank row on the
+    # ground truth resized (skimage, nearest) to the (R-1, Q-1) sequence matrix, not dilated.
+    gt = np.load(out / "a" / "gt.npy")
+    r, q = gt.shape
+    scored = np.zeros(gt.shape, bool)
+    scored[:r - 1, :q - 1] = resize(gt.astype(float), (r - 1, q - 1), order=0, preserve_range=True,
+                                    anti_aliasing=False) > 0.5
+    sim = np.load(out / "a" / "similarity_sparse-event-vpr+rerank.npy")
+    expect = recall_at_k(sim, scored)["recall_at"]
+    got = doc["sparse-event-vpr+rerank"]["recall_at"]
+    assert {int(k): v for k, v in got.items()} == {k: expect[k] for k in expect}
+    assert doc["sparse-event-vpr+rerank"]["ground_truth"]["scored_shape"] == [r - 1, q - 1]
 
 
 def _lens_traverse(d, n_windows=5):
@@ -159,7 +206,8 @@ def test_lens_rerank_row_end_to_end(tmp_path, weights):
     args = ["evaluate", "--dataset", "generic", "--reference", str(tmp_path / "l.npz"), "--query",
             str(tmp_path / "l.npz"), "--reference-pose", str(tmp_path / "l.csv"), "--query-pose",
             str(tmp_path / "l.csv"), "--tolerance-m", "5", "--weights", str(weights), "--quiet", "--latency-windows",
-            "4", "--top-k", "5", "--lens-epochs", "2", "--out", str(out)]
+            "4", "--baseline-rerank-top-k", "5", "--baseline-rerank-alpha", "0.05", "--lens-epochs", "2",
+            "--out", str(out)]
     for m in ("lens", "lens+rerank", "sad", "sad+rerank"):
         args += ["--method", m]
     assert main(args) == 0

@@ -239,6 +239,9 @@ class MethodResult:
       ``gt_fn(gt)``, which returns the derived ground truth or (it, a description recorded in
       results.json). LENS: its sequence-matched matrix against the sliced, dilated ground truth;
       sparse-event-vpr: its own matrix against Event-LAB's metrics-step ground truth.
+    metric_shape: the shape of the matrix the method scores inside its (R, Q) similarity, at its
+      top left (sparse-event-vpr: its (R-L+1, Q-L+1) sequence matrix), to which a ``+rerank`` row
+      resizes the ground truth; None: (R, Q).
     latency: what the method's batch-1 latency path (:class:`eventgem_jax.evaluation.latency_path.LatencyPath`)
       needs that the feature cache does not hold (e.g. the reference descriptors, a trained LENS
       model); not saved.
@@ -254,6 +257,7 @@ class MethodResult:
     features: dict = dataclasses.field(default_factory=dict)
     excluded_queries: tuple = ()
     recall_on: tuple | None = None
+    metric_shape: tuple | None = None
     latency: dict = dataclasses.field(default_factory=dict)
 
 

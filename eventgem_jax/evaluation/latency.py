@@ -71,6 +71,8 @@ def measure_one(name: str, runs: list, cfg, *, clock=time.perf_counter) -> dict:
         return {"hz": None, "reason": "the method declares no batch-1 path"}
     ctx0, res0 = runs[0]
     path = method.latency(ctx0, res0)
+    if path is None:  # a +rerank row whose base ranks without a similarity column
+        return {"hz": None, "reason": "the base method's batch-1 path gives no similarity column to re-rank"}
     hist, off = path.history, path.describes
     samples, offline = [], []  # ([the held windows before], the timed window), the window it ranks
     for ctx, res in runs:

@@ -289,7 +289,10 @@ def depth_maps(source_factory, weights_dir, *, window_kw: dict, timer: Timed, co
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
 class RankConfig:
-    """EventGeM's re-ranking settings (paper: k = 50, alpha = 0.05, eps = 5 px)."""
+    """EventGeM's re-ranking settings (paper: k = 50, alpha = 0.05, eps = 5 px). ``refine_iters``:
+    least-squares refits of the best homography on its inliers, each with a recount (2: the model
+    of OpenCV's USAC_FAST local optimisation; 0: plain ``cv2.RANSAC``, whose mask is the best
+    sample's consensus set)."""
 
     top_k: int = 50
     alpha: float = 0.05
@@ -298,11 +301,12 @@ class RankConfig:
     threshold_px: float = 5.0
     seed: int = 0
     query_batch: int = 16
+    refine_iters: int = 2
 
     def keypoint_config(self, k: int) -> RR.KeypointRerankConfig:
         """The keypoint re-rank's settings for a shortlist of ``k``."""
         return RR.KeypointRerankConfig(ratio=self.ratio, num_hypotheses=self.hypotheses, threshold=self.threshold_px,
-                                       alpha=self.alpha, top_k=k)
+                                       alpha=self.alpha, top_k=k, refine_iters=self.refine_iters)
 
     def batch_key(self, start: int) -> jax.Array:
         """The RANSAC key of the query batch starting at query ``start`` in :func:`eventgem_rank`

@@ -40,20 +40,28 @@ from eventgem_jax.pipeline.runners import (
 )
 from eventgem_jax.rerank.matching import crosscheck_distances
 
+# --ransac / --baseline-rerank-ransac -> RankConfig.refine_iters (least-squares refits with a
+# recount): USAC_FAST's local optimisation, or none (cv2.RANSAC's mask is the best sample's).
+RANSAC_MODES = ("usac-fast", "ransac")
+RANSAC_REFINE_ITERS = {"usac-fast": 2, "ransac": 0}
+
 
 @dataclasses.dataclass(frozen=True)
 class RerankOptions(Options):
     """The keypoint re-rank of a shortlist (EventGeM's, and every ``+rerank`` row's)."""
 
     GROUP = "rerank"
-    TITLE = "keypoint re-rank (eventgem, eventgem-d, superevent-inliers, every NAME+rerank row)"
+    TITLE = "keypoint re-rank (eventgem, eventgem-d, superevent-inliers; the NAME+rerank rows: --baseline-rerank-*)"
 
     top_k: int = option(50, "shortlist length for the re-ranks", positive=True)
     ransac_hypotheses: int = option(1000, "homography RANSAC samples per pair (the authors' OpenCV call uses 100)",
                                     positive=True)
-    rerank_alpha: float = option(0.05, "keypoint re-rank weight: distance -= alpha * inliers (EventGeM's; the "
-                                       "authors' baseline re-rank script eventgem/rerank.py defaults to 0.5 with "
-                                       "--top-k 100)", positive=True)
+    rerank_alpha: float = option(0.05, "keypoint re-rank weight: distance -= alpha * inliers (EventGeM's)",
+                                 positive=True)
+    ransac: str = option("usac-fast", "the homography RANSAC modelled: usac-fast (the best model refitted on its "
+                                      "inliers and recounted, as OpenCV's USAC_FAST local optimisation; EventGeM's "
+                                      "call) or ransac (plain cv2.RANSAC: the best sample's consensus set)",
+                         choices=RANSAC_MODES)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -73,7 +81,8 @@ class DepthOptions(Options):
 def rank_config(ctx: EvalContext) -> RankConfig:
     """The re-rank settings of the method's options and the run's seed."""
     o = ctx.options(RerankOptions)
-    return RankConfig(top_k=o.top_k, hypotheses=o.ransac_hypotheses, seed=ctx.config.seed, alpha=o.rerank_alpha)
+    return RankConfig(top_k=o.top_k, hypotheses=o.ransac_hypotheses, seed=ctx.config.seed, alpha=o.rerank_alpha,
+                      refine_iters=RANSAC_REFINE_ITERS[o.ransac])
 
 
 # --------------------------------------------------------------------------- per-traverse features

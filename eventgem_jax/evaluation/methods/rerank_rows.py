@@ -5,11 +5,21 @@ A method registered with ``rerank=True`` gets a ``NAME+rerank`` row
 (:func:`eventgem_jax.evaluation.methods.registry.register`): it runs NAME (once per run: its
 result is memoised in ``RunContext.results``, so ``NAME`` and ``NAME+rerank`` in one run share
 it), takes distance = 1 - similarity and applies :func:`~eventgem_jax.pipeline.runners.eventgem_rank`'s
-keypoint re-rank to each query's ``--top-k`` shortlist (``distance - --rerank-alpha * inliers``;
-the SuperEvent keypoint sets are the ones ``eventgem`` uses, shared through the same memo).
+keypoint re-rank to each query's shortlist (``distance - alpha * inliers``; the SuperEvent keypoint
+sets are the ones ``eventgem`` uses, shared through the same memo).
+
+Its settings are its own (:class:`BaselineRerankOptions`, ``--baseline-rerank-*``), not EventGeM's
+(``--top-k`` / ``--rerank-alpha`` / ``--ransac``), so that one run gives each row the protocol the
+paper ran: the defaults are the authors' baseline re-rank script (EventGeM 0.1.0
+``eventgem/rerank.py``: top-k 100, weight 0.5 on the baseline's distance, ``cv2.findHomography``
+with plain ``cv2.RANSAC`` at OpenCV's default 2000 iterations, threshold 5 px, Recall@K on the
+ground truth resized nearest-neighbour to the matrix and not dilated), while EventGeM's rows keep
+50 / 0.05 / USAC_FAST. The distance 1 - similarity is the baseline's own distance for EventVLAD
+(Event-LAB's 1 - q . r) and, up to a constant, for Sparse-Event-VPR (cityblock); for LENS (spike
+counts, a similarity) it is inferred.
 Its stages are NAME's plus the query side's keypoints and re-rank; it saves NAME's similarity as
 ``before_rerank``. Its batch-1 path is NAME's path to its similarity column, the window's
-keypoints and the re-rank of its top-k.
+keypoints and the re-rank of its top-k (none when NAME's path ranks without a column).
 """
 
 from __future__ import annotations
@@ -19,12 +29,56 @@ import dataclasses
 import numpy as np
 
 from eventgem_jax.errors import EventGemError
+from eventgem_jax.evaluation.baselines import eventlab_metric_gt
 from eventgem_jax.evaluation.context import EvalContext, MethodResult
 from eventgem_jax.evaluation.latency_path import LatencyPath, device_keypoints, keypoints_fn, rerank_top1
-from eventgem_jax.evaluation.methods.network import RerankOptions, keypoint_features, rank_config
-from eventgem_jax.pipeline.runners import Timed, eventgem_rank
+from eventgem_jax.evaluation.methods.network import RANSAC_MODES, RANSAC_REFINE_ITERS, keypoint_features
+from eventgem_jax.evaluation.methods.options import Options, option
+from eventgem_jax.pipeline.runners import RankConfig, Timed, eventgem_rank
 
 RERANK_SUFFIX = "+rerank"
+
+
+@dataclasses.dataclass(frozen=True)
+class BaselineRerankOptions(Options):
+    """The keypoint re-rank of every derived ``NAME+rerank`` row (module docstring)."""
+
+    GROUP, PREFIX = "baseline_rerank", "baseline-rerank-"
+    TITLE = "baseline re-rank (every NAME+rerank row; defaults: EventGeM 0.1.0's eventgem/rerank.py)"
+
+    top_k: int = option(100, "shortlist length", positive=True)
+    alpha: float = option(0.5, "weight: distance -= alpha * inliers", positive=True)
+    ransac: str = option("ransac", "the homography RANSAC modelled: ransac (plain cv2.RANSAC, the authors' "
+                                   "script) or usac-fast (EventGeM's call)", choices=RANSAC_MODES)
+    hypotheses: int = option(2000, "RANSAC samples per pair (OpenCV's default maxIters for cv2.RANSAC)",
+                             positive=True)
+    gt: str = option("resized", "score on the ground truth resized nearest-neighbour to the base method's "
+                                "matrix, not dilated (the authors' script), or on the base method's own rule",
+                     choices=("resized", "base"))
+
+
+def rank_config(ctx: EvalContext) -> RankConfig:
+    """The re-rank settings of a ``NAME+rerank`` row and the run's seed."""
+    o = ctx.options(BaselineRerankOptions)
+    return RankConfig(top_k=o.top_k, alpha=o.alpha, hypotheses=o.hypotheses, seed=ctx.config.seed,
+                      refine_iters=RANSAC_REFINE_ITERS[o.ransac])
+
+
+def _scoring(res: MethodResult, opts: BaselineRerankOptions):
+    """The row's ``recall_on``: with ``gt resized`` the run's ground truth, resized to the base's
+    scored matrix (``res.metric_shape``, at the top left of the (R, Q) one) without dilation."""
+    if opts.gt == "base":
+        return res.recall_on if res.recall_on and res.recall_on[0] is None else None
+    if res.metric_shape is None:
+        return None
+    shape = tuple(res.metric_shape)
+
+    def gt_fn(gt):
+        out = np.zeros(np.shape(gt), bool)
+        out[:shape[0], :shape[1]] = eventlab_metric_gt(gt, shape, 0)
+        return out, {"rule": "resized, not dilated (EventGeM 0.1.0 eventgem/rerank.py)", "scored_shape": list(shape)}
+
+    return None, gt_fn
 
 
 def _add_stages(res: MethodResult, timer: Timed) -> tuple[dict, dict]:
@@ -62,12 +116,13 @@ def _compute(base):
         report = ctx.run.feature_report
         feats = {**res.features, **{k: report[k] for k in ("reference/keypoints", "query/keypoints")}}
         query_stages = None if res.query_stages is None else tuple(dict.fromkeys((*res.query_stages, *timer.seconds)))
+        opts = ctx.options(BaselineRerankOptions)
         info = {"base": base.name, "base_info": res.info, "top_k": cfg.top_k, "alpha": cfg.alpha,
-                "ransac_hypotheses": cfg.hypotheses,
+                "ransac": opts.ransac, "ransac_hypotheses": cfg.hypotheses, "ground_truth": opts.gt,
                 "similarity": f"{base.name}'s similarity; shortlist entries 1 - (1 - similarity - alpha * inliers)"}
         return MethodResult(out["keypoints"], stages, query_stages=query_stages, matrices={"before_rerank": sim},
                             info=info, per_window=per_window, features=feats,
-                            recall_on=res.recall_on if res.recall_on and res.recall_on[0] is None else None,
+                            recall_on=_scoring(res, opts),
                             examples={"keypoints": dict(sim=sim, kp_ref=kr, kp_qry=kq, config=cfg)},
                             excluded_queries=res.excluded_queries, latency=res.latency)
 
@@ -78,9 +133,8 @@ def _latency(base):
     def make(ctx: EvalContext, res: MethodResult) -> LatencyPath:
         base_ctx = dataclasses.replace(ctx, method=base.name)
         path = base.latency(base_ctx, dataclasses.replace(res, info=res.info.get("base_info") or {}))
-        if path.scores is None:
-            raise EventGemError(f"{base.name}'s batch-1 path ranks without a similarity column: its +rerank row "
-                                f"has no batch-1 path")
+        if path.scores is None:  # nothing to re-rank: the row reports no batch-1 latency
+            return None
         refs, keypoints = device_keypoints(keypoint_features(ctx, "reference")[0]), keypoints_fn(ctx)
         rank = rank_config(ctx)
         lag = -path.describes  # EventVLAD ranks the window before the arriving one
@@ -112,6 +166,6 @@ def rerank_row(base):
         base, name=base.name + RERANK_SUFFIX, label=f"{base.label} + Re-rank",
         help=f"{base.name}, its top --top-k re-ranked with SuperEvent keypoint inliers",
         compute=_compute(base), models=tuple(dict.fromkeys((*base.models, "superevent"))),
-        options=tuple(dict.fromkeys((*base.options, RerankOptions))),
+        options=tuple(dict.fromkeys((*base.options, BaselineRerankOptions))),
         latency=None if base.latency is None else _latency(base), inputs="events", rerank=False, demo=False,
         base=base.name)

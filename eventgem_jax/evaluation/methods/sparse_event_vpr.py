@@ -97,7 +97,7 @@ def compute(ctx: EvalContext) -> MethodResult:
             "pixels_yx": pix.tolist(),
             "similarity": "-(sum |a-b| over the pixels), averaged along the L-window diagonal (sequence "
                           "matching); the (R-L+1, Q-L+1) matrix at the top left"}
-    return MethodResult(sim, stages, info=info, recall_on=(None, scoring_gt),
+    return MethodResult(sim, stages, info=info, recall_on=(None, scoring_gt), metric_shape=tuple(seq.shape),
                         matrices={"single_frame": -dist} if L > 1 else {})
 
 

@@ -420,6 +420,11 @@ def test_evaluate_eventvlad_excludes_windows_without_a_triplet(tmp_path, small_w
     for name in ("eventvlad", "eventvlad+rerank"):
         rec = doc["queries"]["a"]["methods"][name]
         assert rec["excluded_queries"]["windows"] == [0, 4] and rec["num_queries"] == 3, name
+    # eventvlad scores on Event-LAB's metric step (its (R, Q) ground truth dilated by 5 rows), its
+    # +rerank row on the ground truth resized, not dilated (the authors' rerank.py)
+    vlad = doc["queries"]["a"]["methods"]["eventvlad"]
+    assert vlad["ground_truth"]["rule"] == "eventlab" and vlad["ground_truth"]["dilation_rows"] == 5
+    assert "ground_truth" not in doc["queries"]["a"]["methods"]["eventvlad+rerank"]
     feats = doc["queries"]["a"]["methods"]["eventvlad"]["features"]
     # reference and query are one recording: its features are computed once and serve both sides
     assert feats["reference/eventvlad"]["cache"] == feats["query/eventvlad"]["cache"] == "computed"

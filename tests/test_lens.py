@@ -269,8 +269,10 @@ def test_lens_frame_against_the_authors_loop():
 
 
 def test_bad_inputs_raise_clear_errors():
-    with pytest.raises(EventGemError, match="square"):
-        L.input_intensity(np.zeros((2, 8, 9), np.uint8), 4)
+    with pytest.raises(EventGemError, match="do not subsample"):  # 11 // 4 = 2 gives 5 columns, not 4
+        L.input_intensity(np.zeros((2, 8, 11), np.uint8), 4)
+    with pytest.raises(EventGemError, match="stack"):
+        L.input_intensity(np.zeros((8, 8), np.uint8), 4)
     with pytest.raises(EventGemError, match="uint8"):
         L.input_intensity(np.zeros((2, 8, 8), np.float32), 4)
     with pytest.raises(EventGemError, match="do not subsample"):
@@ -446,3 +448,63 @@ def test_lens_commands_bad_input(tmp_path, capsys):
     assert eventgem(["train-lens", "--dataset", "frames", "--data-root", str(small), "--reference", "ref",
                      "--out", str(tmp_path / "m")]) == 2
     assert "subsample" in capsys.readouterr().err
+
+
+# --------------------------------------------------------------------------- Event-LAB's LENS (W x H)
+
+
+def _strided_one_hot(image: np.ndarray, dims: int) -> np.ndarray:
+    """The authors' subsampling as a convolution: a one-hot k_y x k_x kernel (its 1 at
+    (k_y//2 - 1, k_x//2 - 1), torch's negative index for k = 1) at stride (k_y, k_x), by scipy."""
+    from scipy.signal import correlate2d
+
+    h, w = image.shape
+    ky, kx = h // dims, w // dims
+    kernel = np.zeros((ky, kx))
+    kernel[(ky // 2 - 1) % ky, (kx // 2 - 1) % kx] = 1.0
+    return correlate2d(image, kernel, mode="valid")[::ky, ::kx][:dims, :dims]
+
+
+@pytest.mark.parametrize("hw,dims", [((260, 346), 28), ((80, 80), 10), ((30, 47), 4)])
+def test_subsampling_is_the_strided_one_hot_conv(hw, dims):
+    idx_image = np.arange(hw[0] * hw[1], dtype=np.float64).reshape(hw)
+    conv = _strided_one_hot(idx_image, dims)
+    assert conv.shape == (dims, dims)  # the conv gives exactly dims x dims outputs on these sizes
+    np.testing.assert_array_equal(L.subsample_index(hw, dims), conv.reshape(-1).astype(np.int64))
+    if hw[0] == hw[1]:  # v0.1.1's square form is the same selection
+        np.testing.assert_array_equal(L.subsample_index(hw[0], dims), L.subsample_index(hw, dims))
+
+
+def test_full_sensor_noise_columns_are_the_full_matrix_columns():
+    # 346 x 260 (89,960 pixels) exceeds the one-block path; its row-by-row draw must keep the
+    # same mt19937 sequence as drawing the whole (timebin, H*W) matrix at once.
+    timebin, hw, dims = 3, (260, 346), 28
+    full = L._noise_full(timebin, hw[0] * hw[1], 50)
+    np.testing.assert_array_equal(L.noise_matrix(timebin, hw, dims), full[:, L.subsample_index(hw, dims)])
+
+
+def test_eventlab_frames_clip_and_keep_the_sensor():
+    from eventgem_jax.frames.lens_frames import eventlab_frames
+
+    counts = np.zeros((2, 260, 346), np.float32)
+    counts[0, 0, 0], counts[0, 259, 345], counts[1, 10, 20] = 300, 7, 255
+    got = eventlab_frames([counts[:1], counts[1:]])
+    want = np.clip(counts, 0, 255).astype(np.uint8)  # Event-LAB: np.clip(0, 255).astype(np.uint8)
+    np.testing.assert_array_equal(got, want)
+    assert got.shape == (2, 260, 346) and got[0, 0, 0] == 255 and got[0, 259, 345] == 7
+
+
+def test_lens_28x28_over_346x260_runs_and_trains():
+    # Inference and training on full-sensor frames at --dims 28: the inputs are the frames at the
+    # strided one-hot pixels (scipy reference), / 255; 784 inputs, 1568 features, one place a frame.
+    rng = np.random.default_rng(0)
+    frames = rng.integers(0, 256, (3, 260, 346)).astype(np.uint8)
+    x = L.input_intensity(frames, 28)
+    want = np.stack([_strided_one_hot(f.astype(np.float64), 28).reshape(-1) for f in frames]) / 255
+    np.testing.assert_allclose(x, want, rtol=0, atol=1e-7)
+    model = T.train_model(frames, dims=28, tcfg=T.LensTrainConfig(epochs_feature=1, epochs_output=1), timebin=20)
+    assert model.cfg.name == "IN784_FN1568_DB3"
+    counts, _ = L.run(model, frames)
+    assert counts.shape == (3, 3)
+    with pytest.raises(EventGemError, match="do not subsample"):
+        T.check_fits(model.cfg, n_reference=3, roi=(260, 20))

@@ -454,3 +454,42 @@ def test_the_readme_example_method_runs(tmp_path):
     got = np.load(tmp_path / "o" / "example-query" / "similarity_mean-frame.npy")
     np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-3)
     assert doc["latency"]["mean-frame"]["top1_as_offline"] == "2 of 2"
+
+
+def _dilate_rows_loop(g: np.ndarray, rows: int) -> np.ndarray:
+    """Event-LAB's create_GTtol as a loop: each true cell marks the rows cells above and below."""
+    out = np.zeros_like(g, bool)
+    for r, q in zip(*np.nonzero(g)):
+        out[max(r - rows, 0):r + rows + 1, q] = True
+    return out
+
+
+@pytest.mark.slow
+def test_lens_as_eventlab_runs_it(tmp_path):
+    # --lens-frames event-lab --lens-dims 28: full-sensor 346 x 260 frames, 784 inputs, 1568
+    # features; Recall@K of the sequence-matched matrix on Event-LAB's metric step: the ground
+    # truth resized (skimage, nearest) to it and dilated by the tolerance number (5) of rows.
+    from skimage.transform import resize
+
+    _lens_traverse(tmp_path, n_windows=6)
+    out = tmp_path / "o"
+    args = ["evaluate", "--dataset", "generic", "--reference", str(tmp_path / "l.npz"), "--query",
+            str(tmp_path / "l.npz"), "--reference-pose", str(tmp_path / "l.csv"), "--query-pose",
+            str(tmp_path / "l.csv"), "--tolerance-m", "5", "--quiet", "--latency-windows", "2", "--no-cache",
+            "--method", "lens", "--lens-frames", "event-lab", "--lens-dims", "28", "--lens-timebin", "30",
+            "--lens-sequence", "2", "--lens-tolerance", "0", "--lens-epochs", "1", "--out", str(out)]
+    assert main(args) == 0
+    doc = json.loads((out / "results.json").read_text())
+    rec = doc["queries"]["l"]["methods"]["lens"]
+    info = rec["info"]["lens"]
+    assert info["frames"] == "event-lab" and info["frame_hw"] == [260, 346] and info["dims"] == 28
+    assert info["network"] == "IN784_FN1568_DB5" and info["sequence_length"] == 2
+    assert rec["settings"]["lens"]["frames"] == "event-lab" and rec["settings"]["metric_step"]["gt"] == "auto"
+    assert rec["ground_truth"]["rule"] == "eventlab" and rec["ground_truth"]["dilation_rows"] == 5
+    seq = np.load(out / "l" / "similarity_lens_sequence_matched.npy")
+    gt = np.load(out / "l" / "gt.npy")
+    assert seq.shape == (4, 4) and gt.shape == (5, 5)
+    resized = resize(gt.astype(float), seq.shape, order=0, preserve_range=True, anti_aliasing=False) > 0.5
+    want = recall_at_k(seq, _dilate_rows_loop(resized, 5))["recall_at"]
+    assert {int(k): v for k, v in rec["recall_at"].items()} == {k: want[k] for k in want}
+    assert doc["latency"]["lens"]["top1_as_offline"] == "2 of 2"  # the batch-1 path builds the same frames

@@ -34,7 +34,10 @@ def add_arguments(p) -> None:
     p.add_argument("--window-ms", type=float, default=50.0, help="event datasets: the frames' time bin (default 50)")
     p.add_argument("--max-windows", type=int, default=None, help="use only the first N windows / frames")
     p.add_argument("--hot-pixels", choices=("dataset", "none"), default="dataset")
-    p.add_argument("--frame-size", type=int, default=80, help="event datasets: region side (default 80)")
+    p.add_argument("--frames", choices=("lens", "event-lab"), default="lens",
+                   help="event datasets: LENS v0.1.1's square region with counts mod 256 (default), or Event-LAB's "
+                        "full-sensor frames clipped to 0-255 (as evaluate's --lens-frames)")
+    p.add_argument("--frame-size", type=int, default=80, help="--frames lens: region side (default 80)")
     p.add_argument("--origin", default=None, metavar="X,Y", help="event datasets: region origin (default centred)")
     p.add_argument("--dims", type=int, default=10, help="input side after subsampling (default 10: IN = 100)")
     p.add_argument("--feature-multiplier", type=float, default=2.0, help="FN = IN x this (default 2)")
@@ -61,7 +64,7 @@ def run(args) -> int:
     hp = t.hot_pixels() if args.hot_pixels == "dataset" and t.hot_pixels_path is not None else None
     td = TraverseData(traverse=t, window_us=int(round(args.window_ms * 1000)), max_windows=args.max_windows,
                       hot_pixels=hp)
-    frames = lens_frames_of(td, frame_size=args.frame_size, origin=args.origin)
+    frames = lens_frames_of(td, frame_size=args.frame_size, origin=args.origin, frames=args.frames)
     tcfg = LensTrainConfig(epochs_feature=args.epochs, epochs_output=args.epochs)
     bar = None
     if not args.quiet:

@@ -6,6 +6,10 @@ pixel with ``frame[y - 1, x - 1] += 1`` (so row and column 0 wrap to the last on
 with ``astype(np.uint8)`` (counts wrap modulo 256). The Speck set-up crops an 80 x 80 region
 (``dvs_layer.origin`` (23, 0)); on other sensors the region defaults to the centre.
 
+Event-LAB (``baselines/lens.py``) writes its frames itself: each window's polarity frame summed
+over polarity over the full sensor and stored with ``np.clip(0, 255).astype(np.uint8)`` (counts
+saturate at 255; no shift): :func:`eventlab_frames`.
+
 Input here: per-pixel event counts of each window (..., H, W) (both polarities summed, as
 :mod:`eventgem_jax.representations`' histogram gives them); output (..., roi, roi) uint8.
 """
@@ -20,7 +24,7 @@ import numpy as np
 
 from eventgem_jax.errors import EventGemError
 
-__all__ = ["frames_as_uint8", "frames_from_counts", "lens_frame", "parse_origin", "roi_origin"]
+__all__ = ["eventlab_frames", "frames_as_uint8", "frames_from_counts", "lens_frame", "parse_origin", "roi_origin"]
 
 DEFAULT_ROI = 80  # the authors' roi_dim
 
@@ -83,6 +87,15 @@ def frames_from_counts(batches, *, roi: int = DEFAULT_ROI, origin: tuple[int, in
     """(n, roi, roi) uint8 LENS frames of an iterable of (b, H, W) count batches (window order)."""
     out = [np.asarray(lens_frame(jnp.asarray(b), roi=roi, origin=origin, authors_shift=authors_shift))
            for b in batches]
+    if not out:
+        raise EventGemError("the traverse has no windows: no LENS frames to build")
+    return np.concatenate(out)
+
+
+def eventlab_frames(batches) -> np.ndarray:
+    """(n, H, W) uint8 full-sensor LENS frames of (b, H, W) count batches as Event-LAB writes
+    them: ``np.clip(counts, 0, 255).astype(np.uint8)``."""
+    out = [np.clip(np.asarray(b), 0, 255).astype(np.uint8) for b in batches]
     if not out:
         raise EventGemError("the traverse has no windows: no LENS frames to build")
     return np.concatenate(out)

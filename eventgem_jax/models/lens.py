@@ -50,7 +50,8 @@ from flax import nnx
 from eventgem_jax.checkpoint import ModelConfig, ModelSpec
 from eventgem_jax.errors import EventGemError
 
-__all__ = ["MODEL_NAME", "SPEC", "Lens", "LensConfig", "iaf_scan", "input_intensity", "load", "noise_matrix",
+__all__ = ["MODEL_NAME", "SPEC", "Lens", "LensConfig", "frame_hw", "iaf_scan", "input_intensity", "load",
+           "noise_matrix",
            "rounded", "run", "spike_counts", "subsample_index", "torch_order_currents"]
 
 MODEL_NAME = "lens"
@@ -127,19 +128,38 @@ load = SPEC.load  # (model, meta) from ``python -m weights_convert lens`` or ``e
 # --------------------------------------------------------------------------- input side
 
 
-def subsample_index(roi: int, dims: int) -> np.ndarray:
+def frame_hw(roi) -> tuple[int, int]:
+    """(height, width) of a LENS frame: ``roi`` is v0.1.1's square side or (height, width)."""
+    if isinstance(roi, (tuple, list, np.ndarray)):
+        h, w = (int(v) for v in roi)
+        return h, w
+    return int(roi), int(roi)
+
+
+def _axis_pixels(n: int, dims: int, what: str) -> np.ndarray:
+    """The pixels along one axis of ``n`` the one-hot stride-k convolution keeps (k = n // dims)."""
+    k = n // dims if dims else 0
+    if k < 1 or (n - k) // k + 1 != dims:
+        raise EventGemError(f"LENS frames of {what} do not subsample to {dims}x{dims} "
+                            f"(the authors' kernel {n} // {dims} = {k} gives {(n - k) // k + 1 if k else 0})")
+    c = (k // 2 - 1) % k  # the code's "centre", torch's negative index for k = 1
+    return k * np.arange(dims) + c
+
+
+def subsample_index(roi, dims: int) -> np.ndarray:
     """Flat pixel indices (dims*dims,) the authors' one-hot stride-k convolution selects.
 
-    Raises when the frame side does not give exactly ``dims`` blocks (the authors' network would
-    then see another input size)."""
-    roi, dims = int(roi), int(dims)
-    k = roi // dims if dims else 0
-    if k < 1 or (roi - k) // k + 1 != dims:
-        raise EventGemError(f"LENS frames of {roi}x{roi} pixels do not subsample to {dims}x{dims} "
-                            f"(the authors' kernel roi // dims = {k} gives {(roi - k) // k + 1 if k else 0})")
-    c = (k // 2 - 1) % k  # the code's "centre", torch's negative index for k = 1
-    rows = k * np.arange(dims) + c
-    return (rows[:, None] * roi + rows[None, :]).reshape(-1)
+    ``roi``: v0.1.1's square side, or (height, width) of a W x H region (the Event-LAB LENS's
+    ``--roi_dim W H``). v0.1.1 takes square frames only; the W x H form is its natural extension
+    (inferred: that LENS version is not readable): a kernel per axis, ``k_y = H // dims``,
+    ``k_x = W // dims``, each with v0.1.1's "centre" ``k//2 - 1``, flattened row-major ``i*dims + j``.
+    Raises when an axis does not give exactly ``dims`` blocks (the authors' network would then
+    see another input size)."""
+    h, w = frame_hw(roi)
+    dims = int(dims)
+    what = f"{h}x{w} pixels" if h != w else f"{h}x{h} pixels"
+    rows, cols = _axis_pixels(h, dims, what), _axis_pixels(w, dims, what)
+    return (rows[:, None] * w + cols[None, :]).reshape(-1)
 
 
 @functools.lru_cache(maxsize=4)
@@ -148,22 +168,39 @@ def _noise_full(timebin: int, n_pixels: int, seed: int) -> np.ndarray:
     return ((u & 0xFFFFFF).astype(np.float32) * np.float32(2.0 ** -24)).reshape(timebin, n_pixels)
 
 
-def noise_matrix(timebin: int, roi: int, dims: int, seed: int = 50) -> np.ndarray:
+@functools.lru_cache(maxsize=4)
+def _noise_columns(timebin: int, n_pixels: int, seed: int, columns: tuple) -> np.ndarray:
+    """The ``columns`` of :func:`_noise_full` drawn one row at a time (a full-sensor frame's
+    matrix would not fit in memory: 1000 x 89,960 for a DAVIS346). The draws are the same
+    sequence (one 32-bit output per value), so the columns are bit-identical."""
+    rs, idx = np.random.RandomState(seed), np.asarray(columns)
+    out = np.empty((timebin, len(idx)), np.float32)
+    for t in range(timebin):
+        u = rs.randint(0, 2 ** 32, n_pixels, dtype=np.uint64).astype(np.uint32)[idx]
+        out[t] = (u & 0xFFFFFF).astype(np.float32) * np.float32(2.0 ** -24)
+    return out
+
+
+def noise_matrix(timebin: int, roi, dims: int, seed: int = 50) -> np.ndarray:
     """(timebin, dims*dims) float32: the columns of torch's ``manual_seed(seed); rand(timebin,
-    roi*roi)`` that the subsampling keeps, regenerated bit-exactly with numpy (torch's CPU
-    ``rand`` is mt19937 output masked to 24 bits times 2**-24)."""
-    full = _noise_full(int(timebin), int(roi) * int(roi), int(seed))
-    return np.ascontiguousarray(full[:, subsample_index(roi, dims)])
+    H*W)`` that the subsampling keeps, regenerated bit-exactly with numpy (torch's CPU
+    ``rand`` is mt19937 output masked to 24 bits times 2**-24). ``roi``: as :func:`subsample_index`."""
+    h, w = frame_hw(roi)
+    idx = subsample_index((h, w), dims)
+    if h * w <= 160 * 160:
+        return np.ascontiguousarray(_noise_full(int(timebin), h * w, int(seed))[:, idx])
+    return _noise_columns(int(timebin), h * w, int(seed), tuple(int(i) for i in idx)).copy()
 
 
 def input_intensity(frames, dims: int) -> np.ndarray:
-    """(n, dims*dims) float32 ``uint8 / 255`` at the subsampled pixels of square uint8 frames."""
+    """(n, dims*dims) float32 ``uint8 / 255`` at the subsampled pixels of uint8 frames (n, H, W)
+    (square in v0.1.1; W x H as :func:`subsample_index`)."""
     frames = np.asarray(frames)
-    if frames.ndim != 3 or frames.shape[1] != frames.shape[2]:
-        raise EventGemError(f"LENS frames must be square (n, roi, roi), got shape {frames.shape}")
+    if frames.ndim != 3:
+        raise EventGemError(f"LENS frames must be a stack (n, H, W), got shape {frames.shape}")
     if frames.dtype != np.uint8:
         raise EventGemError(f"LENS frames must be uint8 event-count images, got {frames.dtype}")
-    idx = subsample_index(frames.shape[1], dims)
+    idx = subsample_index(frames.shape[1:], dims)
     return frames.reshape(len(frames), -1)[:, idx].astype(np.float32) / np.float32(255)
 
 
@@ -293,7 +330,7 @@ def _spike_counts(w1, w2, intensity, noise, state, zero, n_valid, *, reset_state
 
 
 def run(model: Lens, frames, *, state=None, block: int = 64, progress=None) -> tuple[np.ndarray, tuple]:
-    """Similarity rows of square uint8 frames (n, roi, roi) against the model's places.
+    """Similarity rows of uint8 frames (n, H, W) against the model's places.
 
     Frames are processed in order, in equal blocks of at most ``block`` frames (the membranes
     flow across blocks exactly as across frames); a short last block is padded to the others'
@@ -305,11 +342,11 @@ def run(model: Lens, frames, *, state=None, block: int = 64, progress=None) -> t
     cfg = model.cfg
     frames = np.asarray(frames)
     if frames.ndim != 3 or len(frames) == 0:
-        raise EventGemError(f"LENS needs a non-empty stack of frames (n, roi, roi), got shape {frames.shape}")
+        raise EventGemError(f"LENS needs a non-empty stack of frames (n, H, W), got shape {frames.shape}")
     x = input_intensity(frames, cfg.dims)
     if x.shape[1] != cfg.n_input:
         raise EventGemError(f"frames give {x.shape[1]} inputs, the model takes {cfg.n_input}")
-    noise = jnp.asarray(noise_matrix(cfg.timebin, frames.shape[1], cfg.dims, cfg.noise_seed))
+    noise = jnp.asarray(noise_matrix(cfg.timebin, frames.shape[1:], cfg.dims, cfg.noise_seed))
     w1, w2 = model.weights()
     state = zero_state(cfg) if state is None else state
     size = math.ceil(len(x) / math.ceil(len(x) / block))  # equal blocks of at most `block`

@@ -47,7 +47,7 @@ import numpy as np
 
 from eventgem_jax.checkpoint import model_params
 from eventgem_jax.errors import EventGemError
-from eventgem_jax.models.lens import SPEC, Lens, LensConfig, rounded, subsample_index
+from eventgem_jax.models.lens import SPEC, Lens, LensConfig, frame_hw, rounded, subsample_index
 
 __all__ = ["LensTrainConfig", "feature_outputs", "init_layer", "layer_consts", "layer_schedule", "params_from_layers",
            "run_layer_steps", "sample_orders", "torch_sse_matvec", "train", "training_inputs", "check_fits",
@@ -120,7 +120,8 @@ def _matvec_t(wt, x, exact: bool, zero=None):
 
 
 def training_inputs(frames, dims: int) -> np.ndarray:
-    """(n, dims*dims) float32: the authors' training vectors of square uint8 frames.
+    """(n, dims*dims) float32: the authors' training vectors of uint8 frames (n, H, W) (square in
+    v0.1.1; W x H as :func:`~eventgem_jax.models.lens.subsample_index`).
 
     ``img = conv(uint8/255) * 255`` at the subsampled pixels, ``gamma = log(127.5) / log(mean)``,
     ``img = clip(img ** gamma, 0, 255) / 255`` (gamma skipped where ``log`` fails, as there).
@@ -129,10 +130,9 @@ def training_inputs(frames, dims: int) -> np.ndarray:
     which matches the authors' values except for about 0.5 % of them, by one ulp.
     """
     frames = np.asarray(frames)
-    if frames.ndim != 3 or frames.shape[1] != frames.shape[2] or frames.dtype != np.uint8:
-        raise EventGemError(f"LENS training frames must be square uint8 (n, roi, roi), got {frames.shape} "
-                            f"{frames.dtype}")
-    idx = subsample_index(frames.shape[1], dims)
+    if frames.ndim != 3 or frames.dtype != np.uint8:
+        raise EventGemError(f"LENS training frames must be uint8 (n, H, W), got {frames.shape} {frames.dtype}")
+    idx = subsample_index(frames.shape[1:], dims)
     img = (frames.reshape(len(frames), -1)[:, idx].astype(F32) / F32(255)) * F32(255)
     out = np.empty_like(img)
     for n, v in enumerate(img):
@@ -351,21 +351,23 @@ def params_from_layers(layers: dict) -> dict:
 # --------------------------------------------------------------------------- trained models
 
 
-def check_fits(cfg: LensConfig, *, n_reference: int, roi: int, what: str = "LENS model") -> None:
+def check_fits(cfg: LensConfig, *, n_reference: int, roi, what: str = "LENS model") -> None:
     """Raises unless the model has one place per reference frame and its input size is what
-    frames of ``roi`` x ``roi`` pixels subsample to."""
+    frames of ``roi`` (a square side, or (height, width)) subsample to."""
     if cfg.n_places != n_reference:
         raise EventGemError(f"{what} ({cfg.name}) has {cfg.n_places} places but the reference traverse has "
                             f"{n_reference} frames: LENS needs a model trained on this reference")
-    k = roi // cfg.dims
-    if k < 1 or (roi - k) // k + 1 != cfg.dims:
-        raise EventGemError(f"{what} ({cfg.name}) takes {cfg.dims}x{cfg.dims} inputs, which {roi}x{roi} frames "
-                            f"do not subsample to")
+    h, w = frame_hw(roi)
+    try:
+        subsample_index((h, w), cfg.dims)
+    except EventGemError:
+        raise EventGemError(f"{what} ({cfg.name}) takes {cfg.dims}x{cfg.dims} inputs, which {h}x{w} frames "
+                            f"do not subsample to") from None
 
 
 def train_model(frames, *, seed: int = 0, dims: int = 10, feature_multiplier: float = 2.0,
                 tcfg: LensTrainConfig = LensTrainConfig(), timebin: int = 250, progress=None) -> Lens:
-    """A LENS model trained (from a seeded initial state) on reference frames (n, roi, roi) uint8.
+    """A LENS model trained (from a seeded initial state) on reference frames (n, H, W) uint8.
 
     Architecture as the authors' ``main.py`` derives it: ``IN = dims**2``,
     ``FN = int(IN * feature_multiplier)``, ``DB = n``.
@@ -373,7 +375,7 @@ def train_model(frames, *, seed: int = 0, dims: int = 10, feature_multiplier: fl
     frames = np.asarray(frames)
     cfg = LensConfig(n_input=dims * dims, n_feature=int(dims * dims * feature_multiplier),
                      n_places=len(frames), timebin=timebin)
-    check_fits(cfg, n_reference=len(frames), roi=frames.shape[1], what="the requested LENS network")
+    check_fits(cfg, n_reference=len(frames), roi=frames.shape[1:], what="the requested LENS network")
     x = training_inputs(frames, cfg.dims)
     layers = train(x, cfg, tcfg, key=jax.random.key(int(seed)), progress=progress)
     return SPEC.from_params(params_from_layers(layers), cfg)

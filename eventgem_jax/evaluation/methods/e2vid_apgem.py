@@ -9,6 +9,7 @@ import numpy as np
 
 from eventgem_jax.evaluation.context import EvalContext, MethodResult, cached_features, stage_inputs
 from eventgem_jax.evaluation.latency_path import LatencyPath, event_inputs, ranked, sensor_hw
+from eventgem_jax.evaluation.methods import metric_step
 from eventgem_jax.evaluation.methods.registry import Method
 from eventgem_jax.frames import voxel as V
 from eventgem_jax.models import apgem, e2vid
@@ -41,7 +42,7 @@ def compute(ctx: EvalContext) -> MethodResult:
             "stages_are": "query side only"}
     feats = {k: ctx.run.feature_report[k] for k in ("reference/e2vid-apgem", "query/e2vid-apgem")}
     return MethodResult(sim, query.totals(), per_window=dict(query.per_window), features=feats, info=info,
-                        latency={"reference": ref})
+                        latency={"reference": ref}, recall_on=metric_step.recall_on(ctx, sim))
 
 
 def latency(ctx: EvalContext, res: MethodResult) -> LatencyPath:
@@ -63,4 +64,5 @@ def latency(ctx: EvalContext, res: MethodResult) -> LatencyPath:
 
 METHOD = Method(name="e2vid-apgem", label="E2VID+AP-GeM",
                 help="the paper's E2VID + AP-GeM baseline: E2VID reconstructions described by ResNet101-AP-GeM",
-                compute=compute, models=("e2vid", "apgem"), latency=latency)
+                compute=compute, models=("e2vid", "apgem"), options=(metric_step.MetricStepOptions,),
+                latency=latency)

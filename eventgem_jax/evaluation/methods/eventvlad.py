@@ -17,6 +17,7 @@ import numpy as np
 from eventgem_jax.errors import EventGemError
 from eventgem_jax.evaluation.context import EvalContext, MethodResult, cached_features, stage_inputs
 from eventgem_jax.evaluation.latency_path import LatencyPath, event_inputs, ranked, sensor_hw
+from eventgem_jax.evaluation.methods import metric_step
 from eventgem_jax.evaluation.methods.registry import Method
 from eventgem_jax.frames import representations as R
 from eventgem_jax.frames.build import EVENTVLAD_SPEC
@@ -63,7 +64,7 @@ def compute(ctx: EvalContext) -> MethodResult:
             "stages_are": "query side only (the reference bank is built once, offline)"}
     feats = {k: ctx.run.feature_report[k] for k in ("reference/eventvlad", "query/eventvlad")}
     return MethodResult(sim, timer.totals(), per_window=dict(timer.per_window), features=feats, info=info,
-                        excluded_queries=excluded,
+                        excluded_queries=excluded, recall_on=metric_step.recall_on(ctx, sim),
                         latency={"reference": ref["descriptors"], "reference_valid": ref["valid"]})
 
 
@@ -100,4 +101,4 @@ METHOD = Method(name="eventvlad", label="EventVLAD",
                 help="Event-LAB's EventVLAD baseline: polarity-frame triplets -> denoiser -> VGG16 fc8 -> NetVLAD, "
                      "1 - dot distance (windows of --window-ms: Event-LAB's config.yaml default is 100 ms, the "
                      "paper's places 50 ms)",
-                compute=compute, models=EVENTVLAD_MODELS, latency=latency)
+                compute=compute, options=(metric_step.MetricStepOptions,), models=EVENTVLAD_MODELS, latency=latency)

@@ -15,6 +15,7 @@ from eventgem_jax.evaluation import datasets as D
 from eventgem_jax.evaluation.context import EvalContext, MethodResult
 from eventgem_jax.evaluation.latency_path import LatencyPath
 from eventgem_jax.evaluation.methods.counts import count_frame_path, representation_seconds, timed_features
+from eventgem_jax.evaluation.methods.metric_step import default_rows
 from eventgem_jax.evaluation.methods.options import Options, option
 from eventgem_jax.evaluation.methods.registry import Method
 
@@ -79,11 +80,7 @@ def compute(ctx: EvalContext) -> MethodResult:
     sim[:seq.shape[0], :seq.shape[1]] = -seq
     stages = {"representations": representation_seconds(ctx), "features": t_feat + t_r + t_q,
               "matching": time.perf_counter() - t0}
-    from_file = ctx.reference.traverse.frames is not None or cfg.gt is not None
-    rows = opts.gt_rows
-    if rows is None:  # EventGeM sets Event-LAB's ground_truth_tolerance to its 70 / 3 (m), used as rows
-        rows = 0 if from_file else int(cfg.tolerance_m if cfg.tolerance_m is not None
-                                       else ctx.reference.traverse.default_tolerance_m)
+    rows = default_rows(ctx, opts.gt_rows)
 
     def scoring_gt(gt):
         g = B.eventlab_metric_gt(gt, seq.shape, rows) if opts.gt == "eventlab" else \

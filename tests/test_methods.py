@@ -493,3 +493,26 @@ def test_lens_as_eventlab_runs_it(tmp_path):
     want = recall_at_k(seq, _dilate_rows_loop(resized, 5))["recall_at"]
     assert {int(k): v for k, v in rec["recall_at"].items()} == {k: want[k] for k in want}
     assert doc["latency"]["lens"]["top1_as_offline"] == "2 of 2"  # the batch-1 path builds the same frames
+
+
+def test_hot_pixels_are_a_per_method_setting(tmp_path):
+    # --baseline-hot-pixels keep (Event-LAB v0.1.0's frames) for the Event-LAB baselines only:
+    # EventGeM's histogram path (global, eventgem) and sad keep removing the dataset's list; a
+    # per-method override reaches that method alone; --hot-pixels none turns them off for all.
+    from eventgem_jax.evaluation import datasets as D
+    from eventgem_jax.evaluation.methods import make_config
+    from eventgem_jax.evaluation.methods.options import HotPixelOptions
+    from eventgem_jax.evaluation.run import _side
+
+    (tmp_path / "hot.txt").write_text("10, 20\n30, 40\n")
+    t = D.Traverse(dataset="generic", name="a", events_path=tmp_path / "a.npz", hot_pixels_path=tmp_path / "hot.txt")
+    base = dict(dataset="generic", reference="a", query="a", method=("lens",), out=str(tmp_path / "o"))
+    keep = make_config(**base, baseline_hot_pixels="keep")
+    for m in ("lens", "lens+rerank", "eventvlad", "sparse-event-vpr", "e2vid-apgem"):
+        assert _side(keep, t, 50_000, m).hot_pixels is None, m
+    for m in ("global", "eventgem", "sad"):
+        np.testing.assert_array_equal(_side(keep, t, 50_000, m).hot_pixels, [[10, 20], [30, 40]])
+    one = make_config(**base, method_options={"eventvlad": {"hot_pixels": HotPixelOptions(hot_pixels="keep")}})
+    assert _side(one, t, 50_000, "eventvlad").hot_pixels is None
+    assert _side(one, t, 50_000, "lens").hot_pixels is not None
+    assert _side(make_config(**base, hot_pixels="none"), t, 50_000, "lens").hot_pixels is None

@@ -77,6 +77,12 @@ class EvalConfig:
         out["method_options"] = {m: {g: o.settings() for g, o in d.items()} for m, d in self.method_options.items()}
         return out
 
+    def options_for(self, method: str, cls):
+        """Method ``method``'s settings of option group ``cls``: its per-method override, else the
+        run's, else the defaults (what :meth:`EvalContext.options` returns inside the method)."""
+        own = self.method_options.get(method, {})
+        return own.get(cls.GROUP) or self.options.get(cls.GROUP) or cls()
+
     def __post_init__(self):
         for name in ("query", "method", "query_pose"):
             v = getattr(self, name)
@@ -172,8 +178,7 @@ class EvalContext:
         """The method's settings of option group ``cls`` (an
         :class:`~eventgem_jax.evaluation.methods.options.Options` subclass): its per-method
         override, else the run's, else the defaults."""
-        own = self.config.method_options.get(self.method, {})
-        return own.get(cls.GROUP) or self.config.options.get(cls.GROUP) or cls()
+        return self.config.options_for(self.method, cls)
 
 
 _TIMING_NOTE = {

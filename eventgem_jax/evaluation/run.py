@@ -25,6 +25,7 @@ from eventgem_jax.evaluation.context import EvalConfig, EvalContext, RunContext,
 from eventgem_jax.evaluation.groundtruth import canonical_rule, check_overlap
 from eventgem_jax.evaluation.latency import measure_latency
 from eventgem_jax.evaluation.methods import METHODS, get, method_models, option_groups
+from eventgem_jax.evaluation.methods.options import HotPixelOptions
 from eventgem_jax.evaluation.reports import write_outputs
 from eventgem_jax.metrics import recall_at_k
 from eventgem_jax.pipeline.feature_cache import default_root
@@ -167,8 +168,12 @@ def _traverse_record(t, cfg: EvalConfig, windows: int) -> dict:
             "hot_pixels": str(t.hot_pixels_path) if (t.hot_pixels_path and cfg.hot_pixels == "dataset") else None}
 
 
-def _side(cfg: EvalConfig, t, window_us: int) -> TraverseData:
-    hp = t.hot_pixels() if cfg.hot_pixels == "dataset" and t.hot_pixels_path is not None else None
+def _side(cfg: EvalConfig, t, window_us: int, method: str | None = None) -> TraverseData:
+    """One side as ``method`` sees it: its hot pixels are the dataset's unless the run turns them
+    off (``--hot-pixels none``) or the method keeps them (:class:`HotPixelOptions`)."""
+    keep = method is not None and HotPixelOptions in get(method).options and \
+        cfg.options_for(method, HotPixelOptions).hot_pixels == "keep"
+    hp = t.hot_pixels() if cfg.hot_pixels == "dataset" and t.hot_pixels_path is not None and not keep else None
     return TraverseData(traverse=t, window_us=window_us, max_windows=cfg.max_windows, hot_pixels=hp,
                         batch_size=cfg.batch_size)
 
@@ -179,7 +184,8 @@ def _run_query(cfg: EvalConfig, run: RunContext, ref, qry, window_us: int, frame
     gt = gt_info = None
     for name in dict.fromkeys(cfg.method):
         method = get(name)
-        ctx = EvalContext(reference=_side(cfg, ref, window_us), query=_side(cfg, qry, window_us), config=cfg, run=run,
+        ctx = EvalContext(reference=_side(cfg, ref, window_us, name), query=_side(cfg, qry, window_us, name), config=cfg,
+                          run=run,
                           method=name)
         if method.inputs == "events":
             needs_events(ctx, name)

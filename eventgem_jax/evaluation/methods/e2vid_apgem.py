@@ -10,6 +10,7 @@ import numpy as np
 from eventgem_jax.evaluation.context import EvalContext, MethodResult, cached_features, stage_inputs
 from eventgem_jax.evaluation.latency_path import LatencyPath, event_inputs, ranked, sensor_hw
 from eventgem_jax.evaluation.methods import metric_step
+from eventgem_jax.evaluation.methods.options import HotPixelOptions
 from eventgem_jax.evaluation.methods.registry import Method
 from eventgem_jax.frames import voxel as V
 from eventgem_jax.models import apgem, e2vid
@@ -64,5 +65,5 @@ def latency(ctx: EvalContext, res: MethodResult) -> LatencyPath:
 
 METHOD = Method(name="e2vid-apgem", label="E2VID+AP-GeM",
                 help="the paper's E2VID + AP-GeM baseline: E2VID reconstructions described by ResNet101-AP-GeM",
-                compute=compute, models=("e2vid", "apgem"), options=(metric_step.MetricStepOptions,),
+                compute=compute, models=("e2vid", "apgem"), options=(metric_step.MetricStepOptions, HotPixelOptions),
                 latency=latency)

@@ -18,6 +18,7 @@ from eventgem_jax.errors import EventGemError
 from eventgem_jax.evaluation.context import EvalContext, MethodResult, cached_features, stage_inputs
 from eventgem_jax.evaluation.latency_path import LatencyPath, event_inputs, ranked, sensor_hw
 from eventgem_jax.evaluation.methods import metric_step
+from eventgem_jax.evaluation.methods.options import HotPixelOptions
 from eventgem_jax.evaluation.methods.registry import Method
 from eventgem_jax.frames import representations as R
 from eventgem_jax.frames.build import EVENTVLAD_SPEC
@@ -101,4 +102,4 @@ METHOD = Method(name="eventvlad", label="EventVLAD",
                 help="Event-LAB's EventVLAD baseline: polarity-frame triplets -> denoiser -> VGG16 fc8 -> NetVLAD, "
                      "1 - dot distance (windows of --window-ms: Event-LAB's config.yaml default is 100 ms, the "
                      "paper's places 50 ms)",
-                compute=compute, options=(metric_step.MetricStepOptions,), models=EVENTVLAD_MODELS, latency=latency)
+                compute=compute, options=(metric_step.MetricStepOptions, HotPixelOptions), models=EVENTVLAD_MODELS, latency=latency)

@@ -30,7 +30,7 @@ from eventgem_jax.errors import EventGemError
 from eventgem_jax.evaluation.context import EvalContext, MethodResult, TraverseData
 from eventgem_jax.evaluation.latency_path import LatencyPath, counts_fn, event_inputs, ranked, sensor_hw
 from eventgem_jax.evaluation.methods import metric_step
-from eventgem_jax.evaluation.methods.options import Options, option
+from eventgem_jax.evaluation.methods.options import HotPixelOptions, Options, option
 from eventgem_jax.evaluation.methods.registry import Method
 from eventgem_jax.frames.lens_frames import (
     eventlab_frames,
@@ -207,4 +207,4 @@ def latency(ctx: EvalContext, res: MethodResult) -> LatencyPath:
 METHOD = Method(name="lens", label="LENS",
                 help="LENS spiking network (Hines et al. 2025): trained on the reference (or --lens-model), "
                      "spike-count similarity, sequence matching",
-                compute=compute, options=(LensOptions, metric_step.MetricStepOptions), latency=latency, inputs="any", uses_cache=True, demo=True)
+                compute=compute, options=(LensOptions, metric_step.MetricStepOptions, HotPixelOptions), latency=latency, inputs="any", uses_cache=True, demo=True)

@@ -57,3 +57,18 @@ class Options:
     def settings(self) -> dict:
         """The values as recorded in results.json."""
         return dataclasses.asdict(self)
+
+
+@dataclasses.dataclass(frozen=True)
+class HotPixelOptions(Options):
+    """Whether an Event-LAB baseline's frames drop the dataset's hot pixels. Event-LAB v0.1.0
+    passes the hot-pixel list into the wrong positional argument of its frame builder, so the
+    paper's baseline frames likely keep them (unverified for dffdf71); EventGeM's histogram path
+    removes them. ``--hot-pixels none`` (the run's) still turns them off for every method."""
+
+    GROUP, PREFIX = "hot_pixels", "baseline-"
+    TITLE = "hot pixels of the Event-LAB baselines (eventvlad, lens, sparse-event-vpr, e2vid-apgem)"
+
+    hot_pixels: str = option("remove", "remove the dataset's hot pixels from these baselines' frames, or keep "
+                                       "them as Event-LAB v0.1.0 does (the paper's protocol)",
+                             choices=("remove", "keep"))

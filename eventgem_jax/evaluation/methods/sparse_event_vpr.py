@@ -16,7 +16,7 @@ from eventgem_jax.evaluation.context import EvalContext, MethodResult
 from eventgem_jax.evaluation.latency_path import LatencyPath
 from eventgem_jax.evaluation.methods.counts import count_frame_path, representation_seconds, timed_features
 from eventgem_jax.evaluation.methods.metric_step import default_rows
-from eventgem_jax.evaluation.methods.options import Options, option
+from eventgem_jax.evaluation.methods.options import HotPixelOptions, Options, option
 from eventgem_jax.evaluation.methods.registry import Method
 
 
@@ -116,4 +116,4 @@ METHOD = Method(name="sparse-event-vpr", label="Sparse-Event-VPR",
                 help="Fischer & Milford 2022 as Event-LAB runs it: cityblock over --sparse-pixels (150) salient "
                      "pixels, clipped at 10, sequence-matched over --sparse-seq-len (10) windows, scored on "
                      "Event-LAB's resized and row-dilated ground truth (--sparse-gt)",
-                compute=compute, options=(SparseOptions,), latency=latency, inputs="any")
+                compute=compute, options=(SparseOptions, HotPixelOptions), latency=latency, inputs="any")

@@ -15,7 +15,7 @@ from eventgem_jax.errors import EventGemError
 
 COMMANDS = ["info", "represent", "describe", "retrieve", "keypoints", "depth", "reconstruct", "evaluate", "train-gem",
             "train-lens", "build-bank",
-            "export", "localize", "demo"]
+            "export", "localize", "demo", "paper"]
 
 
 def build_parser() -> argparse.ArgumentParser:

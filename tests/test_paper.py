@@ -1,0 +1,179 @@
+"""``eventgem paper``: the protocol, the dry run and an end-to-end run on generated data.
+
+References: the paper's numbers against ``../shared/paper/tables.json`` (the file they were
+copied from); the run count against the paper's 11 rows x 8 queries; each cell of paper.json
+against the evaluate results it was read from."""
+
+from __future__ import annotations
+
+import json
+import shutil
+
+import h5py
+import numpy as np
+import pytest
+from conftest import shared_path
+
+from eventgem_jax.cli import main
+from eventgem_jax.evaluation import paper as P
+
+PAPER_ROWS = ("lens", "sparse-event-vpr", "eventvlad", "lens+rerank", "sparse-event-vpr+rerank", "eventvlad+rerank",
+              "e2vid-apgem", "global", "superevent", "eventgem", "eventgem-d")
+
+
+def _events(rng, n, t0, duration, hw):
+    t = t0 + np.sort(rng.integers(0, duration, n))
+    return rng.integers(0, hw[1], n).astype(np.uint16), rng.integers(0, hw[0], n).astype(np.uint16), t, \
+        rng.integers(0, 2, n).astype(np.uint8)
+
+
+def _fast_slow(root, name, seed, n_windows=12):
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    d = root / "fast-slow" / name
+    d.mkdir(parents=True)
+    rng = np.random.default_rng(seed)
+    t0 = 1_700_000_000_000_000
+    x, y, t, p = _events(rng, 3000 * n_windows, t0, n_windows * 50_000, (260, 346))
+    with h5py.File(d / f"{name}.hdf5", "w") as h5:
+        for k, v in dict(x=x, y=y, t=t, p=p).items():
+            h5[f"events/{k}"] = v
+    tt = t0 * 1e-6 + np.arange(n_windows + 1) * 0.05
+    pq.write_table(pa.table({"t": tt, "x": np.arange(n_windows + 1) * 0.5, "y": np.zeros(n_windows + 1)}),
+                   d / f"{name}_ground_truth.parquet")
+
+
+def _brisbane(root, name, seed):
+    d = root / "brisbane" / name
+    d.mkdir(parents=True)
+    rng = np.random.default_rng(seed)
+    x, y, t, p = _events(rng, 2000, 1_587_540_271_650_000_000, 100_000_000, (260, 346))
+    with h5py.File(d / f"{name}.hdf5", "w") as h5:
+        for k, v in dict(x=x, y=y, t=t, p=p).items():
+            h5[f"events/{k}"] = v
+    shutil.copy(shared_path("data", "brisbane_gps", "sunset1.nmea"), d / f"{name}_ground_truth.nmea")
+
+
+def _nsavp(root, name, seed):
+    d = root / "nsavp" / name
+    d.mkdir(parents=True)
+    rng = np.random.default_rng(seed)
+    x, y, t, p = _events(rng, 2000, 1_600_000_000_000_000_000, 100_000_000, (480, 640))
+    with h5py.File(d / f"{name}_dvxplorer_left.h5", "w") as h5:
+        for k, v in dict(x_coordinates=x, y_coordinates=y, timestamps=t, polarities=p).items():
+            h5[f"events/{k}"] = v
+    with h5py.File(d / f"{name}_applanix.h5", "w") as h5:
+        h5["pose_base_link/positions"] = np.c_[np.arange(10.0), np.zeros(10), np.zeros(10)] + 6.4e6
+        h5["pose_base_link/timestamps"] = (1_600_000_000 + np.arange(10)) * 1_000_000_000
+
+
+@pytest.fixture(scope="module")
+def paper_root(tmp_path_factory):
+    root = tmp_path_factory.mktemp("paper-data")
+    proto = P.load_protocol()
+    writers = {"brisbane": _brisbane, "nsavp": _nsavp, "fast-slow": _fast_slow}
+    for i, t in enumerate(proto["tables"].values()):
+        for j, name in enumerate([t["reference"], *t["queries"]]):
+            if not (root / t["dataset"] / name).exists():
+                writers[t["dataset"]](root, name, 10 * i + j)
+    return root
+
+
+def test_shipped_numbers_are_the_papers():
+    assert P.paper_numbers() == json.loads(shared_path("paper", "tables.json").read_text())
+    assert "arXiv 2603.05807" in P.paper_numbers()["source"]
+
+
+def test_protocol_states_the_papers_settings():
+    proto = P.load_protocol()
+    assert list(proto["tables"]) == ["I", "II", "III", "V"]
+    assert tuple(proto["methods"]) == PAPER_ROWS
+    m = proto["methods"]
+    assert (m["lens"]["lens_dims"], m["lens"]["lens_timebin"], m["lens"]["lens_sequence"]) == (28, 1000, 10)
+    for row in ("lens+rerank", "sparse-event-vpr+rerank", "eventvlad+rerank"):
+        assert (m[row]["baseline_rerank_top_k"], m[row]["baseline_rerank_alpha"], m[row]["baseline_rerank_ransac"],
+                m[row]["baseline_rerank_hypotheses"]) == (100, 0.5, "ransac", 2000)
+    assert (m["eventgem"]["top_k"], m["eventgem"]["rerank_alpha"], m["eventgem"]["ransac_hypotheses"]) == (50, 0.05, 100)
+    # the paper's tables and queries are the shipped numbers' tables and queries
+    paper = P.paper_numbers()["tables"]
+    for name in P.TABLES:
+        t = proto["tables"][name]
+        assert t["reference"] == paper[name]["reference"] and t["queries"] == list(paper[name]["queries"])
+        assert set(paper[name]["rows"]) == set(PAPER_ROWS)
+    v, pv = proto["tables"]["V"], paper["V_window_ms"]
+    assert v["methods"] == pv["columns"] and [str(w) for w in v["sweep"]["window_ms"]] == list(pv["rows"])
+    assert (v["reference"], v["queries"]) == (pv["reference"], [pv["query"]])
+
+
+def test_dry_run_lists_88_runs_and_refuses_a_missing_traverse(paper_root, tmp_path, capsys):
+    w = tmp_path / "w"
+    for m in ("ecdpt", "superevent", "depthanyevent", "e2vid", "apgem", "eventvlad-denoiser", "eventvlad-netvlad"):
+        (w / m).mkdir(parents=True)
+    args = ["paper", "--data-root", str(paper_root), "--weights", str(w), "--out", str(tmp_path / "o"), "--dry-run"]
+    assert main(args) == 0
+    out = capsys.readouterr().out.splitlines()
+    runs = [line for line in out if line.startswith("table ")]
+    assert len(runs) == 88 and out[-1] == "88 runs" and not (tmp_path / "o").exists()
+    assert sum(1 for line in out if line.startswith("ok  ") and "weights" not in line) == 11  # 4 + 3 + 4 traverses
+    lens = next(line for line in runs if line.startswith("table I ") and line.endswith("window_ms=50.0")
+                and " lens " in line)
+    assert "lens_dims=28" in lens and "lens_frames=event-lab" in lens and "baseline_hot_pixels=keep" in lens
+    assert main(["paper", "--data-root", str(paper_root), "--weights", str(w), "--out", str(tmp_path / "o"),
+                 "--dry-run", "--tables", "III", "--methods", "eventgem"]) == 0
+    assert capsys.readouterr().out.splitlines()[-1] == "3 runs"
+    assert main(["paper", "--data-root", str(paper_root), "--weights", str(w), "--out", str(tmp_path / "o"),
+                 "--dry-run", "--tables", "V"]) == 0
+    out = capsys.readouterr().out.splitlines()
+    assert out[-1] == "8 runs" and sum("row 10 " in line and "window_ms=10" in line for line in out) == 2
+    shutil.rmtree(paper_root / "nsavp" / "R0_FN0")
+    try:
+        assert main(args) == 2
+        err = capsys.readouterr().err.strip()
+        assert err.count("\n") == 0 and "R0_FN0" in err and "table II" in err
+    finally:
+        _nsavp(paper_root, "R0_FN0", 12)
+
+
+@pytest.mark.slow
+def test_paper_end_to_end_on_generated_data(paper_root, tmp_path):
+    # Table III on generated Fast-and-Slow traverses (12 windows each), the weight-free rows and
+    # ECDPT+GeM / SuperEvent / EventGeM on small random weights; a user protocol shortens the
+    # sequences to fit 12 windows. Every query and row is present, the paper's numbers are the
+    # shipped file's, each cell is the evaluate result it came from, and the places (12 against
+    # the paper's 1,272 ...) are flagged as a mismatch.
+    from eventgem_jax.models.registry import write_random_weights
+
+    w = tmp_path / "w"
+    write_random_weights(w, small=True, models=("ecdpt", "superevent"))
+    text = P.PROTOCOL.read_text().replace("sparse_seq_len = 10", "sparse_seq_len = 2")
+    proto_file = tmp_path / "p.toml"
+    proto_file.write_text(text)
+    methods = ("sparse-event-vpr", "sparse-event-vpr+rerank", "global", "superevent", "eventgem")
+    out = tmp_path / "o"
+    args = ["paper", "--data-root", str(paper_root), "--weights", str(w), "--out", str(out), "--protocol",
+            str(proto_file), "--tables", "III", "--methods", ",".join(methods), "--cache", str(tmp_path / "c"),
+            "--quiet"]
+    assert main(args) == 0
+    doc = json.loads((out / "paper.json").read_text())
+    paper = P.paper_numbers()["tables"]["III"]
+    t = doc["tables"]["III"]
+    assert list(t["queries"]) == ["Q-low1", "Q-med1", "Q-high1"]
+    for qi, (q, rec) in enumerate(t["queries"].items()):
+        assert tuple(rec["methods"]) == methods
+        res = json.loads((out / "table-III" / q / "results.json").read_text())["queries"][q]["methods"]
+        for m in methods:
+            cell = rec["methods"][m]
+            assert cell["paper"] == paper["rows"][m][qi]
+            assert cell["ours"] == [res[m]["recall_at"][k] for k in ("1", "5", "10")]
+            assert cell["settings"]["recorded"] == res[m]["settings"]
+        assert rec["places"]["reference"] == {"ours": 12, "paper": 1272, "match": False}
+        assert rec["methods"]["sparse-event-vpr+rerank"]["settings"]["recorded"]["baseline_rerank"]["top_k"] == 100
+        assert rec["methods"]["eventgem"]["settings"]["recorded"]["rerank"]["ransac_hypotheses"] == 100
+    md = (out / "paper.md").read_text()
+    assert "## Table III" in md and "| SuperEvent |" in md and "places mismatch" in md
+    assert (out / "runtime.png").stat().st_size > 0
+    # resumed: the results are read back, nothing is recomputed
+    stamp = (out / "table-III" / "Q-low1" / "results.json").stat().st_mtime_ns
+    assert main(args) == 0
+    assert (out / "table-III" / "Q-low1" / "results.json").stat().st_mtime_ns == stamp

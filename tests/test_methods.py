@@ -516,3 +516,41 @@ def test_hot_pixels_are_a_per_method_setting(tmp_path):
     assert _side(one, t, 50_000, "eventvlad").hot_pixels is None
     assert _side(one, t, 50_000, "lens").hot_pixels is not None
     assert _side(make_config(**base, hot_pixels="none"), t, 50_000, "lens").hot_pixels is None
+
+
+@pytest.mark.slow
+def test_superevent_alone_stream_settings(tmp_path, weights, uniform_traverse):
+    # --superevent-keypoints stream: the MCTS cropped from the data's height (rows 10-249, columns
+    # 13-332 of the uncropped DAVIS346 MCTS: the reference slice below) and the top 170 keypoints;
+    # the similarity stays -(mean L2 of OpenCV's cross-checked matches).
+    import cv2
+
+    from eventgem_jax.frames import representations as R
+    from eventgem_jax.frames.build import KEYPOINT_STREAM_SPEC, RepresentationSpec, build_frames
+
+    full = RepresentationSpec(kind="mcts", mcts=dataclasses.replace(R.MCTS_PRESETS["eventgem"], max_rows=None,
+                                                                    crop_multiple=None))
+    got = build_frames(open_events(uniform_traverse / "a.npz"), KEYPOINT_STREAM_SPEC, window_us=50_000).frames
+    ref = build_frames(open_events(uniform_traverse / "a.npz"), full, window_us=50_000).frames
+    assert ref.shape[1:3] == (260, 346) and got.shape[1:3] == (240, 320)
+    np.testing.assert_array_equal(got, ref[:, 10:250, 13:333])
+    out = tmp_path / "o"
+    assert main(_generic(uniform_traverse, weights, "superevent", extra=("--superevent-keypoints", "stream",
+                                                                         "--latency-windows", "2", "--out",
+                                                                         str(out)))) == 0
+    doc = json.loads((out / "results.json").read_text())
+    rec = doc["queries"]["a"]["methods"]["superevent"]
+    assert rec["info"]["keypoints_per_window"] == 170 and rec["settings"]["superevent"]["keypoints"] == "stream"
+    assert doc["latency"]["superevent"]["top1_as_offline"] == "2 of 2"
+    kps, _ = keypoint_sets(lambda: open_events(uniform_traverse / "a.npz"), str(weights / "superevent"), height=260,
+                           width=346, window_kw={"window_us": 50_000}, timer=Timed(), spec=KEYPOINT_STREAM_SPEC,
+                           k=170)
+    ys = np.asarray(kps.keypoints)[..., 1][np.asarray(kps.valid)]
+    assert ys.min() >= 10 and ys.max() <= 249
+    se = np.load(out / "a" / "similarity_superevent.npy")
+    bf = cv2.BFMatcher(cv2.NORM_L2, crossCheck=True)
+    for r in range(se.shape[0]):
+        for q in range(se.shape[1]):
+            dq, dr = kps.descriptors[q][kps.valid[q]], kps.descriptors[r][kps.valid[r]]
+            want = np.mean([m.distance for m in bf.match(dq.astype(np.float32), dr.astype(np.float32))])
+            assert -se[r, q] == pytest.approx(want, abs=1e-5)

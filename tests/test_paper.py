@@ -140,7 +140,7 @@ def test_paper_end_to_end_on_generated_data(paper_root, tmp_path):
     # Table III on generated Fast-and-Slow traverses (12 windows each), the weight-free rows and
     # ECDPT+GeM / SuperEvent / EventGeM on small random weights; a user protocol shortens the
     # sequences to fit 12 windows. Every query and row is present, the paper's numbers are the
-    # shipped file's, each cell is the evaluate result it came from, and the places (12 against
+    # shipped file's, each cell is the evaluate result it came from, and the places (11 against
     # the paper's 1,272 ...) are flagged as a mismatch.
     from eventgem_jax.models.registry import write_random_weights
 
@@ -161,13 +161,18 @@ def test_paper_end_to_end_on_generated_data(paper_root, tmp_path):
     assert list(t["queries"]) == ["Q-low1", "Q-med1", "Q-high1"]
     for qi, (q, rec) in enumerate(t["queries"].items()):
         assert tuple(rec["methods"]) == methods
-        res = json.loads((out / "table-III" / q / "results.json").read_text())["queries"][q]["methods"]
+        full = json.loads((out / "table-III" / q / "results.json").read_text())
+        res = full["queries"][q]["methods"]
         for m in methods:
             cell = rec["methods"][m]
             assert cell["paper"] == paper["rows"][m][qi]
             assert cell["ours"] == [res[m]["recall_at"][k] for k in ("1", "5", "10")]
             assert cell["settings"]["recorded"] == res[m]["settings"]
-        assert rec["places"]["reference"] == {"ours": 12, "paper": 1272, "match": False}
+        # 12 windows of events, the last one partial (its last event before its end): 11 places
+        assert full["reference"]["windows"] == 11
+        assert rec["places"]["reference"] == {"ours": 11, "paper": 1272, "match": False}
+        assert rec["places"]["query"] == {"ours": full["queries"][q]["traverse"]["windows"],
+                                          "paper": paper["queries"][q], "match": False}
         assert rec["methods"]["sparse-event-vpr+rerank"]["settings"]["recorded"]["baseline_rerank"]["top_k"] == 100
         assert rec["methods"]["eventgem"]["settings"]["recorded"]["rerank"]["ransac_hypotheses"] == 100
     md = (out / "paper.md").read_text()

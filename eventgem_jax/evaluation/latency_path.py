@@ -85,12 +85,13 @@ def event_inputs(w, cap) -> dict:
     return {"events": ev, "t_len": np.int32(w.t_end_us - w.t_start_us)}
 
 
-def keypoints_fn(ctx):
+def keypoints_fn(ctx, *, spec=KEYPOINT_SPEC, k: int | None = None):
     """``fn(inputs) -> KeypointSet`` of (1, k, ...) arrays: one window's SuperEvent keypoints as
-    the offline stage computes them (the KEYPOINT_SPEC MCTS, cropped, -> SuperEvent -> top-k)."""
-    (h, w), cfg = sensor_hw(ctx), KEYPOINT_SPEC.mcts
+    the offline stage computes them (``spec``'s MCTS, cropped, -> SuperEvent -> top-k; default
+    KEYPOINT_SPEC and EventGeM's k)."""
+    (h, w), cfg = sensor_hw(ctx), spec.mcts
     top, left, _, _ = R.crop_offsets(R.mcts_rows(h, cfg), w, cfg.crop_multiple)
-    ex = KeypointExtractor(superevent.load(ctx.run.weights["superevent"])[0], offset=(top, left))
+    ex = KeypointExtractor(superevent.load(ctx.run.weights["superevent"])[0], k=k, offset=(top, left))
     mcts = jax.jit(lambda x, y, t, p, valid, t_len: R.mcts(x, y, t, p, valid, t_end=t_len, height=h, width=w,
                                                             cfg=cfg)[None])
 

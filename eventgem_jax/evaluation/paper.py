@@ -181,9 +181,11 @@ def _method_options(runs: list[Run]) -> tuple[dict, dict]:
 def _evaluate_query(runs: list[Run], out: pathlib.Path, data_root, weights, cache, quiet: bool) -> dict:
     """One (table, query): every method in one evaluate (or its results.json read back)."""
     done = out / "results.json"
-    if done.is_file():
-        return json.loads(done.read_text())
     r0 = runs[0]
+    if done.is_file():  # resume: read back when it holds every method of this (table, query)
+        doc = json.loads(done.read_text())
+        if {r.method for r in runs} <= set(doc.get("queries", {}).get(r0.query, {}).get("methods", {})):
+            return doc
     general, per_method = _method_options(runs)
     kw = dict(dataset=r0.dataset, data_root=str(_dataset_root(data_root, r0.dataset)), reference=r0.reference,
               query=(r0.query,), method=tuple(r.method for r in runs), out=str(out), weights=weights,

@@ -392,6 +392,11 @@ def load_frames(path, *, kinds: tuple[str, ...] | None = None) -> tuple[FrameBat
 GLOBAL_SPEC = RepresentationSpec(kind="ecdpt-input")
 EVENTVLAD_SPEC = RepresentationSpec(kind="histogram")  # Event-LAB's polarity frames, [pos, neg]
 KEYPOINT_SPEC = RepresentationSpec(kind="mcts", mcts=R.MCTS_PRESETS["eventgem"])
+# SuperEvent alone as the authors' stream mode runs it (EventGeM 0.1.0 stream.py, its only
+# implementation): the MCTS cropped from the data's height (no row cut: rows 10-249 of a DAVIS346).
+KEYPOINT_STREAM_SPEC = RepresentationSpec(kind="mcts", mcts=dataclasses.replace(R.MCTS_PRESETS["eventgem"],
+                                                                                max_rows=None))
+STREAM_KEYPOINTS = 170  # stream mode's --se-topk
 
 
 def depth_spec(compat: str | None) -> RepresentationSpec:

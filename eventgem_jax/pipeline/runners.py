@@ -224,22 +224,24 @@ def eventvlad_descriptors(source_factory, denoiser_dir, netvlad_dir, *, window_k
 
 
 def keypoint_sets(source_factory, weights_dir, *, height: int, width: int, window_kw: dict, timer: Timed,
-                  batch_size: int = 16, mesh=None, cache=None, progress: str | None = None):
+                  batch_size: int = 16, mesh=None, cache=None, progress: str | None = None, spec=KEYPOINT_SPEC,
+                  k: int | None = None):
     """(:class:`~eventgem_jax.rerank.fusion.KeypointSet` of (n, k, ...) arrays, t_start_us (n,)).
-    ``mesh``: shard each batch's windows over it."""
+    ``mesh``: shard each batch's windows over it. ``spec`` / ``k``: the MCTS and the keypoints per
+    window (default EventGeM's offline ones: rows >= 240 dropped, max(H, W) // 2)."""
 
     def make():
 
-        rows = R.mcts_rows(height, KEYPOINT_SPEC.mcts)
-        top, left, _, _ = R.crop_offsets(rows, width, KEYPOINT_SPEC.mcts.crop_multiple)
-        ex = KeypointExtractor(superevent.load(weights_dir)[0], offset=(top, left), mesh=mesh)
+        rows = R.mcts_rows(height, spec.mcts)
+        top, left, _, _ = R.crop_offsets(rows, width, spec.mcts.crop_multiple)
+        ex = KeypointExtractor(superevent.load(weights_dir)[0], k=k, offset=(top, left), mesh=mesh)
 
         def compute(frames, state):
             r = ex(frames)
             return {k: r[k] for k in ("keypoints", "descriptors", "valid")}, None
         return compute, None
 
-    out = run_stage("keypoints", source_factory, KEYPOINT_SPEC, window_kw, timer, batch_size, make, cache=cache,
+    out = run_stage("keypoints", source_factory, spec, window_kw, timer, batch_size, make, cache=cache,
                     progress=progress)
     return (KeypointSet(keypoints=out["keypoints"], descriptors=out["descriptors"], valid=out["valid"]),
             out["t_start_us"])

@@ -102,17 +102,19 @@ def global_features(ctx: EvalContext, side: str):
     return desc, timer
 
 
-def keypoint_features(ctx: EvalContext, side: str):
-    """SuperEvent keypoint sets of one side: :class:`~eventgem_jax.rerank.fusion.KeypointSet`, :class:`Timed`."""
+def keypoint_features(ctx: EvalContext, side: str, *, spec=KEYPOINT_SPEC, k: int | None = None):
+    """SuperEvent keypoint sets of one side: :class:`~eventgem_jax.rerank.fusion.KeypointSet`, :class:`Timed`.
+    ``spec`` / ``k``: the MCTS and keypoints per window (default EventGeM's offline ones)."""
     td = getattr(ctx, side)
     w = ctx.run.weights["superevent"]
     src = td.traverse.open_events()
-    inputs = stage_inputs(ctx, side, ("superevent",), KEYPOINT_SPEC, hot_pixels=False,
-                          source_hw=[src.height, src.width])
+    extra = {} if k is None else {"top_k": int(k)}
+    inputs = stage_inputs(ctx, side, ("superevent",), spec, hot_pixels=False,
+                          source_hw=[src.height, src.width], **extra)
     (kps, starts), timer = cached_features(ctx, side, "keypoints", inputs, lambda timer, cache, progress: keypoint_sets(
         td.traverse.open_events, w, height=src.height, width=src.width,
         window_kw=td.window_kw(hot_pixels=False), timer=timer, mesh=ctx.run.mesh, cache=cache,
-        progress=progress))
+        progress=progress, spec=spec, k=k))
     td.n, td.t_start_us = len(kps.valid), starts
     return kps, timer
 

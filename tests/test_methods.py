@@ -33,6 +33,12 @@ def weights(tmp_path_factory):
     return root
 
 
+# EventGeM's re-rank settings (--top-k 3, --rerank-alpha 0.05, USAC_FAST, 1000 samples) for the
+# derived +rerank rows, whose own defaults are the authors' baseline script's.
+SAME_AS_EVENTGEM = ("--baseline-rerank-top-k", "3", "--baseline-rerank-alpha", "0.05", "--baseline-rerank-ransac",
+                    "usac-fast", "--baseline-rerank-hypotheses", "1000")
+
+
 def _generic(uniform_traverse, weights, *methods, extra=()):
     args = ["evaluate", "--dataset", "generic", "--reference", str(uniform_traverse / "a.npz"), "--query",
             str(uniform_traverse / "a.npz"), "--reference-pose", str(uniform_traverse / "a.csv"), "--query-pose",
@@ -75,12 +81,13 @@ def test_rerank_row_needs_events(tmp_path, capsys):
 
 @pytest.mark.slow
 def test_rerank_rows_are_eventgems_rerank(tmp_path, weights, uniform_traverse):
-    # A copy of `global` gets a +rerank row: it must be `eventgem`, bit for bit.
+    # A copy of `global` gets a +rerank row: with EventGeM's settings given to the +rerank rows
+    # (--baseline-rerank-*), it must be `eventgem`, bit for bit.
     register(dataclasses.replace(METHODS["global"], name="global-copy-test", rerank=True))
     try:
         out = tmp_path / "o"
         assert main(_generic(uniform_traverse, weights, "sad", "sad+rerank", "eventgem", "global-copy-test+rerank", "superevent",
-                             extra=("--top-k", "3", "--latency-windows", "2", "--out", str(out)))) == 0
+                             extra=("--top-k", "3", *SAME_AS_EVENTGEM, "--latency-windows", "2", "--out", str(out)))) == 0
     finally:
         unregister("global-copy-test")
     doc = json.loads((out / "results.json").read_text())
@@ -123,11 +130,51 @@ def test_rerank_rows_are_eventgems_rerank(tmp_path, weights, uniform_traverse):
     assert lat["hz"] is None and "ranks without a similarity column" in lat["reason"]
     assert set(rec["stages"]) >= {"representations", "features", "matching", "keypoints", "rerank"}
     assert rec["stages"]["features"]["total_s"] == doc["queries"]["a"]["methods"]["sad"]["stages"]["features"]["total_s"]
-    # --rerank-alpha scales the bonus (features from the cache).
-    assert main(_generic(uniform_traverse, weights, "sad+rerank", extra=("--top-k", "3", "--rerank-alpha", "0.5", "--out",
-                                                              str(tmp_path / "a")))) == 0
+    # --baseline-rerank-alpha scales the bonus (features from the cache).
+    assert main(_generic(uniform_traverse, weights, "sad+rerank", extra=(*SAME_AS_EVENTGEM, "--baseline-rerank-alpha",
+                                                                         "0.5", "--out", str(tmp_path / "a")))) == 0
     d2 = np.load(tmp_path / "a" / "a" / "similarity_sad+rerank.npy").astype(np.float64) - sad
     np.testing.assert_allclose(np.diag(d2), 0.5 * n_valid, atol=1e-3)
+
+
+@pytest.mark.slow
+def test_rerank_rows_take_the_baseline_protocol_in_the_same_run(tmp_path, weights, uniform_traverse):
+    # One run, each row its own protocol: sad+rerank and sparse-event-vpr+rerank with the authors'
+    # baseline script's defaults (top-k 100, weight 0.5, plain RANSAC, 2000 samples, ground truth
+    # resized, not dilated), eventgem with its own (--top-k 2, 0.05, USAC_FAST). Reference for the
+    # bonus: a window matched with itself has every valid keypoint as an inlier (identity).
+    from skimage.transform import resize
+
+    out = tmp_path / "o"
+    assert main(_generic(uniform_traverse, weights, "sad", "sad+rerank", "sparse-event-vpr", "sparse-event-vpr+rerank",
+                         "eventgem", extra=("--top-k", "2", "--sparse-seq-len", "2", "--sparse-pixels", "20",
+                                            "--out", str(out)))) == 0
+    doc = json.loads((out / "results.json").read_text())["queries"]["a"]["methods"]
+    want = {"top_k": 100, "alpha": 0.5, "ransac": "ransac", "hypotheses": 2000, "gt": "resized"}
+    for m in ("sad+rerank", "sparse-event-vpr+rerank"):
+        assert doc[m]["settings"]["baseline_rerank"] == want, m
+        assert "rerank" not in doc[m]["settings"], m
+        assert doc[m]["info"]["top_k"] == 100 and doc[m]["info"]["alpha"] == 0.5, m
+    assert doc["eventgem"]["settings"]["rerank"]["top_k"] == 2 and doc["eventgem"]["info"]["top_k"] == 2
+    assert doc["eventgem"]["settings"]["rerank"]["ransac"] == "usac-fast" and doc["eventgem"]["info"]["alpha"] == 0.05
+    kps, _ = keypoint_sets(lambda: open_events(uniform_traverse / "a.npz"), str(weights / "superevent"), height=260,
+                           width=346, window_kw={"window_us": 50_000}, timer=Timed())
+    n_valid = kps.valid.sum(1)
+    sad = np.load(out / "a" / "similarity_sad.npy")
+    diff = np.load(out / "a" / "similarity_sad+rerank.npy").astype(np.float64) - sad
+    np.testing.assert_allclose(np.diag(diff), 0.5 * n_valid, atol=1e-3)  # shortlist 100 >= 5: every pair
+    # sparse-event-vpr scores on the row-dilated metric-step ground truth, its +rerank row on the
+    # ground truth resized (skimage, nearest) to the (R-1, Q-1) sequence matrix, not dilated.
+    gt = np.load(out / "a" / "gt.npy")
+    r, q = gt.shape
+    scored = np.zeros(gt.shape, bool)
+    scored[:r - 1, :q - 1] = resize(gt.astype(float), (r - 1, q - 1), order=0, preserve_range=True,
+                                    anti_aliasing=False) > 0.5
+    sim = np.load(out / "a" / "similarity_sparse-event-vpr+rerank.npy")
+    expect = recall_at_k(sim, scored)["recall_at"]
+    got = doc["sparse-event-vpr+rerank"]["recall_at"]
+    assert {int(k): v for k, v in got.items()} == {k: expect[k] for k in expect}
+    assert doc["sparse-event-vpr+rerank"]["ground_truth"]["scored_shape"] == [r - 1, q - 1]
 
 
 def _lens_traverse(d, n_windows=5):
@@ -161,7 +208,8 @@ def test_lens_rerank_row_end_to_end(tmp_path, weights):
     args = ["evaluate", "--dataset", "generic", "--reference", str(tmp_path / "l.npz"), "--query",
             str(tmp_path / "l.npz"), "--reference-pose", str(tmp_path / "l.csv"), "--query-pose",
             str(tmp_path / "l.csv"), "--tolerance-m", "5", "--weights", str(weights), "--quiet", "--latency-windows",
-            "4", "--top-k", "5", "--lens-epochs", "2", "--out", str(out)]
+            "4", "--baseline-rerank-top-k", "5", "--baseline-rerank-alpha", "0.05", "--lens-epochs", "2",
+            "--out", str(out)]
     for m in ("lens", "lens+rerank", "sad", "sad+rerank"):
         args += ["--method", m]
     assert main(args) == 0
@@ -411,3 +459,103 @@ def test_the_readme_example_method_runs(tmp_path):
     got = np.load(tmp_path / "o" / "example-query" / "similarity_mean-frame.npy")
     np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-3)
     assert doc["latency"]["mean-frame"]["top1_as_offline"] == "2 of 2"
+
+
+def _dilate_rows_loop(g: np.ndarray, rows: int) -> np.ndarray:
+    """Event-LAB's create_GTtol as a loop: each true cell marks the rows cells above and below."""
+    out = np.zeros_like(g, bool)
+    for r, q in zip(*np.nonzero(g)):
+        out[max(r - rows, 0):r + rows + 1, q] = True
+    return out
+
+
+@pytest.mark.slow
+def test_lens_as_eventlab_runs_it(tmp_path):
+    # --lens-frames event-lab --lens-dims 28: full-sensor 346 x 260 frames, 784 inputs, 1568
+    # features; Recall@K of the sequence-matched matrix on Event-LAB's metric step: the ground
+    # truth resized (skimage, nearest) to it and dilated by the tolerance number (5) of rows.
+    from skimage.transform import resize
+
+    _lens_traverse(tmp_path, n_windows=6)
+    out = tmp_path / "o"
+    args = ["evaluate", "--dataset", "generic", "--reference", str(tmp_path / "l.npz"), "--query",
+            str(tmp_path / "l.npz"), "--reference-pose", str(tmp_path / "l.csv"), "--query-pose",
+            str(tmp_path / "l.csv"), "--tolerance-m", "5", "--quiet", "--latency-windows", "2", "--no-cache",
+            "--method", "lens", "--lens-frames", "event-lab", "--lens-dims", "28", "--lens-timebin", "30",
+            "--lens-sequence", "2", "--lens-tolerance", "0", "--lens-epochs", "1", "--out", str(out)]
+    assert main(args) == 0
+    doc = json.loads((out / "results.json").read_text())
+    rec = doc["queries"]["l"]["methods"]["lens"]
+    info = rec["info"]["lens"]
+    assert info["frames"] == "event-lab" and info["frame_hw"] == [260, 346] and info["dims"] == 28
+    assert info["network"] == "IN784_FN1568_DB5" and info["sequence_length"] == 2
+    assert rec["settings"]["lens"]["frames"] == "event-lab" and rec["settings"]["metric_step"]["gt"] == "auto"
+    assert rec["ground_truth"]["rule"] == "eventlab" and rec["ground_truth"]["dilation_rows"] == 5
+    seq = np.load(out / "l" / "similarity_lens_sequence_matched.npy")
+    gt = np.load(out / "l" / "gt.npy")
+    assert seq.shape == (4, 4) and gt.shape == (5, 5)
+    resized = resize(gt.astype(float), seq.shape, order=0, preserve_range=True, anti_aliasing=False) > 0.5
+    want = recall_at_k(seq, _dilate_rows_loop(resized, 5))["recall_at"]
+    assert {int(k): v for k, v in rec["recall_at"].items()} == {k: want[k] for k in want}
+    assert doc["latency"]["lens"]["top1_as_offline"] == "2 of 2"  # the batch-1 path builds the same frames
+
+
+def test_hot_pixels_are_a_per_method_setting(tmp_path):
+    # --baseline-hot-pixels keep (Event-LAB v0.1.0's frames) for the Event-LAB baselines only:
+    # EventGeM's histogram path (global, eventgem) and sad keep removing the dataset's list; a
+    # per-method override reaches that method alone; --hot-pixels none turns them off for all.
+    from eventgem_jax.evaluation import datasets as D
+    from eventgem_jax.evaluation.methods import make_config
+    from eventgem_jax.evaluation.methods.options import HotPixelOptions
+    from eventgem_jax.evaluation.run import _side
+
+    (tmp_path / "hot.txt").write_text("10, 20\n30, 40\n")
+    t = D.Traverse(dataset="generic", name="a", events_path=tmp_path / "a.npz", hot_pixels_path=tmp_path / "hot.txt")
+    base = dict(dataset="generic", reference="a", query="a", method=("lens",), out=str(tmp_path / "o"))
+    keep = make_config(**base, baseline_hot_pixels="keep")
+    for m in ("lens", "lens+rerank", "eventvlad", "sparse-event-vpr", "e2vid-apgem"):
+        assert _side(keep, t, 50_000, m).hot_pixels is None, m
+    for m in ("global", "eventgem", "sad"):
+        np.testing.assert_array_equal(_side(keep, t, 50_000, m).hot_pixels, [[10, 20], [30, 40]])
+    one = make_config(**base, method_options={"eventvlad": {"hot_pixels": HotPixelOptions(hot_pixels="keep")}})
+    assert _side(one, t, 50_000, "eventvlad").hot_pixels is None
+    assert _side(one, t, 50_000, "lens").hot_pixels is not None
+    assert _side(make_config(**base, hot_pixels="none"), t, 50_000, "lens").hot_pixels is None
+
+
+@pytest.mark.slow
+def test_superevent_alone_stream_settings(tmp_path, weights, uniform_traverse):
+    # --superevent-keypoints stream: the MCTS cropped from the data's height (rows 10-249, columns
+    # 13-332 of the uncropped DAVIS346 MCTS: the reference slice below) and the top 170 keypoints;
+    # the similarity stays -(mean L2 of OpenCV's cross-checked matches).
+    import cv2
+
+    from eventgem_jax.frames import representations as R
+    from eventgem_jax.frames.build import KEYPOINT_STREAM_SPEC, RepresentationSpec, build_frames
+
+    full = RepresentationSpec(kind="mcts", mcts=dataclasses.replace(R.MCTS_PRESETS["eventgem"], max_rows=None,
+                                                                    crop_multiple=None))
+    got = build_frames(open_events(uniform_traverse / "a.npz"), KEYPOINT_STREAM_SPEC, window_us=50_000).frames
+    ref = build_frames(open_events(uniform_traverse / "a.npz"), full, window_us=50_000).frames
+    assert ref.shape[1:3] == (260, 346) and got.shape[1:3] == (240, 320)
+    np.testing.assert_array_equal(got, ref[:, 10:250, 13:333])
+    out = tmp_path / "o"
+    assert main(_generic(uniform_traverse, weights, "superevent", extra=("--superevent-keypoints", "stream",
+                                                                         "--latency-windows", "2", "--out",
+                                                                         str(out)))) == 0
+    doc = json.loads((out / "results.json").read_text())
+    rec = doc["queries"]["a"]["methods"]["superevent"]
+    assert rec["info"]["keypoints_per_window"] == 170 and rec["settings"]["superevent"]["keypoints"] == "stream"
+    assert doc["latency"]["superevent"]["top1_as_offline"] == "2 of 2"
+    kps, _ = keypoint_sets(lambda: open_events(uniform_traverse / "a.npz"), str(weights / "superevent"), height=260,
+                           width=346, window_kw={"window_us": 50_000}, timer=Timed(), spec=KEYPOINT_STREAM_SPEC,
+                           k=170)
+    ys = np.asarray(kps.keypoints)[..., 1][np.asarray(kps.valid)]
+    assert ys.min() >= 10 and ys.max() <= 249
+    se = np.load(out / "a" / "similarity_superevent.npy")
+    bf = cv2.BFMatcher(cv2.NORM_L2, crossCheck=True)
+    for r in range(se.shape[0]):
+        for q in range(se.shape[1]):
+            dq, dr = kps.descriptors[q][kps.valid[q]], kps.descriptors[r][kps.valid[r]]
+            want = np.mean([m.distance for m in bf.match(dq.astype(np.float32), dr.astype(np.float32))])
+            assert -se[r, q] == pytest.approx(want, abs=1e-5)

@@ -81,6 +81,12 @@ class EvalConfig:
         out["method_options"] = {m: {g: o.settings() for g, o in d.items()} for m, d in self.method_options.items()}
         return out
 
+    def options_for(self, method: str, cls):
+        """Method ``method``'s settings of option group ``cls``: its per-method override, else the
+        run's, else the defaults (what :meth:`EvalContext.options` returns inside the method)."""
+        own = self.method_options.get(method, {})
+        return own.get(cls.GROUP) or self.options.get(cls.GROUP) or cls()
+
     def __post_init__(self):
         for name in ("query", "method", "query_pose"):
             v = getattr(self, name)
@@ -176,8 +182,7 @@ class EvalContext:
         """The method's settings of option group ``cls`` (an
         :class:`~eventgem_jax.evaluation.methods.options.Options` subclass): its per-method
         override, else the run's, else the defaults."""
-        own = self.config.method_options.get(self.method, {})
-        return own.get(cls.GROUP) or self.config.options.get(cls.GROUP) or cls()
+        return self.config.options_for(self.method, cls)
 
 
 _TIMING_NOTE = {
@@ -245,6 +250,9 @@ class MethodResult:
       sparse-event-vpr: its own matrix against Event-LAB's metrics-step ground truth.
     arrays: named arrays of any shape the method's result depends on (superevent-gem / eventgem-se:
       the whitening fitted on the reference), saved as ``QUERY/arrays_METHOD.npz``.
+    metric_shape: the shape of the matrix the method scores inside its (R, Q) similarity, at its
+      top left (sparse-event-vpr: its (R-L+1, Q-L+1) sequence matrix), to which a ``+rerank`` row
+      resizes the ground truth; None: (R, Q).
     latency: what the method's batch-1 latency path (:class:`eventgem_jax.evaluation.latency_path.LatencyPath`)
       needs that the feature cache does not hold (e.g. the reference descriptors, a trained LENS
       model); not saved.
@@ -265,6 +273,7 @@ class MethodResult:
     features: dict = dataclasses.field(default_factory=dict)
     excluded_queries: tuple = ()
     recall_on: tuple | None = None
+    metric_shape: tuple | None = None
     latency: dict = dataclasses.field(default_factory=dict)
     descriptors: dict = dataclasses.field(default_factory=dict)
     arrays: dict = dataclasses.field(default_factory=dict)

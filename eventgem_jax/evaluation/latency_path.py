@@ -96,14 +96,16 @@ def event_inputs(w, cap) -> dict:
     return {"events": ev, "t_len": np.int32(w.t_end_us - w.t_start_us)}
 
 
-def superevent_fn(ctx, *, gem: bool = False):
-    """``fn(inputs) -> dict``: one window's SuperEvent forward as the offline stage runs it (the
-    KEYPOINT_SPEC MCTS, cropped, -> SuperEvent -> top-k keypoints; ``gem``: also the GeM of the
-    FPN map, :class:`~eventgem_jax.stages.superevent_global.SuperEventGlobal`), (1, ...) arrays."""
-    (h, w), cfg = sensor_hw(ctx), KEYPOINT_SPEC.mcts
+def superevent_fn(ctx, *, gem: bool = False, spec=KEYPOINT_SPEC, k: int | None = None):
+    """``fn(inputs) -> dict``: one window's SuperEvent forward as the offline stage runs it
+    (``spec``'s MCTS, cropped, -> SuperEvent -> top-k keypoints; default KEYPOINT_SPEC and
+    EventGeM's k; ``gem``: also the GeM of the FPN map,
+    :class:`~eventgem_jax.stages.superevent_global.SuperEventGlobal`), (1, ...) arrays."""
+    (h, w), cfg = sensor_hw(ctx), spec.mcts
     top, left, _, _ = R.crop_offsets(R.mcts_rows(h, cfg), w, cfg.crop_multiple)
     model = superevent.load(ctx.run.weights["superevent"])[0]
-    ex = SuperEventGlobal(model, offset=(top, left)) if gem else KeypointExtractor(model, offset=(top, left))
+    extractor = SuperEventGlobal if gem else KeypointExtractor
+    ex = extractor(model, k=k, offset=(top, left))
     mcts = jax.jit(lambda x, y, t, p, valid, t_len: R.mcts(x, y, t, p, valid, t_end=t_len, height=h, width=w,
                                                             cfg=cfg)[None])
 
@@ -114,10 +116,10 @@ def superevent_fn(ctx, *, gem: bool = False):
     return forward
 
 
-def keypoints_fn(ctx):
+def keypoints_fn(ctx, *, spec=KEYPOINT_SPEC, k: int | None = None):
     """``fn(inputs) -> KeypointSet`` of (1, k, ...) arrays: one window's SuperEvent keypoints as
-    the offline stage computes them (:func:`superevent_fn`)."""
-    forward = superevent_fn(ctx)
+    the offline stage computes them (:func:`superevent_fn`, same ``spec`` / ``k``)."""
+    forward = superevent_fn(ctx, spec=spec, k=k)
 
     def keypoints(inputs):
         out = forward(inputs)

@@ -225,27 +225,30 @@ def eventvlad_descriptors(source_factory, denoiser_dir, netvlad_dir, *, window_k
 
 
 def superevent_sets(source_factory, weights_dir, *, height: int, width: int, window_kw: dict, timer: Timed,
-                    batch_size: int = 16, mesh=None, cache=None, progress: str | None = None) -> dict:
+                    batch_size: int = 16, mesh=None, cache=None, progress: str | None = None, spec=KEYPOINT_SPEC,
+                    k: int | None = None) -> dict:
     """One SuperEvent forward per window and both of its outputs: ``keypoints`` (a
     :class:`~eventgem_jax.rerank.fusion.KeypointSet` of (n, k, ...) arrays), ``gem`` (n, 128)
     float32 (GeM p = 5, clamp 1e-6, over the FPN map both heads read: EventGeM HEAD 0611d85's
     global descriptor before whitening, :mod:`eventgem_jax.stages.superevent_global`) and
     ``t_start_us`` (n,). The ``keypoints`` stage of the feature cache stores both, so
     ``eventgem``'s keypoints and ``eventgem-se``'s global descriptors come from one compiled
-    graph and one forward. ``mesh``: shard each batch's windows over it."""
+    graph and one forward. ``mesh``: shard each batch's windows over it. ``spec`` / ``k``: the
+    MCTS and the keypoints per window (default EventGeM's offline ones: rows >= 240 dropped,
+    max(H, W) // 2; SuperEvent alone's stream mode crops from the data's height, k 170)."""
 
     def make():
 
-        rows = R.mcts_rows(height, KEYPOINT_SPEC.mcts)
-        top, left, _, _ = R.crop_offsets(rows, width, KEYPOINT_SPEC.mcts.crop_multiple)
-        ex = SuperEventGlobal(superevent.load(weights_dir)[0], offset=(top, left), mesh=mesh)
+        rows = R.mcts_rows(height, spec.mcts)
+        top, left, _, _ = R.crop_offsets(rows, width, spec.mcts.crop_multiple)
+        ex = SuperEventGlobal(superevent.load(weights_dir)[0], k=k, offset=(top, left), mesh=mesh)
 
         def compute(frames, state):
             r = ex(frames)
             return {k: r[k] for k in ("keypoints", "descriptors", "valid", "gem")}, None
         return compute, None
 
-    out = run_stage("keypoints", source_factory, KEYPOINT_SPEC, window_kw, timer, batch_size, make, cache=cache,
+    out = run_stage("keypoints", source_factory, spec, window_kw, timer, batch_size, make, cache=cache,
                     progress=progress)
     return {"keypoints": KeypointSet(keypoints=out["keypoints"], descriptors=out["descriptors"], valid=out["valid"]),
             "gem": out["gem"], "t_start_us": out["t_start_us"]}
@@ -303,7 +306,10 @@ def depth_maps(source_factory, weights_dir, *, window_kw: dict, timer: Timed, co
 @dataclasses.dataclass(frozen=True, kw_only=True)
 class RankConfig:
     """EventGeM's re-ranking settings (paper: k = 50, alpha = 0.05, eps = 5 px); ``match_filter``:
-    "ratio" (0.1.0's Lowe test) or "mutual" (HEAD 0611d85's mutual nearest neighbours)."""
+    "ratio" (0.1.0's Lowe test) or "mutual" (HEAD 0611d85's mutual nearest neighbours).
+    ``refine_iters``: least-squares refits of the best homography on its inliers, each with a
+    recount (2: the model of OpenCV's USAC_FAST local optimisation; 0: plain ``cv2.RANSAC``, whose
+    mask is the best sample's consensus set)."""
 
     top_k: int = 50
     alpha: float = 0.05
@@ -313,12 +319,13 @@ class RankConfig:
     threshold_px: float = 5.0
     seed: int = 0
     query_batch: int = 16
+    refine_iters: int = 2
 
     def keypoint_config(self, k: int) -> RR.KeypointRerankConfig:
         """The keypoint re-rank's settings for a shortlist of ``k``."""
         return RR.KeypointRerankConfig(match_filter=self.match_filter, ratio=self.ratio,
                                        num_hypotheses=self.hypotheses, threshold=self.threshold_px, alpha=self.alpha,
-                                       top_k=k)
+                                       top_k=k, refine_iters=self.refine_iters)
 
     def batch_key(self, start: int) -> jax.Array:
         """The RANSAC key of the query batch starting at query ``start`` in :func:`eventgem_rank`

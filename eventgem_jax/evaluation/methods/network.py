@@ -45,24 +45,32 @@ from eventgem_jax.rerank.matching import MATCH_FILTERS, crosscheck_distances
 from eventgem_jax.rerank.whitening import Whitening, fit_whitening, small_bank_warning, whiten, whitened_similarity
 from eventgem_jax.stages.superevent_global import GEM_P
 
+# --ransac / --baseline-rerank-ransac -> RankConfig.refine_iters (least-squares refits with a
+# recount): USAC_FAST's local optimisation, or none (cv2.RANSAC's mask is the best sample's).
+RANSAC_MODES = ("usac-fast", "ransac")
+RANSAC_REFINE_ITERS = {"usac-fast": 2, "ransac": 0}
+
 
 @dataclasses.dataclass(frozen=True)
 class RerankOptions(Options):
     """The keypoint re-rank of a shortlist (EventGeM's, and every ``+rerank`` row's)."""
 
     GROUP = "rerank"
-    TITLE = "keypoint re-rank (eventgem, eventgem-d, eventgem-se, superevent-inliers, every NAME+rerank row)"
+    TITLE = "keypoint re-rank (eventgem, eventgem-d, eventgem-se, superevent-inliers; the NAME+rerank rows: --baseline-rerank-*)"
 
     top_k: int = option(50, "shortlist length for the re-ranks", positive=True)
     ransac_hypotheses: int = option(1000, "homography RANSAC samples per pair (the authors' OpenCV call uses 100)",
                                     positive=True)
-    rerank_alpha: float = option(0.05, "keypoint re-rank weight: distance -= alpha * inliers (EventGeM's; the "
-                                       "authors' baseline re-rank script eventgem/rerank.py defaults to 0.5 with "
-                                       "--top-k 100)", positive=True)
-    match_filter: str | None = option(None, "keypoint matches of every re-rank: ratio, Lowe's test 0.8 (EventGeM "
-                                            "0.1.0), or mutual, mutual nearest neighbours of the L2-normalised "
-                                            "descriptors (EventGeM HEAD 0611d85); default: each method's own "
-                                            "(eventgem-se mutual, every other ratio)", choices=MATCH_FILTERS)
+    rerank_alpha: float = option(0.05, "keypoint re-rank weight: distance -= alpha * inliers (EventGeM's)",
+                                 positive=True)
+    ransac: str = option("usac-fast", "the homography RANSAC modelled: usac-fast (the best model refitted on its "
+                                      "inliers and recounted, as OpenCV's USAC_FAST local optimisation; EventGeM's "
+                                      "call) or ransac (plain cv2.RANSAC: the best sample's consensus set)",
+                         choices=RANSAC_MODES)
+    match_filter: str | None = option(None, "keypoint matches: ratio, Lowe's test 0.8 (EventGeM 0.1.0), or mutual, "
+                                            "mutual nearest neighbours of the L2-normalised descriptors (EventGeM "
+                                            "HEAD 0611d85); default: each method's own (eventgem-se mutual, every "
+                                            "other ratio)", choices=MATCH_FILTERS)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -96,7 +104,7 @@ def rank_config(ctx: EvalContext, match_filter: str = "ratio") -> RankConfig:
     method's own default, used unless ``--match-filter`` is given."""
     o = ctx.options(RerankOptions)
     return RankConfig(top_k=o.top_k, hypotheses=o.ransac_hypotheses, seed=ctx.config.seed, alpha=o.rerank_alpha,
-                      match_filter=o.match_filter or match_filter)
+                      match_filter=o.match_filter or match_filter, refine_iters=RANSAC_REFINE_ITERS[o.ransac])
 
 
 # --------------------------------------------------------------------------- per-traverse features
@@ -116,27 +124,30 @@ def global_features(ctx: EvalContext, side: str):
     return desc, timer
 
 
-def superevent_features(ctx: EvalContext, side: str):
+def superevent_features(ctx: EvalContext, side: str, *, spec=KEYPOINT_SPEC, k: int | None = None):
     """One SuperEvent forward per window of one side and both its outputs
     (:func:`~eventgem_jax.pipeline.runners.superevent_sets`: ``keypoints``, ``gem``), :class:`Timed`.
     The ``keypoints`` stage of the feature cache: eventgem's keypoints and superevent-gem's GeM
-    come from the same forward, computed once per run."""
+    come from the same forward, computed once per run. ``spec`` / ``k``: the MCTS and keypoints
+    per window (default EventGeM's offline ones)."""
     td = getattr(ctx, side)
     w = ctx.run.weights["superevent"]
     src = td.traverse.open_events()
-    inputs = stage_inputs(ctx, side, ("superevent",), KEYPOINT_SPEC, hot_pixels=False,
-                          source_hw=[src.height, src.width])
+    extra = {} if k is None else {"top_k": int(k)}
+    inputs = stage_inputs(ctx, side, ("superevent",), spec, hot_pixels=False,
+                          source_hw=[src.height, src.width], **extra)
     out, timer = cached_features(ctx, side, "keypoints", inputs, lambda timer, cache, progress: superevent_sets(
         td.traverse.open_events, w, height=src.height, width=src.width,
         window_kw=td.window_kw(hot_pixels=False), timer=timer, mesh=ctx.run.mesh, cache=cache,
-        progress=progress))
+        progress=progress, spec=spec, k=k))
     td.n, td.t_start_us = len(out["gem"]), out["t_start_us"]
     return out, timer
 
 
-def keypoint_features(ctx: EvalContext, side: str):
-    """SuperEvent keypoint sets of one side: :class:`~eventgem_jax.rerank.fusion.KeypointSet`, :class:`Timed`."""
-    out, timer = superevent_features(ctx, side)
+def keypoint_features(ctx: EvalContext, side: str, *, spec=KEYPOINT_SPEC, k: int | None = None):
+    """SuperEvent keypoint sets of one side: :class:`~eventgem_jax.rerank.fusion.KeypointSet`, :class:`Timed`
+    (:func:`superevent_features`' keypoints, same ``spec`` / ``k``)."""
+    out, timer = superevent_features(ctx, side, spec=spec, k=k)
     return out["keypoints"], timer
 
 

@@ -15,7 +15,8 @@ from eventgem_jax.evaluation import datasets as D
 from eventgem_jax.evaluation.context import EvalContext, MethodResult
 from eventgem_jax.evaluation.latency_path import LatencyPath
 from eventgem_jax.evaluation.methods.counts import count_frame_path, representation_seconds, timed_features
-from eventgem_jax.evaluation.methods.options import Options, option
+from eventgem_jax.evaluation.methods.metric_step import default_rows
+from eventgem_jax.evaluation.methods.options import HotPixelOptions, Options, option
 from eventgem_jax.evaluation.methods.registry import Method
 
 
@@ -79,11 +80,7 @@ def compute(ctx: EvalContext) -> MethodResult:
     sim[:seq.shape[0], :seq.shape[1]] = -seq
     stages = {"representations": representation_seconds(ctx), "features": t_feat + t_r + t_q,
               "matching": time.perf_counter() - t0}
-    from_file = ctx.reference.traverse.frames is not None or cfg.gt is not None
-    rows = opts.gt_rows
-    if rows is None:  # EventGeM sets Event-LAB's ground_truth_tolerance to its 70 / 3 (m), used as rows
-        rows = 0 if from_file else int(cfg.tolerance_m if cfg.tolerance_m is not None
-                                       else ctx.reference.traverse.default_tolerance_m)
+    rows = default_rows(ctx, opts.gt_rows)
 
     def scoring_gt(gt):
         g = B.eventlab_metric_gt(gt, seq.shape, rows) if opts.gt == "eventlab" else \
@@ -97,7 +94,7 @@ def compute(ctx: EvalContext) -> MethodResult:
             "pixels_yx": pix.tolist(),
             "similarity": "-(sum |a-b| over the pixels), averaged along the L-window diagonal (sequence "
                           "matching); the (R-L+1, Q-L+1) matrix at the top left"}
-    return MethodResult(sim, stages, info=info, recall_on=(None, scoring_gt),
+    return MethodResult(sim, stages, info=info, recall_on=(None, scoring_gt), metric_shape=tuple(seq.shape),
                         matrices={"single_frame": -dist} if L > 1 else {})
 
 
@@ -119,4 +116,4 @@ METHOD = Method(name="sparse-event-vpr", label="Sparse-Event-VPR",
                 help="Fischer & Milford 2022 as Event-LAB runs it: cityblock over --sparse-pixels (150) salient "
                      "pixels, clipped at 10, sequence-matched over --sparse-seq-len (10) windows, scored on "
                      "Event-LAB's resized and row-dilated ground truth (--sparse-gt)",
-                compute=compute, options=(SparseOptions,), latency=latency, inputs="any")
+                compute=compute, options=(SparseOptions, HotPixelOptions), latency=latency, inputs="any")

@@ -319,7 +319,8 @@ def test_evaluate_depth_state_reference_or_fresh(tmp_path, data, weights):
         assert _evaluate(data, w, tmp_path / out, cache, *common, *extra) == 0
     docs = {o: json.loads((tmp_path / o / "results.json").read_text()) for o in ("carried", "fresh", "again")}
     rec = {o: d["queries"][QRY]["methods"]["global+depth"] for o, d in docs.items()}
-    assert docs["carried"]["config"]["depth_state"] == "reference"
+    assert rec["carried"]["settings"]["depth"]["depth_state"] == "reference"  # the default, recorded per method
+    assert rec["fresh"]["settings"]["depth"]["depth_state"] == "fresh"
     assert rec["carried"]["info"]["depth_initial_state"] == "the reference's final state"
     assert rec["fresh"]["info"]["depth_initial_state"] == "zeros"
     keys = {o: {k: v["key"] for k, v in r["features"].items() if k.endswith("depth")} for o, r in rec.items()}

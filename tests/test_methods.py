@@ -150,11 +150,12 @@ def test_rerank_rows_take_the_baseline_protocol_in_the_same_run(tmp_path, weight
                          "eventgem", extra=("--top-k", "2", "--sparse-seq-len", "2", "--sparse-pixels", "20",
                                             "--out", str(out)))) == 0
     doc = json.loads((out / "results.json").read_text())["queries"]["a"]["methods"]
-    want = {"top_k": 100, "alpha": 0.5, "ransac": "ransac", "hypotheses": 2000, "gt": "resized"}
+    want = {"top_k": 100, "alpha": 0.5, "ransac": "ransac", "hypotheses": 2000, "gt": "resized", "match_filter": "ratio"}
     for m in ("sad+rerank", "sparse-event-vpr+rerank"):
         assert doc[m]["settings"]["baseline_rerank"] == want, m
         assert "rerank" not in doc[m]["settings"], m
         assert doc[m]["info"]["top_k"] == 100 and doc[m]["info"]["alpha"] == 0.5, m
+        assert doc[m]["info"]["match_filter"] == "ratio", m
     assert doc["eventgem"]["settings"]["rerank"]["top_k"] == 2 and doc["eventgem"]["info"]["top_k"] == 2
     assert doc["eventgem"]["settings"]["rerank"]["ransac"] == "usac-fast" and doc["eventgem"]["info"]["alpha"] == 0.05
     kps, _ = keypoint_sets(lambda: open_events(uniform_traverse / "a.npz"), str(weights / "superevent"), height=260,

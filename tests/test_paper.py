@@ -122,6 +122,12 @@ def test_dry_run_lists_88_runs_and_refuses_a_missing_traverse(paper_root, tmp_pa
     assert main(["paper", "--data-root", str(paper_root), "--weights", str(w), "--out", str(tmp_path / "o"),
                  "--dry-run", "--tables", "III", "--methods", "eventgem"]) == 0
     assert capsys.readouterr().out.splitlines()[-1] == "3 runs"
+    # eventgem-se, the authors' later pipeline: an extra row, run only when named
+    assert main(["paper", "--data-root", str(paper_root), "--weights", str(w), "--out", str(tmp_path / "o"),
+                 "--dry-run", "--tables", "III", "--methods", "eventgem,eventgem-se"]) == 0
+    out = capsys.readouterr().out.splitlines()
+    se = [line for line in out if line.startswith("table III ") and " eventgem-se " in line]
+    assert out[-1] == "6 runs" and len(se) == 3 and all("ransac_hypotheses=100" in line for line in se)
     assert main(["paper", "--data-root", str(paper_root), "--weights", str(w), "--out", str(tmp_path / "o"),
                  "--dry-run", "--tables", "V"]) == 0
     out = capsys.readouterr().out.splitlines()

@@ -30,7 +30,8 @@ def add_arguments(p) -> None:
                                                                   f"packaged)")
     p.add_argument("--tables", default=None, help="comma-separated tables (default: I,II,III; the packaged protocol also has V, the "
                         "window sweep)")
-    p.add_argument("--methods", default=None, help="comma-separated methods (default: the protocol's 11)")
+    p.add_argument("--methods", default=None, help="comma-separated methods (default: the protocol's 11; the protocol's extra rows, e.g. "
+                        "eventgem-se, the authors' later pipeline, only when named)")
     p.add_argument("--cache", default=None, metavar="DIR", help="feature cache (default: evaluate's)")
     p.add_argument("--dry-run", action="store_true", help="list every run and its settings, check every data file "
                                                           "and weights folder, compute nothing")

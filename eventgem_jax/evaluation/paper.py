@@ -3,7 +3,9 @@ numbers beside ours.
 
 A protocol (TOML; the packaged ``paper_data/protocol.toml``, or a user's own) states each
 table's dataset, reference, queries and tolerance, the settings every run shares
-(``[defaults]``) and each method's settings (``[methods.NAME]``), all as keywords of
+(``[defaults]``) and each method's settings (``[methods.NAME]``; ``[extra_methods.NAME]``: rows
+beyond the paper's, run only when ``--methods`` names them, such as ``eventgem-se``, the
+authors' later pipeline), all as keywords of
 ``eventgem evaluate`` (:func:`eventgem_jax.evaluation.methods.make_config`). One *run* is one
 (table, query, method): Tables I-III hold 11 methods x 8 queries = 88. They are evaluated one
 (table, query) at a time, every method of it in one ``evaluate`` (so ``NAME`` and ``NAME+rerank``
@@ -84,6 +86,11 @@ def load_protocol(path=None) -> dict:
     tables, methods = proto.get("tables") or {}, proto.get("methods") or {}
     if not tables or not methods:
         raise EventGemError(f"--protocol {path}: needs [tables.NAME] and [methods.NAME] sections")
+    extra = proto.setdefault("extra_methods", {})
+    both = sorted(set(methods) & set(extra))
+    if both:
+        raise EventGemError(f"--protocol {path}: {', '.join(both)} in both [methods] and [extra_methods]")
+    methods = {**methods, **extra}
     for name, t in tables.items():
         missing = {"dataset", "reference", "queries"} - set(t)
         unknown = set(t) - _TABLE_KEYS
@@ -109,9 +116,10 @@ def load_protocol(path=None) -> dict:
 def plan(proto: dict, tables=None, methods=None) -> list[Run]:
     """The protocol's runs for ``tables`` (default: every table) and ``methods`` (default: every
     method of the protocol), in the protocol's order."""
-    all_tables, all_methods = proto["tables"], proto["methods"]
+    all_tables = proto["tables"]
+    all_methods = {**proto["methods"], **proto.get("extra_methods", {})}
     tables = [t for t in all_tables if t in TABLES] if not tables else list(tables)
-    methods = list(all_methods) if not methods else list(methods)
+    methods = list(proto["methods"]) if not methods else list(methods)  # extra rows only when named
     for t in tables:
         if t not in all_tables:
             raise EventGemError(f"--tables: no table {t!r} in the protocol (it has {', '.join(all_tables)})")

@@ -28,7 +28,6 @@ here; ``experiments/benchmarks/accelerator_check.py`` measures it on a GPU.
 from __future__ import annotations
 
 import argparse
-import importlib.util
 import json
 import pathlib
 import subprocess
@@ -39,7 +38,6 @@ import time
 import jax
 import jax.numpy as jnp
 import numpy as np
-import torch
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
@@ -104,17 +102,7 @@ def golden_weights(tmp: pathlib.Path) -> dict:
 
 def _apgem_weights(tmp):
     """The AP-GeM golden checkpoint as tests/test_apgem.py builds it (materialize.py + the PCA)."""
-    spec = json.loads((GOLDEN / "apgem" / "spec.json").read_text())
-    m = importlib.util.spec_from_file_location("materialize", GOLDEN / "materialize.py")
-    mat = importlib.util.module_from_spec(m)
-    m.loader.exec_module(mat)
-    ckpt = mat.build_checkpoint(spec)
-    pca_sd = mat.build_state_dict({"seed": spec["pca"]["seed"], "tensors": spec["pca"]["tensors"]})
-    fields = {k: v.numpy().astype(np.float64) for k, v in pca_sd.items()}
-    fields.update(n_components_=2048, n_features_in_=2048)
-    ckpt["pca"] = {"Landmarks_clean": TA._make_pca("sklearn.decomposition._pca", fields)}
-    src = tmp / "Resnet-101-AP-GeM.pt"
-    TA._save(torch, ckpt, src)
+    src = TA.build_golden_checkpoint(GOLDEN, tmp / "Resnet-101-AP-GeM.pt")
     root = tmp / "apgem-root"
     assert convert(["apgem", str(src), str(root / "apgem"), "--whiten", "Landmarks_clean"]) == 0
     return root / "apgem"

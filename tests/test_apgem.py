@@ -15,6 +15,7 @@ import importlib.machinery
 import importlib.util
 import json
 import os
+import pathlib
 import sys
 import types
 
@@ -85,12 +86,14 @@ def golden():
         return {k: d[k] for k in d.files}
 
 
-@pytest.fixture(scope="module")
-def golden_pt(tmp_path_factory):
-    """The fixture checkpoint as its README builds it: materialize.py + the PCA on top."""
-    torch = pytest.importorskip("torch")
-    spec = json.loads(shared_path("golden", "apgem", "spec.json").read_text())
-    m = importlib.util.spec_from_file_location("materialize", shared_path("golden", "materialize.py"))
+def build_golden_checkpoint(golden_dir, out):
+    """Writes the AP-GeM fixture checkpoint as its README builds it (``golden_dir``'s
+    materialize.py + the PCA on top) to ``out``; also used by experiments/precision_report.py."""
+    import torch
+
+    golden_dir = pathlib.Path(golden_dir)
+    spec = json.loads((golden_dir / "apgem" / "spec.json").read_text())
+    m = importlib.util.spec_from_file_location("materialize", golden_dir / "materialize.py")
     mat = importlib.util.module_from_spec(m)
     m.loader.exec_module(mat)
     ckpt = mat.build_checkpoint(spec)
@@ -98,9 +101,15 @@ def golden_pt(tmp_path_factory):
     fields = {k: v.numpy().astype(np.float64) for k, v in pca_sd.items()}
     fields.update(n_components_=2048, n_features_in_=2048)
     ckpt["pca"] = {"Landmarks_clean": _make_pca("sklearn.decomposition._pca", fields)}
-    out = tmp_path_factory.mktemp("apgem") / "Resnet-101-AP-GeM.pt"
     _save(torch, ckpt, out)
     return out
+
+
+@pytest.fixture(scope="module")
+def golden_pt(tmp_path_factory):
+    """The fixture checkpoint as its README builds it: materialize.py + the PCA on top."""
+    pytest.importorskip("torch")
+    return build_golden_checkpoint(shared_path("golden"), tmp_path_factory.mktemp("apgem") / "Resnet-101-AP-GeM.pt")
 
 
 @pytest.fixture(scope="module")

@@ -223,8 +223,9 @@ def model_params(model) -> dict:
 # --------------------------------------------------------------------------- model declarations
 #
 # Each model module declares one ModelSpec: its tag, its config (a ModelConfig), its random init
-# (the module class), a small test config and its converter command. Everything a weights folder
-# needs (abstract model, parameter shapes, loading, saving, random init) is derived here, once.
+# (the module class), a small test config, its converter command and its bfloat16 policy.
+# Everything a weights folder needs (abstract model, parameter shapes, loading, saving, random
+# init) is derived here, once.
 
 
 def _to_json(v):
@@ -284,6 +285,10 @@ class ModelSpec:
       small: a small config for tests and demos (where the default is small already, it).
       label: the network's name in messages.
       convert: the command that writes such a folder, named when a folder holds another model.
+      bfloat16: what ``--precision bfloat16`` does to it, one of
+        :data:`eventgem_jax.precision.POLICIES` (``"cast"``: computes in bfloat16, parameters
+        float32; ``"float32"``: no ``--precision`` network). Required: constructing the spec
+        declares it to :mod:`eventgem_jax.precision`, the one list of networks it has.
       host: arrays kept beside the tree (:class:`HostArrays`), or None.
     """
 
@@ -293,7 +298,11 @@ class ModelSpec:
     small: ModelConfig
     label: str
     convert: str
+    bfloat16: str
     host: HostArrays | None = None
+
+    def __post_init__(self):
+        precision.declare(self.name, self.bfloat16)
 
     def _cfg(self, cfg):
         return self.config() if cfg is None else cfg

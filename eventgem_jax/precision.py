@@ -20,8 +20,12 @@ follows from them stays float32 because the float32 parameters promote it back:
 * :class:`Float32Only` modules (NetVLAD's pooling) are skipped with everything inside them.
 * Matching, RANSAC, SSIM, retrieval: outside the models, on the float32 outputs.
 
-A network whose bfloat16 outputs missed their target in ``experiments/results/precision.md``
-is listed in :data:`KEPT_FLOAT32` and stays float32 under ``bfloat16`` (the record says so).
+Which networks ``bfloat16`` concerns is declared by each network, nowhere else: every model
+module's :class:`~eventgem_jax.checkpoint.ModelSpec` names its ``bfloat16`` policy (one of
+:data:`POLICIES`), and constructing the spec declares it here (:func:`declare`). A network that
+declared none is an error, never silently float32. A network whose bfloat16 outputs missed their
+target in ``experiments/results/precision.md`` is listed in :data:`KEPT_FLOAT32` and stays float32
+under ``bfloat16`` (the record says so).
 
 Matmuls outside a bfloat16 cast run at full float32 on every backend: the backend policy
 (:mod:`eventgem_jax.backend`) pins JAX's default matmul precision.
@@ -40,10 +44,42 @@ from eventgem_jax.errors import EventGemError
 NAMES = ("float32", "bfloat16")
 DEFAULT = "float32"
 
-# The networks (the model tags, ModelSpec.name) and what --precision bfloat16
-# does to each. A network listed in KEPT_FLOAT32 missed its measured target: it stays float32.
-NETWORKS = ("ecdpt", "superevent", "depthanyevent", "e2vid", "apgem", "eventvlad-denoiser", "eventvlad-netvlad")
+# What --precision bfloat16 does to a network (ModelSpec.bfloat16): "cast", its matmuls and
+# convolutions compute in bfloat16 (Precision.apply); "float32", it is no --precision network
+# (LENS: its record and caches are shared by both precisions) and always computes in float32.
+CAST, KEEP = "cast", "float32"
+POLICIES = (CAST, KEEP)
+# A network listed in KEPT_FLOAT32 missed its measured target: it stays float32.
 KEPT_FLOAT32: dict[str, str] = {}
+# {model tag: policy}, filled by declare() as each model module's ModelSpec is constructed.
+_DECLARED: dict[str, str] = {}
+
+
+
+def declare(network: str, policy) -> None:
+    """Records ``network``'s (a model tag's) bfloat16 policy; :class:`~eventgem_jax.checkpoint.ModelSpec`
+    calls it for every spec, so a network is declared by its own module. Refuses a policy not in
+    :data:`POLICIES` (a spec without one included) and a tag declared twice with two policies."""
+    if policy not in POLICIES:
+        raise EventGemError(f"model {network!r}: bfloat16 policy {policy!r} is not one of {', '.join(POLICIES)} "
+                            "(every ModelSpec declares one)")
+    if _DECLARED.get(network, policy) != policy:
+        raise EventGemError(f"model {network!r}: declared twice, with bfloat16 policies "
+                            f"{_DECLARED[network]!r} and {policy!r}")
+    _DECLARED[network] = policy
+
+
+def networks() -> tuple[str, ...]:
+    """The tags of the declared networks that ``--precision`` concerns (policy ``cast``), sorted."""
+    return tuple(sorted(n for n, p in _DECLARED.items() if p == CAST))
+
+
+def _policy(network: str) -> str:
+    if network not in _DECLARED:
+        raise EventGemError(f"model {network!r} declares no bfloat16 policy (its ModelSpec names one of "
+                            f"{', '.join(POLICIES)})")
+    return _DECLARED[network]
+
 
 _CAST = (nnx.Linear, nnx.Conv, nnx.ConvTranspose, nnx.Einsum)
 
@@ -87,17 +123,21 @@ class Precision:
         return jnp.bfloat16 if self.name == "bfloat16" else jnp.float32
 
     def network_dtype(self, network: str | None):
-        """The compute dtype of ``network`` (a model tag; None: any network) under this precision."""
-        if self.name == "float32" or network in dict(self.kept_float32) or (network is not None
-                                                                            and network not in NETWORKS):
+        """The compute dtype of ``network`` (a declared model tag; None: any network) under this
+        precision: float32 for a network whose policy is ``float32`` or that is kept float32."""
+        if network is not None and (_policy(network) == KEEP or network in dict(self.kept_float32)):
+            return jnp.float32
+        if self.name == "float32":
             return jnp.float32
         return self.dtype
 
     def record(self) -> dict:
-        """What results, caches, banks and artefacts record: the name and each network's dtype."""
+        """What results, caches, banks and artefacts record: the name and each network's dtype
+        (every declared ``cast`` network: :mod:`eventgem_jax.provenance`, which every writer of
+        a record imports, imports the model registry, so all are declared)."""
         kept = dict(self.kept_float32)
         return {"name": self.name,
-                "networks": {n: jnp.dtype(self.network_dtype(n)).name for n in NETWORKS},
+                "networks": {n: jnp.dtype(self.network_dtype(n)).name for n in networks()},
                 "kept_float32": kept if self.name != "float32" else {}}
 
     def apply(self, model, network: str | None = None):
@@ -147,5 +187,5 @@ def use(precision):
         _forced.pop()
 
 
-__all__ = ["DEFAULT", "FLOAT32", "KEPT_FLOAT32", "NAMES", "NETWORKS", "CastAtUse", "Float32Only", "Precision",
-           "at_use", "current", "full", "named", "use"]
+__all__ = ["CAST", "DEFAULT", "FLOAT32", "KEEP", "KEPT_FLOAT32", "NAMES", "POLICIES", "CastAtUse", "Float32Only",
+           "Precision", "at_use", "current", "declare", "full", "named", "networks", "use"]

@@ -22,6 +22,7 @@ import numpy as np
 
 from eventgem_jax import __version__, precision
 from eventgem_jax.errors import EventGemError
+from eventgem_jax.models import registry  # noqa: F401 - every network declares its precision policy (records list all)
 
 # The package root: this module sits at its top.
 PACKAGE_DIR = pathlib.Path(__file__).resolve().parent

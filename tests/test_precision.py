@@ -18,6 +18,7 @@ from flax import nnx
 
 import eventgem_jax  # noqa: F401 - the import pins the matmul precision (backend.py)
 from eventgem_jax import backend, precision
+from eventgem_jax.checkpoint import ModelSpec
 from eventgem_jax.cli import COMMANDS, build_parser, main
 from eventgem_jax.deploy.artefact import Artefact, check_jax
 from eventgem_jax.deploy.bank import Bank, check_compatible
@@ -28,7 +29,7 @@ from eventgem_jax.models.e2vid import E2VID, E2VIDConfig
 from eventgem_jax.models.ecdpt import EcdptConfig, EcdptGeM
 from eventgem_jax.models.eventvlad import EventVLADNet, VladConfig
 from eventgem_jax.models.eventvlad_denoiser import DenoiserConfig, EventDenoiser
-from eventgem_jax.models.registry import write_random_weights
+from eventgem_jax.models.registry import SPECS, write_random_weights
 from eventgem_jax.pipeline.feature_cache import StageCache
 from eventgem_jax.provenance import cache_record
 
@@ -236,6 +237,30 @@ def test_kept_float32_network(monkeypatch):
     rec = p.record()
     assert rec["networks"]["ecdpt"] == "float32" and rec["networks"]["superevent"] == "bfloat16"
     assert rec["kept_float32"] == {"ecdpt": "missed its target"}
+
+
+def test_every_model_spec_declares_its_bfloat16_policy():
+    """The networks ``--precision`` concerns come from the specs alone: the seven networks the
+    records listed before (a hand-kept list then), LENS declared float32 and left out of the record."""
+    seven = ("apgem", "depthanyevent", "e2vid", "ecdpt", "eventvlad-denoiser", "eventvlad-netvlad", "superevent")
+    assert {n: s.bfloat16 for n, s in SPECS.items()} == {**dict.fromkeys(seven, "cast"), "lens": "float32"}
+    assert precision.networks() == seven and tuple(sorted(BF16.record()["networks"])) == seven
+    assert BF16.network_dtype("lens") == jnp.float32 and BF16.network_dtype("e2vid") == jnp.bfloat16
+
+
+def test_a_spec_without_a_bfloat16_policy_is_an_error():
+    kw = dict(name="no-policy", config=EcdptConfig, build=EcdptGeM, small=EcdptConfig(depth=2), label="X", convert="x")
+    with pytest.raises(TypeError, match="bfloat16"):
+        ModelSpec(**kw)
+    with pytest.raises(EventGemError, match="model 'no-policy': bfloat16 policy None is not one of cast, float32"):
+        ModelSpec(**kw, bfloat16=None)
+    with pytest.raises(EventGemError, match="declared twice"):
+        ModelSpec(**{**kw, "name": "ecdpt"}, bfloat16="float32")
+    model = ecdpt.SPEC.abstract(EcdptConfig(depth=2))
+    for p in (BF16, precision.FLOAT32):  # an undeclared tag is refused, never taken as float32
+        with pytest.raises(EventGemError, match="model 'no-policy' declares no bfloat16 policy"):
+            p.apply(model, "no-policy")
+    assert "no-policy" not in precision.networks()
 
 
 def test_unknown_precision_is_one_line():

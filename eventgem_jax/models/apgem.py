@@ -191,6 +191,6 @@ def _random_whitening(cfg: APGeMConfig, rng: np.random.Generator) -> dict:
 
 SPEC = ModelSpec(name=MODEL_NAME, config=APGeMConfig, build=APGeM, label="AP-GeM",
                  small=APGeMConfig(layers=(1, 1, 1, 1), out_dim=16),
-                 convert="python -m weights_convert apgem SRC DIR",
+                 convert="python -m weights_convert apgem SRC DIR", bfloat16="cast",
                  host=HostArrays(WHITEN_FILE, _whitening_shapes, _attach_whitening, _random_whitening))
 load = SPEC.load  # (model carrying its whitening, meta) from ``python -m weights_convert apgem`` output

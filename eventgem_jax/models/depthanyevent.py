@@ -405,5 +405,5 @@ def scan_windows(model: DepthAnyEvent, frames: jax.Array, state: State) -> tuple
 
 # ``small``: the default (no DINOv2 smaller than ViT-S exists); a test shrinks the input size instead.
 SPEC = ModelSpec(name=MODEL_NAME, config=DepthAnyEventConfig, build=DepthAnyEvent, small=DepthAnyEventConfig(),
-                 label="Depth AnyEvent", convert="python -m weights_convert depthanyevent SRC DIR")
+                 label="Depth AnyEvent", convert="python -m weights_convert depthanyevent SRC DIR", bfloat16="cast")
 load = SPEC.load  # (model, meta) from a folder written by ``python -m weights_convert depthanyevent``

@@ -243,5 +243,5 @@ def init_state(cfg: E2VIDConfig, batch: int, hw: tuple[int, int]):
 
 SPEC = ModelSpec(name=MODEL_NAME, config=E2VIDConfig, build=E2VID, label="E2VID",
                  small=E2VIDConfig(base_num_channels=4, num_encoders=2, num_residual_blocks=1),
-                 convert="python -m weights_convert e2vid SRC DIR")
+                 convert="python -m weights_convert e2vid SRC DIR", bfloat16="cast")
 load = SPEC.load  # (model, meta) from a folder written by ``python -m weights_convert e2vid``

@@ -203,7 +203,7 @@ class EcdptGeM(nnx.Module):
 
 
 SPEC = ModelSpec(name=MODEL_NAME, config=EcdptConfig, build=EcdptGeM, small=EcdptConfig(depth=2), label="ECDPT",
-                 convert="python -m weights_convert ecdpt SRC DIR")
+                 convert="python -m weights_convert ecdpt SRC DIR", bfloat16="cast")
 load = SPEC.load  # (model, meta) from a folder written by ``python -m weights_convert ecdpt`` (no torch needed)
 
 

@@ -156,5 +156,5 @@ class EventVLADNet(nnx.Module):
 
 SPEC = ModelSpec(name=MODEL_NAME, config=VladConfig, build=EventVLADNet, label="EventVLAD VGG16 + NetVLAD",
                  small=VladConfig(num_clusters=8, dim=32, vgg_widths=(4, 8, 8, 16, 16), fc_width=32),
-                 convert="python -m weights_convert eventvlad-netvlad SRC DIR")
+                 convert="python -m weights_convert eventvlad-netvlad SRC DIR", bfloat16="cast")
 load = SPEC.load  # (model, meta) from a folder written by ``python -m weights_convert eventvlad-netvlad``

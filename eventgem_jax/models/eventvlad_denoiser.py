@@ -279,5 +279,5 @@ class EventDenoiser(nnx.Module):
 
 SPEC = ModelSpec(name=MODEL_NAME, config=DenoiserConfig, build=EventDenoiser, label="EventVLAD denoiser",
                  small=DenoiserConfig(base_channels=4, dncnn_filters=8),
-                 convert="python -m weights_convert eventvlad-denoiser SRC DIR")
+                 convert="python -m weights_convert eventvlad-denoiser SRC DIR", bfloat16="cast")
 load = SPEC.load  # (model, meta) from a folder written by ``python -m weights_convert eventvlad-denoiser``

@@ -121,7 +121,7 @@ class Lens(nnx.Module):
 
 SPEC = ModelSpec(name=MODEL_NAME, config=LensConfig, build=Lens, label="LENS",
                  small=LensConfig(n_input=16, n_feature=32, n_places=8, timebin=20),
-                 convert="python -m weights_convert lens SRC DIR' or 'eventgem train-lens")
+                 convert="python -m weights_convert lens SRC DIR' or 'eventgem train-lens", bfloat16="float32")
 load = SPEC.load  # (model, meta) from ``python -m weights_convert lens`` or ``eventgem train-lens`` output
 
 

@@ -392,7 +392,7 @@ class SuperEvent(nnx.Module):
 
 
 SPEC = ModelSpec(name=MODEL_NAME, config=SuperEventConfig, build=SuperEvent, small=SuperEventConfig(),  # 1.5M already
-                 label="SuperEvent", convert="python -m weights_convert superevent SRC DIR")
+                 label="SuperEvent", convert="python -m weights_convert superevent SRC DIR", bfloat16="cast")
 load = SPEC.load  # (model, meta) from a folder written by ``python -m weights_convert superevent``
 
 

@@ -38,7 +38,8 @@ import jax.numpy as jnp
 import numpy as np
 from scipy.stats import spearmanr
 
-from eventgem_jax.rerank.fusion import fuse_inliers, keypoint_inliers
+from eventgem_jax.rerank.fusion import fuse_inliers
+from eventgem_jax.rerank.pairs import keypoint_inliers
 
 SHARED = os.environ.get("EVENTGEM_SHARED", os.path.join(os.path.dirname(__file__), "..", "..", "shared"))
 CAP = 160

@@ -375,7 +375,7 @@ def test_export_refuses_bad_settings(weights, tmp_path, capsys):
 def test_eventgem_artefact_matches_pipeline_rerank(tmp_path, weights_all, traverse):
     from eventgem_jax.frames.windows import pad_window
     from eventgem_jax.pipeline.runners import RankConfig, eventgem_rank
-    from eventgem_jax.rerank.fusion import KeypointSet
+    from eventgem_jax.rerank.pairs import KeypointSet
 
     root = weights_all
     arrays, man = build_bank(lambda: open_events(traverse / "a.npz"), root, method="eventgem",
@@ -408,7 +408,7 @@ def test_eventgem_d_artefact_matches_live_and_offline_pipeline(tmp_path, weights
     the live (--weights) chain agree, the localiser threading the depth state; and each window's
     ranking equals the offline pipeline's (eventgem_rank on depth_maps of the same windows)."""
     from eventgem_jax.pipeline.runners import RankConfig, Timed, depth_maps, eventgem_rank
-    from eventgem_jax.rerank.fusion import KeypointSet
+    from eventgem_jax.rerank.pairs import KeypointSet
 
     src = lambda: open_events(traverse / "a.npz")
     arrays, man = build_bank(src, weights_all, method="eventgem-d", window_kw={"window_us": 50_000}, batch_size=4)

@@ -37,6 +37,7 @@ from eventgem_jax.deploy.bank import Bank, bank_inputs
 from eventgem_jax.models.gem import l2_normalize
 from eventgem_jax.rerank import fusion as RR
 from eventgem_jax.rerank.matching import mutual_nn_matches
+from eventgem_jax.rerank.pairs import KeypointSet
 from eventgem_jax.rerank.whitening import (
     Whitening,
     WhiteningWarning,
@@ -176,8 +177,8 @@ def test_distance_and_shortlist(golden, case):
 
 def _pair_sets(golden):
     qd, rd = golden["query_desc"], golden["pair_ref_desc"]
-    kq = RR.KeypointSet(golden["query_kpts_xy"], qd, np.arange(160)[None] < golden["query_counts"][:, None])
-    kr = RR.KeypointSet(golden["pair_ref_kpts_xy"], rd, np.arange(160)[None] < golden["pair_ref_counts"][:, None])
+    kq = KeypointSet(golden["query_kpts_xy"], qd, np.arange(160)[None] < golden["query_counts"][:, None])
+    kr = KeypointSet(golden["pair_ref_kpts_xy"], rd, np.arange(160)[None] < golden["pair_ref_counts"][:, None])
     return kq, kr
 
 

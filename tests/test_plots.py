@@ -16,7 +16,7 @@ from eventgem_jax.frames import representations as R
 from eventgem_jax.frames.build import KEYPOINT_SPEC, RepresentationSpec, build_frames, frames_at
 from eventgem_jax.metrics import precision_recall
 from eventgem_jax.pipeline.runners import RankConfig, eventgem_rank, keypoint_pair
-from eventgem_jax.rerank.fusion import KeypointMatches, KeypointSet
+from eventgem_jax.rerank.pairs import KeypointMatches, KeypointSet
 
 
 def check_png(path, min_hw=(150, 200)):

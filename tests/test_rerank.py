@@ -20,13 +20,11 @@ from eventgem_jax.frames.resize import area_resize
 from eventgem_jax.rerank.fusion import (
     DepthRerankConfig,
     KeypointRerankConfig,
-    KeypointSet,
     depth_ssim,
     depth_ssim_thumb,
     depth_thumbnails,
     fuse_depth,
     fuse_inliers,
-    keypoint_inliers,
     masked_percentile,
     rerank_depth,
     rerank_depth_thumbs,
@@ -34,6 +32,7 @@ from eventgem_jax.rerank.fusion import (
     shortlist,
     ssim_map,
 )
+from eventgem_jax.rerank.pairs import KeypointSet, keypoint_inliers
 
 EXP = pathlib.Path(__file__).resolve().parents[1] / "experiments" / "rerank_agreement.py"
 

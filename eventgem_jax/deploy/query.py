@@ -61,6 +61,7 @@ from eventgem_jax.models import depthanyevent, ecdpt, superevent
 from eventgem_jax.pipeline import runners as PL
 from eventgem_jax.pipeline.runners import RankConfig
 from eventgem_jax.rerank import fusion as RR
+from eventgem_jax.rerank.pairs import KeypointSet
 from eventgem_jax.rerank.whitening import apply_whitening
 from eventgem_jax.stages import depth as DE
 from eventgem_jax.stages import keypoints as KP
@@ -328,8 +329,8 @@ def _rank_stage(rank, top_k: int, *, needs_kp: bool, needs_depth: bool):
         i2, d2 = idx[None], (1.0 - scores)[None]
         if needs_kp:
             qk, qd, qv, bk, bd, bv = rest[:6]
-            i2, d2 = RR.rerank_keypoints(rank.batch_key(0), i2, d2, RR.KeypointSet(qk[None], qd[None], qv[None]),
-                                         RR.KeypointSet(bk, bd, bv), config=rcfg)
+            i2, d2 = RR.rerank_keypoints(rank.batch_key(0), i2, d2, KeypointSet(qk[None], qd[None], qv[None]),
+                                         KeypointSet(bk, bd, bv), config=rcfg)
         if needs_depth:
             dq, thumbs = rest[-2:]
             i2, d2 = RR.rerank_depth_thumbs(i2, d2, RR.depth_thumbnails(dq[None], config=dcfg), thumbs, config=dcfg)

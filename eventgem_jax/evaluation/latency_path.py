@@ -19,7 +19,7 @@ from eventgem_jax.frames.build import KEYPOINT_SPEC
 from eventgem_jax.frames.windows import pad_window
 from eventgem_jax.models import superevent
 from eventgem_jax.rerank import fusion as RR
-from eventgem_jax.rerank.fusion import KeypointSet
+from eventgem_jax.rerank.pairs import KeypointSet
 from eventgem_jax.stages.keypoints import KeypointExtractor
 from eventgem_jax.stages.superevent_global import SuperEventGlobal
 

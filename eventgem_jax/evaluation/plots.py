@@ -229,7 +229,7 @@ def plot_keypoint_matches(path, examples: list[dict], title: str) -> None:
     images the keypoints were found on, whose pixel (0, 0) is sensor pixel ``offset``
     (top, left); ``kp_q`` (nq, 2) / ``kp_r`` (nr, 2) keypoints in sensor (x, y) and
     ``valid_q`` / ``valid_r``; ``matches`` the pair's
-    :class:`~eventgem_jax.rerank.fusion.KeypointMatches`, or None when the pair was not scored.
+    :class:`~eventgem_jax.rerank.pairs.KeypointMatches`, or None when the pair was not scored.
     Ratio-test matches are lines, green if a RANSAC inlier of the best homography, red if not.
     """
     plt = _pyplot()
@@ -335,7 +335,7 @@ def write_example_figures(out_dir, gt, methods: dict, sources: dict, *, progress
       gt: (R, Q) bool ground truth.
       methods: ``{name: (similarity (R, Q) after all re-ranks, examples)}``; ``examples`` may
         hold ``keypoints``: {``sim`` (the similarity the keypoint re-rank started from),
-        ``kp_ref``, ``kp_qry`` (:class:`~eventgem_jax.rerank.fusion.KeypointSet`), ``config``
+        ``kp_ref``, ``kp_qry`` (:class:`~eventgem_jax.rerank.pairs.KeypointSet`), ``config``
         (:class:`~eventgem_jax.pipeline.runners.RankConfig`)} and ``depth``: {``depth_ref``,
         ``depth_qry`` (n, H, W) metres}.
       sources: ``{"reference" | "query": (event source factory, window keywords)}``, the

@@ -55,7 +55,7 @@ from eventgem_jax.models import depthanyevent, ecdpt, eventvlad, eventvlad_denoi
 from eventgem_jax.models.gem import apply_gem
 from eventgem_jax.pipeline.streaming import run_stage, state_from_leaves
 from eventgem_jax.rerank import fusion as RR
-from eventgem_jax.rerank.fusion import KeypointSet, keypoint_matches
+from eventgem_jax.rerank.pairs import KeypointMatches, KeypointSet, keypoint_matches
 from eventgem_jax.stages.depth import DepthPredictor, network_size
 from eventgem_jax.stages.eventvlad import EventVLAD
 from eventgem_jax.stages.retrieval import DescriptorExtractor
@@ -228,7 +228,7 @@ def superevent_sets(source_factory, weights_dir, *, height: int, width: int, win
                     batch_size: int = 16, mesh=None, cache=None, progress: str | None = None, spec=KEYPOINT_SPEC,
                     k: int | None = None) -> dict:
     """One SuperEvent forward per window and both of its outputs: ``keypoints`` (a
-    :class:`~eventgem_jax.rerank.fusion.KeypointSet` of (n, k, ...) arrays), ``gem`` (n, 128)
+    :class:`~eventgem_jax.rerank.pairs.KeypointSet` of (n, k, ...) arrays), ``gem`` (n, 128)
     float32 (GeM p = 5, clamp 1e-6, over the FPN map both heads read: EventGeM HEAD 0611d85's
     global descriptor before whitening, :mod:`eventgem_jax.stages.superevent_global`) and
     ``t_start_us`` (n,). The ``keypoints`` stage of the feature cache stores both, so
@@ -255,7 +255,7 @@ def superevent_sets(source_factory, weights_dir, *, height: int, width: int, win
 
 
 def keypoint_sets(source_factory, weights_dir, **kw):
-    """(:class:`~eventgem_jax.rerank.fusion.KeypointSet` of (n, k, ...) arrays, t_start_us (n,)):
+    """(:class:`~eventgem_jax.rerank.pairs.KeypointSet` of (n, k, ...) arrays, t_start_us (n,)):
     :func:`superevent_sets`' keypoints (same arguments)."""
     out = superevent_sets(source_factory, weights_dir, **kw)
     return out["keypoints"], out["t_start_us"]
@@ -371,14 +371,14 @@ def eventgem_rank(sim: np.ndarray, kp_ref=None, kp_qry=None, depth_ref=None, dep
         t0 = time.perf_counter()
         # On the device once: converting the whole reference set per query batch costs
         # seconds at Brisbane size (13k x 160 x 256 float32 = 2 GiB).
-        kp_ref = RR.KeypointSet(*(jax.device_put(a) for a in kp_ref))
+        kp_ref = KeypointSet(*(jax.device_put(a) for a in kp_ref))
         jax.block_until_ready(kp_ref)
         local.add("rerank", time.perf_counter() - t0, (0, n_q))
         new_i, new_d = [idx[:0]], [d[:0]]
         for s in range(lo, hi, config.query_batch):
             t0 = time.perf_counter()
             e = min(s + config.query_batch, n_q)
-            q = RR.KeypointSet(*(a[s:e] for a in kp_qry))
+            q = KeypointSet(*(a[s:e] for a in kp_qry))
             i2, d2 = RR.rerank_keypoints(config.batch_key(s), idx[s:e], d[s:e], q, kp_ref, config=cfg)
             new_i.append(np.asarray(i2))
             new_d.append(np.asarray(d2))
@@ -431,12 +431,12 @@ def keypoint_pair(sim: np.ndarray, kp_ref, kp_qry, query: int, ref: int, *, conf
 
     Args:
       sim: the (R, Q) similarity passed to :func:`eventgem_rank`.
-      kp_ref, kp_qry: the :class:`~eventgem_jax.rerank.fusion.KeypointSet` of references / queries.
+      kp_ref, kp_qry: the :class:`~eventgem_jax.rerank.pairs.KeypointSet` of references / queries.
       query, ref: the pair.
       config: the :class:`RankConfig` of that call.
 
     Returns:
-      :class:`~eventgem_jax.rerank.fusion.KeypointMatches` (numpy arrays), or None when ``ref`` is
+      :class:`~eventgem_jax.rerank.pairs.KeypointMatches` (numpy arrays), or None when ``ref`` is
       not in the query's top-k shortlist (the re-rank never scored the pair).
     """
 
@@ -457,4 +457,4 @@ def keypoint_pair(sim: np.ndarray, kp_ref, kp_qry, query: int, ref: int, *, conf
                         ratio=c.ratio, threshold=c.threshold, num_hypotheses=c.num_hypotheses,
                         refine_iters=c.refine_iters, mutual=c.mutual, min_keypoints=c.min_keypoints,
                         min_matches=c.min_matches, match_filter=c.match_filter)
-    return RR.KeypointMatches(*(np.asarray(a) for a in out))
+    return KeypointMatches(*(np.asarray(a) for a in out))

@@ -48,7 +48,7 @@ from eventgem_jax.models import depthanyevent, ecdpt, superevent
 from eventgem_jax.models.depthanyevent import DepthAnyEventConfig
 from eventgem_jax.models.registry import write_random_weights
 from eventgem_jax.pipeline.runners import RankConfig, eventgem_rank
-from eventgem_jax.rerank.fusion import KeypointSet
+from eventgem_jax.rerank.pairs import KeypointSet
 from eventgem_jax.stages.depth import DepthPredictor
 from eventgem_jax.stages.keypoints import KeypointExtractor
 from eventgem_jax.stages.retrieval import DescriptorExtractor

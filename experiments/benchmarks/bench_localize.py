@@ -43,7 +43,7 @@ def _pipeline(method, src, wdir, kw, bank, k):
         global_descriptors,
         keypoint_sets,
     )
-    from eventgem_jax.rerank.fusion import KeypointSet
+    from eventgem_jax.rerank.pairs import KeypointSet
 
     timer = Timed()
     q, _ = global_descriptors(src, f"{wdir}/ecdpt", window_kw=kw, timer=timer, batch_size=1)

@@ -76,6 +76,7 @@ def phase_rank(args) -> dict:
 
     from eventgem_jax.pipeline.runners import RankConfig, Timed, eventgem_rank
     from eventgem_jax.rerank import fusion as RR
+    from eventgem_jax.rerank.pairs import KeypointSet
 
     R, Q, K, D = args.refs, args.queries, 160, 256
     rng = np.random.default_rng(1)
@@ -89,7 +90,7 @@ def phase_rank(args) -> dict:
         kp = rng.uniform(0, [240, 320], (n, K, 2)).astype(np.float32)
         de = rng.standard_normal((n, K, D), dtype=np.float32)
         de /= np.linalg.norm(de, axis=2, keepdims=True)
-        return RR.KeypointSet(keypoints=kp, descriptors=de, valid=np.ones((n, K), bool))
+        return KeypointSet(keypoints=kp, descriptors=de, valid=np.ones((n, K), bool))
 
     kr, kq = kset(R), kset(Q)
     t_synth = time.perf_counter() - t0
@@ -105,9 +106,9 @@ def phase_rank(args) -> dict:
     timer = Timed()
     cfg = RankConfig()
     # Compile outside the timing: one query batch.
-    eventgem_rank(sim[:, :cfg.query_batch], kr, RR.KeypointSet(*(a[:cfg.query_batch] for a in kq)), config=cfg)
+    eventgem_rank(sim[:, :cfg.query_batch], kr, KeypointSet(*(a[:cfg.query_batch] for a in kq)), config=cfg)
     t0 = time.perf_counter()
-    out = eventgem_rank(sim[:, :nq], kr, RR.KeypointSet(*(a[:nq] for a in kq)), config=cfg, timer=timer)
+    out = eventgem_rank(sim[:, :nq], kr, KeypointSet(*(a[:nq] for a in kq)), config=cfg, timer=timer)
     t_rank_call = time.perf_counter() - t0
     assert out["keypoints"].shape == (R, nq)
     t_rerank = timer.seconds["rerank"]

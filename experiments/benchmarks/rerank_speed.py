@@ -34,11 +34,11 @@ import numpy as np
 from eventgem_jax.rerank.fusion import (
     DepthRerankConfig,
     KeypointRerankConfig,
-    KeypointSet,
     depth_thumbnails,
     rerank_depth,
     rerank_keypoints,
 )
+from eventgem_jax.rerank.pairs import KeypointSet
 
 HERE = pathlib.Path(__file__).resolve().parent
 spec = importlib.util.spec_from_file_location("rerank_agreement", HERE.parent / "rerank_agreement.py")

@@ -145,7 +145,7 @@ def superevent_features(ctx: EvalContext, side: str, *, spec=KEYPOINT_SPEC, k: i
 
 
 def keypoint_features(ctx: EvalContext, side: str, *, spec=KEYPOINT_SPEC, k: int | None = None):
-    """SuperEvent keypoint sets of one side: :class:`~eventgem_jax.rerank.fusion.KeypointSet`, :class:`Timed`
+    """SuperEvent keypoint sets of one side: :class:`~eventgem_jax.rerank.pairs.KeypointSet`, :class:`Timed`
     (:func:`superevent_features`' keypoints, same ``spec`` / ``k``)."""
     out, timer = superevent_features(ctx, side, spec=spec, k=k)
     return out["keypoints"], timer

@@ -26,7 +26,7 @@ from eventgem_jax.evaluation.methods.network import (
 )
 from eventgem_jax.evaluation.methods.registry import Method
 from eventgem_jax.models.gem import l2_normalize
-from eventgem_jax.rerank.fusion import KeypointSet
+from eventgem_jax.rerank.pairs import KeypointSet
 from eventgem_jax.rerank.whitening import whiten
 
 NAME = "superevent-gem"

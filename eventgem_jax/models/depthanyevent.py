@@ -27,7 +27,7 @@ from eventgem_jax.checkpoint import ModelConfig, ModelSpec
 from eventgem_jax.errors import EventGemError
 from eventgem_jax.frames.resize import resize_bilinear
 from eventgem_jax.models.dinov2 import DINOv2Config, DinoVisionTransformer
-from eventgem_jax.models.layers import PointwiseConv
+from eventgem_jax.models.layers import ConvLSTM, PointwiseConv
 from eventgem_jax.precision import CastAtUse, at_use, full
 
 # encoder -> (DPT features, DPT out_channels, encoder taps), Depth-Anything-V2's model_configs.
@@ -209,26 +209,10 @@ class ConvLayer(nnx.Module):
         return jax.nn.relu(self.conv2d(x))
 
 
-class ConvLSTM(nnx.Module):
-    """Gates = conv3x3([x, h]) split (in, remember, out, cell); c = f c + i g; h = o tanh(c)."""
-
-    def __init__(self, hidden: int, *, rngs: nnx.Rngs):
-        self.hidden = hidden
-        self.Gates = _conv(2 * hidden, 4 * hidden, 3, pad=1, rngs=rngs)
-
-    def __call__(self, x, state):
-        h_prev, c_prev = state
-        gates = full(self.Gates(jnp.concatenate([x, h_prev], axis=-1)))  # the state update in float32
-        i, f, o, g = jnp.split(gates, 4, axis=-1)
-        c = jax.nn.sigmoid(f) * c_prev + jax.nn.sigmoid(i) * jnp.tanh(g)
-        h = jax.nn.sigmoid(o) * jnp.tanh(c)
-        return h, c
-
-
 class RecurrentConvLayer(nnx.Module):
     def __init__(self, f: int, *, rngs: nnx.Rngs):
         self.conv = ConvLayer(f, f, rngs=rngs)
-        self.recurrent_block = ConvLSTM(f, rngs=rngs)
+        self.recurrent_block = ConvLSTM(f, f, rngs=rngs)
 
     def __call__(self, x, state):
         h, c = self.recurrent_block(self.conv(x), state)

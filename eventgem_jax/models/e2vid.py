@@ -27,6 +27,7 @@ from flax import nnx
 
 from eventgem_jax.checkpoint import ModelConfig, ModelSpec
 from eventgem_jax.errors import EventGemError
+from eventgem_jax.models.layers import ConvLSTM
 from eventgem_jax.precision import CastAtUse, at_use, full
 
 __all__ = ["MODEL_NAME", "SPEC", "E2VID", "E2VIDConfig", "load"]
@@ -134,21 +135,6 @@ class TransposedConvLayer(nnx.Module):
         if self.norm_layer is not None:
             x = self.norm_layer(x)
         return jax.nn.relu(x)
-
-
-class ConvLSTM(nnx.Module):
-    """Gates = conv3x3(cat(x, h)); chunks [input, forget, output, cell]; c' = s(f) c + s(i) tanh(g), h' = s(o) tanh(c')."""
-
-    def __init__(self, cin, hidden, *, rngs):
-        self.Gates = _conv(cin + hidden, 4 * hidden, 3, 1, 1, bias=True, rngs=rngs)
-
-    def __call__(self, x, state):
-        h, c = state
-        g = full(self.Gates(jnp.concatenate([x, h], axis=-1)))  # the state update in float32
-        i, f, o, cell = jnp.split(g, 4, axis=-1)
-        c = jax.nn.sigmoid(f) * c + jax.nn.sigmoid(i) * jnp.tanh(cell)
-        h = jax.nn.sigmoid(o) * jnp.tanh(c)
-        return h, c
 
 
 class RecurrentConvLayer(nnx.Module):

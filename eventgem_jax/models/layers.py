@@ -1,4 +1,5 @@
-"""Layers the networks share: attention (ECDPT, DINOv2), GELU (those two and SuperEvent), 1x1 convs."""
+"""Layers the networks share: attention (ECDPT, DINOv2), GELU (those two and SuperEvent), 1x1 convs,
+the ConvLSTM cell (E2VID, RecDAv2)."""
 
 from __future__ import annotations
 
@@ -87,3 +88,27 @@ class PointwiseConv(nnx.Conv):
             return x @ k
         x, k, b = at_use(self.dtype, x, self.kernel[...][0, 0], self.bias[...])
         return x @ k + b
+
+
+class ConvLSTM(nnx.Module):
+    """The ConvLSTM cell of E2VID (rpg_e2vid ``model/submodules.py``) and of RecDAv2's recurrent head.
+
+    gates = ``Gates``(concat(x, h)), a 3x3 convolution (padding 1, with bias) from ``cin + hidden``
+    to ``4 * hidden`` channels, chunked [input, forget (remember), output, cell];
+    c' = sigmoid(f) c + sigmoid(i) tanh(g), h' = sigmoid(o) tanh(c'). The parameters are
+    ``Gates.kernel`` (3, 3, cin + hidden, 4 hidden) and ``Gates.bias``, the torch tree's
+    ``recurrent_block.Gates`` in both models. The state update runs in float32 whatever the
+    compute precision (:func:`eventgem_jax.precision.full`): errors there would accumulate
+    window after window.
+    """
+
+    def __init__(self, cin: int, hidden: int, *, rngs: nnx.Rngs):
+        self.Gates = nnx.Conv(cin + hidden, 4 * hidden, (3, 3), padding=((1, 1), (1, 1)), use_bias=True, rngs=rngs)
+
+    def __call__(self, x, state):
+        """``x`` (B, H, W, cin), ``state`` (h, c) each (B, H, W, hidden) -> (h', c')."""
+        h, c = state
+        gates = full(self.Gates(jnp.concatenate([x, h], axis=-1)))
+        i, f, o, g = jnp.split(gates, 4, axis=-1)
+        c = jax.nn.sigmoid(f) * c + jax.nn.sigmoid(i) * jnp.tanh(g)
+        return jax.nn.sigmoid(o) * jnp.tanh(c), c

@@ -191,14 +191,20 @@ def write_query_outputs(root, sub: str, query: str, data: dict, doc: dict, ref_w
     top, wrong = int(cfg.get("save_top", 10)), bool(cfg.get("save_wrong_only", False))
     outputs = {}
     for name, (sim, gt, keep) in data["scored"].items():
-        head, rows = prediction_table(sim, gt, evaluated=keep, top=top, times_s=times, files=_frame_names(win),
-                                      positions=data["positions"], wrong_only=wrong)
+        # A scored matrix larger than the window grid (e2vid-apgem's Event-LAB frames) has rows
+        # that are no windows: no window times or positions for them.
+        grid = times is None or sim.shape[1] <= len(times)
+        pos = data["positions"]
+        if pos is not None and (sim.shape[1] > len(pos["query"]) or sim.shape[0] > len(pos["reference"])):
+            pos = None
+        head, rows = prediction_table(sim, gt, evaluated=keep, top=top, times_s=times if grid else None,
+                                      files=_frame_names(win), positions=pos, wrong_only=wrong)
         f = f"{sub}/predictions_{name}.csv"
         write_predictions(root / f, head, rows)
         methods[name]["predictions"] = {"file": f, "rows": len(rows), "top": min(top, sim.shape[0]),
-                                        "wrong_only": wrong, "positions": data["positions"] is not None}
+                                        "wrong_only": wrong, "positions": pos is not None}
         outputs[f] = (f"{query}, {name}: per query window the top {top} references and similarities, correct@1/5/10"
-                      + (", positions and the top-1's distance in metres" if data["positions"] is not None else "")
+                      + (", positions and the top-1's distance in metres" if pos is not None else "")
                       + ("; only the evaluated windows whose top-1 is wrong" if wrong else ""))
     if not cfg.get("save_descriptors"):
         return outputs

@@ -10,10 +10,10 @@ the frames (a grayscale reconstruction replicated to RGB, as ``PIL.convert("RGB"
 with the checkpoint's float64 PCA whitening. Similarity: the descriptors' dot product
 (= IndexFlatL2's ranking on unit vectors).
 
-Which E2VID mode: the grayscale default, on the evaluation's window grid. The paper's row
-ran Event-LAB's colour passes on E2VID's own fixed-duration reader, whose windows drift away
-from the ground-truth grid; ``eventgem reconstruct --compat event-lab`` reproduces that run's
-frames (their AP-GeM descriptors: :func:`eventgem_jax.models.apgem.describe`).
+Which E2VID mode: the grayscale default, on the evaluation's window grid, or
+(:func:`e2vid_apgem_eventlab_descriptors`) what the paper's row ran: Event-LAB's colour passes
+on E2VID's own fixed-duration reader, whose windows drift away from the ground-truth grid --
+the frames of ``eventgem reconstruct --compat event-lab``, one descriptor a frame.
 """
 
 from __future__ import annotations
@@ -59,6 +59,76 @@ def e2vid_apgem_descriptors(source_factory, e2vid_dir, apgem_dir, *, window_kw: 
     out = run_stage("e2vid-apgem", source_factory, VOXEL_SPEC, window_kw, timer, batch_size, make, cache=cache,
                     progress=progress, split=False)
     return out["desc"], out["t_start_us"]
+
+
+def _until(chunks, end_us: int | None):
+    """The chunks' events before ``end_us`` (None: all of them)."""
+    for ev in chunks:
+        if end_us is not None and len(ev) and int(ev.t[-1]) >= end_us:
+            ev = ev[: int(np.searchsorted(ev.t, end_us, side="left"))]
+            if len(ev):
+                yield ev
+            return
+        yield ev
+
+
+def e2vid_apgem_eventlab_descriptors(source_factory, e2vid_dir, apgem_dir, *, window_ms: float, hot_pixels,
+                                     timer: Timed, batch_size: int = 8, end_us: int | None = None, cache=None):
+    """AP-GeM descriptors of the frames ``eventgem reconstruct --compat event-lab`` makes.
+
+    The whole recording (from its first event, as Event-LAB exports it to E2VID's text file;
+    events from ``end_us`` on are not read, for ``--max-windows``) goes through
+    :func:`eventgem_jax.stages.e2vid.reconstruct_stream` with ``compat="event-lab"`` and
+    ``hot_pixels`` (Event-LAB hands E2VID the dataset's hot-pixel file), ``batch_size`` windows
+    a call; each chunk's RGB frames go to :func:`eventgem_jax.models.apgem.describe`.
+
+    ``cache`` (a :class:`~eventgem_jax.pipeline.feature_cache.StageCache`) is read when it holds
+    the finished traverse; otherwise the traverse is computed from its first event (the reader
+    and the five recurrent states run as one stream) and stored. ``timer`` gets stages
+    ``"e2vid"`` (reader, voxel grids, the five passes, the LAB merge) and ``"apgem"``, per frame.
+
+    Returns:
+        ``{"desc": (m, D) float32, "t_end_us": (m,) int64 (each window's closing event),
+        "event_end": (m,) int64 (cumulative event counts, Event-LAB's PNG names)}``.
+    """
+    if cache is not None:
+        got = cache.load()
+        if got.complete:
+            for k, v in got.seconds.items():
+                timer.add_per_window(k, 0, v)
+            cache.status = "hit"
+            return got.arrays
+        cache.begin()
+    model, _ = e2vid.load(e2vid_dir)
+    net, _ = apgem.load(apgem_dir)
+    src = source_factory()
+    parts, pos = [], 0
+    stream = REC.reconstruct_stream(model, _until(src.chunks(), end_us), window_ms=window_ms, compat="event-lab",
+                                    hot_pixels=hot_pixels, chunk_windows=batch_size)
+    while True:
+        t0 = time.perf_counter()
+        try:
+            frames, info, _ = next(stream)
+        except StopIteration:
+            break
+        t_rec = time.perf_counter() - t0
+        t1 = time.perf_counter()
+        desc = np.asarray(apgem.describe(net, frames), np.float32)
+        t_desc = time.perf_counter() - t1
+        n = len(frames)
+        timer.add("e2vid", t_rec, (pos, pos + n))
+        timer.add("apgem", t_desc, (pos, pos + n))
+        arrays = {"desc": desc, "t_end_us": np.asarray(info["t_end_us"], np.int64),
+                  "event_end": np.asarray(info["event_end"], np.int64)}
+        if cache is not None:
+            cache.write_chunk(pos, arrays, {"e2vid": np.full(n, t_rec / n), "apgem": np.full(n, t_desc / n)})
+        parts.append(arrays)
+        pos += n
+    out = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
+    if cache is not None:
+        cache.finish(pos, {})
+        cache.status = "computed"
+    return out
 
 
 def rgb8(image: np.ndarray, where) -> np.ndarray:

@@ -64,7 +64,9 @@ class HotPixelOptions(Options):
     """Whether an Event-LAB baseline's frames drop the dataset's hot pixels. Event-LAB v0.1.0
     passes the hot-pixel list into the wrong positional argument of its frame builder, so the
     paper's baseline frames likely keep them (unverified for dffdf71); EventGeM's histogram path
-    removes them. ``--hot-pixels none`` (the run's) still turns them off for every method."""
+    removes them. E2VID differs: Event-LAB hands it the hot-pixel file, which it applies (the
+    paper protocol's ``e2vid-apgem`` is ``remove``). ``--hot-pixels none`` (the run's) still turns
+    them off for every method."""
 
     GROUP, PREFIX = "hot_pixels", "baseline-"
     TITLE = "hot pixels of the Event-LAB baselines (eventvlad, lens, sparse-event-vpr, e2vid-apgem)"

@@ -77,10 +77,57 @@ def test_nsavp_layout(tmp_path):
         h5["pose_base_link/timestamps"] = ts
     tr = open_traverse("nsavp", tmp_path, name)
     assert tr.open_events().read_all().t.shape == (3000,)
-    assert tr.pose.kind == "xyz" and tr.pose.absolute
+    assert tr.pose.kind == "xy" and tr.pose.absolute  # Event-LAB's ECEF x, y (the default)
     assert tr.pose.duration_s == pytest.approx(4.9)
     from eventgem_jax.evaluation.groundtruth import route_length_m
     assert route_length_m(tr.pose) == pytest.approx(49 * np.sqrt(5.0))
+
+
+def _nsavp_pose_file(path, steps, n=11):
+    """An applanix file in NSAVP's documented layout (nsavp_tools data_format.md 2.5), 10 Hz."""
+    ts = (1_600_000_000_000_000_000 + np.arange(n) * 100_000_000).astype(np.uint64)
+    ecef = np.array([-1.0e6, 4.0e6, 4.5e6]) + np.arange(n)[:, None] * np.asarray(steps, float)
+    with h5py.File(path, "w") as h5:
+        g = h5.create_group("pose_base_link")
+        g["positions"], g["quaternions"], g["timestamps"] = ecef, np.tile([0, 0, 0, 1.0], (n, 1)), ts
+
+
+def test_nsavp_route_distance_as_event_lab(tmp_path):
+    # Steps of (3, 4, 12) m in ECEF: Event-LAB's loader measures hypot(3, 4) = 5 m a step (x and
+    # y of `positions`, the first N x 3 dataset it visits), the vehicle drives sqrt(9+16+144) = 13.
+    from eventgem_jax.evaluation import datasets as D
+    from eventgem_jax.evaluation.groundtruth import route_length_m
+    from eventgem_jax.evaluation.methods import make_config
+    from eventgem_jax.evaluation.run import check_config, open_traverses
+
+    for name in ("R0_FA0", "R0_FS0"):
+        _nsavp_pose_file(tmp_path / f"{name}_applanix.h5", (3.0, 4.0, 12.0))
+        x, y, t, p = _events(100, 1_600_000_000_000_000, 1000, (480, 640))
+        with h5py.File(tmp_path / f"{name}_dvxplorer_left.h5", "w") as h5:
+            g = h5.create_group("events")
+            g["x_coordinates"], g["y_coordinates"], g["timestamps"], g["polarities"] = x, y, t, p
+    planar = D.read_nsavp_pose(tmp_path / "R0_FA0_applanix.h5")
+    assert planar.kind == "xy" and route_length_m(planar) == pytest.approx(50.0, abs=1e-6)
+    # Times as Event-LAB's _to_seconds: float64 ns / 1e9, from the first sample (bit for bit).
+    with h5py.File(tmp_path / "R0_FA0_applanix.h5", "r") as h5:
+        ts = h5["pose_base_link/timestamps"][...].astype(np.float64) / 1e9
+    np.testing.assert_array_equal(planar.t_rel, ts - ts[0])
+    np.testing.assert_allclose(planar.t_rel, np.arange(11) * 0.1, atol=1e-6)
+    full = D.read_nsavp_pose(tmp_path / "R0_FA0_applanix.h5", distance="ecef")
+    assert full.kind == "xyz" and route_length_m(full) == pytest.approx(130.0, abs=1e-6)
+    with pytest.raises(EventGemError, match="route distance must be one of"):
+        D.read_nsavp_pose(tmp_path / "R0_FA0_applanix.h5", distance="enu")
+    # evaluate's setting reaches the adapter and is recorded in the config.
+    base = dict(dataset="nsavp", data_root=str(tmp_path), reference="R0_FA0", query="R0_FS0", method=("sad",),
+                out=str(tmp_path / "o"))
+    for value, kind, length in (("event-lab", "xy", 50.0), ("ecef", "xyz", 130.0)):
+        cfg = make_config(**base, nsavp_distance=value)
+        ref, (qry,), _ = open_traverses(cfg)
+        assert (ref.pose.kind, qry.pose.kind) == (kind, kind) and route_length_m(ref.pose) == pytest.approx(length)
+        assert cfg.record()["nsavp_distance"] == value
+    assert make_config(**base).nsavp_distance == "event-lab"
+    with pytest.raises(EventGemError, match="--nsavp-distance must be one of"):
+        check_config(make_config(**base, nsavp_distance="enu"))
 
 
 def test_fast_slow_layout(tmp_path):

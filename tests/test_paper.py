@@ -95,6 +95,11 @@ def test_protocol_states_the_papers_settings():
         assert (m[row]["baseline_rerank_top_k"], m[row]["baseline_rerank_alpha"], m[row]["baseline_rerank_ransac"],
                 m[row]["baseline_rerank_hypotheses"]) == (100, 0.5, "ransac", 2000)
     assert (m["eventgem"]["top_k"], m["eventgem"]["rerank_alpha"], m["eventgem"]["ransac_hypotheses"]) == (50, 0.05, 100)
+    # E2VID as Event-LAB reconstructs (its hot-pixel file applied by E2VID); NSAVP's planar distance
+    assert (m["e2vid-apgem"]["e2vid_frames"], m["e2vid-apgem"]["baseline_hot_pixels"]) == ("event-lab", "remove")
+    assert proto["tables"]["II"]["nsavp_distance"] == "event-lab"
+    two = [r for r in P.plan(proto, tables=["II"], methods=["e2vid-apgem"])]
+    assert len(two) == 2 and all(r.settings["nsavp_distance"] == "event-lab" for r in two)
     # the paper's tables and queries are the shipped numbers' tables and queries
     paper = P.paper_numbers()["tables"]
     for name in P.TABLES:

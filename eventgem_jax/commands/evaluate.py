@@ -85,6 +85,9 @@ def add_arguments(p) -> None:
     p.add_argument("--align", choices=("pose-start", "absolute"), default="pose-start",
                    help="per-window / radius rules: place windows on the pose clock from its time origin (the "
                         "first NMEA sentence, as Event-LAB; default) or at their absolute times")
+    p.add_argument("--nsavp-distance", choices=("event-lab", "ecef"), default="event-lab",
+                   help="NSAVP route distance: event-lab (default, the paper's): the planar distance of ECEF x and "
+                        "y, the columns Event-LAB's HDF5 pose loader picks; ecef: all three ECEF axes; recorded")
     p.add_argument("--hot-pixels", choices=("dataset", "none"), default="dataset",
                    help="remove the dataset's hot-pixel list (default) or nothing; recorded in results.json")
     p.add_argument("--weights", default=None, metavar="DIR",

@@ -46,6 +46,7 @@ class EvalConfig:
     gt_rule: str = "eventgem-0.1.0"
     tolerance_m: float | None = None
     align: str = "pose-start"
+    nsavp_distance: str = "event-lab"
     hot_pixels: str = "dataset"
     weights: str | None = None
     gem: str | None = None

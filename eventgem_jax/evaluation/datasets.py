@@ -15,8 +15,10 @@ Event-LAB, ``datasets/*.yaml``, ``datasets/dataloader.py``, ``datasets/groundtru
 ``nsavp`` (NSAVP, DVXplorer 640x480, TAI ns)
     ``ROOT/[NAME/]NAME_dvxplorer_{left,right}.h5`` with group ``events`` holding ``x_coordinates``,
     ``y_coordinates``, ``timestamps`` (ns), ``polarities``; pose ``NAME_applanix.h5``, group
-    ``pose_base_link`` with ``positions`` (N, 3) ECEF metres and ``timestamps`` (ns) (route
-    distance uses all three ECEF axes).
+    ``pose_base_link`` with ``positions`` (N, 3) ECEF metres and ``timestamps`` (ns). Route
+    distance (:data:`NSAVP_DISTANCES`, ``--nsavp-distance``): ``event-lab`` (default, the
+    paper's) the planar distance of ECEF x and y, the two columns Event-LAB's HDF5 pose loader
+    picks (see :func:`read_nsavp_pose`); ``ecef`` all three axes.
 ``fast-slow`` (QCR Fast-and-Slow, DAVIS346, indoor)
     Event-LAB layout ``ROOT/NAME/NAME.hdf5`` (events, microseconds) and
     ``ROOT/NAME/NAME_ground_truth.parquet`` (or a folder of parquet files): the authors'
@@ -250,19 +252,36 @@ def read_pose_parquet(path, *, time_unit: str = "auto") -> Pose:
     return pose_from_columns({k: np.concatenate(v) for k, v in cols.items()}, source=str(path), time_unit=time_unit)
 
 
-def read_nsavp_pose(path) -> Pose:
-    """NSAVP ``*_applanix.h5``: ``pose_base_link/positions`` (N, 3) ECEF m, ``timestamps`` ns."""
+NSAVP_DISTANCES = ("event-lab", "ecef")
+
+
+def read_nsavp_pose(path, *, distance: str = "event-lab") -> Pose:
+    """NSAVP ``*_applanix.h5``: ``pose_base_link/positions`` (N, 3) ECEF m, ``timestamps`` ns.
+
+    ``distance="event-lab"``: the route is measured as Event-LAB measures it, on ECEF x and y
+    alone (kind ``"xy"``, planar ``hypot``). Its ``datasets/groundtruths.py::_load_hdf5_pose``
+    visits the file's datasets (h5py's name order: ``positions``, ``quaternions``,
+    ``timestamps``), names the three columns of the first N x 2 / N x 3 one (``positions``)
+    ``x``, ``y``, ``z`` (``quaternions`` is N x 4 and skipped), finds no lat/lon column, and
+    takes the first matches of its x and y patterns, ``x`` and ``y``; time: ``timestamps`` in ns
+    (its magnitude rule), from the first sample. ``"ecef"``: all three axes (kind ``"xyz"``), the
+    distance the vehicle travelled.
+    """
+    if distance not in NSAVP_DISTANCES:
+        raise EventGemError(f"NSAVP route distance must be one of {', '.join(NSAVP_DISTANCES)}, got {distance!r}")
 
     try:
         with h5py.File(path, "r") as h5:
             g = h5["pose_base_link"]
             pos = np.asarray(g["positions"][...], np.float64)
-            t = np.asarray(g["timestamps"][...]).astype(np.float64) * 1e-9
+            t = np.asarray(g["timestamps"][...]).astype(np.float64) / 1e9  # ns, as Event-LAB's _to_seconds
     except (OSError, KeyError) as exc:
         raise EventGemError(f"{path}: not an NSAVP applanix pose file (need pose_base_link/positions and "
                             f"timestamps; {exc})") from None
     if pos.ndim != 2 or pos.shape[1] != 3:
         raise EventGemError(f"{path}: pose_base_link/positions must be (N, 3), got {pos.shape}")
+    if distance == "event-lab":
+        return Pose(t=t, pos=pos[:, :2], kind="xy", absolute=True, source=str(path))
     return Pose(t=t, pos=pos, kind="xyz", absolute=True, source=str(path))
 
 
@@ -288,7 +307,7 @@ def brisbane_traverse(root, name: str) -> Traverse:
                     environment="outdoor")
 
 
-def nsavp_traverse(root, name: str, *, camera: str = "left") -> Traverse:
+def nsavp_traverse(root, name: str, *, camera: str = "left", distance: str = "event-lab") -> Traverse:
     root = _root(root)
     if camera not in ("left", "right"):
         raise EventGemError(f"NSAVP camera must be left or right, got {camera!r}")
@@ -297,7 +316,7 @@ def nsavp_traverse(root, name: str, *, camera: str = "left") -> Traverse:
     pose = _first([root / name / f"{name}_applanix.h5", root / f"{name}_applanix.h5",
                    root / name / f"{name}_ground_truth.hdf5"], "applanix pose", name, root)
     return Traverse(dataset="nsavp", name=name, events_path=events, time_unit="ns", sensor_hw=(480, 640),
-                    pose=read_nsavp_pose(pose), environment="outdoor")
+                    pose=read_nsavp_pose(pose, distance=distance), environment="outdoor")
 
 
 def fast_slow_traverse(root, name: str) -> Traverse:

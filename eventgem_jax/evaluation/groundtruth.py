@@ -4,7 +4,8 @@ Conventions:
 
 * A :class:`Pose` track is ``t`` (N,) seconds (float64) and ``pos`` (N, D): ``kind="geo"`` is
   (lat, lon) in degrees (route steps by haversine, R = 6371 km); ``"xy"`` / ``"xyz"`` are metres
-  (route steps Euclidean; NSAVP's ECEF positions use all three axes). ``origin_s`` is the
+  (route steps Euclidean; NSAVP's ECEF positions: x and y as Event-LAB, or all three axes,
+  ``--nsavp-distance``). ``origin_s`` is the
   track's time origin on the ``t`` clock (Event-LAB's t = 0: the **first NMEA sentence**, not the
   first kept fix; other tracks: the first sample) and ``t_rel`` the sample times after it, as
   Event-LAB computes them (so its frame counts and centres are reproduced to the bit).

@@ -44,7 +44,8 @@ PROTOCOL = DATA / "protocol.toml"
 PAPER_TABLES = DATA / "paper_tables.json"
 TABLES = ("I", "II", "III")
 KS = ("1", "5", "10")
-_TABLE_KEYS = {"dataset", "reference", "queries", "tolerance_m", "window_ms", "gt_rule", "sweep", "methods"}
+_TABLE_KEYS = {"dataset", "reference", "queries", "tolerance_m", "window_ms", "gt_rule", "nsavp_distance", "sweep",
+               "methods"}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -130,7 +131,8 @@ def plan(proto: dict, tables=None, methods=None) -> list[Run]:
     runs = []
     for t in tables:
         spec = all_tables[t]
-        shared = {**defaults, **{k: v for k, v in spec.items() if k in ("tolerance_m", "window_ms", "gt_rule")}}
+        shared = {**defaults, **{k: v for k, v in spec.items() if k in ("tolerance_m", "window_ms", "gt_rule",
+                                                                          "nsavp_distance")}}
         own = [m for m in methods if m in spec.get("methods", all_methods)]
         key, values = next(iter(spec["sweep"].items())) if "sweep" in spec else (None, [None])
         for q in spec["queries"]:

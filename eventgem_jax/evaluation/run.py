@@ -65,6 +65,9 @@ def check_config(cfg: EvalConfig) -> None:
     if not cfg.query:
         raise EventGemError("give at least one --query")
     canonical_rule(cfg.gt_rule)
+    if cfg.nsavp_distance not in D.NSAVP_DISTANCES:
+        raise EventGemError(f"--nsavp-distance must be one of {', '.join(D.NSAVP_DISTANCES)}, got "
+                            f"{cfg.nsavp_distance!r}")
 
 
 def check_out(cfg: EvalConfig) -> pathlib.Path:
@@ -101,8 +104,9 @@ def open_traverses(cfg: EvalConfig):
             raise EventGemError("--dataset frames takes one --query (its ground truth ROOT/GT.npy is one pair's)")
         pair = D.load_frames_traverse_pair(cfg.data_root, reference=cfg.reference, query=queries[0], gt=cfg.gt)
         return pair.reference, [pair.query], pair.gt
-    return (D.open_traverse(cfg.dataset, cfg.data_root, cfg.reference),
-            [D.open_traverse(cfg.dataset, cfg.data_root, q) for q in queries], None)
+    kw = {"distance": cfg.nsavp_distance} if cfg.dataset == "nsavp" else {}
+    return (D.open_traverse(cfg.dataset, cfg.data_root, cfg.reference, **kw),
+            [D.open_traverse(cfg.dataset, cfg.data_root, q, **kw) for q in queries], None)
 
 
 def ground_truth(cfg: EvalConfig, ref, qry, n_ref, n_qry, ref_start_us, qry_start_us, frames_gt):

@@ -48,12 +48,16 @@ from eventgem_jax.events.evt2 import raw_header_hw, read_raw_header
 from eventgem_jax.events.readers import DEFAULT_CHUNK, EventSource, _fail
 
 TIME_LOOP_US = 1 << 24
+# words the file reader decodes at a time: the decoder's arrays then stay in the CPU caches
+BLOCK_WORDS = 1 << 17
 _MAX_TIME_BASE = ((1 << 12) - 1) << 12
 _LOOP_THRESHOLD = 10 << 12
-_UNDEFINED = np.zeros(16, bool)
-_UNDEFINED[[0x1, 0x9, 0xB, 0xC, 0xD]] = True
-_UNDEFINED_BITS = sum(1 << int(k) for k in np.flatnonzero(_UNDEFINED))
-# _BITPOS[m * 12 + k]: the bit position of the k-th set bit of the 12-bit mask m
+_TYPE_BIT = [np.uint16(1 << k) for k in range(16)]  # word type k -> bit k: a set of types is one mask
+_UNDEFINED_BITS = np.uint16(sum(1 << k for k in (0x1, 0x9, 0xB, 0xC, 0xD)))
+_SETTER_BITS = np.uint16(sum(1 << k for k in (0x0, 0x6, 0x8)))          # EVT_ADDR_Y, TIME_LOW, TIME_HIGH
+_EVENT_BITS = np.uint16(sum(1 << k for k in (0x2, 0x4, 0x5)))           # EVT_ADDR_X, VECT_12, VECT_8
+_EVENT_VECTOR_BITS = np.uint16(sum(1 << k for k in (0x2, 0x3, 0x4, 0x5)))  # and VECT_BASE_X
+# _BITPOS[m * 12 + k]: the position of the k-th set bit of the 12-bit mask m
 _BITS = (np.arange(4096)[:, None] >> np.arange(12)) & 1
 _rows, _cols = np.nonzero(_BITS)
 _BITPOS = np.zeros((4096, 12), np.int32)
@@ -61,12 +65,6 @@ _BITPOS[_rows, np.cumsum(_BITS, axis=1)[_rows, _cols] - 1] = _cols
 _BITPOS = _BITPOS.ravel()
 del _BITS, _rows, _cols
 TRIGGER_DTYPE = np.dtype([("t", "<i8"), ("id", "u1"), ("value", "u1")])
-
-
-def _last(mask):
-    """For each word, 1 + the index (in ``mask``'s selection) of the last selected word at or
-    before it, 0 where none is: an index into ``concat([carried value], selected values)``."""
-    return np.cumsum(mask, dtype=np.int32)
 
 
 class Evt3Decoder:
@@ -104,106 +102,159 @@ class Evt3Decoder:
         index of the first undefined (corrupt) word or None. Words from a corrupt one on are
         not decoded; the state is that after the words before it."""
         words = np.asarray(words, dtype=np.uint16)
-        typ = words >> 12
+        bit = np.left_shift(np.uint16(1), words >> 12)       # one bit per word type: a set is one test
         bad_at = None
-        # the set of word types present, one bit each: two passes instead of a histogram
-        if words.size and int(np.bitwise_or.reduce(np.left_shift(np.uint16(1), typ))) & _UNDEFINED_BITS:
-            bad_at = int(np.argmax(_UNDEFINED[typ]))
-            words, typ = words[:bad_at], typ[:bad_at]
-        out = self._decode(words, typ)
+        if words.size and int(np.bitwise_or.reduce(bit)) & _UNDEFINED_BITS:
+            bad_at = int(np.argmax(bit & _UNDEFINED_BITS))
+            words, bit = words[:bad_at], bit[:bad_at]
+        out = self._decode(words, bit)
         self.words += words.size
         return out, bad_at
 
-    def _times(self, d, typ, is_time):
-        """The time in force after each time setter (TIME_HIGH sets the base, unwrapped, and the
-        time to it; TIME_LOW the time to the base + its low bits), the carried time first."""
-        ts_idx = np.flatnonzero(is_time)
-        ts_th = typ[ts_idx] == 0x8
-        raw_th = d[ts_idx[ts_th]].astype(np.int64) << 12
+    def _times(self, tw):
+        """The time in force after each time setter ``tw`` (TIME_HIGH sets the base, unwrapped,
+        and the time to it; TIME_LOW the time to the base + its low bits), the carried time first."""
+        d = (tw & 0x0FFF).astype(np.int64)
+        ts_th = tw >= 0x8000                                 # TIME_HIGH (the others are TIME_LOW)
+        raw_th = d[ts_th] << 12
         first = self.raw_base if self.seen_th else (raw_th[0] if raw_th.size else 0)
         prev = np.concatenate([[first], raw_th[:-1]])
         loops = self.loops + np.cumsum((prev - raw_th) >= _MAX_TIME_BASE - _LOOP_THRESHOLD)
         th_base = np.concatenate([[self.base], raw_th + loops * TIME_LOOP_US])
         base_at = th_base[np.cumsum(ts_th)]
-        ts_val = np.concatenate([[self.time], np.where(ts_th, base_at, base_at + d[ts_idx])])
+        ts_val = np.concatenate([[self.time], np.where(ts_th, base_at, base_at + d)])
         if raw_th.size:
             self.raw_base, self.loops, self.seen_th = int(raw_th[-1]), int(loops[-1]), True
             self.base = int(th_base[-1])
         self.time = int(ts_val[-1])
         return ts_val
 
-    def _vectors(self, d, typ, is_vec):
-        """Base x and polarity of each vector word: the last VECT_BASE_X's, its x advanced by the
-        12s and 8s of the vector words since."""
-        vb_pos = np.flatnonzero(typ == 0x3)
-        vb_vals = d[vb_pos]
-        vw = np.flatnonzero(is_vec)
-        cum = np.concatenate([[0], np.cumsum(np.where(typ[vw] == 0x4, 12, 8))])  # increments before word j
-        kv = np.searchsorted(vb_pos, vw, side="right")       # 1 + its VECT_BASE_X among vb_pos, 0: carried
-        bx0 = np.concatenate([[self.bx], vb_vals & 0x7FF])
-        vp_vals = np.concatenate([[self.vp], vb_vals >> 11])
-        cum_at_vb = np.concatenate([[0], cum[np.searchsorted(vw, vb_pos)]])
-        bx_v = bx0[kv] + cum[:-1] - cum_at_vb[kv]
-        k = vb_pos.size
-        self.bx, self.vp = int(bx0[k] + cum[-1] - cum_at_vb[k]), int(vp_vals[k])
-        return bx_v, vp_vals[kv]
+    def _states(self, sw):
+        """(y, time) in force after each setter word ``sw`` (EVT_ADDR_Y, TIME_LOW, TIME_HIGH in
+        stream order), the carried state first: each a forward fill of its own setters' values."""
+        is_y = sw < 0x1000
+        y_vals = np.concatenate([[self.y], np.compress(is_y, sw) & 0x7FF]).astype(np.int32)
+        self.y = int(y_vals[-1])
+        is_t = ~is_y
+        ts_val = self._times(np.compress(is_t, sw))
+        return y_vals[_count_before(is_y)], ts_val[_count_before(is_t)]
 
-    def _decode(self, words, typ):
-        # Every value in force at a word (y, time, base x, vector polarity) is the value of the
-        # last word that set it: a cumulative count of the setters indexes their values, with the
-        # state carried from the previous call in front. Only setters and event words are gathered.
+    def _vectors(self, vw, vt):
+        """(base x, polarity, event mask) at each VECT_BASE_X / VECT_12 / VECT_8 word ``vw`` (types
+        ``vt``): the last VECT_BASE_X's x and polarity, the x advanced by the 12s and 8s of the
+        vector words since; the mask's 12 or 8 bits (none for a VECT_BASE_X)."""
+        v12, v8 = vt == 0x4, vt == 0x5
+        inc = v12 * np.int32(12) + v8 * np.int32(8)
+        before = np.cumsum(inc, dtype=np.int32)
+        before -= inc                                        # the increments before each word
+        is_vb = vt == 0x3
+        vb = np.compress(is_vb, vw)
+        # base x less the increments before it, which adding them back at each word undoes
+        bx0 = np.concatenate([[self.bx], (vb & 0x7FF).astype(np.int32) - np.compress(is_vb, before)])
+        vp_vals = np.concatenate([[self.vp], (vb >> 11) & 1]).astype(np.uint8)
+        kv = _count_before(is_vb)[1:]                        # 1 + the last VECT_BASE_X at or before
+        self.bx, self.vp = int(bx0[-1] + before[-1] + inc[-1]), int(vp_vals[-1])
+        return bx0[kv] + before, vp_vals[kv], vw & (v12 * np.uint16(0xFFF) | v8 * np.uint16(0xFF))
+
+    def _decode(self, words, bit):
+        # The event and vector words (EVT_ADDR_X, VECT_BASE_X, VECT_12, VECT_8) in order, each
+        # with 1 + the index of the last state setter (EVT_ADDR_Y, TIME_*) before it; the setters
+        # give the (y, t) after each; the vector words are decoded apart (they are few).
         if not self.seen_th:
-            th_idx = np.flatnonzero(typ == 0x8)
+            th_idx = np.flatnonzero(bit == _TYPE_BIT[0x8])
             cut = int(th_idx[0]) if th_idx.size else words.size
-            head = typ[:cut]
-            self.skipped += int(np.count_nonzero((head == 0x2) | (head == 0x4) | (head == 0x5)))
-            words, typ = words[cut:], typ[cut:]
+            self.skipped += int(np.count_nonzero(bit[:cut] & _EVENT_BITS))
+            words, bit = words[cut:], bit[cut:]
         if not words.size:
             return _empty()
-        d = words & np.uint16(0x0FFF)
-        is_time, is_y = (typ == 0x8) | (typ == 0x6), typ == 0x0
-        is_vec = (typ - np.uint16(4)) < 2                    # VECT_12, VECT_8 (uint16 wraps below 4)
-        ts_val = self._times(d, typ, is_time)
-        bx_v, vp_v = self._vectors(d, typ, is_vec)
-        y_vals = np.concatenate([[self.y], d[is_y] & 0x7FF]).astype(np.int32)
-        self.y = int(y_vals[-1])
-        k_time, k_y = _last(is_time), _last(is_y)
-        is_trig = typ == 0xA
+        is_set = (bit & _SETTER_BITS) != 0
+        si = np.flatnonzero(is_set)
+        y_st, t_st = self._states(words[si])
+        ei = np.flatnonzero((bit & _EVENT_VECTOR_BITS) != 0)
+        k_e = None
+        if si.size + ei.size != words.size:
+            # other words (trigger, OTHERS, CONTINUED) among them: the setters before each word
+            # counted; without, they are the words before it less the event words before it
+            k_st = np.cumsum(is_set, dtype=np.int32).astype(np.intp)  # int32 cumsum, intp gathers: both fast
+            k_e = k_st[ei]
+            self._triggers(words, bit, k_st, t_st)
+        return self._events(words[ei], ei, k_e, y_st, t_st)
+
+    def _triggers(self, words, bit, k_st, t_st):
+        """Counts the EXT_TRIGGER words and, with ``keep_triggers``, keeps them (t in force, id, value)."""
+        is_trig = bit == _TYPE_BIT[0xA]
         if is_trig.any():
             ti = np.flatnonzero(is_trig)
             self.triggers += ti.size
             if self.keep_triggers:
                 tr = np.zeros(ti.size, TRIGGER_DTYPE)
-                tr["t"], tr["id"], tr["value"] = ts_val[k_time[ti]], (d[ti] >> 8) & 0xF, d[ti] & 1
+                tr["t"], tr["id"], tr["value"] = t_st[k_st[ti]], (words[ti] >> 8) & 0xF, words[ti] & 1
                 self._trig.append(tr)
-        wi = np.flatnonzero((typ == 0x2) | is_vec)            # the words that carry events
-        if not wi.size:
-            return _empty()
-        return self._events(d[wi], typ[wi] == 0x2, typ[wi] == 0x4, bx_v, vp_v, y_vals[k_y[wi]], ts_val[k_time[wi]])
 
-    def _events(self, dw, single, v12, bx_v, vp_v, yw, tw):
-        """One event per EVT_ADDR_X, one per set mask bit of a vector word (at base x + the
-        bit), in stream order, from the event words' payloads and the values in force there."""
-        xw = (dw & 0x7FF).astype(np.int32)
-        pw = (dw >> 11).astype(np.uint8)
-        mask = np.where(single, np.uint16(1), np.where(v12, dw, dw & np.uint16(0xFF)))
-        vsel = ~single
-        xw[vsel], pw[vsel] = bx_v, vp_v
-        counts = np.bitwise_count(mask)
-        if (counts == 1).all():                              # one event per word: no expansion
-            self.events += counts.size
-            return xw + _BITPOS[mask.astype(np.int32) * 12], yw, tw, pw  # a one-bit vector: its bit
-        start = np.cumsum(counts, dtype=np.int32) - counts  # int32: a chunk is far below 2^31 events
-        total = int(start[-1] + counts[-1])
-        # the word of each event: +1 at each word's first event (words of empty masks share
-        # their successor's start, so the count jumps over them)
-        src = np.cumsum(np.bincount(start[1:], minlength=total + 1)[:total], dtype=np.int32)
-        # the table row of each event's mask, plus its place among the set bits of its word
-        row = (mask.astype(np.int32) * 12 - start)[src]
-        row += np.arange(total, dtype=np.int32)
-        x = xw[src] + _BITPOS[row]
+    def _events(self, dw, ei, k_e, y_st, t_st):
+        """The events of the event and vector words ``dw`` (at ``ei`` among the words): one per
+        EVT_ADDR_X, one per set mask bit of a vector word, in stream order, with the (y, t) of
+        the state in force, ``k_e`` into ``y_st`` / ``t_st`` (None: ``ei`` less the words' order)."""
+        if not dw.size:
+            return _empty()
+        dt = dw >> 12
+        vq = np.flatnonzero(dt != 0x2)                       # the vector words among them
+        if not vq.size:                                      # one event per word
+            k = ei - np.arange(ei.size) if k_e is None else k_e
+            self.events += dw.size
+            return _x_of(dw), y_st[k], t_st[k], _p_of(dw)
+        vw = dw[vq]
+        bx, vp, vm = self._vectors(vw, vw >> 12)
+        cnt = np.bitwise_count(vm).astype(np.intp)
+        # the events before each vector word's first (or, for one without, before the next
+        # event): its index among the words plus the vector words' events beyond one before it
+        more = np.cumsum(cnt - 1)                            # ... up to and including its own
+        total = dw.size + int(more[-1])
+        if not total:
+            return _empty()
+        first = vq + more
+        first -= cnt - 1
+        # each event's word: the event's index less the vector words' extra events before
+        # it, a step at each vector word's first event (its own events are set below)
+        j = np.arange(total)
+        j -= np.repeat(np.concatenate([[0], more]), np.diff(np.concatenate([[0], first, [total]])))
+        # the vector events: their word, place, x = base x + the bit, the vector polarity
+        vi = np.flatnonzero(cnt != 0)
+        c = cnt[vi]
+        w = np.repeat(vi, c)                                 # the vector word of each, among vq
+        ends = np.cumsum(c)
+        rank = np.arange(w.size) - np.repeat(ends - c, c)
+        at = first[w] + rank
+        j[at] = vq[w]
+        de = dw[j]
+        x, p = _x_of(de), _p_of(de)
+        x[at] = bx[w] + _BITPOS[vm[w].astype(np.intp) * 12 + rank]
+        p[at] = vp[w]
+        if k_e is None:
+            k = ei[j]
+            k -= j
+        else:
+            k = k_e[j]
         self.events += total
-        return x, yw[src], tw[src], pw[src]
+        return x, y_st[k], t_st[k], p
+
+
+def _x_of(w):
+    """x of EVT_ADDR_X words: bits 10..0, as int32 (one pass, no uint16 temporary)."""
+    return np.bitwise_and(w, np.uint16(0x7FF), out=np.empty(w.size, np.int32))
+
+
+def _p_of(w):
+    """Polarity of EVT_ADDR_X words: bit 11, as uint8."""
+    return np.bitwise_and(w >> 11, np.uint16(1), out=np.empty(w.size, np.uint8), casting="unsafe")
+
+
+def _count_before(mask):
+    """For each item and one past the last, the count of ``mask`` items before it: 0, then the
+    running count, an index into ``[carried value, values of the masked items]``."""
+    out = np.zeros(mask.size + 1, np.intp)
+    np.cumsum(mask, out=out[1:])
+    return out
 
 
 def _empty():
@@ -244,24 +295,27 @@ class Evt3Source(EventSource):
         at a corrupt word or a cut mid-word."""
         dec = Evt3Decoder(keep_triggers=keep_triggers)
         last_t, backward = None, 0
+        # one buffer, refilled block by block (the decoder keeps nothing of it): no fresh pages
+        # per block; blocks of BLOCK_WORDS keep the decoder's arrays in the CPU caches
+        buf = np.empty(min(chunk, BLOCK_WORDS), "<u2")
+        raw = memoryview(buf).cast("B")
         with open(self.path, "rb") as f:
             f.seek(self._data_start)
             while True:
-                buf = f.read(2 * chunk)
-                if not buf:
+                got = f.readinto(raw)
+                if not got:
                     break
-                whole = len(buf) // 2 * 2
-                words = np.frombuffer(buf[:whole], "<u2")
+                words = buf[:got // 2]
                 (x, y, t, p), bad = dec.decode(words)
                 if len(t):
-                    backward += int(np.count_nonzero(np.diff(t) < 0)) + int(last_t is not None and t[0] < last_t)
+                    backward += int(np.count_nonzero(t[1:] < t[:-1])) + int(last_t is not None and t[0] < last_t)
                     last_t = int(t[-1])
                 yield (x, y, t, p), dec
                 offset = self._data_start + 2 * dec.words
                 if bad is not None:
                     raise _fail(self.path, f"corrupt EVT 3.0 data: undefined word type 0x{int(words[bad]) >> 12:X} "
                                 f"at byte {offset:,} (the {dec.events:,} events before it were read)")
-                if whole != len(buf):
+                if got % 2:
                     raise _fail(self.path, f"EVT 3.0 data is truncated mid-word at byte {offset:,} "
                                 f"(the {dec.events:,} events before the cut were read)")
         self.triggers, self.backward_steps, self.skipped_words = dec.triggers, backward, dec.skipped

@@ -47,20 +47,25 @@ def tiled(src: pathlib.Path, n_events: int, tmp: pathlib.Path):
     return out, per_copy * copies, copies
 
 
+def timed(fn):
+    """(wall s, this process's CPU s, fn()): on a shared machine the CPU time is the steadier."""
+    w0, c0 = time.perf_counter(), time.process_time()
+    out = fn()
+    return time.perf_counter() - w0, time.process_time() - c0, out
+
+
 def reader_pass(path, chunk):
-    t0 = time.perf_counter()
-    n = sum(len(c) for c in open_events(path).chunks(chunk))
-    return time.perf_counter() - t0, n
+    return timed(lambda: sum(len(c) for c in open_events(path).chunks(chunk)))
 
 
 def decoder_pass(words, chunk):
-    dec = Evt3Decoder()
-    t0 = time.perf_counter()
-    n = 0
-    for i in range(0, words.size, chunk):
-        (x, _, _, _), _ = dec.decode(words[i:i + chunk])
-        n += x.size
-    return time.perf_counter() - t0, n
+    def run():
+        dec, n = Evt3Decoder(), 0
+        for i in range(0, words.size, chunk):
+            (x, _, _, _), _ = dec.decode(words[i:i + chunk])
+            n += x.size
+        return n
+    return timed(run)
 
 
 def main():
@@ -74,23 +79,40 @@ def main():
            "machine": platform.processor() or platform.machine(), "numpy": np.__version__,
            "load_average_start": list(os.getloadavg())}
     with tempfile.TemporaryDirectory() as d:
+        paths = {}
         for fmt, name in FILES.items():
             path, n, copies = tiled(SHARED / "data" / "events" / name, args.events, pathlib.Path(d))
             assert open_events(path).format == fmt
-            best = min(reader_pass(path, args.chunk)[0] for _ in range(args.repeats))
+            paths[fmt] = path
             res[fmt] = {"file": name, "copies": copies, "events": n, "bytes": path.stat().st_size,
-                        "best_s": best, "events_per_s": n / best}
-            res[fmt]["mbytes_per_s"] = res[fmt]["bytes"] / best / 1e6
-            print(f"{fmt}: {n:,} events ({copies} copies of {name}), best {best:.3f} s: {n / best / 1e6:.1f} Mev/s, "
-                  f"{res[fmt]['mbytes_per_s']:.1f} MB/s ({res[fmt]['bytes'] / n:.2f} bytes/event)")
-            if fmt == "evt3":
-                words = np.fromfile(path, "<u2", offset=read_raw_header(path)[1])
-                best_d = min(decoder_pass(words, args.chunk)[0] for _ in range(args.repeats))
-                res[fmt]["decoder_only_events_per_s"] = n / best_d
-                print(f"evt3 decoder alone (words in memory): {n / best_d / 1e6:.1f} Mev/s")
+                        "best_s": float("inf"), "best_cpu_s": float("inf")}
+        # the passes alternate (EVT 3.0, EVT 2.0, EVT 3.0, ...) so that a change of the machine's
+        # load falls on both readers alike; each keeps its best wall and CPU time
+        for _ in range(args.repeats):
+            for fmt in FILES:
+                wall, cpu, n = reader_pass(paths[fmt], args.chunk)
+                assert n == res[fmt]["events"]
+                r = res[fmt]
+                r["best_s"], r["best_cpu_s"] = min(r["best_s"], wall), min(r["best_cpu_s"], cpu)
+        words = np.fromfile(paths["evt3"], "<u2", offset=read_raw_header(paths["evt3"])[1])
+        dec = [decoder_pass(words, args.chunk) for _ in range(args.repeats)]
+        res["evt3"]["decoder_only_events_per_s"] = res["evt3"]["events"] / min(w for w, _, _ in dec)
+        res["evt3"]["decoder_only_events_per_cpu_s"] = res["evt3"]["events"] / min(c for _, c, _ in dec)
+    for fmt in FILES:
+        r = res[fmt]
+        n = r["events"]
+        r["events_per_s"], r["events_per_cpu_s"] = n / r["best_s"], n / r["best_cpu_s"]
+        r["mbytes_per_s"] = r["bytes"] / r["best_s"] / 1e6
+        print(f"{fmt}: {n:,} events ({r['copies']} copies of {r['file']}, {r['bytes'] / n:.2f} bytes/event), "
+              f"best {r['best_s']:.3f} s wall: {r['events_per_s'] / 1e6:.1f} Mev/s, {r['mbytes_per_s']:.1f} MB/s; "
+              f"best {r['best_cpu_s']:.3f} s CPU: {r['events_per_cpu_s'] / 1e6:.1f} Mev/CPU-s")
+    print(f"evt3 decoder alone (words in memory): {res['evt3']['decoder_only_events_per_s'] / 1e6:.1f} Mev/s wall, "
+          f"{res['evt3']['decoder_only_events_per_cpu_s'] / 1e6:.1f} Mev/CPU-s")
     res["ratio_evt3_over_evt2"] = res["evt3"]["events_per_s"] / res["evt2"]["events_per_s"]
+    res["ratio_evt3_over_evt2_cpu"] = res["evt3"]["events_per_cpu_s"] / res["evt2"]["events_per_cpu_s"]
     res["load_average_end"] = list(os.getloadavg())
-    print(f"EVT 3.0 / EVT 2.0 events/s: {res['ratio_evt3_over_evt2']:.2f}x  "
+    print(f"EVT 3.0 / EVT 2.0 events/s: {res['ratio_evt3_over_evt2']:.2f}x wall, "
+          f"{res['ratio_evt3_over_evt2_cpu']:.2f}x CPU  "
           f"(load average {res['load_average_start'][0]:.1f} -> {res['load_average_end'][0]:.1f})")
     if args.out:
         pathlib.Path(args.out).write_text(json.dumps(res, indent=2) + "\n")

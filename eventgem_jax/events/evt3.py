@@ -90,6 +90,7 @@ class Evt3Decoder:
         self.events = 0
         self.keep_triggers = keep_triggers
         self._trig = []
+        self._ws = _Scratch()
 
     def take_triggers(self) -> np.ndarray:
         """The triggers decoded since the last call (``keep_triggers`` only): fields t, id, value."""
@@ -102,7 +103,8 @@ class Evt3Decoder:
         index of the first undefined (corrupt) word or None. Words from a corrupt one on are
         not decoded; the state is that after the words before it."""
         words = np.asarray(words, dtype=np.uint16)
-        bit = np.left_shift(np.uint16(1), words >> 12)       # one bit per word type: a set is one test
+        bit = np.right_shift(words, 12, out=self._ws.get("bit", words.size, np.uint16))
+        np.left_shift(np.uint16(1), bit, out=bit)            # one bit per word type: a set is one test
         bad_at = None
         if words.size and int(np.bitwise_or.reduce(bit)) & _UNDEFINED_BITS:
             bad_at = int(np.argmax(bit & _UNDEFINED_BITS))
@@ -167,18 +169,20 @@ class Evt3Decoder:
             words, bit = words[cut:], bit[cut:]
         if not words.size:
             return _empty()
-        is_set = (bit & _SETTER_BITS) != 0
+        ws, n = self._ws, words.size
+        tmp = ws.get("tmp", n, np.uint16)
+        is_set = np.not_equal(np.bitwise_and(bit, _SETTER_BITS, out=tmp), 0, out=ws.get("set", n, bool))
         si = np.flatnonzero(is_set)
         y_st, t_st = self._states(words[si])
-        ei = np.flatnonzero((bit & _EVENT_VECTOR_BITS) != 0)
+        ei = np.flatnonzero(np.not_equal(np.bitwise_and(bit, _EVENT_VECTOR_BITS, out=tmp), 0, out=ws.get("ev", n, bool)))
         k_e = None
-        if si.size + ei.size != words.size:
+        if si.size + ei.size != n:
             # other words (trigger, OTHERS, CONTINUED) among them: the setters before each word
             # counted; without, they are the words before it less the event words before it
             k_st = np.cumsum(is_set, dtype=np.int32).astype(np.intp)  # int32 cumsum, intp gathers: both fast
             k_e = k_st[ei]
             self._triggers(words, bit, k_st, t_st)
-        return self._events(words[ei], ei, k_e, y_st, t_st)
+        return self._events(np.take(words, ei, out=ws.get("dw", ei.size, np.uint16)), ei, k_e, y_st, t_st)
 
     def _triggers(self, words, bit, k_st, t_st):
         """Counts the EXT_TRIGGER words and, with ``keep_triggers``, keeps them (t in force, id, value)."""
@@ -197,27 +201,31 @@ class Evt3Decoder:
         the state in force, ``k_e`` into ``y_st`` / ``t_st`` (None: ``ei`` less the words' order)."""
         if not dw.size:
             return _empty()
-        dt = dw >> 12
-        vq = np.flatnonzero(dt != 0x2)                       # the vector words among them
-        if not vq.size:                                      # one event per word
-            k = ei - np.arange(ei.size) if k_e is None else k_e
+        ws = self._ws
+        tmp = ws.get("tmp", dw.size, np.uint16)
+        vq = np.flatnonzero(np.not_equal(np.right_shift(dw, 12, out=tmp), 0x2, out=ws.get("ev", dw.size, bool)))
+        if not vq.size:                                      # one event per word: the vector words among them
+            k = np.subtract(ei, _arange(ei.size), out=ei) if k_e is None else k_e
             self.events += dw.size
-            return _x_of(dw), y_st[k], t_st[k], _p_of(dw)
+            return _x_of(dw), y_st[k], t_st[k], _p_of(dw, tmp)
         vw = dw[vq]
         bx, vp, vm = self._vectors(vw, vw >> 12)
         cnt = np.bitwise_count(vm).astype(np.intp)
         # the events before each vector word's first (or, for one without, before the next
         # event): its index among the words plus the vector words' events beyond one before it
-        more = np.cumsum(cnt - 1)                            # ... up to and including its own
-        total = dw.size + int(more[-1])
+        more = cnt - 1
+        first = np.cumsum(more)
+        total = dw.size + int(first[-1])
         if not total:
             return _empty()
-        first = vq + more
-        first -= cnt - 1
-        # each event's word: the event's index less the vector words' extra events before
-        # it, a step at each vector word's first event (its own events are set below)
-        j = np.arange(total)
-        j -= np.repeat(np.concatenate([[0], more]), np.diff(np.concatenate([[0], first, [total]])))
+        first -= more
+        first += vq
+        # each event's word: the event's index less the vector words' extra events before it,
+        # a step of (its events - 1) at each vector word's first event (its own are set below)
+        step = ws.get("step", total + 1, np.intp)
+        step.fill(0)
+        np.add.at(step, first, more)
+        j = np.subtract(_arange(total), np.cumsum(step[:total], out=step[:total]), out=ws.get("j", total, np.intp))
         # the vector events: their word, place, x = base x + the bit, the vector polarity
         vi = np.flatnonzero(cnt != 0)
         c = cnt[vi]
@@ -226,17 +234,44 @@ class Evt3Decoder:
         rank = np.arange(w.size) - np.repeat(ends - c, c)
         at = first[w] + rank
         j[at] = vq[w]
-        de = dw[j]
-        x, p = _x_of(de), _p_of(de)
+        de = np.take(dw, j, out=ws.get("de", total, np.uint16))
+        x, p = _x_of(de), _p_of(de, ws.get("etmp", total, np.uint16))
         x[at] = bx[w] + _BITPOS[vm[w].astype(np.intp) * 12 + rank]
         p[at] = vp[w]
+        k = ws.get("k", total, np.intp)
         if k_e is None:
-            k = ei[j]
-            k -= j
+            np.subtract(np.take(ei, j, out=k), j, out=k)
         else:
-            k = k_e[j]
+            np.take(k_e, j, out=k)
         self.events += total
         return x, y_st[k], t_st[k], p
+
+
+class _Scratch:
+    """Arrays kept from one decode call to the next and overwritten (``out=``), for the
+    intermediates as long as the words: fresh memory for them each block costs page faults,
+    which cost more than the arithmetic. Nothing returned to a caller is one of them."""
+
+    def __init__(self):
+        self._arrays = {}
+
+    def get(self, name, n, dtype):
+        a = self._arrays.get(name)
+        if a is None or a.size < n:
+            a = self._arrays[name] = np.empty(n, dtype)
+        return a[:n]
+
+
+def _arange(n):
+    """``np.arange(n)`` (intp) as a read-only view of one cached array, grown as needed."""
+    global _ARANGE
+    if _ARANGE.size < n:
+        _ARANGE = np.arange(max(n, 2 * _ARANGE.size))
+        _ARANGE.flags.writeable = False
+    return _ARANGE[:n]
+
+
+_ARANGE = np.arange(0)
 
 
 def _x_of(w):
@@ -244,9 +279,10 @@ def _x_of(w):
     return np.bitwise_and(w, np.uint16(0x7FF), out=np.empty(w.size, np.int32))
 
 
-def _p_of(w):
-    """Polarity of EVT_ADDR_X words: bit 11, as uint8."""
-    return np.bitwise_and(w >> 11, np.uint16(1), out=np.empty(w.size, np.uint8), casting="unsafe")
+def _p_of(w, tmp):
+    """Polarity of EVT_ADDR_X words: bit 11, as uint8 (``tmp``: a scratch array as long as ``w``)."""
+    return np.bitwise_and(np.right_shift(w, 11, out=tmp), np.uint16(1), out=np.empty(w.size, np.uint8),
+                          casting="unsafe")
 
 
 def _count_before(mask):

@@ -10,7 +10,12 @@ container), timed best of ``--repeats``; the figure is events/s and the ratio EV
 (the issue's aim: >= 1). Repeating the words makes each copy's times start again below the last
 copy's end: the decoders do the same work (the EVT 3.0 reader counts those backward steps, which
 costs it one comparison per chunk). The in-memory rate of :class:`Evt3Decoder` alone (no file
-read, no container) is printed too.
+read, no container; words given in the reader's blocks of ``BLOCK_WORDS``) is printed too.
+
+Both wall and CPU time (``time.process_time``) are recorded: on a shared machine the CPU time
+moves less with the other processes. An untimed pass of each reader comes first, so that the
+memory allocator is in the same state for both (numpy's fresh arrays cost page faults until
+glibc has raised its mmap threshold; the decoder keeps its intermediates in reused arrays).
 """
 
 from __future__ import annotations
@@ -26,7 +31,7 @@ import time
 import numpy as np
 
 from eventgem_jax.events.evt2 import read_raw_header
-from eventgem_jax.events.evt3 import Evt3Decoder
+from eventgem_jax.events.evt3 import BLOCK_WORDS, Evt3Decoder
 from eventgem_jax.events.readers import DEFAULT_CHUNK, open_events
 
 SHARED = pathlib.Path(os.environ.get("EVENTGEM_SHARED", pathlib.Path(__file__).resolve().parents[2].parent / "shared"))
@@ -86,8 +91,11 @@ def main():
             paths[fmt] = path
             res[fmt] = {"file": name, "copies": copies, "events": n, "bytes": path.stat().st_size,
                         "best_s": float("inf"), "best_cpu_s": float("inf")}
-        # the passes alternate (EVT 3.0, EVT 2.0, EVT 3.0, ...) so that a change of the machine's
-        # load falls on both readers alike; each keeps its best wall and CPU time
+        # an untimed pass of each first (the allocator then holds memory of the sizes both use),
+        # then the passes alternate (EVT 3.0, EVT 2.0, EVT 3.0, ...) so that a change of the
+        # machine's load falls on both readers alike; each keeps its best wall and CPU time
+        for fmt in FILES:
+            reader_pass(paths[fmt], args.chunk)
         for _ in range(args.repeats):
             for fmt in FILES:
                 wall, cpu, n = reader_pass(paths[fmt], args.chunk)
@@ -95,7 +103,7 @@ def main():
                 r = res[fmt]
                 r["best_s"], r["best_cpu_s"] = min(r["best_s"], wall), min(r["best_cpu_s"], cpu)
         words = np.fromfile(paths["evt3"], "<u2", offset=read_raw_header(paths["evt3"])[1])
-        dec = [decoder_pass(words, args.chunk) for _ in range(args.repeats)]
+        dec = [decoder_pass(words, min(args.chunk, BLOCK_WORDS)) for _ in range(args.repeats)]  # the reader's blocks
         res["evt3"]["decoder_only_events_per_s"] = res["evt3"]["events"] / min(w for w, _, _ in dec)
         res["evt3"]["decoder_only_events_per_cpu_s"] = res["evt3"]["events"] / min(c for _, c, _ in dec)
     for fmt in FILES:

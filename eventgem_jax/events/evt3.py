@@ -35,6 +35,17 @@ TIME_HIGH was seen) carries across chunks, so a chunk boundary may fall anywhere
 vector group, between a TIME_HIGH and its TIME_LOW. :class:`Evt3Decoder` is used both by the
 file reader and by the ROS 2 ``evt3`` packets (one stream across packets).
 
+How it is vectorised: every event comes from an EVT_ADDR_X word or a set mask bit of a
+vector word, and takes the y and time of the last setter (EVT_ADDR_Y, TIME_*) before its
+word. So the setters alone give the (y, t) after each (a forward fill over them, the time
+unwrapped there); the event and vector words, picked out once, give each word's setter count
+by subtraction; the vector words alone (a few per cent of a real recording) give their base
+x, polarity and masks; and each event's word index is its own index less the vector words'
+extra events before it, a step function built from the vector words only. Each field is then
+one gather. The file is decoded in blocks of ``BLOCK_WORDS`` words and the block-long
+intermediates are kept from block to block in reused arrays: both keep the work in the CPU
+caches and off fresh memory, whose page faults cost numpy more than the arithmetic here.
+
 The sources are registered in :mod:`eventgem_jax.events.readers`' plugin table (``evt3``).
 """
 
@@ -203,8 +214,9 @@ class Evt3Decoder:
             return _empty()
         ws = self._ws
         tmp = ws.get("tmp", dw.size, np.uint16)
+        # the vector words among them
         vq = np.flatnonzero(np.not_equal(np.right_shift(dw, 12, out=tmp), 0x2, out=ws.get("ev", dw.size, bool)))
-        if not vq.size:                                      # one event per word: the vector words among them
+        if not vq.size:                                      # one event per word
             k = np.subtract(ei, _arange(ei.size), out=ei) if k_e is None else k_e
             self.events += dw.size
             return _x_of(dw), y_st[k], t_st[k], _p_of(dw, tmp)
@@ -327,8 +339,8 @@ class Evt3Source(EventSource):
         self._resolve_sensor(hw)
 
     def _decoded(self, chunk, keep_triggers=False):
-        """(events, decoder) per ``chunk`` words read; fails, after yielding what precedes it,
-        at a corrupt word or a cut mid-word."""
+        """(events, decoder) per block of ``min(chunk, BLOCK_WORDS)`` words read; fails, after
+        yielding what precedes it, at a corrupt word or a cut mid-word."""
         dec = Evt3Decoder(keep_triggers=keep_triggers)
         last_t, backward = None, 0
         # one buffer, refilled block by block (the decoder keeps nothing of it): no fresh pages

@@ -148,9 +148,9 @@ class Evt3Decoder:
         is_y = sw < 0x1000
         y_vals = np.concatenate([[self.y], np.compress(is_y, sw) & 0x7FF]).astype(np.int32)
         self.y = int(y_vals[-1])
-        is_t = ~is_y
-        ts_val = self._times(np.compress(is_t, sw))
-        return y_vals[_count_before(is_y)], ts_val[_count_before(is_t)]
+        ts_val = self._times(np.compress(~is_y, sw))
+        ky = _count_before(is_y)
+        return y_vals[ky], ts_val[_arange(ky.size) - ky]        # every setter is a y or a time
 
     def _vectors(self, vw, vt):
         """(base x, polarity, event mask) at each VECT_BASE_X / VECT_12 / VECT_8 word ``vw`` (types

@@ -560,3 +560,68 @@ def test_superevent_alone_stream_settings(tmp_path, weights, uniform_traverse):
             dq, dr = kps.descriptors[q][kps.valid[q]], kps.descriptors[r][kps.valid[r]]
             want = np.mean([m.distance for m in bf.match(dq.astype(np.float32), dr.astype(np.float32))])
             assert -se[r, q] == pytest.approx(want, abs=1e-5)
+
+
+# --------------------------------------------------------------------------- --gem-p (the paper's Table IV)
+
+
+def _numpy_gem(tokens, p):
+    """EventGeM's GeM on (n, h, w, c) token grids in float64: mean(clamp(x, 1e-6) ** p) ** (1/p), L2."""
+    g = np.mean(np.maximum(np.asarray(tokens, np.float64), 1e-6) ** p, axis=(1, 2)) ** (1.0 / p)
+    return g / np.linalg.norm(g, axis=1, keepdims=True)
+
+
+@pytest.mark.slow
+def test_gem_p_is_the_ecdpt_descriptors_exponent(tmp_path, weights, uniform_traverse):
+    # --gem-p 2.5: the descriptors and the similarity are GeM p = 2.5 (numpy, float64) of the ECDPT
+    # token grids; the feature-cache key differs from the default p's (its run computes, no hit),
+    # whose descriptors are p = 5's; --gem-p 5 is the default's entry (a hit); the batch-1 path's
+    # descriptor has the same p. Tolerance 1e-5: float32 tokens, powers and sums against float64.
+    import jax
+
+    from eventgem_jax.deploy.query import query_spec
+    from eventgem_jax.frames.build import GLOBAL_SPEC, iter_frames
+    from eventgem_jax.models import ecdpt
+
+    cache = tmp_path / "c"
+    runs = {}
+    for name, extra in (("p2.5", ("--gem-p", "2.5")), ("default", ()), ("p5", ("--gem-p", "5"))):
+        out = tmp_path / name
+        assert main(_generic(uniform_traverse, weights, "global", extra=(*extra, "--save-descriptors", "--cache",
+                                                                         str(cache), "--out", str(out)))) == 0
+        doc = json.loads((out / "results.json").read_text())
+        rec = doc["queries"]["a"]["methods"]["global"]
+        runs[name] = (np.load(out / "reference_descriptors_ecdpt-gem.npz")["descriptors"],
+                      np.load(out / "a" / "similarity_global.npy"), rec["features"]["reference/global"], rec)
+    frames = np.concatenate([b.frames for b in iter_frames(open_events(uniform_traverse / "a.npz"), GLOBAL_SPEC,
+                                                           window_us=50_000, batch_size=8)])
+    model, _ = ecdpt.load(weights / "ecdpt")
+    tokens = np.asarray(jax.jit(lambda x: model.backbone(x))(frames))
+    assert tokens.shape == (4, 14, 14, 384)  # 4 whole windows (the 5th ends after the last event)
+    for name, p in (("p2.5", 2.5), ("default", 5.0), ("p5", 5.0)):
+        desc, sim, _, rec = runs[name]
+        want = _numpy_gem(tokens, p)
+        np.testing.assert_allclose(desc, want, atol=1e-5, err_msg=name)
+        np.testing.assert_allclose(sim, want @ want.T, atol=1e-5, err_msg=name)
+        assert rec["info"]["gem_p"] == p and rec["settings"]["gem"]["gem_p"] == (None if name == "default" else p)
+    assert np.abs(_numpy_gem(tokens, 2.5) - _numpy_gem(tokens, 5.0)).max() > 1e-3  # p matters at this tolerance
+    (_, _, f25, _), (_, _, f5, _), (_, _, g5, _) = runs["p2.5"], runs["default"], runs["p5"]
+    assert f25["key"] != f5["key"] and f25["cache"] == "computed" and f5["cache"] == "computed"
+    assert g5["key"] == f5["key"] and g5["cache"] == "hit"
+    spec = query_spec({"ecdpt": str(weights / "ecdpt")}, method="global", sensor_hw=(260, 346), top_k=3, gem_p=2.5)
+    stage = next(s for s in spec.stages if s.name == "global")
+    one = np.asarray(jax.jit(stage.fn)(frames[:1])["descriptor"])
+    np.testing.assert_allclose(one, _numpy_gem(tokens[:1], 2.5)[0], atol=1e-5)
+
+
+def test_gem_p_refusals(tmp_path, capsys, uniform_traverse):
+    # one-line errors before any work (the weights folder is empty: nothing is loaded)
+    (tmp_path / "w" / "ecdpt").mkdir(parents=True)
+    run = tmp_path / "gem-run"
+    run.mkdir()
+    for extra, msg in ((("--gem-p", "0"), "--gem-p must be positive, got 0.0"),
+                       (("--gem-p", "inf"), "--gem-p must be positive and finite, got inf"),
+                       (("--gem-p", "2.5", "--gem", str(run)), "--gem-p 2.5 and --gem")):
+        rc = main(_generic(uniform_traverse, tmp_path / "w", "eventgem", extra=(*extra, "--out", str(tmp_path / "o"))))
+        err = capsys.readouterr().err.strip()
+        assert rc == 2 and msg in err and err.count("\n") == 0 and not (tmp_path / "o").exists(), err

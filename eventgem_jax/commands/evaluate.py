@@ -91,7 +91,7 @@ def add_arguments(p) -> None:
                    help="converted weights: DIR/MODEL for each model the methods need (as written by "
                         "'python -m weights_convert MODEL SRC DIR/MODEL')")
     p.add_argument("--gem", default=None, metavar="RUN_DIR",
-                   help="global stage: use the p (and whitening) trained by train-gem in RUN_DIR")
+                   help="global stage: use the p (and whitening) trained by train-gem in RUN_DIR (not with --gem-p)")
     p.add_argument("--seed", type=int, default=0,
                    help="seed of the sparse-event-vpr pixel draw (Event-LAB's draw is unseeded) and of the "
                         "keypoint re-ranks' RANSAC (default 0)")

@@ -58,6 +58,7 @@ from eventgem_jax.errors import EventGemError
 from eventgem_jax.frames import representations as R
 from eventgem_jax.frames.build import KEYPOINT_SPEC, depth_spec
 from eventgem_jax.models import depthanyevent, ecdpt, superevent
+from eventgem_jax.models.gem import with_p
 from eventgem_jax.pipeline import runners as PL
 from eventgem_jax.pipeline.runners import RankConfig
 from eventgem_jax.rerank import fusion as RR
@@ -174,8 +175,10 @@ DEPTH_THUMB = 28  # rerank.DepthRerankConfig().size
 
 
 def query_spec(dirs, *, method: str, sensor_hw: tuple[int, int], top_k: int,
-               compat: str | None = "eventgem-0.1.0", rank=None) -> QuerySpec:
-    """The query chain of ``method`` with the weights in ``dirs`` (see the module docstring).
+               compat: str | None = "eventgem-0.1.0", rank=None, gem_p: float | None = None) -> QuerySpec:
+    """The query chain of ``method`` with the weights in ``dirs`` (see the module docstring);
+    ``gem_p``: a fixed GeM exponent for the ECDPT descriptor in place of the weights' own
+    (``evaluate --gem-p``; None: theirs).
 
     Every stage does what the offline pipeline (:mod:`eventgem_jax.pipeline.runners`) does for one
     window in a batch of one: histogram -> ECDPT input -> ECDPT + GeM; the ``eventgem`` MCTS
@@ -189,9 +192,13 @@ def query_spec(dirs, *, method: str, sensor_hw: tuple[int, int], top_k: int,
     chain = check_method(method)
     rank = rank or RankConfig(match_filter=chain.match_filter)
     if chain.descriptor == "superevent":
+        if gem_p is not None:
+            raise EventGemError(f"a fixed GeM p is for the ECDPT descriptor; {method}'s is SuperEvent's")
         return _superevent_spec(dirs, method=method, sensor_hw=sensor_hw, top_k=top_k, rank=rank)
     h, w = sensor_hw
     e_model, _ = ecdpt.load(dirs["ecdpt"])
+    if gem_p is not None:
+        e_model = with_p(e_model, gem_p)
     dim = int(e_model.cfg.embed_dim)
     e_def, e_state = nnx.split(e_model)
     window = WINDOW_INPUTS

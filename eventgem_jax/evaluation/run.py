@@ -25,6 +25,7 @@ from eventgem_jax.evaluation.context import EvalConfig, EvalContext, RunContext,
 from eventgem_jax.evaluation.groundtruth import canonical_rule, check_overlap
 from eventgem_jax.evaluation.latency import measure_latency
 from eventgem_jax.evaluation.methods import METHODS, get, method_models, option_groups
+from eventgem_jax.evaluation.methods.network import GlobalOptions, check_gem
 from eventgem_jax.evaluation.methods.options import HotPixelOptions
 from eventgem_jax.evaluation.predictions import NOTES as PREDICTION_NOTES
 from eventgem_jax.evaluation.predictions import traverse_positions
@@ -62,6 +63,9 @@ def check_config(cfg: EvalConfig) -> None:
         for opts in (cfg.options.get(cls.GROUP), *(cfg.method_options.get(m, {}).get(cls.GROUP) for m in cfg.method)):
             if opts is not None:
                 opts.check()
+    for m in cfg.method:
+        if GlobalOptions in get(m).options:
+            check_gem(cfg, m)
     if not cfg.query:
         raise EventGemError("give at least one --query")
     canonical_rule(cfg.gt_rule)

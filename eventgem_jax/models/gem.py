@@ -4,7 +4,7 @@
 learnable exponent that :class:`~eventgem_jax.models.ecdpt.EcdptGeM` ends in; :class:`GemHead`
 is what ``eventgem train-gem`` trains on cached token grids (p and an optional whitening);
 :func:`apply_gem` puts a trained run onto an ``EcdptGeM`` (:class:`WhitenedGeM` when the run
-learned a whitening). A run directory holds ``gem.json`` and, with whitening, ``gem_params``.
+learned a whitening), :func:`with_p` a fixed exponent (``evaluate --gem-p``, the paper's Table IV). A run directory holds ``gem.json`` and, with whitening, ``gem_params``.
 """
 
 from __future__ import annotations
@@ -119,6 +119,23 @@ class WhitenedGeM(nnx.Module):
 
     def __call__(self, x):
         return l2_normalize(self.model(x) @ self.w[...] + self.b[...])
+
+
+def check_p(p, what: str = "GeM p") -> float:
+    """``p`` as a float; a one-line error unless it is finite and positive."""
+    try:
+        v = float(p)
+    except (TypeError, ValueError):
+        raise EventGemError(f"{what} must be a number, got {p!r}") from None
+    if not (np.isfinite(v) and v > 0):
+        raise EventGemError(f"{what} must be positive and finite, got {p}")
+    return v
+
+
+def with_p(model, p):
+    """``model`` (an ``EcdptGeM``) pooling with the fixed exponent ``p`` in place of its own."""
+    model.gem.p[...] = jnp.asarray(check_p(p), jnp.float32)
+    return model
 
 
 def apply_gem(model, run_dir):

@@ -52,7 +52,7 @@ from eventgem_jax.frames.build import (
     depth_spec,
 )
 from eventgem_jax.models import depthanyevent, ecdpt, eventvlad, eventvlad_denoiser, superevent
-from eventgem_jax.models.gem import apply_gem
+from eventgem_jax.models.gem import apply_gem, check_p, with_p
 from eventgem_jax.pipeline.streaming import run_stage, state_from_leaves
 from eventgem_jax.rerank import fusion as RR
 from eventgem_jax.rerank.fusion import KeypointSet, keypoint_matches
@@ -171,18 +171,25 @@ def stage_stats(total_s: float, per_window=None) -> dict:
 
 
 def global_descriptors(source_factory, weights_dir, *, window_kw: dict, timer: Timed, batch_size: int = 32,
-                       mesh=None, gem_dir=None, cache=None, progress: str | None = None
-                       ) -> tuple[np.ndarray, np.ndarray]:
+                       mesh=None, gem_dir=None, gem_p: float | None = None, cache=None,
+                       progress: str | None = None) -> tuple[np.ndarray, np.ndarray]:
     """(descriptors (n, 384), t_start_us (n,)) for every window of a traverse; ``gem_dir``: a
-    ``train-gem`` run whose p (and whitening) replace the weights' GeM. ``cache`` /
+    ``train-gem`` run whose p (and whitening) replace the weights' GeM; ``gem_p``: a fixed GeM
+    exponent in place of the weights' (not with ``gem_dir``, which carries its own). ``cache`` /
     ``progress``: see :func:`~eventgem_jax.pipeline.streaming.run_stage`."""
+    if gem_dir is not None and gem_p is not None:
+        raise EventGemError(f"a fixed GeM p ({gem_p}) and a train-gem run ({gem_dir}), which carries its own p: "
+                            f"give one of them")
+    if gem_p is not None:
+        check_p(gem_p)
 
     def make():
 
         model, _ = ecdpt.load(weights_dir)
         if gem_dir is not None:
-
             model = apply_gem(model, gem_dir)
+        elif gem_p is not None:
+            model = with_p(model, gem_p)
         ex = DescriptorExtractor(model, batch_size=batch_size, mesh=mesh)
         return (lambda frames, state: ({"descriptors": np.concatenate(list(ex.stream([frames])))}, None)), None
 

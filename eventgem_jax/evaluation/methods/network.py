@@ -1,7 +1,7 @@
 """What the EventGeM network methods share: each traverse's ECDPT + GeM descriptors, SuperEvent
 keypoints and GeM (one forward) and Depth AnyEvent maps (computed once per run, through the
-feature cache), the reference's whitening of the SuperEvent GeM, the re-rank, whitening and
-depth option groups, the compute of the global / eventgem / eventgem-d / global+depth /
+feature cache), the reference's whitening of the SuperEvent GeM, the re-rank, ECDPT GeM (``--gem-p``),
+whitening and depth option groups, the compute of the global / eventgem / eventgem-d / global+depth /
 superevent-gem / eventgem-se chains and their batch-1 path (the deploy query chain against the
 run's bank).
 
@@ -31,6 +31,9 @@ from eventgem_jax.evaluation.methods.options import Options, option
 from eventgem_jax.frames.build import GLOBAL_SPEC, KEYPOINT_SPEC, depth_spec
 from eventgem_jax.frames.representations import TENCODE_MODES, tencode_compat, tencode_compat_times
 from eventgem_jax.frames.windows import pad_window
+from eventgem_jax.models import ecdpt
+from eventgem_jax.models.ecdpt import EcdptConfig
+from eventgem_jax.models.gem import check_p
 from eventgem_jax.pipeline.feature_cache import cache_key
 from eventgem_jax.pipeline.runners import (
     RankConfig,
@@ -71,6 +74,44 @@ class RerankOptions(Options):
                                             "mutual nearest neighbours of the L2-normalised descriptors (EventGeM "
                                             "HEAD 0611d85); default: each method's own (eventgem-se mutual, every "
                                             "other ratio)", choices=MATCH_FILTERS)
+
+
+@dataclasses.dataclass(frozen=True)
+class GlobalOptions(Options):
+    """The GeM exponent of the ECDPT global descriptor (global, eventgem, eventgem-d, global+depth;
+    the paper's Table IV sweeps it). Not given, the converted weights' own p stands (as converted:
+    the paper's and the authors' fixed p); a ``--gem RUN_DIR`` run carries its own, so the two
+    are refused together (:func:`check_gem`)."""
+
+    GROUP = "gem"
+    TITLE = "ECDPT + GeM global descriptor (global, eventgem, eventgem-d, global+depth)"
+
+    gem_p: float | None = option(None, f"a fixed GeM exponent p of the ECDPT descriptor (the paper's Table IV: 1, "
+                                       f"2.5, 5, 7.5, 10); default: the converted weights' own, "
+                                       f"{EcdptConfig().gem_p:g} (the paper's and the authors'); not with --gem "
+                                       f"RUN_DIR, which carries its trained p", positive=True, metavar="P")
+
+    def check(self) -> None:
+        super().check()
+        if self.gem_p is not None:
+            check_p(self.gem_p, "--gem-p")
+
+
+def check_gem(config, method: str) -> None:
+    """Refuses ``--gem-p`` with ``--gem RUN_DIR`` for a method that reads both."""
+    p = config.options_for(method, GlobalOptions).gem_p
+    if p is not None and config.gem is not None:
+        raise EventGemError(f"--method {method}: --gem-p {p:g} and --gem {config.gem}: a train-gem run carries its "
+                            f"own p; give one of them")
+
+
+def global_gem_p(ctx: EvalContext) -> float | None:
+    """The GeM exponent of the ECDPT descriptor in this run: ``--gem-p``, else the weights' own;
+    None with ``--gem RUN_DIR`` (the run's p, which its hash in the cache key stands for)."""
+    if ctx.config.gem is not None:
+        return None
+    p = ctx.options(GlobalOptions).gem_p
+    return float(p) if p is not None else float(ecdpt.SPEC.read_config(ctx.run.weights["ecdpt"]).gem_p)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -115,11 +156,14 @@ def global_features(ctx: EvalContext, side: str):
     td = getattr(ctx, side)
     w = ctx.run.weights["ecdpt"]
     gem = ctx.config.gem
+    p = global_gem_p(ctx)  # in the key whether given or the weights' own: --gem-p 5 shares the default's entry
+    given = ctx.options(GlobalOptions).gem_p
     inputs = stage_inputs(ctx, side, ("ecdpt",), GLOBAL_SPEC, hot_pixels=True,
-                          gem_run_sha256=None if gem is None else sha256_tree(gem))
+                          gem_run_sha256=None if gem is None else sha256_tree(gem), gem_p=p)
     (desc, starts), timer = cached_features(ctx, side, "global", inputs, lambda timer, cache, progress: global_descriptors(
         td.traverse.open_events, w, window_kw=td.window_kw(hot_pixels=True), timer=timer,
-        batch_size=ctx.config.batch_size, gem_dir=gem, mesh=ctx.run.mesh, cache=cache, progress=progress))
+        batch_size=ctx.config.batch_size, gem_dir=gem, gem_p=given, mesh=ctx.run.mesh, cache=cache,
+        progress=progress))
     td.n, td.t_start_us = len(desc), starts
     return desc, timer
 
@@ -302,6 +346,9 @@ def chain_compute(name: str):
                 "stages_are": "query side only (the reference bank is built once, offline)"}
         if chain.keypoints:
             info["match_filter"] = cfg.match_filter
+        if not chain.whitened:
+            p = global_gem_p(ctx)
+            info["gem_p"] = p if p is not None else f"the --gem run's ({ctx.config.gem})"
         extra_res = {}
         if chain.whitened:
             info.update(_SE_INFO, **whitening_info(whitening, sim.shape[0]))
@@ -372,7 +419,8 @@ def chain_latency(name: str):
         rank = rank_config(ctx, chain.match_filter)
         rank = dataclasses.replace(rank, top_k=min(rank.top_k, n_ref))
         spec = query_spec({m: ctx.run.weights[m] for m in chain.models}, method=name, sensor_hw=sensor_hw(ctx),
-                          top_k=rank.top_k, compat=compat, rank=rank)
+                          top_k=rank.top_k, compat=compat, rank=rank,
+                          gem_p=None if chain.whitened else ctx.options(GlobalOptions).gem_p)
         state_sig = {k: (tuple(s), "float32")
                      for k, s in zip(spec.state_inputs, (s for s in spec.state_shapes for _ in "hc"))}
         qc = QueryChain([(s.name, jax.jit(s.fn), s.inputs) for s in spec.stages], method=name,
@@ -403,5 +451,5 @@ def chain_latency(name: str):
 def chain_options(name: str) -> tuple:
     """The option groups the chain ``name`` reads."""
     chain = CHAINS[name]
-    return (((WhiteningOptions,) if chain.whitened else ()) + ((RerankOptions,) if chain.keypoints or chain.depth
-                                                              else ()) + ((DepthOptions,) if chain.depth else ()))
+    return (((WhiteningOptions,) if chain.whitened else (GlobalOptions,))
+            + ((RerankOptions,) if chain.keypoints or chain.depth else ()) + ((DepthOptions,) if chain.depth else ()))

@@ -87,7 +87,7 @@ def test_shipped_numbers_are_the_papers():
 
 def test_protocol_states_the_papers_settings():
     proto = P.load_protocol()
-    assert list(proto["tables"]) == ["I", "II", "III", "V"]
+    assert list(proto["tables"]) == ["I", "II", "III", "IV", "V"]
     assert tuple(proto["methods"]) == PAPER_ROWS
     m = proto["methods"]
     assert (m["lens"]["lens_dims"], m["lens"]["lens_timebin"], m["lens"]["lens_sequence"]) == (28, 1000, 10)
@@ -101,9 +101,10 @@ def test_protocol_states_the_papers_settings():
         t = proto["tables"][name]
         assert t["reference"] == paper[name]["reference"] and t["queries"] == list(paper[name]["queries"])
         assert set(paper[name]["rows"]) == set(PAPER_ROWS)
-    v, pv = proto["tables"]["V"], paper["V_window_ms"]
-    assert v["methods"] == pv["columns"] and [str(w) for w in v["sweep"]["window_ms"]] == list(pv["rows"])
-    assert (v["reference"], v["queries"]) == (pv["reference"], [pv["query"]])
+    for name, key, setting in (("IV", "IV_gem_p", "gem_p"), ("V", "V_window_ms", "window_ms")):
+        v, pv = proto["tables"][name], paper[key]
+        assert v["methods"] == pv["columns"] and [str(w) for w in v["sweep"][setting]] == list(pv["rows"])
+        assert (v["dataset"], v["reference"], v["queries"]) == (pv["dataset"], pv["reference"], [pv["query"]])
 
 
 def test_dry_run_lists_88_runs_and_refuses_a_missing_traverse(paper_root, tmp_path, capsys):
@@ -132,6 +133,16 @@ def test_dry_run_lists_88_runs_and_refuses_a_missing_traverse(paper_root, tmp_pa
                  "--dry-run", "--tables", "V"]) == 0
     out = capsys.readouterr().out.splitlines()
     assert out[-1] == "8 runs" and sum("row 10 " in line and "window_ms=10" in line for line in out) == 2
+    # Table IV: 5 values of p x (global, eventgem, eventgem-d) on sunset2 -> sunset1, each run with its p
+    assert main(["paper", "--data-root", str(paper_root), "--weights", str(w), "--out", str(tmp_path / "o"),
+                 "--dry-run", "--tables", "IV,V"]) == 0
+    out = capsys.readouterr().out.splitlines()
+    iv = [line for line in out if line.startswith("table IV ")]
+    assert out[-1] == "23 runs" and len(iv) == 15
+    for p in ("1.0", "2.5", "5.0", "7.5", "10.0"):
+        rows = [line for line in iv if f"  row {p}  " in line]
+        assert all(f"gem_p={p}" in line.split() for line in rows), p
+        assert [line.split("sunset2 -> sunset1  ")[1].split()[0] for line in rows] == ["global", "eventgem", "eventgem-d"]
     shutil.rmtree(paper_root / "nsavp" / "R0_FN0")
     try:
         assert main(args) == 2
@@ -139,6 +150,43 @@ def test_dry_run_lists_88_runs_and_refuses_a_missing_traverse(paper_root, tmp_pa
         assert err.count("\n") == 0 and "R0_FN0" in err and "table II" in err
     finally:
         _nsavp(paper_root, "R0_FN0", 12)
+
+
+def test_table_iv_carries_the_papers_numbers():
+    # paper.json / paper.md of Table IV from stand-in evaluate results (nothing is run): every p and
+    # column carries the paper's numbers exactly as ../shared/paper/tables.json has them, ours as
+    # the results give them, the run's p in its settings; paper.md has a row per p and three
+    # columns, our best per column bold (here the row p = 10, whose stand-in recalls are highest).
+    proto = P.load_protocol()
+    runs = P.plan(proto, ["IV"])
+    want = json.loads(shared_path("paper", "tables.json").read_text())["tables"]["IV_gem_p"]
+    cols, ps = want["columns"], list(want["rows"])
+
+    def ours(r):
+        return [round(ps.index(r.row) * 0.1 + cols.index(r.method) * 0.01 + i * 0.001, 3) for i in range(3)]
+
+    docs = {}
+    for r in runs:
+        d = docs.setdefault((r.table, r.query, r.row), {"queries": {r.query: {"methods": {}}}, "latency": {}})
+        d["queries"][r.query]["methods"][r.method] = {"recall_at": dict(zip(P.KS, ours(r))),
+                                                      "settings": {"gem": {"gem_p": r.settings["gem_p"]}}}
+    doc = P.paper_document(proto, runs, docs)
+    t = doc["tables"]["IV"]
+    assert (t["dataset"], t["reference"], list(t["queries"]), t["sweep"]) == ("brisbane", "sunset2", ["sunset1"], "gem_p")
+    rows = t["queries"]["sunset1"]["rows"]
+    assert list(rows) == ps and len(runs) == 15
+    for r in runs:
+        cell = rows[r.row]["methods"][r.method]
+        assert cell["paper"] == want["rows"][r.row][cols.index(r.method)] and cell["ours"] == ours(r)
+        assert cell["settings"]["gem_p"] == float(r.row) == cell["settings"]["recorded"]["gem"]["gem_p"]
+    md = P.paper_markdown(doc).splitlines()
+    i = md.index("## Table IV: brisbane, reference sunset2, query sunset1")
+    head, body = md[i + 2], md[i + 4:i + 9]
+    assert head == "| GeM p | " + " | ".join(f"{label} R@{k}" for label in ("ECDPT+GeM", "EventGeM", "EventGeM-D")
+                                             for k in P.KS) + " |"
+    assert [line.split(" | ")[0] for line in body] == [f"| {p}" for p in ps]
+    assert body[-1].count("**") == 18 and body[-2].count("<u>") == 9  # 9 columns: best bold, second underlined
+    assert "**0.42** (0.93)" in body[-1]  # EventGeM-D R@5 at p = 10: ours 0.421, the paper 0.93
 
 
 @pytest.mark.slow

@@ -1,4 +1,4 @@
-"""``eventgem paper``: the paper's Tables I-III as the paper ran them
+"""``eventgem paper``: the paper's Tables I-III as the paper ran them, and its sweeps IV and V
 (:mod:`eventgem_jax.evaluation.paper`)."""
 
 from __future__ import annotations
@@ -8,8 +8,9 @@ import sys
 from eventgem_jax.evaluation import paper as P
 
 NAME = "paper"
-HELP = "reproduce the paper's Tables I-III (the paper's protocol, its numbers beside ours)"
-DESCRIPTION = """Reproduce the EventGeM paper's Tables I-III.
+HELP = "reproduce the paper's Tables I-V (the paper's protocol, its numbers beside ours)"
+DESCRIPTION = """Reproduce the EventGeM paper's Tables I-III (default) and its sweeps, Table IV (GeM p) and
+Table V (window length): --tables IV,V.
 
 ROOT holds brisbane/, nsavp/ and fast-slow/ in the layouts `eventgem evaluate` reads. The protocol
 (a packaged TOML file, or --protocol FILE) states every table's reference, queries and tolerance and
@@ -28,8 +29,8 @@ def add_arguments(p) -> None:
     p.add_argument("--out", required=True, metavar="DIR", help="output folder")
     p.add_argument("--protocol", default=None, metavar="FILE", help=f"protocol TOML (default: {P.PROTOCOL.name}, "
                                                                   f"packaged)")
-    p.add_argument("--tables", default=None, help="comma-separated tables (default: I,II,III; the packaged protocol also has V, the "
-                        "window sweep)")
+    p.add_argument("--tables", default=None, help="comma-separated tables (default: I,II,III; the packaged protocol also has IV, the "
+                        "GeM p sweep, and V, the window sweep)")
     p.add_argument("--methods", default=None, help="comma-separated methods (default: the protocol's 11; the protocol's extra rows, e.g. "
                         "eventgem-se, the authors' later pipeline, only when named)")
     p.add_argument("--cache", default=None, metavar="DIR", help="feature cache (default: evaluate's)")

@@ -1,5 +1,5 @@
 """``eventgem paper``: the EventGeM paper's Tables I-III as the paper ran them, with the paper's
-numbers beside ours.
+numbers beside ours, and its sweeps (Table IV: the GeM exponent p; Table V: the window).
 
 A protocol (TOML; the packaged ``paper_data/protocol.toml``, or a user's own) states each
 table's dataset, reference, queries and tolerance, the settings every run shares
@@ -11,7 +11,10 @@ authors' later pipeline), all as keywords of
 (table, query) at a time, every method of it in one ``evaluate`` (so ``NAME`` and ``NAME+rerank``
 share NAME's result), each with its own settings (``EvalConfig.method_options``); the feature
 cache is shared, and a (table, query) whose ``results.json`` exists is read back, so an
-interrupted run resumes.
+interrupted run resumes. A sweep table (``sweep = { SETTING = [values] }``) runs its methods once
+per value, a row each: Table IV sets ``gem_p`` (``evaluate --gem-p``) to 1 / 2.5 / 5 / 7.5 / 10
+for ECDPT+GeM, EventGeM and EventGeM-D; Table V ``window_ms`` to 10 / 50 / 100 / 250 for EventGeM
+and EventGeM-D.
 
 Outputs: ``DIR/paper.json`` (per table, query and method ``ours`` and ``paper`` [R@1, R@5, R@10],
 the settings, the latency Hz; per traverse the number of places against the paper's, a mismatch
@@ -44,6 +47,7 @@ PROTOCOL = DATA / "protocol.toml"
 PAPER_TABLES = DATA / "paper_tables.json"
 TABLES = ("I", "II", "III")
 KS = ("1", "5", "10")
+SWEEP_LABELS = {"gem_p": "GeM p", "window_ms": "Window (ms)"}  # a sweep table's first column
 _TABLE_KEYS = {"dataset", "reference", "queries", "tolerance_m", "window_ms", "gt_rule", "sweep", "methods"}
 
 
@@ -57,7 +61,7 @@ class Run:
     query: str
     method: str
     settings: dict
-    row: str | None = None  # a sweep table's row (Table V: the window in ms)
+    row: str | None = None  # a sweep table's row (Table IV: the GeM p; Table V: the window in ms)
 
     def line(self) -> str:
         items = " ".join(f"{k}={v}" for k, v in sorted(self.settings.items()))
@@ -241,6 +245,17 @@ def _paper_table(paper: dict, name: str) -> dict:
     return tables.get(name) or next((v for k, v in tables.items() if k.split("_")[0] == name), {})
 
 
+def _paper_row(pt: dict, row: str):
+    """The paper's row of a sweep table named ``row`` ("5" finds "5.0": the same value)."""
+    rows = pt.get("rows", {})
+    if row in rows:
+        return rows[row]
+    try:
+        return next((v for k, v in rows.items() if float(k) == float(row)), None)
+    except ValueError:
+        return None
+
+
 def _cell(r: Run, rec: dict, res: dict, paper) -> dict:
     return {"label": METHODS[r.method].label if r.method in METHODS else r.method,
             "ours": [float(rec["recall_at"][k]) for k in KS], "paper": paper,
@@ -258,8 +273,9 @@ def paper_document(proto: dict, runs: list[Run], docs: dict) -> dict:
         rec = res["queries"][r.query]["methods"][r.method]
         t = tables.setdefault(r.table, {"dataset": r.dataset, "reference": r.reference, "queries": {}})
         if r.row is not None:  # a sweep table: rows are the swept values, columns the methods
+            t["sweep"] = next(iter(proto["tables"][r.table]["sweep"]))
             cols = pt.get("columns", [])
-            row = pt.get("rows", {}).get(r.row)
+            row = _paper_row(pt, r.row)
             want = None if row is None or r.method not in cols else list(row[cols.index(r.method)])
             q = t["queries"].setdefault(r.query, {"rows": {}})
             q["rows"].setdefault(r.row, {"methods": {}})["methods"][r.method] = _cell(r, rec, res, want)
@@ -323,22 +339,31 @@ def paper_markdown(doc: dict) -> str:
 
 
 def _sweep_markdown(name: str, t: dict) -> list[str]:
-    """A sweep table (Table V): a row per swept value, R@1/5/10 per method, ``ours (paper)``."""
+    """A sweep table (IV, V): a row per swept value, R@1/5/10 per method (Table IV's three
+    columns, V's two), ``ours (paper)``; the best of ours per column bold, the second underlined."""
     lines = []
     for qname, q in t["queries"].items():
         rows = q["rows"]
         methods = list(dict.fromkeys(m for r in rows.values() for m in r["methods"]))
         lines.append(f"## Table {name}: {t['dataset']}, reference {t['reference']}, query {qname}\n")
         labels = {m: next(r["methods"][m]["label"] for r in rows.values() if m in r["methods"]) for m in methods}
-        lines += ["| Row | " + " | ".join(f"{labels[m]} R@{k}" for m in methods for k in KS) + " |",
+        first = SWEEP_LABELS.get(t.get("sweep"), t.get("sweep") or "Row")
+        lines += [f"| {first} | " + " | ".join(f"{labels[m]} R@{k}" for m in methods for k in KS) + " |",
                   "|" + "---|" * (1 + 3 * len(methods))]
+        ranks = {(m, i): _ranks([r["methods"][m]["ours"][i] for r in rows.values() if m in r["methods"]])
+                 for m in methods for i in range(3)}
         for value, r in rows.items():
             cells = []
             for m in methods:
                 c = r["methods"].get(m)
                 for i in range(3):
-                    cells.append("" if c is None else f"{c['ours'][i]:.2f} (" + (
-                        "-" if c["paper"] is None else f"{c['paper'][i]:.2f}") + ")")
+                    if c is None:
+                        cells.append("")
+                        continue
+                    best, second = ranks[(m, i)]
+                    v = c["ours"][i]
+                    txt = f"**{v:.2f}**" if v == best else f"<u>{v:.2f}</u>" if v == second else f"{v:.2f}"
+                    cells.append(f"{txt} (" + ("-" if c["paper"] is None else f"{c['paper'][i]:.2f}") + ")")
             lines.append(f"| {value} | " + " | ".join(cells) + " |")
         lines.append("")
     return lines

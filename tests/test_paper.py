@@ -15,6 +15,7 @@ import pytest
 from conftest import shared_path
 
 from eventgem_jax.cli import main
+from eventgem_jax.evaluation import datasets as D
 from eventgem_jax.evaluation import paper as P
 
 PAPER_ROWS = ("lens", "sparse-event-vpr", "eventvlad", "lens+rerank", "sparse-event-vpr+rerank", "eventvlad+rerank",
@@ -48,7 +49,8 @@ def _brisbane(root, name, seed):
     d = root / "brisbane" / name
     d.mkdir(parents=True)
     rng = np.random.default_rng(seed)
-    x, y, t, p = _events(rng, 2000, 1_587_540_271_650_000_000, 100_000_000, (260, 346))
+    # from the traverse's own offset (0.1 s, 2 windows): from another's, it would hold a day of empty windows
+    x, y, t, p = _events(rng, 2000, round(D.BRISBANE_OFFSETS_S[name] * 100) * 10_000_000, 100_000_000, (260, 346))
     with h5py.File(d / f"{name}.hdf5", "w") as h5:
         for k, v in dict(x=x, y=y, t=t, p=p).items():
             h5[f"events/{k}"] = v

@@ -15,14 +15,27 @@
   timm imports) fails to import beside it ("operator torchvision::nms does not exist")
   because its compiled ops are missing; timm never calls them, so we define the two ops
   torchvision registers fake kernels for (``nms``, ``qnms``) before anything imports it.
+* The tests compile far more than they compute (tiny inputs, hundreds of distinct graphs), so two
+  settings cut compile time without changing a bit of any result, in this process and in every
+  subprocess a test starts (:func:`xla_flags` adds a test's own ``XLA_FLAGS``):
+  ``--xla_llvm_disable_expensive_passes=true`` (LLVM skips its costly optimisation passes) and
+  one persistent compilation cache for the session (a graph another test or process already
+  compiled is loaded, not recompiled). Checked on a multi-method demo run (ECDPT+GeM, SuperEvent,
+  EventGeM-D, E2VID+AP-GeM, EventVLAD): every similarity matrix is bit-identical with and without
+  the flag (experiments/results/test_compile_flags.md); LLVM's ``-O0``
+  (``--xla_backend_optimization_level=0``) would compile faster still but changes the last bits
+  (up to 6.6e-7 in those similarities), so it is not used.
 """
 
 from __future__ import annotations
 
+import atexit
 import os
 import pathlib
+import shutil
 import subprocess
 import sys
+import tempfile
 
 import numpy as np
 import pytest
@@ -31,6 +44,31 @@ from weights_convert.torch_setup import stub_torchvision_ops
 
 REPO = pathlib.Path(__file__).resolve().parents[1]
 SHARED = pathlib.Path(os.environ.get("EVENTGEM_SHARED", REPO.parent / "shared"))
+
+TEST_XLA_FLAGS = ("--xla_llvm_disable_expensive_passes=true",)
+
+
+def xla_flags(*extra: str) -> str:
+    """``XLA_FLAGS`` for a test's subprocess: the suite's compile flags plus ``extra``."""
+    return " ".join([os.environ.get("XLA_FLAGS", ""), *extra]).strip()
+
+
+os.environ["XLA_FLAGS"] = xla_flags(*TEST_XLA_FLAGS)  # read when the first jax backend starts, after this
+
+# One persistent compilation cache for the session and every subprocess it starts (a fresh folder,
+# removed at exit): a graph compiled by one test, method or process is loaded, not recompiled, by
+# the next that builds the same program (the same executable, so the same arithmetic).
+_XLA_CACHE = tempfile.mkdtemp(prefix="eventgem-test-xla-cache-")
+atexit.register(shutil.rmtree, _XLA_CACHE, ignore_errors=True)
+_JAX_CACHE = {"JAX_COMPILATION_CACHE_DIR": _XLA_CACHE, "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0",
+              "JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES": "0"}
+os.environ.update(_JAX_CACHE)
+if "jax" in sys.modules:  # imported before this file: its config read the environment already
+    import jax
+
+    jax.config.update("jax_compilation_cache_dir", _XLA_CACHE)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+    jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
 
 REQUIRE_SHARED = os.environ.get("EVENTGEM_REQUIRE_SHARED") == "1"
 _RUNNING: list[pytest.Item] = []  # the test being set up / run, for shared_path's marker check

@@ -19,6 +19,7 @@ import sys
 import jax
 import numpy as np
 import pytest
+from conftest import xla_flags
 
 from eventgem_jax.cli import main
 from eventgem_jax.errors import EventGemError
@@ -281,7 +282,7 @@ print(json.dumps({"global": float(np.abs(g1 - g2).max()), "depth": float(np.abs(
 
 @pytest.mark.slow
 def test_sharded_equals_single_device(data, weights):
-    env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=2", "JAX_PLATFORMS": "cpu",
+    env = {**os.environ, "XLA_FLAGS": xla_flags("--xla_force_host_platform_device_count=2"), "JAX_PLATFORMS": "cpu",
            "PYTHONPATH": os.pathsep.join([str(REPO), os.environ.get("PYTHONPATH", "")])}
     r = subprocess.run([sys.executable, "-c", SHARDED_SCRIPT, str(data), weights["ecdpt"], weights["superevent"],
                         weights["depth-ff"]], check=False, env=env, capture_output=True, text=True, timeout=900)

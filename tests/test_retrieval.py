@@ -12,6 +12,7 @@ import textwrap
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from conftest import xla_flags
 from flax import nnx
 
 from eventgem_jax.checkpoint import model_params, save_weights
@@ -176,7 +177,7 @@ def test_multi_device_equals_one_device(tmp_path):
     rng = np.random.default_rng(3)
     frames, refs, queries = _frames(11, seed=4), _unit(rng, 50), _unit(rng, 37)
     np.savez(tmp_path / "in.npz", frames=frames, refs=refs, queries=queries)
-    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4", JAX_PLATFORMS="cpu",
+    env = dict(os.environ, XLA_FLAGS=xla_flags("--xla_force_host_platform_device_count=4"), JAX_PLATFORMS="cpu",
                PYTHONPATH=str(REPO) + os.pathsep + os.environ.get("PYTHONPATH", ""))
     r = subprocess.run([sys.executable, "-c", _SHARDED, str(tmp_path / "in.npz"), str(tmp_path / "out.npz")],
                        env=env, capture_output=True, text=True, timeout=300, check=False)

@@ -7,77 +7,49 @@ against the evaluate results it was read from."""
 from __future__ import annotations
 
 import json
-import shutil
 
-import h5py
-import numpy as np
 import pytest
 from conftest import shared_path
 
 from eventgem_jax.cli import main
+from eventgem_jax.errors import EventGemError
+from eventgem_jax.evaluation import datasets as D
 from eventgem_jax.evaluation import paper as P
+from eventgem_jax.evaluation import paper_demo as PD
+from eventgem_jax.evaluation.paper_demo import DemoPaper
 
 PAPER_ROWS = ("lens", "sparse-event-vpr", "eventvlad", "lens+rerank", "sparse-event-vpr+rerank", "eventvlad+rerank",
               "e2vid-apgem", "global", "superevent", "eventgem", "eventgem-d")
 
 
-def _events(rng, n, t0, duration, hw):
-    t = t0 + np.sort(rng.integers(0, duration, n))
-    return rng.integers(0, hw[1], n).astype(np.uint16), rng.integers(0, hw[0], n).astype(np.uint16), t, \
-        rng.integers(0, 2, n).astype(np.uint8)
-
-
-def _fast_slow(root, name, seed, n_windows=12):
-    import pyarrow as pa
-    import pyarrow.parquet as pq
-
-    d = root / "fast-slow" / name
-    d.mkdir(parents=True)
-    rng = np.random.default_rng(seed)
-    t0 = 1_700_000_000_000_000
-    x, y, t, p = _events(rng, 3000 * n_windows, t0, n_windows * 50_000, (260, 346))
-    with h5py.File(d / f"{name}.hdf5", "w") as h5:
-        for k, v in dict(x=x, y=y, t=t, p=p).items():
-            h5[f"events/{k}"] = v
-    tt = t0 * 1e-6 + np.arange(n_windows + 1) * 0.05
-    pq.write_table(pa.table({"t": tt, "x": np.arange(n_windows + 1) * 0.5, "y": np.zeros(n_windows + 1)}),
-                   d / f"{name}_ground_truth.parquet")
-
-
-def _brisbane(root, name, seed):
-    d = root / "brisbane" / name
-    d.mkdir(parents=True)
-    rng = np.random.default_rng(seed)
-    x, y, t, p = _events(rng, 2000, 1_587_540_271_650_000_000, 100_000_000, (260, 346))
-    with h5py.File(d / f"{name}.hdf5", "w") as h5:
-        for k, v in dict(x=x, y=y, t=t, p=p).items():
-            h5[f"events/{k}"] = v
-    shutil.copy(shared_path("data", "brisbane_gps", "sunset1.nmea"), d / f"{name}_ground_truth.nmea")
-
-
-def _nsavp(root, name, seed):
-    d = root / "nsavp" / name
-    d.mkdir(parents=True)
-    rng = np.random.default_rng(seed)
-    x, y, t, p = _events(rng, 2000, 1_600_000_000_000_000_000, 100_000_000, (480, 640))
-    with h5py.File(d / f"{name}_dvxplorer_left.h5", "w") as h5:
-        for k, v in dict(x_coordinates=x, y_coordinates=y, timestamps=t, polarities=p).items():
-            h5[f"events/{k}"] = v
-    with h5py.File(d / f"{name}_applanix.h5", "w") as h5:
-        h5["pose_base_link/positions"] = np.c_[np.arange(10.0), np.zeros(10), np.zeros(10)] + 6.4e6
-        h5["pose_base_link/timestamps"] = (1_600_000_000 + np.arange(10)) * 1_000_000_000
+@pytest.fixture(scope="module")
+def demo_out(tmp_path_factory):
+    """A ``demo --paper --paper-size tiny`` folder holding its generated datasets (``data/``),
+    shared by the tests of this module (the end-to-end test runs the demo on it)."""
+    out = tmp_path_factory.mktemp("demo-paper")
+    DemoPaper(out=out, size="tiny", small_weights=True, quiet=True).data(PD.protocol_traverses(P.load_protocol()))
+    return out
 
 
 @pytest.fixture(scope="module")
-def paper_root(tmp_path_factory):
-    root = tmp_path_factory.mktemp("paper-data")
-    proto = P.load_protocol()
-    writers = {"brisbane": _brisbane, "nsavp": _nsavp, "fast-slow": _fast_slow}
-    for i, t in enumerate(proto["tables"].values()):
-        for j, name in enumerate([t["reference"], *t["queries"]]):
-            if not (root / t["dataset"] / name).exists():
-                writers[t["dataset"]](root, name, 10 * i + j)
-    return root
+def paper_root(demo_out):
+    return demo_out / "data"
+
+
+def test_generated_datasets_in_the_real_layouts(paper_root):
+    # every traverse of Tables I-III opens through evaluate's adapters, at its sensor's size;
+    # Brisbane's windows start at the real offsets, where the generated events and NMEA start
+    for dataset, names in PD.protocol_traverses(P.load_protocol()).items():
+        for name in names:
+            t = D.open_traverse(dataset, paper_root / dataset, name)
+            src = t.open_events()
+            assert (src.height, src.width) == PD.SENSORS[dataset] and len(t.pose.t) >= 2
+            if dataset == "brisbane":
+                first = src.time_range()[0] * 1e-6  # us
+                assert t.offset_s == D.BRISBANE_OFFSETS_S[name]
+                assert 0 <= first - t.offset_s < 0.05 and abs(t.pose.t[0] - t.offset_s) < 0.01
+    with pytest.raises(EventGemError, match="size must be one of"):
+        PD.generate_paper_datasets(paper_root, {}, size="huge")
 
 
 def test_shipped_numbers_are_the_papers():
@@ -132,59 +104,57 @@ def test_dry_run_lists_88_runs_and_refuses_a_missing_traverse(paper_root, tmp_pa
                  "--dry-run", "--tables", "V"]) == 0
     out = capsys.readouterr().out.splitlines()
     assert out[-1] == "8 runs" and sum("row 10 " in line and "window_ms=10" in line for line in out) == 2
-    shutil.rmtree(paper_root / "nsavp" / "R0_FN0")
+    aside = paper_root / "nsavp" / ".R0_FN0-aside"
+    (paper_root / "nsavp" / "R0_FN0").rename(aside)
     try:
         assert main(args) == 2
         err = capsys.readouterr().err.strip()
         assert err.count("\n") == 0 and "R0_FN0" in err and "table II" in err
     finally:
-        _nsavp(paper_root, "R0_FN0", 12)
+        aside.rename(paper_root / "nsavp" / "R0_FN0")
 
 
 @pytest.mark.slow
-def test_paper_end_to_end_on_generated_data(paper_root, tmp_path):
-    # Table III on generated Fast-and-Slow traverses (12 windows each), the weight-free rows and
-    # ECDPT+GeM / SuperEvent / EventGeM on small random weights; a user protocol shortens the
-    # sequences to fit 12 windows. Every query and row is present, the paper's numbers are the
-    # shipped file's, each cell is the evaluate result it came from, and the places (11 against
-    # the paper's 1,272 ...) are flagged as a mismatch.
-    from eventgem_jax.models.registry import write_random_weights
-
-    w = tmp_path / "w"
-    write_random_weights(w, small=True, models=("ecdpt", "superevent"))
-    text = P.PROTOCOL.read_text().replace("sparse_seq_len = 10", "sparse_seq_len = 2")
-    proto_file = tmp_path / "p.toml"
-    proto_file.write_text(text)
-    methods = ("sparse-event-vpr", "sparse-event-vpr+rerank", "global", "superevent", "eventgem")
-    out = tmp_path / "o"
-    args = ["paper", "--data-root", str(paper_root), "--weights", str(w), "--out", str(out), "--protocol",
-            str(proto_file), "--tables", "III", "--methods", ",".join(methods), "--cache", str(tmp_path / "c"),
-            "--quiet"]
+def test_demo_paper_runs_all_11_rows_end_to_end(demo_out, capsys):
+    # `eventgem demo --paper` on the tiny generated datasets (reused from the fixture) with small
+    # random weights: Tables I-III, all 11 rows, the paper's settings but the tolerances. Every
+    # table, query and row is present in paper.json and paper.md, each cell is the evaluate result
+    # it came from, the paper's numbers are the shipped file's, the settings are recorded, and
+    # the places (about 20 against the paper's 12,828 ...) are flagged as mismatches.
+    args = ["demo", "--paper", "--paper-size", "tiny", "--small-weights", "--out", str(demo_out)]
     assert main(args) == 0
+    printed = capsys.readouterr().out
+    out = demo_out / "paper"
     doc = json.loads((out / "paper.json").read_text())
-    paper = P.paper_numbers()["tables"]["III"]
-    t = doc["tables"]["III"]
-    assert list(t["queries"]) == ["Q-low1", "Q-med1", "Q-high1"]
-    for qi, (q, rec) in enumerate(t["queries"].items()):
-        assert tuple(rec["methods"]) == methods
-        full = json.loads((out / "table-III" / q / "results.json").read_text())
-        res = full["queries"][q]["methods"]
-        for m in methods:
-            cell = rec["methods"][m]
-            assert cell["paper"] == paper["rows"][m][qi]
-            assert cell["ours"] == [res[m]["recall_at"][k] for k in ("1", "5", "10")]
-            assert cell["settings"]["recorded"] == res[m]["settings"]
-        # 12 windows of events, the last one partial (its last event before its end): 11 places
-        assert full["reference"]["windows"] == 11
-        assert rec["places"]["reference"] == {"ours": 11, "paper": 1272, "match": False}
-        assert rec["places"]["query"] == {"ours": full["queries"][q]["traverse"]["windows"],
-                                          "paper": paper["queries"][q], "match": False}
-        assert rec["methods"]["sparse-event-vpr+rerank"]["settings"]["recorded"]["baseline_rerank"]["top_k"] == 100
-        assert rec["methods"]["eventgem"]["settings"]["recorded"]["rerank"]["ransac_hypotheses"] == 100
+    proto = P.load_protocol(demo_out / "protocol.toml")
+    paper = P.paper_numbers()["tables"]
     md = (out / "paper.md").read_text()
-    assert "## Table III" in md and "| SuperEvent |" in md and "places mismatch" in md
-    assert (out / "runtime.png").stat().st_size > 0
-    # resumed: the results are read back, nothing is recomputed
+    assert list(doc["tables"]) == list(P.TABLES) and md in printed
+    for name, t in doc["tables"].items():
+        want = paper[name]
+        assert list(t["queries"]) == list(want["queries"]) and f"## Table {name}:" in md
+        for qi, (q, rec) in enumerate(t["queries"].items()):
+            assert tuple(rec["methods"]) == PAPER_ROWS
+            full = json.loads((out / f"table-{name}" / q / "results.json").read_text())
+            res = full["queries"][q]["methods"]
+            for m in PAPER_ROWS:
+                cell = rec["methods"][m]
+                assert cell["paper"] == want["rows"][m][qi]
+                assert cell["ours"] == [res[m]["recall_at"][k] for k in P.KS]
+                assert all(0.0 <= v <= 1.0 for v in cell["ours"]) and cell["ours"] == sorted(cell["ours"])
+                assert cell["settings"]["recorded"] == res[m]["settings"]
+                assert {k: cell["settings"][k] for k in proto["methods"][m]} == proto["methods"][m]
+                assert cell["settings"]["tolerance_m"] == proto["tables"][name]["tolerance_m"]
+                assert f"| {cell['label']} |" in md
+            assert rec["places"]["reference"] == {"ours": full["reference"]["windows"],
+                                                  "paper": want["reference_places"], "match": False}
+            assert rec["places"]["query"] == {"ours": full["queries"][q]["traverse"]["windows"],
+                                              "paper": want["queries"][q], "match": False}
+            recorded = rec["methods"]
+            assert recorded["sparse-event-vpr+rerank"]["settings"]["recorded"]["baseline_rerank"]["top_k"] == 100
+            assert recorded["eventgem"]["settings"]["recorded"]["rerank"]["ransac_hypotheses"] == 100
+    assert "places mismatch" in md and (out / "runtime.png").stat().st_size > 0
+    # resumed: the data is reused and the results are read back, nothing is recomputed
     stamp = (out / "table-III" / "Q-low1" / "results.json").stat().st_mtime_ns
     assert main(args) == 0
     assert (out / "table-III" / "Q-low1" / "results.json").stat().st_mtime_ns == stamp

@@ -170,4 +170,4 @@ def test_bad_input(tmp_path):
     with pytest.raises(EventGemError, match="route_seconds"):
         S.generate_dataset(tmp_path, route_seconds=0)
     with pytest.raises(EventGemError, match="ISO time"):
-        S._start_epoch_s("yesterday")
+        S.start_epoch_s("yesterday")

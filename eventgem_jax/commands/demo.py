@@ -27,6 +27,7 @@ import time
 
 from eventgem_jax.errors import EventGemError
 from eventgem_jax.evaluation.methods import METHODS, demo_methods, make_config, method_models
+from eventgem_jax.evaluation.paper_demo import SIZES, DemoPaper
 from eventgem_jax.evaluation.run import evaluate
 from eventgem_jax.events import synthetic as S
 from eventgem_jax.models.registry import write_random_weights
@@ -38,7 +39,15 @@ DESCRIPTION = HELP + """
 Everything is written under --out (default ./eventgem-demo): data/ (the generated traverses, in the
 Brisbane-Event-VPR layout), weights/ (random-init, unless --weights), results/ (results.json,
 results.md, distance-matrix and Recall@K plots). Re-running reuses data/ and weights/ when the
-settings are unchanged."""
+settings are unchanged.
+
+--paper instead generates small versions of the paper's three datasets in their real layouts and
+with the paper's traverse names (brisbane/ sunset2 sunset1 morning daytime, nsavp/ R0_FA0 R0_FS0
+R0_FN0, fast-slow/ R-med1 Q-low1 Q-med1 Q-high1) under --out/data and runs `eventgem paper` on
+them: Tables I-III, all 11 rows, 88 runs, the paper's settings except the ground-truth tolerances
+(scaled to the short routes: --out/protocol.toml), into --out/paper (paper.md, paper.json,
+runtime.png). With --paper only --out, --weights, --small-weights, --seed and --paper-size apply.
+PAPER_TIME"""
 
 NOTICE = """
 !!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!
@@ -68,6 +77,12 @@ def add_arguments(p) -> None:
     p.add_argument("--top-k", type=int, default=10,
                    help="re-rank shortlist (default 10: the paper's 50 is most of a 60-window demo route)")
     p.add_argument("--ransac-hypotheses", type=int, default=1000, help="per pair (default 1000)")
+    p.add_argument("--paper", action="store_true",
+                   help="generate the paper's three datasets (small) and run `eventgem paper` on them: Tables I-III, "
+                        "all 11 rows")
+    p.add_argument("--paper-size", default="tiny", choices=tuple(SIZES),
+                   help="with --paper: how much is generated (default tiny, about 20 windows of 50 ms per traverse; "
+                        "small: about 50, not timed)")
     p.add_argument("--small-weights", action="store_true",
                    help="random weights at each model's small test config (a 2-block ECDPT, a narrow EventVLAD; "
                         "faster; for tests)")
@@ -116,7 +131,29 @@ def _weights(args, out: pathlib.Path, methods) -> tuple[str | None, bool]:
     return str(root), True
 
 
+def _run_paper(args) -> int:
+    t_all = time.perf_counter()
+    demo = DemoPaper(out=pathlib.Path(args.out), size=args.paper_size, seed=args.seed, weights=args.weights,
+                     small_weights=args.small_weights)
+    if args.weights is None:
+        print(NOTICE, file=sys.stderr)
+    demo.run()
+    paper = demo.out / "paper"
+    print((paper / "paper.md").read_text())
+    if args.weights is None:
+        print("(random-init weights: these recalls are NOT EventGeM's accuracy; see the notice above)\n")
+    print(f"Tables:  {paper}/paper.md, paper.json, runtime.png")
+    print(f"Data:    {demo.out / 'data'} (brisbane/, nsavp/, fast-slow/ in their real layouts)")
+    print(f"Took {time.perf_counter() - t_all:.0f} s.\n")
+    print("The real benchmark: eventgem paper --data-root ROOT --weights W --out DIR (README, \"Reproducing the paper\")")
+    return 0
+
+
 def run(args) -> int:
+    if args.out is not None and pathlib.Path(args.out).exists() and not pathlib.Path(args.out).is_dir():
+        raise EventGemError(f"--out {args.out} exists and is not a folder")
+    if args.paper:
+        return _run_paper(args)
     if not args.route_seconds > 0:
         raise EventGemError(f"--route-seconds must be positive, got {args.route_seconds}")
     if not args.window_ms > 0:

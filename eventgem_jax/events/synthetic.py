@@ -135,9 +135,9 @@ def plan_drive(scene: SceneConfig, traverse: TraverseConfig) -> Drive:
     return Drive(t=t, s=s, lateral=lateral, bump=bump)
 
 
-def route_latlon(scene: SceneConfig, s_m: np.ndarray, lateral_m: np.ndarray | None = None) -> np.ndarray:
-    """(N, 2) lat, lon (deg) of the points ``s_m`` metres along the route, offset ``lateral_m``
-    to the right of the direction of travel (the scene side)."""
+def route_xy(scene: SceneConfig, s_m: np.ndarray, lateral_m: np.ndarray | None = None) -> np.ndarray:
+    """(N, 2) north, east (m, from the route's start) of the points ``s_m`` metres along the
+    route, offset ``lateral_m`` to the right of the direction of travel (the scene side)."""
     s_m = np.asarray(s_m, np.float64)
     grid = np.linspace(0.0, scene.route_m, 2001)
     heading = np.radians(scene.heading_deg + scene.turn_deg * np.sin(2 * np.pi * grid / max(scene.route_m, 1.0) * 1.5))
@@ -149,9 +149,16 @@ def route_latlon(scene: SceneConfig, s_m: np.ndarray, lateral_m: np.ndarray | No
     if lateral_m is not None:
         n = n - np.asarray(lateral_m) * np.sin(h)
         e = e + np.asarray(lateral_m) * np.cos(h)
+    return np.column_stack([n, e])
+
+
+def route_latlon(scene: SceneConfig, s_m: np.ndarray, lateral_m: np.ndarray | None = None) -> np.ndarray:
+    """(N, 2) lat, lon (deg) of the points ``s_m`` metres along the route, offset ``lateral_m``
+    to the right of the direction of travel (the scene side)."""
+    ne = route_xy(scene, s_m, lateral_m)
     lat0, lon0 = scene.start_latlon
-    lat = lat0 + np.degrees(n / EARTH_RADIUS_M)
-    lon = lon0 + np.degrees(e / (EARTH_RADIUS_M * np.cos(np.radians(lat0))))
+    lat = lat0 + np.degrees(ne[:, 0] / EARTH_RADIUS_M)
+    lon = lon0 + np.degrees(ne[:, 1] / (EARTH_RADIUS_M * np.cos(np.radians(lat0))))
     return np.column_stack([lat, lon])
 
 
@@ -325,12 +332,52 @@ def simulate_events(scene: Scene, drive: Drive, traverse: TraverseConfig, camera
 # --------------------------------------------------------------------------- writing
 
 
-def _start_epoch_s(start_utc: str) -> float:
+def start_epoch_s(start_utc: str) -> float:
+    """An ISO UTC time (``2024-05-01T06:30:00``, fractions allowed) as epoch seconds."""
     try:
         when = _dt.datetime.fromisoformat(start_utc).replace(tzinfo=_dt.timezone.utc)
     except ValueError:
         raise EventGemError(f"start_utc must be an ISO time like 2024-05-01T06:30:00, got {start_utc!r}") from None
     return when.timestamp()
+
+
+def gps_track(scene: SceneConfig, drive: Drive, traverse: TraverseConfig):
+    """The traverse's GPS fixes at ``scene.gps_hz`` from the start, on the (lateral-offset) true
+    path plus ``scene.gps_noise_m`` of noise: (t (N,) s from the start, lat/lon (N, 2) deg,
+    speed (N,) m/s, course (N,) deg)."""
+    rng = np.random.default_rng([traverse.seed, 7004])
+    t_fix = np.arange(0.0, drive.t[-1] + 1e-9, 1.0 / scene.gps_hz)
+    s_fix = np.interp(t_fix, drive.t, drive.s)
+    lat_fix = np.interp(t_fix, drive.t, drive.lateral)
+    ll = route_latlon(scene, s_fix, lat_fix)
+    if scene.gps_noise_m > 0:
+        noise = rng.standard_normal((len(t_fix), 2)) * scene.gps_noise_m
+        ll[:, 0] += np.degrees(noise[:, 0] / EARTH_RADIUS_M)
+        ll[:, 1] += np.degrees(noise[:, 1] / (EARTH_RADIUS_M * np.cos(np.radians(scene.start_latlon[0]))))
+    v_fix = np.gradient(s_fix, t_fix) if len(t_fix) > 1 else np.zeros(1)
+    ahead = route_latlon(scene, s_fix + 1.0)
+    here = route_latlon(scene, s_fix)
+    course = np.degrees(np.arctan2((ahead[:, 1] - here[:, 1]) * np.cos(np.radians(here[:, 0])),
+                                   ahead[:, 0] - here[:, 0]))
+    return t_fix, ll, v_fix, course
+
+
+def summary(traverse: TraverseConfig, camera: CameraConfig, scene: SceneConfig, drive: Drive, t_us, p, hot,
+            t0_s: float, gps_fixes: int) -> dict:
+    """A traverse's summary (events, duration, rate, ON fraction, settings, the true path at 10 Hz)."""
+    dur = float(drive.t[-1])
+    step = max(int(scene.fps // 10), 1)
+    return {
+        "name": traverse.name, "events": len(t_us), "duration_s": dur,
+        "rate_ev_per_s": len(t_us) / max(dur, 1e-9), "on_fraction": float(p.mean()) if len(p) else 0.0,
+        "start_epoch_s": t0_s, "route_m": scene.route_m, "gps_fixes": gps_fixes,
+        "hot_pixels": hot.tolist(),
+        "traverse": dataclasses.asdict(traverse), "camera": dataclasses.asdict(camera),
+        "scene": dataclasses.asdict(scene),
+        # The true path at 10 Hz: seconds from the start, metres along the route, lateral offset.
+        "path": {"t_s": drive.t[::step].round(4).tolist(), "s_m": drive.s[::step].round(4).tolist(),
+                 "lateral_m": drive.lateral[::step].round(4).tolist()},
+    }
 
 
 def write_traverse(root, scene: Scene, traverse: TraverseConfig, camera: CameraConfig = CameraConfig(),
@@ -342,24 +389,10 @@ def write_traverse(root, scene: Scene, traverse: TraverseConfig, camera: CameraC
     name = traverse.name
     drive = plan_drive(scene.config, traverse)
     t_us, x, y, p, hot = simulate_events(scene, drive, traverse, camera, progress=progress)
-    t0_s = _start_epoch_s(traverse.start_utc)
+    t0_s = start_epoch_s(traverse.start_utc)
     t0_us = round(t0_s * 1e6)
-    # GPS: fixes at gps_hz from the start, on the (lateral-offset) true path plus noise.
-    rng = np.random.default_rng([traverse.seed, 7004])
     cfg = scene.config
-    t_fix = np.arange(0.0, drive.t[-1] + 1e-9, 1.0 / cfg.gps_hz)
-    s_fix = np.interp(t_fix, drive.t, drive.s)
-    lat_fix = np.interp(t_fix, drive.t, drive.lateral)
-    ll = route_latlon(cfg, s_fix, lat_fix)
-    if cfg.gps_noise_m > 0:
-        noise = rng.standard_normal((len(t_fix), 2)) * cfg.gps_noise_m
-        ll[:, 0] += np.degrees(noise[:, 0] / EARTH_RADIUS_M)
-        ll[:, 1] += np.degrees(noise[:, 1] / (EARTH_RADIUS_M * np.cos(np.radians(cfg.start_latlon[0]))))
-    v_fix = np.gradient(s_fix, t_fix) if len(t_fix) > 1 else np.zeros(1)
-    ahead = route_latlon(cfg, s_fix + 1.0)
-    here = route_latlon(cfg, s_fix)
-    course = np.degrees(np.arctan2((ahead[:, 1] - here[:, 1]) * np.cos(np.radians(here[:, 0])),
-                                   ahead[:, 0] - here[:, 0]))
+    t_fix, ll, v_fix, course = gps_track(cfg, drive, traverse)
     start = _dt.datetime.fromtimestamp(t0_s, _dt.timezone.utc)
     times = [start + _dt.timedelta(seconds=float(tf)) for tf in t_fix]
     sentences = nmea_sentences(times, ll, v_fix, course)
@@ -377,22 +410,10 @@ def write_traverse(root, scene: Scene, traverse: TraverseConfig, camera: CameraC
         (tmp / f"{name}_ground_truth.nmea").write_text("\r\n".join(sentences) + "\r\n", encoding="ascii",
                                                          newline="")
         (tmp / f"{name}_hot_pixels.txt").write_text("".join(f"{a}, {b}\n" for a, b in hot))
-        dur = float(drive.t[-1])
-        summary = {
-            "name": name, "events": len(t_us), "duration_s": dur,
-            "rate_ev_per_s": len(t_us) / max(dur, 1e-9), "on_fraction": float(p.mean()) if len(p) else 0.0,
-            "start_epoch_s": t0_s, "route_m": cfg.route_m, "gps_fixes": len(t_fix),
-            "hot_pixels": hot.tolist(),
-            "traverse": dataclasses.asdict(traverse), "camera": dataclasses.asdict(camera),
-            "scene": dataclasses.asdict(cfg),
-            # The true path at 10 Hz: seconds from the start, metres along the route, lateral offset.
-            "path": {"t_s": drive.t[::max(int(cfg.fps // 10), 1)].round(4).tolist(),
-                     "s_m": drive.s[::max(int(cfg.fps // 10), 1)].round(4).tolist(),
-                     "lateral_m": drive.lateral[::max(int(cfg.fps // 10), 1)].round(4).tolist()},
-        }
-        (tmp / f"{name}_meta.json").write_text(json.dumps(summary, indent=1))
-    summary["folder"] = str(final)
-    return summary
+        out = summary(traverse, camera, cfg, drive, t_us, p, hot, t0_s, len(t_fix))
+        (tmp / f"{name}_meta.json").write_text(json.dumps(out, indent=1))
+    out["folder"] = str(final)
+    return out
 
 
 def generate_dataset(root, *, route_seconds: float = 60.0, seed: int = 0, camera: CameraConfig = CameraConfig(),

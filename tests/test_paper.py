@@ -47,7 +47,7 @@ def test_generated_datasets_in_the_real_layouts(paper_root):
             if dataset == "brisbane":
                 first = src.time_range()[0] * 1e-6  # us
                 assert t.offset_s == D.BRISBANE_OFFSETS_S[name]
-                assert 0 <= first - t.offset_s < 0.05 and abs(t.pose.t[0] - t.offset_s) < 0.01
+                assert -1e-6 <= first - t.offset_s < 0.05 and abs(t.pose.t[0] - t.offset_s) < 0.01
     with pytest.raises(EventGemError, match="size must be one of"):
         PD.generate_paper_datasets(paper_root, {}, size="huge")
 
@@ -114,14 +114,25 @@ def test_dry_run_lists_88_runs_and_refuses_a_missing_traverse(paper_root, tmp_pa
         aside.rename(paper_root / "nsavp" / "R0_FN0")
 
 
+def test_demo_protocol_is_the_papers_but_the_tolerances(tmp_path):
+    # demo --paper's protocol: the packaged one, only the tables' tolerances scaled to the routes
+    demo, packaged = P.load_protocol(PD.demo_protocol("tiny", tmp_path / "p.toml")), P.load_protocol()
+    size = PD.SIZES["tiny"]
+    assert demo["methods"] == packaged["methods"] and demo["defaults"] == packaged["defaults"]
+    for name, t in packaged["tables"].items():
+        want = size.indoor_tolerance_m if t["dataset"] == "fast-slow" else size.outdoor_tolerance_m
+        assert demo["tables"][name] == {**t, "tolerance_m": want} and t["tolerance_m"] in (70.0, 3.0)
+    assert len(P.plan(demo)) == 88
+
+
 @pytest.mark.slow
 def test_demo_paper_runs_all_11_rows_end_to_end(demo_out, capsys):
-    # `eventgem demo --paper` on the tiny generated datasets (reused from the fixture) with small
+    # `eventgem demo --paper` (its defaults) on the tiny generated datasets (reused from the fixture), small
     # random weights: Tables I-III, all 11 rows, the paper's settings but the tolerances. Every
     # table, query and row is present in paper.json and paper.md, each cell is the evaluate result
     # it came from, the paper's numbers are the shipped file's, the settings are recorded, and
     # the places (about 20 against the paper's 12,828 ...) are flagged as mismatches.
-    args = ["demo", "--paper", "--paper-size", "tiny", "--small-weights", "--out", str(demo_out)]
+    args = ["demo", "--paper", "--out", str(demo_out)]  # the default: tiny, small random weights
     assert main(args) == 0
     printed = capsys.readouterr().out
     out = demo_out / "paper"

@@ -46,8 +46,11 @@ with the paper's traverse names (brisbane/ sunset2 sunset1 morning daytime, nsav
 R0_FN0, fast-slow/ R-med1 Q-low1 Q-med1 Q-high1) under --out/data and runs `eventgem paper` on
 them: Tables I-III, all 11 rows, 88 runs, the paper's settings except the ground-truth tolerances
 (scaled to the short routes: --out/protocol.toml), into --out/paper (paper.md, paper.json,
-runtime.png). With --paper only --out, --weights, --small-weights, --seed and --paper-size apply.
-PAPER_TIME"""
+runtime.png). Without --weights the seven networks are random-init at their small configs (--out/weights-small).
+With --paper only --out, --weights, --seed and --paper-size apply.
+Measured with --paper on a shared 2-core CPU (load 4.4-10): 18 s of data, about 5 min of random
+weights, 16.5 min for Table I; not yet under 30 minutes, and it stops in Table II at the LENS rows
+(the 28x28 rule does not fit the 640x480 NSAVP sensor; README, "Reproducing the paper")."""
 
 NOTICE = """
 !!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!
@@ -133,8 +136,10 @@ def _weights(args, out: pathlib.Path, methods) -> tuple[str | None, bool]:
 
 def _run_paper(args) -> int:
     t_all = time.perf_counter()
+    # random-init networks at their small configs: they carry no knowledge of places at any size,
+    # and the small ones keep the 88 runs within the stated time
     demo = DemoPaper(out=pathlib.Path(args.out), size=args.paper_size, seed=args.seed, weights=args.weights,
-                     small_weights=args.small_weights)
+                     small_weights=True)
     if args.weights is None:
         print(NOTICE, file=sys.stderr)
     demo.run()

@@ -49,7 +49,7 @@ them: Tables I-III, all 11 rows, 88 runs, the paper's settings except the ground
 runtime.png). Without --weights the seven networks are random-init at their small configs (--out/weights-small).
 With --paper only --out, --weights, --seed and --paper-size apply.
 Measured with --paper on a shared 2-core CPU (load 4.4-10): 18 s of data, about 5 min of random
-weights, 16.5 min for Table I; not yet under 30 minutes, and it stops in Table II at the LENS rows
+weights, 16.5 min for Table I; at load 1.4-3.8 Table III took 617 s; not shown under 30 minutes, and it stops in Table II at the LENS rows
 (the 28x28 rule does not fit the 640x480 NSAVP sensor; README, "Reproducing the paper")."""
 
 NOTICE = """

@@ -53,15 +53,24 @@ def xla_flags(*extra: str) -> str:
     return " ".join([os.environ.get("XLA_FLAGS", ""), *extra]).strip()
 
 
-os.environ["XLA_FLAGS"] = xla_flags(*TEST_XLA_FLAGS)  # read when the first jax backend starts, after this
+if TEST_XLA_FLAGS[0] not in os.environ.get("XLA_FLAGS", ""):  # not again in an xdist worker
+    os.environ["XLA_FLAGS"] = xla_flags(*TEST_XLA_FLAGS)  # read when the first jax backend starts, after this
 
-# One persistent compilation cache for the session and every subprocess it starts (a fresh folder,
-# removed at exit): a graph compiled by one test, method or process is loaded, not recompiled, by
-# the next that builds the same program (the same executable, so the same arithmetic).
-_XLA_CACHE = tempfile.mkdtemp(prefix="eventgem-test-xla-cache-")
-atexit.register(shutil.rmtree, _XLA_CACHE, ignore_errors=True)
+# One persistent compilation cache for the session, its pytest-xdist workers and every subprocess
+# they start (a fresh folder made by the controlling process, inherited through the environment,
+# removed at exit): a graph compiled by one test, worker or process is loaded, not recompiled, by the
+# next that builds the same program (the same executable, so the same arithmetic). A size limit turns
+# on jax's file lock around each read and write (jax/_src/lru_cache.py), so two workers never read an
+# entry another is still writing.
+_XLA_CACHE = os.environ.get("EVENTGEM_TEST_XLA_CACHE")
+if _XLA_CACHE is None:
+    _XLA_CACHE = tempfile.mkdtemp(prefix="eventgem-test-xla-cache-")
+    os.environ["EVENTGEM_TEST_XLA_CACHE"] = _XLA_CACHE
+    atexit.register(shutil.rmtree, _XLA_CACHE, ignore_errors=True)
+_CACHE_MAX_BYTES = 16 * 2 ** 30  # far above a whole run's entries: nothing is evicted
 _JAX_CACHE = {"JAX_COMPILATION_CACHE_DIR": _XLA_CACHE, "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0",
-              "JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES": "0"}
+              "JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES": "0",
+              "JAX_COMPILATION_CACHE_MAX_SIZE": str(_CACHE_MAX_BYTES)}
 os.environ.update(_JAX_CACHE)
 if "jax" in sys.modules:  # imported before this file: its config read the environment already
     import jax
@@ -69,6 +78,7 @@ if "jax" in sys.modules:  # imported before this file: its config read the envir
     jax.config.update("jax_compilation_cache_dir", _XLA_CACHE)
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
     jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+    jax.config.update("jax_compilation_cache_max_size", _CACHE_MAX_BYTES)
 
 REQUIRE_SHARED = os.environ.get("EVENTGEM_REQUIRE_SHARED") == "1"
 _RUNNING: list[pytest.Item] = []  # the test being set up / run, for shared_path's marker check
@@ -83,6 +93,25 @@ def _no_skips(report):
         report.outcome = "failed"
         report.longrepr = f"skipped under EVENTGEM_REQUIRE_SHARED=1, which allows none: {reason.removeprefix('Skipped: ')}"
     return report
+
+
+# The modules that take longest (several minutes each on 2 cores), run first: pytest-xdist's
+# ``--dist loadscope`` hands out whole modules in collection order, so a long module picked up
+# last would leave one worker running alone at the end.
+_LONG_MODULES = ("test_distributed.py", "test_paper.py", "test_feature_cache.py", "test_accelerator_check.py",
+                 "test_pipeline.py", "test_deploy.py", "test_methods.py", "test_eventvlad.py")
+
+
+def pytest_collection_modifyitems(config, items):
+    """Long modules first (a stable sort: each module's tests keep their order and stay together)."""
+    rank = {name: i for i, name in enumerate(_LONG_MODULES)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))
+
+
+def pytest_xdist_auto_num_workers(config):
+    """``-n auto``: one worker per core, at most 4 (each worker's XLA already runs its computations
+    on every core; more workers only add memory and per-worker set-up)."""
+    return max(1, min(os.cpu_count() or 1, 4))
 
 
 @pytest.hookimpl(wrapper=True)

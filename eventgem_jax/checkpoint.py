@@ -287,8 +287,8 @@ class ModelSpec:
       convert: the command that writes such a folder, named when a folder holds another model.
       bfloat16: what ``--precision bfloat16`` does to it, one of
         :data:`eventgem_jax.precision.POLICIES` (``"cast"``: computes in bfloat16, parameters
-        float32; ``"float32"``: no ``--precision`` network). Required: constructing the spec
-        declares it to :mod:`eventgem_jax.precision`, the one list of networks it has.
+        float32; ``"float32"``: no ``--precision`` network). Required (checked when the spec is
+        constructed); the registry's specs are the one list of networks records name.
       host: arrays kept beside the tree (:class:`HostArrays`), or None.
     """
 
@@ -302,7 +302,7 @@ class ModelSpec:
     host: HostArrays | None = None
 
     def __post_init__(self):
-        precision.declare(self.name, self.bfloat16)
+        precision.check_policy(self.name, self.bfloat16)
 
     def _cfg(self, cfg):
         return self.config() if cfg is None else cfg
@@ -349,7 +349,7 @@ class ModelSpec:
         params, meta = load_weights(directory, model=self.name, expected=model_tree(abstract))
         # The compute precision in force (eventgem_jax.precision: float32 unless --precision says
         # otherwise), applied here, the one loader path, before the host arrays are attached.
-        model = precision.current().apply(fill_model(abstract, params), self.name)
+        model = precision.current().apply(fill_model(abstract, params), self.name, self.bfloat16)
         if self.host is not None:
             arrays = load_extra(directory, self.host.file, keys=tuple(self.host.shapes(model.cfg)))
             for k, shape in self.host.shapes(model.cfg).items():

@@ -22,8 +22,9 @@ follows from them stays float32 because the float32 parameters promote it back:
 
 Which networks ``bfloat16`` concerns is declared by each network, nowhere else: every model
 module's :class:`~eventgem_jax.checkpoint.ModelSpec` names its ``bfloat16`` policy (one of
-:data:`POLICIES`), and constructing the spec declares it here (:func:`declare`). A network that
-declared none is an error, never silently float32. A network whose bfloat16 outputs missed their
+:data:`POLICIES`; a spec without one is an error, never silently float32), its loader passes it
+to :meth:`Precision.apply`, and a record lists the networks of the model registry
+(:func:`eventgem_jax.models.registry.precision_record`): this module keeps no list of its own. A network whose bfloat16 outputs missed their
 target in ``experiments/results/precision.md`` is listed in :data:`KEPT_FLOAT32` and stays float32
 under ``bfloat16`` (the record says so).
 
@@ -35,6 +36,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+from collections.abc import Mapping
 
 import jax.numpy as jnp
 from flax import nnx
@@ -51,34 +53,13 @@ CAST, KEEP = "cast", "float32"
 POLICIES = (CAST, KEEP)
 # A network listed in KEPT_FLOAT32 missed its measured target: it stays float32.
 KEPT_FLOAT32: dict[str, str] = {}
-# {model tag: policy}, filled by declare() as each model module's ModelSpec is constructed.
-_DECLARED: dict[str, str] = {}
 
 
-
-def declare(network: str, policy) -> None:
-    """Records ``network``'s (a model tag's) bfloat16 policy; :class:`~eventgem_jax.checkpoint.ModelSpec`
-    calls it for every spec, so a network is declared by its own module. Refuses a policy not in
-    :data:`POLICIES` (a spec without one included) and a tag declared twice with two policies."""
+def check_policy(network: str, policy) -> None:
+    """Refuses a bfloat16 policy not in :data:`POLICIES` (a spec without one included)."""
     if policy not in POLICIES:
         raise EventGemError(f"model {network!r}: bfloat16 policy {policy!r} is not one of {', '.join(POLICIES)} "
                             "(every ModelSpec declares one)")
-    if _DECLARED.get(network, policy) != policy:
-        raise EventGemError(f"model {network!r}: declared twice, with bfloat16 policies "
-                            f"{_DECLARED[network]!r} and {policy!r}")
-    _DECLARED[network] = policy
-
-
-def networks() -> tuple[str, ...]:
-    """The tags of the declared networks that ``--precision`` concerns (policy ``cast``), sorted."""
-    return tuple(sorted(n for n, p in _DECLARED.items() if p == CAST))
-
-
-def _policy(network: str) -> str:
-    if network not in _DECLARED:
-        raise EventGemError(f"model {network!r} declares no bfloat16 policy (its ModelSpec names one of "
-                            f"{', '.join(POLICIES)})")
-    return _DECLARED[network]
 
 
 _CAST = (nnx.Linear, nnx.Conv, nnx.ConvTranspose, nnx.Einsum)
@@ -122,29 +103,32 @@ class Precision:
     def dtype(self):
         return jnp.bfloat16 if self.name == "bfloat16" else jnp.float32
 
-    def network_dtype(self, network: str | None):
-        """The compute dtype of ``network`` (a declared model tag; None: any network) under this
-        precision: float32 for a network whose policy is ``float32`` or that is kept float32."""
-        if network is not None and (_policy(network) == KEEP or network in dict(self.kept_float32)):
+    def network_dtype(self, network: str | None = None, policy: str = CAST):
+        """The compute dtype of ``network`` (a model tag; None: any network) whose bfloat16
+        ``policy`` is given, under this precision: float32 for a ``float32`` policy or a network
+        kept float32."""
+        check_policy(network, policy)
+        if policy == KEEP or (network is not None and network in dict(self.kept_float32)):
             return jnp.float32
         if self.name == "float32":
             return jnp.float32
         return self.dtype
 
-    def record(self) -> dict:
-        """What results, caches, banks and artefacts record: the name and each network's dtype
-        (every declared ``cast`` network: :mod:`eventgem_jax.provenance`, which every writer of
-        a record imports, imports the model registry, so all are declared)."""
+    def record(self, policies: Mapping[str, str]) -> dict:
+        """What results, caches, banks and artefacts record: the name and the dtype of each
+        ``cast`` network of ``policies`` ({model tag: bfloat16 policy}; the registry's, through
+        :func:`eventgem_jax.models.registry.precision_record`)."""
         kept = dict(self.kept_float32)
         return {"name": self.name,
-                "networks": {n: jnp.dtype(self.network_dtype(n)).name for n in networks()},
+                "networks": {n: jnp.dtype(self.network_dtype(n, p)).name for n, p in sorted(policies.items())
+                             if p == CAST},
                 "kept_float32": kept if self.name != "float32" else {}}
 
-    def apply(self, model, network: str | None = None):
+    def apply(self, model, network: str | None = None, policy: str = CAST):
         """``model`` computing at this precision: a copy (``nnx.clone``: new modules, the same
         float32 arrays) whose cast layers have their compute ``dtype`` set; under float32, or
-        for a network kept float32, ``model`` itself."""
-        dtype = self.network_dtype(network)
+        for a network of policy ``float32`` or kept float32, ``model`` itself."""
+        dtype = self.network_dtype(network, policy)
         if dtype == jnp.float32:
             return model
         model = nnx.clone(model)
@@ -188,4 +172,4 @@ def use(precision):
 
 
 __all__ = ["CAST", "DEFAULT", "FLOAT32", "KEEP", "KEPT_FLOAT32", "NAMES", "POLICIES", "CastAtUse", "Float32Only",
-           "Precision", "at_use", "current", "declare", "full", "named", "networks", "use"]
+           "Precision", "at_use", "check_policy", "current", "full", "named", "use"]

@@ -20,9 +20,9 @@ import pathlib
 import jax
 import numpy as np
 
-from eventgem_jax import __version__, precision
+from eventgem_jax import __version__
 from eventgem_jax.errors import EventGemError
-from eventgem_jax.models import registry  # noqa: F401 - every network declares its precision policy (records list all)
+from eventgem_jax.models import registry
 
 # The package root: this module sits at its top.
 PACKAGE_DIR = pathlib.Path(__file__).resolve().parent
@@ -70,7 +70,7 @@ def cache_record(kind: str, inputs: dict, *, networks: bool = True) -> tuple[str
     LENS model), which both precisions share."""
     full = {"stage": kind, "code": code_version(), **inputs}
     if networks:
-        full["precision"] = precision.current().record()
+        full["precision"] = registry.precision_record()
     return digest(full), full
 
 

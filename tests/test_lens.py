@@ -269,8 +269,11 @@ def test_lens_frame_against_the_authors_loop():
 
 
 def test_bad_inputs_raise_clear_errors():
-    with pytest.raises(EventGemError, match="do not subsample"):  # 11 // 4 = 2 gives 5 columns, not 4
-        L.input_intensity(np.zeros((2, 8, 11), np.uint8), 4)
+    with pytest.raises(EventGemError, match="do not subsample"):  # square (v0.1.1): 11 // 4 = 2 gives 5 blocks, not 4
+        L.input_intensity(np.zeros((2, 11, 11), np.uint8), 4)
+    with pytest.raises(EventGemError, match="do not subsample"):  # v0.1.1's network would not take 40x40
+        L.subsample_index(80, 28)
+    assert L.input_intensity(np.zeros((2, 8, 11), np.uint8), 4).shape == (2, 16)  # W x H: 5 columns, the first 4
     with pytest.raises(EventGemError, match="stack"):
         L.input_intensity(np.zeros((8, 8), np.uint8), 4)
     with pytest.raises(EventGemError, match="uint8"):
@@ -468,11 +471,16 @@ def _strided_one_hot(image: np.ndarray, dims: int) -> np.ndarray:
     return correlate2d(image, kernel, mode="valid")[::ky, ::kx][:dims, :dims]
 
 
-@pytest.mark.parametrize("hw,dims", [((260, 346), 28), ((80, 80), 10), ((30, 47), 4)])
-def test_subsampling_is_the_strided_one_hot_conv(hw, dims):
+@pytest.mark.parametrize("hw,dims,blocks", [((260, 346), 28, (28, 28)), ((80, 80), 10, (10, 10)),
+                                             ((30, 47), 4, (4, 4)), ((480, 640), 28, (28, 29))])
+def test_subsampling_is_the_strided_one_hot_conv(hw, dims, blocks):
+    # The conv's first dims x dims outputs; 640 // 28 = 22 gives 29 columns (the paper's NSAVP
+    # setting), of which the W x H rule reads the first 28.
+    ky, kx = hw[0] // dims, hw[1] // dims
+    assert ((hw[0] - ky) // ky + 1, (hw[1] - kx) // kx + 1) == blocks
     idx_image = np.arange(hw[0] * hw[1], dtype=np.float64).reshape(hw)
     conv = _strided_one_hot(idx_image, dims)
-    assert conv.shape == (dims, dims)  # the conv gives exactly dims x dims outputs on these sizes
+    assert conv.shape == (dims, dims)
     np.testing.assert_array_equal(L.subsample_index(hw, dims), conv.reshape(-1).astype(np.int64))
     if hw[0] == hw[1]:  # v0.1.1's square form is the same selection
         np.testing.assert_array_equal(L.subsample_index(hw[0], dims), L.subsample_index(hw, dims))

@@ -29,7 +29,7 @@ from eventgem_jax.models.e2vid import E2VID, E2VIDConfig
 from eventgem_jax.models.ecdpt import EcdptConfig, EcdptGeM
 from eventgem_jax.models.eventvlad import EventVLADNet, VladConfig
 from eventgem_jax.models.eventvlad_denoiser import DenoiserConfig, EventDenoiser
-from eventgem_jax.models.registry import SPECS, write_random_weights
+from eventgem_jax.models.registry import SPECS, precision_record, write_random_weights
 from eventgem_jax.pipeline.feature_cache import StageCache
 from eventgem_jax.provenance import cache_record
 
@@ -234,7 +234,7 @@ def test_kept_float32_network(monkeypatch):
     p = precision.named("bfloat16")
     model = ecdpt.SPEC.abstract(EcdptConfig(depth=2))
     assert p.apply(model, "ecdpt") is model and p.apply(model, "superevent") is not model
-    rec = p.record()
+    rec = precision_record(p)
     assert rec["networks"]["ecdpt"] == "float32" and rec["networks"]["superevent"] == "bfloat16"
     assert rec["kept_float32"] == {"ecdpt": "missed its target"}
 
@@ -244,8 +244,12 @@ def test_every_model_spec_declares_its_bfloat16_policy():
     records listed before (a hand-kept list then), LENS declared float32 and left out of the record."""
     seven = ("apgem", "depthanyevent", "e2vid", "ecdpt", "eventvlad-denoiser", "eventvlad-netvlad", "superevent")
     assert {n: s.bfloat16 for n, s in SPECS.items()} == {**dict.fromkeys(seven, "cast"), "lens": "float32"}
-    assert precision.networks() == seven and tuple(sorted(BF16.record()["networks"])) == seven
-    assert BF16.network_dtype("lens") == jnp.float32 and BF16.network_dtype("e2vid") == jnp.bfloat16
+    assert tuple(precision_record(BF16)["networks"]) == seven
+    assert set(precision_record(precision.FLOAT32)["networks"].values()) == {"float32"}
+    assert BF16.network_dtype("lens", "float32") == jnp.float32 and BF16.network_dtype("e2vid") == jnp.bfloat16
+    for name, spec in SPECS.items():  # each loader applies its own spec's policy
+        model = spec.abstract(spec.small)
+        assert (BF16.apply(model, name, spec.bfloat16) is model) == (name == "lens")
 
 
 def test_a_spec_without_a_bfloat16_policy_is_an_error():
@@ -254,13 +258,10 @@ def test_a_spec_without_a_bfloat16_policy_is_an_error():
         ModelSpec(**kw)
     with pytest.raises(EventGemError, match="model 'no-policy': bfloat16 policy None is not one of cast, float32"):
         ModelSpec(**kw, bfloat16=None)
-    with pytest.raises(EventGemError, match="declared twice"):
-        ModelSpec(**{**kw, "name": "ecdpt"}, bfloat16="float32")
     model = ecdpt.SPEC.abstract(EcdptConfig(depth=2))
-    for p in (BF16, precision.FLOAT32):  # an undeclared tag is refused, never taken as float32
-        with pytest.raises(EventGemError, match="model 'no-policy' declares no bfloat16 policy"):
-            p.apply(model, "no-policy")
-    assert "no-policy" not in precision.networks()
+    for p in (BF16, precision.FLOAT32):  # a policy outside the two is refused, never taken as float32
+        with pytest.raises(EventGemError, match="model 'no-policy': bfloat16 policy 'half' is not one of"):
+            p.apply(model, "no-policy", "half")
 
 
 def test_unknown_precision_is_one_line():
@@ -296,7 +297,7 @@ def test_results_json_records_the_precision(tmp_path, flag):
                  "--query", "example-query", "--method", "sad", "--precision", flag, "--out", str(out),
                  "--quiet", "--no-cache"]) == 0
     info = json.loads((out / "results.json").read_text())["info"]["precision"]
-    assert info == precision.named(flag).record()
+    assert info == precision_record(precision.named(flag))
     assert set(info["networks"].values()) == {flag}  # no network is kept float32 (KEPT_FLOAT32 empty)
 
 
@@ -317,7 +318,7 @@ def test_feature_cache_key_separates_precisions(tmp_path):
 
 def test_bank_refuses_another_precision():
     man = {"method": "global", "sensor_hw": [260, 346], "weights": {"ecdpt": "x"},
-           "precision": precision.named("bfloat16").record()}
+           "precision": precision_record(precision.named("bfloat16"))}
     bank = Bank(man, {})
     check_compatible(bank, weights={"ecdpt": "x"}, method="global", sensor_hw=(260, 346), what="--weights",
                      precision_name="bfloat16")

@@ -23,10 +23,10 @@ import os
 
 import numpy as np
 
-from eventgem_jax import precision
 from eventgem_jax.checkpoint import weights_fingerprint
 from eventgem_jax.deploy.common import CHAINS, check_method, read_manifest, write_dir_atomic
 from eventgem_jax.errors import EventGemError
+from eventgem_jax.models import registry
 from eventgem_jax.pipeline import runners as PL
 from eventgem_jax.provenance import versions
 from eventgem_jax.rerank.fusion import depth_thumbnails
@@ -114,7 +114,7 @@ def build_bank(source_factory, weights_root, *, method: str = "global", window_k
         "depth_compat": compat if chain.depth else None, "whitening": whitening,
         "positions": placed,
         "weights": weights_fingerprint(dirs), "stage_seconds": timer.seconds, **versions(),
-        "precision": precision.current().record(),  # the networks' compute precision (eventgem_jax.precision)
+        "precision": registry.precision_record(),  # the networks' compute precision (eventgem_jax.precision)
     }
     return arrays, manifest
 

@@ -14,7 +14,6 @@ from __future__ import annotations
 import jax
 import numpy as np
 
-from eventgem_jax import precision
 from eventgem_jax.checkpoint import weights_fingerprint
 from eventgem_jax.deploy.artefact import (
     ARTEFACT_FORMAT,
@@ -27,6 +26,7 @@ from eventgem_jax.deploy.common import CHAINS, check_method, flatbuffers, write_
 from eventgem_jax.deploy.query import query_spec
 from eventgem_jax.errors import EventGemError
 from eventgem_jax.frames.windows import MIN_CAPACITY
+from eventgem_jax.models import registry
 from eventgem_jax.pipeline import runners as PL
 from eventgem_jax.provenance import versions
 
@@ -139,7 +139,7 @@ def export_query(weights_root, *, method: str = "global", sensor_hw: tuple[int, 
         "weights": weights_fingerprint(dirs), **versions(),
         # the networks' compute precision (eventgem_jax.precision) and the jax.export calling
         # convention the functions were serialized with (localize checks both against its jax)
-        "precision": precision.current().record(), "jax_export_calling_convention": int(exp.calling_convention_version),
+        "precision": registry.precision_record(), "jax_export_calling_convention": int(exp.calling_convention_version),
     }
     return files, manifest
 

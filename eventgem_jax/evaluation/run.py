@@ -18,7 +18,7 @@ import time
 
 import numpy as np
 
-from eventgem_jax import __version__, distributed, precision
+from eventgem_jax import __version__, distributed
 from eventgem_jax.errors import EventGemError
 from eventgem_jax.evaluation import datasets as D
 from eventgem_jax.evaluation.context import EvalConfig, EvalContext, RunContext, TraverseData, needs_events
@@ -31,6 +31,7 @@ from eventgem_jax.evaluation.predictions import NOTES as PREDICTION_NOTES
 from eventgem_jax.evaluation.predictions import traverse_positions
 from eventgem_jax.evaluation.reports import write_outputs
 from eventgem_jax.metrics import PR_DEFINITIONS, SUMMARY_METRICS, precision_recall, recall_at_k
+from eventgem_jax.models import registry
 from eventgem_jax.pipeline.feature_cache import default_root
 from eventgem_jax.pipeline.runners import stage_stats, weights_dirs
 from eventgem_jax.provenance import EVALUATION_LIBRARIES, versions
@@ -319,7 +320,7 @@ def evaluate(cfg: EvalConfig) -> dict:
                       "coordination_process0": distributed.stats()}
         if cluster.count > 1 else {"count": 1},
     }
-    doc["info"] = {"precision": precision.current().record()}  # the networks' compute precision (--precision)
+    doc["info"] = {"precision": registry.precision_record()}  # the networks' compute precision (--precision)
     doc["summary"] = summarise(doc)
     sources = {"reference": (ref.open_events, _side(cfg, ref, window_us).window_kw(hot_pixels=False)),
                **{f"query:{q.name}": (q.open_events, _side(cfg, q, window_us).window_kw(hot_pixels=False))

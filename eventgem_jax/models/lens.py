@@ -136,12 +136,14 @@ def frame_hw(roi) -> tuple[int, int]:
     return int(roi), int(roi)
 
 
-def _axis_pixels(n: int, dims: int, what: str) -> np.ndarray:
-    """The pixels along one axis of ``n`` the one-hot stride-k convolution keeps (k = n // dims)."""
+def _axis_pixels(n: int, dims: int, what: str, *, drop_extra: bool) -> np.ndarray:
+    """The pixels along one axis of ``n`` the one-hot stride-k convolution keeps (k = n // dims):
+    its first ``dims`` outputs; ``drop_extra`` allows the convolution more outputs than that."""
     k = n // dims if dims else 0
-    if k < 1 or (n - k) // k + 1 != dims:
+    blocks = (n - k) // k + 1 if k else 0
+    if k < 1 or blocks < dims or (blocks > dims and not drop_extra):
         raise EventGemError(f"LENS frames of {what} do not subsample to {dims}x{dims} "
-                            f"(the authors' kernel {n} // {dims} = {k} gives {(n - k) // k + 1 if k else 0})")
+                            f"(the authors' kernel {n} // {dims} = {k} gives {blocks})")
     c = (k // 2 - 1) % k  # the code's "centre", torch's negative index for k = 1
     return k * np.arange(dims) + c
 
@@ -153,12 +155,17 @@ def subsample_index(roi, dims: int) -> np.ndarray:
     ``--roi_dim W H``). v0.1.1 takes square frames only; the W x H form is its natural extension
     (inferred: that LENS version is not readable): a kernel per axis, ``k_y = H // dims``,
     ``k_x = W // dims``, each with v0.1.1's "centre" ``k//2 - 1``, flattened row-major ``i*dims + j``.
-    Raises when an axis does not give exactly ``dims`` blocks (the authors' network would then
-    see another input size)."""
+    A square region raises when an axis does not give exactly ``dims`` blocks (v0.1.1's network
+    would then see another input size). A non-square one (only the newer LENS takes them) keeps the
+    first ``dims`` blocks of an axis that gives more, so its trailing pixels are not read: on the
+    paper's NSAVP setting (640 x 480, dims 28) ``640 // 28 = 22`` gives 29 columns and the last
+    ``640 - 28 * 22 = 24`` are dropped (no integer kernel gives 28 blocks of 640); the network takes
+    ``dims * dims`` inputs, so it cannot read more (also inferred). Fewer than ``dims`` blocks raise."""
     h, w = frame_hw(roi)
     dims = int(dims)
     what = f"{h}x{w} pixels" if h != w else f"{h}x{h} pixels"
-    rows, cols = _axis_pixels(h, dims, what), _axis_pixels(w, dims, what)
+    rows = _axis_pixels(h, dims, what, drop_extra=h != w)
+    cols = _axis_pixels(w, dims, what, drop_extra=h != w)
     return (rows[:, None] * w + cols[None, :]).reshape(-1)
 
 

@@ -7,15 +7,22 @@ from __future__ import annotations
 import dataclasses
 import os
 
+from eventgem_jax import precision
 from eventgem_jax.checkpoint import ModelSpec, read_meta
 from eventgem_jax.errors import EventGemError
 from eventgem_jax.models import apgem, depthanyevent, e2vid, ecdpt, eventvlad, eventvlad_denoiser, lens, superevent
 
-__all__ = ["SPECS", "load", "spec", "write_random_weights"]
+__all__ = ["SPECS", "load", "precision_record", "spec", "write_random_weights"]
 
 SPECS: dict[str, ModelSpec] = {s.name: s for s in (
     ecdpt.SPEC, superevent.SPEC, depthanyevent.SPEC, e2vid.SPEC, apgem.SPEC, eventvlad_denoiser.SPEC,
     eventvlad.SPEC, lens.SPEC)}
+
+
+def precision_record(p: precision.Precision | None = None) -> dict:
+    """What results, caches, banks and artefacts record of a compute precision (``p``, default
+    the one in force): its name and the dtype of every network of :data:`SPECS` it casts."""
+    return (p or precision.current()).record({name: s.bfloat16 for name, s in SPECS.items()})
 
 
 def spec(model: str) -> ModelSpec:

@@ -59,18 +59,18 @@ if TEST_XLA_FLAGS[0] not in os.environ.get("XLA_FLAGS", ""):  # not again in an 
 # One persistent compilation cache for the session, its pytest-xdist workers and every subprocess
 # they start (a fresh folder made by the controlling process, inherited through the environment,
 # removed at exit): a graph compiled by one test, worker or process is loaded, not recompiled, by the
-# next that builds the same program (the same executable, so the same arithmetic). A size limit turns
-# on jax's file lock around each read and write (jax/_src/lru_cache.py), so two workers never read an
-# entry another is still writing.
+# next that builds the same program (the same executable, so the same arithmetic). No size limit: a
+# limit turns on jax's file lock, but also a scan of every entry at each write (lru_cache.py
+# _evict_if_needed), which made compile-heavy tests up to 10x slower. Unlocked, an entry read while
+# another process writes it is a truncated compressed file: jax warns and compiles (compiler.py
+# _cache_read), it never runs a partial executable.
 _XLA_CACHE = os.environ.get("EVENTGEM_TEST_XLA_CACHE")
 if _XLA_CACHE is None:
     _XLA_CACHE = tempfile.mkdtemp(prefix="eventgem-test-xla-cache-")
     os.environ["EVENTGEM_TEST_XLA_CACHE"] = _XLA_CACHE
     atexit.register(shutil.rmtree, _XLA_CACHE, ignore_errors=True)
-_CACHE_MAX_BYTES = 16 * 2 ** 30  # far above a whole run's entries: nothing is evicted
 _JAX_CACHE = {"JAX_COMPILATION_CACHE_DIR": _XLA_CACHE, "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0",
-              "JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES": "0",
-              "JAX_COMPILATION_CACHE_MAX_SIZE": str(_CACHE_MAX_BYTES)}
+              "JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES": "0"}
 os.environ.update(_JAX_CACHE)
 if "jax" in sys.modules:  # imported before this file: its config read the environment already
     import jax
@@ -78,7 +78,6 @@ if "jax" in sys.modules:  # imported before this file: its config read the envir
     jax.config.update("jax_compilation_cache_dir", _XLA_CACHE)
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
     jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
-    jax.config.update("jax_compilation_cache_max_size", _CACHE_MAX_BYTES)
 
 REQUIRE_SHARED = os.environ.get("EVENTGEM_REQUIRE_SHARED") == "1"
 _RUNNING: list[pytest.Item] = []  # the test being set up / run, for shared_path's marker check

@@ -48,9 +48,8 @@ them: Tables I-III, all 11 rows, 88 runs, the paper's settings except the ground
 (scaled to the short routes: --out/protocol.toml), into --out/paper (paper.md, paper.json,
 runtime.png). Without --weights the seven networks are random-init at their small configs (--out/weights-small).
 With --paper only --out, --weights, --seed and --paper-size apply.
-Measured with --paper on a shared 2-core CPU (load 4.4-10): 18 s of data, about 5 min of random
-weights, 16.5 min for Table I; at load 1.4-3.8 Table III took 617 s; not shown under 30 minutes, and it stops in Table II at the LENS rows
-(the 28x28 rule does not fit the 640x480 NSAVP sensor; README, "Reproducing the paper")."""
+Measured with --paper on a quiet 2-core CPU: 22.7 min for all 88 runs (data 6 s, random weights
+73 s, Tables I / II / III 6.5 / 8.0 / 6.7 min; README, "The demo")."""
 
 NOTICE = """
 !!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!

@@ -182,7 +182,7 @@ def test_table_iv_carries_the_papers_numbers():
 def test_paper_end_to_end_on_generated_data(paper_root, tmp_path):
     # Table III on the generated Fast-and-Slow traverses, the weight-free rows and ECDPT+GeM /
     # SuperEvent / EventGeM on small random weights (the 11-row run, `demo --paper`, is too long for
-    # CI, and Table II's LENS rows stop: README). Every query and row is present, the paper's
+    # CI: README). Every query and row is present, the paper's
     # numbers are the shipped file's, each cell is the evaluate result it came from, the settings
     # are recorded, and the places (tens against the paper's 1,272 ...) are flagged as a mismatch.
     from eventgem_jax.models.registry import write_random_weights
@@ -222,3 +222,32 @@ def test_paper_end_to_end_on_generated_data(paper_root, tmp_path):
     stamp = (out / "table-III" / "Q-low1" / "results.json").stat().st_mtime_ns
     assert main(args) == 0
     assert (out / "table-III" / "Q-low1" / "results.json").stat().st_mtime_ns == stamp
+
+@pytest.mark.slow
+def test_table_two_lens_rows_on_the_640x480_sensor(paper_root, tmp_path):
+    # Table II's LENS rows on the generated NSAVP traverses (a 640 x 480 DVXplorer) with the paper's
+    # --lens-dims 28 over the full sensor: 640 // 28 = 22 gives 29 columns, of which the first 28 are
+    # read (models/lens.py subsample_index), so the model has 784 inputs and 1568 features and both
+    # rows give a result for both queries.
+    from eventgem_jax.models.registry import write_random_weights
+
+    w = tmp_path / "w"
+    write_random_weights(w, small=True, models=("superevent",))  # the +Re-rank keypoints
+    out = tmp_path / "o"
+    proto = tmp_path / "p.toml"
+    PD.demo_protocol("tiny", proto)
+    args = ["paper", "--data-root", str(paper_root), "--weights", str(w), "--out", str(out),
+            "--protocol", str(proto), "--tables", "II", "--methods", "lens,lens+rerank", "--cache",
+            str(tmp_path / "c"), "--quiet"]
+    assert main(args) == 0
+    t = json.loads((out / "paper.json").read_text())["tables"]["II"]
+    assert list(t["queries"]) == ["R0_FS0", "R0_FN0"]
+    for q, rec in t["queries"].items():
+        assert tuple(rec["methods"]) == ("lens", "lens+rerank")
+        res = json.loads((out / "table-II" / q / "results.json").read_text())["queries"][q]["methods"]
+        assert res["lens"]["settings"]["lens"]["frames"] == "event-lab"
+        lens = res["lens"]["info"]["lens"]
+        assert lens["frame_hw"] == [480, 640] and lens["dims"] == 28 and lens["network"].startswith("IN784_FN1568_")
+        for m in ("lens", "lens+rerank"):
+            ours = rec["methods"][m]["ours"]
+            assert ours == [res[m]["recall_at"][k] for k in P.KS] and all(0.0 <= v <= 1.0 for v in ours)

@@ -17,6 +17,7 @@ from eventgem_jax.evaluation import datasets as D
 from eventgem_jax.evaluation import paper as P
 from eventgem_jax.evaluation import paper_demo as PD
 from eventgem_jax.evaluation.paper_demo import DemoPaper
+from eventgem_jax.models.registry import write_random_weights
 
 PAPER_ROWS = ("lens", "sparse-event-vpr", "eventvlad", "lens+rerank", "sparse-event-vpr+rerank", "eventvlad+rerank",
               "e2vid-apgem", "global", "superevent", "eventgem", "eventgem-d")
@@ -185,8 +186,6 @@ def test_paper_end_to_end_on_generated_data(paper_root, tmp_path):
     # CI: README). Every query and row is present, the paper's
     # numbers are the shipped file's, each cell is the evaluate result it came from, the settings
     # are recorded, and the places (tens against the paper's 1,272 ...) are flagged as a mismatch.
-    from eventgem_jax.models.registry import write_random_weights
-
     w = tmp_path / "w"
     write_random_weights(w, small=True, models=("ecdpt", "superevent"))
     methods = ("sparse-event-vpr", "sparse-event-vpr+rerank", "global", "superevent", "eventgem")
@@ -223,14 +222,13 @@ def test_paper_end_to_end_on_generated_data(paper_root, tmp_path):
     assert main(args) == 0
     assert (out / "table-III" / "Q-low1" / "results.json").stat().st_mtime_ns == stamp
 
+
 @pytest.mark.slow
 def test_table_two_lens_rows_on_the_640x480_sensor(paper_root, tmp_path):
     # Table II's LENS rows on the generated NSAVP traverses (a 640 x 480 DVXplorer) with the paper's
     # --lens-dims 28 over the full sensor: 640 // 28 = 22 gives 29 columns, of which the first 28 are
     # read (models/lens.py subsample_index), so the model has 784 inputs and 1568 features and both
     # rows give a result for both queries.
-    from eventgem_jax.models.registry import write_random_weights
-
     w = tmp_path / "w"
     write_random_weights(w, small=True, models=("superevent",))  # the +Re-rank keypoints
     out = tmp_path / "o"

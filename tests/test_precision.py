@@ -29,7 +29,7 @@ from eventgem_jax.models.e2vid import E2VID, E2VIDConfig
 from eventgem_jax.models.ecdpt import EcdptConfig, EcdptGeM
 from eventgem_jax.models.eventvlad import EventVLADNet, VladConfig
 from eventgem_jax.models.eventvlad_denoiser import DenoiserConfig, EventDenoiser
-from eventgem_jax.models.registry import SPECS, precision_record, write_random_weights
+from eventgem_jax.models.registry import SPECS, precision_record, specs_by_tag, write_random_weights
 from eventgem_jax.pipeline.feature_cache import StageCache
 from eventgem_jax.provenance import cache_record
 
@@ -258,6 +258,8 @@ def test_a_spec_without_a_bfloat16_policy_is_an_error():
         ModelSpec(**kw)
     with pytest.raises(EventGemError, match="model 'no-policy': bfloat16 policy None is not one of cast, float32"):
         ModelSpec(**kw, bfloat16=None)
+    with pytest.raises(EventGemError, match="model 'ecdpt': declared twice"):  # one tag, two specs
+        specs_by_tag((ecdpt.SPEC, ModelSpec(**{**kw, "name": "ecdpt"}, bfloat16="float32")))
     model = ecdpt.SPEC.abstract(EcdptConfig(depth=2))
     for p in (BF16, precision.FLOAT32):  # a policy outside the two is refused, never taken as float32
         with pytest.raises(EventGemError, match="model 'no-policy': bfloat16 policy 'half' is not one of"):

@@ -12,11 +12,23 @@ from eventgem_jax.checkpoint import ModelSpec, read_meta
 from eventgem_jax.errors import EventGemError
 from eventgem_jax.models import apgem, depthanyevent, e2vid, ecdpt, eventvlad, eventvlad_denoiser, lens, superevent
 
-__all__ = ["SPECS", "load", "precision_record", "spec", "write_random_weights"]
+__all__ = ["SPECS", "load", "precision_record", "spec", "specs_by_tag", "write_random_weights"]
 
-SPECS: dict[str, ModelSpec] = {s.name: s for s in (
+
+def specs_by_tag(specs) -> dict[str, ModelSpec]:
+    """``{tag: spec}`` of ``specs``; refuses two specs with one tag (the second would silently
+    replace the first, and its loader, config and precision policy with it)."""
+    out: dict[str, ModelSpec] = {}
+    for s in specs:
+        if s.name in out:
+            raise EventGemError(f"model {s.name!r}: declared twice ({out[s.name].label} and {s.label})")
+        out[s.name] = s
+    return out
+
+
+SPECS: dict[str, ModelSpec] = specs_by_tag((
     ecdpt.SPEC, superevent.SPEC, depthanyevent.SPEC, e2vid.SPEC, apgem.SPEC, eventvlad_denoiser.SPEC,
-    eventvlad.SPEC, lens.SPEC)}
+    eventvlad.SPEC, lens.SPEC))
 
 
 def precision_record(p: precision.Precision | None = None) -> dict:
